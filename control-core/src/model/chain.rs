@@ -1,0 +1,562 @@
+//! A generic serial chain of revolute joints with Newton-Euler and composite-rigid-body dynamics.
+//!
+//! This is the independent check of the closed form in [`super::arm3`]: the same arm, loaded from its URDF, must give
+//! the same H(p), C(p, p') p' and g(p). It works for any number of joints N and any joint origins, axes and full
+//! (non-diagonal) link inertias. Every algorithm keeps its work arrays on the stack, so nothing allocates.
+//!
+//! Conventions (as in URDF): joint i's frame is its parent link's frame moved by the fixed `origin`, then rotated by
+//! q_i about `axis`; link i's frame is that rotated joint frame. Link 0's parent is the fixed base, whose frame is the
+//! world frame. Gravity is a vector in the base frame (default (0, 0, -9.81) m/s^2).
+
+use nalgebra::{Isometry3, Matrix3, SMatrix, SVector, Unit, UnitQuaternion, Vector3};
+
+use super::{Dynamics, STANDARD_GRAVITY};
+
+/// A revolute joint: where it sits on its parent link and about which axis it turns.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RevoluteJoint {
+    /// Pose of the joint frame in the parent link's frame at zero joint angle.
+    pub origin: Isometry3<f64>,
+    /// Rotation axis, a unit vector in the joint frame.
+    pub axis: Unit<Vector3<f64>>,
+}
+
+impl RevoluteJoint {
+    /// Pose of the child link's frame in the parent link's frame at joint angle `angle` (rad).
+    pub fn child_pose(&self, angle: f64) -> Isometry3<f64> {
+        self.origin * UnitQuaternion::from_axis_angle(&self.axis, angle)
+    }
+}
+
+/// Mass properties of one rigid link, expressed in the link's frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LinkInertial {
+    /// Mass (kg).
+    pub mass: f64,
+    /// Centre of mass in the link frame (m).
+    pub center_of_mass: Vector3<f64>,
+    /// Inertia tensor about the centre of mass, axes of the link frame (kg m^2).
+    pub inertia: Matrix3<f64>,
+}
+
+impl LinkInertial {
+    /// A massless link.
+    pub fn zero() -> Self {
+        Self { mass: 0.0, center_of_mass: Vector3::zeros(), inertia: Matrix3::zeros() }
+    }
+
+    /// A link with a diagonal inertia tensor [xx, yy, zz] about its centre of mass.
+    pub fn with_diagonal_inertia(mass: f64, center_of_mass: Vector3<f64>, inertia_diagonal: [f64; 3]) -> Self {
+        Self { mass, center_of_mass, inertia: Matrix3::from_diagonal(&Vector3::from(inertia_diagonal)) }
+    }
+
+    /// The same body expressed in another frame: `pose` maps this body's frame into the new frame.
+    pub fn transformed(&self, pose: &Isometry3<f64>) -> Self {
+        let rotation = pose.rotation.to_rotation_matrix();
+        let r = rotation.matrix();
+        Self {
+            mass: self.mass,
+            center_of_mass: pose.transform_point(&nalgebra::Point3::from(self.center_of_mass)).coords,
+            inertia: r * self.inertia * r.transpose(),
+        }
+    }
+
+    /// The rigid union of two bodies given in the same frame (parallel-axis theorem).
+    pub fn combined(&self, other: &Self) -> Self {
+        let (mass, center_of_mass, inertia) = combine_bodies(
+            (self.mass, &self.center_of_mass, &self.inertia),
+            (other.mass, &other.center_of_mass, &other.inertia),
+        );
+        Self { mass, center_of_mass, inertia }
+    }
+}
+
+/// Mass, centre of mass and inertia about the centre of mass of two bodies rigidly joined.
+///
+/// I = I_a + I_b + m_a S(c_a - c) + m_b S(c_b - c), with S(d) = |d|^2 E - d d^T the parallel-axis term.
+fn combine_bodies(
+    (m_a, c_a, i_a): (f64, &Vector3<f64>, &Matrix3<f64>),
+    (m_b, c_b, i_b): (f64, &Vector3<f64>, &Matrix3<f64>),
+) -> (f64, Vector3<f64>, Matrix3<f64>) {
+    let mass = m_a + m_b;
+    // A massless body leaves the other's centre untouched (exactly, so a massless tool link changes nothing).
+    let center = if m_b == 0.0 {
+        *c_a
+    } else if m_a == 0.0 {
+        *c_b
+    } else {
+        (c_a * m_a + c_b * m_b) / mass
+    };
+    let inertia = i_a + i_b + parallel_axis(m_a, &(c_a - center)) + parallel_axis(m_b, &(c_b - center));
+    (mass, center, inertia)
+}
+
+/// Steiner term m (|d|^2 E - d d^T) of a point mass m at offset d.
+fn parallel_axis(mass: f64, offset: &Vector3<f64>) -> Matrix3<f64> {
+    (Matrix3::identity() * offset.norm_squared() - offset * offset.transpose()) * mass
+}
+
+/// World-frame (base-frame) geometry of the chain at one configuration.
+#[derive(Clone, Copy)]
+struct WorldGeometry<const N: usize> {
+    /// Joint axes z_i in the world frame.
+    axes: [Vector3<f64>; N],
+    /// Joint origins o_i (points on the axes) in the world frame.
+    origins: [Vector3<f64>; N],
+    /// Link centres of mass c_i in the world frame.
+    centers: [Vector3<f64>; N],
+    /// Link inertias about their centres of mass, world axes.
+    inertias: [Matrix3<f64>; N],
+}
+
+/// A serial chain of N revolute joints, each followed by one rigid link.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SerialChain<const N: usize> {
+    joints: [RevoluteJoint; N],
+    links: [LinkInertial; N],
+    gravity: Vector3<f64>,
+}
+
+impl<const N: usize> SerialChain<N> {
+    /// A chain from its joints and links (link i is the child of joint i) and the gravity vector in the base frame (m/s^2).
+    pub fn new(joints: [RevoluteJoint; N], links: [LinkInertial; N], gravity: Vector3<f64>) -> Self {
+        Self { joints, links, gravity }
+    }
+
+    /// The standard gravity vector (0, 0, -9.81) m/s^2 of a base frame whose z points up.
+    pub fn standard_gravity() -> Vector3<f64> {
+        Vector3::new(0.0, 0.0, -STANDARD_GRAVITY)
+    }
+
+    /// The same chain with another gravity vector in the base frame (m/s^2).
+    pub fn with_gravity(self, gravity: Vector3<f64>) -> Self {
+        Self { gravity, ..self }
+    }
+
+    /// The joints, base to tip.
+    pub fn joints(&self) -> &[RevoluteJoint; N] {
+        &self.joints
+    }
+
+    /// The links' mass properties, base to tip.
+    pub fn links(&self) -> &[LinkInertial; N] {
+        &self.links
+    }
+
+    /// The gravity vector in the base frame (m/s^2).
+    pub fn gravity(&self) -> &Vector3<f64> {
+        &self.gravity
+    }
+
+    /// Pose of every link frame in the base frame (forward kinematics).
+    pub fn link_poses(&self, position: &SVector<f64, N>) -> [Isometry3<f64>; N] {
+        let mut poses = [Isometry3::identity(); N];
+        let mut parent = Isometry3::identity();
+        for (joint_idx, joint) in self.joints.iter().enumerate() {
+            parent *= joint.child_pose(position[joint_idx]);
+            poses[joint_idx] = parent;
+        }
+        poses
+    }
+
+    /// Joint torques by the recursive Newton-Euler algorithm: tau = H(p) p'' + C(p, p') p' + g(p), Eq. (1).
+    ///
+    /// Forward pass, in each link's frame (R_i maps link i to its parent, p_i is joint i's origin in the parent,
+    /// z_i its axis): w_i = R_i^T w_(i-1) + z_i q_i', w_i' = R_i^T w_(i-1)' + z_i q_i'' + (R_i^T w_(i-1)) x z_i q_i',
+    /// a_i = R_i^T (a_(i-1) + w_(i-1)' x p_i + w_(i-1) x (w_(i-1) x p_i)), with a_0 = -gravity so that gravity is
+    /// included. Backward pass: f_i = R_(i+1) f_(i+1) + m_i a_ci, n_i = I_i w_i' + w_i x I_i w_i + R_(i+1) n_(i+1)
+    /// + c_i x m_i a_ci + p_(i+1) x R_(i+1) f_(i+1), tau_i = z_i . n_i.
+    pub fn inverse_dynamics(
+        &self,
+        position: &SVector<f64, N>,
+        velocity: &SVector<f64, N>,
+        acceleration: &SVector<f64, N>,
+    ) -> SVector<f64, N> {
+        let mut rotations = [Matrix3::identity(); N];
+        let mut forces = [Vector3::zeros(); N];
+        let mut moments = [Vector3::zeros(); N];
+        // Angular velocity, angular acceleration and linear acceleration of the parent frame, in the parent frame.
+        let mut w = Vector3::zeros();
+        let mut dw = Vector3::zeros();
+        let mut a = -self.gravity;
+        for joint_idx in 0..N {
+            let joint = &self.joints[joint_idx];
+            let link = &self.links[joint_idx];
+            let r = *joint.child_pose(position[joint_idx]).rotation.to_rotation_matrix().matrix();
+            let rt = r.transpose();
+            let p = joint.origin.translation.vector;
+            let z = joint.axis.into_inner();
+            let a_i = rt * (a + dw.cross(&p) + w.cross(&w.cross(&p)));
+            let w_inherited = rt * w;
+            let spin = z * velocity[joint_idx];
+            let w_i = w_inherited + spin;
+            let dw_i = rt * dw + z * acceleration[joint_idx] + w_inherited.cross(&spin);
+            let c = link.center_of_mass;
+            let a_c = a_i + dw_i.cross(&c) + w_i.cross(&w_i.cross(&c));
+            forces[joint_idx] = a_c * link.mass;
+            moments[joint_idx] = link.inertia * dw_i + w_i.cross(&(link.inertia * w_i));
+            rotations[joint_idx] = r;
+            w = w_i;
+            dw = dw_i;
+            a = a_i;
+        }
+        let mut torque = SVector::<f64, N>::zeros();
+        // Force and moment that link i exerts on link i+1 through joint i+1, in link i+1's frame (zero beyond the tip).
+        let mut f_child = Vector3::zeros();
+        let mut n_child = Vector3::zeros();
+        for joint_idx in (0..N).rev() {
+            let (f_in_parent, n_in_parent, p_child) = match self.joints.get(joint_idx + 1) {
+                Some(child) => {
+                    let r = rotations[joint_idx + 1];
+                    (r * f_child, r * n_child, child.origin.translation.vector)
+                }
+                None => (Vector3::zeros(), Vector3::zeros(), Vector3::zeros()),
+            };
+            let c = self.links[joint_idx].center_of_mass;
+            let f_i = forces[joint_idx] + f_in_parent;
+            let n_i = moments[joint_idx] + n_in_parent + c.cross(&forces[joint_idx]) + p_child.cross(&f_in_parent);
+            torque[joint_idx] = n_i.dot(&self.joints[joint_idx].axis);
+            f_child = f_i;
+            n_child = n_i;
+        }
+        torque
+    }
+
+    /// Bias torques C(p, p') p' + g(p) = RNEA(p, p', 0).
+    pub fn bias_vector(&self, position: &SVector<f64, N>, velocity: &SVector<f64, N>) -> SVector<f64, N> {
+        self.inverse_dynamics(position, velocity, &SVector::zeros())
+    }
+
+    /// Kinetic energy 1/2 p'^T H(p) p' (J).
+    pub fn kinetic_energy(&self, position: &SVector<f64, N>, velocity: &SVector<f64, N>) -> f64 {
+        0.5 * velocity.dot(&(self.mass_matrix(position) * velocity))
+    }
+
+    /// Potential energy V(p) = -sum_i m_i gravity . c_i(p), zero at the base frame's origin (J).
+    pub fn potential_energy(&self, position: &SVector<f64, N>) -> f64 {
+        let geometry = self.world_geometry(position);
+        self.links.iter().zip(geometry.centers.iter()).map(|(link, c)| -link.mass * self.gravity.dot(c)).sum()
+    }
+
+    /// Partial derivatives dH/dq_k of the mass matrix, k = 0..N, computed exactly.
+    ///
+    /// H = sum_b (m_b Jv_b^T Jv_b + Jw_b^T I_b Jw_b), with columns Jv_b,i = z_i x (c_b - o_i) and Jw_b,i = z_i for
+    /// i <= b. Turning joint k rotates everything beyond it about z_k through o_k: dz_i/dq_k = z_k x z_i and
+    /// do_i/dq_k = z_k x (o_i - o_k) for i > k, dc_b/dq_k = z_k x (c_b - o_k) and dI_b/dq_k = skew(z_k) I_b - I_b skew(z_k)
+    /// for b >= k. Differentiating H term by term with these gives dH/dq_k without finite differences.
+    pub fn mass_matrix_derivatives(&self, position: &SVector<f64, N>) -> [SMatrix<f64, N, N>; N] {
+        let geometry = self.world_geometry(position);
+        let mut derivatives = [SMatrix::<f64, N, N>::zeros(); N];
+        for (k, derivative) in derivatives.iter_mut().enumerate() {
+            let z_k = geometry.axes[k];
+            let o_k = geometry.origins[k];
+            for b in k..N {
+                let link = &self.links[b];
+                let c_b = geometry.centers[b];
+                let inertia = geometry.inertias[b];
+                let dc_b = z_k.cross(&(c_b - o_k));
+                let z_k_cross = z_k.cross_matrix();
+                let d_inertia = z_k_cross * inertia - inertia * z_k_cross;
+                let mut jv = SMatrix::<f64, 3, N>::zeros();
+                let mut jw = SMatrix::<f64, 3, N>::zeros();
+                let mut d_jv = SMatrix::<f64, 3, N>::zeros();
+                let mut d_jw = SMatrix::<f64, 3, N>::zeros();
+                for i in 0..=b {
+                    let z_i = geometry.axes[i];
+                    let o_i = geometry.origins[i];
+                    let (dz_i, do_i) = if i > k {
+                        (z_k.cross(&z_i), z_k.cross(&(o_i - o_k)))
+                    } else {
+                        (Vector3::zeros(), Vector3::zeros())
+                    };
+                    jv.set_column(i, &z_i.cross(&(c_b - o_i)));
+                    jw.set_column(i, &z_i);
+                    d_jv.set_column(i, &(dz_i.cross(&(c_b - o_i)) + z_i.cross(&(dc_b - do_i))));
+                    d_jw.set_column(i, &dz_i);
+                }
+                let translational = d_jv.transpose() * jv * link.mass;
+                let rotational = d_jw.transpose() * inertia * jw;
+                *derivative += translational
+                    + translational.transpose()
+                    + rotational
+                    + rotational.transpose()
+                    + jw.transpose() * d_inertia * jw;
+            }
+        }
+        derivatives
+    }
+
+    /// Axes, origins, centres of mass and inertias of every joint and link in the base frame.
+    fn world_geometry(&self, position: &SVector<f64, N>) -> WorldGeometry<N> {
+        let mut geometry = WorldGeometry {
+            axes: [Vector3::zeros(); N],
+            origins: [Vector3::zeros(); N],
+            centers: [Vector3::zeros(); N],
+            inertias: [Matrix3::zeros(); N],
+        };
+        let mut pose = Isometry3::identity();
+        for (joint_idx, (joint, link)) in self.joints.iter().zip(self.links.iter()).enumerate() {
+            let joint_frame = pose * joint.origin;
+            geometry.axes[joint_idx] = joint_frame.rotation * joint.axis.into_inner();
+            geometry.origins[joint_idx] = joint_frame.translation.vector;
+            pose = joint_frame * UnitQuaternion::from_axis_angle(&joint.axis, position[joint_idx]);
+            let world = link.transformed(&pose);
+            geometry.centers[joint_idx] = world.center_of_mass;
+            geometry.inertias[joint_idx] = world.inertia;
+        }
+        geometry
+    }
+
+    /// Linear and angular Jacobians of link `link_idx`'s centre of mass in the base frame (test cross-check of CRBA).
+    #[cfg(test)]
+    fn center_of_mass_jacobians(
+        &self,
+        position: &SVector<f64, N>,
+        link_idx: usize,
+    ) -> (SMatrix<f64, 3, N>, SMatrix<f64, 3, N>) {
+        let geometry = self.world_geometry(position);
+        let mut jv = SMatrix::<f64, 3, N>::zeros();
+        let mut jw = SMatrix::<f64, 3, N>::zeros();
+        for i in 0..=link_idx {
+            jv.set_column(i, &geometry.axes[i].cross(&(geometry.centers[link_idx] - geometry.origins[i])));
+            jw.set_column(i, &geometry.axes[i]);
+        }
+        (jv, jw)
+    }
+}
+
+impl<const N: usize> Dynamics<N> for SerialChain<N> {
+    /// Mass matrix by the composite-rigid-body algorithm, in the base frame.
+    ///
+    /// Composite body j is links j..N rigidly joined: mass M_j, centre C_j, inertia Ic_j about C_j. A unit
+    /// acceleration of joint j alone needs the wrench f = M_j z_j x (C_j - o_j), n = Ic_j z_j (about C_j); joint
+    /// i <= j feels H_ij = z_i . (n + (C_j - o_i) x f), and H_ji = H_ij.
+    fn mass_matrix(&self, position: &SVector<f64, N>) -> SMatrix<f64, N, N> {
+        let geometry = self.world_geometry(position);
+        let mut h = SMatrix::<f64, N, N>::zeros();
+        let mut composite_mass = 0.0;
+        let mut composite_center = Vector3::zeros();
+        let mut composite_inertia = Matrix3::zeros();
+        for j in (0..N).rev() {
+            (composite_mass, composite_center, composite_inertia) = combine_bodies(
+                (self.links[j].mass, &geometry.centers[j], &geometry.inertias[j]),
+                (composite_mass, &composite_center, &composite_inertia),
+            );
+            let z_j = geometry.axes[j];
+            let f = z_j.cross(&(composite_center - geometry.origins[j])) * composite_mass;
+            let n = composite_inertia * z_j;
+            for i in 0..=j {
+                let value = geometry.axes[i].dot(&(n + (composite_center - geometry.origins[i]).cross(&f)));
+                h[(i, j)] = value;
+                h[(j, i)] = value;
+            }
+        }
+        h
+    }
+
+    /// Christoffel-form C(p, p'): C_ij = sum_k 1/2 (dH_ij/dq_k + dH_ik/dq_j - dH_jk/dq_i) q_k'.
+    ///
+    /// The derivatives come from [`SerialChain::mass_matrix_derivatives`], which is exact (no finite differences),
+    /// so C(p, p') p' equals the Newton-Euler bias minus gravity to rounding and H' - 2C is skew-symmetric.
+    fn coriolis_matrix(&self, position: &SVector<f64, N>, velocity: &SVector<f64, N>) -> SMatrix<f64, N, N> {
+        let d = self.mass_matrix_derivatives(position);
+        let mut c = SMatrix::<f64, N, N>::zeros();
+        for i in 0..N {
+            for j in 0..N {
+                let mut value = 0.0;
+                for k in 0..N {
+                    value += 0.5 * (d[k][(i, j)] + d[j][(i, k)] - d[i][(j, k)]) * velocity[k];
+                }
+                c[(i, j)] = value;
+            }
+        }
+        c
+    }
+
+    /// Gravity torques g(p) = RNEA(p, 0, 0).
+    fn gravity_vector(&self, position: &SVector<f64, N>) -> SVector<f64, N> {
+        self.inverse_dynamics(position, &SVector::zeros(), &SVector::zeros())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Matrix4, Rotation3, Translation3};
+
+    /// A single pendulum: a horizontal axis (y), a point-like bob of mass m at distance l along x plus a spin inertia.
+    fn pendulum(mass: f64, length: f64, spin_inertia: f64) -> SerialChain<1> {
+        let joint = RevoluteJoint { origin: Isometry3::identity(), axis: Vector3::y_axis() };
+        let link = LinkInertial::with_diagonal_inertia(mass, Vector3::new(length, 0.0, 0.0), [0.0, spin_inertia, 0.0]);
+        SerialChain::new([joint], [link], SerialChain::<1>::standard_gravity())
+    }
+
+    /// An irregular 4-joint chain: skewed axes, rotated and offset origins, full inertia tensors, tilted gravity.
+    fn irregular_chain() -> SerialChain<4> {
+        let axes = [
+            Vector3::new(0.0, 0.0, 1.0),
+            Vector3::new(0.3, 1.0, -0.2),
+            Vector3::new(1.0, 0.1, 0.4),
+            Vector3::new(-0.5, 0.2, 1.0),
+        ];
+        let offsets = [[0.1, -0.05, 0.3], [0.0, 0.2, 0.15], [0.45, 0.0, -0.1], [0.3, 0.1, 0.05]];
+        let rpys = [[0.0, 0.0, 0.2], [0.7, -0.3, 0.1], [-0.4, 0.9, 0.0], [0.2, 0.2, -1.1]];
+        let masses = [3.0, 2.5, 1.7, 0.9];
+        let coms = [[0.0, 0.01, 0.1], [0.2, -0.03, 0.02], [0.15, 0.05, -0.04], [0.05, 0.0, 0.08]];
+        let diagonals = [[0.05, 0.06, 0.04], [0.02, 0.12, 0.11], [0.01, 0.05, 0.045], [0.004, 0.006, 0.007]];
+        let inertia_rpys = [[0.3, 0.1, -0.2], [0.0, 0.5, 0.4], [1.0, -0.2, 0.3], [-0.6, 0.0, 0.9]];
+        let mut joints = [RevoluteJoint { origin: Isometry3::identity(), axis: Vector3::z_axis() }; 4];
+        let mut links = [LinkInertial::zero(); 4];
+        for idx in 0..4 {
+            let [x, y, z] = offsets[idx];
+            let [roll, pitch, yaw] = rpys[idx];
+            joints[idx] = RevoluteJoint {
+                origin: Isometry3::from_parts(
+                    Translation3::new(x, y, z),
+                    UnitQuaternion::from_euler_angles(roll, pitch, yaw),
+                ),
+                axis: Unit::new_normalize(axes[idx]),
+            };
+            let [roll, pitch, yaw] = inertia_rpys[idx];
+            let r = Rotation3::from_euler_angles(roll, pitch, yaw);
+            let diagonal = Matrix3::from_diagonal(&Vector3::from(diagonals[idx]));
+            links[idx] = LinkInertial {
+                mass: masses[idx],
+                center_of_mass: Vector3::from(coms[idx]),
+                inertia: r.matrix() * diagonal * r.matrix().transpose(),
+            };
+        }
+        SerialChain::new(joints, links, Vector3::new(0.5, -1.0, -9.7))
+    }
+
+    const STATES: [([f64; 4], [f64; 4], [f64; 4]); 4] = [
+        ([0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]),
+        ([0.4, -1.1, 2.0, 0.3], [1.2, -0.7, 0.4, 2.5], [0.5, 1.0, -2.0, 0.3]),
+        ([-2.5, 0.8, -0.6, 1.9], [-0.3, 2.1, -1.4, 0.6], [-1.5, 0.2, 0.9, -0.8]),
+        ([1.3, 2.9, 0.1, -2.2], [3.0, 0.5, 1.1, -1.9], [0.0, -3.0, 1.2, 2.2]),
+    ];
+
+    fn vectors(case: &([f64; 4], [f64; 4], [f64; 4])) -> (SVector<f64, 4>, SVector<f64, 4>, SVector<f64, 4>) {
+        (SVector::from(case.0), SVector::from(case.1), SVector::from(case.2))
+    }
+
+    fn max_abs<const R: usize, const C: usize>(m: &SMatrix<f64, R, C>) -> f64 {
+        m.iter().fold(0.0_f64, |acc, v| acc.max(v.abs()))
+    }
+
+    #[test]
+    fn pendulum_matches_textbook() {
+        let (m, l, spin, g) = (2.0, 0.5, 0.03, STANDARD_GRAVITY);
+        let chain = pendulum(m, l, spin);
+        for angle in [0.0, 0.4, -1.2, 2.5] {
+            let q = SVector::<f64, 1>::new(angle);
+            // Turning about +y by `angle` moves the bob to height -l sin(angle), so V = -m g l sin and g = -m g l cos.
+            let expected_gravity = -m * g * l * angle.cos();
+            assert!((chain.gravity_vector(&q)[0] - expected_gravity).abs() < 1e-12);
+            assert!((chain.mass_matrix(&q)[(0, 0)] - (m * l * l + spin)).abs() < 1e-12);
+            let dq = SVector::<f64, 1>::new(1.7);
+            assert!(chain.coriolis_matrix(&q, &dq)[(0, 0)].abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn composite_rigid_body_matches_jacobian_form() {
+        let chain = irregular_chain();
+        for case in &STATES {
+            let (q, _, _) = vectors(case);
+            let mut expected = SMatrix::<f64, 4, 4>::zeros();
+            let geometry = chain.world_geometry(&q);
+            for (link_idx, link) in chain.links().iter().enumerate() {
+                let (jv, jw) = chain.center_of_mass_jacobians(&q, link_idx);
+                expected += jv.transpose() * jv * link.mass + jw.transpose() * geometry.inertias[link_idx] * jw;
+            }
+            let h = chain.mass_matrix(&q);
+            assert!(max_abs(&(h - expected)) < 1e-12, "CRBA differs at {q:?}");
+            assert!(max_abs(&(h - h.transpose())) < 1e-15);
+            assert!(h.cholesky().is_some(), "H not positive definite at {q:?}");
+        }
+    }
+
+    #[test]
+    fn newton_euler_equals_mass_matrix_coriolis_and_gravity() {
+        let chain = irregular_chain();
+        for case in &STATES {
+            let (q, dq, ddq) = vectors(case);
+            let tau = chain.inverse_dynamics(&q, &dq, &ddq);
+            let expected = chain.mass_matrix(&q) * ddq + chain.coriolis_matrix(&q, &dq) * dq + chain.gravity_vector(&q);
+            assert!((tau - expected).amax() < 1e-10, "RNEA differs by {} at {q:?}", (tau - expected).amax());
+            let coriolis_torque = chain.bias_vector(&q, &dq) - chain.gravity_vector(&q);
+            assert!((chain.coriolis_matrix(&q, &dq) * dq - coriolis_torque).amax() < 1e-10);
+        }
+    }
+
+    #[test]
+    fn mass_matrix_derivatives_match_central_differences() {
+        let chain = irregular_chain();
+        let step = 1e-6;
+        for case in &STATES {
+            let (q, _, _) = vectors(case);
+            let exact = chain.mass_matrix_derivatives(&q);
+            for (k, derivative) in exact.iter().enumerate() {
+                let dq = SVector::<f64, 4>::ith(k, step);
+                let numeric = (chain.mass_matrix(&(q + dq)) - chain.mass_matrix(&(q - dq))) / (2.0 * step);
+                assert!(max_abs(&(derivative - numeric)) < 1e-8, "dH/dq{k} differs at {q:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn mass_matrix_derivative_minus_twice_coriolis_is_skew() {
+        let chain = irregular_chain();
+        let step = 1e-6;
+        for case in &STATES {
+            let (q, dq, _) = vectors(case);
+            let h_dot = (chain.mass_matrix(&(q + dq * step)) - chain.mass_matrix(&(q - dq * step))) / (2.0 * step);
+            let n = h_dot - chain.coriolis_matrix(&q, &dq) * 2.0;
+            assert!(max_abs(&(n + n.transpose())) < 1e-7, "H' - 2C not skew at {q:?}");
+        }
+    }
+
+    #[test]
+    fn gravity_is_the_gradient_of_potential_energy() {
+        let chain = irregular_chain();
+        let step = 1e-6;
+        for case in &STATES {
+            let (q, _, _) = vectors(case);
+            let g = chain.gravity_vector(&q);
+            for joint_idx in 0..4 {
+                let dq = SVector::<f64, 4>::ith(joint_idx, step);
+                let slope = (chain.potential_energy(&(q + dq)) - chain.potential_energy(&(q - dq))) / (2.0 * step);
+                assert!((slope - g[joint_idx]).abs() < 1e-7, "dV/dq{joint_idx} = {slope}, g = {}", g[joint_idx]);
+            }
+        }
+    }
+
+    #[test]
+    fn link_poses_compose_joint_transforms() {
+        let chain = irregular_chain();
+        let (q, _, _) = vectors(&STATES[1]);
+        let poses = chain.link_poses(&q);
+        let mut expected = Matrix4::identity();
+        for (joint_idx, joint) in chain.joints().iter().enumerate() {
+            let turn = Rotation3::from_axis_angle(&joint.axis, q[joint_idx]).to_homogeneous();
+            expected = expected * joint.origin.to_homogeneous() * turn;
+            let error = (poses[joint_idx].to_homogeneous() - expected).amax();
+            assert!(error < 1e-14, "pose {joint_idx} differs by {error}");
+        }
+    }
+
+    #[test]
+    fn combining_inertials_conserves_mass_and_moments() {
+        // Two equal point masses 1 m apart along x: total inertia about the middle is 2 m (0.5)^2 about y and z.
+        let a = LinkInertial::with_diagonal_inertia(1.0, Vector3::new(0.0, 0.0, 0.0), [0.0, 0.0, 0.0]);
+        let b = LinkInertial::with_diagonal_inertia(1.0, Vector3::new(1.0, 0.0, 0.0), [0.0, 0.0, 0.0]);
+        let both = a.combined(&b);
+        assert_eq!(both.mass, 2.0);
+        assert!((both.center_of_mass - Vector3::new(0.5, 0.0, 0.0)).amax() < 1e-15);
+        let expected = Matrix3::from_diagonal(&Vector3::new(0.0, 0.5, 0.5));
+        assert!((both.inertia - expected).amax() < 1e-15);
+        let massless = LinkInertial::zero().combined(&LinkInertial::zero());
+        assert_eq!(massless, LinkInertial::zero());
+    }
+}

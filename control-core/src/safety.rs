@@ -1,0 +1,322 @@
+//! The safety pieces every layer shares: torque validation (the gate) and the hold law.
+
+use nalgebra::SVector;
+
+use crate::model::Dynamics;
+use crate::state::JointState;
+
+/// Why a torque command was rejected.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum TorqueCheckError {
+    #[error("joint {joint_idx}: torque is not finite")]
+    NonFinite { joint_idx: usize },
+    #[error("joint {joint_idx}: torque {value:.3} N m exceeds the limit {limit:.3} N m")]
+    OverLimit { joint_idx: usize, value: f64, limit: f64 },
+}
+
+/// Accepts a torque only if every entry is finite and within its limit (N m).
+pub fn check_torque<const N: usize>(torque: &SVector<f64, N>, limit: &SVector<f64, N>) -> Result<(), TorqueCheckError> {
+    for joint_idx in 0..N {
+        let value = torque[joint_idx];
+        if !value.is_finite() {
+            return Err(TorqueCheckError::NonFinite { joint_idx });
+        }
+        if value.abs() > limit[joint_idx] {
+            return Err(TorqueCheckError::OverLimit { joint_idx, value, limit: limit[joint_idx] });
+        }
+    }
+    Ok(())
+}
+
+/// Gains of the hold law.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HoldGains<const N: usize> {
+    /// Kp (N m / rad).
+    pub stiffness: SVector<f64, N>,
+    /// Kd (N m s / rad).
+    pub damping: SVector<f64, N>,
+}
+
+/// The safe hold torque: tau = g0(p) + Kp (p_hold - p) - Kd p', gravity compensation on the nominal model plus a
+/// joint PD towards the position latched when the hold began. It never chases the reference.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HoldLaw<M, const N: usize> {
+    pub gains: HoldGains<N>,
+    pub model: M,
+    /// The latched position, if a hold is in progress.
+    pub latched: Option<SVector<f64, N>>,
+}
+
+impl<M: Dynamics<N>, const N: usize> HoldLaw<M, N> {
+    pub fn new(gains: HoldGains<N>, model: M) -> Self {
+        Self { gains, model, latched: None }
+    }
+
+    /// The hold torque at `state`; latches the position at the first call after `release`.
+    /// A non-finite state falls back to the last latched position with zero velocity feedback.
+    pub fn torque(&mut self, state: &JointState<N>) -> SVector<f64, N> {
+        let finite = state.is_finite();
+        let target = *self.latched.get_or_insert(if finite { state.position } else { SVector::zeros() });
+        let (position, velocity) = if finite { (state.position, state.velocity) } else { (target, SVector::zeros()) };
+        self.model.gravity_vector(&position) + self.gains.stiffness.component_mul(&(target - position))
+            - self.gains.damping.component_mul(&velocity)
+    }
+
+    /// Ends the hold; the next `torque` latches anew.
+    pub fn release(&mut self) {
+        self.latched = None;
+    }
+}
+
+/// Where the torque applied in a cycle came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum CommandSource {
+    /// The controller's u_k, accepted by the gate.
+    Controller,
+    /// Hold: u_k did not arrive by the gate's deadline.
+    HoldDeadline,
+    /// Hold: u_k was not finite or exceeded the torque limits.
+    HoldInvalid,
+    /// Hold latched by the graded policy (repeated misses, a dead process, the safety envelope).
+    HoldLatched,
+    /// Hold applied by the plant itself: no actuator command by its watchdog deadline.
+    PlantWatchdog,
+}
+
+impl CommandSource {
+    pub const ALL: [CommandSource; 5] =
+        [Self::Controller, Self::HoldDeadline, Self::HoldInvalid, Self::HoldLatched, Self::PlantWatchdog];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Controller => "controller",
+            Self::HoldDeadline => "hold_deadline",
+            Self::HoldInvalid => "hold_invalid",
+            Self::HoldLatched => "hold_latched",
+            Self::PlantWatchdog => "plant_watchdog",
+        }
+    }
+
+    pub fn is_hold(self) -> bool {
+        self != Self::Controller
+    }
+}
+
+/// Constants of the graded policy (DESIGN, safety layer 3).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PolicyParams {
+    /// This many consecutive bad cycles latch the hold.
+    pub latch_after_misses: u32,
+    /// A latched hold is released after this many consecutive healthy controller cycles.
+    pub release_after_healthy: u32,
+    /// A tracking error beyond this on any joint latches the hold (rad).
+    pub safety_envelope: f64,
+}
+
+/// What the controller delivered for this cycle, as the gate sees it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Candidate<const N: usize> {
+    /// u_k arrived in time.
+    Arrived(SVector<f64, N>),
+    /// Nothing for this seq by the deadline.
+    Missing,
+}
+
+/// The gate's decision for one cycle.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GateDecision<const N: usize> {
+    pub torque: SVector<f64, N>,
+    pub source: CommandSource,
+    /// Why the candidate was rejected, if it was invalid.
+    pub rejection: Option<TorqueCheckError>,
+    /// The hold became latched this cycle.
+    pub latched_now: bool,
+    /// A latched hold was released this cycle.
+    pub released_now: bool,
+}
+
+/// The supervisor's per-cycle gate with the graded policy: a single late or invalid u_k holds for that cycle;
+/// `latch_after_misses` consecutive ones, a dead process or a safety-envelope breach latch the hold until the
+/// controller has been healthy for `release_after_healthy` cycles. The same object runs in the offline runner.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Gate<M, const N: usize> {
+    pub hold: HoldLaw<M, N>,
+    pub limit: SVector<f64, N>,
+    pub policy: PolicyParams,
+    pub consecutive_bad: u32,
+    pub healthy_streak: u32,
+    pub latched: bool,
+    /// The breach limit in force: the safety envelope, widened after a release from a large error until the
+    /// error is back under the envelope (so re-entry is not cut short by the error it starts from).
+    pub breach_limit: f64,
+}
+
+impl<M: Dynamics<N>, const N: usize> Gate<M, N> {
+    pub fn new(hold: HoldLaw<M, N>, limit: SVector<f64, N>, policy: PolicyParams) -> Self {
+        Self {
+            hold,
+            limit,
+            policy,
+            consecutive_bad: 0,
+            healthy_streak: 0,
+            latched: false,
+            breach_limit: policy.safety_envelope,
+        }
+    }
+
+    /// Latches the hold now (a dead or stalled process, an operator request).
+    pub fn latch(&mut self) {
+        self.latched = true;
+        self.healthy_streak = 0;
+    }
+
+    /// Decides the actuator command for cycle k from the state x_k, its tracking error and the candidate.
+    /// `fault` reports a process known to be dead this cycle: it latches the hold.
+    pub fn decide(
+        &mut self,
+        state: &JointState<N>,
+        position_error: &SVector<f64, N>,
+        candidate: Candidate<N>,
+        fault: bool,
+    ) -> GateDecision<N> {
+        let error = position_error.amax();
+        if error <= self.policy.safety_envelope {
+            self.breach_limit = self.policy.safety_envelope;
+        }
+        let (accepted, cause, rejection) = match candidate {
+            Candidate::Missing => (None, CommandSource::HoldDeadline, None),
+            Candidate::Arrived(torque) => match check_torque(&torque, &self.limit) {
+                Ok(()) => (Some(torque), CommandSource::Controller, None),
+                Err(e) => (None, CommandSource::HoldInvalid, Some(e)),
+            },
+        };
+        let was_latched = self.latched;
+        if accepted.is_some() {
+            self.consecutive_bad = 0;
+            self.healthy_streak = self.healthy_streak.saturating_add(1);
+        } else {
+            self.consecutive_bad = self.consecutive_bad.saturating_add(1);
+            self.healthy_streak = 0;
+        }
+        let breach = !(error <= self.breach_limit);
+        if fault || breach || self.consecutive_bad >= self.policy.latch_after_misses {
+            self.latch();
+        }
+        let mut released_now = false;
+        if self.latched && !fault && !breach && self.healthy_streak >= self.policy.release_after_healthy {
+            self.latched = false;
+            released_now = true;
+            self.breach_limit = self.policy.safety_envelope.max(error + self.policy.safety_envelope);
+        }
+        let latched_now = self.latched && !was_latched;
+        match accepted {
+            Some(torque) if !self.latched => {
+                self.hold.release();
+                GateDecision { torque, source: CommandSource::Controller, rejection, latched_now, released_now }
+            }
+            _ => {
+                let source = if self.latched { CommandSource::HoldLatched } else { cause };
+                GateDecision { torque: self.hold.torque(state), source, rejection, latched_now, released_now }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Vector2;
+
+    #[test]
+    fn gate_rejects_non_finite_and_excessive_torques() {
+        let limit = Vector2::new(10.0, 10.0);
+        let cases = [
+            (Vector2::new(1.0, -9.9), Ok(())),
+            (Vector2::new(f64::NAN, 0.0), Err(TorqueCheckError::NonFinite { joint_idx: 0 })),
+            (Vector2::new(0.0, f64::INFINITY), Err(TorqueCheckError::NonFinite { joint_idx: 1 })),
+            (Vector2::new(0.0, -10.5), Err(TorqueCheckError::OverLimit { joint_idx: 1, value: -10.5, limit: 10.0 })),
+        ];
+        for (torque, expected) in cases {
+            assert_eq!(check_torque(&torque, &limit), expected, "{torque:?}");
+        }
+    }
+
+    /// A unit point mass per joint with no gravity.
+    #[derive(Debug, Clone, Copy, PartialEq)]
+    struct Free;
+
+    impl Dynamics<2> for Free {
+        fn mass_matrix(&self, _: &Vector2<f64>) -> nalgebra::Matrix2<f64> {
+            nalgebra::Matrix2::identity()
+        }
+        fn coriolis_matrix(&self, _: &Vector2<f64>, _: &Vector2<f64>) -> nalgebra::Matrix2<f64> {
+            nalgebra::Matrix2::zeros()
+        }
+        fn gravity_vector(&self, _: &Vector2<f64>) -> Vector2<f64> {
+            Vector2::zeros()
+        }
+    }
+
+    fn gate() -> Gate<Free, 2> {
+        let gains = HoldGains { stiffness: Vector2::new(10.0, 10.0), damping: Vector2::new(1.0, 1.0) };
+        let policy = PolicyParams { latch_after_misses: 3, release_after_healthy: 4, safety_envelope: 0.5 };
+        Gate::new(HoldLaw::new(gains, Free), Vector2::new(100.0, 100.0), policy)
+    }
+
+    /// Feeds a script of candidates ('g' good, 'm' missing, 'n' NaN, 'd' good but a process is dead, 'b' good but
+    /// the error breaches the envelope) and returns the sources as letters: c controller, D deadline, I invalid, L latched.
+    fn run(script: &str) -> String {
+        let mut gate = gate();
+        let state = JointState { position: Vector2::new(0.1, 0.2), velocity: Vector2::zeros() };
+        script
+            .chars()
+            .map(|c| {
+                let (candidate, fault, error) = match c {
+                    'g' => (Candidate::Arrived(Vector2::new(1.0, 1.0)), false, 0.01),
+                    'm' => (Candidate::Missing, false, 0.01),
+                    'n' => (Candidate::Arrived(Vector2::new(f64::NAN, 1.0)), false, 0.01),
+                    'd' => (Candidate::Arrived(Vector2::new(1.0, 1.0)), true, 0.01),
+                    'b' => (Candidate::Arrived(Vector2::new(1.0, 1.0)), false, 0.9),
+                    other => panic!("bad script letter {other}"),
+                };
+                match gate.decide(&state, &Vector2::new(error, 0.0), candidate, fault).source {
+                    CommandSource::Controller => 'c',
+                    CommandSource::HoldDeadline => 'D',
+                    CommandSource::HoldInvalid => 'I',
+                    CommandSource::HoldLatched => 'L',
+                    CommandSource::PlantWatchdog => 'W',
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn graded_policy() {
+        let cases = [
+            ("gggg", "cccc"),
+            // A single late or invalid command holds for that cycle only.
+            ("gmgng", "cDcIc"),
+            // Three consecutive misses latch; four healthy cycles release.
+            ("gmmmgggggg", "cDDLLLLccc"),
+            // A dead process latches at once.
+            ("gdgggggg", "cLLLLccc"),
+            // A breach latches and keeps the hold while it lasts.
+            ("gbbggggg", "cLLLLLcc"),
+        ];
+        for (script, expected) in cases {
+            assert_eq!(run(script), expected, "script {script}");
+        }
+    }
+
+    #[test]
+    fn hold_latches_the_position_where_it_began() {
+        let mut gate = gate();
+        let start = JointState { position: Vector2::new(0.1, 0.2), velocity: Vector2::zeros() };
+        let moved = JointState { position: Vector2::new(0.15, 0.2), velocity: Vector2::new(0.0, 1.0) };
+        let first = gate.decide(&start, &Vector2::zeros(), Candidate::Missing, false);
+        assert_eq!(first.torque, Vector2::zeros());
+        let second = gate.decide(&moved, &Vector2::zeros(), Candidate::Missing, false);
+        // Kp (p_hold - p) - Kd p' = 10 (-0.05) and -1.
+        assert!((second.torque - Vector2::new(-0.5, -1.0)).norm() < 1e-12, "{:?}", second.torque);
+    }
+}

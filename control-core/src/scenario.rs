@@ -1,0 +1,644 @@
+//! Scenario files: TOML with serde (`deny_unknown_fields`), presets, and validation into domain types.
+//!
+//! A scenario names a preset (`paper` or `tuned`) and overrides any key of it. The file is merged over the
+//! preset, deserialised strictly, then validated; a bad file fails naming the key, the value and the reason.
+
+use std::path::Path;
+
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+
+use crate::controller::{ApptmcParams, BaselineKind, BaselineParams};
+use crate::metrics::MetricsWindow;
+use crate::observer::{TosmoParams, UsosmoParams};
+use crate::plant::PlantUncertainty;
+use crate::ppf::PpfParams;
+use crate::safety::{HoldGains, PolicyParams};
+use crate::sliding::{SuperTwistingParams, SurfaceParams};
+
+/// The embedded paper scenario: every key, Table 4's gains.
+pub const PAPER_TOML: &str = include_str!("../scenarios/paper.toml");
+/// The `tuned` overlay (sigma0 and sigma1 swapped).
+pub const TUNED_TOML: &str = include_str!("../scenarios/tuned.toml");
+
+/// A scenario could not be loaded.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ScenarioLoadError {
+    #[error("cannot read scenario file {path}: {message}")]
+    Io { path: String, message: String },
+    #[error("scenario is not valid TOML: {message}")]
+    Syntax { message: String },
+    #[error("scenario key `{key}`: {message}")]
+    Key { key: String, message: String },
+    #[error("scenario key `preset`: unknown preset `{name}` (expected `paper` or `tuned`)")]
+    UnknownPreset { name: String },
+    #[error("scenario key `{key}` = {value}: {reason}")]
+    Invalid { key: String, value: String, reason: String },
+}
+
+/// Which control law runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ControllerKind {
+    Apptmc,
+    Smc,
+    Tsmc,
+    Ftsmc,
+}
+
+impl ControllerKind {
+    pub const ALL: [ControllerKind; 4] = [Self::Apptmc, Self::Smc, Self::Tsmc, Self::Ftsmc];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Apptmc => "apptmc",
+            Self::Smc => "smc",
+            Self::Tsmc => "tsmc",
+            Self::Ftsmc => "ftsmc",
+        }
+    }
+
+    /// The baseline this names, if it is one.
+    pub fn baseline(self) -> Option<BaselineKind> {
+        match self {
+            Self::Apptmc => None,
+            Self::Smc => Some(BaselineKind::Smc),
+            Self::Tsmc => Some(BaselineKind::Tsmc),
+            Self::Ftsmc => Some(BaselineKind::Ftsmc),
+        }
+    }
+}
+
+/// Which observer feeds the controller.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ObserverKind {
+    Usosmo,
+    Tosmo,
+}
+
+impl ObserverKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Usosmo => "usosmo",
+            Self::Tosmo => "tosmo",
+        }
+    }
+
+    /// The other observer, run in the shadow for the comparison figures.
+    pub fn other(self) -> Self {
+        match self {
+            Self::Usosmo => Self::Tosmo,
+            Self::Tosmo => Self::Usosmo,
+        }
+    }
+}
+
+// ---- The file as written (serde) ----
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScenarioFile {
+    pub preset: String,
+    pub run: RunSection,
+    pub arm: ArmSection,
+    pub initial: InitialSection,
+    pub uncertainty: UncertaintySection,
+    pub ppf: PpfSection,
+    pub surface: SurfaceSection,
+    pub super_twisting: SuperTwistingSection,
+    pub usosmo: UsosmoSection,
+    pub tosmo: TosmoSection,
+    pub observer_initial: ObserverInitialSection,
+    pub baseline: BaselineSection,
+    pub limits: LimitsSection,
+    pub hold: HoldSection,
+    pub metrics: MetricsSection,
+    pub stack: StackSection,
+    pub policy: PolicySection,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunSection {
+    pub duration: f64,
+    pub dt: f64,
+    pub controller: ControllerKind,
+    pub observer: ObserverKind,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ArmSection {
+    pub model_error: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InitialSection {
+    pub position_error: [f64; 3],
+    pub velocity_error: [f64; 3],
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct UncertaintySection {
+    pub friction_coulomb: [f64; 3],
+    pub friction_viscous: [f64; 3],
+    pub disturbance_amplitude: [f64; 3],
+    pub disturbance_frequency: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PpfSection {
+    pub upper_initial: f64,
+    pub lower_initial: f64,
+    pub steady_state: f64,
+    pub decay_rate: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SurfaceSection {
+    pub beta: f64,
+    pub h: f64,
+    pub sigma0: f64,
+    pub sigma1: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SuperTwistingSection {
+    pub epsilon: f64,
+    pub v10: f64,
+    pub v20: f64,
+    pub v30: f64,
+    pub v40: f64,
+    pub delta_omega: f64,
+    pub rho_initial: f64,
+    pub rho_max: f64,
+    pub rearm_fill: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct UsosmoSection {
+    pub theta1: f64,
+    pub theta2: f64,
+    pub alpha: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TosmoSection {
+    pub lipschitz: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ObserverInitialSection {
+    pub velocity_error: [f64; 3],
+    pub estimate: [f64; 3],
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BaselineSection {
+    pub c: f64,
+    pub beta: f64,
+    pub gamma: f64,
+    pub switching_gain: f64,
+    pub error_floor: f64,
+    pub use_estimate: bool,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LimitsSection {
+    pub torque: [f64; 3],
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HoldSection {
+    pub stiffness: [f64; 3],
+    pub damping: [f64; 3],
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MetricsSection {
+    pub rmse_from: f64,
+    pub chattering_from: f64,
+    pub observer_threshold: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StackSection {
+    pub gate_budget_us: u64,
+    pub controller_wait_us: u64,
+    pub watchdog_us: u64,
+    pub realtime_priority: i32,
+    pub lock_memory: bool,
+    pub cpu_plant: usize,
+    pub cpu_observer: usize,
+    pub cpu_controller: usize,
+    pub cpu_supervisor: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicySection {
+    pub latch_after_misses: u32,
+    pub release_after_healthy: u32,
+    pub safety_envelope: f64,
+    pub restart_backoff_ms: u64,
+    pub max_restarts: u32,
+    pub restart_window_s: f64,
+}
+
+// ---- The validated scenario ----
+
+/// A validated scenario: every value checked, in the domain types the laws take.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scenario {
+    /// The resolved file (preset merged with overrides); `to_toml` writes it back.
+    pub file: ScenarioFile,
+    pub duration: f64,
+    pub dt: f64,
+    /// Number of cycles: round(duration / dt).
+    pub cycles: u64,
+    pub controller: ControllerKind,
+    pub observer: ObserverKind,
+    /// 1 - model_error: the nominal model is this times the true one.
+    pub nominal_scale: f64,
+    pub initial_position_error: Vector3<f64>,
+    pub initial_velocity_error: Vector3<f64>,
+    pub uncertainty: PlantUncertainty<3>,
+    pub apptmc: ApptmcParams,
+    pub usosmo: UsosmoParams,
+    pub tosmo: TosmoParams,
+    pub observer_velocity_error: Vector3<f64>,
+    pub observer_estimate: Vector3<f64>,
+    pub baseline: BaselineParams,
+    pub torque_limit: Vector3<f64>,
+    pub hold: HoldGains<3>,
+    pub policy: PolicyParams,
+    pub metrics: MetricsWindow,
+}
+
+fn invalid(key: &str, value: impl core::fmt::Display, reason: &str) -> ScenarioLoadError {
+    ScenarioLoadError::Invalid { key: key.to_owned(), value: value.to_string(), reason: reason.to_owned() }
+}
+
+/// Checks a scalar: finite, and `test` holds.
+fn check(key: &str, value: f64, test: impl Fn(f64) -> bool, reason: &str) -> Result<f64, ScenarioLoadError> {
+    if !value.is_finite() {
+        return Err(invalid(key, value, "must be a finite number"));
+    }
+    if !test(value) {
+        return Err(invalid(key, value, reason));
+    }
+    Ok(value)
+}
+
+fn check_vec(
+    key: &str,
+    value: [f64; 3],
+    test: impl Fn(f64) -> bool,
+    reason: &str,
+) -> Result<Vector3<f64>, ScenarioLoadError> {
+    for (joint_idx, v) in value.iter().enumerate() {
+        check(&format!("{key}[{joint_idx}]"), *v, &test, reason)?;
+    }
+    Ok(Vector3::from(value))
+}
+
+fn positive(v: f64) -> bool {
+    v > 0.0
+}
+
+fn non_negative(v: f64) -> bool {
+    v >= 0.0
+}
+
+fn any(_: f64) -> bool {
+    true
+}
+
+/// Recursively merges `overlay` into `base` (tables merge key by key, anything else replaces).
+fn merge(base: &mut toml::Table, overlay: toml::Table) {
+    for (key, value) in overlay {
+        match (base.get_mut(&key), value) {
+            (Some(toml::Value::Table(inner)), toml::Value::Table(over)) => merge(inner, over),
+            (_, value) => {
+                base.insert(key, value);
+            }
+        }
+    }
+}
+
+fn parse_table(text: &str) -> Result<toml::Table, ScenarioLoadError> {
+    text.parse::<toml::Table>().map_err(|e| ScenarioLoadError::Syntax { message: e.to_string() })
+}
+
+/// The preset's full table.
+fn preset_table(name: &str) -> Result<toml::Table, ScenarioLoadError> {
+    let mut base = parse_table(PAPER_TOML)?;
+    match name {
+        "paper" => {}
+        "tuned" => merge(&mut base, parse_table(TUNED_TOML)?),
+        other => return Err(ScenarioLoadError::UnknownPreset { name: other.to_owned() }),
+    }
+    Ok(base)
+}
+
+impl Scenario {
+    /// The named preset as it is.
+    pub fn preset(name: &str) -> Result<Self, ScenarioLoadError> {
+        Self::from_toml_str("", Some(name))
+    }
+
+    /// Loads a scenario text: its `preset` key (or `preset_override`, or `paper`) is the base, the text overrides it.
+    pub fn from_toml_str(text: &str, preset_override: Option<&str>) -> Result<Self, ScenarioLoadError> {
+        let mut overlay = parse_table(text)?;
+        let named = match overlay.get("preset") {
+            Some(toml::Value::String(name)) => Some(name.clone()),
+            Some(other) => {
+                return Err(ScenarioLoadError::Key {
+                    key: "preset".into(),
+                    message: format!("expected a string, found {other}"),
+                })
+            }
+            None => None,
+        };
+        let preset = preset_override.map(str::to_owned).or(named).unwrap_or_else(|| "paper".to_owned());
+        let mut table = preset_table(&preset)?;
+        overlay.insert("preset".into(), toml::Value::String(preset));
+        merge(&mut table, overlay);
+        let file: ScenarioFile = serde_path_to_error::deserialize(toml::Value::Table(table))
+            .map_err(|e| ScenarioLoadError::Key { key: e.path().to_string(), message: e.inner().to_string() })?;
+        Self::validate(file)
+    }
+
+    /// Loads a scenario file (see `from_toml_str`).
+    pub fn from_file(path: &Path, preset_override: Option<&str>) -> Result<Self, ScenarioLoadError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| ScenarioLoadError::Io { path: path.display().to_string(), message: e.to_string() })?;
+        Self::from_toml_str(&text, preset_override)
+    }
+
+    /// The resolved scenario as TOML (every key), which loads back to the same scenario.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(&self.file).unwrap_or_default()
+    }
+
+    /// Checks every value and builds the domain types.
+    pub fn validate(file: ScenarioFile) -> Result<Self, ScenarioLoadError> {
+        let f = &file;
+        let duration = check("run.duration", f.run.duration, positive, "must be positive")?;
+        let dt = check("run.dt", f.run.dt, |v| v > 0.0 && v <= 0.01, "must be in (0, 0.01] s")?;
+        let cycles_f = (duration / dt).round();
+        if cycles_f < 1.0 || cycles_f > 1e9 {
+            return Err(invalid("run.duration", duration, "must span between 1 and 1e9 cycles of run.dt"));
+        }
+        let model_error =
+            check("arm.model_error", f.arm.model_error, |v| (0.0..1.0).contains(&v), "must be in [0, 1)")?;
+        let ppf = PpfParams {
+            upper_initial: check("ppf.upper_initial", f.ppf.upper_initial, positive, "must be positive")?,
+            lower_initial: check("ppf.lower_initial", f.ppf.lower_initial, positive, "must be positive")?,
+            steady_state: check("ppf.steady_state", f.ppf.steady_state, positive, "must be positive")?,
+            decay_rate: check("ppf.decay_rate", f.ppf.decay_rate, positive, "must be positive")?,
+        };
+        if ppf.lower_initial > ppf.upper_initial {
+            return Err(invalid(
+                "ppf.lower_initial",
+                ppf.lower_initial,
+                "must not exceed ppf.upper_initial (P0 >= P1)",
+            ));
+        }
+        if ppf.steady_state > ppf.lower_initial {
+            return Err(invalid(
+                "ppf.steady_state",
+                ppf.steady_state,
+                "must not exceed ppf.lower_initial (P1 >= P_inf)",
+            ));
+        }
+        let initial_position_error = check_vec("initial.position_error", f.initial.position_error, any, "")?;
+        for (joint_idx, e) in initial_position_error.iter().enumerate() {
+            if *e == 0.0 || e.abs() >= ppf.upper_initial {
+                return Err(invalid(
+                    &format!("initial.position_error[{joint_idx}]"),
+                    e,
+                    &format!("must satisfy 0 < |z_e(0)| < P0 = ppf.upper_initial = {} (Eq. 14)", ppf.upper_initial),
+                ));
+            }
+        }
+        let surface = SurfaceParams {
+            beta: check("surface.beta", f.surface.beta, positive, "must be positive")?,
+            h: check("surface.h", f.surface.h, |v| v >= 2.0 && v.fract() == 0.0, "must be an integer >= 2 (Lemma 2)")?,
+            sigma0: check("surface.sigma0", f.surface.sigma0, positive, "must be positive")?,
+            sigma1: check("surface.sigma1", f.surface.sigma1, positive, "must be positive")?,
+        };
+        let st = &f.super_twisting;
+        let super_twisting = SuperTwistingParams {
+            epsilon: check("super_twisting.epsilon", st.epsilon, positive, "must be positive")?,
+            v10: check("super_twisting.v10", st.v10, positive, "must be positive")?,
+            v20: check("super_twisting.v20", st.v20, positive, "must be positive")?,
+            v30: check("super_twisting.v30", st.v30, positive, "must be positive")?,
+            v40: check("super_twisting.v40", st.v40, positive, "must be positive")?,
+            delta_omega: check("super_twisting.delta_omega", st.delta_omega, positive, "must be positive")?,
+            rho_initial: check("super_twisting.rho_initial", st.rho_initial, positive, "must be positive")?,
+            rho_max: if st.rho_max == f64::INFINITY {
+                f64::INFINITY
+            } else {
+                check("super_twisting.rho_max", st.rho_max, positive, "must be positive (or inf for no cap)")?
+            },
+        };
+        if super_twisting.rho_max < super_twisting.rho_initial {
+            return Err(invalid("super_twisting.rho_max", st.rho_max, "must not be below super_twisting.rho_initial"));
+        }
+        let rearm_fill =
+            check("super_twisting.rearm_fill", st.rearm_fill, |v| v > 0.0 && v < 1.0, "must be in (0, 1)")?;
+        let usosmo = UsosmoParams {
+            theta1: check("usosmo.theta1", f.usosmo.theta1, positive, "must be positive")?,
+            theta2: check("usosmo.theta2", f.usosmo.theta2, positive, "must be positive")?,
+            alpha: check("usosmo.alpha", f.usosmo.alpha, positive, "must be positive (Lemma 1: A > 0)")?,
+        };
+        let tosmo = TosmoParams::levant(check("tosmo.lipschitz", f.tosmo.lipschitz, positive, "must be positive")?);
+        let b = &f.baseline;
+        let baseline = BaselineParams {
+            c: check("baseline.c", b.c, positive, "must be positive")?,
+            beta: check("baseline.beta", b.beta, positive, "must be positive")?,
+            gamma: check("baseline.gamma", b.gamma, |v| v > 0.0 && v < 1.0, "must be in (0, 1)")?,
+            switching_gain: check("baseline.switching_gain", b.switching_gain, non_negative, "must not be negative")?,
+            error_floor: check("baseline.error_floor", b.error_floor, positive, "must be positive")?,
+            use_estimate: b.use_estimate,
+        };
+        let u = &f.uncertainty;
+        let uncertainty = PlantUncertainty {
+            friction_coulomb: check_vec(
+                "uncertainty.friction_coulomb",
+                u.friction_coulomb,
+                non_negative,
+                "must not be negative",
+            )?,
+            friction_viscous: check_vec(
+                "uncertainty.friction_viscous",
+                u.friction_viscous,
+                non_negative,
+                "must not be negative",
+            )?,
+            disturbance_amplitude: check_vec("uncertainty.disturbance_amplitude", u.disturbance_amplitude, any, "")?,
+            disturbance_frequency: check(
+                "uncertainty.disturbance_frequency",
+                u.disturbance_frequency,
+                non_negative,
+                "must not be negative",
+            )?,
+        };
+        let m = &f.metrics;
+        // A run shorter than these has no samples in the window; its figures are then null, not an error.
+        check("metrics.rmse_from", m.rmse_from, non_negative, "must not be negative")?;
+        check("metrics.chattering_from", m.chattering_from, non_negative, "must not be negative")?;
+        check("metrics.observer_threshold", m.observer_threshold, positive, "must be positive")?;
+        let s = &f.stack;
+        if s.controller_wait_us >= s.gate_budget_us {
+            return Err(invalid(
+                "stack.controller_wait_us",
+                s.controller_wait_us,
+                "must be below stack.gate_budget_us",
+            ));
+        }
+        if s.gate_budget_us >= s.watchdog_us {
+            return Err(invalid("stack.gate_budget_us", s.gate_budget_us, "must be below stack.watchdog_us"));
+        }
+        let period_us = (dt * 1e6).round() as u64;
+        if s.watchdog_us >= period_us {
+            return Err(invalid(
+                "stack.watchdog_us",
+                s.watchdog_us,
+                &format!("must be below the period run.dt = {period_us} us"),
+            ));
+        }
+        if !(1..=99).contains(&s.realtime_priority) {
+            return Err(invalid("stack.realtime_priority", s.realtime_priority, "must be in 1..=99"));
+        }
+        let p = &f.policy;
+        if p.latch_after_misses == 0 {
+            return Err(invalid("policy.latch_after_misses", p.latch_after_misses, "must be at least 1"));
+        }
+        check("policy.safety_envelope", p.safety_envelope, positive, "must be positive")?;
+        check("policy.restart_window_s", p.restart_window_s, positive, "must be positive")?;
+        Ok(Self {
+            duration,
+            dt,
+            cycles: cycles_f as u64,
+            controller: f.run.controller,
+            observer: f.run.observer,
+            nominal_scale: 1.0 - model_error,
+            initial_position_error,
+            initial_velocity_error: check_vec("initial.velocity_error", f.initial.velocity_error, any, "")?,
+            uncertainty,
+            apptmc: ApptmcParams { ppf, surface, super_twisting, rearm_fill },
+            usosmo,
+            tosmo,
+            observer_velocity_error: check_vec(
+                "observer_initial.velocity_error",
+                f.observer_initial.velocity_error,
+                any,
+                "",
+            )?,
+            observer_estimate: check_vec("observer_initial.estimate", f.observer_initial.estimate, any, "")?,
+            baseline,
+            torque_limit: check_vec("limits.torque", f.limits.torque, positive, "must be positive")?,
+            hold: HoldGains {
+                stiffness: check_vec("hold.stiffness", f.hold.stiffness, non_negative, "must not be negative")?,
+                damping: check_vec("hold.damping", f.hold.damping, non_negative, "must not be negative")?,
+            },
+            policy: PolicyParams {
+                latch_after_misses: p.latch_after_misses,
+                release_after_healthy: p.release_after_healthy,
+                safety_envelope: p.safety_envelope,
+            },
+            metrics: MetricsWindow {
+                rmse_from: m.rmse_from,
+                chattering_from: m.chattering_from,
+                observer_threshold: m.observer_threshold,
+            },
+            file,
+        })
+    }
+
+    /// The preset's name.
+    pub fn preset_name(&self) -> &str {
+        &self.file.preset
+    }
+
+    /// A copy with another controller and observer (the file is updated too).
+    pub fn with_laws(&self, controller: ControllerKind, observer: ObserverKind) -> Self {
+        let mut out = self.clone();
+        out.controller = controller;
+        out.observer = observer;
+        out.file.run.controller = controller;
+        out.file.run.observer = observer;
+        out
+    }
+
+    /// A copy with another duration (the file is updated too).
+    pub fn with_duration(&self, duration: f64) -> Result<Self, ScenarioLoadError> {
+        let mut file = self.file.clone();
+        file.run.duration = duration;
+        Self::validate(file)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_load_and_differ_only_in_the_surface() {
+        let paper = Scenario::preset("paper").expect("paper loads");
+        let tuned = Scenario::preset("tuned").expect("tuned loads");
+        assert_eq!(paper.cycles, 20_000);
+        assert_eq!((paper.apptmc.surface.sigma0, paper.apptmc.surface.sigma1), (50.0, 10.0));
+        assert_eq!((tuned.apptmc.surface.sigma0, tuned.apptmc.surface.sigma1), (10.0, 50.0));
+        assert_eq!(paper.apptmc.super_twisting, tuned.apptmc.super_twisting);
+    }
+
+    #[test]
+    fn resolved_toml_loads_back_to_the_same_scenario() {
+        let text = "preset = \"tuned\"\n[run]\nduration = 3.0\ncontroller = \"ftsmc\"\n";
+        let a = Scenario::from_toml_str(text, None).expect("loads");
+        let b = Scenario::from_toml_str(&a.to_toml(), None).expect("round trip");
+        assert_eq!(a, b);
+        assert_eq!(b.controller, ControllerKind::Ftsmc);
+        assert_eq!(b.cycles, 3000);
+    }
+
+    /// Each bad input and the words its error must carry.
+    fn check_error(text: &str, expected: &[&str]) {
+        let err = Scenario::from_toml_str(text, None).expect_err(text).to_string();
+        for word in expected {
+            assert!(err.contains(word), "error for {text:?} is {err:?}, which lacks {word:?}");
+        }
+    }
+
+    #[test]
+    fn bad_files_name_the_key_the_value_and_the_reason() {
+        check_error("[ppf]\nupper_initial = -1.0", &["ppf.upper_initial", "-1", "positive"]);
+        check_error("[surface]\nsigma2 = 3.0", &["surface", "unknown field", "sigma2"]);
+        check_error("[run]\ncontroller = \"pid\"", &["run.controller", "pid"]);
+        check_error("[initial]\nposition_error = [0.005, 0.03, 0.005]", &["initial.position_error[1]", "0.03", "P0"]);
+        check_error("[initial]\nposition_error = [0.0, 0.005, 0.005]", &["initial.position_error[0]", "0 < |z_e(0)|"]);
+        check_error("preset = \"fast\"", &["preset", "fast"]);
+        check_error("[run]\ndt = nan", &["run.dt", "finite"]);
+        check_error("[run\n", &["TOML"]);
+        check_error("[stack]\nwatchdog_us = 1500", &["stack.watchdog_us", "1500", "period"]);
+        check_error("[limits]\ntorque = [1.0, 2.0]", &["limits.torque"]);
+        check_error("[super_twisting]\nrearm_fill = 1.5", &["super_twisting.rearm_fill", "1.5", "(0, 1)"]);
+    }
+}

@@ -1,0 +1,73 @@
+//! The paper's end-effector trajectory (32) and its joint-space reference through the arm's inverse kinematics.
+
+use nalgebra::Vector3;
+
+use crate::kinematics::{Arm3Kinematics, IkSolveError};
+use crate::state::JointReference;
+
+/// Eq. (32): X = 0.85 - 0.01 t, Y = 0.2 + 0.2 sin(0.5 t), Z = 0.7 + 0.2 cos(0.5 t) (m).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PaperTrajectory {
+    pub kinematics: Arm3Kinematics,
+}
+
+/// A Cartesian point with its first two time derivatives (m, m/s, m/s^2).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CartesianReference {
+    pub position: Vector3<f64>,
+    pub velocity: Vector3<f64>,
+    pub acceleration: Vector3<f64>,
+}
+
+impl PaperTrajectory {
+    pub fn new(kinematics: Arm3Kinematics) -> Self {
+        Self { kinematics }
+    }
+
+    /// The Cartesian reference of Eq. (32) at `time` (s).
+    pub fn cartesian(&self, time: f64) -> CartesianReference {
+        let (sin, cos) = (0.5 * time).sin_cos();
+        CartesianReference {
+            position: Vector3::new(0.85 - 0.01 * time, 0.2 + 0.2 * sin, 0.7 + 0.2 * cos),
+            velocity: Vector3::new(-0.01, 0.1 * cos, -0.1 * sin),
+            acceleration: Vector3::new(0.0, -0.05 * sin, -0.05 * cos),
+        }
+    }
+
+    /// The joint reference at `time`: elbow-up inverse kinematics, qd' = J^-1 X', qd'' = J^-1 (X'' - J' qd').
+    pub fn joint_reference(&self, time: f64) -> Result<JointReference<3>, IkSolveError> {
+        let c = self.cartesian(time);
+        let (position, velocity, acceleration) =
+            self.kinematics.joint_reference(&c.position, &c.velocity, &c.acceleration)?;
+        Ok(JointReference { position, velocity, acceleration })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::ArmParams;
+
+    #[test]
+    fn joint_reference_reproduces_the_cartesian_path() {
+        let trajectory = PaperTrajectory::new(Arm3Kinematics::from_params(&ArmParams::paper()));
+        for step in 0..=40 {
+            let time = step as f64 * 0.5;
+            let reference = trajectory.joint_reference(time).expect("reachable");
+            let c = trajectory.cartesian(time);
+            let x = trajectory.kinematics.forward_kinematics(&reference.position);
+            assert!((x - c.position).norm() < 1e-12, "t = {time}");
+            let v = trajectory.kinematics.jacobian(&reference.position) * reference.velocity;
+            assert!((v - c.velocity).norm() < 1e-12, "t = {time}");
+        }
+    }
+
+    #[test]
+    fn initial_joint_reference_matches_the_notes() {
+        let trajectory = PaperTrajectory::new(Arm3Kinematics::from_params(&ArmParams::paper()));
+        let q = trajectory.joint_reference(0.0).expect("reachable").position;
+        for (got, expected) in q.iter().zip([0.2311, 1.1698, -1.1606]) {
+            assert!((got - expected).abs() < 1e-4, "{q:?}");
+        }
+    }
+}

@@ -1,0 +1,96 @@
+//! A counting allocator proves that the per-cycle step functions allocate nothing after warm-up.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+
+use control_core::controller::ControlInput;
+use control_core::laws::{self, AnyController, AnyObserver};
+use control_core::observer::UncertaintyObserver;
+use control_core::safety::{Candidate, Gate};
+use control_core::scenario::{ControllerKind, ObserverKind, Scenario};
+
+struct CountingAllocator;
+
+thread_local! {
+    // Counted per thread, so tests running in parallel do not see each other's allocations.
+    static ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
+}
+
+unsafe impl GlobalAlloc for CountingAllocator {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: CountingAllocator = CountingAllocator;
+
+fn allocations() -> u64 {
+    ALLOCATIONS.with(Cell::get)
+}
+
+/// Runs `cycles` cycles of plant, observer, controller and gate with the library's step functions only.
+fn cycle_allocations(controller_kind: ControllerKind, observer_kind: ObserverKind, cycles: u64) -> u64 {
+    let scenario = Scenario::preset("tuned").expect("preset").with_laws(controller_kind, observer_kind);
+    let trajectory = laws::trajectory();
+    let initial = laws::initial_state(&scenario).expect("reachable");
+    let mut plant = laws::plant(&scenario, initial);
+    let mut observer = AnyObserver::new(&scenario, observer_kind, &initial);
+    let mut controller = AnyController::new(&scenario, controller_kind);
+    let mut gate = Gate::new(laws::hold_law(&scenario), scenario.torque_limit, scenario.policy);
+    let mut checkpoint = [0.0f64; 64];
+    let mut previous = None;
+    let mut estimate = observer.estimate();
+    let mut count_from = None;
+    for seq in 0..cycles * 2 {
+        if seq == cycles {
+            // Warm-up done: count from here.
+            count_from = Some(allocations());
+        }
+        let time = laws::cycle_time(seq, scenario.dt);
+        let state = plant.state;
+        if let Some((before, applied)) = previous {
+            estimate = observer.update(&before, &applied, &state, scenario.dt).expect("finite");
+        }
+        let reference = trajectory.joint_reference(time).expect("reachable");
+        let input = ControlInput { time, state, reference, uncertainty_estimate: estimate, dt: scenario.dt };
+        let candidate = controller.step(&input).map_or(Candidate::Missing, |o| Candidate::Arrived(o.torque));
+        let decision = gate.decide(&state, &(state.position - reference.position), candidate, seq % 97 == 0);
+        let n = controller.save(&mut checkpoint);
+        controller.restore(&checkpoint[..n]).expect("restores");
+        let n = observer.save(&mut checkpoint);
+        observer.restore(&checkpoint[..n]).expect("restores");
+        plant.step(&decision.torque, time, scenario.dt).expect("steps");
+        previous = Some((state, decision.torque));
+    }
+    allocations() - count_from.expect("counted")
+}
+
+#[test]
+fn step_functions_allocate_nothing() {
+    for (controller, observer) in [
+        (ControllerKind::Apptmc, ObserverKind::Usosmo),
+        (ControllerKind::Apptmc, ObserverKind::Tosmo),
+        (ControllerKind::Smc, ObserverKind::Usosmo),
+        (ControllerKind::Tsmc, ObserverKind::Usosmo),
+        (ControllerKind::Ftsmc, ObserverKind::Tosmo),
+    ] {
+        assert_eq!(cycle_allocations(controller, observer, 2000), 0, "{controller:?} with {observer:?}");
+    }
+}
+
+#[test]
+fn the_counter_counts() {
+    let before = allocations();
+    let v: Vec<u64> = std::hint::black_box(Vec::with_capacity(16));
+    drop(v);
+    assert_eq!(allocations() - before, 1);
+}

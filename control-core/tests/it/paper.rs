@@ -1,0 +1,77 @@
+//! Section 4 of the paper reproduced offline: band, ranking, observer, determinism.
+
+use control_core::scenario::{ControllerKind, ObserverKind, Scenario};
+use control_core::sim::{run_offline, OfflineOptions, OfflineRun};
+
+fn run(preset: &str, controller: ControllerKind) -> OfflineRun {
+    let scenario = Scenario::preset(preset).expect("preset loads").with_laws(controller, ObserverKind::Usosmo);
+    run_offline(&scenario, &OfflineOptions::with_default_shadow(&scenario)).expect("the run completes")
+}
+
+#[test]
+fn apptmc_keeps_every_joint_inside_the_prescribed_band_on_both_presets() {
+    for preset in ["paper", "tuned"] {
+        let r = run(preset, ControllerKind::Apptmc);
+        assert_eq!(r.figures.cycles, 20_000);
+        assert_eq!(
+            r.figures.ppf_violations, 0,
+            "{preset}: violations per joint {:?}",
+            r.figures.ppf_violations_per_joint
+        );
+        assert_eq!(r.figures.hold_cycles, 0, "{preset}");
+        assert_eq!(r.figures.rearm_cycles, 0, "{preset}");
+    }
+}
+
+#[test]
+fn tuned_apptmc_tracks_to_the_order_of_table_5() {
+    let r = run("tuned", ControllerKind::Apptmc);
+    for (joint_idx, rmse) in r.figures.rmse.joint.iter().enumerate() {
+        assert!(*rmse <= 1e-6, "joint {joint_idx} RMSE {rmse:e} rad");
+    }
+}
+
+#[test]
+fn tuned_ranking_apptmc_ftsmc_tsmc_smc() {
+    let mean = |c| {
+        let r = run("tuned", c);
+        r.figures.rmse.joint.iter().sum::<f64>() / 3.0
+    };
+    let (a, f, t, s) = (
+        mean(ControllerKind::Apptmc),
+        mean(ControllerKind::Ftsmc),
+        mean(ControllerKind::Tsmc),
+        mean(ControllerKind::Smc),
+    );
+    assert!(a < f && f <= t && t < s, "APPTMC {a:e} FTSMC {f:e} TSMC {t:e} SMC {s:e}");
+}
+
+#[test]
+fn usosmo_converges_quickly_and_before_the_tosmo() {
+    let r = run("tuned", ControllerKind::Apptmc);
+    let usosmo = r.figures.observer.convergence_s.expect("USOSMO converges");
+    let tosmo = r.figures.observer.shadow_convergence_s.expect("TOSMO converges");
+    assert!(usosmo < 0.5, "USOSMO converged at {usosmo} s");
+    assert!(usosmo < tosmo, "USOSMO {usosmo} s, TOSMO {tosmo} s");
+}
+
+#[test]
+fn two_runs_give_the_same_trajectory_hash() {
+    let a = run("paper", ControllerKind::Apptmc);
+    let b = run("paper", ControllerKind::Apptmc);
+    assert_eq!(a.figures.trajectory_sha256, b.figures.trajectory_sha256);
+    assert_eq!(a.figures.trajectory_sha256.len(), 64);
+    let other = run("tuned", ControllerKind::Apptmc);
+    assert_ne!(a.figures.trajectory_sha256, other.figures.trajectory_sha256);
+}
+
+#[test]
+fn apptmc_torque_is_smoother_than_every_baseline() {
+    let ours = run("tuned", ControllerKind::Apptmc).figures.chattering.mean;
+    for baseline in [ControllerKind::Smc, ControllerKind::Tsmc, ControllerKind::Ftsmc] {
+        let theirs = run("tuned", baseline).figures.chattering.mean;
+        for joint_idx in 0..3 {
+            assert!(ours[joint_idx] < theirs[joint_idx], "{baseline:?} joint {joint_idx}: {ours:?} vs {theirs:?}");
+        }
+    }
+}
