@@ -1,0 +1,199 @@
+//! `supervisor offline` and `supervisor compare`: the library composed in one process.
+
+use std::path::{Path, PathBuf};
+
+use control_core::laws;
+use control_core::metrics::ControlFigures;
+use control_core::scenario::{ControllerKind, ObserverKind, Scenario};
+use control_core::sim::{run_offline, OfflineOptions, OfflineRun, ShadowObserver};
+use nalgebra::Vector3;
+use serde_json::json;
+
+use crate::plots::{self, RunSeries};
+use crate::report;
+
+/// The summary.json object of an offline-style run's control figures.
+pub fn figures_json(scenario: &Scenario, figures: &ControlFigures) -> serde_json::Value {
+    let mut value = serde_json::to_value(figures).unwrap_or_default();
+    if let Some(map) = value.as_object_mut() {
+        map.insert("preset".into(), json!(scenario.preset_name()));
+        map.insert("controller".into(), json!(scenario.controller.name()));
+        let paper = report::table5(scenario.controller);
+        map.insert(
+            "paper_table5".into(),
+            json!({"x": paper[0], "y": paper[1], "z": paper[2], "joint": [paper[3], paper[4], paper[5]]}),
+        );
+        if let Some(observer) = map.get_mut("observer").and_then(|o| o.as_object_mut()) {
+            observer.insert("kind".into(), json!(scenario.observer.name()));
+            observer.insert("shadow_kind".into(), json!(scenario.observer.other().name()));
+        }
+    }
+    value
+}
+
+/// `supervisor offline`: one run, its telemetry, summary and figures.
+pub fn offline(scenario: &Scenario, dir: &Path) -> Result<(), String> {
+    let started = std::time::Instant::now();
+    let run = run_offline(scenario, &OfflineOptions::with_default_shadow(scenario)).map_err(|e| e.to_string())?;
+    let elapsed = started.elapsed();
+    std::fs::write(dir.join("scenario.toml"), scenario.to_toml()).map_err(|e| format!("writing scenario.toml: {e}"))?;
+    report::write_telemetry(&dir.join("telemetry.csv"), &run.records, None)
+        .map_err(|e| format!("writing telemetry.csv: {e}"))?;
+    let mut summary = figures_json(scenario, &run.figures);
+    if let Some(map) = summary.as_object_mut() {
+        map.insert("mode".into(), json!("offline"));
+        map.insert("wall_time_s".into(), json!(elapsed.as_secs_f64()));
+    }
+    report::write_json(&dir.join("summary.json"), &summary).map_err(|e| format!("writing summary.json: {e}"))?;
+    let kinematics = laws::trajectory().kinematics;
+    let figures = plots::write_run_figures(
+        dir,
+        &RunSeries { label: scenario.controller.name(), records: &run.records },
+        scenario.observer.name(),
+        Some(scenario.observer.other().name()),
+        &kinematics,
+    )
+    .map_err(|e| format!("writing figures: {e}"))?;
+    print!("{}", report::control_report(scenario.controller, scenario.preset_name(), &run.figures));
+    println!("  {} cycles in {:.1} ms of wall time", run.figures.cycles, elapsed.as_secs_f64() * 1e3);
+    println!("wrote {} (telemetry.csv, summary.json, scenario.toml, {} figures)", dir.display(), figures.len());
+    Ok(())
+}
+
+/// Initial observer errors of the observer comparison: Delta_hat(0) - 0 on every joint (rad/s^2).
+pub const OBSERVER_INITIAL_ERRORS: [f64; 3] = [1.0, 6.0, 100.0];
+
+/// One row of the observer comparison.
+pub struct ObserverCase {
+    pub kind: ObserverKind,
+    pub initial_error: f64,
+    pub convergence_s: Option<f64>,
+    /// (t, max over joints |Delta_hat - Delta|), decimated.
+    pub error_curve: Vec<(f64, f64)>,
+}
+
+/// Runs APPTMC with its USOSMO and, in the shadow, the observer under test started `initial_error` away.
+fn observer_case(scenario: &Scenario, kind: ObserverKind, initial_error: f64) -> Result<ObserverCase, String> {
+    let options = OfflineOptions {
+        shadow: Some(ShadowObserver {
+            kind,
+            velocity_error: Vector3::zeros(),
+            estimate: Vector3::repeat(initial_error),
+        }),
+    };
+    let run = run_offline(&scenario.with_laws(ControllerKind::Apptmc, ObserverKind::Usosmo), &options)
+        .map_err(|e| e.to_string())?;
+    let error_curve =
+        run.records.iter().step_by(10).map(|r| (r.time, (r.shadow_estimate - r.uncertainty).amax())).collect();
+    Ok(ObserverCase { kind, initial_error, convergence_s: run.figures.observer.shadow_convergence_s, error_curve })
+}
+
+/// `supervisor compare`: the four controllers on both presets beside Table 5, and the observer comparison.
+pub fn compare(base: &Scenario, dir: &Path) -> Result<(), String> {
+    let mut md = String::from("# Controller comparison (Table 5) and observer comparison\n\n");
+    let mut presets_json = serde_json::Map::new();
+    let kinematics = laws::trajectory().kinematics;
+    let mut ranking_ok = true;
+    for preset in ["paper", "tuned"] {
+        let mut file = base.file.clone();
+        let tuned = Scenario::preset(preset).map_err(|e| e.to_string())?;
+        file.preset = preset.into();
+        file.surface = tuned.file.surface.clone();
+        let scenario = Scenario::validate(file).map_err(|e| e.to_string())?;
+        let mut runs: Vec<(ControllerKind, OfflineRun)> = Vec::new();
+        for controller in ControllerKind::ALL {
+            let s = scenario.with_laws(controller, ObserverKind::Usosmo);
+            let run = run_offline(&s, &OfflineOptions { shadow: None })
+                .map_err(|e| format!("{preset}/{}: {e}", controller.name()))?;
+            runs.push((controller, run));
+        }
+        md.push_str(&format!(
+            "## Preset `{preset}` (sigma0 = {}, sigma1 = {})\n\n| controller | E_x (m) | E_y (m) | E_z (m) | E_1 (rad) | E_2 (rad) | E_3 (rad) | band violations | chattering mean (N m) | max |z_e| after 2 s (rad) |\n|---|---|---|---|---|---|---|---|---|---|\n",
+            scenario.apptmc.surface.sigma0, scenario.apptmc.surface.sigma1
+        ));
+        let mut rows = serde_json::Map::new();
+        for (controller, run) in &runs {
+            let ours = report::rmse_row(&run.figures);
+            let paper = report::table5(*controller);
+            md.push_str(&format!("| {} (this run) |", controller.name().to_uppercase()));
+            for v in ours {
+                md.push_str(&format!(" {} |", report::sci(v)));
+            }
+            let f = &run.figures;
+            md.push_str(&format!(
+                " {} | {} | {} |\n",
+                f.ppf_violations,
+                f.chattering.mean.map(|v| format!("{v:.3}")).join(", "),
+                f.max_error_after.map(report::sci).join(", ")
+            ));
+            md.push_str(&format!("| {} (paper) |", controller.name().to_uppercase()));
+            for v in paper {
+                md.push_str(&format!(" {} |", report::sci(v)));
+            }
+            md.push_str(" | | |\n");
+            rows.insert(
+                controller.name().into(),
+                figures_json(&scenario.with_laws(*controller, ObserverKind::Usosmo), f),
+            );
+        }
+        // The paper's ranking, per joint RMSE: APPTMC < FTSMC <= TSMC < SMC.
+        let joint_mean = |c: ControllerKind| {
+            runs.iter().find(|(k, _)| *k == c).map_or(f64::NAN, |(_, r)| r.figures.rmse.joint.iter().sum::<f64>() / 3.0)
+        };
+        let (a, f, t, s) = (
+            joint_mean(ControllerKind::Apptmc),
+            joint_mean(ControllerKind::Ftsmc),
+            joint_mean(ControllerKind::Tsmc),
+            joint_mean(ControllerKind::Smc),
+        );
+        let holds = a < f && f <= t && t < s;
+        ranking_ok &= holds;
+        md.push_str(&format!(
+            "\nRanking by mean joint RMSE: APPTMC {} < FTSMC {} <= TSMC {} < SMC {}: **{}**\n\n",
+            report::sci(a),
+            report::sci(f),
+            report::sci(t),
+            report::sci(s),
+            if holds { "holds" } else { "does not hold" }
+        ));
+        let series: Vec<RunSeries> =
+            runs.iter().map(|(k, r)| RunSeries { label: k.name(), records: &r.records }).collect();
+        let sub = dir.join(preset);
+        std::fs::create_dir_all(&sub).map_err(|e| e.to_string())?;
+        plots::write_comparison_figures(&sub, &series, &kinematics).map_err(|e| e.to_string())?;
+        rows.insert("ranking_holds".into(), json!(holds));
+        presets_json.insert(preset.into(), serde_json::Value::Object(rows));
+    }
+    // Observer comparison on the tuned preset's closed loop.
+    let tuned = Scenario::preset("tuned").map_err(|e| e.to_string())?;
+    md.push_str("## Observer comparison: convergence time from three initial errors\n\n");
+    md.push_str(&format!(
+        "Delta_hat(0) = e0 on every joint; converged once max |Delta_hat - Delta| stays under {} rad/s^2. Closed loop: APPTMC with USOSMO (tuned preset); the observer under test runs in the shadow on the same signals.\n\n| e0 (rad/s^2) | USOSMO (s) | TOSMO (s) |\n|---|---|---|\n",
+        tuned.metrics.observer_threshold
+    ));
+    let mut cases = Vec::new();
+    let mut observer_json = Vec::new();
+    for e0 in OBSERVER_INITIAL_ERRORS {
+        let u = observer_case(&tuned, ObserverKind::Usosmo, e0)?;
+        let t = observer_case(&tuned, ObserverKind::Tosmo, e0)?;
+        let fmt = |c: &ObserverCase| c.convergence_s.map_or("never".to_string(), |v| format!("{v:.3}"));
+        md.push_str(&format!("| {e0} | {} | {} |\n", fmt(&u), fmt(&t)));
+        observer_json.push(json!({"initial_error": e0, "usosmo_convergence_s": u.convergence_s, "tosmo_convergence_s": t.convergence_s}));
+        cases.push(u);
+        cases.push(t);
+    }
+    let curves: Vec<(String, Vec<(f64, f64)>)> = cases
+        .iter()
+        .map(|c| (format!("{} e0={}", c.kind.name().to_uppercase(), c.initial_error), c.error_curve.clone()))
+        .collect();
+    plots::write_observer_convergence(dir, &curves).map_err(|e| e.to_string())?;
+    let value = json!({"presets": presets_json, "observer": observer_json, "ranking_holds": ranking_ok});
+    report::write_json(&dir.join("compare.json"), &value).map_err(|e| e.to_string())?;
+    std::fs::write(dir.join("compare.md"), &md).map_err(|e| e.to_string())?;
+    print!("{md}");
+    println!(
+        "wrote {}",
+        [dir.join("compare.json"), dir.join("compare.md")].map(|p: PathBuf| p.display().to_string()).join(", ")
+    );
+    Ok(())
+}

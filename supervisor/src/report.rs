@@ -1,0 +1,119 @@
+//! What a run writes: `telemetry.csv` (one row per cycle), `summary.json`, and the printed tables.
+
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::Path;
+
+use control_core::metrics::{ControlFigures, CycleRecord};
+use control_core::scenario::ControllerKind;
+
+/// Table 5 of the paper: E_x, E_y, E_z (m), E_1, E_2, E_3 (rad).
+pub fn table5(controller: ControllerKind) -> [f64; 6] {
+    match controller {
+        ControllerKind::Smc => [1.1565e-4, 8.4785e-5, 2.1955e-4, 6.6134e-5, 1.4889e-4, 3.3847e-4],
+        ControllerKind::Tsmc => [1.4363e-5, 2.4533e-5, 5.8271e-5, 2.5713e-5, 4.6512e-5, 5.1967e-5],
+        ControllerKind::Ftsmc => [1.3054e-5, 2.2247e-5, 5.2373e-5, 2.3968e-5, 3.9330e-5, 5.0069e-5],
+        ControllerKind::Apptmc => [1.2158e-7, 2.9631e-7, 2.2370e-7, 3.4814e-7, 2.3686e-7, 1.9566e-7],
+    }
+}
+
+/// The six RMSE figures of a run in Table 5's order.
+pub fn rmse_row(figures: &ControlFigures) -> [f64; 6] {
+    let r = &figures.rmse;
+    [r.x, r.y, r.z, r.joint[0], r.joint[1], r.joint[2]]
+}
+
+/// Extra per-cycle columns the stack adds to the offline ones.
+pub trait ExtraColumns {
+    /// The header names, comma-separated, with a leading comma.
+    fn header(&self) -> &str;
+    /// Writes the row's extra values, each with a leading comma.
+    fn write_row(&self, index: usize, out: &mut dyn Write) -> std::io::Result<()>;
+}
+
+/// Writes `telemetry.csv`. Values are written with Rust's shortest round-trip formatting, so they read back exactly.
+pub fn write_telemetry(path: &Path, records: &[CycleRecord], extra: Option<&dyn ExtraColumns>) -> std::io::Result<()> {
+    let mut out = BufWriter::new(File::create(path)?);
+    write!(
+        out,
+        "seq,t,p1,p2,p3,dp1,dp2,dp3,pd1,pd2,pd3,e1,e2,e3,upper1,upper2,upper3,lower1,lower2,lower3,\
+         delta1,delta2,delta3,delta_hat1,delta_hat2,delta_hat3,tau1,tau2,tau3,source,\
+         delta_hat_shadow1,delta_hat_shadow2,delta_hat_shadow3,s1,s2,s3,flags"
+    )?;
+    if let Some(extra) = extra {
+        write!(out, "{}", extra.header())?;
+    }
+    writeln!(out)?;
+    for (index, r) in records.iter().enumerate() {
+        let e = r.position_error();
+        write!(out, "{},{}", r.seq, r.time)?;
+        for v in [
+            &r.state.position,
+            &r.state.velocity,
+            &r.reference.position,
+            &e,
+            &r.band_high,
+            &r.band_low,
+            &r.uncertainty,
+            &r.estimate,
+            &r.torque,
+        ] {
+            write!(out, ",{},{},{}", v[0], v[1], v[2])?;
+        }
+        write!(out, ",{}", r.source.name())?;
+        for v in [&r.shadow_estimate, &r.surface] {
+            write!(out, ",{},{},{}", v[0], v[1], v[2])?;
+        }
+        write!(out, ",{}", r.flags)?;
+        if let Some(extra) = extra {
+            extra.write_row(index, &mut out)?;
+        }
+        writeln!(out)?;
+    }
+    out.flush()
+}
+
+/// Formats a number in scientific notation with 4 significant digits, as Table 5 does.
+pub fn sci(value: f64) -> String {
+    if value.is_finite() {
+        format!("{value:.4e}")
+    } else {
+        format!("{value}")
+    }
+}
+
+/// The control figures as printed lines beside Table 5.
+pub fn control_report(controller: ControllerKind, preset: &str, figures: &ControlFigures) -> String {
+    let ours = rmse_row(figures);
+    let paper = table5(controller);
+    let mut s = String::new();
+    s.push_str(&format!(
+        "control figures ({} on preset `{}`, RMSE over t >= 2 s, Eq. 33)\n",
+        controller.name(),
+        preset
+    ));
+    s.push_str(&format!("  {:<8} {:>12} {:>12} {:>8}\n", "measure", "this run", "Table 5", "ratio"));
+    for (name, (a, b)) in
+        ["E_x (m)", "E_y (m)", "E_z (m)", "E_1 (rad)", "E_2 (rad)", "E_3 (rad)"].iter().zip(ours.iter().zip(paper))
+    {
+        s.push_str(&format!("  {:<10} {:>12} {:>12} {:>8.2}\n", name, sci(*a), sci(b), a / b));
+    }
+    s.push_str(&format!(
+        "  band (14) violations: {} cycles {:?} per joint; re-armed {} cycles; held {} cycles\n",
+        figures.ppf_violations, figures.ppf_violations_per_joint, figures.rearm_cycles, figures.hold_cycles
+    ));
+    s.push_str(&format!(
+        "  observer convergence: {} (shadow: {}); chattering mean |dtau| {:?} N m\n",
+        figures.observer.convergence_s.map_or("never".into(), |t| format!("{t:.3} s")),
+        figures.observer.shadow_convergence_s.map_or("none".into(), |t| format!("{t:.3} s")),
+        figures.chattering.mean.map(|v| (v * 1e4).round() / 1e4),
+    ));
+    s.push_str(&format!("  trajectory_sha256 {}\n", figures.trajectory_sha256));
+    s
+}
+
+/// Writes pretty JSON.
+pub fn write_json(path: &Path, value: &serde_json::Value) -> std::io::Result<()> {
+    let text = serde_json::to_string_pretty(value).map_err(std::io::Error::other)?;
+    std::fs::write(path, text + "\n")
+}
