@@ -242,6 +242,7 @@ pub struct StackSection {
     pub watchdog_us: u64,
     pub realtime_priority: i32,
     pub lock_memory: bool,
+    pub zero_dma_latency: bool,
     pub cpu_plant: usize,
     pub cpu_observer: usize,
     pub cpu_controller: usize,

@@ -2,11 +2,14 @@
 //!
 //! - `offline`: the library composed in one process (the reference run).
 //! - `compare`: the four controllers on both presets beside Table 5, and the observer comparison.
+//! - `run`: the multi-process stack (plant, observer, controller as child processes, the gate here).
 
 mod cli;
+mod latency;
 mod offline;
 mod plots;
 mod report;
+mod stack;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -30,6 +33,40 @@ enum Command {
         #[arg(long, value_name = "DIR")]
         out: Option<PathBuf>,
     },
+    /// Runs the multi-process stack: launches plant-proc, observer-proc and controller-proc, gates every cycle,
+    /// records it, and reports the control figures, latency percentiles and the budget verdict.
+    Run {
+        #[command(flatten)]
+        scenario: cli::ScenarioArgs,
+        /// realtime: the plant ticks on an absolute 1 ms grid and deadlines apply; lockstep: no clock, deterministic.
+        #[arg(long, value_enum, default_value = "realtime")]
+        mode: stack_rt::child::Mode,
+        /// Output folder (default: runs/run-<time>).
+        #[arg(long, value_name = "DIR")]
+        out: Option<PathBuf>,
+        /// Latency budget (TOML); default: the embedded one (end-to-end p99 < 250 us, p99.9 < 500 us, ...).
+        #[arg(long, value_name = "FILE")]
+        budget: Option<PathBuf>,
+        /// Fault injection, repeatable: kill:controller@5s, stall:observer@8s+50ms, nan:controller@12s,
+        /// late:controller@14s+700us (targets: plant, observer, controller).
+        #[arg(long, value_name = "SPEC")]
+        inject: Vec<String>,
+        /// Where plant-proc, observer-proc and controller-proc are (default: beside this executable).
+        #[arg(long, value_name = "DIR")]
+        bin_dir: Option<PathBuf>,
+        /// Do not ask for SCHED_FIFO and mlockall.
+        #[arg(long)]
+        no_rt: bool,
+        /// Do not pin the processes to the scenario's cores.
+        #[arg(long)]
+        no_pin: bool,
+        /// Do not restart dead children (the run ends with the arm held).
+        #[arg(long)]
+        no_restart: bool,
+        /// Exit with status 1 when the budget fails.
+        #[arg(long)]
+        fail_on_budget: bool,
+    },
     /// Compares APPTMC, SMC, TSMC and FTSMC on both presets (Table 5) and USOSMO against TOSMO.
     Compare {
         /// A scenario whose non-gain settings (initial error, uncertainty, ...) the comparison uses.
@@ -43,7 +80,12 @@ enum Command {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    let mut cli_run = None;
     let result = match cli.command {
+        run @ Command::Run { .. } => {
+            cli_run = Some(run);
+            Ok(())
+        }
         Command::Offline { scenario, out } => scenario
             .load()
             .map_err(|e| e.to_string())
@@ -57,11 +99,65 @@ fn main() -> ExitCode {
                 .and_then(|(s, d)| offline::compare(&s, &d))
         }
     };
+    let result = match result {
+        Ok(()) => Ok(ExitCode::SUCCESS),
+        Err(e) => Err(e),
+    };
+    let result = match (result, cli_run) {
+        (Ok(code), None) => Ok(code),
+        (Err(e), _) => Err(e),
+        (Ok(_), Some(run)) => run_command(run),
+    };
     match result {
-        Ok(()) => ExitCode::SUCCESS,
+        Ok(code) => code,
         Err(message) => {
             eprintln!("supervisor: {message}");
             ExitCode::from(2)
         }
     }
+}
+
+/// `supervisor run`.
+fn run_command(command: Command) -> Result<ExitCode, String> {
+    let Command::Run { scenario, mode, out, budget, inject, bin_dir, no_rt, no_pin, no_restart, fail_on_budget } =
+        command
+    else {
+        return Err("not a run command".into());
+    };
+    let scenario = scenario.load().map_err(|e| e.to_string())?;
+    let budget = match &budget {
+        Some(path) => latency::Budget::from_path(path).map_err(|e| e.to_string())?,
+        None => latency::Budget::from_toml_str(latency::DEFAULT_BUDGET_TOML).map_err(|e| e.to_string())?,
+    };
+    let injections = inject
+        .iter()
+        .map(|spec| stack::inject::parse_injection(spec, scenario.dt, scenario.cycles))
+        .collect::<Result<Vec<_>, _>>()?;
+    if injections.len() > stack::gate::MAX_INJECTIONS {
+        return Err(format!("--inject: at most {} injections per run", stack::gate::MAX_INJECTIONS));
+    }
+    if mode == stack_rt::child::Mode::Lockstep && !injections.is_empty() {
+        return Err("--inject needs --mode realtime (lockstep has no deadlines to miss)".into());
+    }
+    let bin_dir = match bin_dir {
+        Some(dir) => dir,
+        None => stack::children::default_bin_dir()?,
+    };
+    let out_dir = cli::output_dir(&out, "run").map_err(|e| e.to_string())?;
+    let options = stack::StackOptions {
+        scenario,
+        mode,
+        out_dir: out_dir.clone(),
+        budget,
+        injections,
+        bin_dir,
+        realtime_setup: !no_rt,
+        restart: !no_restart,
+        pin: !no_pin,
+    };
+    let stop = stack_rt::install_stop_handler().map_err(|e| format!("stop handler: {e}"))?;
+    let run = stack::gate::run_stack(&options, &stop)?;
+    let (summary, verdict) = stack::report::write_stack_outputs(&options, &run)?;
+    stack::report::print_report(&options, &run, &summary, &verdict, &out_dir);
+    Ok(if fail_on_budget && !verdict.pass { ExitCode::FAILURE } else { ExitCode::SUCCESS })
 }

@@ -1,0 +1,841 @@
+//! Wire types of the robot control stack: the payloads that cross process boundaries as
+//! zero-copy iceoryx2 samples, the integer codes that stand for enums on the wire, the service
+//! names under a per-run prefix and the QoS sizes every process must agree on.
+//!
+//! Invariants:
+//! - Every payload is `#[repr(C)]`, `Copy`, `ZeroCopySend` and made of fixed-size fields only.
+//! - Every payload has an explicit, versioned `#[type_name(..)]`, so that its identity does not
+//!   depend on module paths or the compiler. iceoryx2 compares the type name, the size and the
+//!   alignment when a port opens a service; a mismatch fails with `IncompatibleTypes`.
+//!   Change the `.vN` suffix whenever the layout of a payload changes.
+//! - Enums travel as `u32` codes. Code 0 is never a valid variant, so a zeroed sample can not be
+//!   mistaken for a real one. Decoding is `TryFrom<u32>`, which fails with [`CodeDecodeError`].
+//! - No logic here beyond constructors, accessors and decoding.
+
+use core::fmt;
+use core::marker::PhantomData;
+
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Number of joints of the arm. All joint arrays on the wire have this length.
+pub const N_JOINTS: usize = 3;
+
+/// Capacity of the generic checkpoint blob, in `f64` values.
+pub const CHECKPOINT_CAPACITY: usize = 64;
+
+// ---------------------------------------------------------------------------------------------
+// Enum codes
+// ---------------------------------------------------------------------------------------------
+
+/// A `u32` code on the wire that names no variant of the expected enum.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CodeDecodeError {
+    /// The Rust enum the code was decoded into, for example `"CommandSource"`.
+    pub enum_name: &'static str,
+    /// The code that was received.
+    pub code: u32,
+}
+
+impl fmt::Display for CodeDecodeError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{} is not a valid {} code", self.code, self.enum_name)
+    }
+}
+
+impl std::error::Error for CodeDecodeError {}
+
+/// Declares a fieldless enum with explicit, non-zero `u32` codes, plus `code()`, `From<Self> for
+/// u32`, `TryFrom<u32>` and `ALL`.
+macro_rules! wire_enum {
+    (
+        $(#[$meta:meta])*
+        pub enum $name:ident {
+            $( $(#[$vmeta:meta])* $variant:ident = $code:literal, )+
+        }
+    ) => {
+        $(#[$meta])*
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+        #[repr(u32)]
+        pub enum $name {
+            $( $(#[$vmeta])* $variant = $code, )+
+        }
+
+        impl $name {
+            /// Every variant, in code order.
+            pub const ALL: &'static [$name] = &[ $( $name::$variant, )+ ];
+
+            /// The code of this variant on the wire.
+            pub const fn code(self) -> u32 {
+                self as u32
+            }
+        }
+
+        impl From<$name> for u32 {
+            fn from(value: $name) -> u32 {
+                value.code()
+            }
+        }
+
+        impl TryFrom<u32> for $name {
+            type Error = CodeDecodeError;
+
+            fn try_from(code: u32) -> Result<Self, Self::Error> {
+                match code {
+                    $( $code => Ok($name::$variant), )+
+                    _ => Err(CodeDecodeError { enum_name: stringify!($name), code }),
+                }
+            }
+        }
+    };
+}
+
+wire_enum! {
+    /// Where the torque that the plant applied over a cycle came from.
+    pub enum CommandSource {
+        /// The controller's u_k, accepted by the supervisor gate.
+        Controller = 1,
+        /// Hold: the controller's command did not arrive by the gate's deadline.
+        HoldDeadline = 2,
+        /// Hold: the controller's command was non-finite or outside the torque limits.
+        HoldInvalid = 3,
+        /// Hold: latched after repeated misses, a dead process or an envelope breach.
+        HoldLatched = 4,
+        /// Hold: the stack is starting and the controller has not delivered yet.
+        HoldStartup = 5,
+        /// Hold applied by the plant itself: no actuator command arrived by its own deadline.
+        PlantWatchdog = 6,
+        /// Hold while the stack shuts down.
+        Shutdown = 7,
+    }
+}
+
+impl CommandSource {
+    /// True for every source except [`CommandSource::Controller`].
+    pub const fn is_hold(self) -> bool {
+        !matches!(self, CommandSource::Controller)
+    }
+}
+
+wire_enum! {
+    /// The processes of the stack.
+    pub enum ProcessKind {
+        Plant = 1,
+        Observer = 2,
+        Controller = 3,
+        Supervisor = 4,
+    }
+}
+
+impl ProcessKind {
+    /// Lower-case name, used in service names and logs.
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            ProcessKind::Plant => "plant",
+            ProcessKind::Observer => "observer",
+            ProcessKind::Controller => "controller",
+            ProcessKind::Supervisor => "supervisor",
+        }
+    }
+}
+
+impl fmt::Display for ProcessKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+wire_enum! {
+    /// Faults the supervisor can inject into a child, in band.
+    pub enum FaultKind {
+        /// The target publishes NaN in its output for cycle `at_seq`.
+        Nan = 1,
+        /// The target delays its output for cycle `at_seq` by `late_us`.
+        Late = 2,
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Flag bits
+// ---------------------------------------------------------------------------------------------
+
+/// Bits of [`PlantState::flags`].
+pub mod state_flags {
+    /// `true_uncertainty` holds simulation truth (unset on hardware, where it is NaN).
+    pub const SIMULATED: u32 = 1 << 0;
+    /// The plant resumed from a checkpoint in this cycle.
+    pub const RESTORED: u32 = 1 << 1;
+    /// No actuator command for cycle k-1 reached the plant in time; it applied hold itself.
+    pub const WATCHDOG_HOLD: u32 = 1 << 2;
+    /// The plant is stopping; this is its last state.
+    pub const FINAL: u32 = 1 << 3;
+    /// The plant woke more than a period late and moved its grid forward instead of bursting through the missed
+    /// ticks; `tick_lateness_ns` holds the lateness it woke with, the header the realigned tick.
+    pub const GRID_SLIPPED: u32 = 1 << 4;
+}
+
+/// Bits of [`Estimate::flags`].
+pub mod estimate_flags {
+    /// First estimate of a run (no x_(k-1) yet); `delta_hat` is the initial value.
+    pub const INITIAL: u32 = 1 << 0;
+    /// The observer resumed from a checkpoint in this cycle.
+    pub const RESTORED: u32 = 1 << 1;
+    /// x_(k-1) was missing (seq gap); the update used the last state it had.
+    pub const STATE_GAP: u32 = 1 << 2;
+}
+
+/// Bits of [`ControlCommand::flags`].
+pub mod command_flags {
+    /// No estimate for this seq arrived in time: the controller used the last `delta_hat`.
+    pub const DEGRADED: u32 = 1 << 0;
+    /// The performance envelope was re-armed from the current error in this cycle.
+    pub const ENVELOPE_REARMED: u32 = 1 << 1;
+    /// The controller resumed from a checkpoint in this cycle.
+    pub const RESTORED: u32 = 1 << 2;
+    /// The torque was clipped to the torque limits.
+    pub const SATURATED: u32 = 1 << 3;
+}
+
+// ---------------------------------------------------------------------------------------------
+// Payloads
+// ---------------------------------------------------------------------------------------------
+
+/// Common header of every sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("robot_stack.Header.v1")]
+pub struct Header {
+    /// Identifies the run; a receiver drops samples of another run.
+    pub run_id: u64,
+    /// Cycle number k.
+    pub seq: u64,
+    /// CLOCK_MONOTONIC time of the cycle's grid tick t_k, in ns.
+    pub cycle_start_ns: u64,
+    /// CLOCK_MONOTONIC time at which the sample was sent, in ns.
+    pub sent_ns: u64,
+}
+
+impl Header {
+    /// A header for cycle `seq` of run `run_id`; `sent_ns` is filled in when sending.
+    pub const fn new(run_id: u64, seq: u64, cycle_start_ns: u64) -> Self {
+        Self { run_id, seq, cycle_start_ns, sent_ns: 0 }
+    }
+}
+
+/// A payload that starts with a [`Header`]. Lets generic transport code stamp `sent_ns` and
+/// filter by run and seq without knowing the payload.
+pub trait WirePayload: Copy + fmt::Debug + ZeroCopySend + 'static {
+    fn header(&self) -> &Header;
+    fn header_mut(&mut self) -> &mut Header;
+}
+
+macro_rules! impl_wire_payload {
+    ($($payload:ty),+ $(,)?) => {
+        $(
+            impl WirePayload for $payload {
+                fn header(&self) -> &Header {
+                    &self.header
+                }
+                fn header_mut(&mut self) -> &mut Header {
+                    &mut self.header
+                }
+            }
+        )+
+    };
+}
+
+impl_wire_payload!(PlantState, Estimate, ControlCommand, ActuatorCommand, Checkpoint, FaultCommand);
+
+/// State x_k published by the plant at t_k.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("robot_stack.PlantState.v1")]
+pub struct PlantState {
+    pub header: Header,
+    /// Joint positions, rad.
+    pub position: [f64; N_JOINTS],
+    /// Joint velocities, rad/s.
+    pub velocity: [f64; N_JOINTS],
+    /// Torque applied over cycle k-1, N m.
+    pub applied_torque: [f64; N_JOINTS],
+    /// [`CommandSource`] code of `applied_torque`.
+    pub applied_source: u32,
+    /// [`state_flags`] bits.
+    pub flags: u32,
+    /// Simulation time at t_k, s.
+    pub sim_time: f64,
+    /// Simulation truth of the lumped uncertainty over k-1, N m; NaN when not available.
+    pub true_uncertainty: [f64; N_JOINTS],
+    /// How late the plant woke for tick t_k, ns.
+    pub tick_lateness_ns: u64,
+    /// CLOCK_MONOTONIC time at which actuator command k-1 reached the plant, ns (0: none).
+    pub command_recv_ns: u64,
+    /// Seq of the actuator command applied over k-1.
+    pub command_seq: u64,
+}
+
+impl Default for PlantState {
+    fn default() -> Self {
+        Self {
+            header: Header::default(),
+            position: [0.0; N_JOINTS],
+            velocity: [0.0; N_JOINTS],
+            applied_torque: [0.0; N_JOINTS],
+            applied_source: CommandSource::HoldStartup.code(),
+            flags: 0,
+            sim_time: 0.0,
+            true_uncertainty: [f64::NAN; N_JOINTS],
+            tick_lateness_ns: 0,
+            command_recv_ns: 0,
+            command_seq: 0,
+        }
+    }
+}
+
+impl PlantState {
+    /// Decodes `applied_source`.
+    pub fn applied_source(&self) -> Result<CommandSource, CodeDecodeError> {
+        CommandSource::try_from(self.applied_source)
+    }
+}
+
+/// Uncertainty estimate Delta_hat_k published by the observer.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("robot_stack.Estimate.v1")]
+pub struct Estimate {
+    pub header: Header,
+    /// Estimated lumped uncertainty, N m.
+    pub delta_hat: [f64; N_JOINTS],
+    /// [`estimate_flags`] bits.
+    pub flags: u32,
+    /// CLOCK_MONOTONIC time at which state k reached the observer, ns.
+    pub state_recv_ns: u64,
+    /// Time spent in the observer update, ns.
+    pub compute_ns: u64,
+}
+
+/// Control command u_k published by the controller.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("robot_stack.ControlCommand.v1")]
+pub struct ControlCommand {
+    pub header: Header,
+    /// Commanded joint torque, N m.
+    pub torque: [f64; N_JOINTS],
+    /// [`command_flags`] bits.
+    pub flags: u32,
+    /// Seq of the estimate that was used.
+    pub estimate_seq: u64,
+    /// CLOCK_MONOTONIC time at which state k reached the controller, ns.
+    pub state_recv_ns: u64,
+    /// CLOCK_MONOTONIC time at which the estimate reached the controller, ns (0: none).
+    pub estimate_recv_ns: u64,
+    /// Time spent in the control law, ns.
+    pub compute_ns: u64,
+    /// Upper bound of the prescribed band in use, rad (telemetry).
+    pub upper_bound: [f64; N_JOINTS],
+    /// Lower bound of the prescribed band in use, rad (telemetry).
+    pub lower_bound: [f64; N_JOINTS],
+}
+
+/// Actuator command k published by the supervisor gate: what the plant shall apply.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("robot_stack.ActuatorCommand.v1")]
+pub struct ActuatorCommand {
+    pub header: Header,
+    /// Joint torque to apply over [t_k, t_(k+1)], N m.
+    pub torque: [f64; N_JOINTS],
+    /// [`CommandSource`] code.
+    pub source: u32,
+}
+
+impl Default for ActuatorCommand {
+    fn default() -> Self {
+        Self { header: Header::default(), torque: [0.0; N_JOINTS], source: CommandSource::HoldStartup.code() }
+    }
+}
+
+impl ActuatorCommand {
+    /// Decodes `source`.
+    pub fn source(&self) -> Result<CommandSource, CodeDecodeError> {
+        CommandSource::try_from(self.source)
+    }
+}
+
+/// The checkpoint blob does not have room for the values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CheckpointCapacityError {
+    /// Number of values that were offered.
+    pub n_values: usize,
+}
+
+impl fmt::Display for CheckpointCapacityError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{} checkpoint values exceed the capacity of {CHECKPOINT_CAPACITY}", self.n_values)
+    }
+}
+
+impl std::error::Error for CheckpointCapacityError {}
+
+/// Full internal state of a stateful process after cycle `header.seq`, published every cycle.
+/// The library code that owns the state serializes it into `values`.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("robot_stack.Checkpoint.v1")]
+pub struct Checkpoint {
+    pub header: Header,
+    /// [`ProcessKind`] code of the publisher.
+    pub process: u32,
+    /// Layout code chosen by the serializing library (which algorithm, which version), so that a
+    /// restarted process can refuse a checkpoint it does not understand.
+    pub kind: u32,
+    /// Number of meaningful entries in `values`.
+    pub n_values: u32,
+    pub values: [f64; CHECKPOINT_CAPACITY],
+}
+
+impl Default for Checkpoint {
+    fn default() -> Self {
+        Self { header: Header::default(), process: 0, kind: 0, n_values: 0, values: [0.0; CHECKPOINT_CAPACITY] }
+    }
+}
+
+impl Checkpoint {
+    /// A checkpoint holding a copy of `values`.
+    pub fn new(
+        header: Header,
+        process: ProcessKind,
+        kind: u32,
+        values: &[f64],
+    ) -> Result<Self, CheckpointCapacityError> {
+        if values.len() > CHECKPOINT_CAPACITY {
+            return Err(CheckpointCapacityError { n_values: values.len() });
+        }
+        let mut checkpoint =
+            Self { header, process: process.code(), kind, n_values: values.len() as u32, ..Self::default() };
+        checkpoint.values[..values.len()].copy_from_slice(values);
+        Ok(checkpoint)
+    }
+
+    /// The meaningful values (at most [`CHECKPOINT_CAPACITY`], whatever `n_values` claims).
+    pub fn values(&self) -> &[f64] {
+        let n_values = (self.n_values as usize).min(CHECKPOINT_CAPACITY);
+        &self.values[..n_values]
+    }
+
+    /// Decodes `process`.
+    pub fn process(&self) -> Result<ProcessKind, CodeDecodeError> {
+        ProcessKind::try_from(self.process)
+    }
+}
+
+/// In-band fault injection, supervisor -> children.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("robot_stack.FaultCommand.v1")]
+pub struct FaultCommand {
+    pub header: Header,
+    /// [`ProcessKind`] code of the process that shall misbehave.
+    pub target: u32,
+    /// [`FaultKind`] code.
+    pub kind: u32,
+    /// Cycle at which the fault happens.
+    pub at_seq: u64,
+    /// Delay for [`FaultKind::Late`], us.
+    pub late_us: u64,
+}
+
+impl FaultCommand {
+    /// Decodes `target`.
+    pub fn target(&self) -> Result<ProcessKind, CodeDecodeError> {
+        ProcessKind::try_from(self.target)
+    }
+
+    /// Decodes `kind`.
+    pub fn kind(&self) -> Result<FaultKind, CodeDecodeError> {
+        FaultKind::try_from(self.kind)
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// QoS
+// ---------------------------------------------------------------------------------------------
+
+/// Quality of service of a publish-subscribe service. Whoever creates the service sets these;
+/// whoever opens it requests them as minimums, except `safe_overflow`, which must be equal.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PubSubQos {
+    /// Publishers at the same time: one live publisher plus headroom for a restarted one whose
+    /// dead predecessor has not been cleaned up yet.
+    pub max_publishers: usize,
+    /// Subscribers at the same time: consumers, supervisor, telemetry, plus restart headroom.
+    pub max_subscribers: usize,
+    /// Nodes that may open the service at the same time.
+    pub max_nodes: usize,
+    /// Samples a publisher keeps for subscribers that connect later.
+    pub history_size: usize,
+    /// Samples a subscriber queues before the oldest is overwritten.
+    pub subscriber_buffer_size: usize,
+    /// Samples a subscriber may hold (borrow) at the same time.
+    pub subscriber_max_borrowed_samples: usize,
+    /// Samples a publisher may loan at the same time.
+    pub publisher_max_loaned_samples: usize,
+    /// A full subscriber buffer overwrites its oldest sample instead of blocking the publisher.
+    pub safe_overflow: bool,
+}
+
+/// Per-cycle data (state, estimate, command, actuator). History 1 lets a subscriber that
+/// connects late (startup race, restart) get the newest sample on the publisher's next
+/// `send()` or `update_connections()`; receivers drop it by seq if it is stale.
+pub const STREAM_QOS: PubSubQos = PubSubQos {
+    max_publishers: 2,
+    max_subscribers: 8,
+    max_nodes: 16,
+    history_size: 1,
+    subscriber_buffer_size: 16,
+    subscriber_max_borrowed_samples: 2,
+    publisher_max_loaned_samples: 2,
+    safe_overflow: true,
+};
+
+/// Checkpoints: a subscriber only ever wants the newest one.
+pub const CHECKPOINT_QOS: PubSubQos = PubSubQos {
+    max_publishers: 2,
+    max_subscribers: 4,
+    max_nodes: 16,
+    history_size: 1,
+    subscriber_buffer_size: 4,
+    subscriber_max_borrowed_samples: 1,
+    publisher_max_loaned_samples: 2,
+    safe_overflow: true,
+};
+
+/// Fault commands: rare, none may be lost.
+pub const FAULT_QOS: PubSubQos = PubSubQos {
+    max_publishers: 2,
+    max_subscribers: 8,
+    max_nodes: 16,
+    history_size: 0,
+    subscriber_buffer_size: 8,
+    subscriber_max_borrowed_samples: 2,
+    publisher_max_loaned_samples: 2,
+    safe_overflow: true,
+};
+
+/// Quality of service of an event (wake-up) service.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EventQos {
+    pub max_notifiers: usize,
+    pub max_listeners: usize,
+    pub max_nodes: usize,
+    /// Largest event id used on the service.
+    pub event_id_max_value: usize,
+}
+
+/// Wake-up events: a notifier per publisher (plus restart headroom), a listener per consumer.
+pub const EVENT_QOS: EventQos = EventQos { max_notifiers: 4, max_listeners: 8, max_nodes: 16, event_id_max_value: 15 };
+
+/// Event id notified after a new sample was sent on the paired topic.
+pub const EVENT_ID_SAMPLE: usize = 1;
+
+// ---------------------------------------------------------------------------------------------
+// Service names
+// ---------------------------------------------------------------------------------------------
+
+/// Longest service name iceoryx2 0.10 accepts.
+pub const MAX_SERVICE_NAME_LEN: usize = 255;
+
+/// Longest run prefix [`ServiceNames::new`] accepts, so that every name built from it fits.
+pub const MAX_PREFIX_LEN: usize = 200;
+
+/// A run prefix that can not be used to build service names.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ServiceNamesCreateError {
+    /// The prefix is empty.
+    Empty,
+    /// The prefix is longer than [`MAX_PREFIX_LEN`].
+    TooLong { len: usize },
+    /// The prefix contains a character other than `[A-Za-z0-9_.-/]`, or starts or ends with `/`.
+    InvalidCharacter,
+}
+
+impl fmt::Display for ServiceNamesCreateError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Empty => write!(f, "the service name prefix is empty"),
+            Self::TooLong { len } => {
+                write!(f, "the service name prefix has {len} bytes, at most {MAX_PREFIX_LEN} are allowed")
+            }
+            Self::InvalidCharacter => {
+                write!(f, "the service name prefix may contain only [A-Za-z0-9_.-/] and must not start or end with '/'")
+            }
+        }
+    }
+}
+
+impl std::error::Error for ServiceNamesCreateError {}
+
+/// A publish-subscribe service: its name, QoS and payload type.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TopicSpec<T> {
+    /// Full service name, for example `"run-42/state"`.
+    pub name: String,
+    pub qos: PubSubQos,
+    /// The event service whose listeners are woken after a sample was sent on this topic.
+    pub event: EventSpec,
+    payload: PhantomData<fn() -> T>,
+}
+
+/// An event service: its name and QoS.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct EventSpec {
+    /// Full service name, for example `"run-42/event/state"`.
+    pub name: String,
+    pub qos: EventQos,
+}
+
+/// Builds every service name of one run under a common prefix.
+///
+/// Topics are `"{prefix}/{topic}"`, their wake-up events `"{prefix}/event/{topic}"`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ServiceNames {
+    prefix: String,
+}
+
+impl ServiceNames {
+    /// Names under `prefix`, which may contain `[A-Za-z0-9_.-/]` and must not start or end with `/`.
+    pub fn new(prefix: &str) -> Result<Self, ServiceNamesCreateError> {
+        if prefix.is_empty() {
+            return Err(ServiceNamesCreateError::Empty);
+        }
+        if prefix.len() > MAX_PREFIX_LEN {
+            return Err(ServiceNamesCreateError::TooLong { len: prefix.len() });
+        }
+        let valid_char = |c: char| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.' | '/');
+        if !prefix.chars().all(valid_char) || prefix.starts_with('/') || prefix.ends_with('/') {
+            return Err(ServiceNamesCreateError::InvalidCharacter);
+        }
+        Ok(Self { prefix: prefix.to_owned() })
+    }
+
+    pub fn prefix(&self) -> &str {
+        &self.prefix
+    }
+
+    fn topic<T>(&self, topic: &str, qos: PubSubQos) -> TopicSpec<T> {
+        TopicSpec {
+            name: format!("{}/{topic}", self.prefix),
+            qos,
+            event: EventSpec { name: format!("{}/event/{topic}", self.prefix), qos: EVENT_QOS },
+            payload: PhantomData,
+        }
+    }
+
+    /// Plant state x_k: `"{prefix}/state"`.
+    pub fn state(&self) -> TopicSpec<PlantState> {
+        self.topic("state", STREAM_QOS)
+    }
+
+    /// Observer estimate: `"{prefix}/estimate"`.
+    pub fn estimate(&self) -> TopicSpec<Estimate> {
+        self.topic("estimate", STREAM_QOS)
+    }
+
+    /// Controller command u_k: `"{prefix}/command"`.
+    pub fn command(&self) -> TopicSpec<ControlCommand> {
+        self.topic("command", STREAM_QOS)
+    }
+
+    /// Gated actuator command: `"{prefix}/actuator"`.
+    pub fn actuator(&self) -> TopicSpec<ActuatorCommand> {
+        self.topic("actuator", STREAM_QOS)
+    }
+
+    /// Checkpoints published by `process`: `"{prefix}/checkpoint/{process}"`.
+    pub fn checkpoint(&self, process: ProcessKind) -> TopicSpec<Checkpoint> {
+        self.topic(&format!("checkpoint/{process}"), CHECKPOINT_QOS)
+    }
+
+    /// Checkpoints handed back to a restarted `process` by a long-lived holder (the
+    /// supervisor): `"{prefix}/restore/{process}"`. A restarted process can not read its own
+    /// checkpoint topic's history, because that history died with its old publisher.
+    pub fn restore(&self, process: ProcessKind) -> TopicSpec<Checkpoint> {
+        self.topic(&format!("restore/{process}"), CHECKPOINT_QOS)
+    }
+
+    /// Fault injection commands: `"{prefix}/fault"`.
+    pub fn fault(&self) -> TopicSpec<FaultCommand> {
+        self.topic("fault", FAULT_QOS)
+    }
+
+    /// Every topic of the run, as (name, event name) pairs; for listings and cleanup checks.
+    pub fn all_names(&self) -> Vec<(String, String)> {
+        fn pair<T>(spec: TopicSpec<T>) -> (String, String) {
+            (spec.name, spec.event.name)
+        }
+        let mut names = vec![
+            pair(self.state()),
+            pair(self.estimate()),
+            pair(self.command()),
+            pair(self.actuator()),
+            pair(self.fault()),
+        ];
+        for process in [ProcessKind::Plant, ProcessKind::Observer, ProcessKind::Controller] {
+            names.push(pair(self.checkpoint(process)));
+            names.push(pair(self.restore(process)));
+        }
+        names
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use iceoryx2::prelude::ZeroCopySend;
+
+    fn type_name_of<T: ZeroCopySend>() -> &'static str {
+        // SAFETY: reading the name has no preconditions; the trait method is unsafe only
+        // because implementing it wrongly breaks type safety across processes.
+        unsafe { <T as ZeroCopySend>::type_name() }
+    }
+
+    #[test]
+    fn payload_type_names_are_explicit_and_unique() {
+        let names = [
+            type_name_of::<Header>(),
+            type_name_of::<PlantState>(),
+            type_name_of::<Estimate>(),
+            type_name_of::<ControlCommand>(),
+            type_name_of::<ActuatorCommand>(),
+            type_name_of::<Checkpoint>(),
+            type_name_of::<FaultCommand>(),
+        ];
+        for name in names {
+            assert!(name.starts_with("robot_stack."), "{name}");
+            assert!(name.ends_with(".v1"), "{name}");
+        }
+        let mut sorted = names.to_vec();
+        sorted.sort_unstable();
+        sorted.dedup();
+        assert_eq!(sorted.len(), names.len());
+    }
+
+    #[test]
+    fn layouts_have_no_surprises() {
+        // Sizes are part of the type identity iceoryx2 checks; pin them so a change is deliberate.
+        let cases: [(&str, usize, usize); 7] = [
+            ("Header", size_of::<Header>(), 32),
+            ("PlantState", size_of::<PlantState>(), 32 + 72 + 8 + 8 + 24 + 24),
+            ("Estimate", size_of::<Estimate>(), 32 + 24 + 8 + 16),
+            ("ControlCommand", size_of::<ControlCommand>(), 32 + 24 + 8 + 32 + 48),
+            ("ActuatorCommand", size_of::<ActuatorCommand>(), 32 + 24 + 8),
+            ("Checkpoint", size_of::<Checkpoint>(), 32 + 16 + 8 * CHECKPOINT_CAPACITY),
+            ("FaultCommand", size_of::<FaultCommand>(), 32 + 8 + 16),
+        ];
+        for (name, actual, expected) in cases {
+            assert_eq!(actual, expected, "size of {name}");
+        }
+        assert_eq!(align_of::<Checkpoint>(), 8);
+    }
+
+    fn check_roundtrip<E>(all: &[E])
+    where
+        E: Copy + PartialEq + fmt::Debug + Into<u32> + TryFrom<u32, Error = CodeDecodeError>,
+    {
+        for &variant in all {
+            let code: u32 = variant.into();
+            assert_ne!(code, 0, "code 0 is reserved as invalid");
+            assert_eq!(E::try_from(code), Ok(variant));
+        }
+    }
+
+    #[test]
+    fn enum_codes_roundtrip_and_zero_is_invalid() {
+        check_roundtrip(CommandSource::ALL);
+        check_roundtrip(ProcessKind::ALL);
+        check_roundtrip(FaultKind::ALL);
+
+        let cases: [(Result<(), CodeDecodeError>, &str, u32); 4] = [
+            (CommandSource::try_from(0).map(|_| ()), "CommandSource", 0),
+            (CommandSource::try_from(8).map(|_| ()), "CommandSource", 8),
+            (ProcessKind::try_from(0).map(|_| ()), "ProcessKind", 0),
+            (FaultKind::try_from(u32::MAX).map(|_| ()), "FaultKind", u32::MAX),
+        ];
+        for (result, enum_name, code) in cases {
+            assert_eq!(result, Err(CodeDecodeError { enum_name, code }));
+        }
+        assert_eq!(CodeDecodeError { enum_name: "FaultKind", code: 9 }.to_string(), "9 is not a valid FaultKind code");
+    }
+
+    #[test]
+    fn zeroed_samples_do_not_decode_as_valid() {
+        // SAFETY: all fields are integers or floats, for which all-zero bytes are valid.
+        let command: ActuatorCommand = unsafe { core::mem::zeroed() };
+        assert!(command.source().is_err());
+        assert!(ActuatorCommand::default().source().unwrap().is_hold());
+        assert!(PlantState::default().true_uncertainty.iter().all(|u| u.is_nan()));
+    }
+
+    #[test]
+    fn checkpoint_holds_values_up_to_capacity() {
+        let header = Header::new(7, 3, 1000);
+        let checkpoint = Checkpoint::new(header, ProcessKind::Controller, 2, &[1.0, 2.0]).unwrap();
+        assert_eq!(checkpoint.values(), &[1.0, 2.0]);
+        assert_eq!(checkpoint.process(), Ok(ProcessKind::Controller));
+        assert!(Checkpoint::new(header, ProcessKind::Plant, 0, &[0.0; CHECKPOINT_CAPACITY]).is_ok());
+        assert_eq!(
+            Checkpoint::new(header, ProcessKind::Plant, 0, &[0.0; CHECKPOINT_CAPACITY + 1]),
+            Err(CheckpointCapacityError { n_values: CHECKPOINT_CAPACITY + 1 })
+        );
+        let lying = Checkpoint { n_values: 1000, ..checkpoint };
+        assert_eq!(lying.values().len(), CHECKPOINT_CAPACITY);
+    }
+
+    #[test]
+    fn service_names_follow_the_scheme() {
+        let names = ServiceNames::new("run-1").unwrap();
+        let cases = [
+            (names.state().name, "run-1/state"),
+            (names.state().event.name, "run-1/event/state"),
+            (names.estimate().name, "run-1/estimate"),
+            (names.command().name, "run-1/command"),
+            (names.actuator().name, "run-1/actuator"),
+            (names.checkpoint(ProcessKind::Plant).name, "run-1/checkpoint/plant"),
+            (names.checkpoint(ProcessKind::Controller).event.name, "run-1/event/checkpoint/controller"),
+            (names.restore(ProcessKind::Observer).name, "run-1/restore/observer"),
+            (names.fault().name, "run-1/fault"),
+        ];
+        for (actual, expected) in cases {
+            assert_eq!(actual, expected);
+        }
+        assert_eq!(names.checkpoint(ProcessKind::Plant).qos.history_size, 1);
+
+        let mut all: Vec<String> = names.all_names().into_iter().flat_map(|(topic, event)| [topic, event]).collect();
+        let n_names = all.len();
+        all.sort();
+        all.dedup();
+        assert_eq!(all.len(), n_names, "service names are unique");
+    }
+
+    #[test]
+    fn service_name_prefixes_are_validated() {
+        let long = "a".repeat(MAX_PREFIX_LEN + 1);
+        let cases: [(&str, Result<(), ServiceNamesCreateError>); 7] = [
+            ("run-1", Ok(())),
+            ("stack/run_2.a", Ok(())),
+            ("", Err(ServiceNamesCreateError::Empty)),
+            (&long, Err(ServiceNamesCreateError::TooLong { len: MAX_PREFIX_LEN + 1 })),
+            ("/run", Err(ServiceNamesCreateError::InvalidCharacter)),
+            ("run/", Err(ServiceNamesCreateError::InvalidCharacter)),
+            ("run 1", Err(ServiceNamesCreateError::InvalidCharacter)),
+        ];
+        for (prefix, expected) in cases {
+            assert_eq!(ServiceNames::new(prefix).map(|_| ()), expected, "{prefix:?}");
+        }
+        let longest = ServiceNames::new(&"a".repeat(MAX_PREFIX_LEN)).unwrap();
+        for (topic, event) in longest.all_names() {
+            assert!(topic.len() <= MAX_SERVICE_NAME_LEN && event.len() <= MAX_SERVICE_NAME_LEN);
+        }
+    }
+}

@@ -1,0 +1,241 @@
+//! What every child process (plant, observer, controller) shares: its command line, its start-up
+//! (scenario, real-time setup, stop handler, node), the ready handshake, checkpoint restore, the
+//! in-band fault schedule, and the conversions between wire and library types.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use clap::{Args, ValueEnum};
+use control_core::safety::CommandSource;
+use control_core::scenario::Scenario;
+use control_core::state::JointState;
+use ipc_types::{Checkpoint, FaultCommand, FaultKind, Header, PlantState, ProcessKind, ServiceNames};
+use nalgebra::Vector3;
+
+use crate::{
+    apply_rt, create_node, install_stop_handler, monotonic_ns, set_ipc_log_level, Inlet, IpcNode, Isolation, LogLevel,
+    Outlet, RtReport, RtRequest, SeqGate, StopSignal,
+};
+
+/// How the stack is clocked.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Mode {
+    /// The plant is the clock: an absolute 1 ms grid; deadlines apply.
+    Realtime,
+    /// No clock: every process waits for its input; deterministic, as fast as the IPC allows.
+    Lockstep,
+}
+
+impl Mode {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Realtime => "realtime",
+            Self::Lockstep => "lockstep",
+        }
+    }
+}
+
+/// The command line every child takes (the supervisor writes it; a person can too, to debug one process).
+#[derive(Debug, Clone, Args)]
+pub struct ChildArgs {
+    /// The run's isolation tag (iceoryx2 prefix and service names).
+    #[arg(long)]
+    pub run_tag: String,
+    /// iceoryx2's root path for this run (absolute, short).
+    #[arg(long)]
+    pub root: Option<PathBuf>,
+    /// The run id every sample carries.
+    #[arg(long)]
+    pub run_id: u64,
+    /// The resolved scenario file.
+    #[arg(long)]
+    pub scenario: PathBuf,
+    #[arg(long, value_enum)]
+    pub mode: Mode,
+    /// Pin to this core.
+    #[arg(long)]
+    pub core: Option<usize>,
+    /// Ask for SCHED_FIFO at this priority.
+    #[arg(long)]
+    pub fifo_priority: Option<i32>,
+    /// Ask for mlockall.
+    #[arg(long)]
+    pub lock_memory: bool,
+    /// Resume from the checkpoint the supervisor hands back (after a restart).
+    #[arg(long)]
+    pub resume: bool,
+    /// The supervisor's pid: the child asks to be stopped when it dies, and refuses to start without it.
+    #[arg(long)]
+    pub parent_pid: Option<u32>,
+}
+
+/// Everything a child has after start-up.
+pub struct ChildContext {
+    pub args: ChildArgs,
+    pub scenario: Scenario,
+    pub names: ServiceNames,
+    pub node: IpcNode,
+    pub stop: StopSignal,
+    pub rt: RtReport,
+}
+
+/// Checkpoint kind: the process has created its ports and is ready (no state).
+pub const CHECKPOINT_READY: u32 = 1;
+/// Checkpoint kind: the process's full state.
+pub const CHECKPOINT_STATE: u32 = 2;
+/// How long a restarted process waits for its checkpoint.
+pub const RESTORE_TIMEOUT: Duration = Duration::from_millis(500);
+
+/// Starts a child: loads the scenario, applies the real-time request (a warning line per denial), installs the
+/// SIGINT/SIGTERM handler and creates the node. Errors name what failed.
+pub fn start_child(process: ProcessKind, args: ChildArgs) -> Result<ChildContext, String> {
+    let scenario =
+        Scenario::from_file(&args.scenario, None).map_err(|e| format!("scenario {}: {e}", args.scenario.display()))?;
+    let stop = install_stop_handler().map_err(|e| format!("stop handler: {e}"))?;
+    if args.parent_pid.is_some() {
+        die_with_parent(args.parent_pid)?;
+    }
+    let rt = apply_rt(&RtRequest { core: args.core, fifo_priority: args.fifo_priority, lock_memory: args.lock_memory });
+    for denial in rt.denials() {
+        eprintln!("{}: warning: {denial}; running without it", process.as_str());
+    }
+    set_ipc_log_level(LogLevel::Warn);
+    let mut isolation = Isolation::new(&args.run_tag).map_err(|e| format!("--run-tag {}: {e}", args.run_tag))?;
+    if let Some(root) = &args.root {
+        isolation = isolation.with_root_path(root).map_err(|e| format!("--root {}: {e}", root.display()))?;
+    }
+    let node = create_node(&isolation.config(), process.as_str()).map_err(|e| format!("iceoryx2 node: {e}"))?;
+    Ok(ChildContext { names: isolation.service_names(), args, scenario, node, stop, rt })
+}
+
+/// Publishes the ready checkpoint: the supervisor starts the clock once every child has sent it.
+pub fn announce_ready(outlet: &Outlet<Checkpoint>, process: ProcessKind, run_id: u64) -> Result<(), String> {
+    let checkpoint = Checkpoint::new(Header::new(run_id, 0, monotonic_ns()), process, CHECKPOINT_READY, &[])
+        .map_err(|e| e.to_string())?;
+    outlet.publish(&checkpoint).map(|_| ()).map_err(|e| format!("publishing ready: {e}"))
+}
+
+/// Waits up to `RESTORE_TIMEOUT` for the checkpoint the supervisor hands back to a restarted `process`.
+/// Polls, because history reaches a new subscriber without an event.
+pub fn wait_for_restore(ctx: &ChildContext, process: ProcessKind) -> Result<Checkpoint, String> {
+    let mut inlet = Inlet::<Checkpoint>::create(&ctx.node, &ctx.names.restore(process), SeqGate::new(ctx.args.run_id))
+        .map_err(|e| format!("restore topic: {e}"))?;
+    let until = monotonic_ns() + RESTORE_TIMEOUT.as_nanos() as u64;
+    while monotonic_ns() < until && !ctx.stop.is_stop_requested() {
+        if let Some(received) = inlet.receive_latest().map_err(|e| format!("restore topic: {e}"))? {
+            let checkpoint = received.value;
+            if checkpoint.kind == CHECKPOINT_STATE && checkpoint.process == process.code() {
+                return Ok(checkpoint);
+            }
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    Err(format!("no checkpoint for {} within {} ms", process.as_str(), RESTORE_TIMEOUT.as_millis()))
+}
+
+/// In-band faults scheduled for this process (at most a few pending at once; no allocation per cycle).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct FaultSchedule {
+    pending: [Option<(u64, FaultKind, u64)>; 8],
+}
+
+impl FaultSchedule {
+    /// Takes every fault command for `process` queued on `inlet`.
+    pub fn poll(&mut self, inlet: &mut Inlet<FaultCommand>, process: ProcessKind) {
+        while let Ok(Some(received)) = inlet.receive() {
+            let command = received.value;
+            let (Ok(target), Ok(kind)) = (command.target(), command.kind()) else { continue };
+            if target != process {
+                continue;
+            }
+            if let Some(slot) = self.pending.iter_mut().find(|s| s.is_none()) {
+                *slot = Some((command.at_seq, kind, command.late_us));
+            }
+        }
+    }
+
+    /// The fault to act out at `seq`, if any (removed from the schedule).
+    pub fn take(&mut self, seq: u64) -> Option<(FaultKind, u64)> {
+        let slot = self.pending.iter_mut().find(|s| matches!(s, Some((at, _, _)) if *at == seq))?;
+        slot.take().map(|(_, kind, late_us)| (kind, late_us))
+    }
+}
+
+/// The library's command source as its wire code.
+pub fn source_to_wire(source: CommandSource) -> ipc_types::CommandSource {
+    match source {
+        CommandSource::Controller => ipc_types::CommandSource::Controller,
+        CommandSource::HoldDeadline => ipc_types::CommandSource::HoldDeadline,
+        CommandSource::HoldInvalid => ipc_types::CommandSource::HoldInvalid,
+        CommandSource::HoldLatched => ipc_types::CommandSource::HoldLatched,
+        CommandSource::PlantWatchdog => ipc_types::CommandSource::PlantWatchdog,
+    }
+}
+
+/// The wire's command source in the library's terms (start-up and shutdown holds count as the plant's own hold).
+pub fn source_from_wire(source: ipc_types::CommandSource) -> CommandSource {
+    match source {
+        ipc_types::CommandSource::Controller => CommandSource::Controller,
+        ipc_types::CommandSource::HoldDeadline => CommandSource::HoldDeadline,
+        ipc_types::CommandSource::HoldInvalid => CommandSource::HoldInvalid,
+        ipc_types::CommandSource::HoldLatched => CommandSource::HoldLatched,
+        ipc_types::CommandSource::HoldStartup
+        | ipc_types::CommandSource::PlantWatchdog
+        | ipc_types::CommandSource::Shutdown => CommandSource::PlantWatchdog,
+    }
+}
+
+/// x_k of a plant state sample.
+pub fn joint_state(state: &PlantState) -> JointState<3> {
+    JointState { position: Vector3::from(state.position), velocity: Vector3::from(state.velocity) }
+}
+
+/// Acts out a `Late` fault: sleeps `late_us` from now (the process answers that much later, once).
+pub fn act_late(late_us: u64) {
+    crate::sleep_until_ns(monotonic_ns() + late_us * crate::NS_PER_US);
+}
+
+/// Whether every value of a wire vector is finite.
+pub fn all_finite(values: &[f64]) -> bool {
+    values.iter().all(|v| v.is_finite())
+}
+
+/// Asks the kernel to send SIGTERM to this process when its parent dies (the supervisor), and checks that the
+/// parent is still there. Linux only; elsewhere a no-op.
+pub fn die_with_parent(expected_parent: Option<u32>) -> Result<(), String> {
+    // SAFETY: prctl with PR_SET_PDEATHSIG takes a signal number and touches no memory of ours.
+    let rc = unsafe { libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM as libc::c_ulong, 0, 0, 0) };
+    if rc != 0 {
+        return Err("prctl(PR_SET_PDEATHSIG) failed".into());
+    }
+    if let Some(parent) = expected_parent {
+        // SAFETY: getppid has no preconditions.
+        if unsafe { libc::getppid() } as u32 != parent {
+            return Err("the supervisor is already gone".into());
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sources_round_trip_through_the_wire() {
+        for source in CommandSource::ALL {
+            assert_eq!(source_from_wire(source_to_wire(source)), source);
+        }
+    }
+
+    #[test]
+    fn fault_schedule_takes_each_fault_once() {
+        let mut schedule = FaultSchedule::default();
+        schedule.pending[0] = Some((5, FaultKind::Nan, 0));
+        schedule.pending[1] = Some((9, FaultKind::Late, 700));
+        assert_eq!(schedule.take(4), None);
+        assert_eq!(schedule.take(5), Some((FaultKind::Nan, 0)));
+        assert_eq!(schedule.take(5), None);
+        assert_eq!(schedule.take(9), Some((FaultKind::Late, 700)));
+    }
+}

@@ -1,0 +1,185 @@
+//! Real-time setup: core pinning, SCHED_FIFO, mlockall. Each step reports plainly what was
+//! denied, so a process can print a clear warning and carry on without it.
+
+use std::fmt;
+
+use crate::signal::{errno_text, last_errno};
+
+/// A real-time setting was not applied.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RtSetupError {
+    /// The core does not exist or is not in this process's allowed set.
+    CoreNotAvailable { core: usize, n_cores: usize },
+    /// sched_setaffinity refused the core.
+    PinDenied { core: usize, errno: i32 },
+    /// The priority is outside SCHED_FIFO's range.
+    PriorityOutOfRange { priority: i32, min: i32, max: i32 },
+    /// sched_setscheduler(SCHED_FIFO) was refused (EPERM: no CAP_SYS_NICE / RLIMIT_RTPRIO).
+    FifoDenied { priority: i32, errno: i32 },
+    /// mlockall was refused (EPERM: no CAP_IPC_LOCK; ENOMEM: RLIMIT_MEMLOCK too small).
+    MemoryLockDenied { errno: i32 },
+}
+
+impl fmt::Display for RtSetupError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match *self {
+            Self::CoreNotAvailable { core, n_cores } => write!(
+                f,
+                "core pinning denied: core {core} is not available ({n_cores} cores usable); running unpinned"
+            ),
+            Self::PinDenied { core, errno } => write!(
+                f,
+                "core pinning denied: sched_setaffinity(core {core}) failed: {}; running unpinned",
+                errno_text(errno)
+            ),
+            Self::PriorityOutOfRange { priority, min, max } => {
+                write!(f, "SCHED_FIFO denied: priority {priority} is outside {min}..={max}; running SCHED_OTHER")
+            }
+            Self::FifoDenied { priority, errno } => write!(
+                f,
+                "SCHED_FIFO priority {priority} denied: {}{}; running SCHED_OTHER",
+                errno_text(errno),
+                if errno == libc::EPERM { " (needs root, CAP_SYS_NICE or an rtprio limit)" } else { "" }
+            ),
+            Self::MemoryLockDenied { errno } => write!(
+                f,
+                "mlockall(MCL_CURRENT|MCL_FUTURE) denied: {}{}; memory may be paged out",
+                errno_text(errno),
+                match errno {
+                    libc::EPERM => " (needs root or CAP_IPC_LOCK)",
+                    libc::ENOMEM => " (RLIMIT_MEMLOCK too small: raise memlock in limits.conf)",
+                    _ => "",
+                }
+            ),
+        }
+    }
+}
+
+impl std::error::Error for RtSetupError {}
+
+/// Ids of the cores this process may run on.
+pub fn available_cores() -> Vec<usize> {
+    core_affinity::get_core_ids().unwrap_or_default().into_iter().map(|core| core.id).collect()
+}
+
+/// Pins the calling thread to `core` (threads it spawns afterwards inherit the mask; a child
+/// process inherits it across fork/exec).
+pub fn pin_current_thread(core: usize) -> Result<(), RtSetupError> {
+    let cores = available_cores();
+    if !cores.contains(&core) {
+        return Err(RtSetupError::CoreNotAvailable { core, n_cores: cores.len() });
+    }
+    if core_affinity::set_for_current(core_affinity::CoreId { id: core }) {
+        Ok(())
+    } else {
+        Err(RtSetupError::PinDenied { core, errno: last_errno() })
+    }
+}
+
+/// Switches the calling thread to SCHED_FIFO at `priority` (1..=99 on Linux). Never busy-spin
+/// at SCHED_FIFO: RT throttling stalls the thread for about 50 ms every second.
+pub fn set_fifo_priority(priority: i32) -> Result<(), RtSetupError> {
+    // SAFETY: plain syscalls without pointers.
+    let (min, max) =
+        unsafe { (libc::sched_get_priority_min(libc::SCHED_FIFO), libc::sched_get_priority_max(libc::SCHED_FIFO)) };
+    if priority < min || priority > max {
+        return Err(RtSetupError::PriorityOutOfRange { priority, min, max });
+    }
+    let param = libc::sched_param { sched_priority: priority };
+    // SAFETY: pid 0 is the calling thread; `param` is valid.
+    if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } != 0 {
+        return Err(RtSetupError::FifoDenied { priority, errno: last_errno() });
+    }
+    Ok(())
+}
+
+/// Switches the calling thread back to SCHED_OTHER (for tests and for non-real-time threads
+/// spawned by a real-time one, which inherit its policy).
+pub fn set_normal_scheduling() -> Result<(), RtSetupError> {
+    let param = libc::sched_param { sched_priority: 0 };
+    // SAFETY: as above.
+    if unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) } != 0 {
+        return Err(RtSetupError::FifoDenied { priority: 0, errno: last_errno() });
+    }
+    Ok(())
+}
+
+/// Locks all current and future pages of the process in RAM: mlockall(MCL_CURRENT|MCL_FUTURE).
+pub fn lock_memory() -> Result<(), RtSetupError> {
+    // SAFETY: plain syscall.
+    if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } != 0 {
+        return Err(RtSetupError::MemoryLockDenied { errno: last_errno() });
+    }
+    Ok(())
+}
+
+/// What a process asks for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct RtRequest {
+    pub core: Option<usize>,
+    pub fifo_priority: Option<i32>,
+    pub lock_memory: bool,
+}
+
+/// What [`apply_rt`] achieved, step by step (`None`: not requested).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct RtReport {
+    pub pinned: Option<Result<usize, RtSetupError>>,
+    pub fifo: Option<Result<i32, RtSetupError>>,
+    pub memory_locked: Option<Result<(), RtSetupError>>,
+}
+
+impl RtReport {
+    /// The denied steps, for a warning line each.
+    pub fn denials(&self) -> impl Iterator<Item = RtSetupError> + '_ {
+        let pinned = self.pinned.and_then(|r| r.err());
+        let fifo = self.fifo.and_then(|r| r.err());
+        let memory_locked = self.memory_locked.and_then(|r| r.err());
+        [pinned, fifo, memory_locked].into_iter().flatten()
+    }
+
+    pub fn is_complete(&self) -> bool {
+        self.denials().next().is_none()
+    }
+}
+
+/// Applies `request` to the calling thread (pinning, FIFO) and process (mlockall), in that
+/// order, continuing past denials.
+pub fn apply_rt(request: &RtRequest) -> RtReport {
+    RtReport {
+        pinned: request.core.map(|core| pin_current_thread(core).map(|()| core)),
+        fifo: request.fifo_priority.map(|priority| set_fifo_priority(priority).map(|()| priority)),
+        memory_locked: request.lock_memory.then(lock_memory),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn errors_say_what_was_denied() {
+        let cases = [
+            (RtSetupError::CoreNotAvailable { core: 9, n_cores: 2 }, "core 9 is not available"),
+            (RtSetupError::FifoDenied { priority: 80, errno: libc::EPERM }, "SCHED_FIFO priority 80 denied"),
+            (RtSetupError::MemoryLockDenied { errno: libc::ENOMEM }, "RLIMIT_MEMLOCK"),
+            (RtSetupError::PriorityOutOfRange { priority: 0, min: 1, max: 99 }, "outside 1..=99"),
+        ];
+        for (error, expected) in cases {
+            let text = error.to_string();
+            assert!(text.contains(expected), "{text:?} lacks {expected:?}");
+        }
+    }
+
+    #[test]
+    fn report_lists_denials_only() {
+        let report = RtReport {
+            pinned: Some(Ok(0)),
+            fifo: Some(Err(RtSetupError::FifoDenied { priority: 80, errno: libc::EPERM })),
+            memory_locked: None,
+        };
+        assert_eq!(report.denials().count(), 1);
+        assert!(!report.is_complete());
+        assert!(RtReport::default().is_complete());
+    }
+}

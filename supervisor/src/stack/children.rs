@@ -1,0 +1,292 @@
+//! Launching, watching and restarting the child processes, and acting out kill and stall injections.
+//!
+//! The monitor runs on its own thread at normal priority: it reaps children (waitpid, never in the gate loop),
+//! restarts a dead child with a backoff and a cap per time window after cleaning iceoryx2's dead nodes, and
+//! sends SIGKILL / SIGSTOP / SIGCONT for the injections when the gate loop's cycle counter reaches them.
+//! It shares only atomics with the gate loop.
+
+use std::fs::OpenOptions;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use ipc_types::ProcessKind;
+use stack_rt::{cleanup_dead_nodes, monotonic_ns};
+
+use super::inject::{FaultAction, Injection};
+
+/// The three children, indexed 0..3 in this order everywhere.
+pub const CHILDREN: [ProcessKind; 3] = [ProcessKind::Plant, ProcessKind::Observer, ProcessKind::Controller];
+
+pub fn child_index(kind: ProcessKind) -> usize {
+    match kind {
+        ProcessKind::Plant => 0,
+        ProcessKind::Observer => 1,
+        ProcessKind::Controller => 2,
+        ProcessKind::Supervisor => 0,
+    }
+}
+
+fn binary_name(kind: ProcessKind) -> &'static str {
+    match kind {
+        ProcessKind::Plant => "plant-proc",
+        ProcessKind::Observer => "observer-proc",
+        ProcessKind::Controller => "controller-proc",
+        ProcessKind::Supervisor => "supervisor",
+    }
+}
+
+/// What the monitor and the gate loop share.
+#[derive(Debug, Default)]
+pub struct Shared {
+    /// The gate loop's current seq.
+    pub seq: AtomicU64,
+    /// The child is known dead (from waitpid) and not yet restarted and ready again.
+    pub dead: [AtomicBool; 3],
+    /// The child is stopped by a stall injection.
+    pub stalled: [AtomicBool; 3],
+    /// When the child was last seen to die (CLOCK_MONOTONIC ns).
+    pub death_ns: [AtomicU64; 3],
+    /// When each injection was acted out (ns), by injection index; 0 until then.
+    pub injected_ns: Vec<AtomicU64>,
+    /// When the last restarted instance was spawned (ns).
+    pub respawn_ns: [AtomicU64; 3],
+    /// Restarts so far.
+    pub restarts: [AtomicU32; 3],
+    /// A restart is pending: the gate loop hands the child its checkpoint.
+    pub restore_pending: [AtomicBool; 3],
+    /// The monitor gave up restarting (cap reached or lockstep): the run must end.
+    pub gave_up: AtomicBool,
+    /// The run is ending: exits are expected.
+    pub shutting_down: AtomicBool,
+}
+
+impl Shared {
+    pub fn new(n_injections: usize) -> Self {
+        Self { injected_ns: (0..n_injections).map(|_| AtomicU64::new(0)).collect(), ..Self::default() }
+    }
+}
+
+/// How children are launched.
+#[derive(Debug, Clone)]
+pub struct LaunchPlan {
+    pub bin_dir: PathBuf,
+    pub log_dir: PathBuf,
+    /// Arguments every child gets (run tag, root, run id, scenario, mode, rt requests but the core).
+    pub common_args: Vec<String>,
+    /// The core of each child, if pinned.
+    pub cores: [Option<usize>; 3],
+    /// Restart policy.
+    pub restart: bool,
+    pub backoff_ms: u64,
+    pub max_restarts: u32,
+    pub window: Duration,
+}
+
+impl LaunchPlan {
+    /// Spawns `kind`; `resume` hands it its checkpoint; `extra` are process-specific arguments.
+    pub fn spawn(&self, kind: ProcessKind, resume: bool, extra: &[String]) -> Result<Child, String> {
+        let path = self.bin_dir.join(binary_name(kind));
+        if !path.exists() {
+            return Err(format!(
+                "{} not found in {} (build the workspace first: cargo build --release --workspace)",
+                binary_name(kind),
+                self.bin_dir.display()
+            ));
+        }
+        let log = OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(self.log_dir.join(format!("{}.log", kind.as_str())))
+            .map_err(|e| format!("opening the log of {}: {e}", kind.as_str()))?;
+        let mut command = Command::new(&path);
+        command.args(&self.common_args).args(extra).arg("--parent-pid").arg(std::process::id().to_string());
+        if let Some(core) = self.cores[child_index(kind)] {
+            command.arg("--core").arg(core.to_string());
+        }
+        if resume {
+            command.arg("--resume");
+        }
+        command.stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::from(log));
+        // A child spawned from a pinned helper thread would inherit its one-core mask and could not pin itself
+        // where the scenario says: give it every core back before exec.
+        // SAFETY: only sched_setaffinity, which is async-signal-safe, runs between fork and exec.
+        unsafe {
+            use std::os::unix::process::CommandExt;
+            command.pre_exec(|| {
+                let mut set: libc::cpu_set_t = std::mem::zeroed();
+                for cpu in 0..libc::CPU_SETSIZE as usize {
+                    libc::CPU_SET(cpu, &mut set);
+                }
+                libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
+                Ok(())
+            });
+        }
+        command.spawn().map_err(|e| format!("spawning {}: {e}", path.display()))
+    }
+}
+
+/// The children the monitor owns.
+pub struct Children {
+    pub slots: [Option<Child>; 3],
+}
+
+fn signal(child: &Child, signal: i32) {
+    // SAFETY: kill with a pid we own and a valid signal number.
+    unsafe {
+        libc::kill(child.id() as libc::pid_t, signal);
+    }
+}
+
+/// The monitor thread's loop. Returns the children when the run ends, so the caller can stop and reap them.
+pub fn monitor(
+    mut children: Children,
+    plan: LaunchPlan,
+    shared: Arc<Shared>,
+    injections: Vec<Injection>,
+    config: iceoryx2::config::Config,
+) -> Children {
+    // Normal priority, and unpinned: children restarted from here inherit this thread's affinity.
+    let _ = stack_rt::set_normal_scheduling();
+    let mut done = vec![false; injections.len()];
+    let mut resume_at: [Option<(u64, ProcessKind)>; 3] = [None; 3];
+    let mut restart_log: [Vec<Instant>; 3] = Default::default();
+    let mut continue_at: Vec<(u64, usize)> = Vec::new();
+    while !shared.shutting_down.load(Ordering::Acquire) {
+        let seq = shared.seq.load(Ordering::Acquire);
+        let now = monotonic_ns();
+        for (idx, injection) in injections.iter().enumerate() {
+            if done[idx] || seq < injection.at_seq {
+                continue;
+            }
+            let child_idx = child_index(injection.target);
+            match injection.action {
+                FaultAction::Kill => {
+                    if let Some(child) = &children.slots[child_idx] {
+                        shared.injected_ns[idx].store(monotonic_ns(), Ordering::Release);
+                        signal(child, libc::SIGKILL);
+                    }
+                    done[idx] = true;
+                }
+                FaultAction::Stall => {
+                    if let Some(child) = &children.slots[child_idx] {
+                        shared.injected_ns[idx].store(monotonic_ns(), Ordering::Release);
+                        shared.stalled[child_idx].store(true, Ordering::Release);
+                        signal(child, libc::SIGSTOP);
+                        continue_at.push((monotonic_ns() + injection.duration_ns, child_idx));
+                    }
+                    done[idx] = true;
+                }
+                // Nan and Late travel in-band on the fault topic.
+                FaultAction::Nan | FaultAction::Late => done[idx] = true,
+            }
+        }
+        continue_at.retain(|&(at, child_idx)| {
+            if now < at {
+                return true;
+            }
+            if let Some(child) = &children.slots[child_idx] {
+                signal(child, libc::SIGCONT);
+            }
+            shared.stalled[child_idx].store(false, Ordering::Release);
+            false
+        });
+        for (child_idx, kind) in CHILDREN.iter().enumerate() {
+            let (exited, clean) = match children.slots[child_idx].as_mut().map(Child::try_wait) {
+                Some(Ok(Some(status))) => (true, status.success()),
+                Some(Err(_)) => (true, false),
+                _ => (false, false),
+            };
+            if exited && clean {
+                // A child that ends cleanly has seen the plant's final state: the run is ending.
+                children.slots[child_idx] = None;
+                continue;
+            }
+            if exited && !shared.shutting_down.load(Ordering::Acquire) {
+                children.slots[child_idx] = None;
+                shared.death_ns[child_idx].store(monotonic_ns(), Ordering::Release);
+                shared.dead[child_idx].store(true, Ordering::Release);
+                let window_start = Instant::now().checked_sub(plan.window);
+                restart_log[child_idx].retain(|t| window_start.is_none_or(|w| *t >= w));
+                if !plan.restart || restart_log[child_idx].len() as u32 >= plan.max_restarts {
+                    shared.gave_up.store(true, Ordering::Release);
+                    continue;
+                }
+                let backoff = plan.backoff_ms << restart_log[child_idx].len().min(6);
+                resume_at[child_idx] = Some((monotonic_ns() + backoff * 1_000_000, *kind));
+                shared.restore_pending[child_idx].store(true, Ordering::Release);
+            }
+        }
+        for child_idx in 0..3 {
+            let Some((at, kind)) = resume_at[child_idx] else { continue };
+            if monotonic_ns() < at {
+                continue;
+            }
+            // The dead node's ports must go before a new one with the same limits can be created.
+            let _ = cleanup_dead_nodes(&config);
+            match plan.spawn(kind, true, &[]) {
+                Ok(child) => {
+                    children.slots[child_idx] = Some(child);
+                    shared.respawn_ns[child_idx].store(monotonic_ns(), Ordering::Release);
+                    shared.restarts[child_idx].fetch_add(1, Ordering::AcqRel);
+                    restart_log[child_idx].push(Instant::now());
+                }
+                Err(_) => shared.gave_up.store(true, Ordering::Release),
+            }
+            resume_at[child_idx] = None;
+        }
+        std::thread::sleep(Duration::from_micros(500));
+    }
+    for &(_, child_idx) in &continue_at {
+        if let Some(child) = &children.slots[child_idx] {
+            signal(child, libc::SIGCONT);
+        }
+    }
+    children
+}
+
+/// Stops every child: SIGTERM, up to `grace` to exit, then SIGKILL; reaps all. Returns their exit descriptions.
+pub fn stop_all(children: &mut Children, grace: Duration) -> Vec<String> {
+    for child in children.slots.iter().flatten() {
+        signal(child, libc::SIGCONT);
+        signal(child, libc::SIGTERM);
+    }
+    let until = Instant::now() + grace;
+    let mut out = Vec::new();
+    for (child_idx, slot) in children.slots.iter_mut().enumerate() {
+        let Some(child) = slot.as_mut() else { continue };
+        let status = loop {
+            match child.try_wait() {
+                Ok(Some(status)) => break Some(status),
+                Ok(None) if Instant::now() < until => std::thread::sleep(Duration::from_millis(2)),
+                _ => break None,
+            }
+        };
+        let status = match status {
+            Some(status) => status,
+            None => {
+                let _ = child.kill();
+                match child.wait() {
+                    Ok(status) => status,
+                    Err(e) => {
+                        out.push(format!("{}: could not be reaped: {e}", CHILDREN[child_idx].as_str()));
+                        continue;
+                    }
+                }
+            }
+        };
+        if !status.success() {
+            out.push(format!("{}: {status}", CHILDREN[child_idx].as_str()));
+        }
+        *slot = None;
+    }
+    out
+}
+
+/// The folder of the running executable (where the children's binaries are built beside it).
+pub fn default_bin_dir() -> Result<PathBuf, String> {
+    let exe = std::env::current_exe().map_err(|e| format!("locating the supervisor's executable: {e}"))?;
+    exe.parent().map(Path::to_path_buf).ok_or_else(|| "the supervisor's executable has no folder".into())
+}

@@ -1,0 +1,209 @@
+//! What `supervisor run` writes and prints: telemetry with the stack's timing columns, summary.json with the
+//! control figures, latency percentiles, counters, faults and the budget verdict, and the figures.
+
+use std::io::Write;
+use std::path::Path;
+
+use control_core::laws;
+use serde_json::json;
+
+use super::gate::{CycleTiming, StackRun};
+use super::StackOptions;
+use crate::latency::{self, BudgetVerdict, HistogramSource};
+use crate::offline::figures_json;
+use crate::plots::{self, RunSeries};
+use crate::report::{self, ExtraColumns};
+
+struct TimingColumns<'a>(&'a [CycleTiming]);
+
+impl ExtraColumns for TimingColumns<'_> {
+    fn header(&self) -> &str {
+        ",gate_source,tick_lateness_us,observer_recv_us,estimate_sent_us,controller_recv_us,command_sent_us,\
+         supervisor_recv_us,actuator_sent_us,plant_recv_us,observer_compute_us,controller_compute_us,command_flags,estimate_flags"
+    }
+
+    fn write_row(&self, index: usize, out: &mut dyn Write) -> std::io::Result<()> {
+        let t = &self.0[index];
+        // Stamps relative to the cycle's tick, in microseconds; empty when unknown.
+        let rel =
+            |ns: u64| if ns == 0 { String::new() } else { format!("{:.1}", (ns as f64 - t.tick_ns as f64) / 1e3) };
+        write!(
+            out,
+            ",{},{:.1},{},{},{},{},{},{},{},{:.2},{:.2},{},{}",
+            t.gate_source.map_or("", |s| s.name()),
+            t.lateness_ns as f64 / 1e3,
+            rel(t.observer_state_recv_ns),
+            rel(t.estimate_sent_ns),
+            rel(t.controller_state_recv_ns),
+            rel(t.command_sent_ns),
+            rel(t.supervisor_command_recv_ns),
+            rel(t.actuator_sent_ns),
+            rel(t.plant_command_recv_ns),
+            t.observer_compute_ns as f64 / 1e3,
+            t.controller_compute_ns as f64 / 1e3,
+            t.command_flags,
+            t.estimate_flags,
+        )
+    }
+}
+
+/// The counters the budget can name.
+pub fn budget_counters(run: &StackRun) -> std::collections::BTreeMap<String, u64> {
+    let c = &run.counters;
+    [
+        (latency::DEADLINE_MISSES_STACK, c.deadline_misses_stack),
+        (latency::LOST_CYCLES, c.lost_cycles),
+        ("deadline_misses", c.deadline_misses),
+        ("hold_cycles", c.hold_cycles),
+        ("non_finite_applied", c.non_finite_applied),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect()
+}
+
+/// Writes telemetry.csv, summary.json and the figures; returns the summary and the verdict.
+pub fn write_stack_outputs(
+    options: &StackOptions,
+    run: &StackRun,
+) -> Result<(serde_json::Value, BudgetVerdict), String> {
+    let dir = &options.out_dir;
+    let scenario = &options.scenario;
+    report::write_telemetry(&dir.join("telemetry.csv"), &run.records, Some(&TimingColumns(&run.timings)))
+        .map_err(|e| format!("writing telemetry.csv: {e}"))?;
+    let kinematics = laws::trajectory().kinematics;
+    let figures = control_core::metrics::control_figures(
+        &run.records,
+        &kinematics,
+        &laws::paper_band(scenario),
+        &scenario.metrics,
+    );
+    let verdict = options.budget.evaluate(&run.latency, &budget_counters(run));
+    let mut summary = figures_json(scenario, &figures);
+    let latency_us: serde_json::Map<String, serde_json::Value> =
+        run.latency.summary().into_iter().map(|(k, v)| (k, serde_json::to_value(v).unwrap_or_default())).collect();
+    if let Some(map) = summary.as_object_mut() {
+        map.insert("mode".into(), json!(options.mode.name()));
+        map.insert("latency_us".into(), serde_json::Value::Object(latency_us));
+        let counters = serde_json::to_value(run.counters).unwrap_or_default();
+        if let Some(c) = counters.as_object() {
+            for (k, v) in c {
+                map.insert(k.clone(), v.clone());
+            }
+        }
+        // The record's count of holds (the same definition as offline), beside the stack's counters.
+        map.insert("budget".into(), serde_json::to_value(&verdict).unwrap_or_default());
+        map.insert("faults".into(), serde_json::to_value(&run.faults).unwrap_or_default());
+        map.insert(
+            "restarts".into(),
+            json!({"plant": run.restarts[0], "observer": run.restarts[1], "controller": run.restarts[2]}),
+        );
+        map.insert("rt_warnings".into(), json!(run.rt_warnings));
+        map.insert("child_exits".into(), json!(run.child_exits));
+        map.insert("wall_time_s".into(), json!(run.wall_time_s));
+        map.insert("records".into(), json!(run.records.len()));
+    }
+    report::write_json(&dir.join("summary.json"), &summary).map_err(|e| format!("writing summary.json: {e}"))?;
+    plots::write_run_figures(
+        dir,
+        &RunSeries { label: scenario.controller.name(), records: &run.records },
+        scenario.observer.name(),
+        Some(scenario.observer.other().name()),
+        &kinematics,
+    )
+    .map_err(|e| format!("writing figures: {e}"))?;
+    let series: Vec<(String, hdrhistogram::Histogram<u64>)> = [
+        latency::END_TO_END,
+        latency::PLANT_TICK_LATENESS,
+        latency::HOP_STATE_TO_OBSERVER,
+        latency::HOP_COMMAND_TO_SUPERVISOR,
+        latency::HOP_ACTUATOR_TO_PLANT,
+    ]
+    .iter()
+    .filter_map(|name| run.latency.histogram(name).filter(|h| h.len() > 0).map(|h| (name.to_string(), h.clone())))
+    .collect();
+    if !series.is_empty() {
+        plots::write_percentile_plot(
+            &dir.join("latency_percentiles.svg"),
+            &format!("latency percentiles ({} mode)", options.mode.name()),
+            &series,
+        )
+        .map_err(|e| format!("writing the percentile plot: {e}"))?;
+    }
+    Ok((summary, verdict))
+}
+
+/// The printed report of a stack run.
+pub fn print_report(
+    options: &StackOptions,
+    run: &StackRun,
+    summary: &serde_json::Value,
+    verdict: &BudgetVerdict,
+    dir: &Path,
+) {
+    let scenario = &options.scenario;
+    let kinematics = laws::trajectory().kinematics;
+    let figures = control_core::metrics::control_figures(
+        &run.records,
+        &kinematics,
+        &laws::paper_band(scenario),
+        &scenario.metrics,
+    );
+    println!(
+        "stack run: {} mode, {} cycles recorded of {}, {:.2} s wall time",
+        options.mode.name(),
+        run.records.len(),
+        scenario.cycles,
+        run.wall_time_s
+    );
+    for warning in &run.rt_warnings {
+        println!("  warning: {warning}");
+    }
+    print!("{}", report::control_report(scenario.controller, scenario.preset_name(), &figures));
+    println!(
+        "latency (us)          {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>8}",
+        "p50", "p90", "p99", "p99.9", "p99.99", "max", "count"
+    );
+    for (name, p) in run.latency.summary() {
+        if p.count == 0 {
+            continue;
+        }
+        println!(
+            "  {:<26} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>8}",
+            name, p.p50, p.p90, p.p99, p.p99_9, p.p99_99, p.max, p.count
+        );
+    }
+    let c = &run.counters;
+    println!(
+        "cycles: lost {} | deadline misses {} (stack {}, late plant wake-up {}) | holds {} (deadline {}, invalid {}, latched {}, plant watchdog {}) | degraded {}",
+        c.lost_cycles, c.deadline_misses, c.deadline_misses_stack, c.deadline_misses_plant_wakeup, c.hold_cycles, c.hold_deadline, c.hold_invalid, c.hold_latched, c.hold_plant_watchdog, c.degraded_cycles
+    );
+    println!(
+        "dropped samples: other run {} | stale {} | duplicate {} | invalid commands {} | late commands {} | restarts plant {} observer {} controller {}",
+        c.dropped_other_run, c.dropped_stale, c.dropped_duplicate, c.invalid_commands, c.late_commands, run.restarts[0], run.restarts[1], run.restarts[2]
+    );
+    for f in &run.faults {
+        let ms = |v: Option<f64>, unit: &str| v.map_or("-".to_string(), |v| format!("{v:.1} {unit}"));
+        println!(
+            "fault {}:{}@{}s: detect {} | hold {} | restart {} | resume {} | {} hold cycles | max error {:.2e} rad",
+            f.kind,
+            f.target,
+            f.at_s,
+            ms(f.detect_us, "us"),
+            ms(f.hold_us, "us"),
+            ms(f.restart_ms, "ms"),
+            ms(f.resume_ms, "ms"),
+            f.hold_cycles,
+            f.max_error_rad
+        );
+    }
+    println!("budget: {}", if verdict.pass { "PASS" } else { "FAIL" });
+    for line in verdict.to_string().lines() {
+        println!("  {line}");
+    }
+    for exit in &run.child_exits {
+        println!("  note: {exit}");
+    }
+    let _ = summary;
+    println!("wrote {} (telemetry.csv, summary.json, latency.hlog, figures, logs/)", dir.display());
+}
