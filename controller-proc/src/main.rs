@@ -33,7 +33,9 @@ fn main() -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    match run(&ctx) {
+    let result = run(&ctx);
+    ctx.finish();
+    match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(message) => {
             eprintln!("controller-proc: {message}");

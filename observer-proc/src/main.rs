@@ -31,7 +31,9 @@ fn main() -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    match run(&ctx) {
+    let result = run(&ctx);
+    ctx.finish();
+    match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(message) => {
             eprintln!("observer-proc: {message}");

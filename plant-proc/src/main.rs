@@ -51,7 +51,9 @@ fn main() -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    match run(&ctx, args.start_ns) {
+    let result = run(&ctx, args.start_ns);
+    ctx.finish();
+    match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(message) => {
             eprintln!("plant-proc: {message}");

@@ -72,6 +72,8 @@ pub struct ChildArgs {
 /// Everything a child has after start-up.
 pub struct ChildContext {
     pub args: ChildArgs,
+    /// The run's iceoryx2 config (for cleanup at exit).
+    pub config: iceoryx2::config::Config,
     pub scenario: Scenario,
     pub names: ServiceNames,
     pub node: IpcNode,
@@ -105,7 +107,69 @@ pub fn start_child(process: ProcessKind, args: ChildArgs) -> Result<ChildContext
         isolation = isolation.with_root_path(root).map_err(|e| format!("--root {}: {e}", root.display()))?;
     }
     let node = create_node(&isolation.config(), process.as_str()).map_err(|e| format!("iceoryx2 node: {e}"))?;
-    Ok(ChildContext { names: isolation.service_names(), args, scenario, node, stop, rt })
+    Ok(ChildContext { names: isolation.service_names(), config: isolation.config(), args, scenario, node, stop, rt })
+}
+
+impl ChildContext {
+    /// Whether the supervisor that launched this child is gone (it was killed: this child is an orphan).
+    pub fn parent_gone(&self) -> bool {
+        // SAFETY: getppid has no preconditions.
+        self.args.parent_pid.is_some_and(|parent| unsafe { libc::getppid() } as u32 != parent)
+    }
+
+    /// Ends the child: drops its node; if the supervisor is gone, the last child out removes what the supervisor
+    /// would have (its dead node, the run's residue file and root folder), so nothing stays in /dev/shm.
+    pub fn finish(self) {
+        // The supervisor stops its children with SIGINT; SIGTERM comes from the kernel when the supervisor's
+        // launching thread dies (PR_SET_PDEATHSIG). The other threads of a killed supervisor die a moment later,
+        // and only then does getppid() change: wait for that.
+        let mut orphan = self.parent_gone();
+        if !orphan && self.stop.stop_signal_number() == Some(libc::SIGTERM) {
+            let until = monotonic_ns() + 300 * crate::NS_PER_MS;
+            while !orphan && monotonic_ns() < until {
+                std::thread::sleep(Duration::from_millis(2));
+                orphan = self.parent_gone();
+            }
+        }
+        let config = self.config.clone();
+        let root = self.args.root.clone();
+        drop(self.node);
+        if !orphan {
+            return;
+        }
+        eprintln!(
+            "{}: the supervisor is gone; stopping (the plant's drive watchdog holds the arm)",
+            self_name(&self.args)
+        );
+        // Cleaning up after a SIGKILLed peer can wait on state the dead process held: never at SCHED_FIFO (it would
+        // starve its core), and never for long. A helper thread does it; after the deadline the process exits
+        // anyway (its own node is already gone).
+        let _ = crate::set_normal_scheduling();
+        let (done_tx, done_rx) = std::sync::mpsc::channel();
+        let spawned = std::thread::Builder::new().name("orphan-cleanup".into()).spawn(move || {
+            let until = monotonic_ns() + 500 * crate::NS_PER_MS;
+            while monotonic_ns() < until {
+                let _ = crate::cleanup_dead_nodes(&config);
+                if crate::remove_run_residue(&config).is_ok() {
+                    if let Some(root) = &root {
+                        let _ = std::fs::remove_dir_all(root);
+                    }
+                    break;
+                }
+                // Another child of the run is still up: it will be the last one out, or this one tries again.
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            let _ = done_tx.send(());
+        });
+        if spawned.is_ok() && done_rx.recv_timeout(Duration::from_millis(800)).is_err() {
+            eprintln!("orphan cleanup did not finish within 800 ms; exiting without it");
+            std::process::exit(3);
+        }
+    }
+}
+
+fn self_name(_args: &ChildArgs) -> String {
+    std::env::args().next().and_then(|a| a.rsplit('/').next().map(str::to_owned)).unwrap_or_else(|| "child".into())
 }
 
 /// Publishes the ready checkpoint: the supervisor starts the clock once every child has sent it.

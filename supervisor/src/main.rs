@@ -4,6 +4,8 @@
 //! - `compare`: the four controllers on both presets beside Table 5, and the observer comparison.
 //! - `run`: the multi-process stack (plant, observer, controller as child processes, the gate here).
 
+mod bench;
+mod clean;
 mod cli;
 mod latency;
 mod offline;
@@ -67,6 +69,21 @@ enum Command {
         #[arg(long)]
         fail_on_budget: bool,
     },
+    /// Measures the machine's latency floor (a 1 kHz SCHED_FIFO thread, cyclictest), raw iceoryx2 round trips
+    /// and the stack side by side, and prints one percentile table with the stack / floor ratios.
+    Bench {
+        #[command(flatten)]
+        args: bench::BenchArgs,
+    },
+    /// The far end of `bench`'s iceoryx2 ping-pong (started by `bench`).
+    #[command(hide = true)]
+    BenchPeer {
+        #[command(flatten)]
+        args: bench::PeerArgs,
+    },
+    /// Removes the shared memory and root folders of runs whose supervisor was killed (SIGKILL), through
+    /// iceoryx2's own cleanup.
+    Clean,
     /// Compares APPTMC, SMC, TSMC and FTSMC on both presets (Table 5) and USOSMO against TOSMO.
     Compare {
         /// A scenario whose non-gain settings (initial error, uncertainty, ...) the comparison uses.
@@ -82,6 +99,16 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let mut cli_run = None;
     let result = match cli.command {
+        Command::Clean => {
+            let lines = clean::clean();
+            if lines.is_empty() {
+                println!("nothing to clean");
+            }
+            for line in lines {
+                println!("{line}");
+            }
+            Ok(())
+        }
         run @ Command::Run { .. } => {
             cli_run = Some(run);
             Ok(())
@@ -91,6 +118,8 @@ fn main() -> ExitCode {
             .map_err(|e| e.to_string())
             .and_then(|s| cli::output_dir(&out, "offline").map_err(|e| e.to_string()).map(|d| (s, d)))
             .and_then(|(s, d)| offline::offline(&s, &d)),
+        Command::Bench { args } => bench::bench_command(&args),
+        Command::BenchPeer { args } => bench::peer_command(&args),
         Command::Compare { scenario, out } => {
             let args = cli::ScenarioArgs { scenario, preset: None, controller: None, observer: None, duration: None };
             args.load()

@@ -247,11 +247,12 @@ pub fn monitor(
     children
 }
 
-/// Stops every child: SIGTERM, up to `grace` to exit, then SIGKILL; reaps all. Returns their exit descriptions.
+/// Stops every child: SIGINT (SIGTERM means "the supervisor died" to a child), up to `grace` to exit, then
+/// SIGKILL; reaps all. Returns their exit descriptions.
 pub fn stop_all(children: &mut Children, grace: Duration) -> Vec<String> {
     for child in children.slots.iter().flatten() {
         signal(child, libc::SIGCONT);
-        signal(child, libc::SIGTERM);
+        signal(child, libc::SIGINT);
     }
     let until = Instant::now() + grace;
     let mut out = Vec::new();

@@ -1,0 +1,113 @@
+//! The machine's floor: one thread waking on an absolute 1 kHz grid (clock_nanosleep TIMER_ABSTIME), its
+//! lateness measured the way cyclictest measures it: now - intended wake-up, taken as soon as the sleep returns.
+//! Like cyclictest, a wake-up more than a period late skips the grid ticks already past (and counts them) rather
+//! than bursting through them. The plant ticks the stack's clock the same way, so the two compare directly.
+
+use std::io::Write;
+
+use stack_rt::{
+    apply_rt, monotonic_ns, set_normal_scheduling, sleep_until_ns, RtReport, RtRequest, StopSignal, NS_PER_MS,
+};
+
+/// How the floor thread runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FloorSpec {
+    pub core: Option<usize>,
+    pub fifo_priority: Option<i32>,
+    pub lock_memory: bool,
+    /// Hold /dev/cpu_dma_latency at 0 while measuring (as the stack does with `stack.zero_dma_latency`).
+    pub zero_dma_latency: bool,
+    pub duration_ns: u64,
+    pub period_ns: u64,
+}
+
+/// What the floor thread measured.
+#[derive(Debug, Clone)]
+pub struct FloorRun {
+    /// (intended wake-up, lateness) per wake-up, CLOCK_MONOTONIC ns.
+    pub samples: Vec<(u64, u64)>,
+    /// Grid ticks skipped because a wake-up came more than a period late.
+    pub skipped_periods: u64,
+    /// What the thread got of pinning, SCHED_FIFO and mlockall.
+    pub rt: RtReport,
+    /// Why /dev/cpu_dma_latency could not be held, when it was asked for.
+    pub dma_latency_error: Option<String>,
+}
+
+/// Opens /dev/cpu_dma_latency and writes 0; the request lasts while the file stays open.
+pub fn hold_zero_dma_latency() -> std::io::Result<std::fs::File> {
+    let mut file = std::fs::OpenOptions::new().write(true).open("/dev/cpu_dma_latency")?;
+    file.write_all(&0i32.to_ne_bytes())?;
+    Ok(file)
+}
+
+/// Measures the floor on a fresh thread (so that pinning and SCHED_FIFO stay with it). The loop allocates
+/// nothing: the samples are preallocated for the whole duration.
+pub fn measure_floor(spec: &FloorSpec, stop: &StopSignal) -> Result<FloorRun, String> {
+    let spec = *spec;
+    let stop = stop.clone();
+    std::thread::Builder::new()
+        .name("floor".into())
+        .spawn(move || {
+            let mut dma_latency_error = None;
+            let _dma = if spec.zero_dma_latency {
+                hold_zero_dma_latency().map_err(|e| dma_latency_error = Some(format!("/dev/cpu_dma_latency: {e}"))).ok()
+            } else {
+                None
+            };
+            let period_ns = spec.period_ns.max(1);
+            let mut samples = Vec::with_capacity((spec.duration_ns / period_ns + 16) as usize);
+            let rt = apply_rt(&RtRequest {
+                core: spec.core,
+                fifo_priority: spec.fifo_priority,
+                lock_memory: spec.lock_memory,
+            });
+            let mut skipped_periods = 0u64;
+            // The grid starts on a whole millisecond a little ahead, so the first wake-up is a real sleep.
+            let start = (monotonic_ns() / NS_PER_MS + 10) * NS_PER_MS;
+            let end = start + spec.duration_ns;
+            let mut next = start;
+            while next < end && !stop.is_stop_requested() {
+                sleep_until_ns(next);
+                let now = monotonic_ns();
+                if samples.len() < samples.capacity() {
+                    samples.push((next, now.saturating_sub(next)));
+                }
+                next += period_ns;
+                while next < now {
+                    if next < end {
+                        skipped_periods += 1;
+                    }
+                    next += period_ns;
+                }
+            }
+            let _ = set_normal_scheduling();
+            FloorRun { samples, skipped_periods, rt, dma_latency_error }
+        })
+        .map_err(|e| format!("starting the floor thread: {e}"))?
+        .join()
+        .map_err(|_| "the floor thread panicked".to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wakes_once_per_period_and_counts_every_wake_up() {
+        let stop = StopSignal::new().expect("stop signal");
+        let spec = FloorSpec {
+            core: None,
+            fifo_priority: None,
+            lock_memory: false,
+            zero_dma_latency: false,
+            duration_ns: 50 * NS_PER_MS,
+            period_ns: NS_PER_MS,
+        };
+        let run = measure_floor(&spec, &stop).expect("runs");
+        // Every grid tick is either woken on or skipped.
+        assert_eq!(run.samples.len() as u64 + run.skipped_periods, 50);
+        assert!(run.samples.windows(2).all(|w| w[1].0 > w[0].0 && (w[1].0 - w[0].0) % NS_PER_MS == 0));
+        assert!(run.rt.pinned.is_none() && run.rt.fifo.is_none());
+    }
+}

@@ -1,0 +1,558 @@
+//! `supervisor bench`: every latency figure of the stack next to the floor it cannot beat, measured in one run.
+//!
+//! One after another (never overlapping: they would perturb each other), each for `--duration` seconds:
+//! 1. the floor: a thread on an absolute 1 kHz grid at the stack's SCHED_FIFO priority, pinned to the stack's
+//!    core, its lateness measured as cyclictest measures it ([`floor`]); then cyclictest itself when installed
+//!    ([`cyclictest`]);
+//! 2. raw iceoryx2 between two pinned processes: the event ping-pong at 1 kHz and the busy-poll ping-pong
+//!    ([`pingpong`]; the peer is this binary re-executed as the hidden `supervisor bench-peer`);
+//! 3. the stack in realtime mode on the scenario (the paper's by default), as `supervisor run` runs it.
+//!
+//! It prints one percentile table and the targets' ratios ([`targets`]: PASS or FAIL, the exit code does not
+//! depend on them), and writes into the output folder: `bench.hlog` (HdrHistogram V2 interval log of 1 and 2),
+//! `stack/` (the stack run's `latency.hlog`, `summary.json`, `telemetry.csv`, figures), `bench.json` (every
+//! percentile in us, the ratios, the machine), and the percentile plots `bench_percentiles.svg`,
+//! `floor_vs_stack.svg` and `stack_hops.svg`. `--variants` adds the scheduling variants ([`variants`]).
+//!
+//! Under load (both cores busy), as the README says: `stress-ng --cpu 2 --timeout 70s & supervisor bench
+//! --duration 60`.
+
+mod cyclictest;
+mod floor;
+mod machine;
+mod pingpong;
+mod report;
+mod targets;
+mod variants;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::SystemTime;
+
+use clap::Args;
+use control_core::scenario::Scenario;
+use hdrhistogram::Histogram;
+use serde_json::json;
+use stack_rt::{monotonic_ns, RtReport, RtRequest, StopSignal, NS_PER_MS, NS_PER_S};
+
+use crate::latency::{self, HistId, HistogramSource, LatencySet, Percentiles};
+use crate::stack::gate::StackRun;
+use crate::stack::StackOptions;
+use machine::{load_average, load_average_text, utc_now_text, Machine};
+pub use pingpong::{run_peer, PeerArgs};
+use pingpong::{PeerLauncher, PingPongMode, PingPongRun, PingPongSpec, Until};
+
+/// Histogram of the floor thread's lateness in `bench.hlog`.
+pub const FLOOR_THREAD: &str = "floor_thread";
+/// Histogram of cyclictest's lateness in `bench.hlog`.
+pub const FLOOR_CYCLICTEST: &str = "floor_cyclictest";
+/// Histogram of the event ping-pong's round trips in `bench.hlog`.
+pub const EVENT_ROUND_TRIP: &str = "iox2_event_round_trip";
+/// Histogram of the busy-poll ping-pong's round trips in `bench.hlog`.
+pub const BUSY_POLL_ROUND_TRIP: &str = "iox2_busy_poll_round_trip";
+/// The histograms of `bench.hlog`, in log order.
+const BENCH_HISTOGRAMS: &[&str] = &[FLOOR_THREAD, FLOOR_CYCLICTEST, EVENT_ROUND_TRIP, BUSY_POLL_ROUND_TRIP];
+
+/// The stack's hop histograms, with their table labels.
+const HOPS: &[(&str, &str)] = &[
+    (latency::HOP_STATE_TO_OBSERVER, "stack hop state -> observer"),
+    (latency::HOP_STATE_TO_CONTROLLER, "stack hop state -> controller"),
+    (latency::HOP_ESTIMATE_TO_CONTROLLER, "stack hop estimate -> controller"),
+    (latency::HOP_COMMAND_TO_SUPERVISOR, "stack hop command -> supervisor"),
+    (latency::HOP_ACTUATOR_TO_PLANT, "stack hop actuator -> plant"),
+];
+
+/// Pause between two measurements, so that one's tail does not run into the next.
+const SETTLE_MS: u64 = 300;
+/// The clock of every measurement: 1 kHz.
+const PERIOD_NS: u64 = NS_PER_MS;
+
+/// `supervisor bench`'s command line.
+#[derive(Debug, Clone, Args)]
+pub struct BenchArgs {
+    /// Seconds per measurement (floor, cyclictest, two ping-pongs, the stack, each variant); 60 for a report.
+    #[arg(long, value_name = "S", default_value_t = 10.0)]
+    pub duration: f64,
+    /// Output folder (default: runs/bench-<time>).
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    /// Also run the stack and the floor under scheduling variants: SCHED_FIFO / SCHED_OTHER, pinned /
+    /// unpinned, one core / two cores.
+    #[arg(long)]
+    pub variants: bool,
+    /// A scenario TOML file (default: the paper scenario); its [stack] section sets the cores and priority.
+    #[arg(long, value_name = "FILE")]
+    pub scenario: Option<PathBuf>,
+    /// Where plant-proc, observer-proc and controller-proc are (default: beside this executable).
+    #[arg(long, value_name = "DIR")]
+    pub bin_dir: Option<PathBuf>,
+}
+
+/// `supervisor bench-peer`: the far end of the ping-pong.
+pub fn peer_command(args: &PeerArgs) -> Result<(), String> {
+    run_peer(args)
+}
+
+/// Sleeps between two measurements.
+fn settle() {
+    std::thread::sleep(std::time::Duration::from_millis(SETTLE_MS));
+}
+
+// ------------------------------------------------------------------------------------------------------------
+// The interval log of the bench's own histograms
+// ------------------------------------------------------------------------------------------------------------
+
+/// A [`LatencySet`] fed after the fact (samples carry their time) or live, closing an interval every second and
+/// at every phase boundary, written to one interval log file at the end.
+pub(crate) struct IntervalLog {
+    pub set: LatencySet,
+    path: PathBuf,
+    interval_start_ns: u64,
+}
+
+impl IntervalLog {
+    pub fn create(path: &Path, names: &[&str]) -> Result<IntervalLog, String> {
+        let start_ns = monotonic_ns();
+        let set = LatencySet::new(names, start_ns, SystemTime::now()).map_err(|e| format!("histograms: {e}"))?;
+        Ok(IntervalLog { set, path: path.to_path_buf(), interval_start_ns: start_ns })
+    }
+
+    /// Closes the open interval at `at_ns` (if any time passed since it opened).
+    pub fn close_at(&mut self, at_ns: u64) {
+        if at_ns > self.interval_start_ns {
+            // A histogram that cannot be serialized is missing from the log; its samples stay in the totals.
+            let _ = self.set.tick_interval(at_ns);
+            self.interval_start_ns = at_ns;
+        }
+    }
+
+    /// Records `value_ns` taken at `at_ns`, closing the open interval first when it is a second old.
+    #[inline]
+    pub fn record(&mut self, id: HistId, at_ns: u64, value_ns: u64) {
+        if at_ns >= self.interval_start_ns + NS_PER_S {
+            self.close_at(at_ns);
+        }
+        self.set.record(id, value_ns);
+    }
+
+    /// Closes the last interval and writes the log.
+    pub fn finish(&mut self) -> Result<(), String> {
+        self.close_at(monotonic_ns());
+        let mut file =
+            std::fs::File::create(&self.path).map_err(|e| format!("creating {}: {e}", self.path.display()))?;
+        self.set.drain_log(&mut file).map_err(|e| format!("writing {}: {e}", self.path.display()))
+    }
+}
+
+// ------------------------------------------------------------------------------------------------------------
+// The stack
+// ------------------------------------------------------------------------------------------------------------
+
+/// One realtime run of the stack on a thread of its own (its gate loop pins and prioritises the thread it runs
+/// on, which must not be this one). Writes the run's scenario, logs and `latency.hlog` into `out_dir`.
+pub(crate) fn run_stack_once(
+    scenario: &Scenario,
+    out_dir: &Path,
+    bin_dir: &Path,
+    realtime_setup: bool,
+    pin: bool,
+    stop: &StopSignal,
+) -> Result<StackRun, String> {
+    let options = stack_options(scenario, out_dir, bin_dir, realtime_setup, pin)?;
+    run_stack_thread(&options, stop)
+}
+
+fn stack_options(
+    scenario: &Scenario,
+    out_dir: &Path,
+    bin_dir: &Path,
+    realtime_setup: bool,
+    pin: bool,
+) -> Result<StackOptions, String> {
+    std::fs::create_dir_all(out_dir).map_err(|e| format!("creating {}: {e}", out_dir.display()))?;
+    let budget = latency::Budget::from_toml_str(latency::DEFAULT_BUDGET_TOML).map_err(|e| e.to_string())?;
+    Ok(StackOptions {
+        scenario: scenario.clone(),
+        mode: stack_rt::child::Mode::Realtime,
+        out_dir: out_dir.to_path_buf(),
+        budget,
+        injections: Vec::new(),
+        bin_dir: bin_dir.to_path_buf(),
+        realtime_setup,
+        restart: true,
+        pin,
+    })
+}
+
+fn run_stack_thread(options: &StackOptions, stop: &StopSignal) -> Result<StackRun, String> {
+    std::thread::scope(|scope| {
+        std::thread::Builder::new()
+            .name("bench-stack".into())
+            .spawn_scoped(scope, || crate::stack::gate::run_stack(options, stop))
+            .map_err(|e| format!("starting the stack thread: {e}"))?
+            .join()
+            .map_err(|_| "the stack thread panicked".to_string())?
+    })
+}
+
+// ------------------------------------------------------------------------------------------------------------
+// The bench
+// ------------------------------------------------------------------------------------------------------------
+
+/// What the bench resolved before measuring.
+struct Plan {
+    duration_ns: u64,
+    duration_s: f64,
+    scenario: Scenario,
+    bin_dir: PathBuf,
+    out_dir: PathBuf,
+    /// The stack's core (the plant's), where the floor and the ping-pong's initiator run.
+    home_core: usize,
+    /// Another usable core for the ping-pong's peer (the home core when it is the only one).
+    peer_core: usize,
+}
+
+/// How cyclictest went.
+enum CyclictestOutcome {
+    NotInstalled,
+    Failed { version: Option<String>, command: String, error: String },
+    Ran { version: Option<String>, run: cyclictest::CyclictestRun },
+}
+
+/// Everything the measurements produced.
+struct Measured {
+    /// `bench.hlog`'s histograms: floor thread, cyclictest, both ping-pongs.
+    log: IntervalLog,
+    floor_spec: floor::FloorSpec,
+    floor: floor::FloorRun,
+    cyclictest: CyclictestOutcome,
+    event_spec: PingPongSpec,
+    event: Result<PingPongRun, String>,
+    busy_spec: PingPongSpec,
+    busy: Result<PingPongRun, String>,
+    stack: Result<StackRun, String>,
+    variants: Option<Vec<variants::VariantRow>>,
+}
+
+/// `supervisor bench`.
+pub fn bench_command(args: &BenchArgs) -> Result<(), String> {
+    if !(args.duration.is_finite() && (1.0..=3600.0).contains(&args.duration)) {
+        return Err(format!("--duration {}: must be between 1 and 3600 s", args.duration));
+    }
+    let scenario = crate::cli::ScenarioArgs {
+        scenario: args.scenario.clone(),
+        preset: None,
+        controller: None,
+        observer: None,
+        duration: Some(args.duration),
+    }
+    .load()
+    .map_err(|e| e.to_string())?;
+    let bin_dir = match &args.bin_dir {
+        Some(dir) => dir.clone(),
+        None => crate::stack::children::default_bin_dir()?,
+    };
+    if !bin_dir.join("plant-proc").exists() {
+        return Err(format!(
+            "plant-proc not found in {} (build the workspace first: cargo build --release --workspace)",
+            bin_dir.display()
+        ));
+    }
+    let out_dir = crate::cli::output_dir(&args.out, "bench").map_err(|e| e.to_string())?;
+    let out_dir = std::fs::canonicalize(&out_dir).map_err(|e| format!("{}: {e}", out_dir.display()))?;
+    let stop = stack_rt::install_stop_handler().map_err(|e| format!("stop handler: {e}"))?;
+    let launcher = PeerLauncher::this_executable()?;
+    let machine = Machine::read();
+    let home_core = scenario.file.stack.cpu_plant;
+    let peer_core = machine.usable_cores.iter().copied().find(|&c| c != home_core).unwrap_or(home_core);
+    let plan = Plan {
+        duration_ns: (args.duration * 1e9).round() as u64,
+        duration_s: args.duration,
+        scenario,
+        bin_dir,
+        out_dir,
+        home_core,
+        peer_core,
+    };
+
+    let started_utc = utc_now_text();
+    let load_start = load_average();
+    println!(
+        "supervisor bench: {} s per measurement, started {started_utc}, load average {}",
+        plan.duration_s,
+        load_average_text(load_start)
+    );
+    println!(
+        "machine: {} cores (usable {:?}), kernel {} {}, {}",
+        machine.nproc,
+        machine.usable_cores,
+        machine.kernel.as_deref().unwrap_or("?"),
+        machine.kernel_version.as_deref().unwrap_or(""),
+        machine.cpu_model.as_deref().unwrap_or("unknown CPU"),
+    );
+    let mut notes: Vec<String> = Vec::new();
+    if load_start.is_some_and(|[one, _, _]| one > 0.5) {
+        notes.push(format!(
+            "the load average was {} at the start: the machine was not quiet, the figures may be perturbed",
+            load_average_text(load_start)
+        ));
+    }
+    let mut measured = measure(&plan, &machine, &launcher, &stop, &mut notes)?;
+    if args.variants {
+        settle();
+        let ctx = variants::VariantContext {
+            scenario: &plan.scenario,
+            usable_cores: &machine.usable_cores,
+            duration_ns: plan.duration_ns,
+            out_dir: &plan.out_dir,
+            bin_dir: &plan.bin_dir,
+            stop: &stop,
+        };
+        measured.variants = Some(variants::run_variants(&ctx, &mut notes)?);
+    }
+    let context = report::Context {
+        plan: &plan,
+        machine: &machine,
+        started_utc,
+        finished_utc: utc_now_text(),
+        load_start,
+        load_end: load_average(),
+    };
+    report::report(&context, &measured, &mut notes)
+}
+
+/// The measurements, one after another: floor thread, cyclictest, event ping-pong, busy-poll ping-pong, stack.
+fn measure(
+    plan: &Plan,
+    machine: &Machine,
+    launcher: &PeerLauncher,
+    stop: &StopSignal,
+    notes: &mut Vec<String>,
+) -> Result<Measured, String> {
+    let stack = &plan.scenario.file.stack;
+    let (home_core, peer_core) = (plan.home_core, plan.peer_core);
+    let mut log = IntervalLog::create(&plan.out_dir.join("bench.hlog"), BENCH_HISTOGRAMS)?;
+    let id = |log: &IntervalLog, name: &str| log.set.id(name).ok_or_else(|| format!("histogram {name} missing"));
+
+    // 1a. The floor thread: the samples are kept during the run and logged after it.
+    eprintln!(
+        "bench: [1/5] floor (thread): {} s on a 1 kHz grid, SCHED_FIFO {}, core {home_core}",
+        plan.duration_s, stack.realtime_priority
+    );
+    let floor_spec = floor::FloorSpec {
+        core: Some(home_core),
+        fifo_priority: Some(stack.realtime_priority),
+        lock_memory: stack.lock_memory,
+        zero_dma_latency: stack.zero_dma_latency,
+        duration_ns: plan.duration_ns,
+        period_ns: PERIOD_NS,
+    };
+    let phase_start = monotonic_ns();
+    let floor_run = floor::measure_floor(&floor_spec, stop)?;
+    let floor_id = id(&log, FLOOR_THREAD)?;
+    log.close_at(phase_start);
+    for &(at_ns, lateness_ns) in &floor_run.samples {
+        log.record(floor_id, at_ns, lateness_ns);
+    }
+    log.close_at(monotonic_ns());
+    notes.extend(floor_run.rt.denials().map(|d| format!("floor thread: {d}")));
+    notes.extend(floor_run.dma_latency_error.iter().map(|e| format!("floor thread: {e}")));
+    check_stop(stop)?;
+    settle();
+
+    // 1b. cyclictest, when installed.
+    let cyclictest_outcome = match cyclictest::find() {
+        None => {
+            eprintln!("bench: [2/5] floor (cyclictest): not installed (Debian: apt-get install rt-tests); skipped");
+            CyclictestOutcome::NotInstalled
+        }
+        Some(path) => {
+            let info = cyclictest::info(&path);
+            let spec = cyclictest::CyclictestSpec {
+                priority: stack.realtime_priority,
+                core: machine.usable_cores.contains(&home_core).then_some(home_core),
+                duration_s: plan.duration_s.ceil() as u64,
+                range_us: cyclictest::HISTOGRAM_RANGE_US,
+                default_system: !stack.zero_dma_latency && info.supports_default_system,
+            };
+            if !stack.zero_dma_latency && !info.supports_default_system {
+                notes.push(
+                    "cyclictest has no --default-system: it held /dev/cpu_dma_latency at 0, the stack does not".into(),
+                );
+            }
+            eprintln!(
+                "bench: [2/5] floor (cyclictest {}): cyclictest {}",
+                info.version.as_deref().unwrap_or("?"),
+                spec.args().join(" ")
+            );
+            let phase_start = monotonic_ns();
+            let outcome = match cyclictest::run(&path, &spec, stop) {
+                Ok(run) => {
+                    // Its own warning about the flag the bench passed is no news.
+                    let expected = |l: &str| spec.default_system && l.contains("not setting cpu_dma_latency");
+                    notes.extend(
+                        run.stderr
+                            .lines()
+                            .map(str::trim)
+                            .filter(|l| !l.is_empty() && !expected(l))
+                            .map(|l| format!("cyclictest: {l}")),
+                    );
+                    // cyclictest's samples carry no time: they fill one interval spanning its run.
+                    let end_ns = monotonic_ns();
+                    let ct_id = id(&log, FLOOR_CYCLICTEST)?;
+                    log.close_at(phase_start);
+                    for value in run.histogram.iter_recorded() {
+                        for _ in 0..value.count_at_value() {
+                            log.set.record(ct_id, value.value_iterated_to());
+                        }
+                    }
+                    log.close_at(end_ns);
+                    CyclictestOutcome::Ran { version: info.version, run }
+                }
+                Err(error) => CyclictestOutcome::Failed {
+                    version: info.version,
+                    command: format!("{} {}", path.display(), spec.args().join(" ")),
+                    error,
+                },
+            };
+            check_stop(stop)?;
+            settle();
+            outcome
+        }
+    };
+
+    // 2a. The event ping-pong at the stack's priority; kept during the run, logged after it.
+    if peer_core == home_core {
+        notes.push(format!("one usable core: both ends of the ping-pongs run on core {home_core}"));
+    }
+    let rt_end = |core| RtRequest {
+        core: Some(core),
+        fifo_priority: Some(stack.realtime_priority),
+        lock_memory: stack.lock_memory,
+    };
+    let event_spec = PingPongSpec {
+        mode: PingPongMode::Event,
+        until: Until::Duration(plan.duration_ns),
+        period_ns: PERIOD_NS,
+        initiator: rt_end(home_core),
+        peer: rt_end(peer_core),
+        warmup: pingpong::WARMUP_ROUND_TRIPS,
+    };
+    eprintln!(
+        "bench: [3/5] iceoryx2 event ping-pong: {} s at 1 kHz, SCHED_FIFO {}, cores {home_core} <-> {peer_core}",
+        plan.duration_s, stack.realtime_priority
+    );
+    let mut event_samples: Vec<(u64, u64)> = Vec::with_capacity((plan.duration_ns / PERIOD_NS + 16) as usize);
+    let phase_start = monotonic_ns();
+    let event_run = {
+        let mut sink = |sent_ns: u64, round_trip_ns: u64| {
+            if event_samples.len() < event_samples.capacity() {
+                event_samples.push((sent_ns, round_trip_ns));
+            }
+        };
+        pingpong::run_pingpong(&event_spec, launcher, stop, &mut sink)
+    };
+    let event_id = id(&log, EVENT_ROUND_TRIP)?;
+    log.close_at(phase_start);
+    for &(at_ns, round_trip_ns) in &event_samples {
+        log.record(event_id, at_ns, round_trip_ns);
+    }
+    log.close_at(monotonic_ns());
+    check_stop(stop)?;
+    settle();
+
+    // 2b. The busy-poll ping-pong at SCHED_OTHER, logged as it runs (millions of round trips).
+    let other_end = |core| RtRequest { core: Some(core), fifo_priority: None, lock_memory: false };
+    let busy_spec = PingPongSpec {
+        mode: PingPongMode::BusyPoll,
+        until: Until::Duration(plan.duration_ns),
+        period_ns: PERIOD_NS,
+        initiator: other_end(home_core),
+        peer: other_end(peer_core),
+        warmup: pingpong::WARMUP_ROUND_TRIPS,
+    };
+    eprintln!(
+        "bench: [4/5] iceoryx2 busy-poll ping-pong: {} s back to back, SCHED_OTHER, cores {home_core} <-> {peer_core}",
+        plan.duration_s
+    );
+    log.close_at(monotonic_ns());
+    let busy_run = {
+        let busy_id = id(&log, BUSY_POLL_ROUND_TRIP)?;
+        let log = &mut log;
+        let mut sink = |sent_ns: u64, round_trip_ns: u64| log.record(busy_id, sent_ns, round_trip_ns);
+        pingpong::run_pingpong(&busy_spec, launcher, stop, &mut sink)
+    };
+    log.close_at(monotonic_ns());
+    log.finish()?;
+    check_stop(stop)?;
+    settle();
+
+    // 3. The stack, with the usual outputs of `supervisor run` in stack/.
+    eprintln!("bench: [5/5] the stack, realtime mode, {} scenario: {} s", plan.scenario.preset_name(), plan.duration_s);
+    let stack_dir = plan.out_dir.join("stack");
+    let stack_run = stack_options(&plan.scenario, &stack_dir, &plan.bin_dir, true, true).and_then(|options| {
+        let run = run_stack_thread(&options, stop)?;
+        if let Err(e) = crate::stack::report::write_stack_outputs(&options, &run) {
+            notes.push(format!("stack outputs in {}: {e}", stack_dir.display()));
+        }
+        Ok(run)
+    });
+    check_stop(stop)?;
+
+    Ok(Measured {
+        log,
+        floor_spec,
+        floor: floor_run,
+        cyclictest: cyclictest_outcome,
+        event_spec,
+        event: event_run,
+        busy_spec,
+        busy: busy_run,
+        stack: stack_run,
+        variants: None,
+    })
+}
+
+fn check_stop(stop: &StopSignal) -> Result<(), String> {
+    if stop.is_stop_requested() {
+        Err("stopped".into())
+    } else {
+        Ok(())
+    }
+}
+
+fn empty_histogram() -> Histogram<u64> {
+    Histogram::new_with_bounds(
+        latency::LOWEST_DISCERNIBLE_NS,
+        latency::HIGHEST_TRACKABLE_NS,
+        latency::SIGNIFICANT_DIGITS,
+    )
+    .expect("the latency set's bounds are valid")
+}
+
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_interval_log_closes_every_second_and_at_phase_boundaries() {
+        let dir = std::env::temp_dir().join(format!("bench-log-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let path = dir.join("bench.hlog");
+        let mut log = IntervalLog::create(&path, BENCH_HISTOGRAMS).expect("log");
+        let id = log.set.id(FLOOR_THREAD).expect("id");
+        let t0 = log.interval_start_ns;
+        for k in 0..2_500u64 {
+            log.record(id, t0 + k * NS_PER_MS, 1_000 + k);
+        }
+        log.close_at(t0 + 2_600 * NS_PER_MS);
+        log.finish().expect("written");
+        let text = std::fs::read_to_string(&path).expect("read");
+        // Intervals closed at 1 s, 2 s and 2.6 s (the end comes sooner in real time), each with every histogram.
+        let interval_lines = text.lines().filter(|l| l.starts_with("Tag=")).count();
+        assert_eq!(interval_lines, 3 * BENCH_HISTOGRAMS.len(), "{text}");
+        assert_eq!(log.set.total(id).map(Histogram::len), Some(2_500));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

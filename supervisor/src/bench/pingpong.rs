@@ -1,0 +1,665 @@
+//! Raw iceoryx2 between two processes: this one (the initiator) and a peer, the supervisor binary re-executed as
+//! `supervisor bench-peer` (hidden), each pinned to its own core where permitted.
+//!
+//! - Event ping-pong: at each tick of an absolute 1 kHz grid the initiator stamps t0, sends a ping (an
+//!   `ipc_types::Header` carrying the seq) and notifies; the peer wakes on its listener in `stack_rt::Waiter`
+//!   (epoll), receives it, sends it back as the pong and notifies; the initiator wakes the same way and takes t1
+//!   as soon as the pong is in hand. The round trip is t1 - t0: two event wake-ups across processes, the pattern
+//!   of every hop of the stack. Both ends at the stack's SCHED_FIFO priority.
+//! - Busy-poll ping-pong: the same without events, back to back, both ends spinning on `receive()`: the
+//!   transport's own cost. At SCHED_OTHER: RT throttling stalls a spinning SCHED_FIFO thread for ~50 ms a second.
+//!
+//! The services live under a fresh `Isolation::unique` tag and root path; the initiator creates them before it
+//! starts the peer, stops the peer with a ping of seq [`STOP_SEQ`] (SIGKILL after a grace period), and then
+//! removes everything the run left in /dev/shm and under the root path.
+
+use std::io::Read;
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use clap::{Args, ValueEnum};
+use iceoryx2::prelude::ServiceName;
+use ipc_types::{EventSpec, Header, EVENT_QOS};
+use stack_rt::{
+    apply_rt, create_listener, create_node, create_notifier, install_stop_handler, monotonic_ns, set_ipc_log_level,
+    set_normal_scheduling, sleep_until_ns, IpcNode, IpcNotifier, IpcPublisher, IpcSubscriber, Isolation, LogLevel,
+    PubSubService, RtReport, RtRequest, StopSignal, Waiter, Woken, NS_PER_MS, NS_PER_S,
+};
+
+/// The seq of the ping that tells the peer to stop.
+pub const STOP_SEQ: u64 = u64::MAX;
+/// Round trips before the measurement (connections settle; the first sends are slow).
+pub const WARMUP_ROUND_TRIPS: u64 = 100;
+/// A pong not back within this is lost.
+const PONG_TIMEOUT_NS: u64 = NS_PER_S;
+/// This many lost pongs in a row end the run with an error (the peer is gone).
+const MAX_CONSECUTIVE_LOST: u64 = 5;
+/// How long the peer may take to answer its first ping.
+const HANDSHAKE_TIMEOUT_NS: u64 = 10 * NS_PER_S;
+/// How often the handshake ping is repeated.
+const HANDSHAKE_RETRY_NS: u64 = 10 * NS_PER_MS;
+/// How long the peer may take to exit after the stop ping.
+const PEER_EXIT_GRACE: Duration = Duration::from_secs(2);
+/// Queue depth of each direction (a ping or pong is always taken before the next is sent).
+const BUFFER_SIZE: usize = 8;
+
+/// Which ping-pong.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum PingPongMode {
+    /// Publisher + notifier -> listener epoll wake-up, paced at 1 kHz.
+    Event,
+    /// Spinning on `receive()`, back to back.
+    BusyPoll,
+}
+
+impl PingPongMode {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Event => "event",
+            Self::BusyPoll => "busy-poll",
+        }
+    }
+}
+
+/// How long a ping-pong runs (after its warm-up).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Until {
+    /// Nanoseconds of measurement.
+    Duration(u64),
+    /// Round trips (completed or lost); the tests use it.
+    #[cfg_attr(not(test), allow(dead_code))]
+    Count(u64),
+}
+
+/// One ping-pong run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PingPongSpec {
+    pub mode: PingPongMode,
+    pub until: Until,
+    /// Event mode: the grid period (1 ms at 1 kHz).
+    pub period_ns: u64,
+    pub initiator: RtRequest,
+    pub peer: RtRequest,
+    pub warmup: u64,
+}
+
+/// What a ping-pong measured (the round trips themselves went to the caller's sink).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PingPongRun {
+    pub mode: PingPongMode,
+    /// Completed, measured round trips.
+    pub round_trips: u64,
+    /// Pings whose pong did not come back within 1 s.
+    pub lost: u64,
+    /// Pongs of an earlier ping that arrived late and were discarded.
+    pub stale: u64,
+    /// Wall time of the measurement, after the warm-up (ns).
+    pub measured_ns: u64,
+    pub initiator_rt: RtReport,
+    /// The peer's exit and its warnings (RT denials).
+    pub peer_exit: String,
+    pub peer_stderr: String,
+    /// The iceoryx2 file prefix of the run (nothing in /dev/shm starts with it afterwards).
+    pub prefix: String,
+    pub notes: Vec<String>,
+}
+
+/// The hidden `supervisor bench-peer` command line.
+#[derive(Debug, Clone, Args)]
+pub struct PeerArgs {
+    /// The run's isolation tag.
+    #[arg(long)]
+    pub run_tag: String,
+    /// The run's iceoryx2 root path.
+    #[arg(long)]
+    pub root: PathBuf,
+    #[arg(long, value_enum)]
+    pub mode: PingPongMode,
+    /// Pin to this core.
+    #[arg(long)]
+    pub core: Option<usize>,
+    /// SCHED_FIFO at this priority (event mode only).
+    #[arg(long)]
+    pub fifo_priority: Option<i32>,
+    /// mlockall.
+    #[arg(long)]
+    pub lock_memory: bool,
+    /// The initiator's pid: the peer stops when it is gone.
+    #[arg(long)]
+    pub parent_pid: Option<u32>,
+}
+
+/// How the peer process is started.
+#[derive(Debug, Clone)]
+pub struct PeerLauncher {
+    program: PathBuf,
+    leading_args: Vec<String>,
+    /// Pass the peer's arguments in this environment variable (joined by U+001F) instead of the command line.
+    args_env: Option<&'static str>,
+}
+
+impl PeerLauncher {
+    /// This executable (the supervisor) with the hidden `bench-peer` subcommand.
+    pub fn this_executable() -> Result<PeerLauncher, String> {
+        let program = std::env::current_exe().map_err(|e| format!("locating the supervisor's executable: {e}"))?;
+        Ok(PeerLauncher { program, leading_args: vec!["bench-peer".into()], args_env: None })
+    }
+
+    fn command(&self, peer_args: &[String]) -> Command {
+        let mut command = Command::new(&self.program);
+        command.args(&self.leading_args);
+        match self.args_env {
+            Some(var) => {
+                command.env(var, peer_args.join("\u{1f}"));
+            }
+            None => {
+                command.args(peer_args);
+            }
+        }
+        command
+    }
+}
+
+/// The peer's side of `supervisor bench-peer`: echoes every ping as a pong until the stop ping, a stop signal,
+/// or the initiator's exit.
+pub fn run_peer(args: &PeerArgs) -> Result<(), String> {
+    if args.mode == PingPongMode::BusyPoll && args.fifo_priority.is_some() {
+        return Err(
+            "refusing to busy-poll at SCHED_FIFO: RT throttling stalls a spinning FIFO thread ~50 ms a second".into()
+        );
+    }
+    let stop = install_stop_handler().map_err(|e| format!("stop handler: {e}"))?;
+    stack_rt::child::die_with_parent(args.parent_pid)?;
+    let rt = apply_rt(&RtRequest { core: args.core, fifo_priority: args.fifo_priority, lock_memory: args.lock_memory });
+    for denial in rt.denials() {
+        eprintln!("bench-peer: warning: {denial}");
+    }
+    set_ipc_log_level(LogLevel::Warn);
+    let isolation = Isolation::new(&args.run_tag)
+        .and_then(|i| i.with_root_path(&args.root))
+        .map_err(|e| format!("--run-tag {} --root {}: {e}", args.run_tag, args.root.display()))?;
+    let node = create_node(&isolation.config(), "bench-peer").map_err(|e| format!("iceoryx2 node: {e}"))?;
+    let result = (|| {
+        let mut ends = Ends::open(&node, isolation.run_tag(), Side::Peer, args.mode, &stop)?;
+        echo(&mut ends, &stop, args.parent_pid)
+    })();
+    drop(node);
+    result
+}
+
+fn parent_gone(parent_pid: Option<u32>) -> bool {
+    // SAFETY: getppid has no preconditions.
+    parent_pid.is_some_and(|parent| unsafe { libc::getppid() } as u32 != parent)
+}
+
+fn echo(ends: &mut Ends, stop: &StopSignal, parent_pid: Option<u32>) -> Result<(), String> {
+    let mut last_check_ns = monotonic_ns();
+    loop {
+        while let Some(sample) = ends.subscriber.receive().map_err(|e| format!("receiving a ping: {e:?}"))? {
+            let header = *sample.payload();
+            drop(sample);
+            if header.seq == STOP_SEQ {
+                return Ok(());
+            }
+            ends.send(header)?;
+        }
+        match &mut ends.waiter {
+            Some(waiter) => match waiter.wait_until(monotonic_ns() + NS_PER_S).map_err(|e| format!("wait: {e}"))? {
+                Woken::Stop => return Ok(()),
+                Woken::Deadline if parent_gone(parent_pid) => return Ok(()),
+                Woken::Deadline | Woken::Event(_) => {}
+            },
+            None => {
+                if stop.is_stop_requested() {
+                    return Ok(());
+                }
+                let now = monotonic_ns();
+                if now - last_check_ns > NS_PER_S {
+                    last_check_ns = now;
+                    if parent_gone(parent_pid) {
+                        return Ok(());
+                    }
+                }
+                core::hint::spin_loop();
+            }
+        }
+    }
+}
+
+/// Which end of the ping-pong.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Side {
+    Initiator,
+    Peer,
+}
+
+/// One end's ports: it publishes on one topic and subscribes to the other; in event mode it notifies on its
+/// topic's event service and waits on the other's.
+struct Ends {
+    publisher: IpcPublisher<Header>,
+    subscriber: IpcSubscriber<Header>,
+    notifier: Option<IpcNotifier>,
+    waiter: Option<Waiter>,
+}
+
+fn pubsub(node: &IpcNode, name: &str) -> Result<PubSubService<Header>, String> {
+    let service_name = ServiceName::new(name).map_err(|e| format!("service name `{name}`: {e:?}"))?;
+    node.service_builder(&service_name)
+        .publish_subscribe::<Header>()
+        .max_publishers(1)
+        .max_subscribers(1)
+        .max_nodes(4)
+        .history_size(0)
+        .subscriber_max_buffer_size(BUFFER_SIZE)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(|e| format!("service `{name}`: {e:?}"))
+}
+
+fn event_spec(tag: &str, topic: &str) -> EventSpec {
+    EventSpec { name: format!("{tag}/bench/event/{topic}"), qos: EVENT_QOS }
+}
+
+impl Ends {
+    fn open(node: &IpcNode, tag: &str, side: Side, mode: PingPongMode, stop: &StopSignal) -> Result<Ends, String> {
+        let (out_topic, in_topic) = match side {
+            Side::Initiator => ("ping", "pong"),
+            Side::Peer => ("pong", "ping"),
+        };
+        let out_service = pubsub(node, &format!("{tag}/bench/{out_topic}"))?;
+        let in_service = pubsub(node, &format!("{tag}/bench/{in_topic}"))?;
+        let publisher = out_service.publisher_builder().create().map_err(|e| format!("publisher: {e:?}"))?;
+        let subscriber = in_service
+            .subscriber_builder()
+            .buffer_size(BUFFER_SIZE)
+            .create()
+            .map_err(|e| format!("subscriber: {e:?}"))?;
+        let (notifier, waiter) = match mode {
+            PingPongMode::BusyPoll => (None, None),
+            PingPongMode::Event => {
+                let notifier = create_notifier(node, &event_spec(tag, out_topic)).map_err(|e| e.to_string())?;
+                let listener = create_listener(node, &event_spec(tag, in_topic)).map_err(|e| e.to_string())?;
+                let mut waiter = Waiter::new(stop).map_err(|e| format!("waiter: {e}"))?;
+                waiter.attach(listener).map_err(|e| format!("waiter: {e}"))?;
+                (Some(notifier), Some(waiter))
+            }
+        };
+        Ok(Ends { publisher, subscriber, notifier, waiter })
+    }
+
+    fn send(&self, header: Header) -> Result<(), String> {
+        self.publisher.send_copy(header).map_err(|e| format!("sending: {e:?}"))?;
+        if let Some(notifier) = &self.notifier {
+            notifier.notify().map_err(|e| format!("notifying: {e:?}"))?;
+        }
+        Ok(())
+    }
+}
+
+/// How a wait for a pong ended.
+enum Awaited {
+    /// The pong, received at this time (ns).
+    Pong(u64),
+    Timeout,
+    Stop,
+}
+
+struct Initiator<'a> {
+    ends: Ends,
+    stop: &'a StopSignal,
+    run_id: u64,
+    stale: u64,
+}
+
+impl Initiator<'_> {
+    /// Sends ping `seq` for grid tick `tick_ns`; returns its send stamp t0.
+    fn ping(&self, seq: u64, tick_ns: u64) -> Result<u64, String> {
+        let sent_ns = monotonic_ns();
+        self.ends.send(Header { run_id: self.run_id, seq, cycle_start_ns: tick_ns, sent_ns })?;
+        Ok(sent_ns)
+    }
+
+    /// Waits until the pong of `seq` is in hand or `deadline_ns` passes. Pongs of earlier pings are discarded.
+    fn await_pong(&mut self, seq: u64, deadline_ns: u64) -> Result<Awaited, String> {
+        let mut deadline_passed = false;
+        loop {
+            while let Some(sample) = self.ends.subscriber.receive().map_err(|e| format!("receiving a pong: {e:?}"))? {
+                let received_ns = monotonic_ns();
+                let header = *sample.payload();
+                drop(sample);
+                if header.run_id == self.run_id && header.seq == seq {
+                    return Ok(Awaited::Pong(received_ns));
+                }
+                self.stale += 1;
+            }
+            if deadline_passed {
+                return Ok(Awaited::Timeout);
+            }
+            match &mut self.ends.waiter {
+                Some(waiter) => match waiter.wait_until(deadline_ns).map_err(|e| format!("wait: {e}"))? {
+                    Woken::Stop => return Ok(Awaited::Stop),
+                    // One more look: the pong may have come with the deadline.
+                    Woken::Deadline => deadline_passed = true,
+                    Woken::Event(_) => {}
+                },
+                None => {
+                    if self.stop.is_stop_requested() {
+                        return Ok(Awaited::Stop);
+                    }
+                    deadline_passed = monotonic_ns() >= deadline_ns;
+                    core::hint::spin_loop();
+                }
+            }
+        }
+    }
+
+    /// Pings until the peer answers (its ports may not be connected yet); returns the next seq.
+    fn handshake(&mut self, peer: &mut Child) -> Result<u64, String> {
+        let give_up_ns = monotonic_ns() + HANDSHAKE_TIMEOUT_NS;
+        let mut seq = 0;
+        loop {
+            let sent_ns = self.ping(seq, 0)?;
+            match self.await_pong(seq, sent_ns + HANDSHAKE_RETRY_NS)? {
+                Awaited::Pong(_) => return Ok(seq + 1),
+                Awaited::Stop => return Err("stopped".into()),
+                Awaited::Timeout => {}
+            }
+            if let Ok(Some(status)) = peer.try_wait() {
+                return Err(format!("the peer exited during start-up ({status})"));
+            }
+            if monotonic_ns() > give_up_ns {
+                return Err("the peer did not answer within 10 s".into());
+            }
+            seq += 1;
+        }
+    }
+
+    /// The warm-up and the measurement. Event mode paces the pings on an absolute grid (skipping ticks already
+    /// past, like the floor); busy-poll sends the next ping as soon as the pong is in.
+    fn measure(
+        &mut self,
+        spec: &PingPongSpec,
+        first_seq: u64,
+        on_sample: &mut dyn FnMut(u64, u64),
+    ) -> Result<(u64, u64, u64), String> {
+        let paced = spec.mode == PingPongMode::Event;
+        let period_ns = spec.period_ns.max(1);
+        let (mut round_trips, mut lost, mut consecutive_lost) = (0u64, 0u64, 0u64);
+        let mut seq = first_seq;
+        let mut index = 0u64;
+        let mut next_tick_ns = (monotonic_ns() / NS_PER_MS + 2) * NS_PER_MS;
+        let mut window_start_ns = None;
+        loop {
+            if index == spec.warmup && window_start_ns.is_none() {
+                window_start_ns = Some(if paced { next_tick_ns } else { monotonic_ns() });
+            }
+            let measuring = index >= spec.warmup;
+            if let Some(start) = window_start_ns {
+                let done = match spec.until {
+                    Until::Count(n) => round_trips + lost >= n,
+                    Until::Duration(d) => (if paced { next_tick_ns } else { monotonic_ns() }) >= start + d,
+                };
+                if done {
+                    let end = if paced { next_tick_ns } else { monotonic_ns() };
+                    return Ok((round_trips, lost, end.saturating_sub(start)));
+                }
+            }
+            if paced {
+                sleep_until_ns(next_tick_ns);
+            }
+            let sent_ns = self.ping(seq, next_tick_ns)?;
+            match self.await_pong(seq, sent_ns + PONG_TIMEOUT_NS)? {
+                Awaited::Pong(received_ns) => {
+                    consecutive_lost = 0;
+                    if measuring {
+                        on_sample(sent_ns, received_ns - sent_ns);
+                        round_trips += 1;
+                    }
+                }
+                Awaited::Timeout => {
+                    consecutive_lost += 1;
+                    if measuring {
+                        lost += 1;
+                    }
+                    if consecutive_lost >= MAX_CONSECUTIVE_LOST {
+                        return Err(format!("{consecutive_lost} pongs in a row did not come back within 1 s"));
+                    }
+                }
+                Awaited::Stop => return Err("stopped".into()),
+            }
+            seq += 1;
+            index += 1;
+            if paced {
+                let now = monotonic_ns();
+                next_tick_ns += period_ns;
+                while next_tick_ns < now {
+                    next_tick_ns += period_ns;
+                }
+            }
+        }
+    }
+}
+
+fn spawn_peer(launcher: &PeerLauncher, isolation: &Isolation, spec: &PingPongSpec) -> Result<Child, String> {
+    let mut args = vec![
+        "--run-tag".to_string(),
+        isolation.run_tag().to_string(),
+        "--root".into(),
+        isolation.root_path().display().to_string(),
+        "--mode".into(),
+        spec.mode.name().into(),
+        "--parent-pid".into(),
+        std::process::id().to_string(),
+    ];
+    if let Some(core) = spec.peer.core {
+        args.extend(["--core".to_string(), core.to_string()]);
+    }
+    if let Some(priority) = spec.peer.fifo_priority {
+        args.extend(["--fifo-priority".to_string(), priority.to_string()]);
+    }
+    if spec.peer.lock_memory {
+        args.push("--lock-memory".into());
+    }
+    launcher
+        .command(&args)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .map_err(|e| format!("starting the ping-pong peer {}: {e}", launcher.program.display()))
+}
+
+/// Waits for the peer to exit (SIGKILL after the grace period); returns its exit and its stderr.
+fn finish_peer(peer: &mut Child) -> (String, String) {
+    let until = Instant::now() + PEER_EXIT_GRACE;
+    let status = loop {
+        match peer.try_wait() {
+            Ok(Some(status)) => break Some(status),
+            Ok(None) if Instant::now() < until => std::thread::sleep(Duration::from_millis(2)),
+            _ => break None,
+        }
+    };
+    let exit = match status {
+        Some(status) => status.to_string(),
+        None => {
+            let _ = peer.kill();
+            match peer.wait() {
+                Ok(status) => format!("killed after {} s ({status})", PEER_EXIT_GRACE.as_secs()),
+                Err(e) => format!("could not be reaped: {e}"),
+            }
+        }
+    };
+    let mut stderr = String::new();
+    if let Some(mut pipe) = peer.stderr.take() {
+        let _ = pipe.read_to_string(&mut stderr);
+    }
+    (exit, stderr)
+}
+
+/// Runs one ping-pong on a fresh thread (pinned and prioritised as `spec.initiator` says, while the peer runs
+/// as `spec.peer` says); every measured round trip goes to `on_sample(t0, round trip)` (CLOCK_MONOTONIC ns).
+/// Leaves nothing of the run in /dev/shm or under its root path.
+pub fn run_pingpong(
+    spec: &PingPongSpec,
+    launcher: &PeerLauncher,
+    stop: &StopSignal,
+    on_sample: &mut (dyn FnMut(u64, u64) + Send),
+) -> Result<PingPongRun, String> {
+    if spec.mode == PingPongMode::BusyPoll
+        && (spec.initiator.fifo_priority.is_some() || spec.peer.fifo_priority.is_some())
+    {
+        return Err("a busy-poll ping-pong must not run at SCHED_FIFO (RT throttling)".into());
+    }
+    std::thread::scope(|scope| {
+        std::thread::Builder::new()
+            .name(format!("pingpong-{}", spec.mode.name()))
+            .spawn_scoped(scope, || initiate(spec, launcher, stop, on_sample))
+            .map_err(|e| format!("starting the ping-pong thread: {e}"))?
+            .join()
+            .map_err(|_| "the ping-pong thread panicked".to_string())?
+    })
+}
+
+fn initiate(
+    spec: &PingPongSpec,
+    launcher: &PeerLauncher,
+    stop: &StopSignal,
+    on_sample: &mut (dyn FnMut(u64, u64) + Send),
+) -> Result<PingPongRun, String> {
+    set_ipc_log_level(LogLevel::Warn);
+    let isolation = Isolation::unique("bp").map_err(|e| format!("isolation: {e}"))?;
+    let root = PathBuf::from(format!("/tmp/iox2-{}", isolation.run_tag()));
+    let isolation = isolation.with_root_path(&root).map_err(|e| format!("isolation: {e}"))?;
+    let config = isolation.config();
+    let run_id = (monotonic_ns() ^ (u64::from(std::process::id()) << 40)).max(1);
+    let outcome = (|| -> Result<PingPongRun, String> {
+        let node = create_node(&config, "bench-initiator").map_err(|e| format!("iceoryx2 node: {e}"))?;
+        // Every service exists before the peer opens it.
+        let ends = Ends::open(&node, isolation.run_tag(), Side::Initiator, spec.mode, stop)?;
+        let mut peer = spawn_peer(launcher, &isolation, spec)?;
+        // After the spawn: the peer must not inherit this thread's pinning or priority.
+        let initiator_rt = apply_rt(&spec.initiator);
+        let mut initiator = Initiator { ends, stop, run_id, stale: 0 };
+        let measured = initiator.handshake(&mut peer).and_then(|first| initiator.measure(spec, first, on_sample));
+        let _ = set_normal_scheduling();
+        let _ = initiator.ping(STOP_SEQ, 0);
+        let (peer_exit, peer_stderr) = finish_peer(&mut peer);
+        let stale = initiator.stale;
+        drop(initiator);
+        drop(node);
+        let (round_trips, lost, measured_ns) = measured
+            .map_err(|e| format!("{} ping-pong: {e} (peer: {peer_exit}) {}", spec.mode.name(), peer_stderr.trim()))?;
+        Ok(PingPongRun {
+            mode: spec.mode,
+            round_trips,
+            lost,
+            stale,
+            measured_ns,
+            initiator_rt,
+            peer_exit,
+            peer_stderr,
+            prefix: isolation.file_prefix(),
+            notes: Vec::new(),
+        })
+    })();
+    // Whatever happened, nothing of this run stays behind.
+    let _ = stack_rt::cleanup_dead_nodes(&config);
+    let residue = stack_rt::remove_run_residue(&config);
+    let _ = std::fs::remove_dir_all(&root);
+    let mut run: PingPongRun = outcome?;
+    if let Err(e) = residue {
+        run.notes.push(format!("iceoryx2 residue not removed: {e}"));
+    }
+    Ok(run)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    /// In the tests the peer is this test binary re-executed to run [`peer_process`] alone, its arguments in
+    /// this variable (libtest takes no arguments of ours).
+    const PEER_ARGS_ENV: &str = "SUPERVISOR_BENCH_PEER_ARGS";
+
+    #[derive(Parser)]
+    struct PeerCli {
+        #[command(flatten)]
+        args: PeerArgs,
+    }
+
+    fn test_launcher() -> PeerLauncher {
+        PeerLauncher {
+            program: std::env::current_exe().expect("test executable"),
+            leading_args: ["--exact", "bench::pingpong::tests::peer_process", "--nocapture", "--test-threads=1"]
+                .map(String::from)
+                .to_vec(),
+            args_env: Some(PEER_ARGS_ENV),
+        }
+    }
+
+    /// The peer, when this binary was started by [`test_launcher`]; otherwise nothing.
+    #[test]
+    fn peer_process() {
+        let Ok(joined) = std::env::var(PEER_ARGS_ENV) else { return };
+        let cli = PeerCli::try_parse_from(std::iter::once("bench-peer").chain(joined.split('\u{1f}')))
+            .unwrap_or_else(|e| panic!("peer arguments: {e}"));
+        run_peer(&cli.args).unwrap_or_else(|e| panic!("peer: {e}"));
+    }
+
+    fn shm_entries(prefix: &str) -> Vec<String> {
+        std::fs::read_dir("/dev/shm")
+            .map(|entries| {
+                entries
+                    .flatten()
+                    .map(|e| e.file_name().to_string_lossy().into_owned())
+                    .filter(|name| name.starts_with(prefix))
+                    .collect()
+            })
+            .unwrap_or_default()
+    }
+
+    #[test]
+    fn ping_pongs_between_two_processes_count_every_round_trip_and_leave_nothing() {
+        const ROUND_TRIPS: u64 = 300;
+        let stop = StopSignal::new().expect("stop signal");
+        let launcher = test_launcher();
+        for mode in [PingPongMode::Event, PingPongMode::BusyPoll] {
+            let spec = PingPongSpec {
+                mode,
+                until: Until::Count(ROUND_TRIPS),
+                period_ns: NS_PER_MS,
+                initiator: RtRequest::default(),
+                peer: RtRequest::default(),
+                warmup: 10,
+            };
+            let mut samples = Vec::new();
+            let mut on_sample = |sent_ns: u64, round_trip_ns: u64| samples.push((sent_ns, round_trip_ns));
+            let run = run_pingpong(&spec, &launcher, &stop, &mut on_sample).unwrap_or_else(|e| panic!("{e}"));
+            assert_eq!((run.round_trips, run.lost), (ROUND_TRIPS, 0), "{run:?}");
+            assert_eq!(samples.len() as u64, ROUND_TRIPS);
+            assert!(samples.windows(2).all(|w| w[1].0 > w[0].0), "round trips in send order");
+            assert!(run.peer_exit.contains("exit status: 0"), "{run:?}");
+            assert!(run.notes.is_empty(), "{run:?}");
+            assert_eq!(shm_entries(&run.prefix), Vec::<String>::new(), "left in /dev/shm");
+            let root = PathBuf::from(format!("/tmp/iox2-{}", run.prefix.trim_end_matches('_')));
+            assert!(!root.exists(), "{} left behind", root.display());
+        }
+    }
+
+    #[test]
+    fn busy_poll_refuses_sched_fifo() {
+        let stop = StopSignal::new().expect("stop signal");
+        let spec = PingPongSpec {
+            mode: PingPongMode::BusyPoll,
+            until: Until::Count(1),
+            period_ns: NS_PER_MS,
+            initiator: RtRequest::default(),
+            peer: RtRequest { fifo_priority: Some(80), ..RtRequest::default() },
+            warmup: 0,
+        };
+        let error = run_pingpong(&spec, &test_launcher(), &stop, &mut |_, _| {}).expect_err("refused");
+        assert!(error.contains("SCHED_FIFO"), "{error}");
+    }
+}

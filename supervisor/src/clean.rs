@@ -1,0 +1,54 @@
+//! `supervisor clean`: removes what runs killed with SIGKILL left behind (their iceoryx2 shared memory under
+//! /dev/shm and their root folders /tmp/iox2-<tag>), through iceoryx2's own cleanup, never by deleting files.
+
+use std::collections::BTreeSet;
+use std::path::PathBuf;
+
+use stack_rt::Isolation;
+
+/// Run tags (`ax-<pid>-<n>-<hex>`) found in /dev/shm and /tmp whose supervisor is no longer alive.
+fn stale_tags() -> BTreeSet<String> {
+    let mut tags = BTreeSet::new();
+    let mut add = |name: &str| {
+        let Some(rest) = name.strip_prefix("ax-") else { return };
+        let tag_end = rest.find('_').unwrap_or(rest.len());
+        let tag = &rest[..tag_end];
+        let Some(pid) = tag.split('-').next().and_then(|p| p.parse::<u32>().ok()) else { return };
+        if !std::path::Path::new(&format!("/proc/{pid}")).exists() {
+            tags.insert(format!("ax-{tag}"));
+        }
+    };
+    for dir in ["/dev/shm", "/tmp"] {
+        if let Ok(entries) = std::fs::read_dir(dir) {
+            for entry in entries.flatten() {
+                let name = entry.file_name().to_string_lossy().into_owned();
+                add(name.strip_prefix("iox2-").unwrap_or(&name));
+            }
+        }
+    }
+    tags
+}
+
+/// Cleans every stale run; returns one line per run.
+pub fn clean() -> Vec<String> {
+    let mut lines = Vec::new();
+    for tag in stale_tags() {
+        let root = PathBuf::from(format!("/tmp/iox2-{tag}"));
+        let isolation = match Isolation::new(&tag).and_then(|i| i.with_root_path(&root)) {
+            Ok(isolation) => isolation,
+            Err(e) => {
+                lines.push(format!("{tag}: skipped ({e})"));
+                continue;
+            }
+        };
+        let config = isolation.config();
+        let dead = stack_rt::cleanup_dead_nodes(&config).map(|c| format!("{c:?}")).unwrap_or_else(|e| format!("{e:?}"));
+        let residue = stack_rt::remove_run_residue(&config);
+        let _ = std::fs::remove_dir_all(&root);
+        lines.push(match residue {
+            Ok(_) => format!("{tag}: cleaned ({dead})"),
+            Err(e) => format!("{tag}: not fully cleaned: {e}"),
+        });
+    }
+    lines
+}
