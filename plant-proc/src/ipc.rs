@@ -2,7 +2,7 @@
 
 use ipc_types::{ActuatorCommand, Checkpoint, FaultCommand, PlantState, ProcessKind};
 use stack_rt::child::ChildContext;
-use stack_rt::{create_listener, Inlet, ListenerId, Outlet, SeqGate, Waiter};
+use stack_rt::{create_listener, Inlet, Outlet, SeqGate, Waiter};
 
 pub struct Ports {
     pub state: Outlet<PlantState>,
@@ -10,7 +10,6 @@ pub struct Ports {
     pub actuator: Inlet<ActuatorCommand>,
     pub fault: Inlet<FaultCommand>,
     pub waiter: Waiter,
-    pub actuator_event: ListenerId,
     /// Commands that arrived for a cycle already closed by the watchdog.
     pub late_commands: u64,
 }
@@ -29,7 +28,7 @@ impl Ports {
         let fault = Inlet::create(node, &names.fault(), SeqGate::new(run_id)).map_err(|e| err("fault topic", &e))?;
         let mut waiter = Waiter::new(&ctx.stop).map_err(|e| format!("waiter: {e:?}"))?;
         let listener = create_listener(node, &names.actuator().event).map_err(|e| err("actuator event", &e))?;
-        let actuator_event = waiter.attach(listener).map_err(|e| format!("waiter: {e:?}"))?;
-        Ok(Self { state, checkpoint, actuator, fault, waiter, actuator_event, late_commands: 0 })
+        waiter.attach(listener).map_err(|e| format!("waiter: {e:?}"))?;
+        Ok(Self { state, checkpoint, actuator, fault, waiter, late_commands: 0 })
     }
 }

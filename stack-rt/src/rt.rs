@@ -62,12 +62,24 @@ pub fn available_cores() -> Vec<usize> {
     core_affinity::get_core_ids().unwrap_or_default().into_iter().map(|core| core.id).collect()
 }
 
+/// How many cores the machine has online.
+fn online_cores() -> usize {
+    // SAFETY: sysconf has no preconditions.
+    let n = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) };
+    if n > 0 {
+        n as usize
+    } else {
+        available_cores().len()
+    }
+}
+
 /// Pins the calling thread to `core` (threads it spawns afterwards inherit the mask; a child
-/// process inherits it across fork/exec).
+/// process inherits it across fork/exec). `core` may lie outside the thread's current mask: a
+/// thread spawned by a pinned one inherits that one core and must still be able to move.
 pub fn pin_current_thread(core: usize) -> Result<(), RtSetupError> {
-    let cores = available_cores();
-    if !cores.contains(&core) {
-        return Err(RtSetupError::CoreNotAvailable { core, n_cores: cores.len() });
+    let n_cores = online_cores();
+    if core >= n_cores {
+        return Err(RtSetupError::CoreNotAvailable { core, n_cores });
     }
     if core_affinity::set_for_current(core_affinity::CoreId { id: core }) {
         Ok(())

@@ -226,6 +226,7 @@ impl LatencySet {
     }
 
     /// Handles and names of all histograms, in construction order.
+    #[cfg_attr(not(test), allow(dead_code))]
     pub fn ids(&self) -> impl Iterator<Item = (HistId, &str)> + '_ {
         self.slots.iter().enumerate().map(|(index, slot)| (HistId(index), slot.name.as_str()))
     }
@@ -288,6 +289,7 @@ impl LatencySet {
     }
 
     /// The pending interval log text that [`LatencySet::drain_log`] would write.
+    #[cfg_attr(not(test), allow(dead_code))]
     pub fn pending_log(&self) -> &[u8] {
         &self.log_text
     }
@@ -298,6 +300,7 @@ impl LatencySet {
     }
 
     /// Names and run-total histograms, in construction order.
+    #[cfg_attr(not(test), allow(dead_code))]
     pub fn totals(&self) -> impl Iterator<Item = (&str, &Histogram<u64>)> + '_ {
         self.slots.iter().map(|slot| (slot.name.as_str(), &slot.total))
     }

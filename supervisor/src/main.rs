@@ -7,6 +7,7 @@
 mod bench;
 mod clean;
 mod cli;
+mod faultbench;
 mod latency;
 mod offline;
 mod plots;
@@ -81,6 +82,27 @@ enum Command {
         #[command(flatten)]
         args: bench::PeerArgs,
     },
+    /// Kills one child many times in one realtime run and reports restart and resume times and the largest
+    /// tracking error per episode.
+    Faultbench {
+        #[command(flatten)]
+        scenario: cli::ScenarioArgs,
+        /// How many kills.
+        #[arg(long, default_value_t = 100)]
+        kills: u32,
+        /// Which child to kill.
+        #[arg(long, value_enum, default_value = "controller")]
+        target: FaultTarget,
+        /// Seconds between kills.
+        #[arg(long, default_value_t = 0.5)]
+        spacing: f64,
+        /// Output folder (default: runs/faultbench-<time>).
+        #[arg(long, value_name = "DIR")]
+        out: Option<PathBuf>,
+        /// Where the children's binaries are (default: beside this executable).
+        #[arg(long, value_name = "DIR")]
+        bin_dir: Option<PathBuf>,
+    },
     /// Removes the shared memory and root folders of runs whose supervisor was killed (SIGKILL), through
     /// iceoryx2's own cleanup.
     Clean,
@@ -99,6 +121,27 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let mut cli_run = None;
     let result = match cli.command {
+        Command::Faultbench { scenario, kills, target, spacing, out, bin_dir } => (|| {
+            let scenario = scenario.load().map_err(|e| e.to_string())?;
+            let out_dir = cli::output_dir(&out, "faultbench").map_err(|e| e.to_string())?;
+            let bin_dir = match bin_dir {
+                Some(dir) => dir,
+                None => stack::children::default_bin_dir()?,
+            };
+            let budget = latency::Budget::from_toml_str(latency::DEFAULT_BUDGET_TOML).map_err(|e| e.to_string())?;
+            let options = stack::StackOptions {
+                scenario,
+                mode: stack_rt::child::Mode::Realtime,
+                out_dir: out_dir.clone(),
+                budget,
+                injections: Vec::new(),
+                bin_dir,
+                realtime_setup: true,
+                restart: true,
+                pin: true,
+            };
+            faultbench::faultbench(options, kills, target.into(), spacing, &out_dir)
+        })(),
         Command::Clean => {
             let lines = clean::clean();
             if lines.is_empty() {
@@ -189,4 +232,22 @@ fn run_command(command: Command) -> Result<ExitCode, String> {
     let (summary, verdict) = stack::report::write_stack_outputs(&options, &run)?;
     stack::report::print_report(&options, &run, &summary, &verdict, &out_dir);
     Ok(if fail_on_budget && !verdict.pass { ExitCode::FAILURE } else { ExitCode::SUCCESS })
+}
+
+/// A child to kill in `faultbench`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum FaultTarget {
+    Plant,
+    Observer,
+    Controller,
+}
+
+impl From<FaultTarget> for ipc_types::ProcessKind {
+    fn from(value: FaultTarget) -> Self {
+        match value {
+            FaultTarget::Plant => Self::Plant,
+            FaultTarget::Observer => Self::Observer,
+            FaultTarget::Controller => Self::Controller,
+        }
+    }
 }

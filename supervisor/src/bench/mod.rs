@@ -25,17 +25,15 @@ mod report;
 mod targets;
 mod variants;
 
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::SystemTime;
 
 use clap::Args;
 use control_core::scenario::Scenario;
 use hdrhistogram::Histogram;
-use serde_json::json;
-use stack_rt::{monotonic_ns, RtReport, RtRequest, StopSignal, NS_PER_MS, NS_PER_S};
+use stack_rt::{monotonic_ns, RtRequest, StopSignal, NS_PER_MS, NS_PER_S};
 
-use crate::latency::{self, HistId, HistogramSource, LatencySet, Percentiles};
+use crate::latency::{self, HistId, LatencySet};
 use crate::stack::gate::StackRun;
 use crate::stack::StackOptions;
 use machine::{load_average, load_average_text, utc_now_text, Machine};
@@ -529,7 +527,6 @@ fn empty_histogram() -> Histogram<u64> {
     )
     .expect("the latency set's bounds are valid")
 }
-
 
 #[cfg(test)]
 mod tests {

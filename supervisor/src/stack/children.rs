@@ -38,6 +38,9 @@ fn binary_name(kind: ProcessKind) -> &'static str {
     }
 }
 
+/// An instance that dies sooner than this after its start counts towards the crash-loop backoff.
+const CRASH_LOOP_UPTIME: Duration = Duration::from_millis(250);
+
 /// What the monitor and the gate loop share.
 #[derive(Debug, Default)]
 pub struct Shared {
@@ -51,6 +54,8 @@ pub struct Shared {
     pub death_ns: [AtomicU64; 3],
     /// When each injection was acted out (ns), by injection index; 0 until then.
     pub injected_ns: Vec<AtomicU64>,
+    /// For kills: when the child that injection killed was spawned again (ns), by injection index.
+    pub injection_respawn_ns: Vec<AtomicU64>,
     /// When the last restarted instance was spawned (ns).
     pub respawn_ns: [AtomicU64; 3],
     /// Restarts so far.
@@ -65,7 +70,8 @@ pub struct Shared {
 
 impl Shared {
     pub fn new(n_injections: usize) -> Self {
-        Self { injected_ns: (0..n_injections).map(|_| AtomicU64::new(0)).collect(), ..Self::default() }
+        let zeros = || (0..n_injections).map(|_| AtomicU64::new(0)).collect();
+        Self { injected_ns: zeros(), injection_respawn_ns: zeros(), ..Self::default() }
     }
 }
 
@@ -153,6 +159,10 @@ pub fn monitor(
     let mut done = vec![false; injections.len()];
     let mut resume_at: [Option<(u64, ProcessKind)>; 3] = [None; 3];
     let mut restart_log: [Vec<Instant>; 3] = Default::default();
+    // Crash-loop backoff: it doubles for each instance that died within CRASH_LOOP_UPTIME of its start.
+    let mut spawned_at: [Instant; 3] = [Instant::now(); 3];
+    let mut quick_deaths = [0u32; 3];
+    let mut last_kill: [Option<usize>; 3] = [None; 3];
     let mut continue_at: Vec<(u64, usize)> = Vec::new();
     while !shared.shutting_down.load(Ordering::Acquire) {
         let seq = shared.seq.load(Ordering::Acquire);
@@ -164,11 +174,16 @@ pub fn monitor(
             let child_idx = child_index(injection.target);
             match injection.action {
                 FaultAction::Kill => {
+                    // A child that is down (or not yet ready again) is killed once it is back.
+                    if shared.dead[child_idx].load(Ordering::Acquire) {
+                        continue;
+                    }
                     if let Some(child) = &children.slots[child_idx] {
                         shared.injected_ns[idx].store(monotonic_ns(), Ordering::Release);
                         signal(child, libc::SIGKILL);
+                        last_kill[child_idx] = Some(idx);
+                        done[idx] = true;
                     }
-                    done[idx] = true;
                 }
                 FaultAction::Stall => {
                     if let Some(child) = &children.slots[child_idx] {
@@ -214,7 +229,12 @@ pub fn monitor(
                     shared.gave_up.store(true, Ordering::Release);
                     continue;
                 }
-                let backoff = plan.backoff_ms << restart_log[child_idx].len().min(6);
+                if spawned_at[child_idx].elapsed() < CRASH_LOOP_UPTIME {
+                    quick_deaths[child_idx] += 1;
+                } else {
+                    quick_deaths[child_idx] = 0;
+                }
+                let backoff = plan.backoff_ms << quick_deaths[child_idx].min(6);
                 resume_at[child_idx] = Some((monotonic_ns() + backoff * 1_000_000, *kind));
                 shared.restore_pending[child_idx].store(true, Ordering::Release);
             }
@@ -229,7 +249,12 @@ pub fn monitor(
             match plan.spawn(kind, true, &[]) {
                 Ok(child) => {
                     children.slots[child_idx] = Some(child);
-                    shared.respawn_ns[child_idx].store(monotonic_ns(), Ordering::Release);
+                    spawned_at[child_idx] = Instant::now();
+                    let now = monotonic_ns();
+                    if let Some(idx) = last_kill[child_idx].take() {
+                        shared.injection_respawn_ns[idx].store(now, Ordering::Release);
+                    }
+                    shared.respawn_ns[child_idx].store(now, Ordering::Release);
                     shared.restarts[child_idx].fetch_add(1, Ordering::AcqRel);
                     restart_log[child_idx].push(Instant::now());
                 }

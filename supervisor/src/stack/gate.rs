@@ -762,10 +762,13 @@ fn record_cycles(
     hlog_path: &std::path::Path,
     helper_core: Option<usize>,
 ) -> Result<Recorded, String> {
-    let _ = stack_rt::set_normal_scheduling();
+    // Move to the helper core first, while still at the gate thread's SCHED_FIFO priority: demoted to normal
+    // priority on the gate's core, this thread would not run again while the real-time chain keeps that core
+    // busy (lockstep does, for the whole run), and the ring would overflow.
     if let Some(core) = helper_core {
         let _ = stack_rt::pin_current_thread(core);
     }
+    let _ = stack_rt::set_normal_scheduling();
     let mut hlog = std::fs::File::create(hlog_path).map_err(|e| format!("creating {}: {e}", hlog_path.display()))?;
     let mut latency = LatencySet::new(latency::STACK_HISTOGRAMS, monotonic_ns(), SystemTime::now())
         .map_err(|e| format!("histograms: {e}"))?;
@@ -895,7 +898,6 @@ fn fault_episodes(
         .iter()
         .enumerate()
         .map(|(idx, injection)| {
-            let child_idx = child_index(injection.target);
             let start = records.iter().position(|r| r.seq >= injection.at_seq).unwrap_or(records.len());
             let next_at = injections.iter().skip(idx + 1).map(|i| i.at_seq).min().unwrap_or(u64::MAX);
             let stop = records.iter().position(|r| r.seq >= next_at).unwrap_or(records.len());
@@ -919,7 +921,7 @@ fn fault_episodes(
             let first = (start..stop).find(|&i| affected(i) && timings[i].tick_ns + 1_000_000 >= injected_ns);
             let first_hold =
                 (start..stop).find(|&i| records[i].source.is_hold() && timings[i].tick_ns + 1_000_000 >= injected_ns);
-            let respawn_ns = shared.respawn_ns[child_idx].load(Ordering::Acquire);
+            let respawn_ns = shared.injection_respawn_ns[idx].load(Ordering::Acquire);
             let resume = match (injection.action, injection.target) {
                 // A resumed plant: the first cycle it ticks after its restart with the controller in charge.
                 (FaultAction::Kill, ProcessKind::Plant) => {
@@ -927,10 +929,8 @@ fn fault_episodes(
                 }
                 _ => first.and_then(|f| (f..stop).find(|&i| healthy(i))),
             };
-            let detect_ns = match injection.action {
-                FaultAction::Kill => Some(shared.death_ns[child_idx].load(Ordering::Acquire)),
-                _ => first.map(|i| timings[i].actuator_sent_ns),
-            };
+            // Detected when the gate first decided differently because of the fault (hold, or degraded control).
+            let detect_ns = first.map(|i| timings[i].actuator_sent_ns);
             let end = resume.unwrap_or(stop);
             // The plant being dead, nothing is gated: the arm (simulated) stands still until the plant is back.
             let first_hold = first_hold.filter(|&i| i <= end && injection.target != ProcessKind::Plant);

@@ -37,17 +37,6 @@ pub struct Injection {
     pub duration_ns: u64,
 }
 
-impl Injection {
-    /// The spec as it would be written on the command line.
-    pub fn describe(&self, dt: f64) -> String {
-        let at = self.at_seq as f64 * dt;
-        match self.action {
-            FaultAction::Kill | FaultAction::Nan => format!("{}:{}@{at}s", self.action.name(), self.target.as_str()),
-            _ => format!("{}:{}@{at}s+{}us", self.action.name(), self.target.as_str(), self.duration_ns / 1000),
-        }
-    }
-}
-
 /// A duration like `5s`, `50ms`, `700us`, in nanoseconds.
 fn parse_duration_ns(text: &str) -> Option<u64> {
     let (number, scale) = if let Some(n) = text.strip_suffix("ms") {
