@@ -81,11 +81,19 @@ pub enum CommandSource {
     HoldLatched,
     /// Hold applied by the plant itself: no actuator command by its watchdog deadline.
     PlantWatchdog,
+    /// u_k missed the deadline once: the controller's previous command again (zero-order hold of a lost packet).
+    RepeatLast,
 }
 
 impl CommandSource {
-    pub const ALL: [CommandSource; 5] =
-        [Self::Controller, Self::HoldDeadline, Self::HoldInvalid, Self::HoldLatched, Self::PlantWatchdog];
+    pub const ALL: [CommandSource; 6] = [
+        Self::Controller,
+        Self::HoldDeadline,
+        Self::HoldInvalid,
+        Self::HoldLatched,
+        Self::PlantWatchdog,
+        Self::RepeatLast,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -94,10 +102,17 @@ impl CommandSource {
             Self::HoldInvalid => "hold_invalid",
             Self::HoldLatched => "hold_latched",
             Self::PlantWatchdog => "plant_watchdog",
+            Self::RepeatLast => "repeat_last",
         }
     }
 
+    /// The hold torque was applied (by the gate or the plant).
     pub fn is_hold(self) -> bool {
+        !matches!(self, Self::Controller | Self::RepeatLast)
+    }
+
+    /// Anything but the controller's u_k of this very cycle.
+    pub fn is_fallback(self) -> bool {
         self != Self::Controller
     }
 }
@@ -111,6 +126,9 @@ pub struct PolicyParams {
     pub release_after_healthy: u32,
     /// A tracking error beyond this on any joint latches the hold (rad).
     pub safety_envelope: f64,
+    /// A u_k that misses the deadline (not an invalid one) is replaced by the previous accepted command while
+    /// fewer than `latch_after_misses` cycles in a row have missed; false: the hold torque at once.
+    pub repeat_last_on_miss: bool,
 }
 
 /// What the controller delivered for this cycle, as the gate sees it.
@@ -149,6 +167,8 @@ pub struct Gate<M, const N: usize> {
     /// The breach limit in force: the safety envelope, widened after a release from a large error until the
     /// error is back under the envelope (so re-entry is not cut short by the error it starts from).
     pub breach_limit: f64,
+    /// The command applied in the previous cycle if it was the controller's (the one a miss may repeat).
+    pub last_accepted: Option<SVector<f64, N>>,
 }
 
 impl<M: Dynamics<N>, const N: usize> Gate<M, N> {
@@ -161,6 +181,7 @@ impl<M: Dynamics<N>, const N: usize> Gate<M, N> {
             healthy_streak: 0,
             latched: false,
             breach_limit: policy.safety_envelope,
+            last_accepted: None,
         }
     }
 
@@ -209,16 +230,30 @@ impl<M: Dynamics<N>, const N: usize> Gate<M, N> {
             self.breach_limit = self.policy.safety_envelope.max(error + self.policy.safety_envelope);
         }
         let latched_now = self.latched && !was_latched;
-        match accepted {
-            Some(torque) if !self.latched => {
+        let repeat = if self.policy.repeat_last_on_miss && !self.latched && candidate == Candidate::Missing {
+            self.last_accepted
+        } else {
+            None
+        };
+        let decision = match (accepted, repeat) {
+            (Some(torque), _) if !self.latched => {
                 self.hold.release();
                 GateDecision { torque, source: CommandSource::Controller, rejection, latched_now, released_now }
+            }
+            (None, Some(torque)) => {
+                GateDecision { torque, source: CommandSource::RepeatLast, rejection, latched_now, released_now }
             }
             _ => {
                 let source = if self.latched { CommandSource::HoldLatched } else { cause };
                 GateDecision { torque: self.hold.torque(state), source, rejection, latched_now, released_now }
             }
-        }
+        };
+        // Only a command applied in the previous cycle may be repeated: a hold in between ends the chain.
+        self.last_accepted = match decision.source {
+            CommandSource::Controller | CommandSource::RepeatLast => Some(decision.torque),
+            _ => None,
+        };
+        decision
     }
 }
 
@@ -259,14 +294,24 @@ mod tests {
 
     fn gate() -> Gate<Free, 2> {
         let gains = HoldGains { stiffness: Vector2::new(10.0, 10.0), damping: Vector2::new(1.0, 1.0) };
-        let policy = PolicyParams { latch_after_misses: 3, release_after_healthy: 4, safety_envelope: 0.5 };
+        gate_with(false)
+    }
+
+    fn gate_with(repeat_last_on_miss: bool) -> Gate<Free, 2> {
+        let gains = HoldGains { stiffness: Vector2::new(10.0, 10.0), damping: Vector2::new(1.0, 1.0) };
+        let policy =
+            PolicyParams { latch_after_misses: 3, release_after_healthy: 4, safety_envelope: 0.5, repeat_last_on_miss };
         Gate::new(HoldLaw::new(gains, Free), Vector2::new(100.0, 100.0), policy)
     }
 
     /// Feeds a script of candidates ('g' good, 'm' missing, 'n' NaN, 'd' good but a process is dead, 'b' good but
     /// the error breaches the envelope) and returns the sources as letters: c controller, D deadline, I invalid, L latched.
     fn run(script: &str) -> String {
-        let mut gate = gate();
+        run_with(script, false)
+    }
+
+    fn run_with(script: &str, repeat_last_on_miss: bool) -> String {
+        let mut gate = gate_with(repeat_last_on_miss);
         let state = JointState { position: Vector2::new(0.1, 0.2), velocity: Vector2::zeros() };
         script
             .chars()
@@ -285,6 +330,7 @@ mod tests {
                     CommandSource::HoldInvalid => 'I',
                     CommandSource::HoldLatched => 'L',
                     CommandSource::PlantWatchdog => 'W',
+                    CommandSource::RepeatLast => 'R',
                 }
             })
             .collect()
@@ -305,6 +351,22 @@ mod tests {
         ];
         for (script, expected) in cases {
             assert_eq!(run(script), expected, "script {script}");
+        }
+    }
+
+    #[test]
+    fn graded_policy_with_repeat_of_the_last_command() {
+        let cases = [
+            // A single miss repeats the previous command; an invalid one still holds.
+            ("gmgng", "cRcIc"),
+            // Misses in a row repeat until the latch threshold, then latch.
+            ("gmmmgggggg", "cRRLLLLccc"),
+            // Nothing to repeat after a hold.
+            ("gngmg", "cIcRc"),
+            ("nmg", "IDc"),
+        ];
+        for (script, expected) in cases {
+            assert_eq!(run_with(script, true), expected, "script {script}");
         }
     }
 

@@ -258,6 +258,7 @@ pub struct PolicySection {
     pub restart_backoff_ms: u64,
     pub max_restarts: u32,
     pub restart_window_s: f64,
+    pub repeat_last_on_miss: bool,
 }
 
 // ---- The validated scenario ----
@@ -563,6 +564,7 @@ impl Scenario {
                 latch_after_misses: p.latch_after_misses,
                 release_after_healthy: p.release_after_healthy,
                 safety_envelope: p.safety_envelope,
+                repeat_last_on_miss: p.repeat_last_on_miss,
             },
             metrics: MetricsWindow {
                 rmse_from: m.rmse_from,

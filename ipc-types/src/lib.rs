@@ -106,13 +106,16 @@ wire_enum! {
         PlantWatchdog = 6,
         /// Hold while the stack shuts down.
         Shutdown = 7,
+        /// u_k missed the gate's deadline once: the controller's previous command is applied again (a drive's
+        /// zero-order hold for a lost packet); repeated misses latch the hold.
+        RepeatLast = 8,
     }
 }
 
 impl CommandSource {
     /// True for every source except [`CommandSource::Controller`].
     pub const fn is_hold(self) -> bool {
-        !matches!(self, CommandSource::Controller)
+        !matches!(self, CommandSource::Controller | CommandSource::RepeatLast)
     }
 }
 

@@ -101,6 +101,7 @@ fn run(ctx: &ChildContext, start_ns: Option<u64>) -> Result<(), String> {
     let first_tick = start_ns.unwrap_or_else(|| monotonic_ns() + 20 * 1_000_000);
     let mut grid_origin = first_tick.saturating_sub(looped.seq * period_ns);
     let mut slipped_ticks = 0u64;
+    let mut watchdog_streak = 0u32;
     let realtime = ctx.args.mode == Mode::Realtime;
     let mut faults = FaultSchedule::default();
     let mut checkpoint_values = [0.0f64; CHECKPOINT_LEN];
@@ -188,8 +189,24 @@ fn run(ctx: &ChildContext, start_ns: Option<u64>) -> Result<(), String> {
                     (hold.torque(&plant.state), ipc_types::CommandSource::PlantWatchdog)
                 }
             }
-            None => (hold.torque(&plant.state), ipc_types::CommandSource::PlantWatchdog),
+            // No command by the watchdog: like a drive that lost one packet, repeat the controller's last torque
+            // (if the scenario allows and that is what ran); hold after repeated losses or anything else.
+            None => {
+                let repeatable = matches!(
+                    looped.source,
+                    ipc_types::CommandSource::Controller | ipc_types::CommandSource::RepeatLast
+                );
+                if scenario.policy.repeat_last_on_miss
+                    && repeatable
+                    && watchdog_streak + 1 < scenario.policy.latch_after_misses
+                {
+                    (looped.applied, ipc_types::CommandSource::RepeatLast)
+                } else {
+                    (hold.torque(&plant.state), ipc_types::CommandSource::PlantWatchdog)
+                }
+            }
         };
+        watchdog_streak = if command.is_some() { 0 } else { watchdog_streak + 1 };
         let step = plant.step(&torque, time, dt).map_err(|e| format!("plant step {}: {e}", looped.seq))?;
         looped.applied = torque;
         looped.source = source;

@@ -233,6 +233,7 @@ pub fn source_to_wire(source: CommandSource) -> ipc_types::CommandSource {
         CommandSource::HoldInvalid => ipc_types::CommandSource::HoldInvalid,
         CommandSource::HoldLatched => ipc_types::CommandSource::HoldLatched,
         CommandSource::PlantWatchdog => ipc_types::CommandSource::PlantWatchdog,
+        CommandSource::RepeatLast => ipc_types::CommandSource::RepeatLast,
     }
 }
 
@@ -243,6 +244,7 @@ pub fn source_from_wire(source: ipc_types::CommandSource) -> CommandSource {
         ipc_types::CommandSource::HoldDeadline => CommandSource::HoldDeadline,
         ipc_types::CommandSource::HoldInvalid => CommandSource::HoldInvalid,
         ipc_types::CommandSource::HoldLatched => CommandSource::HoldLatched,
+        ipc_types::CommandSource::RepeatLast => CommandSource::RepeatLast,
         ipc_types::CommandSource::HoldStartup
         | ipc_types::CommandSource::PlantWatchdog
         | ipc_types::CommandSource::Shutdown => CommandSource::PlantWatchdog,

@@ -70,7 +70,8 @@ pub struct ScenarioArgs {
     #[arg(long, value_enum)]
     pub observer: Option<ObserverArg>,
     /// Run length in seconds (overrides the scenario's run.duration).
-    #[arg(long, value_name = "S")]
+    // A negative value is taken as the value (and rejected with its reason), not as an unknown flag.
+    #[arg(long, value_name = "S", allow_negative_numbers = true)]
     pub duration: Option<f64>,
 }
 

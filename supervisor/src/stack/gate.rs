@@ -55,7 +55,7 @@ pub struct CycleTiming {
 pub struct StackCounters {
     /// Cycles whose record is missing (seq gaps in the state stream, or never completed).
     pub lost_cycles: u64,
-    /// Gate holds because u_k missed the gate's deadline, plus plant watchdog holds.
+    /// Cycles whose u_k missed the gate's deadline (held or repeated), plus plant watchdog holds.
     pub deadline_misses: u64,
     /// Of those, the ones not explained by a late wake-up of the plant itself.
     pub deadline_misses_stack: u64,
@@ -66,6 +66,8 @@ pub struct StackCounters {
     pub hold_invalid: u64,
     pub hold_latched: u64,
     pub hold_plant_watchdog: u64,
+    /// Cycles whose u_k missed the deadline and the previous command was applied again.
+    pub repeat_last: u64,
     /// Cycles the controller ran on a stale estimate.
     pub degraded_cycles: u64,
     /// Commands that arrived after their cycle was closed.
@@ -711,6 +713,7 @@ fn gate_loop(
     counters.hold_invalid = c.hold_invalid;
     counters.hold_latched = c.hold_latched;
     counters.hold_plant_watchdog = c.hold_plant_watchdog;
+    counters.repeat_last = c.repeat_last;
     counters.deadline_misses = c.deadline_misses;
     counters.deadline_misses_stack = c.deadline_misses_stack;
     counters.deadline_misses_plant_wakeup = c.deadline_misses_plant_wakeup;
@@ -850,9 +853,13 @@ fn finish_cycle(
         CommandSource::HoldInvalid => counters.hold_invalid += 1,
         CommandSource::HoldLatched => counters.hold_latched += 1,
         CommandSource::PlantWatchdog => counters.hold_plant_watchdog += 1,
+        CommandSource::RepeatLast => counters.repeat_last += 1,
         CommandSource::Controller => {}
     }
-    let missed = t.gate_source == Some(CommandSource::HoldDeadline) || source == CommandSource::PlantWatchdog;
+    // The gate missed u_k, or the plant missed the gate's command (its watchdog held or repeated).
+    let plant_missed = source == CommandSource::PlantWatchdog
+        || (source == CommandSource::RepeatLast && t.gate_source != Some(CommandSource::RepeatLast));
+    let missed = matches!(t.gate_source, Some(CommandSource::HoldDeadline | CommandSource::RepeatLast)) || plant_missed;
     if missed {
         counters.deadline_misses += 1;
         if t.lateness_ns >= gate_budget_ns / 2 {
@@ -913,7 +920,7 @@ fn fault_episodes(
             let since = |ns: u64| (ns > injected_ns && injected_ns != 0).then(|| (ns - injected_ns) as f64);
             let affected = |i: usize| {
                 let r = &records[i];
-                r.source.is_hold() || (injection.target == ProcessKind::Observer && r.flags & FLAG_DEGRADED != 0)
+                r.source.is_fallback() || (injection.target == ProcessKind::Observer && r.flags & FLAG_DEGRADED != 0)
             };
             let healthy =
                 |i: usize| records[i].source == CommandSource::Controller && records[i].flags & FLAG_DEGRADED == 0;

@@ -175,8 +175,8 @@ pub fn print_report(
     }
     let c = &run.counters;
     println!(
-        "cycles: lost {} | deadline misses {} (stack {}, late plant wake-up {}) | holds {} (deadline {}, invalid {}, latched {}, plant watchdog {}) | degraded {}",
-        c.lost_cycles, c.deadline_misses, c.deadline_misses_stack, c.deadline_misses_plant_wakeup, c.hold_cycles, c.hold_deadline, c.hold_invalid, c.hold_latched, c.hold_plant_watchdog, c.degraded_cycles
+        "cycles: lost {} | deadline misses {} (stack {}, late plant wake-up {}) | repeated last command {} | holds {} (deadline {}, invalid {}, latched {}, plant watchdog {}) | degraded {}",
+        c.lost_cycles, c.deadline_misses, c.deadline_misses_stack, c.deadline_misses_plant_wakeup, c.repeat_last, c.hold_cycles, c.hold_deadline, c.hold_invalid, c.hold_latched, c.hold_plant_watchdog, c.degraded_cycles
     );
     println!(
         "dropped samples: other run {} | stale {} | duplicate {} | invalid commands {} | late commands {} | restarts plant {} observer {} controller {}",

@@ -1,0 +1,78 @@
+//! A bad command line or scenario file fails before anything is launched, with a non-zero exit and a message
+//! that names the problem.
+
+use std::time::Duration;
+
+use crate::support::{assert_no_residue, fixture, run_supervisor, TempDir};
+
+/// What a case passes: plain arguments, or a fixture scenario file.
+enum Arg {
+    Text(&'static str),
+    Fixture(&'static str),
+}
+use Arg::{Fixture, Text};
+
+#[test]
+fn bad_command_lines_and_scenarios_fail_naming_the_problem() {
+    // (arguments after `supervisor`, a substring stderr must hold). `--out` is added to each.
+    let cases: Vec<(Vec<Arg>, &str)> = vec![
+        (vec![Text("run"), Text("--inject"), Text("kill-controller@1s")], "missing ':'"),
+        (vec![Text("run"), Text("--inject"), Text("boom:controller@1s")], "unknown kind \"boom\""),
+        (vec![Text("run"), Text("--inject"), Text("kill:supervisor@1s")], "unknown target \"supervisor\""),
+        (vec![Text("run"), Text("--inject"), Text("kill:controller@1")], "\"1\" is not a duration"),
+        (
+            vec![Text("run"), Text("--duration"), Text("1"), Text("--inject"), Text("kill:controller@99s")],
+            "outside the run",
+        ),
+        (vec![Text("run"), Text("--inject"), Text("kill:controller@0s")], "outside the run"),
+        (vec![Text("run"), Text("--inject"), Text("stall:observer@1s")], "stall and late need +DURATION"),
+        (vec![Text("run"), Text("--inject"), Text("stall:observer@1s+soon")], "duration \"soon\""),
+        (vec![Text("run"), Text("--inject"), Text("nan:controller@1s+2ms")], "kill and nan take no duration"),
+        (vec![Text("run"), Text("--inject"), Text("late:controller@1s+0us")], "the duration must be positive"),
+        (
+            vec![Text("run"), Text("--mode"), Text("lockstep"), Text("--inject"), Text("kill:controller@1s")],
+            "needs --mode realtime",
+        ),
+        (vec![Text("run"), Text("--scenario"), Fixture("unknown_key.toml")], "run.durration"),
+        (vec![Text("run"), Text("--scenario"), Fixture("unknown_section.toml")], "unknown field `gains`"),
+        (
+            vec![Text("run"), Text("--scenario"), Fixture("negative_duration.toml")],
+            "`run.duration` = -3: must be positive",
+        ),
+        (vec![Text("run"), Text("--scenario"), Fixture("wrong_type.toml")], "policy.max_restarts"),
+        (vec![Text("run"), Text("--scenario"), Fixture("band_inverted.toml")], "ppf.upper_initial"),
+        (vec![Text("run"), Text("--scenario"), Fixture("unknown_preset.toml")], "unknown preset `fancy`"),
+        (vec![Text("run"), Text("--scenario"), Text("/nonexistent/scenario.toml")], "/nonexistent/scenario.toml"),
+        (vec![Text("run"), Text("--duration"), Text("-1")], "`--duration` = -1: must be positive"),
+        (vec![Text("run"), Text("--duration"), Text("0")], "`--duration` = 0: must be positive"),
+        (vec![Text("run"), Text("--duration"), Text("nan")], "must be a finite number"),
+        (vec![Text("run"), Text("--duration"), Text("soon")], "invalid value 'soon' for '--duration"),
+        (vec![Text("run"), Text("--mode"), Text("fast")], "invalid value 'fast' for '--mode"),
+        (vec![Text("run"), Text("--preset"), Text("fancy")], "invalid value 'fancy' for '--preset"),
+        (vec![Text("run"), Text("--controller"), Text("pid")], "invalid value 'pid' for '--controller"),
+        (vec![Text("run"), Text("--observer"), Text("kalman")], "invalid value 'kalman' for '--observer"),
+        (vec![Text("offline"), Text("--duration"), Text("-1")], "`--duration` = -1: must be positive"),
+    ];
+    let tmp = TempDir::new("command-line");
+    for (idx, (args, expected)) in cases.into_iter().enumerate() {
+        let out = tmp.join(&format!("out-{idx}"));
+        let mut argv: Vec<String> = args
+            .iter()
+            .map(|a| match a {
+                Text(text) => text.to_string(),
+                Fixture(name) => fixture(name).display().to_string(),
+            })
+            .collect();
+        argv.extend(["--out".to_string(), out.display().to_string()]);
+        let shown = argv.join(" ");
+        let finished = run_supervisor(&tmp, &format!("case-{idx}"), &argv, Duration::from_secs(30));
+        assert!(!finished.status.success(), "supervisor {shown}: exited 0\n{}", finished.stdout);
+        assert!(
+            finished.stderr.contains(expected),
+            "supervisor {shown}: stderr does not name the problem ({expected:?}):\n{}",
+            finished.stderr
+        );
+        assert!(!out.join("telemetry.csv").exists(), "supervisor {shown}: a run was written");
+        assert_no_residue(&shown, finished.pid);
+    }
+}

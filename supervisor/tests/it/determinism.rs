@@ -1,0 +1,121 @@
+//! The stack computes what the single-process run computes: lockstep bit for bit, realtime bit for bit up to
+//! its first cycle that was not nominal, and two stacks side by side do not hear each other.
+
+use crate::support::{
+    offline, run_args, run_stack, spawn_supervisor, stack_lock, timeout_for, RunOutput, StackRun, TempDir,
+    TRAJECTORY_COLUMNS,
+};
+
+fn args(extra: &[&str]) -> Vec<String> {
+    extra.iter().map(|s| s.to_string()).collect()
+}
+
+/// Lockstep gives the offline run's trajectory, with every cycle under the controller.
+fn check_lockstep(label: &str, extra: &[&str], duration_s: f64) {
+    let _stack = stack_lock();
+    let tmp = TempDir::new(label);
+    let reference = offline(&tmp, "offline", duration_s, &args(extra));
+    let run = run_stack(&tmp, "lockstep", "lockstep", duration_s, &args(extra));
+    assert_eq!(run.text("mode"), "lockstep", "{label}");
+    assert_eq!(
+        run.text("trajectory_sha256"),
+        reference.text("trajectory_sha256"),
+        "{label}: lockstep and offline trajectories differ"
+    );
+    assert_eq!(run.count("hold_cycles"), 0, "{label}: hold_cycles");
+    assert_eq!(run.count("degraded_cycles"), 0, "{label}: degraded_cycles");
+}
+
+#[test]
+fn lockstep_gives_the_offline_trajectory_bit_for_bit() {
+    // (case, extra arguments, duration): the paper scenario in full, then the other laws on a shorter run.
+    let cases: [(&str, &[&str], f64); 6] = [
+        ("paper-apptmc-usosmo", &[], 20.0),
+        ("smc", &["--controller", "smc"], 5.0),
+        ("tsmc", &["--controller", "tsmc"], 5.0),
+        ("ftsmc", &["--controller", "ftsmc"], 5.0),
+        ("tosmo", &["--observer", "tosmo"], 5.0),
+        ("tuned", &["--preset", "tuned"], 5.0),
+    ];
+    for (label, extra, duration_s) in cases {
+        check_lockstep(label, extra, duration_s);
+    }
+}
+
+/// The index of the first row that was not an offline cycle, if any.
+fn first_deviation(run: &RunOutput) -> Option<usize> {
+    (0..run.telemetry.len()).find(|&row| !run.telemetry.is_nominal(row))
+}
+
+/// Rows 0..=last have the same p and p' as the reference, bit for bit.
+fn assert_same_trajectory(run: &RunOutput, reference: &RunOutput, last: usize, label: &str) {
+    for row in 0..=last {
+        for column in TRAJECTORY_COLUMNS {
+            let (got, want) = (run.telemetry.get(row, column), reference.telemetry.get(row, column));
+            assert_eq!(
+                got, want,
+                "{label}: seq {row}: {column} differs from the offline run before any deviation \
+                 (first non-nominal cycle: {last})"
+            );
+        }
+    }
+}
+
+#[test]
+fn realtime_records_every_cycle_and_follows_the_offline_trajectory_until_a_deviation() {
+    let _stack = stack_lock();
+    let tmp = TempDir::new("realtime");
+    let duration_s = 4.0;
+    let reference = offline(&tmp, "offline", duration_s, &[]);
+    let run = run_stack(&tmp, "realtime", "realtime", duration_s, &[]);
+    assert_eq!(run.text("mode"), "realtime");
+    match first_deviation(&run) {
+        // x_k comes from commands up to k-1: the first non-nominal cycle's own state is still the offline one.
+        Some(row) => {
+            eprintln!(
+                "realtime: first non-nominal cycle {row} (source {}, gate {}, flags {}); compared up to it",
+                run.telemetry.source(row),
+                run.telemetry.gate_source(row),
+                run.telemetry.flags(row)
+            );
+            assert_same_trajectory(&run, &reference, row, "realtime");
+        }
+        None => {
+            assert_same_trajectory(&run, &reference, run.telemetry.len() - 1, "realtime");
+            assert_eq!(run.text("trajectory_sha256"), reference.text("trajectory_sha256"));
+        }
+    }
+}
+
+#[test]
+fn two_stacks_at_once_do_not_cross_talk() {
+    let _stack = stack_lock();
+    let tmp = TempDir::new("two-stacks");
+    let duration_s = 20.0;
+    let reference = offline(&tmp, "offline", duration_s, &[]);
+    // Both started before either is waited for: they run side by side.
+    let running: Vec<_> = ["stack-a", "stack-b"]
+        .into_iter()
+        .map(|label| {
+            let out = tmp.join(label);
+            let args = run_args(&out, "lockstep", duration_s, &[]);
+            (label, out, spawn_supervisor(&tmp, label, args, timeout_for(2.0 * duration_s)))
+        })
+        .collect();
+    let runs: Vec<StackRun> = running
+        .into_iter()
+        .map(|(_, out, running)| {
+            let finished = running.finish();
+            finished.assert_success();
+            let run = StackRun { out: RunOutput::read(&out), finished };
+            run.assert_complete(duration_s);
+            run
+        })
+        .collect();
+    for run in &runs {
+        let label = &run.finished.label;
+        assert_eq!(run.text("trajectory_sha256"), reference.text("trajectory_sha256"), "{label}: trajectory");
+        assert_eq!(run.count("dropped_other_run"), 0, "{label}: dropped_other_run");
+        assert_eq!(run.count("hold_cycles"), 0, "{label}: hold_cycles");
+    }
+}

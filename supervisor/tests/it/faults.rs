@@ -1,0 +1,266 @@
+//! Faults injected into a realtime run: bad values rejected and counted, killed children restarted with the
+//! arm held meanwhile, a long stall latching the hold until the controller has been healthy long enough.
+//!
+//! The machine is a noisy 2-core VM: any cycle may be held because a wake-up came late. The checks below ask
+//! for what the fault must cause, and accept holds anywhere else.
+
+use crate::support::{run_stack, stack_lock, test_seed, StackRun, TempDir, XorShift, CONTROLLER, FLAG_DEGRADED};
+
+/// What one run says about an in-band fault's cycle.
+enum Verdict {
+    Pass,
+    /// The cycle was disturbed by something else (a late wake-up of the VM): run again.
+    Inconclusive(String),
+}
+
+/// The first row after `row` where the controller is in charge again, within `within` cycles.
+fn resumed_after(run: &StackRun, row: usize, within: usize) -> Option<usize> {
+    let t = &run.telemetry;
+    (row + 1..t.len().min(row + 1 + within)).find(|&r| t.source(r) == CONTROLLER && t.gate_source(r) == CONTROLLER)
+}
+
+fn assert_resumes(run: &StackRun, row: usize, what: &str) {
+    assert!(
+        resumed_after(run, row, 500).is_some(),
+        "{what}: control did not resume within 500 cycles after seq {row} (sources after it: {:?})",
+        (row + 1..run.telemetry.len().min(row + 11)).map(|r| run.telemetry.source(r)).collect::<Vec<_>>()
+    );
+}
+
+fn command_arrived(run: &StackRun, row: usize) -> bool {
+    !run.telemetry.get(row, "command_sent_us").is_empty()
+}
+
+/// nan:controller: the gate rejects the non-finite command in its own cycle, counts it, holds, then resumes.
+fn nan_controller(run: &StackRun, row: usize) -> Verdict {
+    let t = &run.telemetry;
+    assert!(run.count("invalid_commands") >= 1, "nan:controller: invalid_commands = 0");
+    assert!(run.count("hold_invalid") >= 1, "nan:controller: hold_invalid = 0");
+    match t.gate_source(row) {
+        "hold_invalid" => {}
+        "controller" => panic!("nan:controller: the gate passed the command of seq {row} (the non-finite one)"),
+        other if !command_arrived(run, row) => {
+            return Verdict::Inconclusive(format!("seq {row}: the command missed the gate ({other})"));
+        }
+        other => return Verdict::Inconclusive(format!("seq {row}: gate {other}")),
+    }
+    assert!(t.is_hold(row), "nan:controller: seq {row}: the plant applied {} after the gate held", t.source(row));
+    assert_resumes(run, row, "nan:controller");
+    Verdict::Pass
+}
+
+/// nan:observer: the controller does not use the non-finite estimate: it runs degraded on the last one.
+fn nan_observer(run: &StackRun, row: usize) -> Verdict {
+    let t = &run.telemetry;
+    if t.gate_source(row) != CONTROLLER && t.gate_source(row) != "hold_invalid" {
+        return Verdict::Inconclusive(format!("seq {row}: gate {}", t.gate_source(row)));
+    }
+    assert_eq!(
+        t.gate_source(row),
+        CONTROLLER,
+        "nan:observer: seq {row}: the command computed with the non-finite estimate was rejected instead of \
+         the estimate"
+    );
+    assert!(t.flags(row) & FLAG_DEGRADED != 0, "nan:observer: seq {row} did not run degraded (flags {})", t.flags(row));
+    assert_resumes(run, row, "nan:observer");
+    Verdict::Pass
+}
+
+/// nan:plant: a non-finite state must not become a torque: that cycle is held, then control resumes.
+fn nan_plant(run: &StackRun, row: usize) -> Verdict {
+    let t = &run.telemetry;
+    assert!(t.is_hold(row), "nan:plant: seq {row}: {} applied on a non-finite state", t.source(row));
+    assert!(HOLD_GATES.contains(&t.gate_source(row)), "nan:plant: seq {row}: gate {}", t.gate_source(row));
+    assert_resumes(run, row, "nan:plant");
+    Verdict::Pass
+}
+
+const HOLD_GATES: [&str; 3] = ["hold_deadline", "hold_invalid", "hold_latched"];
+
+/// late:controller: an answer past the gate's deadline is not applied. That cycle gets the miss response of
+/// the policy: the hold torque, or, with `policy.repeat_last_on_miss`, the previous command again. The late
+/// command is counted when it arrives, then control resumes.
+fn late_controller(run: &StackRun, row: usize) -> Verdict {
+    let t = &run.telemetry;
+    let repeat_last = policy_value(run, "repeat_last_on_miss") == "true";
+    match t.source(row) {
+        "hold_deadline" | "plant_watchdog" => {}
+        "repeat_last" if repeat_last => {
+            for tau in ["tau1", "tau2", "tau3"] {
+                assert_eq!(
+                    t.get(row, tau),
+                    t.get(row - 1, tau),
+                    "late:controller: seq {row} repeats the last command, but {tau} differs from seq {}",
+                    row - 1
+                );
+            }
+        }
+        "hold_latched" => return Verdict::Inconclusive(format!("seq {row}: latched by earlier misses")),
+        other => panic!(
+            "late:controller: seq {row}: {other} applied although the command was 800 us late \
+             (policy.repeat_last_on_miss = {repeat_last})"
+        ),
+    }
+    assert_ne!(t.gate_source(row), CONTROLLER, "late:controller: the gate took the late command of seq {row}");
+    assert!(run.count("late_commands") >= 1, "late:controller: late_commands = 0");
+    assert!(run.count("deadline_misses") >= 1, "late:controller: deadline_misses = 0");
+    assert_resumes(run, row, "late:controller");
+    Verdict::Pass
+}
+
+#[test]
+fn bad_values_are_rejected_and_counted() {
+    // (spec, its cycle, what it must cause). Each fault is at 1 s: seq 1000, t = 1.000.
+    let cases: [(&str, u64, fn(&StackRun, usize) -> Verdict); 4] = [
+        ("nan:controller@1s", 1000, nan_controller),
+        ("nan:observer@1s", 1000, nan_observer),
+        ("nan:plant@1s", 1000, nan_plant),
+        ("late:controller@1s+800us", 1000, late_controller),
+    ];
+    let _stack = stack_lock();
+    for (spec, seq, check) in cases {
+        let tmp = TempDir::new("bad-values");
+        let mut notes = Vec::new();
+        let passed = (0..3).any(|attempt| {
+            let run =
+                run_stack(&tmp, &format!("attempt-{attempt}"), "realtime", 2.5, &["--inject".into(), spec.into()]);
+            let row = run.telemetry.row_of(seq);
+            assert_eq!(run.telemetry.number(row, "t"), seq as f64 * 1e-3, "{spec}: t of seq {seq}");
+            assert_eq!(run.faults().len(), 1, "{spec}: fault entries");
+            assert_eq!(run.faults()[0]["kind"], spec.split(':').next().unwrap(), "{spec}: fault kind");
+            match check(&run, row) {
+                Verdict::Pass => true,
+                Verdict::Inconclusive(why) => {
+                    eprintln!("{spec}: attempt {attempt} inconclusive: {why}");
+                    notes.push(why);
+                    false
+                }
+            }
+        });
+        assert!(passed, "{spec}: three runs in a row had the fault's cycle disturbed: {notes:?}");
+    }
+}
+
+/// Kill `child` at `at_seq` of a 5 s realtime run: it is restarted, the arm is held while it matters, control
+/// resumes, and nothing is lost.
+fn check_kill(child: &str, at_seq: u64) {
+    let label = format!("kill-{child}");
+    let tmp = TempDir::new(&label);
+    let spec = format!("kill:{child}@{at_seq}ms");
+    let run = run_stack(&tmp, &label, "realtime", 5.0, &["--inject".into(), spec.clone()]);
+    let t = &run.telemetry;
+    assert!(run.count(&format!("restarts.{child}")) >= 1, "{spec}: not restarted");
+    let faults = run.faults();
+    assert_eq!(faults.len(), 1, "{spec}: fault entries");
+    let fault = &faults[0];
+    assert_eq!((fault["kind"].as_str(), fault["target"].as_str()), (Some("kill"), Some(child)), "{spec}");
+    for key in ["restart_ms", "resume_ms"] {
+        assert!(fault[key].as_f64().is_some_and(|v| v > 0.0), "{spec}: fault {key} = {}", fault[key]);
+    }
+    let at = t.row_of(at_seq);
+    match child {
+        "controller" => {
+            // The kill lands in cycle at_seq (or just after its command went out): that cycle gets the miss
+            // response at once (the hold, or the last command repeated if the policy says so), and the hold
+            // follows as soon as the supervisor knows the controller is dead.
+            let window = |n: usize| (at..=at + n).map(|r| (t.source(r), t.gate_source(r))).collect::<Vec<_>>();
+            let missed = (at..=at + 2).find(|&row| t.source(row) != CONTROLLER);
+            assert!(missed.is_some(), "{spec}: the controller's torque applied in the 2 cycles after the kill: {:?}", window(2));
+            let latch_after = policy_count(&run, "latch_after_misses");
+            let held = (at..=at + latch_after + 2).find(|&row| t.is_hold(row));
+            let held = held.unwrap_or_else(|| {
+                panic!("{spec}: no hold within {} cycles of the kill: {:?}", latch_after + 2, window(latch_after + 2))
+            });
+            assert_resumes(&run, held, &spec);
+        }
+        "observer" => {
+            // Control goes on, on the last estimate, flagged; the observer's death alone latches nothing.
+            let end = t.len().min(at + 1000);
+            assert!(
+                (at..end).any(|row| t.flags(row) & FLAG_DEGRADED != 0 && t.source(row) == CONTROLLER),
+                "{spec}: the controller never ran degraded after the kill"
+            );
+            let latched: Vec<_> = (at..end).filter(|&row| t.gate_source(row) == "hold_latched").collect();
+            assert!(latched.is_empty(), "{spec}: latched hold after the observer's death at seqs {latched:?}");
+        }
+        "plant" => {
+            // The seq stayed continuous (checked for every run): the new plant resumed from its checkpoint.
+            // The arm is back under control afterwards.
+            assert_resumes(&run, at, &spec);
+        }
+        other => panic!("no check for {other}"),
+    }
+    // Control is back for good: the last second is the controller's.
+    let last_second = t.len() - 1000..t.len();
+    let controlled = last_second.clone().filter(|&row| t.source(row) == CONTROLLER).count();
+    assert!(controlled >= 900, "{spec}: only {controlled} of the last 1000 cycles under the controller");
+}
+
+#[test]
+fn a_killed_child_is_restarted_and_control_resumes() {
+    let mut rng = XorShift::new(test_seed("kill"));
+    let _stack = stack_lock();
+    for child in ["plant", "observer", "controller"] {
+        let at_seq = rng.between(1000, 2500);
+        eprintln!("kill:{child} at seq {at_seq}");
+        check_kill(child, at_seq);
+    }
+}
+
+/// `policy.<key>` of the scenario the run wrote beside its outputs, as written there.
+fn policy_value(run: &StackRun, key: &str) -> String {
+    let text = std::fs::read_to_string(run.dir.join("scenario.toml")).expect("the run's scenario.toml");
+    let mut in_policy = false;
+    for line in text.lines().map(str::trim) {
+        if line.starts_with('[') {
+            in_policy = line.starts_with("[policy]");
+            continue;
+        }
+        let Some((name, value)) = line.split_once('=') else { continue };
+        if in_policy && name.trim() == key {
+            return value.split('#').next().unwrap_or("").trim().to_string();
+        }
+    }
+    panic!("the run's scenario.toml has no policy.{key}");
+}
+
+fn policy_count(run: &StackRun, key: &str) -> usize {
+    let value = policy_value(run, key);
+    value.parse().unwrap_or_else(|e| panic!("policy.{key} = {value}: {e}"))
+}
+
+#[test]
+fn a_stall_past_the_latch_threshold_latches_the_hold_then_releases_it() {
+    let _stack = stack_lock();
+    let tmp = TempDir::new("stall");
+    let spec = "stall:controller@1s+30ms";
+    let run = run_stack(&tmp, "stall", "realtime", 3.0, &["--inject".into(), spec.into()]);
+    let t = &run.telemetry;
+    let release_after = policy_count(&run, "release_after_healthy");
+    assert!(run.count("hold_latched") > 0, "{spec}: hold_latched = 0");
+    let at = t.row_of(1000);
+    let latched = (at..t.len()).find(|&row| t.gate_source(row) == "hold_latched").expect("a latched cycle");
+    assert!(latched < at + 30, "{spec}: the hold latched only at seq {latched}");
+    let released = (latched..t.len())
+        .find(|&row| t.gate_source(row) == CONTROLLER)
+        .unwrap_or_else(|| panic!("{spec}: the latched hold from seq {latched} never released"));
+    // Latched all along: no controller torque reached the arm in between.
+    for row in latched..released {
+        assert_eq!(t.gate_source(row), "hold_latched", "{spec}: seq {row} inside the latched hold");
+        assert!(t.is_hold(row), "{spec}: seq {row}: {} applied inside the latched hold", t.source(row));
+    }
+    // Released by release_after_healthy healthy cycles in a row: the release cycle and the ones just before it.
+    let healthy_before = (latched..released).rev().take_while(|&row| command_arrived(&run, row)).count();
+    assert!(
+        healthy_before + 1 >= release_after,
+        "{spec}: released at seq {released} after {} healthy cycles; the policy asks for {release_after}",
+        healthy_before + 1
+    );
+    assert!(
+        released - latched >= 30,
+        "{spec}: the latched hold ({latched}..{released}) was shorter than the 30 ms stall"
+    );
+    assert!(resumed_after(&run, released, 10).is_some(), "{spec}: control did not resume after the release");
+    let fault = &run.faults()[0];
+    assert!(fault["resume_ms"].as_f64().is_some_and(|v| v > 30.0), "{spec}: fault resume_ms = {}", fault["resume_ms"]);
+}
