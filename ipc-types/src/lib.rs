@@ -761,7 +761,7 @@ mod tests {
 
         let cases: [(Result<(), CodeDecodeError>, &str, u32); 4] = [
             (CommandSource::try_from(0).map(|_| ()), "CommandSource", 0),
-            (CommandSource::try_from(8).map(|_| ()), "CommandSource", 8),
+            (CommandSource::try_from(9).map(|_| ()), "CommandSource", 9),
             (ProcessKind::try_from(0).map(|_| ()), "ProcessKind", 0),
             (FaultKind::try_from(u32::MAX).map(|_| ()), "FaultKind", u32::MAX),
         ];

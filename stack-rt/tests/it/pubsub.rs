@@ -151,8 +151,12 @@ fn history_reaches_late_subscribers_only_through_a_live_publisher() {
     for seq in 1..=3 {
         outlet.publish(&checkpoint(seq)).unwrap();
     }
-    // The early subscriber's buffer holds one sample (CHECKPOINT_QOS): the newest.
-    assert_eq!(early.receive().unwrap().map(|s| s.payload().header.seq), Some(3));
+    // The early subscriber's buffer (CHECKPOINT_QOS: 4) holds all three, oldest first.
+    let mut seen = Vec::new();
+    while let Some(sample) = early.receive().unwrap() {
+        seen.push(sample.payload().header.seq);
+    }
+    assert_eq!(seen, vec![1, 2, 3]);
 
     let late = create_subscriber(&node, &spec).unwrap();
     assert!(late.receive().unwrap().is_none(), "history arrives only via the publisher");
