@@ -26,22 +26,7 @@ struct Args {
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    let ctx = match child::start_child(ProcessKind::Controller, args.child) {
-        Ok(ctx) => ctx,
-        Err(message) => {
-            eprintln!("controller-proc: {message}");
-            return ExitCode::from(2);
-        }
-    };
-    let result = run(&ctx);
-    ctx.finish();
-    match result {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(message) => {
-            eprintln!("controller-proc: {message}");
-            ExitCode::FAILURE
-        }
-    }
+    child::run_child(ProcessKind::Controller, args.child, |ctx| run(ctx))
 }
 
 /// Values after the law's own in a controller checkpoint: the last good estimate (3) and its seq (1).

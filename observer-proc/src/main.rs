@@ -24,22 +24,7 @@ struct Args {
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    let ctx = match child::start_child(ProcessKind::Observer, args.child) {
-        Ok(ctx) => ctx,
-        Err(message) => {
-            eprintln!("observer-proc: {message}");
-            return ExitCode::from(2);
-        }
-    };
-    let result = run(&ctx);
-    ctx.finish();
-    match result {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(message) => {
-            eprintln!("observer-proc: {message}");
-            ExitCode::FAILURE
-        }
-    }
+    child::run_child(ProcessKind::Observer, args.child, |ctx| run(ctx))
 }
 
 /// Values in the observer's checkpoint after its own: x_(k) (6) and a marker that one is present (1).

@@ -44,22 +44,8 @@ struct PlantLoop {
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    let ctx = match child::start_child(ProcessKind::Plant, args.child) {
-        Ok(ctx) => ctx,
-        Err(message) => {
-            eprintln!("plant-proc: {message}");
-            return ExitCode::from(2);
-        }
-    };
-    let result = run(&ctx, args.start_ns);
-    ctx.finish();
-    match result {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(message) => {
-            eprintln!("plant-proc: {message}");
-            ExitCode::FAILURE
-        }
-    }
+    let start_ns = args.start_ns;
+    child::run_child(ProcessKind::Plant, args.child, |ctx| run(ctx, start_ns))
 }
 
 fn run(ctx: &ChildContext, start_ns: Option<u64>) -> Result<(), String> {

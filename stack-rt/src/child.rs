@@ -172,6 +172,32 @@ fn self_name(_args: &ChildArgs) -> String {
     std::env::args().next().and_then(|a| a.rsplit('/').next().map(str::to_owned)).unwrap_or_else(|| "child".into())
 }
 
+/// A child's whole life: start-up, `run`, clean exit. Start-up errors exit with 2, run errors with 1; either way
+/// the message names the process and the cause.
+pub fn run_child(
+    process: ProcessKind,
+    args: ChildArgs,
+    run: impl FnOnce(&ChildContext) -> Result<(), String>,
+) -> std::process::ExitCode {
+    let name = format!("{}-proc", process.as_str());
+    let ctx = match start_child(process, args) {
+        Ok(ctx) => ctx,
+        Err(message) => {
+            eprintln!("{name}: {message}");
+            return std::process::ExitCode::from(2);
+        }
+    };
+    let result = run(&ctx);
+    ctx.finish();
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(message) => {
+            eprintln!("{name}: {message}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
 /// Publishes the ready checkpoint: the supervisor starts the clock once every child has sent it.
 pub fn announce_ready(outlet: &Outlet<Checkpoint>, process: ProcessKind, run_id: u64) -> Result<(), String> {
     let checkpoint = Checkpoint::new(Header::new(run_id, 0, monotonic_ns()), process, CHECKPOINT_READY, &[])
