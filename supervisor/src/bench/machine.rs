@@ -44,6 +44,86 @@ impl Machine {
     }
 }
 
+/// CPU time spent so far, seconds: all cores' busy and steal time (/proc/stat) and this process's own with
+/// its reaped children (getrusage).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CpuTimes {
+    /// user + nice + system + irq + softirq over all cores.
+    pub busy_s: f64,
+    /// Time the hypervisor ran something else while a vCPU wanted to run.
+    pub steal_s: f64,
+    /// This process and its children that have been waited for.
+    pub own_s: f64,
+}
+
+/// What the machine did during a bench beside the bench itself.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Contention {
+    pub wall_s: f64,
+    /// CPU time of other processes (and the kernel's own work), seconds.
+    pub other_cpu_s: f64,
+    /// Steal time, seconds (all vCPUs).
+    pub steal_s: f64,
+}
+
+impl Contention {
+    /// Between two readings taken `wall_s` apart.
+    pub fn between(start: &CpuTimes, end: &CpuTimes, wall_s: f64) -> Contention {
+        Contention {
+            wall_s,
+            other_cpu_s: ((end.busy_s - start.busy_s) - (end.own_s - start.own_s)).max(0.0),
+            steal_s: (end.steal_s - start.steal_s).max(0.0),
+        }
+    }
+
+    /// Other processes' CPU as a share of one core.
+    pub fn other_share(&self) -> f64 {
+        if self.wall_s > 0.0 {
+            self.other_cpu_s / self.wall_s
+        } else {
+            0.0
+        }
+    }
+
+    /// Steal as a share of one core.
+    pub fn steal_share(&self) -> f64 {
+        if self.wall_s > 0.0 {
+            self.steal_s / self.wall_s
+        } else {
+            0.0
+        }
+    }
+}
+
+/// Reads [`CpuTimes`] now.
+pub fn cpu_times() -> Option<CpuTimes> {
+    let text = std::fs::read_to_string("/proc/stat").ok()?;
+    // SAFETY: sysconf has no preconditions.
+    let ticks_per_s = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
+    let (busy_s, steal_s) = parse_proc_stat(&text, if ticks_per_s > 0 { ticks_per_s as f64 } else { 100.0 })?;
+    let own = |who| {
+        // SAFETY: `usage` is a valid, writable rusage.
+        let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+        if unsafe { libc::getrusage(who, &mut usage) } != 0 {
+            return 0.0;
+        }
+        let tv = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+        tv(usage.ru_utime) + tv(usage.ru_stime)
+    };
+    Some(CpuTimes { busy_s, steal_s, own_s: own(libc::RUSAGE_SELF) + own(libc::RUSAGE_CHILDREN) })
+}
+
+/// (busy, steal) seconds from /proc/stat's `cpu` line.
+fn parse_proc_stat(text: &str, ticks_per_s: f64) -> Option<(f64, f64)> {
+    let line = text.lines().find(|l| l.starts_with("cpu "))?;
+    let v: Vec<f64> = line.split_whitespace().skip(1).map(|f| f.parse::<f64>().ok()).collect::<Option<_>>()?;
+    // user nice system idle iowait irq softirq steal [guest guest_nice] (guest time is inside user)
+    if v.len() < 8 {
+        return None;
+    }
+    Some(((v[0] + v[1] + v[2] + v[5] + v[6]) / ticks_per_s, v[7] / ticks_per_s))
+}
+
 /// The 1, 5 and 15 minute load averages.
 pub fn load_average() -> Option<[f64; 3]> {
     let text = std::fs::read_to_string("/proc/loadavg").ok()?;
@@ -94,6 +174,22 @@ mod tests {
     fn formats_utc_times() {
         assert_eq!(utc_text(0), "1970-01-01T00:00:00Z");
         assert_eq!(utc_text(20_800 * 86_400 + 3_723), "2026-12-13T01:02:03Z");
+    }
+
+    #[test]
+    fn reads_busy_and_steal_time_from_proc_stat() {
+        let text = "cpu  482253 0 169596 618588 3836 100 875 43729 0 0\ncpu0 244284 0 21844 369037 2165 0 244 23176 0 0\n";
+        let (busy, steal) = parse_proc_stat(text, 100.0).expect("parses");
+        assert!((busy - (482_253.0 + 169_596.0 + 100.0 + 875.0) / 100.0).abs() < 1e-9);
+        assert!((steal - 437.29).abs() < 1e-9);
+        assert_eq!(parse_proc_stat("cpu  1 2 3\n", 100.0), None);
+        let c = Contention::between(
+            &CpuTimes { busy_s: 10.0, steal_s: 1.0, own_s: 5.0 },
+            &CpuTimes { busy_s: 40.0, steal_s: 3.0, own_s: 30.0 },
+            50.0,
+        );
+        assert_eq!((c.other_cpu_s, c.steal_s), (5.0, 2.0));
+        assert_eq!((c.other_share(), c.steal_share()), (0.1, 0.04));
     }
 
     #[test]

@@ -36,7 +36,7 @@ use stack_rt::{monotonic_ns, RtRequest, StopSignal, NS_PER_MS, NS_PER_S};
 use crate::latency::{self, HistId, LatencySet};
 use crate::stack::gate::StackRun;
 use crate::stack::StackOptions;
-use machine::{load_average, load_average_text, utc_now_text, Machine};
+use machine::{cpu_times, load_average, load_average_text, utc_now_text, Contention, CpuTimes, Machine};
 pub use pingpong::{run_peer, PeerArgs};
 use pingpong::{PeerLauncher, PingPongMode, PingPongRun, PingPongSpec, Until};
 
@@ -230,6 +230,26 @@ struct Measured {
     busy: Result<PingPongRun, String>,
     stack: Result<StackRun, String>,
     variants: Option<Vec<variants::VariantRow>>,
+    /// What else the machine did during each measurement.
+    contention: Vec<(&'static str, Option<Contention>)>,
+}
+
+/// Measures what the rest of the machine did (other processes' CPU, steal) while a measurement ran.
+pub(crate) struct Meter {
+    start: Option<CpuTimes>,
+    started: std::time::Instant,
+}
+
+impl Meter {
+    pub fn start() -> Meter {
+        Meter { start: cpu_times(), started: std::time::Instant::now() }
+    }
+
+    /// `None` when /proc/stat is not readable.
+    pub fn stop(self) -> Option<Contention> {
+        let end = cpu_times()?;
+        Some(Contention::between(&self.start?, &end, self.started.elapsed().as_secs_f64()))
+    }
 }
 
 /// `supervisor bench`.
@@ -345,8 +365,11 @@ fn measure(
         duration_ns: plan.duration_ns,
         period_ns: PERIOD_NS,
     };
+    let mut contention = Vec::new();
+    let meter = Meter::start();
     let phase_start = monotonic_ns();
     let floor_run = floor::measure_floor(&floor_spec, stop)?;
+    contention.push(("floor (thread)", meter.stop()));
     let floor_id = id(&log, FLOOR_THREAD)?;
     log.close_at(phase_start);
     for &(at_ns, lateness_ns) in &floor_run.samples {
@@ -383,8 +406,11 @@ fn measure(
                 info.version.as_deref().unwrap_or("?"),
                 spec.args().join(" ")
             );
+            let meter = Meter::start();
             let phase_start = monotonic_ns();
-            let outcome = match cyclictest::run(&path, &spec, stop) {
+            let result = cyclictest::run(&path, &spec, stop);
+            contention.push(("floor (cyclictest)", meter.stop()));
+            let outcome = match result {
                 Ok(run) => {
                     // Its own warning about the flag the bench passed is no news.
                     let expected = |l: &str| spec.default_system && l.contains("not setting cpu_dma_latency");
@@ -441,6 +467,7 @@ fn measure(
         plan.duration_s, stack.realtime_priority
     );
     let mut event_samples: Vec<(u64, u64)> = Vec::with_capacity((plan.duration_ns / PERIOD_NS + 16) as usize);
+    let meter = Meter::start();
     let phase_start = monotonic_ns();
     let event_run = {
         let mut sink = |sent_ns: u64, round_trip_ns: u64| {
@@ -450,6 +477,7 @@ fn measure(
         };
         pingpong::run_pingpong(&event_spec, launcher, stop, &mut sink)
     };
+    contention.push(("iceoryx2 event ping-pong", meter.stop()));
     let event_id = id(&log, EVENT_ROUND_TRIP)?;
     log.close_at(phase_start);
     for &(at_ns, round_trip_ns) in &event_samples {
@@ -474,12 +502,14 @@ fn measure(
         plan.duration_s
     );
     log.close_at(monotonic_ns());
+    let meter = Meter::start();
     let busy_run = {
         let busy_id = id(&log, BUSY_POLL_ROUND_TRIP)?;
         let log = &mut log;
         let mut sink = |sent_ns: u64, round_trip_ns: u64| log.record(busy_id, sent_ns, round_trip_ns);
         pingpong::run_pingpong(&busy_spec, launcher, stop, &mut sink)
     };
+    contention.push(("iceoryx2 busy-poll ping-pong", meter.stop()));
     log.close_at(monotonic_ns());
     log.finish()?;
     check_stop(stop)?;
@@ -488,6 +518,7 @@ fn measure(
     // 3. The stack, with the usual outputs of `supervisor run` in stack/.
     eprintln!("bench: [5/5] the stack, realtime mode, {} scenario: {} s", plan.scenario.preset_name(), plan.duration_s);
     let stack_dir = plan.out_dir.join("stack");
+    let meter = Meter::start();
     let stack_run = stack_options(&plan.scenario, &stack_dir, &plan.bin_dir, true, true).and_then(|options| {
         let run = run_stack_thread(&options, stop)?;
         if let Err(e) = crate::stack::report::write_stack_outputs(&options, &run) {
@@ -495,6 +526,7 @@ fn measure(
         }
         Ok(run)
     });
+    contention.push(("stack", meter.stop()));
     check_stop(stop)?;
 
     Ok(Measured {
@@ -508,6 +540,7 @@ fn measure(
         busy: busy_run,
         stack: stack_run,
         variants: None,
+        contention,
     })
 }
 

@@ -11,7 +11,8 @@ use serde::Serialize;
 use stack_rt::{StopSignal, NS_PER_MS};
 
 use super::floor::{self, FloorSpec};
-use super::IntervalLog;
+use super::machine::Contention;
+use super::{IntervalLog, Meter};
 use crate::latency::{self, HistogramSource, Percentiles};
 
 /// Where the four processes run in a pinned variant.
@@ -154,6 +155,8 @@ pub struct VariantRow {
     pub skipped_periods: Option<u64>,
     pub warnings: Vec<String>,
     pub error: Option<String>,
+    /// What else the machine did meanwhile.
+    pub contention: Option<Contention>,
     #[serde(skip)]
     pub lateness_histogram: Option<Histogram<u64>>,
     #[serde(skip)]
@@ -176,6 +179,7 @@ impl VariantRow {
             skipped_periods: None,
             warnings: Vec::new(),
             error: None,
+            contention: None,
             lateness_histogram: None,
             end_to_end_histogram: None,
         }
@@ -228,7 +232,10 @@ pub fn run_variants(ctx: &VariantContext<'_>, notes: &mut Vec<String>) -> Result
             core.map(|c| format!("core {c}")),
         );
         let started_ns = stack_rt::monotonic_ns();
-        match floor::measure_floor(&spec, ctx.stop) {
+        let meter = Meter::start();
+        let result = floor::measure_floor(&spec, ctx.stop);
+        row.contention = meter.stop();
+        match result {
             Ok(run) => {
                 let id = log.set.id(&variant.tag).ok_or("floor variant histogram missing")?;
                 log.close_at(started_ns);
@@ -271,6 +278,7 @@ pub fn run_variants(ctx: &VariantContext<'_>, notes: &mut Vec<String>) -> Result
             Some(layout) => layout.apply(ctx.scenario),
             None => Ok(ctx.scenario.clone()),
         };
+        let meter = Meter::start();
         let outcome = scenario.and_then(|scenario| {
             super::run_stack_once(
                 &scenario,
@@ -281,6 +289,7 @@ pub fn run_variants(ctx: &VariantContext<'_>, notes: &mut Vec<String>) -> Result
                 ctx.stop,
             )
         });
+        row.contention = meter.stop();
         match outcome {
             Ok(run) => {
                 let lateness = run.latency.histogram(latency::PLANT_TICK_LATENESS).cloned();
@@ -307,8 +316,8 @@ pub fn run_variants(ctx: &VariantContext<'_>, notes: &mut Vec<String>) -> Result
 pub fn format_variant_table(rows: &[VariantRow]) -> String {
     let mut out = String::new();
     out.push_str(&format!(
-        "{:<36} {:>8} {:>8} | {:>8} {:>8} {:>8} {:>8} | {:>7} {:>7} | {:>6}\n",
-        "variants (us)", "late p50", "late p99", "e2e p50", "e2e p99", "p99.9", "max", "misses", "(stack)", "lost"
+        "{:<36} {:>8} {:>8} | {:>8} {:>8} {:>8} {:>8} | {:>7} {:>7} | {:>6} | {:>6}\n",
+        "variants (us)", "late p50", "late p99", "e2e p50", "e2e p99", "p99.9", "max", "misses", "(stack)", "lost", "other"
     ));
     let us = |p: Option<&Percentiles>, f: fn(&Percentiles) -> f64| {
         p.filter(|p| p.count > 0).map_or("-".to_string(), |p| format!("{:.1}", f(p)))
@@ -327,7 +336,7 @@ pub fn format_variant_table(rows: &[VariantRow]) -> String {
             (None, None) => "-".into(),
         };
         out.push_str(&format!(
-            "  {:<34} {:>8} {:>8} | {:>8} {:>8} {:>8} {:>8} | {:>7} {:>7} | {:>6}\n",
+            "  {:<34} {:>8} {:>8} | {:>8} {:>8} {:>8} {:>8} | {:>7} {:>7} | {:>6} | {:>6}\n",
             row.name,
             us(lateness, |p| p.p50),
             us(lateness, |p| p.p99),
@@ -338,9 +347,13 @@ pub fn format_variant_table(rows: &[VariantRow]) -> String {
             count(row.deadline_misses),
             count(row.deadline_misses_stack),
             lost,
+            row.contention.map_or("-".to_string(), |c| format!("{:.0}%", 100.0 * c.other_share())),
         ));
     }
-    out.push_str("  (late: the plant's tick lateness, or the floor thread's; lost for floor rows*: grid periods skipped by wake-ups over 1 ms late)\n");
+    out.push_str(
+        "  (late: the plant's tick lateness, or the floor thread's; lost*: for floor rows, grid periods skipped by \
+         wake-ups over 1 ms late; other: CPU of other processes meanwhile, in % of one core)\n",
+    );
     out
 }
 

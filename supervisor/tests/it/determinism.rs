@@ -54,8 +54,7 @@ fn assert_same_trajectory(run: &RunOutput, reference: &RunOutput, last: usize, l
             let (got, want) = (run.telemetry.get(row, column), reference.telemetry.get(row, column));
             assert_eq!(
                 got, want,
-                "{label}: seq {row}: {column} differs from the offline run before any deviation \
-                 (first non-nominal cycle: {last})"
+                "{label}: seq {row}: {column} differs from the offline run, which it must follow up to seq {last}"
             );
         }
     }
@@ -85,6 +84,16 @@ fn realtime_records_every_cycle_and_follows_the_offline_trajectory_until_a_devia
             assert_eq!(run.text("trajectory_sha256"), reference.text("trajectory_sha256"));
         }
     }
+    // Sharper, and independent of how the cycles were labelled: x_(k+1) depends only on x_k and the torque
+    // applied over k, so the trajectories agree up to and including the first cycle whose applied torque
+    // differs from the offline run's.
+    let same_torque = |row: usize| {
+        ["tau1", "tau2", "tau3"].iter().all(|c| run.telemetry.get(row, c) == reference.telemetry.get(row, c))
+    };
+    let last = run.telemetry.len() - 1;
+    let first_other_torque = (0..=last).find(|&row| !same_torque(row));
+    eprintln!("realtime: first torque other than offline's at {first_other_torque:?}");
+    assert_same_trajectory(&run, &reference, first_other_torque.unwrap_or(last), "realtime");
 }
 
 #[test]

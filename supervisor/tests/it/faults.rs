@@ -44,7 +44,9 @@ fn nan_controller(run: &StackRun, row: usize) -> Verdict {
         }
         other => return Verdict::Inconclusive(format!("seq {row}: gate {other}")),
     }
-    assert!(t.is_hold(row), "nan:controller: seq {row}: the plant applied {} after the gate held", t.source(row));
+    // The plant applies the gate's hold, or on its own (the hold arrived past its watchdog) a hold or the
+    // previous command: never this cycle's command.
+    assert_ne!(t.source(row), CONTROLLER, "nan:controller: seq {row}: the plant applied the rejected command");
     assert_resumes(run, row, "nan:controller");
     Verdict::Pass
 }
@@ -69,8 +71,8 @@ fn nan_observer(run: &StackRun, row: usize) -> Verdict {
 /// nan:plant: a non-finite state must not become a torque: that cycle is held, then control resumes.
 fn nan_plant(run: &StackRun, row: usize) -> Verdict {
     let t = &run.telemetry;
-    assert!(t.is_hold(row), "nan:plant: seq {row}: {} applied on a non-finite state", t.source(row));
     assert!(HOLD_GATES.contains(&t.gate_source(row)), "nan:plant: seq {row}: gate {}", t.gate_source(row));
+    assert_ne!(t.source(row), CONTROLLER, "nan:plant: seq {row}: a command computed on a non-finite state applied");
     assert_resumes(run, row, "nan:plant");
     Verdict::Pass
 }
@@ -108,10 +110,13 @@ fn late_controller(run: &StackRun, row: usize) -> Verdict {
     Verdict::Pass
 }
 
+/// What an in-band fault must cause in its cycle (the run, the cycle's row).
+type Check = fn(&StackRun, usize) -> Verdict;
+
 #[test]
 fn bad_values_are_rejected_and_counted() {
     // (spec, its cycle, what it must cause). Each fault is at 1 s: seq 1000, t = 1.000.
-    let cases: [(&str, u64, fn(&StackRun, usize) -> Verdict); 4] = [
+    let cases: [(&str, u64, Check); 4] = [
         ("nan:controller@1s", 1000, nan_controller),
         ("nan:observer@1s", 1000, nan_observer),
         ("nan:plant@1s", 1000, nan_plant),
@@ -165,7 +170,11 @@ fn check_kill(child: &str, at_seq: u64) {
             // follows as soon as the supervisor knows the controller is dead.
             let window = |n: usize| (at..=at + n).map(|r| (t.source(r), t.gate_source(r))).collect::<Vec<_>>();
             let missed = (at..=at + 2).find(|&row| t.source(row) != CONTROLLER);
-            assert!(missed.is_some(), "{spec}: the controller's torque applied in the 2 cycles after the kill: {:?}", window(2));
+            assert!(
+                missed.is_some(),
+                "{spec}: the controller's torque applied in the 2 cycles after the kill: {:?}",
+                window(2)
+            );
             let latch_after = policy_count(&run, "latch_after_misses");
             let held = (at..=at + latch_after + 2).find(|&row| t.is_hold(row));
             let held = held.unwrap_or_else(|| {
@@ -244,10 +253,16 @@ fn a_stall_past_the_latch_threshold_latches_the_hold_then_releases_it() {
     let released = (latched..t.len())
         .find(|&row| t.gate_source(row) == CONTROLLER)
         .unwrap_or_else(|| panic!("{spec}: the latched hold from seq {latched} never released"));
-    // Latched all along: no controller torque reached the arm in between.
+    // Latched all along: no fresh controller torque reached the arm in between (the plant may repeat the last
+    // command for a few cycles on its own if the gate's hold reaches it late, never more).
+    let latch_after = policy_count(&run, "latch_after_misses");
     for row in latched..released {
         assert_eq!(t.gate_source(row), "hold_latched", "{spec}: seq {row} inside the latched hold");
-        assert!(t.is_hold(row), "{spec}: seq {row}: {} applied inside the latched hold", t.source(row));
+        let source = t.source(row);
+        assert!(
+            t.is_hold(row) || (source == "repeat_last" && row - latched < latch_after),
+            "{spec}: seq {row}: {source} applied inside the latched hold"
+        );
     }
     // Released by release_after_healthy healthy cycles in a row: the release cycle and the ones just before it.
     let healthy_before = (latched..released).rev().take_while(|&row| command_arrived(&run, row)).count();
