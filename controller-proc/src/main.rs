@@ -49,6 +49,7 @@ fn run(ctx: &ChildContext) -> Result<(), String> {
     }
 
     let trajectory = laws::trajectory();
+    let dt = scenario.dt;
     let mut controller = AnyController::new(scenario, scenario.controller);
     let mut estimate = Vector3::from(<[f64; 3]>::from(scenario.observer_estimate));
     let mut estimate_seq = 0u64;
@@ -69,16 +70,31 @@ fn run(ctx: &ChildContext) -> Result<(), String> {
         .map_err(|e| err("state topic", &e))?;
     let mut estimate_in = Inlet::<Estimate>::create(node, &names.estimate(), SeqGate::starting_at(run_id, first_seq))
         .map_err(|e| err("estimate topic", &e))?;
+    // Warm-up off the clock: one step on a copy (code, data and lazily bound libm symbols get hot), and the ports'
+    // connections made, so cycle 0 costs what any cycle costs.
+    if let (Ok(reference), Ok(initial)) = (trajectory.joint_reference(0.0), laws::initial_state(scenario)) {
+        let mut warm = controller;
+        let _ = warm.step(&ControlInput { time: 0.0, state: initial, reference, uncertainty_estimate: estimate, dt });
+    }
+    let _ = command_out.update_connections();
+    let _ = checkpoint_out.update_connections();
     child::announce_ready(&checkpoint_out, ProcessKind::Controller, run_id)?;
     let realtime = ctx.args.mode == Mode::Realtime;
     let wait_ns = scenario.file.stack.controller_wait_us * NS_PER_US;
-    let dt = scenario.dt;
     let mut faults = FaultSchedule::default();
     let mut values = [0.0f64; ipc_types::CHECKPOINT_CAPACITY];
     let mut pending_estimate: Option<(Estimate, u64)> = None;
     loop {
         let Some(received) = state_in.receive_latest().map_err(|e| err("state topic", &e))? else {
-            match waiter.wait().map_err(|e| format!("wait: {e:?}"))? {
+            // Until the first state, poll every millisecond: a subscriber maps a new publisher's segment on its
+            // first receive, and that should happen before cycle 0, not in it.
+            let woken = if state_in.gate().last_seq().is_none() {
+                let _ = estimate_in.receive().map(|r| r.map(|r| pending_estimate = Some((r.value, r.recv_ns))));
+                waiter.wait_until(monotonic_ns() + 1_000_000)
+            } else {
+                waiter.wait()
+            };
+            match woken.map_err(|e| format!("wait: {e:?}"))? {
                 Woken::Stop => return Ok(()),
                 Woken::Event(_) | Woken::Deadline => continue,
             }

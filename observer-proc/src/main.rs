@@ -68,13 +68,25 @@ fn run(ctx: &ChildContext) -> Result<(), String> {
     }
     let mut state_in = Inlet::<PlantState>::create(node, &names.state(), SeqGate::starting_at(run_id, first_seq))
         .map_err(|e| err("state topic", &e))?;
+    // Warm-up off the clock: one update on a copy, and the ports' connections made, so cycle 0 is an ordinary cycle.
+    let mut warm = observer;
+    let _ = warm.update(&initial, &Vector3::zeros(), &initial, scenario.dt);
+    let _ = estimate_out.update_connections();
+    let _ = checkpoint_out.update_connections();
     child::announce_ready(&checkpoint_out, ProcessKind::Observer, run_id)?;
     let mut faults = FaultSchedule::default();
     let mut values = [0.0f64; ipc_types::CHECKPOINT_CAPACITY];
     let dt = scenario.dt;
     loop {
         let Some(received) = state_in.receive_latest().map_err(|e| err("state topic", &e))? else {
-            match waiter.wait().map_err(|e| format!("wait: {e:?}"))? {
+            // Until the first state, poll every millisecond: a subscriber maps a new publisher's segment on its
+            // first receive, and that should happen before cycle 0, not in it.
+            let woken = if state_in.gate().last_seq().is_none() {
+                waiter.wait_until(monotonic_ns() + 1_000_000)
+            } else {
+                waiter.wait()
+            };
+            match woken.map_err(|e| format!("wait: {e:?}"))? {
                 Woken::Stop => return Ok(()),
                 Woken::Event(_) | Woken::Deadline => continue,
             }

@@ -79,6 +79,13 @@ fn run(ctx: &ChildContext, start_ns: Option<u64>) -> Result<(), String> {
         ports.actuator.gate_mut().clone_from(&stack_rt::SeqGate::starting_at(run_id, looped.seq));
         restored = true;
     }
+    // Warm-up off the clock: one step of a copy (and of the hold law), and the ports' connections made.
+    let mut warm = plant;
+    let _ = warm.step(&hold.clone().torque(&plant.state), 0.0, scenario.dt);
+    let _ = ports.state.update_connections();
+    let _ = ports.checkpoint.update_connections();
+    // A subscriber maps a publisher's segment on its first receive: do it now, not in cycle 0.
+    let _ = ports.actuator.receive();
     child::announce_ready(&ports.checkpoint, ProcessKind::Plant, run_id)?;
     let dt = scenario.dt;
     let period_ns = (dt * 1e9).round() as u64;

@@ -178,7 +178,8 @@ mod tests {
 
     #[test]
     fn reads_busy_and_steal_time_from_proc_stat() {
-        let text = "cpu  482253 0 169596 618588 3836 100 875 43729 0 0\ncpu0 244284 0 21844 369037 2165 0 244 23176 0 0\n";
+        let text =
+            "cpu  482253 0 169596 618588 3836 100 875 43729 0 0\ncpu0 244284 0 21844 369037 2165 0 244 23176 0 0\n";
         let (busy, steal) = parse_proc_stat(text, 100.0).expect("parses");
         assert!((busy - (482_253.0 + 169_596.0 + 100.0 + 875.0) / 100.0).abs() < 1e-9);
         assert!((steal - 437.29).abs() < 1e-9);

@@ -5,13 +5,16 @@ use hdrhistogram::Histogram;
 use serde_json::json;
 use stack_rt::RtReport;
 
-use super::machine::{load_average_text, Machine};
+use super::machine::{load_average_text, Contention, Machine};
 use super::pingpong::{PingPongRun, PingPongSpec};
 use super::{
     cyclictest, targets, variants, CyclictestOutcome, Measured, Plan, BUSY_POLL_ROUND_TRIP, EVENT_ROUND_TRIP,
     FLOOR_CYCLICTEST, FLOOR_THREAD, HOPS,
 };
 use crate::latency::{self, HistogramSource, Percentiles};
+
+/// Other processes' CPU (or steal) above this share of one core during a measurement make it "perturbed".
+const PERTURBED_SHARE: f64 = 0.05;
 
 /// Histograms of a plot, with their legend labels.
 type Series = Vec<(String, Histogram<u64>)>;
@@ -149,6 +152,17 @@ pub(super) fn report(ctx: &Context<'_>, m: &Measured, notes: &mut Vec<String>) -
             }
         }
     }
+    let perturbed = |c: &Contention| c.other_share() > PERTURBED_SHARE || c.steal_share() > PERTURBED_SHARE;
+    let variant_contention = m.variants.iter().flatten().filter_map(|r| r.contention.map(|c| (r.name.as_str(), c)));
+    for (what, c) in m.contention.iter().filter_map(|(what, c)| c.map(|c| (*what, c))).chain(variant_contention) {
+        if perturbed(&c) {
+            notes.push(format!(
+                "during {what} other processes used {:.0}% of a core and the hypervisor stole {:.0}%: perturbed",
+                100.0 * c.other_share(),
+                100.0 * c.steal_share()
+            ));
+        }
+    }
     if let Ok(run) = &m.stack {
         notes.extend(run.rt_warnings.iter().map(|w| format!("stack: {w}")));
         notes.extend(run.child_exits.iter().map(|w| format!("stack: {w}")));
@@ -174,6 +188,15 @@ pub(super) fn report(ctx: &Context<'_>, m: &Measured, notes: &mut Vec<String>) -
         m.floor.skipped_periods,
         rt_steps(&m.floor.rt).iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", ")
     );
+    let shares: Vec<String> = m
+        .contention
+        .iter()
+        .map(|(what, c)| match c {
+            Some(c) => format!("{what} {:.0}%/{:.0}%", 100.0 * c.other_share(), 100.0 * c.steal_share()),
+            None => format!("{what} ?"),
+        })
+        .collect();
+    println!("other processes' CPU / steal meanwhile, in % of one core: {}", shares.join(", "));
     println!("targets (reported, not the exit code):");
     for target in &all_targets {
         println!("  {target}");
@@ -324,6 +347,7 @@ fn bench_json(
         },
         "stack": stack_json,
         "variants": m.variants.as_ref().map(|rows| serde_json::to_value(rows).unwrap_or_default()),
+        "contention": m.contention.iter().map(|(what, c)| json!({ "measurement": what, "during": c })).collect::<Vec<_>>(),
         "notes": notes,
     })
 }

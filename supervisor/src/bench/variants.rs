@@ -317,7 +317,17 @@ pub fn format_variant_table(rows: &[VariantRow]) -> String {
     let mut out = String::new();
     out.push_str(&format!(
         "{:<36} {:>8} {:>8} | {:>8} {:>8} {:>8} {:>8} | {:>7} {:>7} | {:>6} | {:>6}\n",
-        "variants (us)", "late p50", "late p99", "e2e p50", "e2e p99", "p99.9", "max", "misses", "(stack)", "lost", "other"
+        "variants (us)",
+        "late p50",
+        "late p99",
+        "e2e p50",
+        "e2e p99",
+        "p99.9",
+        "max",
+        "misses",
+        "(stack)",
+        "lost",
+        "other"
     ));
     let us = |p: Option<&Percentiles>, f: fn(&Percentiles) -> f64| {
         p.filter(|p| p.count > 0).map_or("-".to_string(), |p| format!("{:.1}", f(p)))
