@@ -19,6 +19,9 @@ pub struct FloorSpec {
     pub zero_dma_latency: bool,
     pub duration_ns: u64,
     pub period_ns: u64,
+    /// Arm a timer this long before each tick that wakes nobody (an unread timerfd): the core then comes out
+    /// of idle shortly before the tick, as it does in the stack, whose processes leave deadline timers armed.
+    pub pre_wake_ns: Option<u64>,
 }
 
 /// What the floor thread measured.
@@ -39,6 +42,33 @@ pub fn hold_zero_dma_latency() -> std::io::Result<std::fs::File> {
     let mut file = std::fs::OpenOptions::new().write(true).open("/dev/cpu_dma_latency")?;
     file.write_all(&0i32.to_ne_bytes())?;
     Ok(file)
+}
+
+/// A timerfd that is armed and never read: its expiry is an interrupt on the core, nothing more.
+struct PreWake(std::os::fd::OwnedFd);
+
+impl PreWake {
+    fn new() -> Option<PreWake> {
+        use std::os::fd::FromRawFd;
+        // SAFETY: plain syscall; the descriptor is owned from here on.
+        let fd = unsafe { libc::timerfd_create(libc::CLOCK_MONOTONIC, libc::TFD_NONBLOCK | libc::TFD_CLOEXEC) };
+        // SAFETY: `fd` is a fresh, open descriptor.
+        (fd >= 0).then(|| PreWake(unsafe { std::os::fd::OwnedFd::from_raw_fd(fd) }))
+    }
+
+    /// Arms the timer at the absolute CLOCK_MONOTONIC time `at_ns`.
+    fn arm(&self, at_ns: u64) {
+        use std::os::fd::AsRawFd;
+        let spec = libc::itimerspec {
+            it_interval: libc::timespec { tv_sec: 0, tv_nsec: 0 },
+            it_value: libc::timespec {
+                tv_sec: (at_ns / 1_000_000_000) as libc::time_t,
+                tv_nsec: (at_ns % 1_000_000_000) as libc::c_long,
+            },
+        };
+        // SAFETY: a valid timerfd and itimerspec; the old value is not requested.
+        unsafe { libc::timerfd_settime(self.0.as_raw_fd(), libc::TFD_TIMER_ABSTIME, &spec, std::ptr::null_mut()) };
+    }
 }
 
 /// Measures the floor on a fresh thread (so that pinning and SCHED_FIFO stay with it). The loop allocates
@@ -62,6 +92,7 @@ pub fn measure_floor(spec: &FloorSpec, stop: &StopSignal) -> Result<FloorRun, St
                 fifo_priority: spec.fifo_priority,
                 lock_memory: spec.lock_memory,
             });
+            let pre_wake = spec.pre_wake_ns.and_then(|pre| PreWake::new().map(|timer| (timer, pre)));
             let mut skipped_periods = 0u64;
             // The grid starts on a whole millisecond a little ahead, so the first wake-up is a real sleep.
             let start = (monotonic_ns() / NS_PER_MS + 10) * NS_PER_MS;
@@ -79,6 +110,9 @@ pub fn measure_floor(spec: &FloorSpec, stop: &StopSignal) -> Result<FloorRun, St
                         skipped_periods += 1;
                     }
                     next += period_ns;
+                }
+                if let Some((timer, pre)) = &pre_wake {
+                    timer.arm(next.saturating_sub(*pre));
                 }
             }
             let _ = set_normal_scheduling();
@@ -103,11 +137,14 @@ mod tests {
             zero_dma_latency: false,
             duration_ns: 50 * NS_PER_MS,
             period_ns: NS_PER_MS,
+            pre_wake_ns: None,
         };
-        let run = measure_floor(&spec, &stop).expect("runs");
-        // Every grid tick is either woken on or skipped.
-        assert_eq!(run.samples.len() as u64 + run.skipped_periods, 50);
-        assert!(run.samples.windows(2).all(|w| w[1].0 > w[0].0 && (w[1].0 - w[0].0) % NS_PER_MS == 0));
-        assert!(run.rt.pinned.is_none() && run.rt.fifo.is_none());
+        for pre_wake_ns in [None, Some(100 * stack_rt::NS_PER_US)] {
+            let run = measure_floor(&FloorSpec { pre_wake_ns, ..spec }, &stop).expect("runs");
+            // Every grid tick is either woken on or skipped.
+            assert_eq!(run.samples.len() as u64 + run.skipped_periods, 50);
+            assert!(run.samples.windows(2).all(|w| w[1].0 > w[0].0 && (w[1].0 - w[0].0) % NS_PER_MS == 0));
+            assert!(run.rt.pinned.is_none() && run.rt.fifo.is_none());
+        }
     }
 }

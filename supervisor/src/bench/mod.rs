@@ -364,6 +364,7 @@ fn measure(
         zero_dma_latency: stack.zero_dma_latency,
         duration_ns: plan.duration_ns,
         period_ns: PERIOD_NS,
+        pre_wake_ns: None,
     };
     let mut contention = Vec::new();
     let meter = Meter::start();

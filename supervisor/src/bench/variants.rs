@@ -70,7 +70,12 @@ pub struct FloorVariant {
     pub tag: String,
     pub fifo: bool,
     pub pinned: bool,
+    /// See [`FloorSpec::pre_wake_ns`].
+    pub pre_wake_ns: Option<u64>,
 }
+
+/// How long before each tick the pre-woken floor variant's timer fires.
+pub const PRE_WAKE_NS: u64 = 100 * stack_rt::NS_PER_US;
 
 fn sched_name(fifo: bool) -> &'static str {
     if fifo {
@@ -117,7 +122,8 @@ pub fn stack_variants(stack: &StackSection, usable_cores: &[usize]) -> (Vec<Stac
     (variants, notes)
 }
 
-/// The floor's variants: FIFO and OTHER, pinned to the stack's core and unpinned.
+/// The floor's variants: FIFO and OTHER, pinned to the stack's core and unpinned; and FIFO pinned with a timer
+/// 100 us before each tick (the stack's processes leave such timers armed: their deadlines).
 pub fn floor_variants() -> Vec<FloorVariant> {
     let mut out = Vec::new();
     for fifo in [true, false] {
@@ -129,9 +135,20 @@ pub fn floor_variants() -> Vec<FloorVariant> {
                 tag: format!("floor_{}_{placement}", sched.to_lowercase()),
                 fifo,
                 pinned,
+                pre_wake_ns: None,
             });
         }
     }
+    out.insert(
+        1,
+        FloorVariant {
+            name: format!("FIFO, pinned, pre-woken {} us", PRE_WAKE_NS / stack_rt::NS_PER_US),
+            tag: "floor_fifo_pinned_prewoken".into(),
+            fifo: true,
+            pinned: true,
+            pre_wake_ns: Some(PRE_WAKE_NS),
+        },
+    );
     out
 }
 
@@ -223,6 +240,7 @@ pub fn run_variants(ctx: &VariantContext<'_>, notes: &mut Vec<String>) -> Result
             zero_dma_latency: variant.fifo && stack.zero_dma_latency,
             duration_ns: ctx.duration_ns,
             period_ns: NS_PER_MS,
+            pre_wake_ns: variant.pre_wake_ns,
         };
         let mut row = VariantRow::new(
             format!("floor: {}", variant.name),
@@ -316,7 +334,7 @@ pub fn run_variants(ctx: &VariantContext<'_>, notes: &mut Vec<String>) -> Result
 pub fn format_variant_table(rows: &[VariantRow]) -> String {
     let mut out = String::new();
     out.push_str(&format!(
-        "{:<36} {:>8} {:>8} | {:>8} {:>8} {:>8} {:>8} | {:>7} {:>7} | {:>6} | {:>6}\n",
+        "{:<42} {:>8} {:>8} | {:>8} {:>8} {:>8} {:>8} | {:>7} {:>7} | {:>6} | {:>6}\n",
         "variants (us)",
         "late p50",
         "late p99",
@@ -335,7 +353,7 @@ pub fn format_variant_table(rows: &[VariantRow]) -> String {
     let count = |c: Option<u64>| c.map_or("-".to_string(), |c| c.to_string());
     for row in rows {
         if let Some(error) = &row.error {
-            out.push_str(&format!("  {:<34} failed: {error}\n", row.name));
+            out.push_str(&format!("  {:<40} failed: {error}\n", row.name));
             continue;
         }
         let lateness = row.tick_lateness_us.as_ref();
@@ -346,7 +364,7 @@ pub fn format_variant_table(rows: &[VariantRow]) -> String {
             (None, None) => "-".into(),
         };
         out.push_str(&format!(
-            "  {:<34} {:>8} {:>8} | {:>8} {:>8} {:>8} {:>8} | {:>7} {:>7} | {:>6} | {:>6}\n",
+            "  {:<40} {:>8} {:>8} | {:>8} {:>8} {:>8} {:>8} | {:>7} {:>7} | {:>6} | {:>6}\n",
             row.name,
             us(lateness, |p| p.p50),
             us(lateness, |p| p.p99),
@@ -443,9 +461,19 @@ mod tests {
     #[test]
     fn floor_variants_have_unique_valid_tags() {
         let variants = floor_variants();
-        assert_eq!(variants.len(), 4);
+        assert_eq!(variants.len(), 5);
         let tags: Vec<&str> = variants.iter().map(|v| v.tag.as_str()).collect();
-        assert_eq!(tags, ["floor_fifo_pinned", "floor_fifo_unpinned", "floor_other_pinned", "floor_other_unpinned"]);
+        assert_eq!(
+            tags,
+            [
+                "floor_fifo_pinned",
+                "floor_fifo_pinned_prewoken",
+                "floor_fifo_unpinned",
+                "floor_other_pinned",
+                "floor_other_unpinned"
+            ]
+        );
+        assert_eq!(variants[1].pre_wake_ns, Some(PRE_WAKE_NS));
         assert!(crate::latency::LatencySet::new(&tags, 0, std::time::SystemTime::now()).is_ok());
     }
 
