@@ -293,7 +293,6 @@ mod tests {
     }
 
     fn gate() -> Gate<Free, 2> {
-        let gains = HoldGains { stiffness: Vector2::new(10.0, 10.0), damping: Vector2::new(1.0, 1.0) };
         gate_with(false)
     }
 

@@ -300,7 +300,7 @@ impl LatencySet {
     }
 
     /// Names and run-total histograms, in construction order.
-    #[cfg_attr(not(test), allow(dead_code))]
+    #[allow(dead_code)]
     pub fn totals(&self) -> impl Iterator<Item = (&str, &Histogram<u64>)> + '_ {
         self.slots.iter().map(|slot| (slot.name.as_str(), &slot.total))
     }
