@@ -44,36 +44,41 @@ impl Machine {
     }
 }
 
-/// CPU time spent so far, seconds: all cores' busy and steal time (/proc/stat) and this process's own with
-/// its reaped children (getrusage).
+/// CPU time spent so far, seconds: all cores' idle and steal time (/proc/stat) and this process's own with its
+/// reaped children (getrusage).
+///
+/// Busy time is derived from idle time, which the kernel accounts exactly on a tickless kernel; its user and
+/// system counters are sampled at the tick, and a 1 kHz workload aligned with the tick fools them by tens of
+/// percent of a core.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CpuTimes {
-    /// user + nice + system + irq + softirq over all cores.
-    pub busy_s: f64,
-    /// Time the hypervisor ran something else while a vCPU wanted to run.
+    /// idle + iowait over all cores.
+    pub idle_s: f64,
+    /// Time the hypervisor ran something else while a vCPU wanted to run, over all cores.
     pub steal_s: f64,
     /// This process and its children that have been waited for.
     pub own_s: f64,
+    /// Cores counted in /proc/stat.
+    pub n_cpus: usize,
 }
 
-/// What the machine did during a bench beside the bench itself.
+/// What the machine did during a measurement beside the measurement itself.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Contention {
     pub wall_s: f64,
-    /// CPU time of other processes (and the kernel's own work), seconds.
+    /// CPU time of other processes and of the kernel's interrupt work, seconds.
     pub other_cpu_s: f64,
     /// Steal time, seconds (all vCPUs).
     pub steal_s: f64,
 }
 
 impl Contention {
-    /// Between two readings taken `wall_s` apart.
+    /// Between two readings taken `wall_s` apart: busy = wall x cores - idle - steal, other = busy - own.
     pub fn between(start: &CpuTimes, end: &CpuTimes, wall_s: f64) -> Contention {
-        Contention {
-            wall_s,
-            other_cpu_s: ((end.busy_s - start.busy_s) - (end.own_s - start.own_s)).max(0.0),
-            steal_s: (end.steal_s - start.steal_s).max(0.0),
-        }
+        let idle = end.idle_s - start.idle_s;
+        let steal = (end.steal_s - start.steal_s).max(0.0);
+        let busy = wall_s * end.n_cpus as f64 - idle - steal;
+        Contention { wall_s, other_cpu_s: (busy - (end.own_s - start.own_s)).max(0.0), steal_s: steal }
     }
 
     /// Other processes' CPU as a share of one core.
@@ -100,7 +105,7 @@ pub fn cpu_times() -> Option<CpuTimes> {
     let text = std::fs::read_to_string("/proc/stat").ok()?;
     // SAFETY: sysconf has no preconditions.
     let ticks_per_s = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
-    let (busy_s, steal_s) = parse_proc_stat(&text, if ticks_per_s > 0 { ticks_per_s as f64 } else { 100.0 })?;
+    let (idle_s, steal_s, n_cpus) = parse_proc_stat(&text, if ticks_per_s > 0 { ticks_per_s as f64 } else { 100.0 })?;
     let own = |who| {
         // SAFETY: `usage` is a valid, writable rusage.
         let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
@@ -110,18 +115,20 @@ pub fn cpu_times() -> Option<CpuTimes> {
         let tv = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
         tv(usage.ru_utime) + tv(usage.ru_stime)
     };
-    Some(CpuTimes { busy_s, steal_s, own_s: own(libc::RUSAGE_SELF) + own(libc::RUSAGE_CHILDREN) })
+    Some(CpuTimes { idle_s, steal_s, own_s: own(libc::RUSAGE_SELF) + own(libc::RUSAGE_CHILDREN), n_cpus })
 }
 
-/// (busy, steal) seconds from /proc/stat's `cpu` line.
-fn parse_proc_stat(text: &str, ticks_per_s: f64) -> Option<(f64, f64)> {
+/// (idle + iowait, steal) seconds from /proc/stat's `cpu` line, and the number of `cpuN` lines.
+fn parse_proc_stat(text: &str, ticks_per_s: f64) -> Option<(f64, f64, usize)> {
     let line = text.lines().find(|l| l.starts_with("cpu "))?;
     let v: Vec<f64> = line.split_whitespace().skip(1).map(|f| f.parse::<f64>().ok()).collect::<Option<_>>()?;
-    // user nice system idle iowait irq softirq steal [guest guest_nice] (guest time is inside user)
+    // user nice system idle iowait irq softirq steal [guest guest_nice]
     if v.len() < 8 {
         return None;
     }
-    Some(((v[0] + v[1] + v[2] + v[5] + v[6]) / ticks_per_s, v[7] / ticks_per_s))
+    let n_cpus =
+        text.lines().filter(|l| l.starts_with("cpu") && l.as_bytes().get(3).is_some_and(u8::is_ascii_digit)).count();
+    Some(((v[3] + v[4]) / ticks_per_s, v[7] / ticks_per_s, n_cpus.max(1)))
 }
 
 /// The 1, 5 and 15 minute load averages.
@@ -163,20 +170,23 @@ mod tests {
     }
 
     #[test]
-    fn reads_busy_and_steal_time_from_proc_stat() {
-        let text =
-            "cpu  482253 0 169596 618588 3836 100 875 43729 0 0\ncpu0 244284 0 21844 369037 2165 0 244 23176 0 0\n";
-        let (busy, steal) = parse_proc_stat(text, 100.0).expect("parses");
-        assert!((busy - (482_253.0 + 169_596.0 + 100.0 + 875.0) / 100.0).abs() < 1e-9);
+    fn reads_idle_and_steal_time_from_proc_stat() {
+        let text = "cpu  482253 0 169596 618588 3836 100 875 43729 0 0\n\
+                    cpu0 244284 0 21844 369037 2165 0 244 23176 0 0\n\
+                    cpu1 237968 0 147752 249550 1671 0 631 20552 0 0\nintr 1 2 3\n";
+        let (idle, steal, n_cpus) = parse_proc_stat(text, 100.0).expect("parses");
+        assert!((idle - (618_588.0 + 3_836.0) / 100.0).abs() < 1e-9);
         assert!((steal - 437.29).abs() < 1e-9);
+        assert_eq!(n_cpus, 2);
         assert_eq!(parse_proc_stat("cpu  1 2 3\n", 100.0), None);
+        // 10 s on 2 cores: 12 s idle, 1 s stolen, so 7 s busy, of which this process used 5 s.
         let c = Contention::between(
-            &CpuTimes { busy_s: 10.0, steal_s: 1.0, own_s: 5.0 },
-            &CpuTimes { busy_s: 40.0, steal_s: 3.0, own_s: 30.0 },
-            50.0,
+            &CpuTimes { idle_s: 100.0, steal_s: 1.0, own_s: 5.0, n_cpus: 2 },
+            &CpuTimes { idle_s: 112.0, steal_s: 2.0, own_s: 10.0, n_cpus: 2 },
+            10.0,
         );
-        assert_eq!((c.other_cpu_s, c.steal_s), (5.0, 2.0));
-        assert_eq!((c.other_share(), c.steal_share()), (0.1, 0.04));
+        assert!((c.other_cpu_s - 2.0).abs() < 1e-9 && (c.steal_s - 1.0).abs() < 1e-9, "{c:?}");
+        assert!((c.other_share() - 0.2).abs() < 1e-9 && (c.steal_share() - 0.1).abs() < 1e-9);
     }
 
     #[test]

@@ -295,9 +295,17 @@ pub fn bench_command(args: &BenchArgs) -> Result<(), String> {
 
     let started_utc = utc_now_text();
     let load_start = load_average();
+    let n_variants = if args.variants {
+        variants::floor_variants().len()
+            + variants::stack_variants(&plan.scenario.file.stack, &machine.usable_cores).0.len()
+    } else {
+        0
+    };
+    let n_measurements = 5 + n_variants;
     println!(
-        "supervisor bench: {} s per measurement, started {started_utc}, load average {}",
+        "supervisor bench: {n_measurements} measurements of {} s (about {:.0} s in all), started {started_utc}, load average {}",
         plan.duration_s,
+        n_measurements as f64 * (plan.duration_s + 1.5),
         load_average_text(load_start)
     );
     println!(

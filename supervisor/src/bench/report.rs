@@ -13,8 +13,9 @@ use super::{
 };
 use crate::latency::{self, HistogramSource, Percentiles};
 
-/// Other processes' CPU (or steal) above this share of one core during a measurement make it "perturbed".
-const PERTURBED_SHARE: f64 = 0.05;
+/// Other processes' CPU (or steal) above this share of one core during a measurement make it "perturbed" (the
+/// kernel's own interrupt work for the stack is 2 to 4 % here).
+const PERTURBED_SHARE: f64 = 0.1;
 
 /// Histograms of a plot, with their legend labels.
 type Series = Vec<(String, Histogram<u64>)>;
