@@ -240,6 +240,8 @@ pub struct StackSection {
     pub gate_budget_us: u64,
     pub controller_wait_us: u64,
     pub watchdog_us: u64,
+    /// The plant sleeps until this long before each tick, then spins to the tick (0: sleeps to the tick).
+    pub plant_pre_wake_us: u64,
     pub realtime_priority: i32,
     pub lock_memory: bool,
     pub zero_dma_latency: bool,
@@ -247,6 +249,21 @@ pub struct StackSection {
     pub cpu_observer: usize,
     pub cpu_controller: usize,
     pub cpu_supervisor: usize,
+}
+
+/// How far above `stack.realtime_priority` the highest child (the plant) runs.
+pub const CHILD_PRIORITY_STEPS: i32 = 3;
+
+impl StackSection {
+    /// SCHED_FIFO priorities of the plant, the observer and the controller (the supervisor's gate runs at
+    /// `realtime_priority`). They follow the data flow, so that on a shared core each process, when it gets the
+    /// CPU, finds its input published: the plant notifies all three and blocks; the observer runs first, then the
+    /// controller (the estimate is there), then the supervisor (the command is there). No one but the plant arms a
+    /// deadline timer in a normal cycle, and the cycle costs four context switches.
+    pub fn child_priorities(&self) -> [i32; 3] {
+        let base = self.realtime_priority;
+        [base + CHILD_PRIORITY_STEPS, base + 2, base + 1]
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -525,8 +542,22 @@ impl Scenario {
                 &format!("must be below the period run.dt = {period_us} us"),
             ));
         }
-        if !(1..=99).contains(&s.realtime_priority) {
-            return Err(invalid("stack.realtime_priority", s.realtime_priority, "must be in 1..=99"));
+        if s.plant_pre_wake_us > period_us / 2 {
+            return Err(invalid(
+                "stack.plant_pre_wake_us",
+                s.plant_pre_wake_us,
+                &format!("must be at most half the period run.dt ({} us): the spin would take the core", period_us / 2),
+            ));
+        }
+        if !(1..=99 - CHILD_PRIORITY_STEPS).contains(&s.realtime_priority) {
+            return Err(invalid(
+                "stack.realtime_priority",
+                s.realtime_priority,
+                &format!(
+                    "must be in 1..={} (the children run up to {CHILD_PRIORITY_STEPS} above it)",
+                    99 - CHILD_PRIORITY_STEPS
+                ),
+            ));
         }
         let p = &f.policy;
         if p.latch_after_misses == 0 {
@@ -613,6 +644,18 @@ mod tests {
     }
 
     #[test]
+    fn child_priorities_follow_the_data_flow_above_the_gate() {
+        let stack = Scenario::preset("paper").expect("paper loads").file.stack;
+        let [plant, observer, controller] = stack.child_priorities();
+        assert!(plant > observer && observer > controller && controller > stack.realtime_priority);
+        assert_eq!(plant, stack.realtime_priority + CHILD_PRIORITY_STEPS);
+        // The highest base the validation accepts keeps the plant within SCHED_FIFO's range.
+        let top = Scenario::from_toml_str(&format!("[stack]\nrealtime_priority = {}", 99 - CHILD_PRIORITY_STEPS), None)
+            .expect("the top base loads");
+        assert_eq!(top.file.stack.child_priorities()[0], 99);
+    }
+
+    #[test]
     fn resolved_toml_loads_back_to_the_same_scenario() {
         let text = "preset = \"tuned\"\n[run]\nduration = 3.0\ncontroller = \"ftsmc\"\n";
         let a = Scenario::from_toml_str(text, None).expect("loads");
@@ -641,6 +684,8 @@ mod tests {
         check_error("[run]\ndt = nan", &["run.dt", "finite"]);
         check_error("[run\n", &["TOML"]);
         check_error("[stack]\nwatchdog_us = 1500", &["stack.watchdog_us", "1500", "period"]);
+        check_error("[stack]\nplant_pre_wake_us = 600", &["stack.plant_pre_wake_us", "600", "half the period"]);
+        check_error("[stack]\nrealtime_priority = 97", &["stack.realtime_priority", "97", "1..=96"]);
         check_error("[limits]\ntorque = [1.0, 2.0]", &["limits.torque"]);
         check_error("[super_twisting]\nrearm_fill = 1.5", &["super_twisting.rearm_fill", "1.5", "(0, 1)"]);
     }

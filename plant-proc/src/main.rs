@@ -16,7 +16,7 @@ use control_core::state::JointState;
 use ipc_types::{state_flags, ActuatorCommand, Checkpoint, FaultKind, Header, PlantState, ProcessKind};
 use nalgebra::Vector3;
 use stack_rt::child::{self, ChildArgs, ChildContext, FaultSchedule, Mode, CHECKPOINT_STATE};
-use stack_rt::{monotonic_ns, sleep_until_ns, Woken, NS_PER_US};
+use stack_rt::{monotonic_ns, spin_until_ns, Woken, NS_PER_US};
 
 #[derive(Debug, Parser)]
 #[command(name = "plant-proc", about = "The arm as a process (launched by `supervisor run`)")]
@@ -90,6 +90,7 @@ fn run(ctx: &ChildContext, start_ns: Option<u64>) -> Result<(), String> {
     let dt = scenario.dt;
     let period_ns = (dt * 1e9).round() as u64;
     let watchdog_ns = scenario.file.stack.watchdog_us * NS_PER_US;
+    let pre_wake_ns = scenario.file.stack.plant_pre_wake_us * NS_PER_US;
     // The grid: tick k at grid_origin + k period. A resumed plant puts its next seq on the next tick from now.
     let first_tick = start_ns.unwrap_or_else(|| monotonic_ns() + 20 * 1_000_000);
     let mut grid_origin = first_tick.saturating_sub(looped.seq * period_ns);
@@ -101,7 +102,13 @@ fn run(ctx: &ChildContext, start_ns: Option<u64>) -> Result<(), String> {
     loop {
         let mut tick_ns = if realtime { grid_origin + looped.seq * period_ns } else { monotonic_ns() };
         if realtime {
-            sleep_until_ns(tick_ns);
+            // Sleep to shortly before the tick, then spin to it: a vCPU woken from a long halt takes 40-100 us
+            // to run again, one that is already running does not.
+            let wake_ns = tick_ns.saturating_sub(pre_wake_ns);
+            if ports.waiter.sleep_until(wake_ns).map_err(|e| format!("sleep: {e}"))? == Woken::Stop {
+                return Ok(());
+            }
+            spin_until_ns(tick_ns);
         }
         let lateness_ns = monotonic_ns().saturating_sub(tick_ns);
         // Woken more than a period late (the VM stalled us): move the grid forward rather than burst through the

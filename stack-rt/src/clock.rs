@@ -35,6 +35,19 @@ pub fn sleep_until_ns(deadline_ns: u64) {
     }
 }
 
+/// Busy-waits until the absolute CLOCK_MONOTONIC time `deadline_ns`; returns how long it spun.
+/// Bounded by the deadline alone: call it only for a short final stretch after a sleep (a
+/// SCHED_FIFO thread that spins long starves its core).
+pub fn spin_until_ns(deadline_ns: u64) -> u64 {
+    let start = monotonic_ns();
+    let mut now = start;
+    while now < deadline_ns {
+        std::hint::spin_loop();
+        now = monotonic_ns();
+    }
+    now - start
+}
+
 pub(crate) fn ns_to_timespec(ns: u64) -> libc::timespec {
     libc::timespec { tv_sec: (ns / NS_PER_S) as libc::time_t, tv_nsec: (ns % NS_PER_S) as libc::c_long }
 }

@@ -99,6 +99,8 @@ pub struct Waiter {
     stop: StopSignal,
     listeners: Vec<IpcListener>,
     events: [libc::epoll_event; MAX_LISTENERS + 2],
+    /// The deadline the timerfd is armed with and has not yet been seen to pass; 0 when disarmed.
+    armed_ns: u64,
 }
 
 impl fmt::Debug for Waiter {
@@ -146,6 +148,7 @@ impl Waiter {
             stop: stop.clone(),
             listeners: Vec::with_capacity(MAX_LISTENERS),
             events: [libc::epoll_event { events: 0, u64: 0 }; MAX_LISTENERS + 2],
+            armed_ns: 0,
         })
     }
 
@@ -176,6 +179,9 @@ impl Waiter {
     /// a notification or stop is already pending. Priority: `Stop`, then `Event`, then
     /// `Deadline`. Notified listeners are drained before returning, so the next wait blocks
     /// until a new notification.
+    ///
+    /// Waiting again for the same deadline after an event does not touch the timer: on a VM
+    /// every programming of the timer hardware is a costly exit to the hypervisor.
     pub fn wait_until(&mut self, deadline_ns: u64) -> Result<Woken, WaiterError> {
         // An all-zero it_value would disarm the timer; 1 ns is in the past just the same.
         self.arm_timer(deadline_ns.max(1))?;
@@ -184,11 +190,61 @@ impl Waiter {
 
     /// Blocks until a listener is notified or a stop is requested.
     pub fn wait(&mut self) -> Result<Woken, WaiterError> {
-        self.arm_timer(0)?;
+        self.disarm()?;
         self.wait_impl()
     }
 
-    fn arm_timer(&self, deadline_ns: u64) -> Result<(), WaiterError> {
+    /// Sleeps until the absolute CLOCK_MONOTONIC time `deadline_ns` or a stop request, whatever the
+    /// listeners receive meanwhile (their notifications stay pending for the next wait). It uses the
+    /// waiter's one timer: a deadline still armed from the last wait is moved, not left to expire
+    /// for nothing (one timer interrupt less per cycle than a separate `clock_nanosleep`).
+    pub fn sleep_until(&mut self, deadline_ns: u64) -> Result<Woken, WaiterError> {
+        self.arm_timer(deadline_ns.max(1))?;
+        let mut fds = [
+            libc::pollfd { fd: self.timer.as_raw_fd(), events: libc::POLLIN, revents: 0 },
+            libc::pollfd { fd: self.stop.as_raw_fd(), events: libc::POLLIN, revents: 0 },
+        ];
+        loop {
+            if self.stop.is_stop_requested() {
+                return Ok(Woken::Stop);
+            }
+            // SAFETY: `fds` is a valid array of two pollfd.
+            let n_ready = unsafe { libc::poll(fds.as_mut_ptr(), fds.len() as libc::nfds_t, -1) };
+            if n_ready < 0 {
+                let errno = last_errno();
+                if errno == libc::EINTR {
+                    continue;
+                }
+                return Err(WaiterError::Wait { call: "poll", errno });
+            }
+            if fds[1].revents != 0 {
+                return Ok(Woken::Stop);
+            }
+            if fds[0].revents != 0 {
+                self.clear_timer();
+                return Ok(Woken::Deadline);
+            }
+        }
+    }
+
+    /// Disarms the deadline of the last [`Waiter::wait_until`], if it has not passed, so that it
+    /// does not fire for nothing later. Call it when the wait is over and the time-critical work
+    /// of the cycle is done.
+    pub fn disarm(&mut self) -> Result<(), WaiterError> {
+        if self.armed_ns != 0 {
+            self.set_timer(0)?;
+        }
+        Ok(())
+    }
+
+    fn arm_timer(&mut self, deadline_ns: u64) -> Result<(), WaiterError> {
+        if deadline_ns == self.armed_ns {
+            return Ok(());
+        }
+        self.set_timer(deadline_ns)
+    }
+
+    fn set_timer(&mut self, deadline_ns: u64) -> Result<(), WaiterError> {
         let spec = libc::itimerspec {
             it_interval: libc::timespec { tv_sec: 0, tv_nsec: 0 },
             it_value: ns_to_timespec(deadline_ns),
@@ -199,8 +255,10 @@ impl Waiter {
             libc::timerfd_settime(self.timer.as_raw_fd(), libc::TFD_TIMER_ABSTIME, &spec, core::ptr::null_mut())
         };
         if rc != 0 {
+            self.armed_ns = 0;
             return Err(WaiterError::Wait { call: "timerfd_settime", errno: last_errno() });
         }
+        self.armed_ns = deadline_ns;
         Ok(())
     }
 
@@ -248,7 +306,8 @@ impl Waiter {
         }
     }
 
-    fn clear_timer(&self) {
+    fn clear_timer(&mut self) {
+        self.armed_ns = 0;
         let mut expirations: u64 = 0;
         // SAFETY: reads 8 bytes into a valid u64 from a non-blocking timerfd; EAGAIN is fine.
         unsafe {

@@ -202,3 +202,77 @@ fn wait_and_receive_do_not_allocate() {
     drop((waiter, inlet, outlet, node));
     support::assert_clean(&isolation);
 }
+
+/// The armed deadline survives an event: waiting again for the same deadline still ends at it (the timer is
+/// not re-armed, and not lost), and `disarm` leaves a later deadline-free wait to the events alone.
+#[test]
+fn same_deadline_after_an_event_still_ends_at_the_deadline() {
+    let isolation = support::isolation("rearm");
+    let names = isolation.service_names();
+    let node = create_node(&isolation.config(), "rearm").unwrap();
+    let notifier = create_notifier(&node, &names.state().event).unwrap();
+    let mut waiter = Waiter::new(&StopSignal::new().unwrap()).unwrap();
+    waiter.attach(create_listener(&node, &names.state().event).unwrap()).unwrap();
+
+    let deadline = monotonic_ns() + 20 * NS_PER_MS;
+    notifier.notify().unwrap();
+    assert!(matches!(waiter.wait_until(deadline).unwrap(), Woken::Event(_)));
+    assert_eq!(waiter.wait_until(deadline).unwrap(), Woken::Deadline);
+    assert!(monotonic_ns() >= deadline);
+    // Expired and read: the same deadline again is in the past and returns at once.
+    assert_eq!(waiter.wait_until(deadline).unwrap(), Woken::Deadline);
+
+    // Disarmed before it passes, a deadline does not wake a later `wait`; an event does.
+    let soon = monotonic_ns() + 3 * NS_PER_MS;
+    notifier.notify().unwrap();
+    assert!(matches!(waiter.wait_until(soon).unwrap(), Woken::Event(_)));
+    waiter.disarm().unwrap();
+    let sender = {
+        let (config, spec) = (isolation.config(), names.state().event);
+        thread::spawn(move || {
+            let node = create_node(&config, "late-notifier").unwrap();
+            let notifier = create_notifier(&node, &spec).unwrap();
+            sleep_until_ns(soon + 10 * NS_PER_MS);
+            notifier.notify().unwrap();
+        })
+    };
+    assert!(matches!(waiter.wait().unwrap(), Woken::Event(_)));
+    assert!(monotonic_ns() >= soon + 10 * NS_PER_MS, "woke before the notification");
+    sender.join().unwrap();
+
+    drop((waiter, notifier, node));
+    support::assert_clean(&isolation);
+}
+
+/// `sleep_until` ends at its deadline whatever the listeners receive meanwhile, keeps their notifications
+/// for the next wait, and ends at once on a stop.
+#[test]
+fn sleep_until_ignores_events_and_keeps_them() {
+    let isolation = support::isolation("sleep");
+    let names = isolation.service_names();
+    let node = create_node(&isolation.config(), "sleeper").unwrap();
+    let notifier = create_notifier(&node, &names.state().event).unwrap();
+    let stop = StopSignal::new().unwrap();
+    let mut waiter = Waiter::new(&stop).unwrap();
+    let id = waiter.attach(create_listener(&node, &names.state().event).unwrap()).unwrap();
+
+    // A deadline still armed from a wait is moved by the sleep.
+    notifier.notify().unwrap();
+    assert!(matches!(waiter.wait_until(monotonic_ns() + NS_PER_MS).unwrap(), Woken::Event(_)));
+    notifier.notify().unwrap();
+    let deadline = monotonic_ns() + 5 * NS_PER_MS;
+    assert_eq!(waiter.sleep_until(deadline).unwrap(), Woken::Deadline);
+    assert!(monotonic_ns() >= deadline);
+    let Woken::Event(ready) = waiter.wait_until(monotonic_ns() + NS_PER_S).unwrap() else { panic!("no event") };
+    assert!(ready.contains(id), "the notification sent during the sleep was lost");
+    // A deadline in the past returns at once.
+    assert_eq!(waiter.sleep_until(monotonic_ns() - NS_PER_MS).unwrap(), Woken::Deadline);
+
+    stop.request_stop();
+    let started = monotonic_ns();
+    assert_eq!(waiter.sleep_until(started + 5 * NS_PER_S).unwrap(), Woken::Stop);
+    assert!(monotonic_ns() - started < NS_PER_S);
+
+    drop((waiter, notifier, node));
+    support::assert_clean(&isolation);
+}

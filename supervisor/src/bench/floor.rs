@@ -6,7 +6,8 @@
 use std::io::Write;
 
 use stack_rt::{
-    apply_rt, monotonic_ns, set_normal_scheduling, sleep_until_ns, RtReport, RtRequest, StopSignal, NS_PER_MS,
+    apply_rt, monotonic_ns, set_normal_scheduling, sleep_until_ns, spin_until_ns, RtReport, RtRequest, StopSignal,
+    NS_PER_MS,
 };
 
 /// How the floor thread runs.
@@ -19,8 +20,8 @@ pub struct FloorSpec {
     pub zero_dma_latency: bool,
     pub duration_ns: u64,
     pub period_ns: u64,
-    /// Arm a timer this long before each tick that wakes nobody (an unread timerfd): the core then comes out
-    /// of idle shortly before the tick, as it does in the stack, whose processes leave deadline timers armed.
+    /// Sleep until this long before each tick, then spin to it: the plant's strategy
+    /// (`stack.plant_pre_wake_us`). The lateness is still taken against the tick.
     pub pre_wake_ns: Option<u64>,
 }
 
@@ -44,33 +45,6 @@ pub fn hold_zero_dma_latency() -> std::io::Result<std::fs::File> {
     Ok(file)
 }
 
-/// A timerfd that is armed and never read: its expiry is an interrupt on the core, nothing more.
-struct PreWake(std::os::fd::OwnedFd);
-
-impl PreWake {
-    fn new() -> Option<PreWake> {
-        use std::os::fd::FromRawFd;
-        // SAFETY: plain syscall; the descriptor is owned from here on.
-        let fd = unsafe { libc::timerfd_create(libc::CLOCK_MONOTONIC, libc::TFD_NONBLOCK | libc::TFD_CLOEXEC) };
-        // SAFETY: `fd` is a fresh, open descriptor.
-        (fd >= 0).then(|| PreWake(unsafe { std::os::fd::OwnedFd::from_raw_fd(fd) }))
-    }
-
-    /// Arms the timer at the absolute CLOCK_MONOTONIC time `at_ns`.
-    fn arm(&self, at_ns: u64) {
-        use std::os::fd::AsRawFd;
-        let spec = libc::itimerspec {
-            it_interval: libc::timespec { tv_sec: 0, tv_nsec: 0 },
-            it_value: libc::timespec {
-                tv_sec: (at_ns / 1_000_000_000) as libc::time_t,
-                tv_nsec: (at_ns % 1_000_000_000) as libc::c_long,
-            },
-        };
-        // SAFETY: a valid timerfd and itimerspec; the old value is not requested.
-        unsafe { libc::timerfd_settime(self.0.as_raw_fd(), libc::TFD_TIMER_ABSTIME, &spec, std::ptr::null_mut()) };
-    }
-}
-
 /// Measures the floor on a fresh thread (so that pinning and SCHED_FIFO stay with it). The loop allocates
 /// nothing: the samples are preallocated for the whole duration.
 pub fn measure_floor(spec: &FloorSpec, stop: &StopSignal) -> Result<FloorRun, String> {
@@ -92,14 +66,17 @@ pub fn measure_floor(spec: &FloorSpec, stop: &StopSignal) -> Result<FloorRun, St
                 fifo_priority: spec.fifo_priority,
                 lock_memory: spec.lock_memory,
             });
-            let pre_wake = spec.pre_wake_ns.and_then(|pre| PreWake::new().map(|timer| (timer, pre)));
+            let pre_wake_ns = spec.pre_wake_ns.unwrap_or(0);
             let mut skipped_periods = 0u64;
             // The grid starts on a whole millisecond a little ahead, so the first wake-up is a real sleep.
             let start = (monotonic_ns() / NS_PER_MS + 10) * NS_PER_MS;
             let end = start + spec.duration_ns;
             let mut next = start;
             while next < end && !stop.is_stop_requested() {
-                sleep_until_ns(next);
+                sleep_until_ns(next.saturating_sub(pre_wake_ns));
+                if pre_wake_ns > 0 {
+                    spin_until_ns(next);
+                }
                 let now = monotonic_ns();
                 if samples.len() < samples.capacity() {
                     samples.push((next, now.saturating_sub(next)));
@@ -110,9 +87,6 @@ pub fn measure_floor(spec: &FloorSpec, stop: &StopSignal) -> Result<FloorRun, St
                         skipped_periods += 1;
                     }
                     next += period_ns;
-                }
-                if let Some((timer, pre)) = &pre_wake {
-                    timer.arm(next.saturating_sub(*pre));
                 }
             }
             let _ = set_normal_scheduling();
@@ -145,6 +119,8 @@ mod tests {
             assert_eq!(run.samples.len() as u64 + run.skipped_periods, 50);
             assert!(run.samples.windows(2).all(|w| w[1].0 > w[0].0 && (w[1].0 - w[0].0) % NS_PER_MS == 0));
             assert!(run.rt.pinned.is_none() && run.rt.fifo.is_none());
+            // A pre-woken wake-up spins to the tick: never early.
+            assert!(run.samples.iter().all(|&(tick, _)| tick % NS_PER_MS == 0));
         }
     }
 }

@@ -31,7 +31,7 @@ use std::time::SystemTime;
 use clap::Args;
 use control_core::scenario::Scenario;
 use hdrhistogram::Histogram;
-use stack_rt::{monotonic_ns, RtRequest, StopSignal, NS_PER_MS, NS_PER_S};
+use stack_rt::{monotonic_ns, RtRequest, StopSignal, NS_PER_MS, NS_PER_S, NS_PER_US};
 
 use crate::latency::{self, HistId, LatencySet};
 use crate::stack::gate::StackRun;
@@ -42,6 +42,8 @@ use pingpong::{PeerLauncher, PingPongMode, PingPongRun, PingPongSpec, Until};
 
 /// Histogram of the floor thread's lateness in `bench.hlog`.
 pub const FLOOR_THREAD: &str = "floor_thread";
+/// Histogram of the floor thread's lateness with the plant's pre-wake spin in `bench.hlog`.
+pub const FLOOR_PRE_WAKE: &str = "floor_thread_pre_wake";
 /// Histogram of cyclictest's lateness in `bench.hlog`.
 pub const FLOOR_CYCLICTEST: &str = "floor_cyclictest";
 /// Histogram of the event ping-pong's round trips in `bench.hlog`.
@@ -49,7 +51,8 @@ pub const EVENT_ROUND_TRIP: &str = "iox2_event_round_trip";
 /// Histogram of the busy-poll ping-pong's round trips in `bench.hlog`.
 pub const BUSY_POLL_ROUND_TRIP: &str = "iox2_busy_poll_round_trip";
 /// The histograms of `bench.hlog`, in log order.
-const BENCH_HISTOGRAMS: &[&str] = &[FLOOR_THREAD, FLOOR_CYCLICTEST, EVENT_ROUND_TRIP, BUSY_POLL_ROUND_TRIP];
+const BENCH_HISTOGRAMS: &[&str] =
+    &[FLOOR_THREAD, FLOOR_PRE_WAKE, FLOOR_CYCLICTEST, EVENT_ROUND_TRIP, BUSY_POLL_ROUND_TRIP];
 
 /// The stack's hop histograms, with their table labels.
 const HOPS: &[(&str, &str)] = &[
@@ -131,6 +134,16 @@ impl IntervalLog {
             self.close_at(at_ns);
         }
         self.set.record(id, value_ns);
+    }
+
+    /// Logs a phase's timed samples `(at_ns, value_ns)`, kept in memory while it ran, in one-second intervals
+    /// from `phase_start_ns` to now.
+    pub fn record_phase(&mut self, id: HistId, phase_start_ns: u64, samples: &[(u64, u64)]) {
+        self.close_at(phase_start_ns);
+        for &(at_ns, value_ns) in samples {
+            self.record(id, at_ns, value_ns);
+        }
+        self.close_at(monotonic_ns());
     }
 
     /// Closes the last interval and writes the log.
@@ -296,7 +309,7 @@ pub fn bench_command(args: &BenchArgs) -> Result<(), String> {
     let started_utc = utc_now_text();
     let load_start = load_average();
     let n_variants = if args.variants {
-        variants::floor_variants().len()
+        variants::floor_variants(plan.scenario.file.stack.plant_pre_wake_us * NS_PER_US).len()
             + variants::stack_variants(&plan.scenario.file.stack, &machine.usable_cores).0.len()
     } else {
         0
@@ -379,16 +392,27 @@ fn measure(
     let phase_start = monotonic_ns();
     let floor_run = floor::measure_floor(&floor_spec, stop)?;
     contention.push(("floor (thread)", meter.stop()));
-    let floor_id = id(&log, FLOOR_THREAD)?;
-    log.close_at(phase_start);
-    for &(at_ns, lateness_ns) in &floor_run.samples {
-        log.record(floor_id, at_ns, lateness_ns);
-    }
-    log.close_at(monotonic_ns());
+    log.record_phase(id(&log, FLOOR_THREAD)?, phase_start, &floor_run.samples);
     notes.extend(floor_run.rt.denials().map(|d| format!("floor thread: {d}")));
     notes.extend(floor_run.dma_latency_error.iter().map(|e| format!("floor thread: {e}")));
     check_stop(stop)?;
     settle();
+
+    // 1a'. The same thread with the plant's pre-wake spin: the floor of the plant's own way of waking.
+    let pre_wake_ns = stack.plant_pre_wake_us * NS_PER_US;
+    if pre_wake_ns > 0 {
+        eprintln!(
+            "bench: [1/5] floor (thread, pre-wake spin {} us): {} s, as the plant wakes",
+            stack.plant_pre_wake_us, plan.duration_s
+        );
+        let meter = Meter::start();
+        let phase_start = monotonic_ns();
+        let run = floor::measure_floor(&floor::FloorSpec { pre_wake_ns: Some(pre_wake_ns), ..floor_spec }, stop)?;
+        contention.push(("floor (thread, pre-wake spin)", meter.stop()));
+        log.record_phase(id(&log, FLOOR_PRE_WAKE)?, phase_start, &run.samples);
+        check_stop(stop)?;
+        settle();
+    }
 
     // 1b. cyclictest, when installed.
     let cyclictest_outcome = match cyclictest::find() {
@@ -487,12 +511,7 @@ fn measure(
         pingpong::run_pingpong(&event_spec, launcher, stop, &mut sink)
     };
     contention.push(("iceoryx2 event ping-pong", meter.stop()));
-    let event_id = id(&log, EVENT_ROUND_TRIP)?;
-    log.close_at(phase_start);
-    for &(at_ns, round_trip_ns) in &event_samples {
-        log.record(event_id, at_ns, round_trip_ns);
-    }
-    log.close_at(monotonic_ns());
+    log.record_phase(id(&log, EVENT_ROUND_TRIP)?, phase_start, &event_samples);
     check_stop(stop)?;
     settle();
 

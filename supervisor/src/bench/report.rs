@@ -9,7 +9,7 @@ use super::machine::{load_average_text, Contention, Machine};
 use super::pingpong::{PingPongRun, PingPongSpec};
 use super::{
     cyclictest, targets, variants, CyclictestOutcome, Measured, Plan, BUSY_POLL_ROUND_TRIP, EVENT_ROUND_TRIP,
-    FLOOR_CYCLICTEST, FLOOR_THREAD, HOPS,
+    FLOOR_CYCLICTEST, FLOOR_PRE_WAKE, FLOOR_THREAD, HOPS,
 };
 use crate::latency::{self, HistogramSource, Percentiles};
 
@@ -47,6 +47,17 @@ fn rows(m: &Measured) -> Vec<Row> {
     let bench = |name: &str| m.log.set.histogram(name).cloned().ok_or_else(|| format!("{name} missing"));
     let mut rows =
         vec![Row { label: "floor (thread)".into(), key: FLOOR_THREAD.into(), measured: bench(FLOOR_THREAD) }];
+    rows.push(Row {
+        label: "floor (thread, pre-wake spin)".into(),
+        key: FLOOR_PRE_WAKE.into(),
+        measured: bench(FLOOR_PRE_WAKE).and_then(|h| {
+            if h.is_empty() {
+                Err("not measured: stack.plant_pre_wake_us = 0".into())
+            } else {
+                Ok(h)
+            }
+        }),
+    });
     rows.push(Row {
         label: "floor (cyclictest)".into(),
         key: FLOOR_CYCLICTEST.into(),
@@ -130,6 +141,7 @@ pub(super) fn report(ctx: &Context<'_>, m: &Measured, notes: &mut Vec<String>) -
     };
     let cyclictest_percentiles =
         matches!(m.cyclictest, CyclictestOutcome::Ran { .. }).then(|| percentiles(FLOOR_CYCLICTEST));
+    let pre_wake_percentiles = Some(percentiles(FLOOR_PRE_WAKE)).filter(|p| p.count > 0);
     let (floor, lateness, e2e, round_trip) = (
         percentiles(FLOOR_THREAD),
         percentiles(&stack_key(latency::PLANT_TICK_LATENESS)),
@@ -139,6 +151,7 @@ pub(super) fn report(ctx: &Context<'_>, m: &Measured, notes: &mut Vec<String>) -
     let all_targets = targets::targets(&targets::TargetInputs {
         floor_thread: &floor,
         floor_cyclictest: cyclictest_percentiles.as_ref(),
+        floor_pre_wake: pre_wake_percentiles.as_ref(),
         plant_tick_lateness: &lateness,
         end_to_end: &e2e,
         event_round_trip: &round_trip,
@@ -375,7 +388,7 @@ fn write_plots(plan: &Plan, m: &Measured, rows: &[Row]) -> Vec<String> {
         (
             "floor_vs_stack.svg",
             "wake-up lateness on the 1 kHz grid: the floor and the stack's plant",
-            series(&[FLOOR_THREAD, FLOOR_CYCLICTEST, &lateness]),
+            series(&[FLOOR_THREAD, FLOOR_PRE_WAKE, FLOOR_CYCLICTEST, &lateness]),
         ),
         ("stack_hops.svg", "the stack's hops and end-to-end", series(&hops_and_e2e)),
     ];

@@ -98,6 +98,8 @@ impl fmt::Display for Target {
 pub struct TargetInputs<'a> {
     pub floor_thread: &'a Percentiles,
     pub floor_cyclictest: Option<&'a Percentiles>,
+    /// The floor thread waking the plant's way (pre-wake spin), when measured.
+    pub floor_pre_wake: Option<&'a Percentiles>,
     pub plant_tick_lateness: &'a Percentiles,
     pub end_to_end: &'a Percentiles,
     pub event_round_trip: &'a Percentiles,
@@ -136,13 +138,15 @@ pub fn targets(inputs: &TargetInputs<'_>) -> Vec<Target> {
             false,
         ),
     ];
-    if let Some(cyclictest) = inputs.floor_cyclictest {
-        for (rank, stack, floor) in [("p50", lateness.p50, cyclictest.p50), ("p99", lateness.p99, cyclictest.p99)] {
+    let references = [("cyclictest", inputs.floor_cyclictest), ("thread, pre-wake spin", inputs.floor_pre_wake)];
+    for (name, reference) in references {
+        let Some(reference) = reference else { continue };
+        for (rank, stack, floor) in [("p50", lateness.p50, reference.p50), ("p99", lateness.p99, reference.p99)] {
             out.push(Target::new(
-                format!("stack plant tick lateness {rank} / floor (cyclictest) {rank}"),
+                format!("stack plant tick lateness {rank} / floor ({name}) {rank}"),
                 stack,
                 floor,
-                (lateness.count, cyclictest.count),
+                (lateness.count, reference.count),
                 LATENESS_RATIO_TARGET,
                 true,
             ));
@@ -200,6 +204,7 @@ mod tests {
             let inputs = TargetInputs {
                 floor_thread: &floor,
                 floor_cyclictest: None,
+                floor_pre_wake: None,
                 plant_tick_lateness: lateness,
                 end_to_end: e2e,
                 event_round_trip: rtt,
@@ -216,6 +221,7 @@ mod tests {
         let inputs = TargetInputs {
             floor_thread: &floor,
             floor_cyclictest: None,
+            floor_pre_wake: None,
             plant_tick_lateness: &lateness,
             end_to_end: &e2e,
             event_round_trip: &rtt,
@@ -242,6 +248,7 @@ mod tests {
         let inputs = TargetInputs {
             floor_thread: &floor,
             floor_cyclictest: Some(&cyclictest),
+            floor_pre_wake: None,
             plant_tick_lateness: &lateness,
             end_to_end: &e2e,
             event_round_trip: &rtt,
@@ -253,6 +260,14 @@ mod tests {
         assert!(all[3]
             .to_string()
             .starts_with("info stack plant tick lateness p50 / floor (cyclictest) p50 = 44.0 us / 20.0 us = 2.20x"));
+        // The pre-wake floor adds two more reference lines, after cyclictest's.
+        let pre_wake = p(0.2, 90.0, 0.0, 5);
+        let with_pre_wake = targets(&TargetInputs { floor_pre_wake: Some(&pre_wake), ..inputs });
+        assert_eq!(with_pre_wake.len(), 7);
+        assert!(with_pre_wake[5..].iter().all(|t| t.informational));
+        assert!(with_pre_wake[6].to_string().starts_with(
+            "info stack plant tick lateness p99 / floor (thread, pre-wake spin) p99 = 88.0 us / 90.0 us = 0.98x"
+        ));
         let missing = Target::new("x".into(), 1.0, 0.0, (1, 0), 1.2, false);
         assert_eq!(
             (missing.verdict(), missing.to_string()),

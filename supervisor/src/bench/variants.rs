@@ -74,9 +74,6 @@ pub struct FloorVariant {
     pub pre_wake_ns: Option<u64>,
 }
 
-/// How long before each tick the pre-woken floor variant's timer fires.
-pub const PRE_WAKE_NS: u64 = 100 * stack_rt::NS_PER_US;
-
 fn sched_name(fifo: bool) -> &'static str {
     if fifo {
         "FIFO"
@@ -122,9 +119,9 @@ pub fn stack_variants(stack: &StackSection, usable_cores: &[usize]) -> (Vec<Stac
     (variants, notes)
 }
 
-/// The floor's variants: FIFO and OTHER, pinned to the stack's core and unpinned; and FIFO pinned with a timer
-/// 100 us before each tick (the stack's processes leave such timers armed: their deadlines).
-pub fn floor_variants() -> Vec<FloorVariant> {
+/// The floor's variants: FIFO and OTHER, pinned to the stack's core and unpinned; and FIFO pinned, sleeping to
+/// `pre_wake_ns` before each tick and spinning to it, as the plant does (`stack.plant_pre_wake_us`; left out at 0).
+pub fn floor_variants(pre_wake_ns: u64) -> Vec<FloorVariant> {
     let mut out = Vec::new();
     for fifo in [true, false] {
         for pinned in [true, false] {
@@ -139,16 +136,18 @@ pub fn floor_variants() -> Vec<FloorVariant> {
             });
         }
     }
-    out.insert(
-        1,
-        FloorVariant {
-            name: format!("FIFO, pinned, pre-woken {} us", PRE_WAKE_NS / stack_rt::NS_PER_US),
-            tag: "floor_fifo_pinned_prewoken".into(),
-            fifo: true,
-            pinned: true,
-            pre_wake_ns: Some(PRE_WAKE_NS),
-        },
-    );
+    if pre_wake_ns > 0 {
+        out.insert(
+            1,
+            FloorVariant {
+                name: format!("FIFO, pinned, pre-wake spin {} us", pre_wake_ns / stack_rt::NS_PER_US),
+                tag: "floor_fifo_pinned_prewoken".into(),
+                fifo: true,
+                pinned: true,
+                pre_wake_ns: Some(pre_wake_ns),
+            },
+        );
+    }
     out
 }
 
@@ -219,7 +218,7 @@ pub fn run_variants(ctx: &VariantContext<'_>, notes: &mut Vec<String>) -> Result
     let stack = &ctx.scenario.file.stack;
     let dir = ctx.out_dir.join("variants");
     std::fs::create_dir_all(&dir).map_err(|e| format!("creating {}: {e}", dir.display()))?;
-    let floors = floor_variants();
+    let floors = floor_variants(stack.plant_pre_wake_us * stack_rt::NS_PER_US);
     let (stacks, stack_notes) = stack_variants(stack, ctx.usable_cores);
     notes.extend(stack_notes);
     let total = floors.len() + stacks.len();
@@ -460,7 +459,7 @@ mod tests {
 
     #[test]
     fn floor_variants_have_unique_valid_tags() {
-        let variants = floor_variants();
+        let variants = floor_variants(150 * stack_rt::NS_PER_US);
         assert_eq!(variants.len(), 5);
         let tags: Vec<&str> = variants.iter().map(|v| v.tag.as_str()).collect();
         assert_eq!(
@@ -473,7 +472,8 @@ mod tests {
                 "floor_other_unpinned"
             ]
         );
-        assert_eq!(variants[1].pre_wake_ns, Some(PRE_WAKE_NS));
+        assert_eq!(variants[1].pre_wake_ns, Some(150 * stack_rt::NS_PER_US));
+        assert_eq!(floor_variants(0).len(), 4, "no pre-wake variant without a pre-wake");
         assert!(crate::latency::LatencySet::new(&tags, 0, std::time::SystemTime::now()).is_ok());
     }
 

@@ -84,6 +84,8 @@ pub struct LaunchPlan {
     pub common_args: Vec<String>,
     /// The core of each child, if pinned.
     pub cores: [Option<usize>; 3],
+    /// The SCHED_FIFO priority of each child, if requested.
+    pub priorities: [Option<i32>; 3],
     /// Restart policy.
     pub restart: bool,
     pub backoff_ms: u64,
@@ -111,6 +113,9 @@ impl LaunchPlan {
         command.args(&self.common_args).args(extra).arg("--parent-pid").arg(std::process::id().to_string());
         if let Some(core) = self.cores[child_index(kind)] {
             command.arg("--core").arg(core.to_string());
+        }
+        if let Some(priority) = self.priorities[child_index(kind)] {
+            command.arg("--fifo-priority").arg(priority.to_string());
         }
         if resume {
             command.arg("--resume");

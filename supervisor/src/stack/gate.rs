@@ -268,6 +268,23 @@ pub fn run_stack(options: &StackOptions, stop: &StopSignal) -> Result<StackRun, 
     Ok(run)
 }
 
+/// Hands a finished cycle to the recorder thread. Realtime never waits for it: a full ring drops the cycle
+/// (counted as `telemetry_overflow`). Lockstep has no deadline and must record every cycle: it waits for room,
+/// as a chain that outruns the recorder (over 30,000 cycles/s) would otherwise fill the ring.
+fn hand_to_recorder(ring: &mut rtrb::Producer<Pending>, done: Pending, realtime: bool) -> bool {
+    let mut item = done;
+    loop {
+        match ring.push(item) {
+            Ok(()) => return true,
+            Err(rtrb::PushError::Full(back)) if !realtime && !ring.is_abandoned() => {
+                item = back;
+                std::thread::sleep(Duration::from_micros(200));
+            }
+            Err(_) => return false,
+        }
+    }
+}
+
 #[allow(clippy::too_many_arguments)]
 fn drive(
     options: &StackOptions,
@@ -294,7 +311,6 @@ fn drive(
         options.mode.name().into(),
     ];
     if options.realtime_setup {
-        common_args.extend(["--fifo-priority".to_string(), stack.realtime_priority.to_string()]);
         if stack.lock_memory {
             common_args.push("--lock-memory".into());
         }
@@ -314,6 +330,7 @@ fn drive(
         } else {
             [None; 3]
         },
+        priorities: if options.realtime_setup { stack.child_priorities().map(Some) } else { [None; 3] },
         restart: options.restart && options.mode == Mode::Realtime,
         backoff_ms: scenario.file.policy.restart_backoff_ms,
         max_restarts: scenario.file.policy.max_restarts,
@@ -505,6 +522,7 @@ fn gate_loop(
     let mut last_state_ns = monotonic_ns();
     let silence_limit_ns = if realtime { 3_000 * NS_PER_MS } else { 30_000 * NS_PER_MS };
     let mut finished = false;
+    let mut state_wait_deadline = 0u64;
 
     while !finished {
         // 1. The next plant state (the only unbounded wait; it still wakes every few ms to tend restarts).
@@ -525,7 +543,11 @@ fn gate_loop(
             if now.saturating_sub(last_state_ns) > silence_limit_ns && !shared.dead[0].load(Ordering::Acquire) {
                 return Err(format!("no plant state for {} ms", silence_limit_ns / NS_PER_MS));
             }
-            match ports.waiter.wait_until(now + 2 * NS_PER_MS).map_err(|e| format!("wait: {e:?}"))? {
+            // A coarse deadline, kept while it is at least 1 ms away: moving the timer every cycle costs time.
+            if state_wait_deadline < now + NS_PER_MS {
+                state_wait_deadline = now + 2 * NS_PER_MS;
+            }
+            match ports.waiter.wait_until(state_wait_deadline).map_err(|e| format!("wait: {e:?}"))? {
                 Woken::Stop => break None,
                 Woken::Event(_) | Woken::Deadline => {}
             }
@@ -556,7 +578,7 @@ fn gate_loop(
                 }
             }
             recorded_or_dropped += 1;
-            if to_recorder.push(done).is_err() {
+            if !hand_to_recorder(&mut to_recorder, done, realtime) {
                 ring_overflow += 1;
             }
         }
@@ -700,7 +722,7 @@ fn gate_loop(
     }
     if let Some(done) = pending.take() {
         recorded_or_dropped += 1;
-        if to_recorder.push(done).is_err() {
+        if !hand_to_recorder(&mut to_recorder, done, realtime) {
             ring_overflow += 1;
         }
     }
