@@ -104,8 +104,10 @@ fn run(ctx: &ChildContext, start_ns: Option<u64>) -> Result<(), String> {
         if realtime {
             // Sleep to shortly before the tick, then spin to it: a vCPU woken from a long halt takes 40-100 us
             // to run again, one that is already running does not.
+            // The watchdog deadline of this cycle is armed before the sleep, not after the publish.
             let wake_ns = tick_ns.saturating_sub(pre_wake_ns);
-            if ports.waiter.sleep_until(wake_ns).map_err(|e| format!("sleep: {e}"))? == Woken::Stop {
+            let woken = ports.waiter.sleep_until(wake_ns, Some(tick_ns + watchdog_ns));
+            if woken.map_err(|e| format!("sleep: {e}"))? == Woken::Stop {
                 return Ok(());
             }
             spin_until_ns(tick_ns);

@@ -96,6 +96,8 @@ impl std::error::Error for WaiterError {}
 pub struct Waiter {
     epoll: OwnedFd,
     timer: OwnedFd,
+    /// The timer of [`Waiter::sleep_until`], outside the epoll set.
+    sleep_timer: OwnedFd,
     stop: StopSignal,
     listeners: Vec<IpcListener>,
     events: [libc::epoll_event; MAX_LISTENERS + 2],
@@ -140,11 +142,20 @@ impl Waiter {
         }
         // SAFETY: fresh descriptor, owned from here on.
         let timer = unsafe { OwnedFd::from_raw_fd(timer) };
+        // SAFETY: see above.
+        let sleep_timer =
+            unsafe { libc::timerfd_create(libc::CLOCK_MONOTONIC, libc::TFD_NONBLOCK | libc::TFD_CLOEXEC) };
+        if sleep_timer < 0 {
+            return Err(WaiterError::Setup { call: "timerfd_create", errno: last_errno() });
+        }
+        // SAFETY: fresh descriptor, owned from here on.
+        let sleep_timer = unsafe { OwnedFd::from_raw_fd(sleep_timer) };
         epoll_add(epoll.as_raw_fd(), timer.as_raw_fd(), TOKEN_TIMER)?;
         epoll_add(epoll.as_raw_fd(), stop.as_raw_fd(), TOKEN_STOP)?;
         Ok(Self {
             epoll,
             timer,
+            sleep_timer,
             stop: stop.clone(),
             listeners: Vec::with_capacity(MAX_LISTENERS),
             events: [libc::epoll_event { events: 0, u64: 0 }; MAX_LISTENERS + 2],
@@ -194,14 +205,21 @@ impl Waiter {
         self.wait_impl()
     }
 
-    /// Sleeps until the absolute CLOCK_MONOTONIC time `deadline_ns` or a stop request, whatever the
-    /// listeners receive meanwhile (their notifications stay pending for the next wait). It uses the
-    /// waiter's one timer: a deadline still armed from the last wait is moved, not left to expire
-    /// for nothing (one timer interrupt less per cycle than a separate `clock_nanosleep`).
-    pub fn sleep_until(&mut self, deadline_ns: u64) -> Result<Woken, WaiterError> {
-        self.arm_timer(deadline_ns.max(1))?;
+    /// Sleeps until the absolute CLOCK_MONOTONIC time `wake_ns` or a stop request, whatever the
+    /// listeners receive meanwhile (their notifications stay pending for the next wait).
+    ///
+    /// `next_deadline_ns` arms the deadline of the next [`Waiter::wait_until`] now, after the sleep's
+    /// own timer: a timer that is not the earliest on its core costs no reprogramming of the timer
+    /// hardware (on a VM, an exit to the hypervisor), and the wait after the wake-up, when time
+    /// counts, finds its deadline armed. A deadline still armed from the last wait is moved, not left
+    /// to expire for nothing.
+    pub fn sleep_until(&mut self, wake_ns: u64, next_deadline_ns: Option<u64>) -> Result<Woken, WaiterError> {
+        set_timerfd(&self.sleep_timer, wake_ns.max(1))?;
+        if let Some(deadline_ns) = next_deadline_ns {
+            self.arm_timer(deadline_ns.max(1))?;
+        }
         let mut fds = [
-            libc::pollfd { fd: self.timer.as_raw_fd(), events: libc::POLLIN, revents: 0 },
+            libc::pollfd { fd: self.sleep_timer.as_raw_fd(), events: libc::POLLIN, revents: 0 },
             libc::pollfd { fd: self.stop.as_raw_fd(), events: libc::POLLIN, revents: 0 },
         ];
         loop {
@@ -221,7 +239,7 @@ impl Waiter {
                 return Ok(Woken::Stop);
             }
             if fds[0].revents != 0 {
-                self.clear_timer();
+                read_expirations(&self.sleep_timer);
                 return Ok(Woken::Deadline);
             }
         }
@@ -245,21 +263,9 @@ impl Waiter {
     }
 
     fn set_timer(&mut self, deadline_ns: u64) -> Result<(), WaiterError> {
-        let spec = libc::itimerspec {
-            it_interval: libc::timespec { tv_sec: 0, tv_nsec: 0 },
-            it_value: ns_to_timespec(deadline_ns),
-        };
-        // SAFETY: valid timerfd and itimerspec; the old value is not requested. Setting the
-        // timer also resets a pending expiration count.
-        let rc = unsafe {
-            libc::timerfd_settime(self.timer.as_raw_fd(), libc::TFD_TIMER_ABSTIME, &spec, core::ptr::null_mut())
-        };
-        if rc != 0 {
-            self.armed_ns = 0;
-            return Err(WaiterError::Wait { call: "timerfd_settime", errno: last_errno() });
-        }
-        self.armed_ns = deadline_ns;
-        Ok(())
+        let armed = set_timerfd(&self.timer, deadline_ns);
+        self.armed_ns = if armed.is_ok() { deadline_ns } else { 0 };
+        armed
     }
 
     fn wait_impl(&mut self) -> Result<Woken, WaiterError> {
@@ -308,11 +314,31 @@ impl Waiter {
 
     fn clear_timer(&mut self) {
         self.armed_ns = 0;
-        let mut expirations: u64 = 0;
-        // SAFETY: reads 8 bytes into a valid u64 from a non-blocking timerfd; EAGAIN is fine.
-        unsafe {
-            libc::read(self.timer.as_raw_fd(), (&mut expirations as *mut u64).cast(), core::mem::size_of::<u64>());
-        }
+        read_expirations(&self.timer);
+    }
+}
+
+/// Arms `timer` for the absolute CLOCK_MONOTONIC time `deadline_ns` (0 disarms it).
+fn set_timerfd(timer: &OwnedFd, deadline_ns: u64) -> Result<(), WaiterError> {
+    let spec = libc::itimerspec {
+        it_interval: libc::timespec { tv_sec: 0, tv_nsec: 0 },
+        it_value: ns_to_timespec(deadline_ns),
+    };
+    // SAFETY: valid timerfd and itimerspec; the old value is not requested. Setting the timer also resets a
+    // pending expiration count.
+    let rc = unsafe { libc::timerfd_settime(timer.as_raw_fd(), libc::TFD_TIMER_ABSTIME, &spec, core::ptr::null_mut()) };
+    if rc != 0 {
+        return Err(WaiterError::Wait { call: "timerfd_settime", errno: last_errno() });
+    }
+    Ok(())
+}
+
+/// Reads (and so clears) the expirations of a non-blocking timerfd; none pending is fine.
+fn read_expirations(timer: &OwnedFd) {
+    let mut expirations: u64 = 0;
+    // SAFETY: reads 8 bytes into a valid u64 from a non-blocking timerfd; EAGAIN is fine.
+    unsafe {
+        libc::read(timer.as_raw_fd(), (&mut expirations as *mut u64).cast(), core::mem::size_of::<u64>());
     }
 }
 

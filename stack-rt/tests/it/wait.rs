@@ -261,16 +261,20 @@ fn sleep_until_ignores_events_and_keeps_them() {
     assert!(matches!(waiter.wait_until(monotonic_ns() + NS_PER_MS).unwrap(), Woken::Event(_)));
     notifier.notify().unwrap();
     let deadline = monotonic_ns() + 5 * NS_PER_MS;
-    assert_eq!(waiter.sleep_until(deadline).unwrap(), Woken::Deadline);
+    let next_deadline = deadline + 3 * NS_PER_MS;
+    assert_eq!(waiter.sleep_until(deadline, Some(next_deadline)).unwrap(), Woken::Deadline);
     assert!(monotonic_ns() >= deadline);
     let Woken::Event(ready) = waiter.wait_until(monotonic_ns() + NS_PER_S).unwrap() else { panic!("no event") };
     assert!(ready.contains(id), "the notification sent during the sleep was lost");
+    // The deadline armed with the sleep ends the next wait.
+    assert_eq!(waiter.wait_until(next_deadline).unwrap(), Woken::Deadline);
+    assert!(monotonic_ns() >= next_deadline);
     // A deadline in the past returns at once.
-    assert_eq!(waiter.sleep_until(monotonic_ns() - NS_PER_MS).unwrap(), Woken::Deadline);
+    assert_eq!(waiter.sleep_until(monotonic_ns() - NS_PER_MS, None).unwrap(), Woken::Deadline);
 
     stop.request_stop();
     let started = monotonic_ns();
-    assert_eq!(waiter.sleep_until(started + 5 * NS_PER_S).unwrap(), Woken::Stop);
+    assert_eq!(waiter.sleep_until(started + 5 * NS_PER_S, None).unwrap(), Woken::Stop);
     assert!(monotonic_ns() - started < NS_PER_S);
 
     drop((waiter, notifier, node));

@@ -57,10 +57,14 @@ pub struct StackCounters {
     pub lost_cycles: u64,
     /// Cycles whose u_k missed the gate's deadline (held or repeated), plus plant watchdog holds.
     pub deadline_misses: u64,
-    /// Of those, the ones not explained by a late wake-up of the plant itself.
+    /// Of those, the ones explained neither by a late wake-up of the plant nor by a stalled step.
     pub deadline_misses_stack: u64,
     /// Of those, the ones whose plant tick woke so late that the chain could not make the deadline.
     pub deadline_misses_plant_wakeup: u64,
+    /// Of those, the ones in which one process's step (receipt to publish, no blocking call in it) took at least
+    /// [`VM_STALL_NS`]: the vCPU was taken away in the middle of straight-line code (on this VM a busy loop sees
+    /// gaps of up to ~650 us that the guest does not account as steal).
+    pub deadline_misses_vm_stall: u64,
     pub hold_cycles: u64,
     pub hold_deadline: u64,
     pub hold_invalid: u64,
@@ -266,6 +270,45 @@ pub fn run_stack(options: &StackOptions, stop: &StopSignal) -> Result<StackRun, 
     run.wall_time_s = started.elapsed().as_secs_f64();
     run.prefix = isolation.file_prefix();
     Ok(run)
+}
+
+/// A step that takes this long was not running: see [`StackCounters::deadline_misses_vm_stall`]. A healthy step
+/// takes 5-40 us here (p50 to p99.9).
+pub const VM_STALL_NS: u64 = 200 * NS_PER_US;
+
+/// The longest straight-line step of a cycle: the plant from its tick to its publish (after any late wake-up),
+/// the observer and the controller from their last input to their publish. 0 where a stamp is missing.
+fn longest_step_ns(t: &CycleTiming) -> u64 {
+    let span = |from: u64, to: u64| if from != 0 && to != 0 { to.saturating_sub(from) } else { 0 };
+    let controller_input = t.controller_state_recv_ns.max(t.controller_estimate_recv_ns);
+    [
+        span(t.tick_ns + t.lateness_ns, t.state_sent_ns),
+        span(t.observer_state_recv_ns, t.estimate_sent_ns),
+        span(controller_input, t.command_sent_ns),
+    ]
+    .into_iter()
+    .max()
+    .unwrap_or(0)
+}
+
+/// Moves every queued command into `ring` (by seq) unless it is for a cycle before `current_seq`: those are
+/// late, counted, and the newest of them is returned (its stamps complete its cycle's record).
+fn drain_commands(
+    inlet: &mut Inlet<ControlCommand>,
+    ring: &mut [Option<(ControlCommand, u64)>; 8],
+    current_seq: u64,
+    counters: &mut StackCounters,
+) -> Result<Option<(ControlCommand, u64)>, String> {
+    let mut late = None;
+    while let Some(r) = inlet.receive().map_err(|e| format!("command topic: {e}"))? {
+        if r.value.header.seq >= current_seq {
+            ring[(r.value.header.seq % 8) as usize] = Some((r.value, r.recv_ns));
+        } else {
+            counters.late_commands += 1;
+            late = Some((r.value, r.recv_ns));
+        }
+    }
+    Ok(late)
 }
 
 /// Hands a finished cycle to the recorder thread. Realtime never waits for it: a full ring drops the cycle
@@ -518,6 +561,9 @@ fn gate_loop(
     let mut pending: Option<Pending> = None;
     let mut fault_sent = [false; MAX_INJECTIONS];
     let mut estimates: [Option<(Estimate, u64)>; 8] = [None; 8];
+    // Commands by seq: one can come before the gate reaches its cycle (the gate runs last, and after a slow
+    // cycle it is one state behind the controller).
+    let mut commands: [Option<(ControlCommand, u64)>; 8] = [None; 8];
     let mut expected_seq = 0u64;
     let mut last_state_ns = monotonic_ns();
     let silence_limit_ns = if realtime { 3_000 * NS_PER_MS } else { 30_000 * NS_PER_MS };
@@ -543,9 +589,9 @@ fn gate_loop(
             if now.saturating_sub(last_state_ns) > silence_limit_ns && !shared.dead[0].load(Ordering::Acquire) {
                 return Err(format!("no plant state for {} ms", silence_limit_ns / NS_PER_MS));
             }
-            // A coarse deadline, kept while it is at least 1 ms away: moving the timer every cycle costs time.
+            // A coarse deadline, moved only when less than 1 ms away: moving the timer every cycle costs time.
             if state_wait_deadline < now + NS_PER_MS {
-                state_wait_deadline = now + 2 * NS_PER_MS;
+                state_wait_deadline = now + 5 * NS_PER_MS;
             }
             match ports.waiter.wait_until(state_wait_deadline).map_err(|e| format!("wait: {e:?}"))? {
                 Woken::Stop => break None,
@@ -564,6 +610,16 @@ fn gate_loop(
         // Complete cycle k-1 with what the plant reports it applied over it.
         if let Some(done) = pending.take() {
             let mut done = done;
+            // Its command, if it missed the deadline but has come since: its stamps tell where the time went.
+            let late = drain_commands(&mut ports.command, &mut commands, seq, &mut counters)?;
+            if let Some((c, _)) = late.filter(|(c, _)| c.header.seq == done.record.seq) {
+                if done.timing.command_sent_ns == 0 {
+                    done.timing.controller_state_recv_ns = c.state_recv_ns;
+                    done.timing.controller_estimate_recv_ns = c.estimate_recv_ns;
+                    done.timing.command_sent_ns = c.header.sent_ns;
+                    done.timing.controller_compute_ns = c.compute_ns;
+                }
+            }
             if done.record.seq + 1 == seq {
                 let applied = Vector3::from(sample.applied_torque);
                 done.record.torque = applied;
@@ -593,15 +649,10 @@ fn gate_loop(
 
         // 2. The gate: u_k if it arrives by the deadline, is finite and within limits; hold otherwise.
         let deadline = if realtime { tick_ns + gate_budget_ns } else { u64::MAX };
-        let mut command: Option<(ControlCommand, u64)> = None;
+        let mut command: Option<(ControlCommand, u64)>;
         loop {
-            while let Some(r) = ports.command.receive().map_err(|e| format!("command topic: {e}"))? {
-                if r.value.header.seq == seq {
-                    command = Some((r.value, r.recv_ns));
-                } else {
-                    counters.late_commands += 1;
-                }
-            }
+            drain_commands(&mut ports.command, &mut commands, seq, &mut counters)?;
+            command = commands[(seq % 8) as usize].take().filter(|(c, _)| c.header.seq == seq);
             if command.is_some() {
                 break;
             }
@@ -739,6 +790,7 @@ fn gate_loop(
     counters.deadline_misses = c.deadline_misses;
     counters.deadline_misses_stack = c.deadline_misses_stack;
     counters.deadline_misses_plant_wakeup = c.deadline_misses_plant_wakeup;
+    counters.deadline_misses_vm_stall = c.deadline_misses_vm_stall;
     counters.telemetry_overflow = ring_overflow;
     // Cycles never received, never completed, or lost on the way to the recorder.
     counters.lost_cycles = scenario.cycles.saturating_sub(records.len() as u64);
@@ -886,6 +938,8 @@ fn finish_cycle(
         counters.deadline_misses += 1;
         if t.lateness_ns >= gate_budget_ns / 2 {
             counters.deadline_misses_plant_wakeup += 1;
+        } else if longest_step_ns(t) >= VM_STALL_NS {
+            counters.deadline_misses_vm_stall += 1;
         } else {
             counters.deadline_misses_stack += 1;
         }
@@ -987,4 +1041,85 @@ fn fault_episodes(
             }
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn command(run_id: u64, seq: u64) -> ControlCommand {
+        ControlCommand {
+            header: Header::new(run_id, seq, seq * NS_PER_MS),
+            torque: [0.0; 3],
+            flags: 0,
+            estimate_seq: seq,
+            state_recv_ns: seq * NS_PER_MS + 10_000,
+            estimate_recv_ns: seq * NS_PER_MS + 20_000,
+            compute_ns: 5_000,
+            upper_bound: [0.0; 3],
+            lower_bound: [0.0; 3],
+        }
+    }
+
+    /// A command that comes before the gate reaches its cycle waits for it; one for a closed cycle is late,
+    /// counted, and handed back for its record. (Dropping the early one made every slow cycle two misses.)
+    #[test]
+    fn commands_ahead_of_the_gate_are_kept_and_late_ones_counted() {
+        let isolation = Isolation::unique("gt").expect("isolation");
+        let root = std::path::PathBuf::from(format!("/tmp/iox2-{}", isolation.run_tag()));
+        let isolation = isolation.with_root_path(&root).expect("root");
+        let config = isolation.config();
+        let names = isolation.service_names();
+        let run_id = 7;
+        {
+            let node = create_node(&config, "gate-test").expect("node");
+            let outlet = Outlet::<ControlCommand>::create(&node, &names.command()).expect("outlet");
+            let mut inlet =
+                Inlet::<ControlCommand>::create(&node, &names.command(), SeqGate::new(run_id)).expect("inlet");
+            let mut ring: [Option<(ControlCommand, u64)>; 8] = [None; 8];
+            let mut counters = StackCounters::default();
+            for seq in [3, 4, 5, 6] {
+                outlet.publish(&command(run_id, seq)).expect("publish");
+            }
+            // The gate is at cycle 5: 3 and 4 are late (4 comes back), 5 and 6 wait in the ring.
+            let late = drain_commands(&mut inlet, &mut ring, 5, &mut counters).expect("drain");
+            assert_eq!(late.map(|(c, _)| c.header.seq), Some(4));
+            assert_eq!(counters.late_commands, 2);
+            assert_eq!(ring[5].map(|(c, _)| c.header.seq), Some(5));
+            assert_eq!(ring[6].map(|(c, _)| c.header.seq), Some(6));
+            assert!(drain_commands(&mut inlet, &mut ring, 6, &mut counters).expect("drain").is_none());
+            assert_eq!(counters.late_commands, 2);
+        }
+        let _ = stack_rt::cleanup_dead_nodes(&config);
+        stack_rt::remove_run_residue(&config).expect("no residue");
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    #[test]
+    fn the_longest_step_is_the_one_that_stalled() {
+        let tick = 1_000 * NS_PER_MS;
+        let healthy = CycleTiming {
+            tick_ns: tick,
+            lateness_ns: 100,
+            state_sent_ns: tick + 8_000,
+            observer_state_recv_ns: tick + 30_000,
+            estimate_sent_ns: tick + 40_000,
+            controller_state_recv_ns: tick + 50_000,
+            controller_estimate_recv_ns: tick + 60_000,
+            command_sent_ns: tick + 75_000,
+            ..CycleTiming::default()
+        };
+        assert_eq!(longest_step_ns(&healthy), 15_000);
+        let stalled = CycleTiming { command_sent_ns: tick + 460_000, ..healthy };
+        assert_eq!(longest_step_ns(&stalled), 400_000);
+        assert!(longest_step_ns(&stalled) >= VM_STALL_NS);
+        // The plant's step starts after its (late) wake-up; missing stamps count as nothing.
+        let late_wake = CycleTiming {
+            tick_ns: tick,
+            lateness_ns: 300_000,
+            state_sent_ns: tick + 310_000,
+            ..CycleTiming::default()
+        };
+        assert_eq!(longest_step_ns(&late_wake), 10_000);
+    }
 }

@@ -54,6 +54,8 @@ pub fn budget_counters(run: &StackRun) -> std::collections::BTreeMap<String, u64
         (latency::DEADLINE_MISSES_STACK, c.deadline_misses_stack),
         (latency::LOST_CYCLES, c.lost_cycles),
         ("deadline_misses", c.deadline_misses),
+        ("deadline_misses_plant_wakeup", c.deadline_misses_plant_wakeup),
+        ("deadline_misses_vm_stall", c.deadline_misses_vm_stall),
         ("hold_cycles", c.hold_cycles),
         ("non_finite_applied", c.non_finite_applied),
     ]
@@ -175,8 +177,8 @@ pub fn print_report(
     }
     let c = &run.counters;
     println!(
-        "cycles: lost {} | deadline misses {} (stack {}, late plant wake-up {}) | repeated last command {} | holds {} (deadline {}, invalid {}, latched {}, plant watchdog {}) | degraded {}",
-        c.lost_cycles, c.deadline_misses, c.deadline_misses_stack, c.deadline_misses_plant_wakeup, c.repeat_last, c.hold_cycles, c.hold_deadline, c.hold_invalid, c.hold_latched, c.hold_plant_watchdog, c.degraded_cycles
+        "cycles: lost {} | deadline misses {} (stack {}, late plant wake-up {}, stalled step {}) | repeated last command {} | holds {} (deadline {}, invalid {}, latched {}, plant watchdog {}) | degraded {}",
+        c.lost_cycles, c.deadline_misses, c.deadline_misses_stack, c.deadline_misses_plant_wakeup, c.deadline_misses_vm_stall, c.repeat_last, c.hold_cycles, c.hold_deadline, c.hold_invalid, c.hold_latched, c.hold_plant_watchdog, c.degraded_cycles
     );
     println!(
         "dropped samples: other run {} | stale {} | duplicate {} | invalid commands {} | late commands {} | restarts plant {} observer {} controller {}",
