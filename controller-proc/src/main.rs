@@ -85,7 +85,26 @@ fn run(ctx: &ChildContext) -> Result<(), String> {
     let mut values = [0.0f64; ipc_types::CHECKPOINT_CAPACITY];
     let mut pending_estimate: Option<(Estimate, u64)> = None;
     loop {
-        let Some(received) = state_in.receive_latest().map_err(|e| err("state topic", &e))? else {
+        let received = state_in.receive_latest().map_err(|e| err("state topic", &e))?;
+        if state_in.take_warmup() {
+            // The observer's warm-up estimate, if it came first, maps its segment here.
+            while let Some(r) = estimate_in.receive().map_err(|e| err("estimate topic", &e))? {
+                pending_estimate = Some((r.value, r.recv_ns));
+            }
+            let template = ControlCommand {
+                header: Header::warmup(),
+                torque: [0.0; 3],
+                flags: 0,
+                estimate_seq: 0,
+                state_recv_ns: 0,
+                estimate_recv_ns: 0,
+                compute_ns: 0,
+                upper_bound: [0.0; 3],
+                lower_bound: [0.0; 3],
+            };
+            command_out.publish_warmup(&template).map_err(|e| err("warm-up command", &e))?;
+        }
+        let Some(received) = received else {
             // Until the first state, poll every millisecond: a subscriber maps a new publisher's segment on its
             // first receive, and that should happen before cycle 0, not in it.
             let woken = if state_in.gate().last_seq().is_none() {

@@ -217,10 +217,25 @@ pub struct Header {
     pub sent_ns: u64,
 }
 
+/// The run id of warm-up samples. Before tick 0 the plant sends one warm-up state and every process answers on
+/// its outlets, so that each subscriber maps its publisher's data segment and each notifier connects to its
+/// listeners then, not in cycle 0 (in which those first-use calls cost several hundred us here). No run has this
+/// id; receivers drop warm-ups without counting them.
+pub const WARMUP_RUN_ID: u64 = 0;
+
 impl Header {
     /// A header for cycle `seq` of run `run_id`; `sent_ns` is filled in when sending.
     pub const fn new(run_id: u64, seq: u64, cycle_start_ns: u64) -> Self {
         Self { run_id, seq, cycle_start_ns, sent_ns: 0 }
+    }
+
+    /// The header of a warm-up sample ([`WARMUP_RUN_ID`]).
+    pub const fn warmup() -> Self {
+        Self::new(WARMUP_RUN_ID, 0, 0)
+    }
+
+    pub const fn is_warmup(&self) -> bool {
+        self.run_id == WARMUP_RUN_ID
     }
 }
 

@@ -78,7 +78,13 @@ fn run(ctx: &ChildContext) -> Result<(), String> {
     let mut values = [0.0f64; ipc_types::CHECKPOINT_CAPACITY];
     let dt = scenario.dt;
     loop {
-        let Some(received) = state_in.receive_latest().map_err(|e| err("state topic", &e))? else {
+        let received = state_in.receive_latest().map_err(|e| err("state topic", &e))?;
+        if state_in.take_warmup() {
+            let template =
+                Estimate { header: Header::warmup(), delta_hat: [0.0; 3], flags: 0, state_recv_ns: 0, compute_ns: 0 };
+            estimate_out.publish_warmup(&template).map_err(|e| err("warm-up estimate", &e))?;
+        }
+        let Some(received) = received else {
             // Until the first state, poll every millisecond: a subscriber maps a new publisher's segment on its
             // first receive, and that should happen before cycle 0, not in it.
             let woken = if state_in.gate().last_seq().is_none() {

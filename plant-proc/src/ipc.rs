@@ -2,7 +2,7 @@
 
 use ipc_types::{ActuatorCommand, Checkpoint, FaultCommand, PlantState, ProcessKind};
 use stack_rt::child::ChildContext;
-use stack_rt::{create_listener, Inlet, Outlet, SeqGate, Waiter};
+use stack_rt::{create_listener, monotonic_ns, Inlet, Outlet, SeqGate, Waiter, Woken};
 
 pub struct Ports {
     pub state: Outlet<PlantState>,
@@ -30,5 +30,29 @@ impl Ports {
         let listener = create_listener(node, &names.actuator().event).map_err(|e| err("actuator event", &e))?;
         waiter.attach(listener).map_err(|e| format!("waiter: {e:?}"))?;
         Ok(Self { state, checkpoint, actuator, fault, waiter, late_commands: 0 })
+    }
+}
+
+impl Ports {
+    /// Sends one warm-up state down the chain (`template` with a warm-up header) and waits, until `until_ns`,
+    /// for the gate's warm-up command: every path of a cycle has then been used once (segments mapped, notifiers
+    /// connected) before tick 0. Returns whether the answer came; a run goes on without it. `Ok(None)` on stop.
+    pub fn warm_up(&mut self, template: &PlantState, until_ns: u64) -> Result<Option<bool>, String> {
+        self.state.publish_warmup(template).map_err(|e| format!("warm-up state: {e}"))?;
+        let until = until_ns.max(monotonic_ns());
+        loop {
+            while self.actuator.receive().map_err(|e| format!("actuator: {e}"))?.is_some() {
+                // No command is due before the first state: one that comes is late by definition.
+                self.late_commands += 1;
+            }
+            if self.actuator.take_warmup() {
+                return Ok(Some(true));
+            }
+            match self.waiter.wait_until(until).map_err(|e| format!("wait: {e:?}"))? {
+                Woken::Event(_) => {}
+                Woken::Deadline => return Ok(Some(false)),
+                Woken::Stop => return Ok(None),
+            }
+        }
     }
 }

@@ -32,6 +32,9 @@ struct Args {
 /// over it (3), its source code (1).
 const CHECKPOINT_LEN: usize = 13;
 
+/// How long before tick 0 the warm-up state goes out.
+const WARMUP_LEAD_NS: u64 = 3_000_000;
+
 /// The plant's state between cycles.
 struct PlantLoop {
     seq: u64,
@@ -93,10 +96,39 @@ fn run(ctx: &ChildContext, start_ns: Option<u64>) -> Result<(), String> {
     let pre_wake_ns = scenario.file.stack.plant_pre_wake_us * NS_PER_US;
     // The grid: tick k at grid_origin + k period. A resumed plant puts its next seq on the next tick from now.
     let first_tick = start_ns.unwrap_or_else(|| monotonic_ns() + 20 * 1_000_000);
+    let realtime = ctx.args.mode == Mode::Realtime;
+    let template = PlantState {
+        header: Header::warmup(),
+        position: plant.state.position.into(),
+        velocity: plant.state.velocity.into(),
+        applied_torque: [0.0; 3],
+        applied_source: looped.source.code(),
+        flags: state_flags::SIMULATED,
+        sim_time: 0.0,
+        true_uncertainty: [0.0; 3],
+        tick_lateness_ns: 0,
+        command_recv_ns: 0,
+        command_seq: 0,
+    };
+    // The warm-up goes through the chain shortly before tick 0, when it also brings the caches back; its answer
+    // is awaited until the pre-wake sleep of tick 0 is due.
+    let warm_up_until = if realtime {
+        let woken = ports.waiter.sleep_until(first_tick.saturating_sub(WARMUP_LEAD_NS), None);
+        if woken.map_err(|e| format!("sleep: {e}"))? == Woken::Stop {
+            return Ok(());
+        }
+        first_tick.saturating_sub(pre_wake_ns + 500 * NS_PER_US)
+    } else {
+        monotonic_ns() + 20 * 1_000_000
+    };
+    match ports.warm_up(&template, warm_up_until)? {
+        None => return Ok(()),
+        Some(false) => eprintln!("plant-proc: note: no answer to the warm-up state in time; cycle 0 may be slow"),
+        Some(true) => {}
+    }
     let mut grid_origin = first_tick.saturating_sub(looped.seq * period_ns);
     let mut slipped_ticks = 0u64;
     let mut watchdog_streak = 0u32;
-    let realtime = ctx.args.mode == Mode::Realtime;
     let mut faults = FaultSchedule::default();
     let mut checkpoint_values = [0.0f64; CHECKPOINT_LEN];
     loop {

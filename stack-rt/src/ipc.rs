@@ -406,6 +406,15 @@ impl<T: WirePayload> Outlet<T> {
         Ok(sent_ns)
     }
 
+    /// Sends `template` as a warm-up sample (its header replaced by [`ipc_types::Header::warmup`]): every
+    /// subscriber maps this publisher's segment and the notifier connects to its listeners now, not in the
+    /// first real cycle. Receivers drop it uncounted and see it in [`Inlet::take_warmup`].
+    pub fn publish_warmup(&self, template: &T) -> Result<u64, PublishError> {
+        let mut value = *template;
+        *value.header_mut() = ipc_types::Header::warmup();
+        self.publish(&value)
+    }
+
     /// Connects subscribers that appeared since the last send and hands them the history.
     /// A publisher that waits a long time between sends (lockstep, startup) should call this
     /// on every wake-up, or late subscribers get nothing until the next send.
@@ -439,11 +448,18 @@ pub struct Received<T> {
 pub struct Inlet<T: WirePayload> {
     subscriber: IpcSubscriber<T>,
     gate: SeqGate,
+    /// A warm-up sample was dropped since the last [`Inlet::take_warmup`].
+    warmup_pending: bool,
 }
 
 impl<T: WirePayload> Inlet<T> {
     pub fn create(node: &IpcNode, spec: &TopicSpec<T>, gate: SeqGate) -> Result<Self, PortCreateError> {
-        Ok(Self { subscriber: create_subscriber(node, spec)?, gate })
+        Ok(Self { subscriber: create_subscriber(node, spec)?, gate, warmup_pending: false })
+    }
+
+    /// Whether a warm-up sample ([`ipc_types::WARMUP_RUN_ID`]) was received (and dropped) since the last call.
+    pub fn take_warmup(&mut self) -> bool {
+        std::mem::take(&mut self.warmup_pending)
     }
 
     /// The oldest queued sample that passes the gate, or `None` when none is queued.
@@ -452,8 +468,10 @@ impl<T: WirePayload> Inlet<T> {
             let recv_ns = monotonic_ns();
             let value = *sample.payload();
             drop(sample);
-            if let SeqVerdict::Accept { missed } = self.gate.check(value.header()) {
-                return Ok(Some(Received { value, recv_ns, missed }));
+            match self.gate.check(value.header()) {
+                SeqVerdict::Accept { missed } => return Ok(Some(Received { value, recv_ns, missed })),
+                SeqVerdict::WarmUp => self.warmup_pending = true,
+                SeqVerdict::OtherRun | SeqVerdict::Stale | SeqVerdict::Duplicate => {}
             }
         }
         Ok(None)

@@ -9,6 +9,8 @@ pub enum SeqVerdict {
     Accept { missed: u64 },
     /// Belongs to another run.
     OtherRun,
+    /// A warm-up sample ([`ipc_types::WARMUP_RUN_ID`]): dropped, counted apart.
+    WarmUp,
     /// Older than the last accepted seq (or than the first seq the gate expects).
     Stale,
     /// Same seq as the last accepted one.
@@ -24,6 +26,7 @@ pub struct SeqCounts {
     pub other_run: u64,
     pub stale: u64,
     pub duplicate: u64,
+    pub warmup: u64,
 }
 
 /// Accepts only samples of one run with strictly increasing seq, and counts what it drops.
@@ -49,13 +52,15 @@ impl SeqGate {
             run_id,
             next_min_seq: first_seq,
             last_seq: None,
-            counts: SeqCounts { accepted: 0, missed: 0, other_run: 0, stale: 0, duplicate: 0 },
+            counts: SeqCounts { accepted: 0, missed: 0, other_run: 0, stale: 0, duplicate: 0, warmup: 0 },
         }
     }
 
     /// Classifies `header`, and on `Accept` remembers its seq.
     pub fn check(&mut self, header: &Header) -> SeqVerdict {
-        let verdict = if header.run_id != self.run_id {
+        let verdict = if header.is_warmup() {
+            SeqVerdict::WarmUp
+        } else if header.run_id != self.run_id {
             SeqVerdict::OtherRun
         } else if self.last_seq == Some(header.seq) {
             SeqVerdict::Duplicate
@@ -76,6 +81,7 @@ impl SeqGate {
                 self.next_min_seq = header.seq.saturating_add(1);
             }
             SeqVerdict::OtherRun => self.counts.other_run += 1,
+            SeqVerdict::WarmUp => self.counts.warmup += 1,
             SeqVerdict::Stale => self.counts.stale += 1,
             SeqVerdict::Duplicate => self.counts.duplicate += 1,
         }
@@ -116,12 +122,17 @@ mod tests {
             (header(7, 14), SeqVerdict::Accept { missed: 2 }),
             (header(7, 13), SeqVerdict::Stale),
             (header(7, 15), SeqVerdict::Accept { missed: 0 }),
+            (Header::warmup(), SeqVerdict::WarmUp),
+            (header(7, 16), SeqVerdict::Accept { missed: 0 }),
         ];
         for (i, (header, expected)) in cases.iter().enumerate() {
             assert_eq!(gate.check(header), *expected, "case {i}");
         }
-        assert_eq!(gate.counts(), SeqCounts { accepted: 4, missed: 2, other_run: 1, stale: 2, duplicate: 1 });
-        assert_eq!(gate.last_seq(), Some(15));
+        assert_eq!(
+            gate.counts(),
+            SeqCounts { accepted: 5, missed: 2, other_run: 1, stale: 2, duplicate: 1, warmup: 1 }
+        );
+        assert_eq!(gate.last_seq(), Some(16));
     }
 
     #[test]

@@ -100,7 +100,14 @@ fn two_threads_ping_pong_through_outlet_inlet_and_waiter() {
     assert_eq!(seqs, (0..N_CYCLES).collect::<Vec<_>>());
     assert_eq!(
         counts,
-        SeqCounts { accepted: N_CYCLES, missed: 0, other_run: N_CYCLES - 1, stale: 0, duplicate: N_CYCLES - 1 }
+        SeqCounts {
+            accepted: N_CYCLES,
+            missed: 0,
+            other_run: N_CYCLES - 1,
+            stale: 0,
+            duplicate: N_CYCLES - 1,
+            warmup: 0
+        }
     );
     drop((waiter, estimates, states, node));
     support::assert_clean(&isolation);
@@ -258,5 +265,31 @@ fn supervisor_relay_hands_the_last_checkpoint_to_a_restarted_process() {
     assert_eq!(checkpoints.receive().unwrap().map(|r| r.value.header.seq), Some(6));
 
     drop((outlet, resume, second_life, restore, checkpoints, supervisor));
+    support::assert_clean(&isolation);
+}
+
+/// A warm-up sample wakes the listener, is dropped by the inlet without counting as another run's, is reported
+/// once by `take_warmup`, and leaves the real seqs as they were.
+#[test]
+fn warm_up_samples_are_dropped_uncounted_and_reported_once() {
+    let isolation = support::isolation("warmup");
+    let names = isolation.service_names();
+    let node = create_node(&isolation.config(), "warmup").unwrap();
+    let outlet = Outlet::<PlantState>::create(&node, &names.state()).unwrap();
+    let mut inlet = Inlet::<PlantState>::create(&node, &names.state(), SeqGate::new(RUN_ID)).unwrap();
+    let mut waiter = Waiter::new(&StopSignal::new().unwrap()).unwrap();
+    waiter.attach(create_listener(&node, &names.state().event).unwrap()).unwrap();
+
+    outlet.publish_warmup(&state(RUN_ID, 5)).unwrap();
+    assert!(matches!(waiter.wait_until(monotonic_ns() + NS_PER_S).unwrap(), Woken::Event(_)));
+    assert!(inlet.receive().unwrap().is_none());
+    assert!(inlet.take_warmup());
+    assert!(!inlet.take_warmup(), "reported twice");
+    outlet.publish(&state(RUN_ID, 0)).unwrap();
+    assert_eq!(inlet.receive().unwrap().map(|r| r.value.header.seq), Some(0));
+    let counts = inlet.gate().counts();
+    assert_eq!((counts.warmup, counts.other_run, counts.accepted), (1, 0, 1));
+
+    drop((waiter, inlet, outlet, node));
     support::assert_clean(&isolation);
 }

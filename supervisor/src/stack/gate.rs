@@ -474,11 +474,15 @@ fn launch(
         slots[child_index(kind)] = Some(plan.spawn(kind, false, &[])?);
     }
     wait_ready(ports, store, slots, &[ProcessKind::Observer, ProcessKind::Controller])?;
-    // Tick 0 a little ahead, so the plant's first sends find every subscriber connected.
-    let start_ns = monotonic_ns() + 30 * NS_PER_MS;
+    // Tick 0 ahead by more than the plant's start-up and the gate loop's set-up take on this VM (with 30 ms the
+    // gate was at times 8 ms late for tick 0 and the plant's watchdog held the first cycles).
+    let start_ns = monotonic_ns() + START_LEAD_MS * NS_PER_MS;
     slots[0] = Some(plan.spawn(ProcessKind::Plant, false, &["--start-ns".to_string(), start_ns.to_string()])?);
     wait_ready(ports, store, slots, &[ProcessKind::Plant])
 }
+
+/// How far ahead of the plant's spawn its tick 0 lies.
+const START_LEAD_MS: u64 = 150;
 
 /// The record under construction for cycle k (completed when state k+1 reports what was applied).
 struct Pending {
@@ -577,6 +581,19 @@ fn gate_loop(
             tend_restarts(ports, store, shared);
             if let Some(r) = ports.state.receive().map_err(|e| format!("state topic: {e}"))? {
                 break Some(r);
+            }
+            if ports.state.take_warmup() {
+                // The chain's warm-up (ipc_types::WARMUP_RUN_ID): use the inlets once, answer the plant.
+                drain_commands(&mut ports.command, &mut commands, expected_seq, &mut counters)?;
+                while let Some(r) = ports.estimate.receive().map_err(|e| format!("estimate topic: {e}"))? {
+                    estimates[(r.value.header.seq % 8) as usize] = Some((r.value, r.recv_ns));
+                }
+                let template = ActuatorCommand {
+                    header: Header::warmup(),
+                    torque: [0.0; 3],
+                    source: ipc_types::CommandSource::HoldStartup.code(),
+                };
+                ports.actuator.publish_warmup(&template).map_err(|e| format!("warm-up actuator: {e}"))?;
             }
             if shared.gave_up.load(Ordering::Acquire) {
                 return Err(if realtime {
