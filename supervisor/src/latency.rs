@@ -220,6 +220,17 @@ impl LatencySet {
         );
     }
 
+    /// Adds the run totals of `other` to this set's, name by name (names only in `other` are left out): the
+    /// totals of a measurement taken in several runs. Intervals and the log are not merged.
+    pub fn add_totals(&mut self, other: &LatencySet) {
+        for slot in &mut self.slots {
+            if let Some(theirs) = other.slots.iter().find(|s| s.name == slot.name) {
+                // Both come from `new_histogram` with the same bounds: adding cannot overflow the range.
+                let _ = slot.total.add(&theirs.total);
+            }
+        }
+    }
+
     /// Handle of the histogram called `name`, if the set has one.
     pub fn id(&self, name: &str) -> Option<HistId> {
         self.slots.iter().position(|slot| slot.name == name).map(HistId)
@@ -849,6 +860,26 @@ mod tests {
         assert_eq!(summary["a"].count, 100);
         check_hdr("a p50", summary["a"].p50, 50.0);
         assert_eq!(summary["b"].count, 0);
+    }
+
+    /// Totals of a measurement taken in two runs add up by name; a name the other set lacks stays as it was.
+    #[test]
+    fn totals_of_two_sets_add_by_name() {
+        let mut first = set_of(&["a", "b"]);
+        let mut second = set_of(&["b", "a", "c"]);
+        let (a1, a2, b2, c2) = (id(&first, "a"), id(&second, "a"), id(&second, "b"), id(&second, "c"));
+        for v in 1..=50 {
+            first.record(a1, v * 1_000);
+            second.record(a2, (50 + v) * 1_000);
+            second.record(b2, 7_000);
+            second.record(c2, 1_000);
+        }
+        first.add_totals(&second);
+        let summary = first.summary();
+        assert_eq!(summary.keys().map(String::as_str).collect::<Vec<_>>(), ["a", "b"]);
+        assert_eq!((summary["a"].count, summary["b"].count), (100, 50));
+        check_hdr("a p50", summary["a"].p50, 50.0);
+        check_hdr("a max", summary["a"].max, 100.0);
     }
 
     #[test]

@@ -38,6 +38,17 @@ pub struct FloorRun {
     pub dma_latency_error: Option<String>,
 }
 
+impl FloorRun {
+    /// Appends a later slice of the same measurement.
+    pub fn absorb(&mut self, later: FloorRun) {
+        self.samples.extend(later.samples);
+        self.skipped_periods += later.skipped_periods;
+        if self.dma_latency_error.is_none() {
+            self.dma_latency_error = later.dma_latency_error;
+        }
+    }
+}
+
 /// Opens /dev/cpu_dma_latency and writes 0; the request lasts while the file stays open.
 pub fn hold_zero_dma_latency() -> std::io::Result<std::fs::File> {
     let mut file = std::fs::OpenOptions::new().write(true).open("/dev/cpu_dma_latency")?;

@@ -63,7 +63,7 @@ pub struct CpuTimes {
 }
 
 /// What the machine did during a measurement beside the measurement itself.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct Contention {
     pub wall_s: f64,
     /// CPU time of other processes and of the kernel's interrupt work, seconds.
@@ -79,6 +79,13 @@ impl Contention {
         let steal = (end.steal_s - start.steal_s).max(0.0);
         let busy = wall_s * end.n_cpus as f64 - idle - steal;
         Contention { wall_s, other_cpu_s: (busy - (end.own_s - start.own_s)).max(0.0), steal_s: steal }
+    }
+
+    /// Adds a later measurement's times (for measurements taken in slices).
+    pub fn add(&mut self, other: &Contention) {
+        self.wall_s += other.wall_s;
+        self.other_cpu_s += other.other_cpu_s;
+        self.steal_s += other.steal_s;
     }
 
     /// Other processes' CPU as a share of one core.

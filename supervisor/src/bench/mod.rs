@@ -77,6 +77,9 @@ pub struct BenchArgs {
     /// Output folder (default: runs/bench-<time>).
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
+    /// The floor threads and the stack run interleaved in this many slices of duration / rounds each.
+    #[arg(long, value_name = "N", default_value_t = 4, value_parser = clap::value_parser!(u32).range(1..=100))]
+    pub rounds: u32,
     /// Also run the stack and the floor under scheduling variants: SCHED_FIFO / SCHED_OTHER, pinned /
     /// unpinned, one core / two cores.
     #[arg(long)]
@@ -221,6 +224,8 @@ struct Plan {
     home_core: usize,
     /// Another usable core for the ping-pong's peer (the home core when it is the only one).
     peer_core: usize,
+    /// Interleaved slices of the floor threads and the stack.
+    rounds: u32,
 }
 
 /// How cyclictest went.
@@ -304,6 +309,7 @@ pub fn bench_command(args: &BenchArgs) -> Result<(), String> {
         out_dir,
         home_core,
         peer_core,
+        rounds: args.rounds,
     };
 
     let started_utc = utc_now_text();
@@ -314,7 +320,9 @@ pub fn bench_command(args: &BenchArgs) -> Result<(), String> {
     } else {
         0
     };
-    let n_measurements = 5 + n_variants;
+    // floor, floor with the plant's pre-wake (when the scenario has one), cyclictest, two ping-pongs, the stack.
+    let n_main = if plan.scenario.file.stack.plant_pre_wake_us > 0 { 6 } else { 5 };
+    let n_measurements = n_main + n_variants;
     println!(
         "supervisor bench: {n_measurements} measurements of {} s (about {:.0} s in all), started {started_utc}, load average {}",
         plan.duration_s,
@@ -373,51 +381,95 @@ fn measure(
     let mut log = IntervalLog::create(&plan.out_dir.join("bench.hlog"), BENCH_HISTOGRAMS)?;
     let id = |log: &IntervalLog, name: &str| log.set.id(name).ok_or_else(|| format!("histogram {name} missing"));
 
-    // 1a. The floor thread: the samples are kept during the run and logged after it.
-    eprintln!(
-        "bench: [1/5] floor (thread): {} s on a 1 kHz grid, SCHED_FIFO {}, core {home_core}",
-        plan.duration_s, stack.realtime_priority
-    );
+    // 1. The floor thread, the same thread with the plant's pre-wake spin, and the stack, in `rounds` interleaved
+    //    slices (ABAB...): the VM's noise drifts over minutes, and the targets compare these three.
+    let rounds = plan.rounds.max(1);
+    let slice_ns = plan.duration_ns / u64::from(rounds);
+    let slice_s = plan.duration_s / f64::from(rounds);
     let floor_spec = floor::FloorSpec {
         core: Some(home_core),
         fifo_priority: Some(stack.realtime_priority),
         lock_memory: stack.lock_memory,
         zero_dma_latency: stack.zero_dma_latency,
-        duration_ns: plan.duration_ns,
+        duration_ns: slice_ns,
         period_ns: PERIOD_NS,
         pre_wake_ns: None,
     };
-    let mut contention = Vec::new();
-    let meter = Meter::start();
-    let phase_start = monotonic_ns();
-    let floor_run = floor::measure_floor(&floor_spec, stop)?;
-    contention.push(("floor (thread)", meter.stop()));
-    log.record_phase(id(&log, FLOOR_THREAD)?, phase_start, &floor_run.samples);
-    notes.extend(floor_run.rt.denials().map(|d| format!("floor thread: {d}")));
-    notes.extend(floor_run.dma_latency_error.iter().map(|e| format!("floor thread: {e}")));
-    check_stop(stop)?;
-    settle();
-
-    // 1a'. The same thread with the plant's pre-wake spin: the floor of the plant's own way of waking.
     let pre_wake_ns = stack.plant_pre_wake_us * NS_PER_US;
-    if pre_wake_ns > 0 {
+    let mut contention = Vec::new();
+    let mut floor_run: Option<floor::FloorRun> = None;
+    let mut stack_run: Option<Result<StackRun, String>> = None;
+    let mut interleaved = Contention::default();
+    for round in 1..=rounds {
         eprintln!(
-            "bench: [1/5] floor (thread, pre-wake spin {} us): {} s, as the plant wakes",
-            stack.plant_pre_wake_us, plan.duration_s
+            "bench: [1/4] round {round}/{rounds}: floor (thread), {slice_s} s on a 1 kHz grid, SCHED_FIFO {}, core {home_core}",
+            stack.realtime_priority
         );
         let meter = Meter::start();
         let phase_start = monotonic_ns();
-        let run = floor::measure_floor(&floor::FloorSpec { pre_wake_ns: Some(pre_wake_ns), ..floor_spec }, stop)?;
-        contention.push(("floor (thread, pre-wake spin)", meter.stop()));
-        log.record_phase(id(&log, FLOOR_PRE_WAKE)?, phase_start, &run.samples);
+        let run = floor::measure_floor(&floor_spec, stop)?;
+        log.record_phase(id(&log, FLOOR_THREAD)?, phase_start, &run.samples);
+        match floor_run.as_mut() {
+            Some(all) => all.absorb(run),
+            None => floor_run = Some(run),
+        }
+        check_stop(stop)?;
+        settle();
+        if pre_wake_ns > 0 {
+            eprintln!(
+                "bench: [1/4] round {round}/{rounds}: floor (thread, pre-wake spin {} us), {slice_s} s, as the plant wakes",
+                stack.plant_pre_wake_us
+            );
+            let phase_start = monotonic_ns();
+            let spec = floor::FloorSpec { pre_wake_ns: Some(pre_wake_ns), ..floor_spec };
+            let run = floor::measure_floor(&spec, stop)?;
+            log.record_phase(id(&log, FLOOR_PRE_WAKE)?, phase_start, &run.samples);
+            check_stop(stop)?;
+            settle();
+        }
+        // The stack, with the usual outputs of `supervisor run` in stack/ (stack/round-N/ for several rounds).
+        eprintln!(
+            "bench: [1/4] round {round}/{rounds}: the stack, realtime mode, {} scenario, {slice_s} s",
+            plan.scenario.preset_name()
+        );
+        let stack_dir = if rounds == 1 {
+            plan.out_dir.join("stack")
+        } else {
+            plan.out_dir.join("stack").join(format!("round-{round}"))
+        };
+        let scenario =
+            plan.scenario.with_duration(slice_s).map_err(|e| format!("a stack slice of {slice_s} s: {e}"))?;
+        let run = stack_options(&scenario, &stack_dir, &plan.bin_dir, true, true).and_then(|options| {
+            let run = run_stack_thread(&options, stop)?;
+            if let Err(e) = crate::stack::report::write_stack_outputs(&options, &run) {
+                notes.push(format!("stack outputs in {}: {e}", stack_dir.display()));
+            }
+            Ok(run)
+        });
+        stack_run = Some(match (stack_run.take(), run) {
+            (None, run) => run,
+            (Some(Ok(mut all)), Ok(run)) => {
+                all.absorb(run);
+                Ok(all)
+            }
+            (Some(Err(e)), _) | (_, Err(e)) => Err(e),
+        });
+        if let Some(c) = meter.stop() {
+            interleaved.add(&c);
+        }
         check_stop(stop)?;
         settle();
     }
+    contention.push(("floor, pre-wake floor and stack (interleaved)", Some(interleaved)));
+    let floor_run = floor_run.ok_or("no floor round ran")?;
+    let stack_run = stack_run.ok_or("no stack round ran")?;
+    notes.extend(floor_run.rt.denials().map(|d| format!("floor thread: {d}")));
+    notes.extend(floor_run.dma_latency_error.iter().map(|e| format!("floor thread: {e}")));
 
     // 1b. cyclictest, when installed.
     let cyclictest_outcome = match cyclictest::find() {
         None => {
-            eprintln!("bench: [2/5] floor (cyclictest): not installed (Debian: apt-get install rt-tests); skipped");
+            eprintln!("bench: [2/4] floor (cyclictest): not installed (Debian: apt-get install rt-tests); skipped");
             CyclictestOutcome::NotInstalled
         }
         Some(path) => {
@@ -435,7 +487,7 @@ fn measure(
                 );
             }
             eprintln!(
-                "bench: [2/5] floor (cyclictest {}): cyclictest {}",
+                "bench: [2/4] floor (cyclictest {}): cyclictest {}",
                 info.version.as_deref().unwrap_or("?"),
                 spec.args().join(" ")
             );
@@ -496,7 +548,7 @@ fn measure(
         warmup: pingpong::WARMUP_ROUND_TRIPS,
     };
     eprintln!(
-        "bench: [3/5] iceoryx2 event ping-pong: {} s at 1 kHz, SCHED_FIFO {}, cores {home_core} <-> {peer_core}",
+        "bench: [3/4] iceoryx2 event ping-pong: {} s at 1 kHz, SCHED_FIFO {}, cores {home_core} <-> {peer_core}",
         plan.duration_s, stack.realtime_priority
     );
     let mut event_samples: Vec<(u64, u64)> = Vec::with_capacity((plan.duration_ns / PERIOD_NS + 16) as usize);
@@ -526,7 +578,7 @@ fn measure(
         warmup: pingpong::WARMUP_ROUND_TRIPS,
     };
     eprintln!(
-        "bench: [4/5] iceoryx2 busy-poll ping-pong: {} s back to back, SCHED_OTHER, cores {home_core} <-> {peer_core}",
+        "bench: [4/4] iceoryx2 busy-poll ping-pong: {} s back to back, SCHED_OTHER, cores {home_core} <-> {peer_core}",
         plan.duration_s
     );
     log.close_at(monotonic_ns());
@@ -542,20 +594,6 @@ fn measure(
     log.finish()?;
     check_stop(stop)?;
     settle();
-
-    // 3. The stack, with the usual outputs of `supervisor run` in stack/.
-    eprintln!("bench: [5/5] the stack, realtime mode, {} scenario: {} s", plan.scenario.preset_name(), plan.duration_s);
-    let stack_dir = plan.out_dir.join("stack");
-    let meter = Meter::start();
-    let stack_run = stack_options(&plan.scenario, &stack_dir, &plan.bin_dir, true, true).and_then(|options| {
-        let run = run_stack_thread(&options, stop)?;
-        if let Err(e) = crate::stack::report::write_stack_outputs(&options, &run) {
-            notes.push(format!("stack outputs in {}: {e}", stack_dir.display()));
-        }
-        Ok(run)
-    });
-    contention.push(("stack", meter.stop()));
-    check_stop(stop)?;
 
     Ok(Measured {
         log,

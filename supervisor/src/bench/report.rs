@@ -329,6 +329,7 @@ fn bench_json(
         "started_utc": ctx.started_utc,
         "finished_utc": ctx.finished_utc,
         "duration_s": plan.duration_s,
+        "rounds": plan.rounds,
         "load_average_start": ctx.load_start,
         "load_average_end": ctx.load_end,
         "machine": {

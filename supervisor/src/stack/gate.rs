@@ -123,6 +123,74 @@ pub struct StackRun {
     pub prefix: String,
 }
 
+impl StackCounters {
+    /// Adds the counters of another run (a measurement taken in slices).
+    pub fn add(&mut self, other: &StackCounters) {
+        // Destructured so that a new counter cannot be left out here.
+        let StackCounters {
+            lost_cycles: _,
+            deadline_misses: _,
+            deadline_misses_stack: _,
+            deadline_misses_plant_wakeup: _,
+            deadline_misses_vm_stall: _,
+            hold_cycles: _,
+            hold_deadline: _,
+            hold_invalid: _,
+            hold_latched: _,
+            hold_plant_watchdog: _,
+            repeat_last: _,
+            degraded_cycles: _,
+            late_commands: _,
+            dropped_other_run: _,
+            dropped_stale: _,
+            dropped_duplicate: _,
+            invalid_commands: _,
+            non_finite_applied: _,
+            state_gaps: _,
+            telemetry_overflow: _,
+        } = other;
+        self.lost_cycles += other.lost_cycles;
+        self.deadline_misses += other.deadline_misses;
+        self.deadline_misses_stack += other.deadline_misses_stack;
+        self.deadline_misses_plant_wakeup += other.deadline_misses_plant_wakeup;
+        self.deadline_misses_vm_stall += other.deadline_misses_vm_stall;
+        self.hold_cycles += other.hold_cycles;
+        self.hold_deadline += other.hold_deadline;
+        self.hold_invalid += other.hold_invalid;
+        self.hold_latched += other.hold_latched;
+        self.hold_plant_watchdog += other.hold_plant_watchdog;
+        self.repeat_last += other.repeat_last;
+        self.degraded_cycles += other.degraded_cycles;
+        self.late_commands += other.late_commands;
+        self.dropped_other_run += other.dropped_other_run;
+        self.dropped_stale += other.dropped_stale;
+        self.dropped_duplicate += other.dropped_duplicate;
+        self.invalid_commands += other.invalid_commands;
+        self.non_finite_applied += other.non_finite_applied;
+        self.state_gaps += other.state_gaps;
+        self.telemetry_overflow += other.telemetry_overflow;
+    }
+}
+
+impl StackRun {
+    /// Appends a later run of the same measurement: records, timings and faults follow on; the latency totals
+    /// and the counters add up (intervals and budget are per run).
+    pub fn absorb(&mut self, later: StackRun) {
+        self.records.extend(later.records);
+        self.timings.extend(later.timings);
+        self.latency.add_totals(&later.latency);
+        self.counters.add(&later.counters);
+        self.faults.extend(later.faults);
+        for (mine, theirs) in self.restarts.iter_mut().zip(later.restarts) {
+            *mine += theirs;
+        }
+        self.rt_warnings
+            .extend(later.rt_warnings.into_iter().filter(|w| !self.rt_warnings.contains(w)).collect::<Vec<_>>());
+        self.child_exits.extend(later.child_exits);
+        self.wall_time_s += later.wall_time_s;
+    }
+}
+
 /// The supervisor's ports.
 struct Ports {
     state: Inlet<PlantState>,
@@ -1110,6 +1178,18 @@ mod tests {
         let _ = stack_rt::cleanup_dead_nodes(&config);
         stack_rt::remove_run_residue(&config).expect("no residue");
         let _ = std::fs::remove_dir_all(&root);
+    }
+
+    #[test]
+    fn counters_of_two_runs_add_up() {
+        let one =
+            StackCounters { deadline_misses: 3, deadline_misses_vm_stall: 1, late_commands: 2, ..Default::default() };
+        let mut sum = StackCounters { deadline_misses: 4, telemetry_overflow: 5, ..Default::default() };
+        sum.add(&one);
+        assert_eq!(
+            (sum.deadline_misses, sum.deadline_misses_vm_stall, sum.late_commands, sum.telemetry_overflow),
+            (7, 1, 2, 5)
+        );
     }
 
     #[test]
