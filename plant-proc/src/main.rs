@@ -137,7 +137,9 @@ fn run(ctx: &ChildContext, start_ns: Option<u64>) -> Result<(), String> {
             // Sleep to shortly before the tick, then spin to it: a vCPU woken from a long halt takes 40-100 us
             // to run again, one that is already running does not.
             // The watchdog deadline of this cycle is armed before the sleep, not after the publish.
-            let wake_ns = tick_ns.saturating_sub(pre_wake_ns);
+            // No spin after a cycle the watchdog closed: the chain is late, and the core is better left to it.
+            let pre_wake = if watchdog_streak == 0 { pre_wake_ns } else { 0 };
+            let wake_ns = tick_ns.saturating_sub(pre_wake);
             let woken = ports.waiter.sleep_until(wake_ns, Some(tick_ns + watchdog_ns));
             if woken.map_err(|e| format!("sleep: {e}"))? == Woken::Stop {
                 return Ok(());
