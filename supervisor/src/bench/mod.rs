@@ -275,6 +275,12 @@ pub fn bench_command(args: &BenchArgs) -> Result<(), String> {
     if !(args.duration.is_finite() && (1.0..=3600.0).contains(&args.duration)) {
         return Err(format!("--duration {}: must be between 1 and 3600 s", args.duration));
     }
+    if args.duration / f64::from(args.rounds) < 1.0 {
+        return Err(format!(
+            "--rounds {} with --duration {}: each round's slice would be under 1 s; use fewer rounds or a longer duration",
+            args.rounds, args.duration
+        ));
+    }
     let scenario = crate::cli::ScenarioArgs {
         scenario: args.scenario.clone(),
         preset: None,

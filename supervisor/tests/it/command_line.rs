@@ -52,6 +52,9 @@ fn bad_command_lines_and_scenarios_fail_naming_the_problem() {
         (vec![Text("run"), Text("--controller"), Text("pid")], "invalid value 'pid' for '--controller"),
         (vec![Text("run"), Text("--observer"), Text("kalman")], "invalid value 'kalman' for '--observer"),
         (vec![Text("offline"), Text("--duration"), Text("-1")], "`--duration` = -1: must be positive"),
+        (vec![Text("run"), Text("--scenario"), Fixture("pre_wake_too_long.toml")], "`stack.plant_pre_wake_us` = 600"),
+        (vec![Text("bench"), Text("--rounds"), Text("0")], "0 is not in 1..=100"),
+        (vec![Text("bench"), Text("--duration"), Text("2"), Text("--rounds"), Text("4")], "slice would be under 1 s"),
     ];
     let tmp = TempDir::new("command-line");
     for (idx, (args, expected)) in cases.into_iter().enumerate() {
