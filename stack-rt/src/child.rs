@@ -35,6 +35,26 @@ impl Mode {
     }
 }
 
+/// The real-time requests of a process's command line: pinning, SCHED_FIFO, mlockall (see [`RtRequest`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Args)]
+pub struct RtArgs {
+    /// Pin to this core.
+    #[arg(long)]
+    pub core: Option<usize>,
+    /// Ask for SCHED_FIFO at this priority.
+    #[arg(long)]
+    pub fifo_priority: Option<i32>,
+    /// Ask for mlockall.
+    #[arg(long)]
+    pub lock_memory: bool,
+}
+
+impl RtArgs {
+    pub fn request(&self) -> RtRequest {
+        RtRequest { core: self.core, fifo_priority: self.fifo_priority, lock_memory: self.lock_memory }
+    }
+}
+
 /// The command line every child takes (the supervisor writes it; a person can too, to debug one process).
 #[derive(Debug, Clone, Args)]
 pub struct ChildArgs {
@@ -52,15 +72,8 @@ pub struct ChildArgs {
     pub scenario: PathBuf,
     #[arg(long, value_enum)]
     pub mode: Mode,
-    /// Pin to this core.
-    #[arg(long)]
-    pub core: Option<usize>,
-    /// Ask for SCHED_FIFO at this priority.
-    #[arg(long)]
-    pub fifo_priority: Option<i32>,
-    /// Ask for mlockall.
-    #[arg(long)]
-    pub lock_memory: bool,
+    #[command(flatten)]
+    pub rt: RtArgs,
     /// Resume from the checkpoint the supervisor hands back (after a restart).
     #[arg(long)]
     pub resume: bool,
@@ -97,7 +110,7 @@ pub fn start_child(process: ProcessKind, args: ChildArgs) -> Result<ChildContext
     if args.parent_pid.is_some() {
         die_with_parent(args.parent_pid)?;
     }
-    let rt = apply_rt(&RtRequest { core: args.core, fifo_priority: args.fifo_priority, lock_memory: args.lock_memory });
+    let rt = apply_rt(&args.rt.request());
     for denial in rt.denials() {
         eprintln!("{}: warning: {denial}; running without it", process.as_str());
     }

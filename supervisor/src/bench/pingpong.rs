@@ -21,6 +21,7 @@ use std::time::{Duration, Instant};
 use clap::{Args, ValueEnum};
 use iceoryx2::prelude::ServiceName;
 use ipc_types::{EventSpec, Header, EVENT_QOS};
+use stack_rt::child::RtArgs;
 use stack_rt::{
     apply_rt, create_listener, create_node, create_notifier, install_stop_handler, monotonic_ns, set_ipc_log_level,
     set_normal_scheduling, sleep_until_ns, IpcNode, IpcNotifier, IpcPublisher, IpcSubscriber, Isolation, LogLevel,
@@ -116,15 +117,9 @@ pub struct PeerArgs {
     pub root: PathBuf,
     #[arg(long, value_enum)]
     pub mode: PingPongMode,
-    /// Pin to this core.
-    #[arg(long)]
-    pub core: Option<usize>,
-    /// SCHED_FIFO at this priority (event mode only).
-    #[arg(long)]
-    pub fifo_priority: Option<i32>,
-    /// mlockall.
-    #[arg(long)]
-    pub lock_memory: bool,
+    /// Pinning, SCHED_FIFO (event mode only), mlockall.
+    #[command(flatten)]
+    pub rt: RtArgs,
     /// The initiator's pid: the peer stops when it is gone.
     #[arg(long)]
     pub parent_pid: Option<u32>,
@@ -164,14 +159,14 @@ impl PeerLauncher {
 /// The peer's side of `supervisor bench-peer`: echoes every ping as a pong until the stop ping, a stop signal,
 /// or the initiator's exit.
 pub fn run_peer(args: &PeerArgs) -> Result<(), String> {
-    if args.mode == PingPongMode::BusyPoll && args.fifo_priority.is_some() {
+    if args.mode == PingPongMode::BusyPoll && args.rt.fifo_priority.is_some() {
         return Err(
             "refusing to busy-poll at SCHED_FIFO: RT throttling stalls a spinning FIFO thread ~50 ms a second".into()
         );
     }
     let stop = install_stop_handler().map_err(|e| format!("stop handler: {e}"))?;
     stack_rt::child::die_with_parent(args.parent_pid)?;
-    let rt = apply_rt(&RtRequest { core: args.core, fifo_priority: args.fifo_priority, lock_memory: args.lock_memory });
+    let rt = apply_rt(&args.rt.request());
     for denial in rt.denials() {
         eprintln!("bench-peer: warning: {denial}");
     }
