@@ -15,7 +15,7 @@ use ipc_types::{
 };
 use nalgebra::Vector3;
 use stack_rt::child::{self, ChildArgs, ChildContext, FaultSchedule, Mode, CHECKPOINT_STATE};
-use stack_rt::{create_listener, monotonic_ns, Inlet, Outlet, SeqGate, Waiter, Woken, NS_PER_US};
+use stack_rt::{monotonic_ns, Inlet, Outlet, SeqGate, Woken, NS_PER_US};
 
 #[derive(Debug, Parser)]
 #[command(name = "controller-proc", about = "The tracking controller as a process (launched by `supervisor run`)")]
@@ -39,14 +39,8 @@ fn run(ctx: &ChildContext) -> Result<(), String> {
     let node = &ctx.node;
     let err = |what: &str, e: &dyn std::fmt::Display| format!("{what}: {e}");
     let command_out = Outlet::<ControlCommand>::create(node, &names.command()).map_err(|e| err("command topic", &e))?;
-    let checkpoint_out = Outlet::<Checkpoint>::create(node, &names.checkpoint(ProcessKind::Controller))
-        .map_err(|e| err("checkpoint topic", &e))?;
-    let mut fault_in = Inlet::create(node, &names.fault(), SeqGate::new(run_id)).map_err(|e| err("fault topic", &e))?;
-    let mut waiter = Waiter::new(&ctx.stop).map_err(|e| format!("waiter: {e:?}"))?;
-    for event in [names.state().event, names.estimate().event] {
-        let listener = create_listener(node, &event).map_err(|e| err("event", &e))?;
-        waiter.attach(listener).map_err(|e| format!("waiter: {e:?}"))?;
-    }
+    let ports = ctx.common_ports(ProcessKind::Controller, &[names.state().event, names.estimate().event])?;
+    let (checkpoint_out, mut fault_in, mut waiter) = (ports.checkpoint, ports.fault, ports.waiter);
 
     let trajectory = laws::trajectory();
     let dt = scenario.dt;

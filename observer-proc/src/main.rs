@@ -13,7 +13,7 @@ use control_core::state::JointState;
 use ipc_types::{estimate_flags, state_flags, Checkpoint, Estimate, FaultKind, Header, PlantState, ProcessKind};
 use nalgebra::Vector3;
 use stack_rt::child::{self, ChildArgs, ChildContext, FaultSchedule, CHECKPOINT_STATE};
-use stack_rt::{create_listener, monotonic_ns, Inlet, Outlet, SeqGate, Waiter, Woken};
+use stack_rt::{monotonic_ns, Inlet, Outlet, SeqGate, Woken};
 
 #[derive(Debug, Parser)]
 #[command(name = "observer-proc", about = "The uncertainty observer as a process (launched by `supervisor run`)")]
@@ -37,13 +37,8 @@ fn run(ctx: &ChildContext) -> Result<(), String> {
     let node = &ctx.node;
     let err = |what: &str, e: &dyn std::fmt::Display| format!("{what}: {e}");
     let estimate_out = Outlet::<Estimate>::create(node, &names.estimate()).map_err(|e| err("estimate topic", &e))?;
-    let checkpoint_out = Outlet::<Checkpoint>::create(node, &names.checkpoint(ProcessKind::Observer))
-        .map_err(|e| err("checkpoint topic", &e))?;
-    let mut fault_in = Inlet::create(node, &names.fault(), SeqGate::new(run_id)).map_err(|e| err("fault topic", &e))?;
-    let mut waiter = Waiter::new(&ctx.stop).map_err(|e| format!("waiter: {e:?}"))?;
-    waiter
-        .attach(create_listener(node, &names.state().event).map_err(|e| err("state event", &e))?)
-        .map_err(|e| format!("waiter: {e:?}"))?;
+    let ports = ctx.common_ports(ProcessKind::Observer, &[names.state().event])?;
+    let (checkpoint_out, mut fault_in, mut waiter) = (ports.checkpoint, ports.fault, ports.waiter);
 
     let initial = laws::initial_state(scenario).map_err(|e| format!("initial state: {e}"))?;
     let mut observer = AnyObserver::new(scenario, scenario.observer, &initial);

@@ -9,12 +9,12 @@ use clap::{Args, ValueEnum};
 use control_core::safety::CommandSource;
 use control_core::scenario::Scenario;
 use control_core::state::JointState;
-use ipc_types::{Checkpoint, FaultCommand, FaultKind, Header, PlantState, ProcessKind, ServiceNames};
+use ipc_types::{Checkpoint, EventSpec, FaultCommand, FaultKind, Header, PlantState, ProcessKind, ServiceNames};
 use nalgebra::Vector3;
 
 use crate::{
-    apply_rt, create_node, install_stop_handler, monotonic_ns, set_ipc_log_level, Inlet, IpcNode, Isolation, LogLevel,
-    Outlet, RtReport, RtRequest, SeqGate, StopSignal,
+    apply_rt, create_listener, create_node, install_stop_handler, monotonic_ns, set_ipc_log_level, Inlet, IpcNode,
+    Isolation, LogLevel, Outlet, RtReport, RtRequest, SeqGate, StopSignal, Waiter,
 };
 
 /// How the stack is clocked.
@@ -123,7 +123,32 @@ pub fn start_child(process: ProcessKind, args: ChildArgs) -> Result<ChildContext
     Ok(ChildContext { names: isolation.service_names(), config: isolation.config(), args, scenario, node, stop, rt })
 }
 
+/// The ports every child has beside its own topics.
+pub struct CommonPorts {
+    /// Its checkpoints (and the ready announcement) to the supervisor.
+    pub checkpoint: Outlet<Checkpoint>,
+    /// In-band faults from the supervisor (see [`FaultSchedule`]).
+    pub fault: Inlet<FaultCommand>,
+    /// The loop's one blocking call, on the listeners of the events passed to [`ChildContext::common_ports`].
+    pub waiter: Waiter,
+}
+
 impl ChildContext {
+    /// Creates `process`'s checkpoint outlet, the fault inlet and a waiter that wakes on `events`.
+    pub fn common_ports(&self, process: ProcessKind, events: &[EventSpec]) -> Result<CommonPorts, String> {
+        let (node, names) = (&self.node, &self.names);
+        let checkpoint =
+            Outlet::create(node, &names.checkpoint(process)).map_err(|e| format!("checkpoint topic: {e}"))?;
+        let fault = Inlet::create(node, &names.fault(), SeqGate::new(self.args.run_id))
+            .map_err(|e| format!("fault topic: {e}"))?;
+        let mut waiter = Waiter::new(&self.stop).map_err(|e| format!("waiter: {e:?}"))?;
+        for event in events {
+            let listener = create_listener(node, event).map_err(|e| format!("event {}: {e}", event.name))?;
+            waiter.attach(listener).map_err(|e| format!("waiter: {e:?}"))?;
+        }
+        Ok(CommonPorts { checkpoint, fault, waiter })
+    }
+
     /// Whether the supervisor that launched this child is gone (it was killed: this child is an orphan).
     pub fn parent_gone(&self) -> bool {
         // SAFETY: getppid has no preconditions.
