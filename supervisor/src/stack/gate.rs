@@ -696,9 +696,9 @@ fn gate_loop(
         if let Some(done) = pending.take() {
             let mut done = done;
             // Its command, if it missed the deadline but has come since: its stamps tell where the time went.
-            let late = drain_commands(&mut ports.command, &mut commands, seq, &mut counters)?;
-            if let Some((c, _)) = late.filter(|(c, _)| c.header.seq == done.record.seq) {
-                if done.timing.command_sent_ns == 0 {
+            if done.timing.command_sent_ns == 0 {
+                let late = drain_commands(&mut ports.command, &mut commands, seq, &mut counters)?;
+                if let Some((c, _)) = late.filter(|(c, _)| c.header.seq == done.record.seq) {
                     done.timing.controller_state_recv_ns = c.state_recv_ns;
                     done.timing.controller_estimate_recv_ns = c.estimate_recv_ns;
                     done.timing.command_sent_ns = c.header.sent_ns;
