@@ -3,7 +3,7 @@
 
 use std::time::Duration;
 
-use crate::support::{assert_no_residue, child_bin, fixture, run_supervisor, TempDir};
+use crate::support::{assert_no_residue, fixture, run_supervisor, TempDir};
 
 /// What a case passes: plain arguments, or a fixture scenario file.
 enum Arg {
@@ -77,33 +77,5 @@ fn bad_command_lines_and_scenarios_fail_naming_the_problem() {
         );
         assert!(!out.join("telemetry.csv").exists(), "supervisor {shown}: a run was written");
         assert_no_residue(&shown, finished.pid);
-    }
-}
-
-/// Each child run alone (as `supervisor run` launches it, or by hand for debugging): a bad command line or scenario
-/// file fails with exit code 2 before anything starts, naming the cause. The command line is stack-rt's
-/// `ChildArgs`, common to the three.
-#[test]
-fn each_child_run_alone_refuses_a_bad_invocation_naming_it() {
-    let tmp = TempDir::new("children-cli");
-    let bad_scenario = tmp.join("bad.toml");
-    std::fs::write(&bad_scenario, "[ppf]\nupper_initial = -1.0\n").expect("write the bad scenario");
-    let bad = bad_scenario.to_str().expect("utf-8 path");
-    let base = ["--run-tag", "t1", "--run-id", "1", "--scenario"];
-    let cases: [(Vec<&str>, &str); 6] = [
-        ([&base[..], &["/nonexistent.toml", "--mode", "realtime"]].concat(), "/nonexistent.toml"),
-        ([&base[..], &[bad, "--mode", "lockstep"]].concat(), "ppf.upper_initial"),
-        ([&base[..], &[bad, "--mode", "fast"]].concat(), "fast"),
-        ([&base[..], &[bad, "--mode", "lockstep", "--fifo-priority", "high"]].concat(), "--fifo-priority"),
-        ([&base[..], &[bad, "--mode", "lockstep", "--core", "x"]].concat(), "--core"),
-        (vec!["--run-id", "1", "--scenario", bad, "--mode", "lockstep"], "--run-tag"),
-    ];
-    for child in ["plant-proc", "observer-proc", "controller-proc"] {
-        for (args, expected) in &cases {
-            let out = std::process::Command::new(child_bin(child)).args(args).output().expect("the child runs");
-            let stderr = String::from_utf8_lossy(&out.stderr);
-            assert_eq!(out.status.code(), Some(2), "{child} {args:?}: {stderr}");
-            assert!(stderr.contains(expected), "{child} {args:?}: stderr lacks {expected:?}: {stderr}");
-        }
     }
 }

@@ -39,12 +39,6 @@ pub fn supervisor_bin() -> PathBuf {
     bin
 }
 
-/// A child's binary (`plant-proc`, ...), beside the supervisor's.
-pub fn child_bin(name: &str) -> PathBuf {
-    assert!(CHILD_BINARIES.contains(&name), "{name} is not a child of the stack");
-    supervisor_bin().with_file_name(name)
-}
-
 /// A unique folder under the system's temp dir, removed when the test passes and kept (and named) when it fails.
 pub struct TempDir {
     path: PathBuf,

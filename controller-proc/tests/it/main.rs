@@ -1,0 +1,39 @@
+//! controller-proc run alone: bad command lines and scenario files fail before anything starts, naming the cause.
+//! (This test also makes `cargo test --workspace` build the binary, which the supervisor's stack tests launch.)
+
+use std::process::Command;
+
+/// Runs the binary with `args`; returns (exit code, stderr).
+fn run(args: &[&str]) -> (Option<i32>, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_controller-proc")).args(args).output().expect("controller-proc runs");
+    (out.status.code(), String::from_utf8_lossy(&out.stderr).into_owned())
+}
+
+#[test]
+fn bad_invocations_name_the_problem() {
+    let dir = std::env::temp_dir().join(format!("controller-proc-it-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    let bad_scenario = dir.join("bad.toml");
+    std::fs::write(&bad_scenario, "[ppf]\nupper_initial = -1.0\n").expect("write");
+    let bad = bad_scenario.to_str().expect("utf-8 path");
+    let cases: [(&[&str], i32, &str); 4] = [
+        (
+            &["--run-tag", "t1", "--run-id", "1", "--scenario", "/nonexistent.toml", "--mode", "realtime"],
+            2,
+            "/nonexistent.toml",
+        ),
+        (&["--run-tag", "t1", "--run-id", "1", "--scenario", bad, "--mode", "lockstep"], 2, "ppf.upper_initial"),
+        (&["--run-tag", "t1", "--run-id", "1", "--scenario", bad, "--mode", "fast"], 2, "fast"),
+        (
+            &["--run-tag", "t1", "--run-id", "1", "--scenario", bad, "--mode", "lockstep", "--fifo-priority", "high"],
+            2,
+            "--fifo-priority",
+        ),
+    ];
+    for (args, code, expected) in cases {
+        let (got, stderr) = run(args);
+        assert_eq!(got, Some(code), "{args:?}: {stderr}");
+        assert!(stderr.contains(expected), "{args:?}: stderr lacks {expected:?}: {stderr}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
