@@ -118,7 +118,6 @@ fn run(ctx: &ChildContext) -> Result<(), String> {
         }
         let seq = sample.header.seq;
         let tick_ns = sample.header.cycle_start_ns;
-        faults.poll(&mut fault_in, ProcessKind::Controller);
         if sample.applied_source().is_ok_and(|s| s.is_hold()) {
             controller.request_rearm();
         }
@@ -208,5 +207,7 @@ fn run(ctx: &ChildContext) -> Result<(), String> {
         {
             let _ = checkpoint_out.publish(&checkpoint);
         }
+        // Faults come many cycles ahead of theirs: picked up here, after the command is out.
+        faults.poll(&mut fault_in, ProcessKind::Controller);
     }
 }

@@ -97,7 +97,6 @@ fn run(ctx: &ChildContext) -> Result<(), String> {
             return Ok(());
         }
         let started = monotonic_ns();
-        faults.poll(&mut fault_in, ProcessKind::Observer);
         let seq = sample.header.seq;
         let current = child::joint_state(&sample);
         let mut flags = if restored { estimate_flags::RESTORED } else { 0 };
@@ -139,5 +138,7 @@ fn run(ctx: &ChildContext) -> Result<(), String> {
         {
             let _ = checkpoint_out.publish(&checkpoint);
         }
+        // Faults come many cycles ahead of theirs: picked up here, after the estimate is out.
+        faults.poll(&mut fault_in, ProcessKind::Observer);
     }
 }

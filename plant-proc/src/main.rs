@@ -161,7 +161,6 @@ fn run(ctx: &ChildContext, start_ns: Option<u64>) -> Result<(), String> {
         if ctx.stop.is_stop_requested() {
             return Ok(());
         }
-        faults.poll(&mut ports.fault, ProcessKind::Plant);
         let final_cycle = looped.seq >= ctx.scenario.cycles;
         let mut flags = state_flags::SIMULATED;
         if restored {
@@ -258,6 +257,8 @@ fn run(ctx: &ChildContext, start_ns: Option<u64>) -> Result<(), String> {
         if let Ok(checkpoint) = Checkpoint::new(header, ProcessKind::Plant, CHECKPOINT_STATE, &checkpoint_values) {
             let _ = ports.checkpoint.publish(&checkpoint);
         }
+        // Faults come many cycles ahead of theirs: picked up here, off the part of the cycle that counts.
+        faults.poll(&mut ports.fault, ProcessKind::Plant);
     }
 }
 

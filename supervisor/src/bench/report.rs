@@ -186,14 +186,14 @@ pub(super) fn report(ctx: &Context<'_>, m: &Measured, notes: &mut Vec<String>) -
     if let Ok(run) = &m.stack {
         let c = &run.counters;
         println!(
-            "stack: {} cycles recorded of {}, lost {}, deadline misses {} (stack {}, late plant wake-up {}, stalled step {}), holds {}",
+            "stack: {} cycles recorded of {}, lost {}, deadline misses {} (late plant wake-up {}, vCPU away {}, stack {}), holds {}",
             run.records.len(),
             plan.scenario.cycles,
             c.lost_cycles,
             c.deadline_misses,
-            c.deadline_misses_stack,
             c.deadline_misses_plant_wakeup,
             c.deadline_misses_vm_stall,
+            c.deadline_misses_stack,
             c.hold_cycles
         );
     }

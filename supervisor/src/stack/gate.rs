@@ -24,6 +24,7 @@ use stack_rt::{
 
 use super::children::{self, child_index, Children, LaunchPlan, Shared, CHILDREN};
 use super::inject::{FaultAction, Injection};
+use super::misses::{self, CycleWindows, Miss, MissCounts};
 use super::StackOptions;
 use crate::latency::{self, HistId, LatencySet};
 
@@ -57,14 +58,16 @@ pub struct StackCounters {
     pub lost_cycles: u64,
     /// Cycles whose u_k missed the gate's deadline (held or repeated), plus plant watchdog holds.
     pub deadline_misses: u64,
-    /// Of those, the ones explained neither by a late wake-up of the plant nor by a stalled step.
+    /// Of those, the ones explained by none of the causes below (see [`misses`](super::misses)).
     pub deadline_misses_stack: u64,
     /// Of those, the ones whose plant tick woke so late that the chain could not make the deadline.
     pub deadline_misses_plant_wakeup: u64,
-    /// Of those, the ones in which one process's step (receipt to publish, no blocking call in it) took at least
-    /// [`VM_STALL_NS`]: the vCPU was taken away in the middle of straight-line code (on this VM a busy loop sees
-    /// gaps of up to ~650 us that the guest does not account as steal).
+    /// Of those, the ones in which a process of the chain that had its input and was the highest-priority
+    /// runnable one did not run for [`VM_STALL_NS`](super::misses::VM_STALL_NS) or more: the vCPU was away (on
+    /// this VM a busy loop sees gaps of up to ~650 us that the guest does not account as steal).
     pub deadline_misses_vm_stall: u64,
+    /// Of those, the ones while an injected fault was in effect.
+    pub deadline_misses_injected: u64,
     pub hold_cycles: u64,
     pub hold_deadline: u64,
     pub hold_invalid: u64,
@@ -107,6 +110,9 @@ pub struct FaultEpisode {
     pub hold_cycles: u64,
     /// Largest |z_e| on any joint from the injection to resume (rad).
     pub max_error_rad: f64,
+    /// The cycles (indices in the record) in which the fault was in effect: injection to resume.
+    #[serde(skip)]
+    pub cycles: std::ops::Range<usize>,
 }
 
 /// Everything a stack run produced.
@@ -116,6 +122,8 @@ pub struct StackRun {
     pub latency: LatencySet,
     pub counters: StackCounters,
     pub faults: Vec<FaultEpisode>,
+    /// Every missed cycle and what it is put down to.
+    pub misses: Vec<Miss>,
     pub restarts: [u32; 3],
     pub rt_warnings: Vec<String>,
     pub child_exits: Vec<String>,
@@ -133,6 +141,7 @@ impl StackCounters {
             deadline_misses_stack: _,
             deadline_misses_plant_wakeup: _,
             deadline_misses_vm_stall: _,
+            deadline_misses_injected: _,
             hold_cycles: _,
             hold_deadline: _,
             hold_invalid: _,
@@ -154,6 +163,7 @@ impl StackCounters {
         self.deadline_misses_stack += other.deadline_misses_stack;
         self.deadline_misses_plant_wakeup += other.deadline_misses_plant_wakeup;
         self.deadline_misses_vm_stall += other.deadline_misses_vm_stall;
+        self.deadline_misses_injected += other.deadline_misses_injected;
         self.hold_cycles += other.hold_cycles;
         self.hold_deadline += other.hold_deadline;
         self.hold_invalid += other.hold_invalid;
@@ -176,6 +186,9 @@ impl StackRun {
     /// Appends a later run of the same measurement: records, timings and faults follow on; the latency totals
     /// and the counters add up (intervals and budget are per run).
     pub fn absorb(&mut self, later: StackRun) {
+        // The later run's misses point into its own record, which goes after this one's.
+        let offset = self.records.len();
+        self.misses.extend(later.misses.iter().map(|m| Miss { cycle_idx: m.cycle_idx + offset, ..*m }));
         self.records.extend(later.records);
         self.timings.extend(later.timings);
         self.latency.add_totals(&later.latency);
@@ -340,23 +353,35 @@ pub fn run_stack(options: &StackOptions, stop: &StopSignal) -> Result<StackRun, 
     Ok(run)
 }
 
-/// A step that takes this long was not running: see [`StackCounters::deadline_misses_vm_stall`]. A healthy step
-/// takes 5-40 us here (p50 to p99.9).
-pub const VM_STALL_NS: u64 = 200 * NS_PER_US;
-
-/// The longest straight-line step of a cycle: the plant from its tick to its publish (after any late wake-up),
-/// the observer and the controller from their last input to their publish. 0 where a stamp is missing.
-fn longest_step_ns(t: &CycleTiming) -> u64 {
-    let span = |from: u64, to: u64| if from != 0 && to != 0 { to.saturating_sub(from) } else { 0 };
-    let controller_input = t.controller_state_recv_ns.max(t.controller_estimate_recv_ns);
-    [
-        span(t.tick_ns + t.lateness_ns, t.state_sent_ns),
-        span(t.observer_state_recv_ns, t.estimate_sent_ns),
-        span(controller_input, t.command_sent_ns),
-    ]
-    .into_iter()
-    .max()
-    .unwrap_or(0)
+/// Completes cycle k-1's record with what the plant reports in x_k it applied over k-1, and, if u_(k-1) missed the
+/// deadline but has come since (`late`), with that command's stamps: they tell where the time went.
+fn complete_cycle(
+    mut done: Pending,
+    sample: &PlantState,
+    late: Option<(ControlCommand, u64)>,
+    counters: &mut StackCounters,
+) -> Pending {
+    if done.timing.command_sent_ns == 0 {
+        if let Some((c, _)) = late.filter(|(c, _)| c.header.seq == done.record.seq) {
+            done.timing.controller_state_recv_ns = c.state_recv_ns;
+            done.timing.controller_estimate_recv_ns = c.estimate_recv_ns;
+            done.timing.command_sent_ns = c.header.sent_ns;
+            done.timing.controller_compute_ns = c.compute_ns;
+        }
+    }
+    if done.record.seq + 1 == sample.header.seq {
+        let applied = Vector3::from(sample.applied_torque);
+        done.record.torque = applied;
+        done.record.uncertainty = Vector3::from(sample.true_uncertainty);
+        done.record.source = sample.applied_source().map_or(CommandSource::PlantWatchdog, child::source_from_wire);
+        if !applied.iter().all(|v| v.is_finite()) {
+            counters.non_finite_applied += 1;
+        }
+        if sample.command_seq == done.record.seq && sample.command_recv_ns != 0 {
+            done.timing.plant_command_recv_ns = sample.command_recv_ns;
+        }
+    }
+    done
 }
 
 /// Moves every queued command into `ring` (by seq) unless it is for a cycle before `current_seq`: those are
@@ -621,13 +646,11 @@ fn gate_loop(
     let recorder = {
         let hlog_path = options.out_dir.join(latency::HLOG_FILE_NAME);
         let capacity = cycles + 1;
-        let gate_budget_ns = gate_budget_ns;
         std::thread::Builder::new()
             .name("recorder".into())
-            .spawn(move || record_cycles(from_gate, capacity, gate_budget_ns, &hlog_path, helper_core))
+            .spawn(move || record_cycles(from_gate, capacity, &hlog_path, helper_core))
             .map_err(|e| format!("starting the recorder thread: {e}"))?
     };
-    let mut recorded_or_dropped = 0u64;
     let mut ring_overflow = 0u64;
     let mut counters = StackCounters::default();
     let mut pending: Option<Pending> = None;
@@ -641,15 +664,17 @@ fn gate_loop(
     let silence_limit_ns = if realtime { 3_000 * NS_PER_MS } else { 30_000 * NS_PER_MS };
     let mut finished = false;
     let mut state_wait_deadline = 0u64;
+    let mut next_reference = None;
 
     while !finished {
         // 1. The next plant state (the only unbounded wait; it still wakes every few ms to tend restarts).
         let received = loop {
-            store.drain(ports);
-            tend_restarts(ports, store, shared);
             if let Some(r) = ports.state.receive().map_err(|e| format!("state topic: {e}"))? {
                 break Some(r);
             }
+            // Each cycle does this after its publish; here for as long as no state comes.
+            store.drain(ports);
+            tend_restarts(ports, store, shared);
             if ports.state.take_warmup() {
                 // The chain's warm-up (ipc_types::WARMUP_RUN_ID): use the inlets once, answer the plant.
                 drain_commands(&mut ports.command, &mut commands, expected_seq, &mut counters)?;
@@ -692,51 +717,33 @@ fn gate_loop(
             counters.state_gaps += seq - expected_seq;
         }
         expected_seq = seq + 1;
-        // Complete cycle k-1 with what the plant reports it applied over it.
-        if let Some(done) = pending.take() {
-            let mut done = done;
-            // Its command, if it missed the deadline but has come since: its stamps tell where the time went.
-            if done.timing.command_sent_ns == 0 {
-                let late = drain_commands(&mut ports.command, &mut commands, seq, &mut counters)?;
-                if let Some((c, _)) = late.filter(|(c, _)| c.header.seq == done.record.seq) {
-                    done.timing.controller_state_recv_ns = c.state_recv_ns;
-                    done.timing.controller_estimate_recv_ns = c.estimate_recv_ns;
-                    done.timing.command_sent_ns = c.header.sent_ns;
-                    done.timing.controller_compute_ns = c.compute_ns;
-                }
-            }
-            if done.record.seq + 1 == seq {
-                let applied = Vector3::from(sample.applied_torque);
-                done.record.torque = applied;
-                done.record.uncertainty = Vector3::from(sample.true_uncertainty);
-                done.record.source =
-                    sample.applied_source().map_or(CommandSource::PlantWatchdog, child::source_from_wire);
-                if !applied.iter().all(|v| v.is_finite()) {
-                    counters.non_finite_applied += 1;
-                }
-                if sample.command_seq == done.record.seq && sample.command_recv_ns != 0 {
-                    done.timing.plant_command_recv_ns = sample.command_recv_ns;
-                }
-            }
-            recorded_or_dropped += 1;
-            if !hand_to_recorder(&mut to_recorder, done, realtime) {
-                ring_overflow += 1;
-            }
-        }
         if sample.flags & state_flags::FINAL != 0 || seq >= scenario.cycles {
+            if let Some(done) = pending.take() {
+                let late = drain_commands(&mut ports.command, &mut commands, seq, &mut counters)?;
+                let done = complete_cycle(done, &sample, late, &mut counters);
+                if !hand_to_recorder(&mut to_recorder, done, realtime) {
+                    ring_overflow += 1;
+                }
+            }
             finished = true;
             continue;
         }
         let state = child::joint_state(&sample);
         let time = laws::cycle_time(seq, dt);
         let tick_ns = sample.header.cycle_start_ns;
-        let reference = trajectory.joint_reference(time).map_err(|e| format!("reference at {time} s: {e}"))?;
+        // The reference of cycle k was computed after cycle k-1's publish (it depends on k alone).
+        let reference = match next_reference.take() {
+            Some((reference_seq, reference)) if reference_seq == seq => reference,
+            _ => trajectory.joint_reference(time).map_err(|e| format!("reference at {time} s: {e}"))?,
+        };
 
         // 2. The gate: u_k if it arrives by the deadline, is finite and within limits; hold otherwise.
         let deadline = if realtime { tick_ns + gate_budget_ns } else { u64::MAX };
         let mut command: Option<(ControlCommand, u64)>;
+        // A command for cycle k-1 that came after its deadline: its stamps complete k-1's record.
+        let mut late = None;
         loop {
-            drain_commands(&mut ports.command, &mut commands, seq, &mut counters)?;
+            late = drain_commands(&mut ports.command, &mut commands, seq, &mut counters)?.or(late);
             command = commands[(seq % 8) as usize].take().filter(|(c, _)| c.header.seq == seq);
             if command.is_some() {
                 break;
@@ -797,7 +804,16 @@ fn gate_loop(
         let actuator_sent_ns =
             ports.actuator.publish(&actuator).map_err(|e| format!("publishing actuator {seq}: {e}"))?;
 
-        // 3. Off the critical part of the cycle: bookkeeping for the record.
+        // 3. Off the critical part of the cycle: cycle k-1's record, checkpoints, restarts, bookkeeping.
+        if let Some(done) = pending.take() {
+            let done = complete_cycle(done, &sample, late, &mut counters);
+            if !hand_to_recorder(&mut to_recorder, done, realtime) {
+                ring_overflow += 1;
+            }
+        }
+        store.drain(ports);
+        tend_restarts(ports, store, shared);
+        next_reference = trajectory.joint_reference(laws::cycle_time(seq + 1, dt)).ok().map(|r| (seq + 1, r));
         while let Some(r) = ports.estimate.receive().map_err(|e| format!("estimate topic: {e}"))? {
             estimates[(r.value.header.seq % 8) as usize] = Some((r.value, r.recv_ns));
         }
@@ -857,7 +873,6 @@ fn gate_loop(
         pending = Some(Pending { record, timing });
     }
     if let Some(done) = pending.take() {
-        recorded_or_dropped += 1;
         if !hand_to_recorder(&mut to_recorder, done, realtime) {
             ring_overflow += 1;
         }
@@ -873,24 +888,29 @@ fn gate_loop(
     counters.hold_plant_watchdog = c.hold_plant_watchdog;
     counters.repeat_last = c.repeat_last;
     counters.deadline_misses = c.deadline_misses;
-    counters.deadline_misses_stack = c.deadline_misses_stack;
-    counters.deadline_misses_plant_wakeup = c.deadline_misses_plant_wakeup;
-    counters.deadline_misses_vm_stall = c.deadline_misses_vm_stall;
     counters.telemetry_overflow = ring_overflow;
     // Cycles never received, never completed, or lost on the way to the recorder.
     counters.lost_cycles = scenario.cycles.saturating_sub(records.len() as u64);
-    let _ = recorded_or_dropped;
     let counts = [ports.state.gate().counts(), ports.estimate.gate().counts(), ports.command.gate().counts()];
     counters.dropped_other_run = counts.iter().map(|c| c.other_run).sum();
     counters.dropped_stale = counts.iter().map(|c| c.stale).sum();
     counters.dropped_duplicate = counts.iter().map(|c| c.duplicate).sum();
     let faults = fault_episodes(&options.injections, &records, &timings, shared, dt);
+    let applied: Vec<CommandSource> = records.iter().map(|r| r.source).collect();
+    let injected: Vec<_> = faults.iter().map(|f| f.cycles.clone()).collect();
+    let misses = misses::classify(&timings, &applied, &injected, &CycleWindows::of(scenario));
+    let by_cause = MissCounts::of(&misses);
+    counters.deadline_misses_plant_wakeup = by_cause.plant_wakeup;
+    counters.deadline_misses_injected = by_cause.injected;
+    counters.deadline_misses_vm_stall = by_cause.vcpu_away;
+    counters.deadline_misses_stack = by_cause.stack;
     Ok(StackRun {
         records,
         timings,
         latency,
         counters,
         faults,
+        misses,
         restarts: [0; 3],
         rt_warnings: Vec::new(),
         child_exits: Vec::new(),
@@ -920,7 +940,6 @@ struct Recorded {
 fn record_cycles(
     mut from_gate: Consumer<Pending>,
     capacity: usize,
-    gate_budget_ns: u64,
     hlog_path: &std::path::Path,
     helper_core: Option<usize>,
 ) -> Result<Recorded, String> {
@@ -952,7 +971,7 @@ fn record_cycles(
                         let _ = latency.drain_log(&mut hlog);
                     }
                 }
-                finish_cycle(&mut done, &mut counters, &mut latency, &hists, gate_budget_ns);
+                finish_cycle(&mut done, &mut counters, &mut latency, &hists);
                 records.push(done.record);
                 timings.push(done.timing);
             }
@@ -995,13 +1014,7 @@ fn tend_restarts(ports: &mut Ports, store: &mut CheckpointStore, shared: &Shared
 }
 
 /// Counts the cycle's misses and holds and feeds its latencies to the histograms.
-fn finish_cycle(
-    done: &mut Pending,
-    counters: &mut StackCounters,
-    latency: &mut LatencySet,
-    h: &Hists,
-    gate_budget_ns: u64,
-) {
+fn finish_cycle(done: &mut Pending, counters: &mut StackCounters, latency: &mut LatencySet, h: &Hists) {
     let t = &done.timing;
     let source = done.record.source;
     if source.is_hold() {
@@ -1015,19 +1028,8 @@ fn finish_cycle(
         CommandSource::RepeatLast => counters.repeat_last += 1,
         CommandSource::Controller => {}
     }
-    // The gate missed u_k, or the plant missed the gate's command (its watchdog held or repeated).
-    let plant_missed = source == CommandSource::PlantWatchdog
-        || (source == CommandSource::RepeatLast && t.gate_source != Some(CommandSource::RepeatLast));
-    let missed = matches!(t.gate_source, Some(CommandSource::HoldDeadline | CommandSource::RepeatLast)) || plant_missed;
-    if missed {
+    if misses::missed(t, source) {
         counters.deadline_misses += 1;
-        if t.lateness_ns >= gate_budget_ns / 2 {
-            counters.deadline_misses_plant_wakeup += 1;
-        } else if longest_step_ns(t) >= VM_STALL_NS {
-            counters.deadline_misses_vm_stall += 1;
-        } else {
-            counters.deadline_misses_stack += 1;
-        }
     }
     let mut hop = |id: HistId, from: u64, to: u64| {
         if from != 0 && to != 0 {
@@ -1123,6 +1125,7 @@ fn fault_episodes(
                 resume_ms: resume.and_then(|i| since(timings[i].actuator_sent_ns)).map(|v| v / 1e6),
                 hold_cycles: (start..end).filter(|&i| records[i].source.is_hold()).count() as u64,
                 max_error_rad: max_error,
+                cycles: start.min(end)..end,
             }
         })
         .collect()
@@ -1190,33 +1193,5 @@ mod tests {
             (sum.deadline_misses, sum.deadline_misses_vm_stall, sum.late_commands, sum.telemetry_overflow),
             (7, 1, 2, 5)
         );
-    }
-
-    #[test]
-    fn the_longest_step_is_the_one_that_stalled() {
-        let tick = 1_000 * NS_PER_MS;
-        let healthy = CycleTiming {
-            tick_ns: tick,
-            lateness_ns: 100,
-            state_sent_ns: tick + 8_000,
-            observer_state_recv_ns: tick + 30_000,
-            estimate_sent_ns: tick + 40_000,
-            controller_state_recv_ns: tick + 50_000,
-            controller_estimate_recv_ns: tick + 60_000,
-            command_sent_ns: tick + 75_000,
-            ..CycleTiming::default()
-        };
-        assert_eq!(longest_step_ns(&healthy), 15_000);
-        let stalled = CycleTiming { command_sent_ns: tick + 460_000, ..healthy };
-        assert_eq!(longest_step_ns(&stalled), 400_000);
-        assert!(longest_step_ns(&stalled) >= VM_STALL_NS);
-        // The plant's step starts after its (late) wake-up; missing stamps count as nothing.
-        let late_wake = CycleTiming {
-            tick_ns: tick,
-            lateness_ns: 300_000,
-            state_sent_ns: tick + 310_000,
-            ..CycleTiming::default()
-        };
-        assert_eq!(longest_step_ns(&late_wake), 10_000);
     }
 }

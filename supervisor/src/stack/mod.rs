@@ -5,6 +5,7 @@
 pub mod children;
 pub mod gate;
 pub mod inject;
+pub mod misses;
 pub mod report;
 
 use std::path::PathBuf;

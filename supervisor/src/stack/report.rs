@@ -8,28 +8,35 @@ use control_core::laws;
 use serde_json::json;
 
 use super::gate::{CycleTiming, StackRun};
+use super::misses::{Miss, MissCounts, StallSite};
 use super::StackOptions;
 use crate::latency::{self, BudgetVerdict, HistogramSource};
 use crate::offline::figures_json;
 use crate::plots::{self, RunSeries};
 use crate::report::{self, ExtraColumns};
 
-struct TimingColumns<'a>(&'a [CycleTiming]);
+struct TimingColumns<'a> {
+    timings: &'a [CycleTiming],
+    /// The miss of each cycle, if it missed.
+    misses: Vec<Option<Miss>>,
+}
 
 impl ExtraColumns for TimingColumns<'_> {
     fn header(&self) -> &str {
         ",gate_source,tick_lateness_us,observer_recv_us,estimate_sent_us,controller_recv_us,command_sent_us,\
-         supervisor_recv_us,actuator_sent_us,plant_recv_us,observer_compute_us,controller_compute_us,command_flags,estimate_flags"
+         supervisor_recv_us,actuator_sent_us,plant_recv_us,observer_compute_us,controller_compute_us,command_flags,estimate_flags,\
+         miss_cause,miss_site"
     }
 
     fn write_row(&self, index: usize, out: &mut dyn Write) -> std::io::Result<()> {
-        let t = &self.0[index];
+        let t = &self.timings[index];
+        let miss = self.misses.get(index).copied().flatten();
         // Stamps relative to the cycle's tick, in microseconds; empty when unknown.
         let rel =
             |ns: u64| if ns == 0 { String::new() } else { format!("{:.1}", (ns as f64 - t.tick_ns as f64) / 1e3) };
         write!(
             out,
-            ",{},{:.1},{},{},{},{},{},{},{},{:.2},{:.2},{},{}",
+            ",{},{:.1},{},{},{},{},{},{},{},{:.2},{:.2},{},{},{},{}",
             t.gate_source.map_or("", |s| s.name()),
             t.lateness_ns as f64 / 1e3,
             rel(t.observer_state_recv_ns),
@@ -43,6 +50,8 @@ impl ExtraColumns for TimingColumns<'_> {
             t.controller_compute_ns as f64 / 1e3,
             t.command_flags,
             t.estimate_flags,
+            miss.map_or("", |m| m.cause.as_str()),
+            miss.and_then(|m| m.site).map_or("", |s| s.as_str()),
         )
     }
 }
@@ -56,6 +65,7 @@ pub fn budget_counters(run: &StackRun) -> std::collections::BTreeMap<String, u64
         ("deadline_misses", c.deadline_misses),
         ("deadline_misses_plant_wakeup", c.deadline_misses_plant_wakeup),
         ("deadline_misses_vm_stall", c.deadline_misses_vm_stall),
+        ("deadline_misses_injected", c.deadline_misses_injected),
         ("hold_cycles", c.hold_cycles),
         ("non_finite_applied", c.non_finite_applied),
     ]
@@ -71,8 +81,16 @@ pub fn write_stack_outputs(
 ) -> Result<(serde_json::Value, BudgetVerdict), String> {
     let dir = &options.out_dir;
     let scenario = &options.scenario;
-    report::write_telemetry(&dir.join("telemetry.csv"), &run.records, Some(&TimingColumns(&run.timings)))
+    let mut per_cycle = vec![None; run.timings.len()];
+    for miss in &run.misses {
+        if let Some(slot) = per_cycle.get_mut(miss.cycle_idx) {
+            *slot = Some(*miss);
+        }
+    }
+    let columns = TimingColumns { timings: &run.timings, misses: per_cycle };
+    report::write_telemetry(&dir.join("telemetry.csv"), &run.records, Some(&columns))
         .map_err(|e| format!("writing telemetry.csv: {e}"))?;
+    write_misses(&dir.join(MISSES_FILE_NAME), run).map_err(|e| format!("writing {MISSES_FILE_NAME}: {e}"))?;
     let kinematics = laws::trajectory().kinematics;
     let figures = control_core::metrics::control_figures(
         &run.records,
@@ -94,6 +112,10 @@ pub fn write_stack_outputs(
             }
         }
         // The record's count of holds (the same definition as offline), beside the stack's counters.
+        let sites = MissCounts::of(&run.misses).by_site;
+        let sites: serde_json::Map<String, serde_json::Value> =
+            StallSite::ALL.iter().map(|site| (site.as_str().to_string(), json!(sites[*site as usize]))).collect();
+        map.insert("deadline_miss_stall_sites".into(), serde_json::Value::Object(sites));
         map.insert("budget".into(), serde_json::to_value(&verdict).unwrap_or_default());
         map.insert("faults".into(), serde_json::to_value(&run.faults).unwrap_or_default());
         map.insert(
@@ -133,6 +155,43 @@ pub fn write_stack_outputs(
         .map_err(|e| format!("writing the percentile plot: {e}"))?;
     }
     Ok((summary, verdict))
+}
+
+/// The run folder's list of missed cycles.
+pub const MISSES_FILE_NAME: &str = "misses.csv";
+
+/// One line per missed cycle: when, what it is put down to, where the vCPU was away and the evidence.
+fn write_misses(path: &Path, run: &StackRun) -> std::io::Result<()> {
+    let mut out = std::io::BufWriter::new(std::fs::File::create(path)?);
+    writeln!(out, "seq,t,cause,site,evidence_us,tick_lateness_us")?;
+    for miss in &run.misses {
+        let record = &run.records[miss.cycle_idx];
+        writeln!(
+            out,
+            "{},{:.3},{},{},{:.1},{:.1}",
+            record.seq,
+            record.time,
+            miss.cause.as_str(),
+            miss.site.map_or("", |s| s.as_str()),
+            miss.evidence_ns as f64 / 1e3,
+            run.timings[miss.cycle_idx].lateness_ns as f64 / 1e3,
+        )?;
+    }
+    out.flush()
+}
+
+/// "vCPU away 11: state_to_observer 3, gate_step 1, ...": the stalls by site, the most frequent first.
+fn stall_sites_line(misses: &[Miss]) -> String {
+    let counts = MissCounts::of(misses);
+    let mut sites: Vec<(u64, StallSite)> =
+        StallSite::ALL.iter().map(|s| (counts.by_site[*s as usize], *s)).filter(|(n, _)| *n > 0).collect();
+    sites.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
+    let listed: Vec<String> = sites.iter().map(|(n, s)| format!("{} {n}", s.as_str())).collect();
+    if listed.is_empty() {
+        format!("vCPU away {}", counts.vcpu_away)
+    } else {
+        format!("vCPU away {}: {}", counts.vcpu_away, listed.join(", "))
+    }
 }
 
 /// The printed report of a stack run.
@@ -177,8 +236,8 @@ pub fn print_report(
     }
     let c = &run.counters;
     println!(
-        "cycles: lost {} | deadline misses {} (stack {}, late plant wake-up {}, stalled step {}) | repeated last command {} | holds {} (deadline {}, invalid {}, latched {}, plant watchdog {}) | degraded {}",
-        c.lost_cycles, c.deadline_misses, c.deadline_misses_stack, c.deadline_misses_plant_wakeup, c.deadline_misses_vm_stall, c.repeat_last, c.hold_cycles, c.hold_deadline, c.hold_invalid, c.hold_latched, c.hold_plant_watchdog, c.degraded_cycles
+        "cycles: lost {} | deadline misses {} (late plant wake-up {}, {}, injected {}, stack {}) | repeated last command {} | holds {} (deadline {}, invalid {}, latched {}, plant watchdog {}) | degraded {}",
+        c.lost_cycles, c.deadline_misses, c.deadline_misses_plant_wakeup, stall_sites_line(&run.misses), c.deadline_misses_injected, c.deadline_misses_stack, c.repeat_last, c.hold_cycles, c.hold_deadline, c.hold_invalid, c.hold_latched, c.hold_plant_watchdog, c.degraded_cycles
     );
     println!(
         "dropped samples: other run {} | stale {} | duplicate {} | invalid commands {} | late commands {} | restarts plant {} observer {} controller {}",
@@ -207,5 +266,5 @@ pub fn print_report(
         println!("  note: {exit}");
     }
     let _ = summary;
-    println!("wrote {} (telemetry.csv, summary.json, latency.hlog, figures, logs/)", dir.display());
+    println!("wrote {} (telemetry.csv, summary.json, {MISSES_FILE_NAME}, latency.hlog, figures, logs/)", dir.display());
 }

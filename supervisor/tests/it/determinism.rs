@@ -94,6 +94,33 @@ fn realtime_records_every_cycle_and_follows_the_offline_trajectory_until_a_devia
     let first_other_torque = (0..=last).find(|&row| !same_torque(row));
     eprintln!("realtime: first torque other than offline's at {first_other_torque:?}");
     assert_same_trajectory(&run, &reference, first_other_torque.unwrap_or(last), "realtime");
+    assert_every_miss_is_put_down_to_one_cause(&run);
+}
+
+/// Each missed cycle has one cause in telemetry.csv and a line in misses.csv, and the summary's counts by cause
+/// are those of the rows.
+fn assert_every_miss_is_put_down_to_one_cause(run: &RunOutput) {
+    let t = &run.telemetry;
+    let causes: Vec<&str> = (0..t.len()).map(|row| t.get(row, "miss_cause")).filter(|c| !c.is_empty()).collect();
+    assert_eq!(causes.len() as u64, run.count("deadline_misses"), "rows with a miss_cause");
+    for (cause, key) in [
+        ("plant_wakeup", "deadline_misses_plant_wakeup"),
+        ("vcpu_away", "deadline_misses_vm_stall"),
+        ("injected", "deadline_misses_injected"),
+        ("stack", "deadline_misses_stack"),
+    ] {
+        let rows = causes.iter().filter(|c| **c == cause).count() as u64;
+        assert_eq!(rows, run.count(key), "rows with miss_cause {cause} against summary.json's {key}");
+    }
+    assert_eq!(run.count("deadline_misses_injected"), 0, "nothing was injected");
+    let listed = run.misses();
+    assert_eq!(listed.len(), causes.len(), "misses.csv lines");
+    for (seq, cause, site) in listed {
+        let row = t.row_of(seq);
+        assert_eq!(t.get(row, "miss_cause"), cause, "misses.csv against telemetry.csv at seq {seq}");
+        assert_eq!(t.get(row, "miss_site"), site, "misses.csv against telemetry.csv at seq {seq}");
+        assert_eq!(site.is_empty(), cause != "vcpu_away", "seq {seq}: a site names where the vCPU was away");
+    }
 }
 
 #[test]

@@ -106,6 +106,12 @@ fn late_controller(run: &StackRun, row: usize) -> Verdict {
     assert_ne!(t.gate_source(row), CONTROLLER, "late:controller: the gate took the late command of seq {row}");
     assert!(run.count("late_commands") >= 1, "late:controller: late_commands = 0");
     assert!(run.count("deadline_misses") >= 1, "late:controller: deadline_misses = 0");
+    // The miss is the injection's (unless the plant itself woke late in that cycle, which takes precedence).
+    let cause = t.get(row, "miss_cause");
+    assert!(
+        matches!(cause, "injected" | "plant_wakeup"),
+        "late:controller: seq {row}: the late command's miss is put down to {cause:?}, not to the injection"
+    );
     assert_resumes(run, row, "late:controller");
     Verdict::Pass
 }

@@ -263,6 +263,21 @@ impl RunOutput {
         })
     }
 
+    /// misses.csv: (seq, cause, site) of every missed cycle.
+    pub fn misses(&self) -> Vec<(u64, String, String)> {
+        let path = self.dir.join("misses.csv");
+        let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
+        let mut lines = text.lines();
+        assert_eq!(lines.next(), Some("seq,t,cause,site,evidence_us,tick_lateness_us"), "misses.csv header");
+        lines
+            .map(|line| {
+                let fields: Vec<&str> = line.split(',').collect();
+                let seq = fields[0].parse().unwrap_or_else(|e| panic!("misses.csv: seq {:?}: {e}", fields[0]));
+                (seq, fields[2].to_string(), fields[3].to_string())
+            })
+            .collect()
+    }
+
     /// The fault entries of summary.json.
     pub fn faults(&self) -> &[Value] {
         self.value("faults").as_array().map(Vec::as_slice).unwrap_or_else(|| panic!("summary.json: faults"))

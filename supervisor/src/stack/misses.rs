@@ -1,0 +1,475 @@
+//! Why each missed cycle missed, from the stamps its samples carry: the plant woke late, a process that had its
+//! input and the core to itself did not run (the vCPU was away), an injected fault was in effect, or the stack.
+//!
+//! The chain of a cycle is strictly ordered on one core: the plant (highest SCHED_FIFO priority) publishes x_k and
+//! blocks, the observer runs, then the controller, then the gate, then the plant again. At every instant of a cycle
+//! one process of the chain holds its input and is the highest-priority runnable one, and each segment between
+//! two stamps is straight-line code or one hand-over (a notify, a switch) that takes 5-40 us here. A segment of
+//! [`VM_STALL_NS`] or more therefore means the core ran none of the stack's code: the hypervisor had the vCPU (or
+//! the kernel did). The plant's next wake-up (t_(k+1) - pre-wake) ends the window in which this holds: from then
+//! the plant, at the top, may take the core on its own.
+
+use std::ops::Range;
+
+use control_core::safety::CommandSource;
+use ipc_types::{command_flags, estimate_flags};
+
+use super::gate::CycleTiming;
+
+/// A segment of the chain this long was not running: a healthy step or hop takes 5-40 us here (p50 to p99.9).
+pub const VM_STALL_NS: u64 = 200_000;
+
+/// What a missed cycle is put down to, in this order of precedence.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MissCause {
+    /// The plant's tick woke so late (half the gate's budget or more) that the chain could not make the deadline.
+    PlantWakeup,
+    /// An injected fault (`--inject`) was in effect.
+    Injected,
+    /// A process that had its input and was the highest-priority runnable one did not run for [`VM_STALL_NS`]
+    /// or more (see the module's doc).
+    VcpuAway,
+    /// None of the above: the stack's own slowness.
+    Stack,
+}
+
+impl MissCause {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            MissCause::PlantWakeup => "plant_wakeup",
+            MissCause::Injected => "injected",
+            MissCause::VcpuAway => "vcpu_away",
+            MissCause::Stack => "stack",
+        }
+    }
+}
+
+/// Where in the chain the vCPU was away.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StallSite {
+    /// The plant, from its tick to its publish of x_k.
+    PlantStep,
+    /// x_k published, the observer not yet running.
+    StateToObserver,
+    /// The observer, from x_k to its publish of Delta_hat_k.
+    ObserverStep,
+    /// The observer had x_k and published nothing for it: it next ran when x_(k+1) was there.
+    ObserverSkipped,
+    /// Delta_hat_k published, the controller not yet running.
+    EstimateToController,
+    /// The controller, from its last input to its publish of u_k.
+    ControllerStep,
+    /// The controller had its input and published nothing for cycle k: it next ran for k+1.
+    ControllerSkipped,
+    /// u_k published, the gate not yet running.
+    CommandToGate,
+    /// The gate, from u_k to its publish of the actuator command.
+    GateStep,
+    /// The actuator command published, the plant not running before its watchdog.
+    ActuatorToPlant,
+}
+
+impl StallSite {
+    pub const ALL: [StallSite; 10] = [
+        StallSite::PlantStep,
+        StallSite::StateToObserver,
+        StallSite::ObserverStep,
+        StallSite::ObserverSkipped,
+        StallSite::EstimateToController,
+        StallSite::ControllerStep,
+        StallSite::ControllerSkipped,
+        StallSite::CommandToGate,
+        StallSite::GateStep,
+        StallSite::ActuatorToPlant,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            StallSite::PlantStep => "plant_step",
+            StallSite::StateToObserver => "state_to_observer",
+            StallSite::ObserverStep => "observer_step",
+            StallSite::ObserverSkipped => "observer_skipped",
+            StallSite::EstimateToController => "estimate_to_controller",
+            StallSite::ControllerStep => "controller_step",
+            StallSite::ControllerSkipped => "controller_skipped",
+            StallSite::CommandToGate => "command_to_gate",
+            StallSite::GateStep => "gate_step",
+            StallSite::ActuatorToPlant => "actuator_to_plant",
+        }
+    }
+}
+
+/// One missed cycle and the evidence for its cause.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub struct Miss {
+    /// Index of the cycle in the run's record.
+    pub cycle_idx: usize,
+    pub cause: MissCause,
+    /// For [`MissCause::VcpuAway`], the segment that stalled (the longest, if several did).
+    pub site: Option<StallSite>,
+    /// The evidence: the tick's lateness for a late plant, the stalled segment's length for the vCPU (ns).
+    pub evidence_ns: u64,
+}
+
+/// The cycle's time windows (from the scenario's `[stack]` section).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CycleWindows {
+    pub period_ns: u64,
+    pub gate_budget_ns: u64,
+    pub controller_wait_ns: u64,
+    pub watchdog_ns: u64,
+    pub plant_pre_wake_ns: u64,
+}
+
+impl CycleWindows {
+    pub fn of(scenario: &control_core::scenario::Scenario) -> Self {
+        let stack = &scenario.file.stack;
+        let us = |v: u64| v * 1_000;
+        CycleWindows {
+            period_ns: (scenario.dt * 1e9).round() as u64,
+            gate_budget_ns: us(stack.gate_budget_us),
+            controller_wait_ns: us(stack.controller_wait_us),
+            watchdog_ns: us(stack.watchdog_us),
+            plant_pre_wake_ns: us(stack.plant_pre_wake_us),
+        }
+    }
+}
+
+/// Whether a cycle missed: the gate got no usable u_k by its deadline (it held or repeated), or the plant got no
+/// actuator command by its watchdog (it held or repeated on its own). `applied` is what the plant applied.
+pub fn missed(timing: &CycleTiming, applied: CommandSource) -> bool {
+    let plant_missed = applied == CommandSource::PlantWatchdog
+        || (applied == CommandSource::RepeatLast && timing.gate_source != Some(CommandSource::RepeatLast));
+    matches!(timing.gate_source, Some(CommandSource::HoldDeadline | CommandSource::RepeatLast)) || plant_missed
+}
+
+/// Classifies every missed cycle. `applied[i]` is what the plant applied in cycle `i`; `injected` are the cycle
+/// ranges in which an injected fault was in effect.
+pub fn classify(
+    timings: &[CycleTiming],
+    applied: &[CommandSource],
+    injected: &[Range<usize>],
+    windows: &CycleWindows,
+) -> Vec<Miss> {
+    timings
+        .iter()
+        .zip(applied)
+        .enumerate()
+        .filter(|(_, (timing, source))| missed(timing, **source))
+        .map(|(cycle_idx, (timing, _))| {
+            let (cause, site, evidence_ns) = if timing.lateness_ns >= windows.gate_budget_ns / 2 {
+                (MissCause::PlantWakeup, None, timing.lateness_ns)
+            } else if injected.iter().any(|range| range.contains(&cycle_idx)) {
+                (MissCause::Injected, None, 0)
+            } else {
+                match longest_stall(timing, timings.get(cycle_idx + 1), windows) {
+                    Some((site, span_ns)) => (MissCause::VcpuAway, Some(site), span_ns),
+                    None => (MissCause::Stack, None, 0),
+                }
+            };
+            Miss { cycle_idx, cause, site, evidence_ns }
+        })
+        .collect()
+}
+
+/// The longest segment of the cycle that stalled for [`VM_STALL_NS`] or more, if one did. `next` is the next
+/// cycle's timing: it tells whether a process that published nothing for this cycle was alive and when it ran.
+pub fn longest_stall(t: &CycleTiming, next: Option<&CycleTiming>, w: &CycleWindows) -> Option<(StallSite, u64)> {
+    let tick = t.tick_ns;
+    let gate_deadline = tick + w.gate_budget_ns;
+    // From the plant's next wake-up on, the plant may hold the core on its own right.
+    let window_end = tick + w.period_ns - w.plant_pre_wake_ns;
+    // A segment counts if it began before the deadline it made the chain miss; its end is clipped to the window.
+    let span = |from: u64, to: u64, deadline: u64, end: u64| -> u64 {
+        if from == 0 || from >= deadline {
+            return 0;
+        }
+        to.min(end).saturating_sub(from)
+    };
+    let stamped = |from: u64, to: u64| if to == 0 { 0 } else { span(from, to, gate_deadline, window_end) };
+    let controller_input = t.controller_state_recv_ns.max(t.controller_estimate_recv_ns);
+    let gate_input = t.supervisor_state_recv_ns.max(t.supervisor_command_recv_ns);
+    // A process that published nothing for this cycle but did for the next one, not restarted in between, was
+    // alive: it next ran when it took the next cycle's input.
+    let next_ran = |published_next: bool, restored_next: bool, ran_ns: u64| {
+        (published_next && !restored_next).then_some(if ran_ns == 0 { window_end } else { ran_ns })
+    };
+    let observer_skipped = next
+        .filter(|_| t.estimate_sent_ns == 0)
+        .and_then(|n| {
+            next_ran(
+                n.estimate_sent_ns != 0,
+                n.estimate_flags & estimate_flags::RESTORED != 0,
+                n.observer_state_recv_ns,
+            )
+        })
+        .map_or(0, |ran| span(t.state_sent_ns, ran, gate_deadline, window_end));
+    // Without Delta_hat_k the controller waits for its own deadline before it goes on.
+    let controller_woken = if t.estimate_sent_ns != 0 { t.estimate_sent_ns } else { tick + w.controller_wait_ns };
+    let controller_skipped = next
+        .filter(|_| t.command_sent_ns == 0 && t.state_sent_ns != 0)
+        .and_then(|n| {
+            next_ran(n.command_sent_ns != 0, n.command_flags & command_flags::RESTORED != 0, n.controller_state_recv_ns)
+        })
+        .map_or(0, |ran| span(controller_woken, ran, gate_deadline, window_end));
+    // The plant waits for the actuator command until its watchdog, and nothing outranks it.
+    let watchdog = tick + w.watchdog_ns;
+    let plant_got = if t.plant_command_recv_ns != 0 { t.plant_command_recv_ns } else { watchdog };
+    let candidates = [
+        (StallSite::PlantStep, stamped(tick + t.lateness_ns, t.state_sent_ns)),
+        (StallSite::StateToObserver, stamped(t.state_sent_ns, t.observer_state_recv_ns)),
+        (StallSite::ObserverStep, stamped(t.observer_state_recv_ns, t.estimate_sent_ns)),
+        (StallSite::ObserverSkipped, observer_skipped),
+        (StallSite::EstimateToController, stamped(t.estimate_sent_ns, t.controller_estimate_recv_ns)),
+        (StallSite::ControllerStep, stamped(controller_input, t.command_sent_ns)),
+        (StallSite::ControllerSkipped, controller_skipped),
+        (StallSite::CommandToGate, stamped(t.command_sent_ns, t.supervisor_command_recv_ns)),
+        (
+            StallSite::GateStep,
+            if t.supervisor_command_recv_ns == 0 { 0 } else { stamped(gate_input, t.actuator_sent_ns) },
+        ),
+        (StallSite::ActuatorToPlant, span(t.actuator_sent_ns, plant_got, watchdog, watchdog)),
+    ];
+    candidates.into_iter().filter(|&(_, ns)| ns >= VM_STALL_NS).max_by_key(|&(_, ns)| ns)
+}
+
+/// Counts of a run's misses by cause, and of the vCPU stalls by site.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct MissCounts {
+    pub plant_wakeup: u64,
+    pub injected: u64,
+    pub vcpu_away: u64,
+    pub stack: u64,
+    pub by_site: [u64; StallSite::ALL.len()],
+}
+
+impl MissCounts {
+    pub fn of(misses: &[Miss]) -> Self {
+        let mut counts = MissCounts::default();
+        for miss in misses {
+            match miss.cause {
+                MissCause::PlantWakeup => counts.plant_wakeup += 1,
+                MissCause::Injected => counts.injected += 1,
+                MissCause::VcpuAway => counts.vcpu_away += 1,
+                MissCause::Stack => counts.stack += 1,
+            }
+            if let Some(site) = miss.site {
+                counts.by_site[site as usize] += 1;
+            }
+        }
+        counts
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const US: u64 = 1_000;
+    const TICK: u64 = 1_000_000_000;
+    const WINDOWS: CycleWindows = CycleWindows {
+        period_ns: 1_000 * US,
+        gate_budget_ns: 600 * US,
+        controller_wait_ns: 350 * US,
+        watchdog_ns: 900 * US,
+        plant_pre_wake_ns: 150 * US,
+    };
+
+    /// A healthy cycle: every stamp `at` us after the tick, in chain order.
+    fn healthy() -> CycleTiming {
+        let at = |us: u64| TICK + us * US;
+        CycleTiming {
+            tick_ns: TICK,
+            lateness_ns: 100,
+            state_sent_ns: at(5),
+            supervisor_state_recv_ns: at(90),
+            observer_state_recv_ns: at(30),
+            estimate_sent_ns: at(45),
+            observer_compute_ns: 5 * US,
+            controller_state_recv_ns: at(60),
+            controller_estimate_recv_ns: at(62),
+            command_sent_ns: at(80),
+            controller_compute_ns: 5 * US,
+            supervisor_command_recv_ns: at(95),
+            actuator_sent_ns: at(110),
+            plant_command_recv_ns: at(120),
+            gate_source: Some(CommandSource::Controller),
+            command_flags: 0,
+            estimate_flags: 0,
+        }
+    }
+
+    /// The next cycle, a period later.
+    fn next_of(t: &CycleTiming) -> CycleTiming {
+        let shift = |ns: u64| if ns == 0 { 0 } else { ns + WINDOWS.period_ns };
+        CycleTiming {
+            tick_ns: shift(t.tick_ns),
+            state_sent_ns: shift(t.state_sent_ns),
+            supervisor_state_recv_ns: shift(t.supervisor_state_recv_ns),
+            observer_state_recv_ns: shift(t.observer_state_recv_ns),
+            estimate_sent_ns: shift(t.estimate_sent_ns),
+            controller_state_recv_ns: shift(t.controller_state_recv_ns),
+            controller_estimate_recv_ns: shift(t.controller_estimate_recv_ns),
+            command_sent_ns: shift(t.command_sent_ns),
+            supervisor_command_recv_ns: shift(t.supervisor_command_recv_ns),
+            actuator_sent_ns: shift(t.actuator_sent_ns),
+            plant_command_recv_ns: shift(t.plant_command_recv_ns),
+            ..*t
+        }
+    }
+
+    fn at(us: u64) -> u64 {
+        TICK + us * US
+    }
+
+    /// The gate repeated the last command at its (late) deadline: u_k never came in time.
+    fn missed_at_deadline(mut t: CycleTiming) -> CycleTiming {
+        t.gate_source = Some(CommandSource::RepeatLast);
+        t
+    }
+
+    fn check(case: &str, timing: CycleTiming, next: CycleTiming, expected: Option<(StallSite, u64)>) {
+        let got = longest_stall(&timing, Some(&next), &WINDOWS);
+        assert_eq!(got.map(|(site, ns)| (site, ns / US)), expected, "{case}");
+    }
+
+    #[test]
+    fn each_stalled_segment_is_found_where_it_happened() {
+        let base = healthy();
+        let next = next_of(&base);
+        check("healthy", base, next, None);
+
+        let mut t = base;
+        t.observer_state_recv_ns = at(400);
+        t.estimate_sent_ns = at(410);
+        t.controller_state_recv_ns = at(420);
+        t.controller_estimate_recv_ns = at(421);
+        t.command_sent_ns = at(430);
+        t.supervisor_command_recv_ns = at(440);
+        t.actuator_sent_ns = at(450);
+        check("a hop to the observer", t, next, Some((StallSite::StateToObserver, 395)));
+
+        let mut t = missed_at_deadline(base);
+        t.supervisor_command_recv_ns = at(2_100);
+        t.actuator_sent_ns = at(2_110);
+        // u_k was sent at 80 us; the gate ran at 2.1 ms: clipped to the plant's next wake-up at 850 us.
+        check("a hop to the gate, clipped", t, next, Some((StallSite::CommandToGate, 770)));
+
+        let mut t = base;
+        t.actuator_sent_ns = at(1_475);
+        check("the gate's own step", t, next, Some((StallSite::GateStep, 755)));
+
+        let mut t = base;
+        t.command_sent_ns = at(1_430);
+        check("the controller's step", t, next, Some((StallSite::ControllerStep, 788)));
+
+        let mut t = base;
+        t.plant_command_recv_ns = 0;
+        // The gate published at 110 us; the plant got nothing before its watchdog at 900 us.
+        check("the actuator command to the plant", t, next, Some((StallSite::ActuatorToPlant, 790)));
+
+        let mut t = base;
+        t.observer_state_recv_ns = at(150);
+        check("150 us is slow, not a stall", t, next, None);
+
+        let mut t = base;
+        t.lateness_ns = 250 * US;
+        t.state_sent_ns = at(480);
+        t.observer_state_recv_ns = at(500);
+        // The plant's step starts when it woke (late, but by less than half the budget).
+        check("the plant's step after a late wake-up", t, next, Some((StallSite::PlantStep, 230)));
+
+        let mut t = base;
+        t.command_sent_ns = at(700);
+        t.supervisor_command_recv_ns = at(1_000);
+        // The hop began after the deadline (600 us): it cannot have made the chain miss it; the controller's
+        // step (62 -> 700 us) did.
+        check("a segment after the deadline does not count", t, next, Some((StallSite::ControllerStep, 638)));
+    }
+
+    #[test]
+    fn a_process_that_published_nothing_stalled_only_if_it_was_alive() {
+        let base = healthy();
+        let mut t = missed_at_deadline(base);
+        t.observer_state_recv_ns = 0;
+        t.estimate_sent_ns = 0;
+        t.controller_state_recv_ns = 0;
+        t.controller_estimate_recv_ns = 0;
+        t.command_sent_ns = 0;
+        t.supervisor_command_recv_ns = 0;
+        t.actuator_sent_ns = at(1_322);
+        let mut next = next_of(&base);
+        next.estimate_flags = estimate_flags::STATE_GAP;
+        // x_k sent at 5 us; the observer next ran with x_(k+1): clipped at 850 us.
+        check("the observer skipped x_k", t, next, Some((StallSite::ObserverSkipped, 845)));
+
+        let mut restarted = next;
+        restarted.estimate_flags = estimate_flags::RESTORED;
+        restarted.command_flags = command_flags::RESTORED;
+        check("a restarted observer was dead, not stalled", t, restarted, None);
+
+        let mut dead = next;
+        dead.estimate_sent_ns = 0;
+        dead.command_sent_ns = 0;
+        check("a process that never came back was dead", t, dead, None);
+
+        let mut t = missed_at_deadline(base);
+        t.controller_state_recv_ns = 0;
+        t.controller_estimate_recv_ns = 0;
+        t.command_sent_ns = 0;
+        t.supervisor_command_recv_ns = 0;
+        t.actuator_sent_ns = at(2_618);
+        // Delta_hat_k sent at 45 us woke the controller, which next ran for k+1.
+        check("the controller skipped its cycle", t, next_of(&base), Some((StallSite::ControllerSkipped, 805)));
+    }
+
+    #[test]
+    fn causes_take_precedence_in_order() {
+        let late_plant = {
+            let mut t = missed_at_deadline(healthy());
+            t.lateness_ns = 400 * US;
+            t
+        };
+        let stalled = {
+            let mut t = missed_at_deadline(healthy());
+            t.supervisor_command_recv_ns = at(900);
+            t
+        };
+        let slow = {
+            let mut t = missed_at_deadline(healthy());
+            t.supervisor_command_recv_ns = at(250);
+            t
+        };
+        let ok = healthy();
+        let timings = [ok, late_plant, stalled, slow, stalled, ok];
+        let applied = [CommandSource::Controller, CommandSource::RepeatLast, CommandSource::RepeatLast]
+            .into_iter()
+            .chain([CommandSource::RepeatLast, CommandSource::RepeatLast, CommandSource::Controller])
+            .collect::<Vec<_>>();
+        let misses = classify(&timings, &applied, std::slice::from_ref(&(4..5)), &WINDOWS);
+        let got: Vec<_> = misses.iter().map(|m| (m.cycle_idx, m.cause, m.site)).collect();
+        assert_eq!(
+            got,
+            [
+                (1, MissCause::PlantWakeup, None),
+                (2, MissCause::VcpuAway, Some(StallSite::CommandToGate)),
+                (3, MissCause::Stack, None),
+                (4, MissCause::Injected, None),
+            ]
+        );
+        let counts = MissCounts::of(&misses);
+        assert_eq!((counts.plant_wakeup, counts.vcpu_away, counts.injected, counts.stack), (1, 1, 1, 1));
+        assert_eq!(counts.by_site[StallSite::CommandToGate as usize], 1);
+    }
+
+    #[test]
+    fn the_plant_missing_the_command_is_a_miss_too() {
+        let t = healthy();
+        assert!(!missed(&t, CommandSource::Controller));
+        assert!(missed(&t, CommandSource::PlantWatchdog));
+        assert!(missed(&t, CommandSource::RepeatLast), "the gate sent u_k, the plant repeated on its own");
+        assert!(missed(&missed_at_deadline(t), CommandSource::RepeatLast));
+    }
+}
