@@ -245,6 +245,9 @@ pub struct StackSection {
     pub realtime_priority: i32,
     pub lock_memory: bool,
     pub zero_dma_latency: bool,
+    /// Keep the stack's cores out of idle between cycles (a SCHED_IDLE spinner on each; see
+    /// `stack_rt::CoreKeeper`).
+    pub keep_core_awake: bool,
     pub cpu_plant: usize,
     pub cpu_observer: usize,
     pub cpu_controller: usize,

@@ -30,8 +30,8 @@ pub use ipc::{
     NodeCreateError, Outlet, PortCreateError, PubSubService, PublishError, Received, RunResidueRemoveError,
 };
 pub use rt::{
-    apply_rt, available_cores, lock_memory, pin_current_thread, set_fifo_priority, set_normal_scheduling, RtReport,
-    RtRequest, RtSetupError,
+    apply_rt, available_cores, lock_memory, pin_current_thread, set_fifo_priority, set_normal_scheduling, CoreKeeper,
+    RtReport, RtRequest, RtSetupError,
 };
 pub use seq::{SeqCounts, SeqGate, SeqVerdict};
 pub use signal::{install_stop_handler, StopSignal, StopSignalCreateError};

@@ -18,6 +18,10 @@ pub enum RtSetupError {
     FifoDenied { priority: i32, errno: i32 },
     /// mlockall was refused (EPERM: no CAP_IPC_LOCK; ENOMEM: RLIMIT_MEMLOCK too small).
     MemoryLockDenied { errno: i32 },
+    /// sched_setscheduler(SCHED_IDLE) was refused for a core keeper's thread.
+    IdleDenied { core: usize, errno: i32 },
+    /// A core keeper's thread could not be started.
+    KeeperSpawn { core: usize },
 }
 
 impl fmt::Display for RtSetupError {
@@ -51,6 +55,14 @@ impl fmt::Display for RtSetupError {
                     _ => "",
                 }
             ),
+            Self::IdleDenied { core, errno } => write!(
+                f,
+                "keeping core {core} awake denied: sched_setscheduler(SCHED_IDLE) failed: {}; it idles",
+                errno_text(errno)
+            ),
+            Self::KeeperSpawn { core } => {
+                write!(f, "keeping core {core} awake denied: its thread could not be started; it idles")
+            }
         }
     }
 }
@@ -165,9 +177,111 @@ pub fn apply_rt(request: &RtRequest) -> RtReport {
     }
 }
 
+/// Keeps cores out of idle while it lives: on each, a thread pinned to it at SCHED_IDLE spins. It runs only
+/// when nothing else on the core wants to (SCHED_IDLE yields to every other thread, SCHED_FIFO ones at once),
+/// so it takes no time from the stack; what it changes is that the vCPU never halts. On this nested VM a vCPU
+/// that halts between two cycles comes back to a cold core (the hypervisor runs other work on it meanwhile) and
+/// the whole chain runs 3-4x slower than on a kept core; `idle=poll` or `/dev/cpu_dma_latency = 0` would do the
+/// same for every core of the machine and cost the VM its CPU quota on both. The price: 100% of each kept core,
+/// as the host sees it.
+pub struct CoreKeeper {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    threads: Vec<std::thread::JoinHandle<()>>,
+    kept: Vec<usize>,
+}
+
+impl CoreKeeper {
+    /// Starts one spinner per core of `cores`. A core whose thread cannot be pinned or put at SCHED_IDLE gets
+    /// none (an unpinned or normal-priority spinner would take CPU from the work); the errors say which.
+    pub fn start(cores: &[usize]) -> (CoreKeeper, Vec<RtSetupError>) {
+        use std::sync::atomic::{AtomicBool, Ordering};
+        let stop = std::sync::Arc::new(AtomicBool::new(false));
+        let mut keeper = CoreKeeper { stop: stop.clone(), threads: Vec::new(), kept: Vec::new() };
+        let mut errors = Vec::new();
+        let mut unique: Vec<usize> = cores.to_vec();
+        unique.sort_unstable();
+        unique.dedup();
+        for core in unique {
+            let (ready_tx, ready_rx) = std::sync::mpsc::sync_channel::<Result<(), RtSetupError>>(1);
+            let stop = stop.clone();
+            let spawned =
+                std::thread::Builder::new().name(format!("keep-core-{core}")).stack_size(64 * 1024).spawn(move || {
+                    let setup = pin_current_thread(core).and_then(|()| set_idle_scheduling(core));
+                    let ok = setup.is_ok();
+                    let _ = ready_tx.send(setup);
+                    // A plain load, no spin-loop hint: a PAUSE loop invites the hypervisor's pause-loop exiting
+                    // to take the vCPU away, which is what this thread is here to prevent.
+                    while ok && !stop.load(Ordering::Relaxed) {}
+                });
+            let Ok(handle) = spawned else {
+                errors.push(RtSetupError::KeeperSpawn { core });
+                continue;
+            };
+            match ready_rx.recv() {
+                Ok(Ok(())) => keeper.kept.push(core),
+                Ok(Err(e)) => errors.push(e),
+                Err(_) => errors.push(RtSetupError::KeeperSpawn { core }),
+            }
+            keeper.threads.push(handle);
+        }
+        (keeper, errors)
+    }
+
+    /// The cores being kept awake.
+    pub fn kept_cores(&self) -> &[usize] {
+        &self.kept
+    }
+}
+
+impl Drop for CoreKeeper {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        for thread in self.threads.drain(..) {
+            let _ = thread.join();
+        }
+    }
+}
+
+/// Switches the calling thread to SCHED_IDLE (it runs only when nothing else on its core wants to).
+fn set_idle_scheduling(core: usize) -> Result<(), RtSetupError> {
+    let param = libc::sched_param { sched_priority: 0 };
+    // SAFETY: pid 0 is the calling thread; `param` is valid.
+    if unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) } != 0 {
+        return Err(RtSetupError::IdleDenied { core, errno: last_errno() });
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_core_keeper_spins_on_each_core_once_and_stops_when_dropped() {
+        let cores = available_cores();
+        let first = *cores.first().expect("a usable core");
+        let (keeper, errors) = CoreKeeper::start(&[first, first]);
+        assert!(errors.is_empty(), "{errors:?}");
+        assert_eq!(keeper.kept_cores(), &[first], "one spinner per core");
+        // SCHED_IDLE: the spinner leaves this (normal) thread its core; it is policy 5 in its task's stat.
+        let policy = std::fs::read_dir("/proc/self/task")
+            .expect("tasks")
+            .filter_map(|t| std::fs::read_to_string(t.ok()?.path().join("stat")).ok())
+            .filter(|stat| stat.contains(&format!("(keep-core-{first})")))
+            .map(|stat| stat.rsplit(')').next().unwrap_or("").split_whitespace().nth(38).unwrap_or("").to_string())
+            .collect::<Vec<_>>();
+        assert_eq!(policy, ["5"], "the spinner's scheduling policy (SCHED_IDLE = 5)");
+        let started = std::time::Instant::now();
+        drop(keeper);
+        assert!(started.elapsed() < std::time::Duration::from_secs(5), "the spinner did not stop");
+    }
+
+    #[test]
+    fn a_core_that_does_not_exist_is_not_kept() {
+        let (keeper, errors) = CoreKeeper::start(&[4096]);
+        assert!(keeper.kept_cores().is_empty());
+        assert!(matches!(errors.as_slice(), [RtSetupError::CoreNotAvailable { core: 4096, .. }]), "{errors:?}");
+    }
 
     #[test]
     fn errors_say_what_was_denied() {
@@ -176,6 +290,7 @@ mod tests {
             (RtSetupError::FifoDenied { priority: 80, errno: libc::EPERM }, "SCHED_FIFO priority 80 denied"),
             (RtSetupError::MemoryLockDenied { errno: libc::ENOMEM }, "RLIMIT_MEMLOCK"),
             (RtSetupError::PriorityOutOfRange { priority: 0, min: 1, max: 99 }, "outside 1..=99"),
+            (RtSetupError::IdleDenied { core: 1, errno: libc::EPERM }, "keeping core 1 awake denied"),
         ];
         for (error, expected) in cases {
             let text = error.to_string();

@@ -18,6 +18,8 @@ pub struct FloorSpec {
     pub lock_memory: bool,
     /// Hold /dev/cpu_dma_latency at 0 while measuring (as the stack does with `stack.zero_dma_latency`).
     pub zero_dma_latency: bool,
+    /// Keep the thread's core out of idle while measuring (as the stack does with `stack.keep_core_awake`).
+    pub keep_awake: bool,
     pub duration_ns: u64,
     pub period_ns: u64,
     /// Sleep until this long before each tick, then spin to it: the plant's strategy
@@ -36,6 +38,8 @@ pub struct FloorRun {
     pub rt: RtReport,
     /// Why /dev/cpu_dma_latency could not be held, when it was asked for.
     pub dma_latency_error: Option<String>,
+    /// Why the core could not be kept awake, when it was asked for.
+    pub keeper_error: Option<String>,
 }
 
 impl FloorRun {
@@ -45,6 +49,9 @@ impl FloorRun {
         self.skipped_periods += later.skipped_periods;
         if self.dma_latency_error.is_none() {
             self.dma_latency_error = later.dma_latency_error;
+        }
+        if self.keeper_error.is_none() {
+            self.keeper_error = later.keeper_error;
         }
     }
 }
@@ -70,6 +77,11 @@ pub fn measure_floor(spec: &FloorSpec, stop: &StopSignal) -> Result<FloorRun, St
             } else {
                 None
             };
+            let (_keeper, keeper_errors) = match spec.core {
+                Some(core) if spec.keep_awake => stack_rt::CoreKeeper::start(&[core]),
+                _ => stack_rt::CoreKeeper::start(&[]),
+            };
+            let keeper_error = keeper_errors.first().map(|e| e.to_string());
             let period_ns = spec.period_ns.max(1);
             let mut samples = Vec::with_capacity((spec.duration_ns / period_ns + 16) as usize);
             let rt = apply_rt(&RtRequest {
@@ -101,7 +113,7 @@ pub fn measure_floor(spec: &FloorSpec, stop: &StopSignal) -> Result<FloorRun, St
                 }
             }
             let _ = set_normal_scheduling();
-            FloorRun { samples, skipped_periods, rt, dma_latency_error }
+            FloorRun { samples, skipped_periods, rt, dma_latency_error, keeper_error }
         })
         .map_err(|e| format!("starting the floor thread: {e}"))?
         .join()
@@ -120,6 +132,7 @@ mod tests {
             fifo_priority: None,
             lock_memory: false,
             zero_dma_latency: false,
+            keep_awake: false,
             duration_ns: 50 * NS_PER_MS,
             period_ns: NS_PER_MS,
             pre_wake_ns: None,

@@ -31,7 +31,7 @@ use std::time::SystemTime;
 use clap::Args;
 use control_core::scenario::Scenario;
 use hdrhistogram::Histogram;
-use stack_rt::{monotonic_ns, RtRequest, StopSignal, NS_PER_MS, NS_PER_S, NS_PER_US};
+use stack_rt::{monotonic_ns, CoreKeeper, RtRequest, StopSignal, NS_PER_MS, NS_PER_S, NS_PER_US};
 
 use crate::latency::{self, HistId, LatencySet};
 use crate::stack::gate::StackRun;
@@ -321,7 +321,11 @@ pub fn bench_command(args: &BenchArgs) -> Result<(), String> {
     let started_utc = utc_now_text();
     let load_start = load_average();
     let n_variants = if args.variants {
-        variants::floor_variants(plan.scenario.file.stack.plant_pre_wake_us * NS_PER_US).len()
+        variants::floor_variants(
+            plan.scenario.file.stack.plant_pre_wake_us * NS_PER_US,
+            plan.scenario.file.stack.keep_core_awake,
+        )
+        .len()
             + variants::stack_variants(&plan.scenario.file.stack, &machine.usable_cores).0.len()
     } else {
         0
@@ -397,6 +401,7 @@ fn measure(
         fifo_priority: Some(stack.realtime_priority),
         lock_memory: stack.lock_memory,
         zero_dma_latency: stack.zero_dma_latency,
+        keep_awake: stack.keep_core_awake,
         duration_ns: slice_ns,
         period_ns: PERIOD_NS,
         pre_wake_ns: None,
@@ -471,6 +476,9 @@ fn measure(
     let stack_run = stack_run.ok_or("no stack round ran")?;
     notes.extend(floor_run.rt.denials().map(|d| format!("floor thread: {d}")));
     notes.extend(floor_run.dma_latency_error.iter().map(|e| format!("floor thread: {e}")));
+    notes.extend(floor_run.keeper_error.iter().map(|e| format!("floor thread: {e}")));
+    // cyclictest and the event ping-pong run as the stack does: its cores kept out of idle, if it keeps them.
+    let keep = |cores: &[usize]| CoreKeeper::start(if stack.keep_core_awake { cores } else { &[] });
 
     // 1b. cyclictest, when installed.
     let cyclictest_outcome = match cyclictest::find() {
@@ -499,7 +507,10 @@ fn measure(
             );
             let meter = Meter::start();
             let phase_start = monotonic_ns();
+            let (keeper, keeper_errors) = keep(&[home_core]);
             let result = cyclictest::run(&path, &spec, stop);
+            drop(keeper);
+            notes.extend(keeper_errors.iter().map(|e| format!("cyclictest: {e}")));
             contention.push(("floor (cyclictest)", meter.stop()));
             let outcome = match result {
                 Ok(run) => {
@@ -560,6 +571,8 @@ fn measure(
     let mut event_samples: Vec<(u64, u64)> = Vec::with_capacity((plan.duration_ns / PERIOD_NS + 16) as usize);
     let meter = Meter::start();
     let phase_start = monotonic_ns();
+    let (keeper, keeper_errors) = keep(&[home_core]);
+    notes.extend(keeper_errors.iter().map(|e| format!("event ping-pong: {e}")));
     let event_run = {
         let mut sink = |sent_ns: u64, round_trip_ns: u64| {
             if event_samples.len() < event_samples.capacity() {
@@ -568,6 +581,7 @@ fn measure(
         };
         pingpong::run_pingpong(&event_spec, launcher, stop, &mut sink)
     };
+    drop(keeper);
     contention.push(("iceoryx2 event ping-pong", meter.stop()));
     log.record_phase(id(&log, EVENT_ROUND_TRIP)?, phase_start, &event_samples);
     check_stop(stop)?;

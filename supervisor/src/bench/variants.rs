@@ -61,6 +61,8 @@ pub struct StackVariant {
     pub fifo: bool,
     /// `None`: unpinned.
     pub layout: Option<CoreLayout>,
+    /// `stack.keep_core_awake` for this variant (only a pinned stack keeps its cores).
+    pub keep_awake: bool,
 }
 
 /// One configuration of the floor thread.
@@ -72,6 +74,17 @@ pub struct FloorVariant {
     pub pinned: bool,
     /// See [`FloorSpec::pre_wake_ns`].
     pub pre_wake_ns: Option<u64>,
+    /// See [`FloorSpec::keep_awake`].
+    pub keep_awake: bool,
+}
+
+/// How a pinned variant treats its core between wake-ups, for its name.
+fn idle_name(keep_awake: bool) -> &'static str {
+    if keep_awake {
+        "core kept awake"
+    } else {
+        "core left idle"
+    }
 }
 
 fn sched_name(fifo: bool) -> &'static str {
@@ -91,6 +104,7 @@ pub fn stack_variants(stack: &StackSection, usable_cores: &[usize]) -> (Vec<Stac
     if other.is_none() {
         notes.push(format!("only core {home} is usable: the two-core variants are left out"));
     }
+    let keep = stack.keep_core_awake;
     let mut variants = Vec::new();
     for fifo in [true, false] {
         let sched = sched_name(fifo);
@@ -100,13 +114,25 @@ pub fn stack_variants(stack: &StackSection, usable_cores: &[usize]) -> (Vec<Stac
             slug: format!("{lower}-pinned-1core"),
             fifo,
             layout: Some(CoreLayout::OneCore(home)),
+            keep_awake: keep,
         });
+        if fifo {
+            // The configuration's one difference that matters most on this VM, measured both ways.
+            variants.push(StackVariant {
+                name: format!("{sched}, pinned, 1 core, {}", idle_name(!keep)),
+                slug: format!("{lower}-pinned-1core-{}", if keep { "idle" } else { "awake" }),
+                fifo,
+                layout: Some(CoreLayout::OneCore(home)),
+                keep_awake: !keep,
+            });
+        }
         if let Some(other) = other {
             variants.push(StackVariant {
                 name: format!("{sched}, pinned, 2 cores"),
                 slug: format!("{lower}-pinned-2cores"),
                 fifo,
                 layout: Some(CoreLayout::TwoCores { plant_supervisor: home, observer_controller: other }),
+                keep_awake: keep,
             });
         }
         variants.push(StackVariant {
@@ -114,14 +140,16 @@ pub fn stack_variants(stack: &StackSection, usable_cores: &[usize]) -> (Vec<Stac
             slug: format!("{lower}-unpinned"),
             fifo,
             layout: None,
+            keep_awake: false,
         });
     }
     (variants, notes)
 }
 
-/// The floor's variants: FIFO and OTHER, pinned to the stack's core and unpinned; and FIFO pinned, sleeping to
-/// `pre_wake_ns` before each tick and spinning to it, as the plant does (`stack.plant_pre_wake_us`; left out at 0).
-pub fn floor_variants(pre_wake_ns: u64) -> Vec<FloorVariant> {
+/// The floor's variants: FIFO and OTHER, pinned to the stack's core (kept awake as `keep_awake` says) and
+/// unpinned; FIFO pinned with its core treated the other way; and FIFO pinned, sleeping to `pre_wake_ns` before
+/// each tick and spinning to it, as the plant does (`stack.plant_pre_wake_us`; left out at 0).
+pub fn floor_variants(pre_wake_ns: u64, keep_awake: bool) -> Vec<FloorVariant> {
     let mut out = Vec::new();
     for fifo in [true, false] {
         for pinned in [true, false] {
@@ -133,9 +161,21 @@ pub fn floor_variants(pre_wake_ns: u64) -> Vec<FloorVariant> {
                 fifo,
                 pinned,
                 pre_wake_ns: None,
+                keep_awake: keep_awake && pinned,
             });
         }
     }
+    out.insert(
+        1,
+        FloorVariant {
+            name: format!("FIFO, pinned, {}", idle_name(!keep_awake)),
+            tag: format!("floor_fifo_pinned_{}", if keep_awake { "idle" } else { "awake" }),
+            fifo: true,
+            pinned: true,
+            pre_wake_ns: None,
+            keep_awake: !keep_awake,
+        },
+    );
     if pre_wake_ns > 0 {
         out.insert(
             1,
@@ -145,6 +185,7 @@ pub fn floor_variants(pre_wake_ns: u64) -> Vec<FloorVariant> {
                 fifo: true,
                 pinned: true,
                 pre_wake_ns: Some(pre_wake_ns),
+                keep_awake,
             },
         );
     }
@@ -218,7 +259,7 @@ pub fn run_variants(ctx: &VariantContext<'_>, notes: &mut Vec<String>) -> Result
     let stack = &ctx.scenario.file.stack;
     let dir = ctx.out_dir.join("variants");
     std::fs::create_dir_all(&dir).map_err(|e| format!("creating {}: {e}", dir.display()))?;
-    let floors = floor_variants(stack.plant_pre_wake_us * stack_rt::NS_PER_US);
+    let floors = floor_variants(stack.plant_pre_wake_us * stack_rt::NS_PER_US, stack.keep_core_awake);
     let (stacks, stack_notes) = stack_variants(stack, ctx.usable_cores);
     notes.extend(stack_notes);
     let total = floors.len() + stacks.len();
@@ -237,6 +278,7 @@ pub fn run_variants(ctx: &VariantContext<'_>, notes: &mut Vec<String>) -> Result
             fifo_priority: variant.fifo.then_some(stack.realtime_priority),
             lock_memory: variant.fifo && stack.lock_memory,
             zero_dma_latency: variant.fifo && stack.zero_dma_latency,
+            keep_awake: variant.keep_awake,
             duration_ns: ctx.duration_ns,
             period_ns: NS_PER_MS,
             pre_wake_ns: variant.pre_wake_ns,
@@ -294,7 +336,11 @@ pub fn run_variants(ctx: &VariantContext<'_>, notes: &mut Vec<String>) -> Result
         let scenario = match variant.layout {
             Some(layout) => layout.apply(ctx.scenario),
             None => Ok(ctx.scenario.clone()),
-        };
+        }
+        .map(|mut scenario| {
+            scenario.file.stack.keep_core_awake = variant.keep_awake;
+            scenario
+        });
         let meter = Meter::start();
         let outcome = scenario.and_then(|scenario| {
             super::run_stack_once(
@@ -416,13 +462,14 @@ mod tests {
     }
 
     #[test]
-    fn two_cores_give_six_stack_variants() {
+    fn two_cores_give_seven_stack_variants() {
         let (variants, notes) = stack_variants(&paper_stack(), &[0, 1]);
         let names: Vec<&str> = variants.iter().map(|v| v.name.as_str()).collect();
         assert_eq!(
             names,
             [
                 "FIFO, pinned, 1 core",
+                "FIFO, pinned, 1 core, core left idle",
                 "FIFO, pinned, 2 cores",
                 "FIFO, unpinned",
                 "OTHER, pinned, 1 core",
@@ -431,15 +478,18 @@ mod tests {
             ]
         );
         assert!(notes.is_empty());
-        assert_eq!(variants[1].layout, Some(CoreLayout::TwoCores { plant_supervisor: 1, observer_controller: 0 }));
+        assert_eq!(variants[2].layout, Some(CoreLayout::TwoCores { plant_supervisor: 1, observer_controller: 0 }));
         let slugs: std::collections::BTreeSet<&str> = variants.iter().map(|v| v.slug.as_str()).collect();
-        assert_eq!(slugs.len(), 6);
+        assert_eq!(slugs.len(), 7);
+        // The paper scenario keeps its core awake; the contrast leaves it idle; unpinned keeps nothing.
+        let kept: Vec<bool> = variants.iter().map(|v| v.keep_awake).collect();
+        assert_eq!(kept, [true, false, true, false, true, true, false]);
     }
 
     #[test]
     fn one_core_leaves_out_the_two_core_variants() {
         let (variants, notes) = stack_variants(&paper_stack(), &[1]);
-        assert_eq!(variants.len(), 4);
+        assert_eq!(variants.len(), 5);
         assert!(variants.iter().all(|v| !matches!(v.layout, Some(CoreLayout::TwoCores { .. }))));
         assert_eq!(notes.len(), 1);
     }
@@ -459,21 +509,25 @@ mod tests {
 
     #[test]
     fn floor_variants_have_unique_valid_tags() {
-        let variants = floor_variants(150 * stack_rt::NS_PER_US);
-        assert_eq!(variants.len(), 5);
+        let variants = floor_variants(150 * stack_rt::NS_PER_US, true);
+        assert_eq!(variants.len(), 6);
         let tags: Vec<&str> = variants.iter().map(|v| v.tag.as_str()).collect();
         assert_eq!(
             tags,
             [
                 "floor_fifo_pinned",
                 "floor_fifo_pinned_prewoken",
+                "floor_fifo_pinned_idle",
                 "floor_fifo_unpinned",
                 "floor_other_pinned",
                 "floor_other_unpinned"
             ]
         );
         assert_eq!(variants[1].pre_wake_ns, Some(150 * stack_rt::NS_PER_US));
-        assert_eq!(floor_variants(0).len(), 4, "no pre-wake variant without a pre-wake");
+        let kept: Vec<bool> = variants.iter().map(|v| v.keep_awake).collect();
+        assert_eq!(kept, [true, true, false, false, true, false]);
+        assert_eq!(floor_variants(0, true).len(), 5, "no pre-wake variant without a pre-wake");
+        assert_eq!(floor_variants(0, false)[1].tag, "floor_fifo_pinned_awake");
         assert!(crate::latency::LatencySet::new(&tags, 0, std::time::SystemTime::now()).is_ok());
     }
 

@@ -18,8 +18,8 @@ use ipc_types::{
 use nalgebra::Vector3;
 use stack_rt::child::{self, Mode, CHECKPOINT_READY, CHECKPOINT_STATE};
 use stack_rt::{
-    apply_rt, create_listener, create_node, monotonic_ns, set_ipc_log_level, Inlet, Isolation, LogLevel, Outlet,
-    RtRequest, SeqGate, StopSignal, Waiter, Woken, NS_PER_MS, NS_PER_US,
+    apply_rt, create_listener, create_node, monotonic_ns, set_ipc_log_level, CoreKeeper, Inlet, Isolation, LogLevel,
+    Outlet, RtRequest, SeqGate, StopSignal, Waiter, Woken, NS_PER_MS, NS_PER_US,
 };
 
 use super::children::{self, child_index, Children, LaunchPlan, Shared, CHILDREN};
@@ -331,6 +331,14 @@ pub fn run_stack(options: &StackOptions, stop: &StopSignal) -> Result<StackRun, 
     } else {
         None
     };
+    // The stack's cores kept out of idle between cycles (realtime, pinned): a halted vCPU comes back cold.
+    let stack = &scenario.file.stack;
+    let keep = options.pin && options.mode == Mode::Realtime && stack.keep_core_awake;
+    let (_keeper, keeper_errors) = if keep {
+        CoreKeeper::start(&[stack.cpu_plant, stack.cpu_observer, stack.cpu_controller, stack.cpu_supervisor])
+    } else {
+        CoreKeeper::start(&[])
+    };
     let result = (|| {
         let node = create_node(&config, "supervisor").map_err(|e| format!("iceoryx2 node: {e}"))?;
         let mut ports = Ports::create(&node, &names, run_id, stop)?;
@@ -345,6 +353,7 @@ pub fn run_stack(options: &StackOptions, stop: &StopSignal) -> Result<StackRun, 
     let _ = std::fs::remove_dir_all(&root);
     let mut run = result?;
     run.rt_warnings.extend(dma_warning);
+    run.rt_warnings.extend(keeper_errors.iter().map(|e| format!("supervisor: {e}")));
     if let Err(e) = residue {
         run.child_exits.push(format!("iceoryx2 residue not removed: {e}"));
     }
