@@ -192,7 +192,7 @@ pub(super) fn report(ctx: &Context<'_>, m: &Measured, notes: &mut Vec<String>) -
             c.lost_cycles,
             c.deadline_misses,
             c.deadline_misses_plant_wakeup,
-            c.deadline_misses_vm_stall,
+            c.deadline_misses_vcpu_away,
             c.deadline_misses_stack,
             c.hold_cycles
         );

@@ -65,7 +65,7 @@ pub struct StackCounters {
     /// Of those, the ones in which a process of the chain that had its input and was the highest-priority
     /// runnable one did not run for [`VM_STALL_NS`](super::misses::VM_STALL_NS) or more: the vCPU was away (on
     /// this VM a busy loop sees gaps of up to ~650 us that the guest does not account as steal).
-    pub deadline_misses_vm_stall: u64,
+    pub deadline_misses_vcpu_away: u64,
     /// Of those, the ones while an injected fault was in effect.
     pub deadline_misses_injected: u64,
     pub hold_cycles: u64,
@@ -140,7 +140,7 @@ impl StackCounters {
             deadline_misses: _,
             deadline_misses_stack: _,
             deadline_misses_plant_wakeup: _,
-            deadline_misses_vm_stall: _,
+            deadline_misses_vcpu_away: _,
             deadline_misses_injected: _,
             hold_cycles: _,
             hold_deadline: _,
@@ -162,7 +162,7 @@ impl StackCounters {
         self.deadline_misses += other.deadline_misses;
         self.deadline_misses_stack += other.deadline_misses_stack;
         self.deadline_misses_plant_wakeup += other.deadline_misses_plant_wakeup;
-        self.deadline_misses_vm_stall += other.deadline_misses_vm_stall;
+        self.deadline_misses_vcpu_away += other.deadline_misses_vcpu_away;
         self.deadline_misses_injected += other.deadline_misses_injected;
         self.hold_cycles += other.hold_cycles;
         self.hold_deadline += other.hold_deadline;
@@ -911,7 +911,7 @@ fn gate_loop(
     let by_cause = MissCounts::of(&misses);
     counters.deadline_misses_plant_wakeup = by_cause.plant_wakeup;
     counters.deadline_misses_injected = by_cause.injected;
-    counters.deadline_misses_vm_stall = by_cause.vcpu_away;
+    counters.deadline_misses_vcpu_away = by_cause.vcpu_away;
     counters.deadline_misses_stack = by_cause.stack;
     Ok(StackRun {
         records,
@@ -1195,11 +1195,11 @@ mod tests {
     #[test]
     fn counters_of_two_runs_add_up() {
         let one =
-            StackCounters { deadline_misses: 3, deadline_misses_vm_stall: 1, late_commands: 2, ..Default::default() };
+            StackCounters { deadline_misses: 3, deadline_misses_vcpu_away: 1, late_commands: 2, ..Default::default() };
         let mut sum = StackCounters { deadline_misses: 4, telemetry_overflow: 5, ..Default::default() };
         sum.add(&one);
         assert_eq!(
-            (sum.deadline_misses, sum.deadline_misses_vm_stall, sum.late_commands, sum.telemetry_overflow),
+            (sum.deadline_misses, sum.deadline_misses_vcpu_away, sum.late_commands, sum.telemetry_overflow),
             (7, 1, 2, 5)
         );
     }

@@ -64,7 +64,7 @@ pub fn budget_counters(run: &StackRun) -> std::collections::BTreeMap<String, u64
         (latency::LOST_CYCLES, c.lost_cycles),
         ("deadline_misses", c.deadline_misses),
         ("deadline_misses_plant_wakeup", c.deadline_misses_plant_wakeup),
-        ("deadline_misses_vm_stall", c.deadline_misses_vm_stall),
+        ("deadline_misses_vcpu_away", c.deadline_misses_vcpu_away),
         ("deadline_misses_injected", c.deadline_misses_injected),
         ("hold_cycles", c.hold_cycles),
         ("non_finite_applied", c.non_finite_applied),

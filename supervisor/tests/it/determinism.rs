@@ -105,7 +105,7 @@ fn assert_every_miss_is_put_down_to_one_cause(run: &RunOutput) {
     assert_eq!(causes.len() as u64, run.count("deadline_misses"), "rows with a miss_cause");
     for (cause, key) in [
         ("plant_wakeup", "deadline_misses_plant_wakeup"),
-        ("vcpu_away", "deadline_misses_vm_stall"),
+        ("vcpu_away", "deadline_misses_vcpu_away"),
         ("injected", "deadline_misses_injected"),
         ("stack", "deadline_misses_stack"),
     ] {
