@@ -91,8 +91,11 @@ pub fn measure_floor(spec: &FloorSpec, stop: &StopSignal) -> Result<FloorRun, St
             });
             let pre_wake_ns = spec.pre_wake_ns.unwrap_or(0);
             let mut skipped_periods = 0u64;
-            // The grid starts on a whole millisecond a little ahead, so the first wake-up is a real sleep.
-            let start = (monotonic_ns() / NS_PER_MS + 10) * NS_PER_MS;
+            // The grid starts a little ahead (the first wake-up is a real sleep) at whatever phase the clock has,
+            // as cyclictest's does. Not on a whole millisecond: the kernel's own tick (250 Hz here, on whole
+            // milliseconds, running whenever the core is kept awake) would land on every fourth wake-up and add
+            // its ~20 us to it; the plant's grid has no such phase either.
+            let start = monotonic_ns() + 10 * NS_PER_MS;
             let end = start + spec.duration_ns;
             let mut next = start;
             while next < end && !stop.is_stop_requested() {
@@ -143,8 +146,9 @@ mod tests {
             assert_eq!(run.samples.len() as u64 + run.skipped_periods, 50);
             assert!(run.samples.windows(2).all(|w| w[1].0 > w[0].0 && (w[1].0 - w[0].0) % NS_PER_MS == 0));
             assert!(run.rt.pinned.is_none() && run.rt.fifo.is_none());
-            // A pre-woken wake-up spins to the tick: never early.
-            assert!(run.samples.iter().all(|&(tick, _)| tick % NS_PER_MS == 0));
+            // The grid keeps the phase it started at, whatever the wake-ups did.
+            let first = run.samples[0].0;
+            assert!(run.samples.iter().all(|&(tick, _)| (tick - first) % NS_PER_MS == 0));
         }
     }
 }

@@ -190,6 +190,13 @@ pub fn longest_stall(t: &CycleTiming, next: Option<&CycleTiming>, w: &CycleWindo
     };
     let stamped = |from: u64, to: u64| if to == 0 { 0 } else { span(from, to, gate_deadline, window_end) };
     let controller_input = t.controller_state_recv_ns.max(t.controller_estimate_recv_ns);
+    // The controller's first stamp after Delta_hat_k was sent is when it ran: it takes x_k first, then the estimate
+    // (an estimate that came after its own deadline leaves no receipt stamp, the state's still tells).
+    let controller_ran = if t.controller_state_recv_ns >= t.estimate_sent_ns {
+        t.controller_state_recv_ns
+    } else {
+        t.controller_estimate_recv_ns
+    };
     let gate_input = t.supervisor_state_recv_ns.max(t.supervisor_command_recv_ns);
     // A process that published nothing for this cycle but did for the next one, not restarted in between, was
     // alive: it next ran when it took the next cycle's input.
@@ -222,7 +229,7 @@ pub fn longest_stall(t: &CycleTiming, next: Option<&CycleTiming>, w: &CycleWindo
         (StallSite::StateToObserver, stamped(t.state_sent_ns, t.observer_state_recv_ns)),
         (StallSite::ObserverStep, stamped(t.observer_state_recv_ns, t.estimate_sent_ns)),
         (StallSite::ObserverSkipped, observer_skipped),
-        (StallSite::EstimateToController, stamped(t.estimate_sent_ns, t.controller_estimate_recv_ns)),
+        (StallSite::EstimateToController, stamped(t.estimate_sent_ns, controller_ran)),
         (StallSite::ControllerStep, stamped(controller_input, t.command_sent_ns)),
         (StallSite::ControllerSkipped, controller_skipped),
         (StallSite::CommandToGate, stamped(t.command_sent_ns, t.supervisor_command_recv_ns)),
@@ -360,6 +367,16 @@ mod tests {
         let mut t = base;
         t.actuator_sent_ns = at(1_475);
         check("the gate's own step", t, next, Some((StallSite::GateStep, 755)));
+
+        let mut t = missed_at_deadline(base);
+        t.controller_state_recv_ns = at(770);
+        t.controller_estimate_recv_ns = 0;
+        t.command_sent_ns = at(1_248);
+        t.supervisor_command_recv_ns = at(1_284);
+        t.actuator_sent_ns = at(1_290);
+        // Delta_hat_k sent at 45 us; the controller first ran at 770 us, past its own deadline, and went on
+        // degraded: no estimate receipt, but its receipt of x_k says when it ran.
+        check("the controller ran late after the estimate", t, next, Some((StallSite::EstimateToController, 725)));
 
         let mut t = base;
         t.command_sent_ns = at(1_430);
