@@ -578,7 +578,11 @@ fn launch(
     wait_ready(ports, store, slots, &[ProcessKind::Observer, ProcessKind::Controller])?;
     // Tick 0 ahead by more than the plant's start-up and the gate loop's set-up take on this VM (with 30 ms the
     // gate was at times 8 ms late for tick 0 and the plant's watchdog held the first cycles).
-    let start_ns = monotonic_ns() + START_LEAD_MS * NS_PER_MS;
+    // On a half millisecond: the kernel's periodic tick (250 Hz, on whole milliseconds of CLOCK_MONOTONIC here)
+    // runs on a core kept awake, and a tick that lands in the plant's pre-wake or in the chain costs it ~20 us (the
+    // bench's floor thread on whole milliseconds met it every fourth wake-up). The cycle's busy part, t_k - 150 us
+    // to t_k + 50 us, stays 300 us clear of it.
+    let start_ns = (monotonic_ns() / NS_PER_MS + START_LEAD_MS) * NS_PER_MS + NS_PER_MS / 2;
     slots[0] = Some(plan.spawn(ProcessKind::Plant, false, &["--start-ns".to_string(), start_ns.to_string()])?);
     wait_ready(ports, store, slots, &[ProcessKind::Plant])
 }
