@@ -66,10 +66,15 @@ fn run(ctx: &ChildContext) -> Result<(), String> {
         .map_err(|e| err("estimate topic", &e))?;
     // Warm-up off the clock: one step on a copy (code, data and lazily bound libm symbols get hot), and the ports'
     // connections made, so cycle 0 costs what any cycle costs.
-    if let (Ok(reference), Ok(initial)) = (trajectory.joint_reference(0.0), laws::initial_state(scenario)) {
-        let mut warm = controller;
-        let _ = warm.step(&ControlInput { time: 0.0, state: initial, reference, uncertainty_estimate: estimate, dt });
-    }
+    let warm_estimate = estimate;
+    let warm_step = |controller: &AnyController| {
+        if let (Ok(reference), Ok(initial)) = (trajectory.joint_reference(0.0), laws::initial_state(scenario)) {
+            let mut warm = *controller;
+            let input = ControlInput { time: 0.0, state: initial, reference, uncertainty_estimate: warm_estimate, dt };
+            let _ = warm.step(&input);
+        }
+    };
+    warm_step(&controller);
     let _ = command_out.update_connections();
     let _ = checkpoint_out.update_connections();
     child::announce_ready(&checkpoint_out, ProcessKind::Controller, run_id)?;
@@ -81,6 +86,9 @@ fn run(ctx: &ChildContext) -> Result<(), String> {
     loop {
         let received = state_in.receive_latest().map_err(|e| err("state topic", &e))?;
         if state_in.take_warmup() {
+            // The chain's warm-up, 3 ms before tick 0: a step on a copy brings the code and data back into the
+            // caches now, not in cycle 0 (whose step once cost 20-38 us against 1-3 us).
+            warm_step(&controller);
             // The observer's warm-up estimate, if it came first, maps its segment here.
             while let Some(r) = estimate_in.receive().map_err(|e| err("estimate topic", &e))? {
                 pending_estimate = Some((r.value, r.recv_ns));

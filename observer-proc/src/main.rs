@@ -75,6 +75,10 @@ fn run(ctx: &ChildContext) -> Result<(), String> {
     loop {
         let received = state_in.receive_latest().map_err(|e| err("state topic", &e))?;
         if state_in.take_warmup() {
+            // The chain's warm-up, 3 ms before tick 0: an update on a copy brings the code and data back into the
+            // caches now, not in cycle 1 (the first real update once cost 5-6 us against 1 us).
+            let mut warm = observer;
+            let _ = warm.update(&initial, &Vector3::zeros(), &initial, dt);
             let template =
                 Estimate { header: Header::warmup(), delta_hat: [0.0; 3], flags: 0, state_recv_ns: 0, compute_ns: 0 };
             estimate_out.publish_warmup(&template).map_err(|e| err("warm-up estimate", &e))?;

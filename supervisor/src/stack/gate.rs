@@ -689,7 +689,11 @@ fn gate_loop(
             store.drain(ports);
             tend_restarts(ports, store, shared);
             if ports.state.take_warmup() {
-                // The chain's warm-up (ipc_types::WARMUP_RUN_ID): use the inlets once, answer the plant.
+                // The chain's warm-up (ipc_types::WARMUP_RUN_ID): use the inlets once, answer the plant; a decision
+                // on a copy of the gate brings its code back into the caches before tick 0.
+                let mut warm = gate;
+                let _ = trajectory.joint_reference(0.0);
+                let _ = warm.decide(&initial, &Vector3::zeros(), Candidate::Arrived(Vector3::zeros()), false);
                 drain_commands(&mut ports.command, &mut commands, expected_seq, &mut counters)?;
                 while let Some(r) = ports.estimate.receive().map_err(|e| format!("estimate topic: {e}"))? {
                     estimates[(r.value.header.seq % 8) as usize] = Some((r.value, r.recv_ns));
