@@ -126,6 +126,8 @@ pub struct StackRun {
     pub misses: Vec<Miss>,
     pub restarts: [u32; 3],
     pub rt_warnings: Vec<String>,
+    /// The cores a [`CoreKeeper`] kept awake during the run (`stack.keep_core_awake`; realtime and pinned only).
+    pub kept_cores: Vec<usize>,
     pub child_exits: Vec<String>,
     pub wall_time_s: f64,
     pub prefix: String,
@@ -200,6 +202,11 @@ impl StackRun {
         self.rt_warnings
             .extend(later.rt_warnings.into_iter().filter(|w| !self.rt_warnings.contains(w)).collect::<Vec<_>>());
         self.child_exits.extend(later.child_exits);
+        for core in later.kept_cores {
+            if !self.kept_cores.contains(&core) {
+                self.kept_cores.push(core);
+            }
+        }
         self.wall_time_s += later.wall_time_s;
     }
 }
@@ -334,7 +341,7 @@ pub fn run_stack(options: &StackOptions, stop: &StopSignal) -> Result<StackRun, 
     // The stack's cores kept out of idle between cycles (realtime, pinned): a halted vCPU comes back cold.
     let stack = &scenario.file.stack;
     let keep = options.pin && options.mode == Mode::Realtime && stack.keep_core_awake;
-    let (_keeper, keeper_errors) = if keep {
+    let (keeper, keeper_errors) = if keep {
         CoreKeeper::start(&[stack.cpu_plant, stack.cpu_observer, stack.cpu_controller, stack.cpu_supervisor])
     } else {
         CoreKeeper::start(&[])
@@ -354,6 +361,8 @@ pub fn run_stack(options: &StackOptions, stop: &StopSignal) -> Result<StackRun, 
     let mut run = result?;
     run.rt_warnings.extend(dma_warning);
     run.rt_warnings.extend(keeper_errors.iter().map(|e| format!("supervisor: {e}")));
+    run.kept_cores = keeper.kept_cores().to_vec();
+    drop(keeper);
     if let Err(e) = residue {
         run.child_exits.push(format!("iceoryx2 residue not removed: {e}"));
     }
@@ -930,6 +939,7 @@ fn gate_loop(
         misses,
         restarts: [0; 3],
         rt_warnings: Vec::new(),
+        kept_cores: Vec::new(),
         child_exits: Vec::new(),
         wall_time_s: 0.0,
         prefix: String::new(),

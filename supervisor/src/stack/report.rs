@@ -123,6 +123,7 @@ pub fn write_stack_outputs(
             json!({"plant": run.restarts[0], "observer": run.restarts[1], "controller": run.restarts[2]}),
         );
         map.insert("rt_warnings".into(), json!(run.rt_warnings));
+        map.insert("kept_cores".into(), json!(run.kept_cores));
         map.insert("child_exits".into(), json!(run.child_exits));
         map.insert("wall_time_s".into(), json!(run.wall_time_s));
         map.insert("records".into(), json!(run.records.len()));

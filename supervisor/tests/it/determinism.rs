@@ -24,6 +24,7 @@ fn check_lockstep(label: &str, extra: &[&str], duration_s: f64) {
     );
     assert_eq!(run.count("hold_cycles"), 0, "{label}: hold_cycles");
     assert_eq!(run.count("degraded_cycles"), 0, "{label}: degraded_cycles");
+    assert_eq!(run.value("kept_cores"), &serde_json::json!([]), "{label}: lockstep keeps no core awake");
 }
 
 #[test]
@@ -95,6 +96,16 @@ fn realtime_records_every_cycle_and_follows_the_offline_trajectory_until_a_devia
     eprintln!("realtime: first torque other than offline's at {first_other_torque:?}");
     assert_same_trajectory(&run, &reference, first_other_torque.unwrap_or(last), "realtime");
     assert_every_miss_is_put_down_to_one_cause(&run);
+    // The stack's cores were kept awake (stack.keep_core_awake, pinning and SCHED_IDLE need no privilege).
+    let mut cores: Vec<u64> = ["cpu_plant", "cpu_observer", "cpu_controller", "cpu_supervisor"]
+        .iter()
+        .map(|key| run.scenario_value("stack", key).parse().expect("a core number"))
+        .collect();
+    cores.sort_unstable();
+    cores.dedup();
+    let kept: Vec<u64> =
+        run.value("kept_cores").as_array().expect("kept_cores").iter().filter_map(|c| c.as_u64()).collect();
+    assert_eq!(kept, cores, "kept_cores against the scenario's stack cores");
 }
 
 /// Each missed cycle has one cause in telemetry.csv and a line in misses.csv, and the summary's counts by cause

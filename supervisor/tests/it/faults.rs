@@ -241,23 +241,8 @@ fn a_killed_child_is_restarted_and_control_resumes() {
     }
 }
 
-/// `policy.<key>` of the scenario the run wrote beside its outputs, as written there.
-/// `[section] key` of the run's resolved scenario.toml.
 fn scenario_value(run: &StackRun, section: &str, key: &str) -> String {
-    let text = std::fs::read_to_string(run.dir.join("scenario.toml")).expect("the run's scenario.toml");
-    let header = format!("[{section}]");
-    let mut in_section = false;
-    for line in text.lines().map(str::trim) {
-        if line.starts_with('[') {
-            in_section = line.starts_with(&header);
-            continue;
-        }
-        let Some((name, value)) = line.split_once('=') else { continue };
-        if in_section && name.trim() == key {
-            return value.split('#').next().unwrap_or("").trim().to_string();
-        }
-    }
-    panic!("the run's scenario.toml has no {section}.{key}");
+    run.scenario_value(section, key)
 }
 
 fn count_in(run: &StackRun, section: &str, key: &str) -> usize {

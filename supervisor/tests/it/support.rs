@@ -263,6 +263,24 @@ impl RunOutput {
         })
     }
 
+    /// `[section] key` of the resolved scenario.toml the run wrote beside its outputs, as written there.
+    pub fn scenario_value(&self, section: &str, key: &str) -> String {
+        let text = std::fs::read_to_string(self.dir.join("scenario.toml")).expect("the run's scenario.toml");
+        let header = format!("[{section}]");
+        let mut in_section = false;
+        for line in text.lines().map(str::trim) {
+            if line.starts_with('[') {
+                in_section = line.starts_with(&header);
+                continue;
+            }
+            let Some((name, value)) = line.split_once('=') else { continue };
+            if in_section && name.trim() == key {
+                return value.split('#').next().unwrap_or("").trim().to_string();
+            }
+        }
+        panic!("the run's scenario.toml has no {section}.{key}");
+    }
+
     /// misses.csv: (seq, cause, site) of every missed cycle.
     pub fn misses(&self) -> Vec<(u64, String, String)> {
         let path = self.dir.join("misses.csv");
