@@ -913,7 +913,6 @@ fn gate_loop(
     counters.hold_latched = c.hold_latched;
     counters.hold_plant_watchdog = c.hold_plant_watchdog;
     counters.repeat_last = c.repeat_last;
-    counters.deadline_misses = c.deadline_misses;
     counters.telemetry_overflow = ring_overflow;
     // Cycles never received, never completed, or lost on the way to the recorder.
     counters.lost_cycles = scenario.cycles.saturating_sub(records.len() as u64);
@@ -926,6 +925,7 @@ fn gate_loop(
     let injected: Vec<_> = faults.iter().map(|f| f.cycles.clone()).collect();
     let misses = misses::classify(&timings, &applied, &injected, &CycleWindows::of(scenario));
     let by_cause = MissCounts::of(&misses);
+    counters.deadline_misses = misses.len() as u64;
     counters.deadline_misses_plant_wakeup = by_cause.plant_wakeup;
     counters.deadline_misses_injected = by_cause.injected;
     counters.deadline_misses_vcpu_away = by_cause.vcpu_away;
@@ -1040,7 +1040,7 @@ fn tend_restarts(ports: &mut Ports, store: &mut CheckpointStore, shared: &Shared
     }
 }
 
-/// Counts the cycle's misses and holds and feeds its latencies to the histograms.
+/// Counts the cycle's holds and feeds its latencies to the histograms (misses are classified after the run).
 fn finish_cycle(done: &mut Pending, counters: &mut StackCounters, latency: &mut LatencySet, h: &Hists) {
     let t = &done.timing;
     let source = done.record.source;
@@ -1054,9 +1054,6 @@ fn finish_cycle(done: &mut Pending, counters: &mut StackCounters, latency: &mut 
         CommandSource::PlantWatchdog => counters.hold_plant_watchdog += 1,
         CommandSource::RepeatLast => counters.repeat_last += 1,
         CommandSource::Controller => {}
-    }
-    if misses::missed(t, source) {
-        counters.deadline_misses += 1;
     }
     let mut hop = |id: HistId, from: u64, to: u64| {
         if from != 0 && to != 0 {

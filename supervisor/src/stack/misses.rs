@@ -482,6 +482,14 @@ mod tests {
     }
 
     #[test]
+    fn every_site_is_listed_once_at_its_own_index() {
+        // MissCounts::by_site is indexed by `site as usize`.
+        for (idx, site) in StallSite::ALL.iter().enumerate() {
+            assert_eq!(*site as usize, idx, "{}", site.as_str());
+        }
+    }
+
+    #[test]
     fn the_plant_missing_the_command_is_a_miss_too() {
         let t = healthy();
         assert!(!missed(&t, CommandSource::Controller));

@@ -114,6 +114,17 @@ fn assert_every_miss_is_put_down_to_one_cause(run: &RunOutput) {
     let t = &run.telemetry;
     let causes: Vec<&str> = (0..t.len()).map(|row| t.get(row, "miss_cause")).filter(|c| !c.is_empty()).collect();
     assert_eq!(causes.len() as u64, run.count("deadline_misses"), "rows with a miss_cause");
+    // Independently of the classifier: the gate held or repeated at its deadline, or the plant applied something
+    // other than the gate's command (its watchdog held or repeated on its own).
+    let missed = (0..t.len())
+        .filter(|&row| {
+            let (gate, applied) = (t.gate_source(row), t.source(row));
+            matches!(gate, "hold_deadline" | "repeat_last")
+                || applied == "plant_watchdog"
+                || (applied == "repeat_last" && gate != "repeat_last")
+        })
+        .count();
+    assert_eq!(missed as u64, run.count("deadline_misses"), "missed cycles in telemetry against deadline_misses");
     for (cause, key) in [
         ("plant_wakeup", "deadline_misses_plant_wakeup"),
         ("vcpu_away", "deadline_misses_vcpu_away"),
