@@ -13,7 +13,7 @@ use criterion::{criterion_group, criterion_main, Criterion};
 
 /// A state from one second into a tuned APPTMC run, so every step works on realistic values.
 fn warmed_state(scenario: &Scenario) -> (JointState<3>, nalgebra::Vector3<f64>) {
-    let options = control_core::sim::OfflineOptions { shadow: None };
+    let options = control_core::sim::OfflineOptions { shadow: None, faults: Vec::new() };
     let short = scenario.with_duration(1.0).expect("valid duration");
     let run = control_core::sim::run_offline(&short, &options).expect("runs");
     let last = run.records.last().expect("records");

@@ -4,6 +4,7 @@
 //! fixed-size nalgebra types. The processes and the offline runner compose these pieces.
 
 pub mod controller;
+pub mod cycle;
 pub mod kinematics;
 pub mod laws;
 pub mod metrics;

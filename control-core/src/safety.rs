@@ -68,29 +68,39 @@ impl<M: Dynamics<N>, const N: usize> HoldLaw<M, N> {
     }
 }
 
-/// Where the torque applied in a cycle came from.
+/// Where the torque applied in a cycle came from. The discriminants are the codes on the wire (`ipc-types`
+/// carries them as `u32`); they start at 1 so that a zeroed sample never decodes as the controller's.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u32)]
 pub enum CommandSource {
     /// The controller's u_k, accepted by the gate.
-    Controller,
+    Controller = 1,
     /// Hold: u_k did not arrive by the gate's deadline.
-    HoldDeadline,
+    HoldDeadline = 2,
     /// Hold: u_k was not finite or exceeded the torque limits.
-    HoldInvalid,
+    HoldInvalid = 3,
     /// Hold latched by the graded policy (repeated misses, a dead process, the safety envelope).
-    HoldLatched,
-    /// Hold applied by the plant itself: no actuator command by its watchdog deadline.
-    PlantWatchdog,
+    HoldLatched = 4,
+    /// Hold: the stack is starting and no command has been applied yet.
+    HoldStartup = 5,
+    /// Hold applied by the plant itself: no valid actuator command by its watchdog deadline.
+    PlantWatchdog = 6,
     /// u_k missed the deadline once: the controller's previous command again (zero-order hold of a lost packet).
-    RepeatLast,
+    RepeatLast = 8,
 }
 
+/// A wire code that names no [`CommandSource`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("command source code {0} is not one of 1-6, 8")]
+pub struct UnknownSourceCode(pub u32);
+
 impl CommandSource {
-    pub const ALL: [CommandSource; 6] = [
+    pub const ALL: [CommandSource; 7] = [
         Self::Controller,
         Self::HoldDeadline,
         Self::HoldInvalid,
         Self::HoldLatched,
+        Self::HoldStartup,
         Self::PlantWatchdog,
         Self::RepeatLast,
     ];
@@ -101,9 +111,15 @@ impl CommandSource {
             Self::HoldDeadline => "hold_deadline",
             Self::HoldInvalid => "hold_invalid",
             Self::HoldLatched => "hold_latched",
+            Self::HoldStartup => "hold_startup",
             Self::PlantWatchdog => "plant_watchdog",
             Self::RepeatLast => "repeat_last",
         }
+    }
+
+    /// The code on the wire.
+    pub const fn code(self) -> u32 {
+        self as u32
     }
 
     /// The hold torque was applied (by the gate or the plant).
@@ -115,9 +131,23 @@ impl CommandSource {
     pub fn is_fallback(self) -> bool {
         self != Self::Controller
     }
+
+    /// The torque came from the controller (this cycle's or, repeated, the previous one): a later miss may
+    /// repeat it.
+    pub fn is_repeatable(self) -> bool {
+        matches!(self, Self::Controller | Self::RepeatLast)
+    }
 }
 
-/// Constants of the graded policy (DESIGN, safety layer 3).
+impl TryFrom<u32> for CommandSource {
+    type Error = UnknownSourceCode;
+
+    fn try_from(code: u32) -> Result<Self, Self::Error> {
+        Self::ALL.into_iter().find(|s| s.code() == code).ok_or(UnknownSourceCode(code))
+    }
+}
+
+/// Constants of the graded policy (safety layer 3).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PolicyParams {
     /// This many consecutive bad cycles latch the hold.
@@ -129,6 +159,19 @@ pub struct PolicyParams {
     /// A u_k that misses the deadline (not an invalid one) is replaced by the previous accepted command while
     /// fewer than `latch_after_misses` cycles in a row have missed; false: the hold torque at once.
     pub repeat_last_on_miss: bool,
+}
+
+impl PolicyParams {
+    /// What replaces a command that did not come, for the gate and the plant's watchdog alike: the previous
+    /// command again (`previous`, if it was the controller's) while fewer than `latch_after_misses` cycles in a
+    /// row, this one included, have missed; `None`: the hold torque.
+    pub fn repeat_on_miss<T>(&self, misses_in_a_row: u32, previous: Option<T>) -> Option<T> {
+        if self.repeat_last_on_miss && misses_in_a_row < self.latch_after_misses {
+            previous
+        } else {
+            None
+        }
+    }
 }
 
 /// What the controller delivered for this cycle, as the gate sees it.
@@ -230,8 +273,8 @@ impl<M: Dynamics<N>, const N: usize> Gate<M, N> {
             self.breach_limit = self.policy.safety_envelope.max(error + self.policy.safety_envelope);
         }
         let latched_now = self.latched && !was_latched;
-        let repeat = if self.policy.repeat_last_on_miss && !self.latched && candidate == Candidate::Missing {
-            self.last_accepted
+        let repeat = if !self.latched && candidate == Candidate::Missing {
+            self.policy.repeat_on_miss(self.consecutive_bad, self.last_accepted)
         } else {
             None
         };
@@ -249,11 +292,65 @@ impl<M: Dynamics<N>, const N: usize> Gate<M, N> {
             }
         };
         // Only a command applied in the previous cycle may be repeated: a hold in between ends the chain.
-        self.last_accepted = match decision.source {
-            CommandSource::Controller | CommandSource::RepeatLast => Some(decision.torque),
-            _ => None,
-        };
+        self.last_accepted = decision.source.is_repeatable().then_some(decision.torque);
         decision
+    }
+}
+
+/// The plant's drive watchdog (safety layer 2): what the drive applies over a cycle, given the actuator command
+/// that came by the watchdog deadline (or none). It follows the gate's policy ([`PolicyParams::repeat_on_miss`]):
+/// a lost command repeats the controller's last torque while the misses in a row stay under the latch threshold;
+/// otherwise, and for a command outside the limits, its own hold. A command that passes is applied as it is.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DriveWatchdog<M, const N: usize> {
+    pub hold: HoldLaw<M, N>,
+    pub limit: SVector<f64, N>,
+    pub policy: PolicyParams,
+    /// Cycles in a row that the watchdog closed without a command.
+    pub misses_in_a_row: u32,
+    /// What was applied over the last cycle.
+    pub applied: SVector<f64, N>,
+    pub applied_source: CommandSource,
+}
+
+impl<M: Dynamics<N>, const N: usize> DriveWatchdog<M, N> {
+    pub fn new(hold: HoldLaw<M, N>, limit: SVector<f64, N>, policy: PolicyParams) -> Self {
+        Self {
+            hold,
+            limit,
+            policy,
+            misses_in_a_row: 0,
+            applied: SVector::zeros(),
+            applied_source: CommandSource::HoldStartup,
+        }
+    }
+
+    /// The torque to apply over this cycle at `state`, from the command that came (torque and the gate's
+    /// source) or `None` at the deadline. Remembers it as the last applied.
+    pub fn apply(
+        &mut self,
+        state: &JointState<N>,
+        command: Option<(SVector<f64, N>, CommandSource)>,
+    ) -> (SVector<f64, N>, CommandSource) {
+        let applied = match command {
+            Some((torque, source)) if check_torque(&torque, &self.limit).is_ok() => {
+                if !source.is_hold() {
+                    self.hold.release();
+                }
+                (torque, source)
+            }
+            Some(_) => (self.hold.torque(state), CommandSource::PlantWatchdog),
+            None => {
+                let previous = self.applied_source.is_repeatable().then_some(self.applied);
+                match self.policy.repeat_on_miss(self.misses_in_a_row + 1, previous) {
+                    Some(torque) => (torque, CommandSource::RepeatLast),
+                    None => (self.hold.torque(state), CommandSource::PlantWatchdog),
+                }
+            }
+        };
+        self.misses_in_a_row = if command.is_some() { 0 } else { self.misses_in_a_row + 1 };
+        (self.applied, self.applied_source) = applied;
+        applied
     }
 }
 
@@ -330,6 +427,7 @@ mod tests {
                     CommandSource::HoldLatched => 'L',
                     CommandSource::PlantWatchdog => 'W',
                     CommandSource::RepeatLast => 'R',
+                    CommandSource::HoldStartup => 'S',
                 }
             })
             .collect()

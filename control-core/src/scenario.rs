@@ -21,6 +21,10 @@ pub const PAPER_TOML: &str = include_str!("../scenarios/paper.toml");
 /// The `tuned` overlay (sigma0 and sigma1 swapped).
 pub const TUNED_TOML: &str = include_str!("../scenarios/tuned.toml");
 
+/// Sections of a scenario file that belong to the deployment, not to the control math: kept as they are
+/// ([`Scenario::deployment`]) for the crate that reads them (`[stack]`: `stack-rt`'s settings).
+pub const DEPLOYMENT_SECTIONS: &[&str] = &["stack"];
+
 /// A scenario could not be loaded.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ScenarioLoadError {
@@ -114,7 +118,6 @@ pub struct ScenarioFile {
     pub limits: LimitsSection,
     pub hold: HoldSection,
     pub metrics: MetricsSection,
-    pub stack: StackSection,
     pub policy: PolicySection,
 }
 
@@ -236,41 +239,6 @@ pub struct MetricsSection {
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct StackSection {
-    pub gate_budget_us: u64,
-    pub controller_wait_us: u64,
-    pub watchdog_us: u64,
-    /// The plant sleeps until this long before each tick, then spins to the tick (0: sleeps to the tick).
-    pub plant_pre_wake_us: u64,
-    pub realtime_priority: i32,
-    pub lock_memory: bool,
-    pub zero_dma_latency: bool,
-    /// Keep the stack's cores out of idle between cycles (a SCHED_IDLE spinner on each; see
-    /// `stack_rt::CoreKeeper`).
-    pub keep_core_awake: bool,
-    pub cpu_plant: usize,
-    pub cpu_observer: usize,
-    pub cpu_controller: usize,
-    pub cpu_supervisor: usize,
-}
-
-/// How far above `stack.realtime_priority` the highest child (the plant) runs.
-pub const CHILD_PRIORITY_STEPS: i32 = 3;
-
-impl StackSection {
-    /// SCHED_FIFO priorities of the plant, the observer and the controller (the supervisor's gate runs at
-    /// `realtime_priority`). They follow the data flow, so that on a shared core each process, when it gets the
-    /// CPU, finds its input published: the plant notifies all three and blocks; the observer runs first, then the
-    /// controller (the estimate is there), then the supervisor (the command is there). No one but the plant arms a
-    /// deadline timer in a normal cycle, and the cycle costs four context switches.
-    pub fn child_priorities(&self) -> [i32; 3] {
-        let base = self.realtime_priority;
-        [base + CHILD_PRIORITY_STEPS, base + 2, base + 1]
-    }
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
 pub struct PolicySection {
     pub latch_after_misses: u32,
     pub release_after_healthy: u32,
@@ -288,6 +256,9 @@ pub struct PolicySection {
 pub struct Scenario {
     /// The resolved file (preset merged with overrides); `to_toml` writes it back.
     pub file: ScenarioFile,
+    /// The sections of [`DEPLOYMENT_SECTIONS`] as the file had them: this crate does not read them, `to_toml`
+    /// writes them back.
+    pub deployment: toml::Table,
     pub duration: f64,
     pub dt: f64,
     /// Number of cycles: round(duration / dt).
@@ -400,9 +371,15 @@ impl Scenario {
         let mut table = preset_table(&preset)?;
         overlay.insert("preset".into(), toml::Value::String(preset));
         merge(&mut table, overlay);
+        let mut deployment = toml::Table::new();
+        for name in DEPLOYMENT_SECTIONS {
+            if let Some(section) = table.remove(*name) {
+                deployment.insert((*name).to_owned(), section);
+            }
+        }
         let file: ScenarioFile = serde_path_to_error::deserialize(toml::Value::Table(table))
             .map_err(|e| ScenarioLoadError::Key { key: e.path().to_string(), message: e.inner().to_string() })?;
-        Self::validate(file)
+        Ok(Self { deployment, ..Self::validate(file)? })
     }
 
     /// Loads a scenario file (see `from_toml_str`).
@@ -414,7 +391,9 @@ impl Scenario {
 
     /// The resolved scenario as TOML (every key), which loads back to the same scenario.
     pub fn to_toml(&self) -> String {
-        toml::to_string(&self.file).unwrap_or_default()
+        let mut table = toml::Table::try_from(&self.file).expect("a scenario serialises");
+        table.extend(self.deployment.clone());
+        toml::to_string(&table).expect("a table serialises")
     }
 
     /// Checks every value and builds the domain types.
@@ -526,42 +505,6 @@ impl Scenario {
         check("metrics.rmse_from", m.rmse_from, non_negative, "must not be negative")?;
         check("metrics.chattering_from", m.chattering_from, non_negative, "must not be negative")?;
         check("metrics.observer_threshold", m.observer_threshold, positive, "must be positive")?;
-        let s = &f.stack;
-        if s.controller_wait_us >= s.gate_budget_us {
-            return Err(invalid(
-                "stack.controller_wait_us",
-                s.controller_wait_us,
-                "must be below stack.gate_budget_us",
-            ));
-        }
-        if s.gate_budget_us >= s.watchdog_us {
-            return Err(invalid("stack.gate_budget_us", s.gate_budget_us, "must be below stack.watchdog_us"));
-        }
-        let period_us = (dt * 1e6).round() as u64;
-        if s.watchdog_us >= period_us {
-            return Err(invalid(
-                "stack.watchdog_us",
-                s.watchdog_us,
-                &format!("must be below the period run.dt = {period_us} us"),
-            ));
-        }
-        if s.plant_pre_wake_us > period_us / 2 {
-            return Err(invalid(
-                "stack.plant_pre_wake_us",
-                s.plant_pre_wake_us,
-                &format!("must be at most half the period run.dt ({} us): the spin would take the core", period_us / 2),
-            ));
-        }
-        if !(1..=99 - CHILD_PRIORITY_STEPS).contains(&s.realtime_priority) {
-            return Err(invalid(
-                "stack.realtime_priority",
-                s.realtime_priority,
-                &format!(
-                    "must be in 1..={} (the children run up to {CHILD_PRIORITY_STEPS} above it)",
-                    99 - CHILD_PRIORITY_STEPS
-                ),
-            ));
-        }
         let p = &f.policy;
         if p.latch_after_misses == 0 {
             return Err(invalid("policy.latch_after_misses", p.latch_after_misses, "must be at least 1"));
@@ -606,6 +549,7 @@ impl Scenario {
                 observer_threshold: m.observer_threshold,
             },
             file,
+            deployment: toml::Table::new(),
         })
     }
 
@@ -628,7 +572,7 @@ impl Scenario {
     pub fn with_duration(&self, duration: f64) -> Result<Self, ScenarioLoadError> {
         let mut file = self.file.clone();
         file.run.duration = duration;
-        Self::validate(file)
+        Ok(Self { deployment: self.deployment.clone(), ..Self::validate(file)? })
     }
 }
 
@@ -644,18 +588,6 @@ mod tests {
         assert_eq!((paper.apptmc.surface.sigma0, paper.apptmc.surface.sigma1), (50.0, 10.0));
         assert_eq!((tuned.apptmc.surface.sigma0, tuned.apptmc.surface.sigma1), (10.0, 50.0));
         assert_eq!(paper.apptmc.super_twisting, tuned.apptmc.super_twisting);
-    }
-
-    #[test]
-    fn child_priorities_follow_the_data_flow_above_the_gate() {
-        let stack = Scenario::preset("paper").expect("paper loads").file.stack;
-        let [plant, observer, controller] = stack.child_priorities();
-        assert!(plant > observer && observer > controller && controller > stack.realtime_priority);
-        assert_eq!(plant, stack.realtime_priority + CHILD_PRIORITY_STEPS);
-        // The highest base the validation accepts keeps the plant within SCHED_FIFO's range.
-        let top = Scenario::from_toml_str(&format!("[stack]\nrealtime_priority = {}", 99 - CHILD_PRIORITY_STEPS), None)
-            .expect("the top base loads");
-        assert_eq!(top.file.stack.child_priorities()[0], 99);
     }
 
     #[test]
@@ -686,9 +618,6 @@ mod tests {
         check_error("preset = \"fast\"", &["preset", "fast"]);
         check_error("[run]\ndt = nan", &["run.dt", "finite"]);
         check_error("[run\n", &["TOML"]);
-        check_error("[stack]\nwatchdog_us = 1500", &["stack.watchdog_us", "1500", "period"]);
-        check_error("[stack]\nplant_pre_wake_us = 600", &["stack.plant_pre_wake_us", "600", "half the period"]);
-        check_error("[stack]\nrealtime_priority = 97", &["stack.realtime_priority", "97", "1..=96"]);
         check_error("[limits]\ntorque = [1.0, 2.0]", &["limits.torque"]);
         check_error("[super_twisting]\nrearm_fill = 1.5", &["super_twisting.rearm_fill", "1.5", "(0, 1)"]);
     }

@@ -1,16 +1,16 @@
 //! The offline mode: plant, observer, controller and gate composed in one process and one loop, in the exact
 //! order the multi-process stack runs them (plant -> observer -> controller -> gate -> plant). It is the
-//! reference the lockstep and realtime modes are compared with, bit for bit.
+//! reference the lockstep and realtime modes are compared with, bit for bit. It runs the same stages
+//! ([`crate::cycle`]) as the processes, so the two agree by construction.
 
 use nalgebra::Vector3;
 
-use crate::controller::ControlInput;
+use crate::cycle::{self, ControlStage, ObserveStage};
 use crate::kinematics::IkSolveError;
-use crate::laws::{self, AnyController, AnyObserver};
-use crate::metrics::{self, CycleRecord, FLAG_CONTROLLER_ERROR, FLAG_REARMED};
-use crate::observer::UncertaintyObserver;
+use crate::laws::{self, AnyObserver};
+use crate::metrics::{self, CycleRecord};
 use crate::plant::PlantStepError;
-use crate::safety::{Candidate, Gate};
+use crate::safety::{Candidate, DriveWatchdog, Gate};
 use crate::scenario::{ObserverKind, Scenario};
 
 /// The offline run could not go on.
@@ -30,11 +30,32 @@ pub struct ShadowObserver {
     pub estimate: Vector3<f64>,
 }
 
+/// The stage whose output an injected fault corrupts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FaultedStage {
+    /// The published state x_k (the plant's own state is untouched).
+    Plant,
+    /// The published Delta_hat_k.
+    Observer,
+    /// The published u_k.
+    Controller,
+}
+
+/// A `nan` fault: the stage's output of cycle `at_seq` gets a NaN (see [`cycle::corrupt`]), as the stack's
+/// in-band `nan` fault does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct NanFault {
+    pub stage: FaultedStage,
+    pub at_seq: u64,
+}
+
 /// Options of an offline run.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct OfflineOptions {
     /// The shadow observer; by default the other kind with the scenario's initial errors.
     pub shadow: Option<ShadowObserver>,
+    /// Faults to inject.
+    pub faults: Vec<NanFault>,
 }
 
 impl OfflineOptions {
@@ -46,7 +67,12 @@ impl OfflineOptions {
                 velocity_error: scenario.observer_velocity_error,
                 estimate: scenario.observer_estimate,
             }),
+            faults: Vec::new(),
         }
+    }
+
+    fn faulted(&self, stage: FaultedStage, seq: u64) -> bool {
+        self.faults.iter().any(|f| f.stage == stage && f.at_seq == seq)
     }
 }
 
@@ -57,67 +83,58 @@ pub struct OfflineRun {
     pub figures: metrics::ControlFigures,
 }
 
-/// Runs the scenario for its `cycles`.
+/// Runs the scenario for its `cycles`: the stages of [`cycle`] in the stack's order (plant -> observer ->
+/// controller -> gate -> drive watchdog -> plant step), on the values the processes would exchange.
 pub fn run_offline(scenario: &Scenario, options: &OfflineOptions) -> Result<OfflineRun, OfflineRunError> {
     let trajectory = laws::trajectory();
     let initial = laws::initial_state(scenario).map_err(|source| OfflineRunError::Reference { time: 0.0, source })?;
     let mut plant = laws::plant(scenario, initial);
-    let mut observer = AnyObserver::new(scenario, scenario.observer, &initial);
-    let mut shadow = options
-        .shadow
-        .map(|s| AnyObserver::with_initial_error(scenario, s.kind, &initial, &s.velocity_error, &s.estimate));
-    let mut controller = AnyController::new(scenario, scenario.controller);
+    let mut observe = ObserveStage::new(AnyObserver::new(scenario, scenario.observer, &initial));
+    let mut shadow = options.shadow.map(|s| {
+        ObserveStage::new(AnyObserver::with_initial_error(scenario, s.kind, &initial, &s.velocity_error, &s.estimate))
+    });
+    let mut control = ControlStage::new(scenario);
     let mut gate = Gate::new(laws::hold_law(scenario), scenario.torque_limit, scenario.policy);
+    let mut watchdog = DriveWatchdog::new(laws::hold_law(scenario), scenario.torque_limit, scenario.policy);
     let dt = scenario.dt;
     let mut records = Vec::with_capacity(scenario.cycles as usize);
-    let mut previous: Option<(crate::state::JointState<3>, Vector3<f64>)> = None;
-    let mut estimate = observer.estimate();
-    let mut shadow_estimate = shadow.as_ref().map_or(Vector3::repeat(f64::NAN), |s| s.estimate());
+    let nan = Vector3::repeat(f64::NAN);
     for seq in 0..scenario.cycles {
         let time = laws::cycle_time(seq, dt);
-        let state = plant.state;
-        if let Some((before, applied)) = previous {
-            // A failed update keeps the last estimate, exactly as the stack's controller does when the observer is lost.
-            if let Ok(e) = observer.update(&before, &applied, &state, dt) {
-                estimate = e;
-            }
-            if let Some(s) = shadow.as_mut() {
-                if let Ok(e) = s.update(&before, &applied, &state, dt) {
-                    shadow_estimate = e;
-                }
-            }
+        let mut state = plant.state;
+        if options.faulted(FaultedStage::Plant, seq) {
+            cycle::corrupt(&mut state.position);
+        }
+        let mut estimate = observe.observe(seq, &state, &watchdog.applied, dt).estimate;
+        if options.faulted(FaultedStage::Observer, seq) {
+            cycle::corrupt(&mut estimate);
+        }
+        let shadow_estimate = shadow.as_mut().map_or(nan, |s| s.observe(seq, &state, &watchdog.applied, dt).estimate);
+        let mut command = control.control(seq, &state, watchdog.applied_source, Some(estimate));
+        if options.faulted(FaultedStage::Controller, seq) {
+            cycle::corrupt(&mut command.torque);
         }
         let reference =
-            trajectory.joint_reference(time).map_err(|source| OfflineRunError::Reference { time, source })?;
-        // Control resumes after a hold: the controller re-arms its envelope from the error it finds.
-        if records.last().is_some_and(|r: &CycleRecord| r.source.is_hold()) {
-            controller.request_rearm();
-        }
-        let input = ControlInput { time, state, reference, uncertainty_estimate: estimate, dt };
-        let (candidate, output, flags) = match controller.step(&input) {
-            Ok(out) => (Candidate::Arrived(out.torque), Some(out), if out.rearmed { FLAG_REARMED } else { 0 }),
-            Err(_) => (Candidate::Missing, None, FLAG_CONTROLLER_ERROR),
-        };
+            cycle::reference(&trajectory, seq, dt).map_err(|source| OfflineRunError::Reference { time, source })?;
         let position_error = state.position - reference.position;
-        let decision = gate.decide(&state, &position_error, candidate, false);
-        let step = plant.step(&decision.torque, time, dt).map_err(|source| OfflineRunError::Plant { time, source })?;
-        let band = output.map_or((Vector3::repeat(f64::NAN), Vector3::repeat(f64::NAN)), |o| (o.band_high, o.band_low));
+        let decision = gate.decide(&state, &position_error, Candidate::Arrived(command.torque), false);
+        let (torque, source) = watchdog.apply(&plant.state, Some((decision.torque, decision.source)));
+        let step = plant.step(&torque, time, dt).map_err(|source| OfflineRunError::Plant { time, source })?;
         records.push(CycleRecord {
             seq,
             time,
             state,
             reference,
-            band_high: band.0,
-            band_low: band.1,
+            band_high: command.band_high,
+            band_low: command.band_low,
             uncertainty: step.uncertainty,
             estimate,
             shadow_estimate,
-            torque: decision.torque,
-            source: decision.source,
-            surface: output.map_or(Vector3::repeat(f64::NAN), |o| o.surface),
-            flags,
+            torque,
+            source,
+            surface: command.surface,
+            flags: command.flags,
         });
-        previous = Some((state, decision.torque));
     }
     let figures =
         metrics::control_figures(&records, &trajectory.kinematics, &laws::paper_band(scenario), &scenario.metrics);

@@ -1,21 +1,27 @@
 //! `controller-proc`: APPTMC (or a baseline) as a process.
 //!
-//! Wakes on each plant state x_k. If the plant reports that a hold torque was applied over k-1, the controller
-//! re-arms its performance envelope. It waits for Delta_hat_k until its own deadline (t_k + controller_wait in
-//! realtime; for as long as it takes in lockstep), then runs on the last estimate and flags the command degraded.
-//! It publishes u_k and a checkpoint of its full state every cycle.
+//! Wakes on each plant state x_k and waits for Delta_hat_k until its own deadline (t_k + controller_wait in
+//! realtime; for as long as it takes in lockstep), then runs [`ControlStage`] (the stage the offline runner calls
+//! too): after a hold the law re-arms its envelope; without a fresh estimate it runs on the last one and the
+//! command is flagged degraded; a failed step sends NaN, which the gate holds on in the same cycle. Its life
+//! (ports, warm-up, resume, checkpoints, faults) is `stack_rt::task`'s.
 
 use std::process::ExitCode;
 
 use clap::Parser;
-use control_core::controller::ControlInput;
-use control_core::laws::{self, AnyController};
+use control_core::cycle::{ControlStage, ControllerSnapshot, SnapshotLayout};
+use control_core::laws;
+use control_core::metrics::{FLAG_CONTROLLER_ERROR, FLAG_DEGRADED, FLAG_REARMED};
+use control_core::safety::CommandSource;
+use control_core::scenario::Scenario;
+use control_core::state::JointState;
 use ipc_types::{
-    command_flags, state_flags, Checkpoint, ControlCommand, Estimate, FaultKind, Header, PlantState, ProcessKind,
+    command_flags, ControlCommand, Estimate, EventSpec, Header, PlantState, ProcessKind, ServiceNames, TopicSpec,
 };
 use nalgebra::Vector3;
-use stack_rt::child::{self, ChildArgs, ChildContext, FaultSchedule, Mode, CHECKPOINT_STATE};
-use stack_rt::{monotonic_ns, Inlet, Outlet, SeqGate, Woken, NS_PER_US};
+use stack_rt::child::{self, ChildArgs, ChildContext, ChildError, Mode};
+use stack_rt::task::{self, CycleContext, StateTask, Task};
+use stack_rt::{monotonic_ns, Inlet, Received, SeqGate, Woken, NS_PER_US};
 
 #[derive(Debug, Parser)]
 #[command(name = "controller-proc", about = "The tracking controller as a process (launched by `supervisor run`)")]
@@ -26,196 +32,151 @@ struct Args {
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    child::run_child(ProcessKind::Controller, args.child, |ctx| run(ctx))
+    child::run_child(ProcessKind::Controller, args.child, |ctx| task::run_state_task(ctx, Controller::new(ctx)?))
 }
 
-/// Values after the law's own in a controller checkpoint: the last good estimate (3) and its seq (1).
-const TAIL_LEN: usize = 4;
+struct Controller {
+    stage: ControlStage,
+    estimate_in: Inlet<Estimate>,
+    /// The newest estimate received and not yet used, with its receive stamp.
+    pending_estimate: Option<(Estimate, u64)>,
+    initial: JointState<3>,
+    run_id: u64,
+    wait_ns: u64,
+}
 
-fn run(ctx: &ChildContext) -> Result<(), String> {
-    let scenario = &ctx.scenario;
-    let run_id = ctx.args.run_id;
-    let names = &ctx.names;
-    let node = &ctx.node;
-    let err = |what: &str, e: &dyn std::fmt::Display| format!("{what}: {e}");
-    let command_out = Outlet::<ControlCommand>::create(node, &names.command()).map_err(|e| err("command topic", &e))?;
-    let ports = ctx.common_ports(ProcessKind::Controller, &[names.state().event, names.estimate().event])?;
-    let (checkpoint_out, mut fault_in, mut waiter) = (ports.checkpoint, ports.fault, ports.waiter);
-
-    let trajectory = laws::trajectory();
-    let dt = scenario.dt;
-    let mut controller = AnyController::new(scenario, scenario.controller);
-    let mut estimate = Vector3::from(<[f64; 3]>::from(scenario.observer_estimate));
-    let mut estimate_seq = 0u64;
-    let mut first_seq = 0;
-    let mut restored = false;
-    if ctx.args.resume {
-        let checkpoint = child::wait_for_restore(ctx, ProcessKind::Controller)?;
-        let values = checkpoint.values();
-        let split = values.len().checked_sub(TAIL_LEN).ok_or("controller checkpoint too short")?;
-        controller.restore(&values[..split]).map_err(|e| format!("controller checkpoint: {e}"))?;
-        let tail = &values[split..];
-        estimate = Vector3::new(tail[0], tail[1], tail[2]);
-        estimate_seq = tail[3] as u64;
-        first_seq = checkpoint.header.seq + 1;
-        restored = true;
+impl Controller {
+    fn new(ctx: &ChildContext) -> Result<Self, ChildError> {
+        let scenario = Scenario::from_file(&ctx.args.scenario, None)
+            .map_err(|e| ChildError::role(format!("scenario {}", ctx.args.scenario.display()), e))?;
+        let initial = laws::initial_state(&scenario).map_err(|e| ChildError::role("initial state", e))?;
+        Ok(Self {
+            stage: ControlStage::new(&scenario),
+            estimate_in: ctx.inlet("estimate topic", &ctx.names.estimate(), 0)?,
+            pending_estimate: None,
+            initial,
+            run_id: ctx.args.run_id,
+            wait_ns: ctx.settings.controller_wait_us * NS_PER_US,
+        })
     }
-    let mut state_in = Inlet::<PlantState>::create(node, &names.state(), SeqGate::starting_at(run_id, first_seq))
-        .map_err(|e| err("state topic", &e))?;
-    let mut estimate_in = Inlet::<Estimate>::create(node, &names.estimate(), SeqGate::starting_at(run_id, first_seq))
-        .map_err(|e| err("estimate topic", &e))?;
-    // Warm-up off the clock: one step on a copy (code, data and lazily bound libm symbols get hot), and the ports'
-    // connections made, so cycle 0 costs what any cycle costs.
-    let warm_estimate = estimate;
-    let warm_step = |controller: &AnyController| {
-        if let (Ok(reference), Ok(initial)) = (trajectory.joint_reference(0.0), laws::initial_state(scenario)) {
-            let mut warm = *controller;
-            let input = ControlInput { time: 0.0, state: initial, reference, uncertainty_estimate: warm_estimate, dt };
-            let _ = warm.step(&input);
+
+    fn drain_estimates(&mut self) -> Result<(), ChildError> {
+        while let Some(r) = self.estimate_in.receive().map_err(|source| ChildError::Receive { what: "an estimate", source })? {
+            self.pending_estimate = Some((r.value, r.recv_ns));
         }
-    };
-    warm_step(&controller);
-    let _ = command_out.update_connections();
-    let _ = checkpoint_out.update_connections();
-    child::announce_ready(&checkpoint_out, ProcessKind::Controller, run_id)?;
-    let realtime = ctx.args.mode == Mode::Realtime;
-    let wait_ns = scenario.file.stack.controller_wait_us * NS_PER_US;
-    let mut faults = FaultSchedule::default();
-    let mut values = [0.0f64; ipc_types::CHECKPOINT_CAPACITY];
-    let mut pending_estimate: Option<(Estimate, u64)> = None;
-    loop {
-        let received = state_in.receive_latest().map_err(|e| err("state topic", &e))?;
-        if state_in.take_warmup() {
-            // The chain's warm-up, 3 ms before tick 0: a step on a copy brings the code and data back into the
-            // caches now, not in cycle 0 (whose step once cost 20-38 us against 1-3 us).
-            warm_step(&controller);
-            // The observer's warm-up estimate, if it came first, maps its segment here.
-            while let Some(r) = estimate_in.receive().map_err(|e| err("estimate topic", &e))? {
-                pending_estimate = Some((r.value, r.recv_ns));
-            }
-            let template = ControlCommand {
-                header: Header::warmup(),
-                torque: [0.0; 3],
-                flags: 0,
-                estimate_seq: 0,
-                state_recv_ns: 0,
-                estimate_recv_ns: 0,
-                compute_ns: 0,
-                upper_bound: [0.0; 3],
-                lower_bound: [0.0; 3],
-            };
-            command_out.publish_warmup(&template).map_err(|e| err("warm-up command", &e))?;
-        }
-        let Some(received) = received else {
-            // Until the first state, poll every millisecond: a subscriber maps a new publisher's segment on its
-            // first receive, and that should happen before cycle 0, not in it.
-            let woken = if state_in.gate().last_seq().is_none() {
-                let _ = estimate_in.receive().map(|r| r.map(|r| pending_estimate = Some((r.value, r.recv_ns))));
-                waiter.wait_until(monotonic_ns() + 1_000_000)
-            } else {
-                waiter.wait()
-            };
-            match woken.map_err(|e| format!("wait: {e:?}"))? {
-                Woken::Stop => return Ok(()),
-                Woken::Event(_) | Woken::Deadline => continue,
-            }
-        };
-        let sample = received.value;
-        if sample.flags & state_flags::FINAL != 0 {
-            return Ok(());
-        }
-        let seq = sample.header.seq;
-        let tick_ns = sample.header.cycle_start_ns;
-        if sample.applied_source().is_ok_and(|s| s.is_hold()) {
-            controller.request_rearm();
-        }
-        // Delta_hat_k: wait for it until the deadline, then go on with the last one (degraded).
-        let deadline = if realtime { tick_ns + wait_ns } else { u64::MAX };
-        let mut estimate_recv_ns = 0;
-        let mut got = false;
+        Ok(())
+    }
+
+    /// Delta_hat_k and its receive stamp, waiting for it until `deadline_ns` (`u64::MAX`: however long it
+    /// takes). `Ok(None)` on stop; `Ok(Some(None))` if it did not come.
+    #[allow(clippy::type_complexity)]
+    fn wait_for_estimate(
+        &mut self,
+        waiter: &mut stack_rt::Waiter,
+        seq: u64,
+        deadline_ns: u64,
+    ) -> Result<Option<Option<(Vector3<f64>, u64)>>, ChildError> {
         loop {
-            while let Some(r) = estimate_in.receive().map_err(|e| err("estimate topic", &e))? {
-                pending_estimate = Some((r.value, r.recv_ns));
-            }
-            if let Some((e, recv_ns)) = pending_estimate {
-                if e.header.seq == seq {
-                    pending_estimate = None;
-                    if child::all_finite(&e.delta_hat) {
-                        estimate = Vector3::from(e.delta_hat);
-                        estimate_seq = seq;
-                        estimate_recv_ns = recv_ns;
-                        got = true;
-                    }
-                    break;
+            self.drain_estimates()?;
+            if let Some((estimate, recv_ns)) = self.pending_estimate {
+                if estimate.header.seq == seq {
+                    self.pending_estimate = None;
+                    return Ok(Some(Some((estimate.delta_hat.into(), recv_ns))));
                 }
-                if e.header.seq > seq {
-                    break;
+                if estimate.header.seq > seq {
+                    return Ok(Some(None));
                 }
-                pending_estimate = None;
+                self.pending_estimate = None;
             }
-            let woken = if realtime { waiter.wait_until(deadline) } else { waiter.wait() };
-            match woken.map_err(|e| format!("wait: {e:?}"))? {
-                Woken::Stop => return Ok(()),
-                Woken::Deadline => break,
+            let woken = if deadline_ns == u64::MAX { waiter.wait()? } else { waiter.wait_until(deadline_ns)? };
+            match woken {
+                Woken::Stop => return Ok(None),
+                Woken::Deadline => return Ok(Some(None)),
                 Woken::Event(_) => {}
             }
         }
+    }
+}
+
+impl Task for Controller {
+    const PROCESS: ProcessKind = ProcessKind::Controller;
+    const CHECKPOINT_VERSION: u32 = ControllerSnapshot::VERSION;
+    type Output = ControlCommand;
+
+    fn output_topic(names: &ServiceNames) -> TopicSpec<ControlCommand> {
+        names.command()
+    }
+
+    fn warm_up(&mut self) -> ControlCommand {
+        self.stage.warm_up(&self.initial);
+        // The observer's warm-up estimate, if it came first, maps its segment here.
+        let _ = self.drain_estimates();
+        ControlCommand { header: Header::warmup(), ..ControlCommand::default() }
+    }
+
+    fn corrupt(output: &mut ControlCommand) {
+        let mut torque = Vector3::from(output.torque);
+        control_core::cycle::corrupt(&mut torque);
+        output.torque = torque.into();
+    }
+
+    fn save(&self, out: &mut [f64]) -> usize {
+        self.stage.snapshot().encode(out)
+    }
+
+    fn restore(&mut self, values: &[f64]) -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
+        Ok(self.stage.restore(&ControllerSnapshot::decode(values)?)?)
+    }
+}
+
+impl StateTask for Controller {
+    fn extra_events(names: &ServiceNames) -> Vec<EventSpec> {
+        vec![names.estimate().event]
+    }
+
+    fn resume_at(&mut self, first_seq: u64) {
+        self.estimate_in.gate_mut().clone_from(&SeqGate::starting_at(self.run_id, first_seq));
+    }
+
+    fn idle(&mut self) -> Result<(), ChildError> {
+        self.drain_estimates()
+    }
+
+    fn process(
+        &mut self,
+        cx: &mut CycleContext<'_>,
+        received: &Received<PlantState>,
+    ) -> Result<Option<ControlCommand>, ChildError> {
+        let sample = &received.value;
+        let (seq, tick_ns) = (sample.header.seq, sample.header.cycle_start_ns);
+        // Delta_hat_k: waited for until the deadline, then the law goes on with the last one (degraded).
+        let deadline = if cx.mode == Mode::Realtime { tick_ns + self.wait_ns } else { u64::MAX };
+        let Some(estimate) = self.wait_for_estimate(cx.waiter, seq, deadline)? else { return Ok(None) };
         let started = monotonic_ns();
-        let time = laws::cycle_time(seq, dt);
-        let mut flags = if got { 0 } else { command_flags::DEGRADED };
-        if restored {
-            flags |= command_flags::RESTORED;
-            restored = false;
-        }
-        let (mut torque, upper, lower) = match trajectory.joint_reference(time) {
-            Ok(reference) => {
-                let input = ControlInput {
-                    time,
-                    state: child::joint_state(&sample),
-                    reference,
-                    uncertainty_estimate: estimate,
-                    dt,
-                };
-                match controller.step(&input) {
-                    Ok(out) => {
-                        if out.rearmed {
-                            flags |= command_flags::ENVELOPE_REARMED;
-                        }
-                        (out.torque.into(), out.band_high.into(), out.band_low.into())
-                    }
-                    // No torque from a failed step: NaN makes the gate hold at once instead of at its deadline.
-                    Err(_) => ([f64::NAN; 3], [f64::NAN; 3], [f64::NAN; 3]),
-                }
+        let state = JointState { position: sample.position.into(), velocity: sample.velocity.into() };
+        // An unknown source code is no hold: the law does not re-arm on it.
+        let applied_source = CommandSource::try_from(sample.applied_source).unwrap_or(CommandSource::Controller);
+        let control = self.stage.control(seq, &state, applied_source, estimate.map(|(e, _)| e));
+        let mut flags = if cx.restored { command_flags::RESTORED } else { 0 };
+        for (ours, wire) in [
+            (FLAG_DEGRADED, command_flags::DEGRADED),
+            (FLAG_REARMED, command_flags::ENVELOPE_REARMED),
+            (FLAG_CONTROLLER_ERROR, command_flags::STEP_FAILED),
+        ] {
+            if control.flags & ours != 0 {
+                flags |= wire;
             }
-            Err(_) => ([f64::NAN; 3], [f64::NAN; 3], [f64::NAN; 3]),
-        };
-        match faults.take(seq) {
-            Some((FaultKind::Nan, _)) => torque[0] = f64::NAN,
-            Some((FaultKind::Late, late_us)) => child::act_late(late_us),
-            None => {}
         }
-        let command = ControlCommand {
-            header: Header::new(run_id, seq, tick_ns),
-            torque,
+        Ok(Some(ControlCommand {
+            header: Header::new(self.run_id, seq, tick_ns),
+            torque: control.torque.into(),
             flags,
-            estimate_seq,
+            estimate_seq: self.stage.estimate_seq(),
             state_recv_ns: received.recv_ns,
-            estimate_recv_ns,
+            estimate_recv_ns: estimate.filter(|(e, _)| e.iter().all(|v| v.is_finite())).map_or(0, |(_, recv_ns)| recv_ns),
             compute_ns: monotonic_ns().saturating_sub(started),
-            upper_bound: upper,
-            lower_bound: lower,
-        };
-        command_out.publish(&command).map_err(|e| err("publishing the command", &e))?;
-        let n = controller.save(&mut values);
-        values[n..n + 3].copy_from_slice(estimate.as_slice());
-        values[n + 3] = estimate_seq as f64;
-        let header = Header::new(run_id, seq, tick_ns);
-        if let Ok(checkpoint) =
-            Checkpoint::new(header, ProcessKind::Controller, CHECKPOINT_STATE, &values[..n + TAIL_LEN])
-        {
-            let _ = checkpoint_out.publish(&checkpoint);
-        }
-        // Faults come many cycles ahead of theirs: picked up here, after the command is out.
-        faults.poll(&mut fault_in, ProcessKind::Controller);
+            upper_bound: control.band_high.into(),
+            lower_bound: control.band_low.into(),
+        }))
     }
 }

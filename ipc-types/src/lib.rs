@@ -89,35 +89,9 @@ macro_rules! wire_enum {
     };
 }
 
-wire_enum! {
-    /// Where the torque that the plant applied over a cycle came from.
-    pub enum CommandSource {
-        /// The controller's u_k, accepted by the supervisor gate.
-        Controller = 1,
-        /// Hold: the controller's command did not arrive by the gate's deadline.
-        HoldDeadline = 2,
-        /// Hold: the controller's command was non-finite or outside the torque limits.
-        HoldInvalid = 3,
-        /// Hold: latched after repeated misses, a dead process or an envelope breach.
-        HoldLatched = 4,
-        /// Hold: the stack is starting and the controller has not delivered yet.
-        HoldStartup = 5,
-        /// Hold applied by the plant itself: no actuator command arrived by its own deadline.
-        PlantWatchdog = 6,
-        /// Hold while the stack shuts down.
-        Shutdown = 7,
-        /// u_k missed the gate's deadline once: the controller's previous command is applied again (a drive's
-        /// zero-order hold for a lost packet); repeated misses latch the hold.
-        RepeatLast = 8,
-    }
-}
-
-impl CommandSource {
-    /// True for every source except [`CommandSource::Controller`].
-    pub const fn is_hold(self) -> bool {
-        !matches!(self, CommandSource::Controller | CommandSource::RepeatLast)
-    }
-}
+/// Wire code of the hold the plant applies before any command came (`control_core::safety::CommandSource` owns
+/// the codes of the command sources; this crate carries them as `u32`).
+pub const SOURCE_CODE_HOLD_STARTUP: u32 = 5;
 
 wire_enum! {
     /// The processes of the stack.
@@ -196,6 +170,9 @@ pub mod command_flags {
     pub const RESTORED: u32 = 1 << 2;
     /// The torque was clipped to the torque limits.
     pub const SATURATED: u32 = 1 << 3;
+    /// The control step failed (a non-finite input, or the law's transform undefined): `torque` is NaN, and the
+    /// gate holds in this cycle.
+    pub const STEP_FAILED: u32 = 1 << 4;
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -275,7 +252,7 @@ pub struct PlantState {
     pub velocity: [f64; N_JOINTS],
     /// Torque applied over cycle k-1, N m.
     pub applied_torque: [f64; N_JOINTS],
-    /// [`CommandSource`] code of `applied_torque`.
+    /// command source code (`control_core::safety::CommandSource`) of `applied_torque`.
     pub applied_source: u32,
     /// [`state_flags`] bits.
     pub flags: u32,
@@ -298,7 +275,7 @@ impl Default for PlantState {
             position: [0.0; N_JOINTS],
             velocity: [0.0; N_JOINTS],
             applied_torque: [0.0; N_JOINTS],
-            applied_source: CommandSource::HoldStartup.code(),
+            applied_source: SOURCE_CODE_HOLD_STARTUP,
             flags: 0,
             sim_time: 0.0,
             true_uncertainty: [f64::NAN; N_JOINTS],
@@ -306,13 +283,6 @@ impl Default for PlantState {
             command_recv_ns: 0,
             command_seq: 0,
         }
-    }
-}
-
-impl PlantState {
-    /// Decodes `applied_source`.
-    pub fn applied_source(&self) -> Result<CommandSource, CodeDecodeError> {
-        CommandSource::try_from(self.applied_source)
     }
 }
 
@@ -364,20 +334,13 @@ pub struct ActuatorCommand {
     pub header: Header,
     /// Joint torque to apply over [t_k, t_(k+1)], N m.
     pub torque: [f64; N_JOINTS],
-    /// [`CommandSource`] code.
+    /// command source code (`control_core::safety::CommandSource`).
     pub source: u32,
 }
 
 impl Default for ActuatorCommand {
     fn default() -> Self {
-        Self { header: Header::default(), torque: [0.0; N_JOINTS], source: CommandSource::HoldStartup.code() }
-    }
-}
-
-impl ActuatorCommand {
-    /// Decodes `source`.
-    pub fn source(&self) -> Result<CommandSource, CodeDecodeError> {
-        CommandSource::try_from(self.source)
+        Self { header: Header::default(), torque: [0.0; N_JOINTS], source: SOURCE_CODE_HOLD_STARTUP }
     }
 }
 
@@ -772,13 +735,10 @@ mod tests {
 
     #[test]
     fn enum_codes_roundtrip_and_zero_is_invalid() {
-        check_roundtrip(CommandSource::ALL);
         check_roundtrip(ProcessKind::ALL);
         check_roundtrip(FaultKind::ALL);
 
         let cases: [(Result<(), CodeDecodeError>, &str, u32); 4] = [
-            (CommandSource::try_from(0).map(|_| ()), "CommandSource", 0),
-            (CommandSource::try_from(9).map(|_| ()), "CommandSource", 9),
             (ProcessKind::try_from(0).map(|_| ()), "ProcessKind", 0),
             (FaultKind::try_from(u32::MAX).map(|_| ()), "FaultKind", u32::MAX),
         ];

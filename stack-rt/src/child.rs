@@ -6,15 +6,13 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use clap::{Args, ValueEnum};
-use control_core::safety::CommandSource;
-use control_core::scenario::Scenario;
-use control_core::state::JointState;
-use ipc_types::{Checkpoint, EventSpec, FaultCommand, FaultKind, Header, PlantState, ProcessKind, ServiceNames};
-use nalgebra::Vector3;
+use ipc_types::{Checkpoint, EventSpec, FaultCommand, FaultKind, Header, ProcessKind, ServiceNames};
 
+use crate::settings::{SettingsError, StackSettings};
 use crate::{
     apply_rt, create_listener, create_node, install_stop_handler, monotonic_ns, set_ipc_log_level, Inlet, IpcNode,
-    Isolation, LogLevel, Outlet, RtReport, RtRequest, SeqGate, StopSignal, Waiter,
+    Isolation, LogLevel, Outlet, PortCreateError, PublishError, RtReport, RtRequest, SeqGate, StopSignal, Waiter,
+    WaiterError,
 };
 
 /// How the stack is clocked.
@@ -87,7 +85,8 @@ pub struct ChildContext {
     pub args: ChildArgs,
     /// The run's iceoryx2 config (for cleanup at exit).
     pub config: iceoryx2::config::Config,
-    pub scenario: Scenario,
+    /// The scenario file's `[stack]` section (the role reads the rest of the file).
+    pub settings: StackSettings,
     pub names: ServiceNames,
     pub node: IpcNode,
     pub stop: StopSignal,
@@ -96,17 +95,97 @@ pub struct ChildContext {
 
 /// Checkpoint kind: the process has created its ports and is ready (no state).
 pub const CHECKPOINT_READY: u32 = 1;
-/// Checkpoint kind: the process's full state.
+/// Checkpoint kind (low byte): the process's full state; the layout version is in the bits above
+/// ([`state_checkpoint_kind`]).
 pub const CHECKPOINT_STATE: u32 = 2;
+const CHECKPOINT_KIND_MASK: u32 = 0xff;
+const CHECKPOINT_VERSION_SHIFT: u32 = 8;
 /// How long a restarted process waits for its checkpoint.
 pub const RESTORE_TIMEOUT: Duration = Duration::from_millis(500);
 
-/// Starts a child: loads the scenario, applies the real-time request (a warning line per denial), installs the
-/// SIGINT/SIGTERM handler and creates the node. Errors name what failed.
-pub fn start_child(process: ProcessKind, args: ChildArgs) -> Result<ChildContext, String> {
-    let scenario =
-        Scenario::from_file(&args.scenario, None).map_err(|e| format!("scenario {}: {e}", args.scenario.display()))?;
-    let stop = install_stop_handler().map_err(|e| format!("stop handler: {e}"))?;
+/// The `kind` of a state checkpoint in layout `version`.
+pub const fn state_checkpoint_kind(version: u32) -> u32 {
+    CHECKPOINT_STATE | version << CHECKPOINT_VERSION_SHIFT
+}
+
+/// Whether `kind` is a state checkpoint (of any layout version).
+pub const fn is_state_checkpoint(kind: u32) -> bool {
+    kind & CHECKPOINT_KIND_MASK == CHECKPOINT_STATE
+}
+
+/// A child could not start, or its loop failed. The message names the process's step that failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ChildError {
+    #[error("scenario {path}: {message}")]
+    Scenario { path: String, message: String },
+    #[error("scenario {path}: {source}")]
+    Settings { path: String, source: SettingsError },
+    #[error("stop handler: {0}")]
+    StopHandler(#[from] crate::StopSignalCreateError),
+    #[error("prctl(PR_SET_PDEATHSIG) failed")]
+    DeathSignal,
+    #[error("the supervisor is already gone")]
+    ParentGone,
+    #[error("--run-tag {tag}: {source}")]
+    RunTag { tag: String, source: crate::IsolationCreateError },
+    #[error("--root {root}: {source}")]
+    Root { root: String, source: crate::IsolationCreateError },
+    #[error("iceoryx2 node: {0}")]
+    Node(#[from] crate::NodeCreateError),
+    #[error("{what}: {source}")]
+    Port { what: String, source: PortCreateError },
+    #[error("waiter: {0}")]
+    Waiter(#[from] WaiterError),
+    #[error("publishing {what}: {source}")]
+    Publish { what: &'static str, source: PublishError },
+    #[error("receiving {what}: {source}")]
+    Receive { what: &'static str, source: iceoryx2::port::ReceiveError },
+    #[error("checkpoint: {0}")]
+    Restore(#[from] RestoreError),
+    #[error("{context}: {source}")]
+    Role { context: String, source: Box<dyn std::error::Error + Send + Sync> },
+}
+
+impl ChildError {
+    /// A role's own error, with what it was doing.
+    pub fn role(context: impl Into<String>, source: impl std::error::Error + Send + Sync + 'static) -> Self {
+        Self::Role { context: context.into(), source: Box::new(source) }
+    }
+
+    fn port(what: impl Into<String>) -> impl FnOnce(PortCreateError) -> Self {
+        let what = what.into();
+        move |source| Self::Port { what, source }
+    }
+}
+
+/// A checkpoint a restarted process refuses.
+#[derive(Debug, thiserror::Error)]
+pub enum RestoreError {
+    #[error("no checkpoint for {process} within {timeout_ms} ms")]
+    Timeout { process: ProcessKind, timeout_ms: u128 },
+    #[error("restore topic: {0}")]
+    Port(#[from] PortCreateError),
+    #[error("restore topic: {0}")]
+    Receive(#[from] iceoryx2::port::ReceiveError),
+    #[error("the checkpoint is {found}'s, not {expected}'s")]
+    Foreign { expected: ProcessKind, found: String },
+    #[error("{process}'s checkpoint has layout version {found}; this build reads version {expected}")]
+    Version { process: ProcessKind, expected: u32, found: u32 },
+    #[error("{process}'s checkpoint (layout version {version}) is corrupt: {source}")]
+    Corrupt { process: ProcessKind, version: u32, source: Box<dyn std::error::Error + Send + Sync> },
+}
+
+/// Starts a child: reads the scenario's `[stack]` settings, applies the real-time request (a warning line per
+/// denial), installs the SIGINT/SIGTERM handler and creates the node. Errors name what failed.
+pub fn start_child(process: ProcessKind, args: ChildArgs) -> Result<ChildContext, ChildError> {
+    let path = args.scenario.display().to_string();
+    let text = std::fs::read_to_string(&args.scenario)
+        .map_err(|e| ChildError::Scenario { path: path.clone(), message: e.to_string() })?;
+    let document: toml::Table =
+        text.parse().map_err(|e: toml::de::Error| ChildError::Scenario { path: path.clone(), message: e.to_string() })?;
+    let settings = StackSettings::from_section(document.get(crate::settings::SECTION), None)
+        .map_err(|source| ChildError::Settings { path, source })?;
+    let stop = install_stop_handler()?;
     if args.parent_pid.is_some() {
         die_with_parent(args.parent_pid)?;
     }
@@ -115,12 +194,15 @@ pub fn start_child(process: ProcessKind, args: ChildArgs) -> Result<ChildContext
         eprintln!("{}: warning: {denial}; running without it", process.as_str());
     }
     set_ipc_log_level(LogLevel::Warn);
-    let mut isolation = Isolation::new(&args.run_tag).map_err(|e| format!("--run-tag {}: {e}", args.run_tag))?;
+    let mut isolation = Isolation::new(&args.run_tag)
+        .map_err(|source| ChildError::RunTag { tag: args.run_tag.clone(), source })?;
     if let Some(root) = &args.root {
-        isolation = isolation.with_root_path(root).map_err(|e| format!("--root {}: {e}", root.display()))?;
+        isolation = isolation
+            .with_root_path(root)
+            .map_err(|source| ChildError::Root { root: root.display().to_string(), source })?;
     }
-    let node = create_node(&isolation.config(), process.as_str()).map_err(|e| format!("iceoryx2 node: {e}"))?;
-    Ok(ChildContext { names: isolation.service_names(), config: isolation.config(), args, scenario, node, stop, rt })
+    let node = create_node(&isolation.config(), process.as_str())?;
+    Ok(ChildContext { names: isolation.service_names(), config: isolation.config(), args, settings, node, stop, rt })
 }
 
 /// The ports every child has beside its own topics.
@@ -135,18 +217,36 @@ pub struct CommonPorts {
 
 impl ChildContext {
     /// Creates `process`'s checkpoint outlet, the fault inlet and a waiter that wakes on `events`.
-    pub fn common_ports(&self, process: ProcessKind, events: &[EventSpec]) -> Result<CommonPorts, String> {
+    pub fn common_ports(&self, process: ProcessKind, events: &[EventSpec]) -> Result<CommonPorts, ChildError> {
         let (node, names) = (&self.node, &self.names);
-        let checkpoint =
-            Outlet::create(node, &names.checkpoint(process)).map_err(|e| format!("checkpoint topic: {e}"))?;
+        let checkpoint = Outlet::create(node, &names.checkpoint(process)).map_err(ChildError::port("checkpoint topic"))?;
         let fault = Inlet::create(node, &names.fault(), SeqGate::new(self.args.run_id))
-            .map_err(|e| format!("fault topic: {e}"))?;
-        let mut waiter = Waiter::new(&self.stop).map_err(|e| format!("waiter: {e:?}"))?;
+            .map_err(ChildError::port("fault topic"))?;
+        let mut waiter = Waiter::new(&self.stop)?;
         for event in events {
-            let listener = create_listener(node, event).map_err(|e| format!("event {}: {e}", event.name))?;
-            waiter.attach(listener).map_err(|e| format!("waiter: {e:?}"))?;
+            let listener = create_listener(node, event).map_err(ChildError::port(format!("event {}", event.name)))?;
+            waiter.attach(listener)?;
         }
         Ok(CommonPorts { checkpoint, fault, waiter })
+    }
+
+    /// Creates an outlet of the role's own, naming it in the error.
+    pub fn outlet<T: ipc_types::WirePayload>(
+        &self,
+        what: &str,
+        spec: &ipc_types::TopicSpec<T>,
+    ) -> Result<Outlet<T>, ChildError> {
+        Outlet::create(&self.node, spec).map_err(ChildError::port(what))
+    }
+
+    /// Creates an inlet of the role's own that takes this run's samples from `first_seq` on.
+    pub fn inlet<T: ipc_types::WirePayload>(
+        &self,
+        what: &str,
+        spec: &ipc_types::TopicSpec<T>,
+        first_seq: u64,
+    ) -> Result<Inlet<T>, ChildError> {
+        Inlet::create(&self.node, spec, SeqGate::starting_at(self.args.run_id, first_seq)).map_err(ChildError::port(what))
     }
 
     /// Whether the supervisor that launched this child is gone (it was killed: this child is an orphan).
@@ -215,7 +315,7 @@ fn self_name(_args: &ChildArgs) -> String {
 pub fn run_child(
     process: ProcessKind,
     args: ChildArgs,
-    run: impl FnOnce(&ChildContext) -> Result<(), String>,
+    run: impl FnOnce(&ChildContext) -> Result<(), ChildError>,
 ) -> std::process::ExitCode {
     let name = format!("{}-proc", process.as_str());
     let ctx = match start_child(process, args) {
@@ -237,28 +337,37 @@ pub fn run_child(
 }
 
 /// Publishes the ready checkpoint: the supervisor starts the clock once every child has sent it.
-pub fn announce_ready(outlet: &Outlet<Checkpoint>, process: ProcessKind, run_id: u64) -> Result<(), String> {
+pub fn announce_ready(outlet: &Outlet<Checkpoint>, process: ProcessKind, run_id: u64) -> Result<(), ChildError> {
     let checkpoint = Checkpoint::new(Header::new(run_id, 0, monotonic_ns()), process, CHECKPOINT_READY, &[])
-        .map_err(|e| e.to_string())?;
-    outlet.publish(&checkpoint).map(|_| ()).map_err(|e| format!("publishing ready: {e}"))
+        .expect("an empty checkpoint fits");
+    outlet.publish(&checkpoint).map(|_| ()).map_err(|source| ChildError::Publish { what: "ready", source })
 }
 
-/// Waits up to `RESTORE_TIMEOUT` for the checkpoint the supervisor hands back to a restarted `process`.
-/// Polls, because history reaches a new subscriber without an event.
-pub fn wait_for_restore(ctx: &ChildContext, process: ProcessKind) -> Result<Checkpoint, String> {
-    let mut inlet = Inlet::<Checkpoint>::create(&ctx.node, &ctx.names.restore(process), SeqGate::new(ctx.args.run_id))
-        .map_err(|e| format!("restore topic: {e}"))?;
+/// Waits up to `RESTORE_TIMEOUT` for the checkpoint the supervisor hands back to a restarted `process`, and
+/// checks that it is `process`'s and in layout `version`. Polls, because history reaches a new subscriber
+/// without an event.
+pub fn wait_for_restore(ctx: &ChildContext, process: ProcessKind, version: u32) -> Result<Checkpoint, RestoreError> {
+    let mut inlet = Inlet::<Checkpoint>::create(&ctx.node, &ctx.names.restore(process), SeqGate::new(ctx.args.run_id))?;
     let until = monotonic_ns() + RESTORE_TIMEOUT.as_nanos() as u64;
     while monotonic_ns() < until && !ctx.stop.is_stop_requested() {
-        if let Some(received) = inlet.receive_latest().map_err(|e| format!("restore topic: {e}"))? {
-            let checkpoint = received.value;
-            if checkpoint.kind == CHECKPOINT_STATE && checkpoint.process == process.code() {
-                return Ok(checkpoint);
-            }
+        if let Some(received) = inlet.receive_latest()? {
+            return check_checkpoint(received.value, process, version);
         }
         std::thread::sleep(Duration::from_millis(2));
     }
-    Err(format!("no checkpoint for {} within {} ms", process.as_str(), RESTORE_TIMEOUT.as_millis()))
+    Err(RestoreError::Timeout { process, timeout_ms: RESTORE_TIMEOUT.as_millis() })
+}
+
+/// Refuses a checkpoint of another process, of another kind or of another layout version.
+pub fn check_checkpoint(checkpoint: Checkpoint, process: ProcessKind, version: u32) -> Result<Checkpoint, RestoreError> {
+    if checkpoint.process != process.code() {
+        let found = checkpoint.process().map_or_else(|_| format!("process code {}", checkpoint.process), |p| p.to_string());
+        return Err(RestoreError::Foreign { expected: process, found });
+    }
+    if !is_state_checkpoint(checkpoint.kind) || checkpoint.kind != state_checkpoint_kind(version) {
+        return Err(RestoreError::Version { process, expected: version, found: checkpoint.kind >> CHECKPOINT_VERSION_SHIFT });
+    }
+    Ok(checkpoint)
 }
 
 /// In-band faults scheduled for this process (at most a few pending at once; no allocation per cycle).
@@ -289,37 +398,6 @@ impl FaultSchedule {
     }
 }
 
-/// The library's command source as its wire code.
-pub fn source_to_wire(source: CommandSource) -> ipc_types::CommandSource {
-    match source {
-        CommandSource::Controller => ipc_types::CommandSource::Controller,
-        CommandSource::HoldDeadline => ipc_types::CommandSource::HoldDeadline,
-        CommandSource::HoldInvalid => ipc_types::CommandSource::HoldInvalid,
-        CommandSource::HoldLatched => ipc_types::CommandSource::HoldLatched,
-        CommandSource::PlantWatchdog => ipc_types::CommandSource::PlantWatchdog,
-        CommandSource::RepeatLast => ipc_types::CommandSource::RepeatLast,
-    }
-}
-
-/// The wire's command source in the library's terms (start-up and shutdown holds count as the plant's own hold).
-pub fn source_from_wire(source: ipc_types::CommandSource) -> CommandSource {
-    match source {
-        ipc_types::CommandSource::Controller => CommandSource::Controller,
-        ipc_types::CommandSource::HoldDeadline => CommandSource::HoldDeadline,
-        ipc_types::CommandSource::HoldInvalid => CommandSource::HoldInvalid,
-        ipc_types::CommandSource::HoldLatched => CommandSource::HoldLatched,
-        ipc_types::CommandSource::RepeatLast => CommandSource::RepeatLast,
-        ipc_types::CommandSource::HoldStartup
-        | ipc_types::CommandSource::PlantWatchdog
-        | ipc_types::CommandSource::Shutdown => CommandSource::PlantWatchdog,
-    }
-}
-
-/// x_k of a plant state sample.
-pub fn joint_state(state: &PlantState) -> JointState<3> {
-    JointState { position: Vector3::from(state.position), velocity: Vector3::from(state.velocity) }
-}
-
 /// Acts out a `Late` fault: sleeps `late_us` from now (the process answers that much later, once).
 pub fn act_late(late_us: u64) {
     crate::sleep_until_ns(monotonic_ns() + late_us * crate::NS_PER_US);
@@ -332,16 +410,16 @@ pub fn all_finite(values: &[f64]) -> bool {
 
 /// Asks the kernel to send SIGTERM to this process when its parent dies (the supervisor), and checks that the
 /// parent is still there. Linux only; elsewhere a no-op.
-pub fn die_with_parent(expected_parent: Option<u32>) -> Result<(), String> {
+pub fn die_with_parent(expected_parent: Option<u32>) -> Result<(), ChildError> {
     // SAFETY: prctl with PR_SET_PDEATHSIG takes a signal number and touches no memory of ours.
     let rc = unsafe { libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM as libc::c_ulong, 0, 0, 0) };
     if rc != 0 {
-        return Err("prctl(PR_SET_PDEATHSIG) failed".into());
+        return Err(ChildError::DeathSignal);
     }
     if let Some(parent) = expected_parent {
         // SAFETY: getppid has no preconditions.
         if unsafe { libc::getppid() } as u32 != parent {
-            return Err("the supervisor is already gone".into());
+            return Err(ChildError::ParentGone);
         }
     }
     Ok(())
@@ -352,10 +430,17 @@ mod tests {
     use super::*;
 
     #[test]
-    fn sources_round_trip_through_the_wire() {
-        for source in CommandSource::ALL {
-            assert_eq!(source_from_wire(source_to_wire(source)), source);
-        }
+    fn foreign_and_other_version_checkpoints_are_refused() {
+        let header = Header::new(1, 5, 0);
+        let ours = Checkpoint::new(header, ProcessKind::Observer, state_checkpoint_kind(3), &[1.0]).unwrap();
+        assert!(check_checkpoint(ours, ProcessKind::Observer, 3).is_ok());
+        let message = check_checkpoint(ours, ProcessKind::Controller, 3).unwrap_err().to_string();
+        assert!(message.contains("observer's, not controller's"), "{message}");
+        let message = check_checkpoint(ours, ProcessKind::Observer, 4).unwrap_err().to_string();
+        assert!(message.contains("layout version 3; this build reads version 4"), "{message}");
+        let ready = Checkpoint::new(header, ProcessKind::Observer, CHECKPOINT_READY, &[]).unwrap();
+        assert!(check_checkpoint(ready, ProcessKind::Observer, 0).is_err());
+        assert!(is_state_checkpoint(state_checkpoint_kind(7)) && !is_state_checkpoint(CHECKPOINT_READY));
     }
 
     #[test]

@@ -9,6 +9,11 @@
 //! - [`clock`]: [`monotonic_ns`], [`sleep_until_ns`].
 //! - [`rt`]: core pinning, SCHED_FIFO, mlockall, each reporting what was denied.
 //! - [`seq`]: [`SeqGate`], dropping samples of another run and stale or duplicate seqs.
+//! - [`settings`]: [`StackSettings`], the scenario file's `[stack]` section (deadlines, priorities, cores).
+//! - [`child`] and [`task`]: the life of a child process: start-up, the [`task::Task`] a role implements and
+//!   the drivers that own its ports, waits, warm-up, resume, FINAL, faults and checkpoints.
+//!
+//! It knows the wire (`ipc-types`) and the operating system, nothing of the control math.
 //!
 //! Invariants: nothing here allocates in [`Waiter::wait_until`], [`Outlet::publish`] or
 //! [`Inlet::receive`] (iceoryx2's `loan_uninit` allocates a small shared state per sample);
@@ -19,7 +24,9 @@ pub mod clock;
 pub mod ipc;
 pub mod rt;
 pub mod seq;
+pub mod settings;
 pub mod signal;
+pub mod task;
 pub mod wait;
 
 pub use clock::{monotonic_ns, sleep_until_ns, spin_until_ns, NS_PER_MS, NS_PER_S, NS_PER_US};
@@ -34,6 +41,7 @@ pub use rt::{
     RtReport, RtRequest, RtSetupError,
 };
 pub use seq::{SeqCounts, SeqGate, SeqVerdict};
+pub use settings::{SettingsError, StackSettings};
 pub use signal::{install_stop_handler, StopSignal, StopSignalCreateError};
 pub use wait::{ListenerId, ReadySet, Waiter, WaiterError, Woken, MAX_LISTENERS};
 

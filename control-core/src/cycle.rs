@@ -1,0 +1,486 @@
+//! The stages of one control cycle, as the offline runner and the processes both call them:
+//!
+//! | stage | who runs it | what it does |
+//! |---|---|---|
+//! | [`ObserveStage::observe`] | `observer-proc` | Delta_hat_k from x_(k-1), x_k and the torque applied over k-1 |
+//! | [`ControlStage::control`] | `controller-proc` | u_k from x_k, z_d(t_k) and Delta_hat_k |
+//! | [`Gate::decide`](crate::safety::Gate::decide) | the supervisor | u_k, the previous command once, or the hold |
+//! | [`DriveWatchdog::apply`](crate::safety::DriveWatchdog::apply) | `plant-proc` | what the drive applies over k |
+//! | [`Plant::step`](crate::plant::Plant::step) | `plant-proc` | x_(k+1) |
+//!
+//! Each stage owns what it must remember between cycles and what a restarted process gets back from its
+//! checkpoint ([`ObserverSnapshot`], [`ControllerSnapshot`], [`PlantSnapshot`]). Because the offline runner and
+//! the processes run these same functions on the same values, offline == lockstep holds on every path: a law
+//! that fails, an observer that fails, a missed command, a hold and the re-arm after it.
+
+use nalgebra::Vector3;
+
+use crate::controller::ControlInput;
+use crate::laws::{self, AnyController, AnyObserver};
+use crate::metrics::{FLAG_CONTROLLER_ERROR, FLAG_DEGRADED, FLAG_REARMED};
+use crate::observer::{CheckpointRestoreError, UncertaintyObserver};
+use crate::safety::CommandSource;
+use crate::scenario::Scenario;
+use crate::state::{JointReference, JointState};
+use crate::trajectory::PaperTrajectory;
+
+/// The joints of the arm the stages run.
+pub const N_JOINTS: usize = 3;
+
+/// What an injected `nan` fault does to a stage's output: its first joint's value becomes NaN, for one cycle.
+pub fn corrupt(values: &mut Vector3<f64>) {
+    values[0] = f64::NAN;
+}
+
+/// How x_k relates to the state the observer saw before.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Continuity {
+    /// x_(k-1) was known: the observer advanced (or, on a failed update, kept its estimate).
+    Advanced,
+    /// Cycle 0: nothing to advance from.
+    Initial,
+    /// x_(k-1) is unknown (lost, or not finite): the estimate is kept.
+    Gap,
+}
+
+/// The observer's output for cycle k.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Observation {
+    pub estimate: Vector3<f64>,
+    pub continuity: Continuity,
+}
+
+/// The observer between cycles: the law, the last finite state it saw and the estimate it gives.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ObserveStage {
+    pub observer: AnyObserver,
+    /// x_j and its seq j: the newest finite state seen.
+    previous: Option<(u64, JointState<N_JOINTS>)>,
+    estimate: Vector3<f64>,
+}
+
+impl ObserveStage {
+    pub fn new(observer: AnyObserver) -> Self {
+        Self { estimate: observer.estimate(), observer, previous: None }
+    }
+
+    /// Delta_hat_k from x_k (`state`, as published) and the torque applied over k-1. The observer advances only
+    /// from x_(k-1); a failed update (a non-finite input) keeps the last estimate.
+    pub fn observe(
+        &mut self,
+        seq: u64,
+        state: &JointState<N_JOINTS>,
+        applied: &Vector3<f64>,
+        dt: f64,
+    ) -> Observation {
+        let continuity = match self.previous {
+            Some((previous_seq, before)) if previous_seq + 1 == seq => {
+                if let Ok(estimate) = self.observer.update(&before, applied, state, dt) {
+                    self.estimate = estimate;
+                }
+                Continuity::Advanced
+            }
+            None if seq == 0 => Continuity::Initial,
+            _ => Continuity::Gap,
+        };
+        if state.is_finite() {
+            self.previous = Some((seq, *state));
+        }
+        Observation { estimate: self.estimate, continuity }
+    }
+
+    pub fn estimate(&self) -> Vector3<f64> {
+        self.estimate
+    }
+
+    /// One observation on a copy: code and data come into the caches, nothing changes.
+    pub fn warm_up(&self, initial: &JointState<N_JOINTS>, dt: f64) {
+        let mut copy = *self;
+        copy.previous = Some((0, *initial));
+        let _ = copy.observe(1, initial, &Vector3::zeros(), dt);
+    }
+
+    pub fn snapshot(&self) -> ObserverSnapshot {
+        let mut law = [0.0; SNAPSHOT_LAW_CAPACITY];
+        let law_len = self.observer.save(&mut law);
+        ObserverSnapshot { law, law_len, previous: self.previous, estimate: self.estimate }
+    }
+
+    /// Takes the state of `snapshot`; the law refuses one of another kind or size.
+    pub fn restore(&mut self, snapshot: &ObserverSnapshot) -> Result<(), SnapshotError> {
+        self.observer.restore(&snapshot.law[..snapshot.law_len])?;
+        self.previous = snapshot.previous;
+        self.estimate = snapshot.estimate;
+        Ok(())
+    }
+}
+
+/// The controller's output for cycle k.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Control {
+    /// u_k (N m); NaN on every joint when the step failed: the gate rejects it as invalid in the same cycle.
+    pub torque: Vector3<f64>,
+    /// The band in use (rad); NaN when the step failed.
+    pub band_high: Vector3<f64>,
+    pub band_low: Vector3<f64>,
+    /// The law's sliding variable; NaN when the step failed.
+    pub surface: Vector3<f64>,
+    /// `metrics::FLAG_*` bits: re-armed, degraded (no fresh estimate), the step failed.
+    pub flags: u32,
+}
+
+/// The controller between cycles: the law, the trajectory and the last good estimate it ran on.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ControlStage {
+    pub controller: AnyController,
+    pub trajectory: PaperTrajectory,
+    estimate: Vector3<f64>,
+    estimate_seq: u64,
+    dt: f64,
+}
+
+impl ControlStage {
+    /// The scenario's controller, starting from the observer's initial estimate.
+    pub fn new(scenario: &Scenario) -> Self {
+        Self {
+            controller: AnyController::new(scenario, scenario.controller),
+            trajectory: laws::trajectory(),
+            estimate: scenario.observer_estimate,
+            estimate_seq: 0,
+            dt: scenario.dt,
+        }
+    }
+
+    /// u_k from x_k (`state`, as published), the source of the torque applied over k-1 (after a hold the law
+    /// re-arms its envelope) and Delta_hat_k if it came for this cycle. Without a finite one the law runs on the
+    /// last good estimate and the output is flagged degraded.
+    pub fn control(
+        &mut self,
+        seq: u64,
+        state: &JointState<N_JOINTS>,
+        applied_source: CommandSource,
+        estimate: Option<Vector3<f64>>,
+    ) -> Control {
+        if applied_source.is_hold() {
+            self.controller.request_rearm();
+        }
+        let mut flags = 0;
+        match estimate.filter(|e| e.iter().all(|v| v.is_finite())) {
+            Some(estimate) => {
+                self.estimate = estimate;
+                self.estimate_seq = seq;
+            }
+            None => flags |= FLAG_DEGRADED,
+        }
+        let time = laws::cycle_time(seq, self.dt);
+        let output = self.trajectory.joint_reference(time).ok().and_then(|reference| {
+            let input = ControlInput { time, state: *state, reference, uncertainty_estimate: self.estimate, dt: self.dt };
+            self.controller.step(&input).ok()
+        });
+        match output {
+            Some(out) => {
+                if out.rearmed {
+                    flags |= FLAG_REARMED;
+                }
+                Control { torque: out.torque, band_high: out.band_high, band_low: out.band_low, surface: out.surface, flags }
+            }
+            None => {
+                let nan = Vector3::repeat(f64::NAN);
+                Control { torque: nan, band_high: nan, band_low: nan, surface: nan, flags: flags | FLAG_CONTROLLER_ERROR }
+            }
+        }
+    }
+
+    /// The seq of the estimate the law last ran on.
+    pub fn estimate_seq(&self) -> u64 {
+        self.estimate_seq
+    }
+
+    /// One step on a copy from `initial` at t = 0: code, data and lazily bound libm symbols come into the
+    /// caches, nothing changes.
+    pub fn warm_up(&self, initial: &JointState<N_JOINTS>) {
+        let mut copy = *self;
+        let _ = copy.control(0, initial, CommandSource::Controller, Some(self.estimate));
+    }
+
+    pub fn snapshot(&self) -> ControllerSnapshot {
+        let mut law = [0.0; SNAPSHOT_LAW_CAPACITY];
+        let law_len = self.controller.save(&mut law);
+        ControllerSnapshot { law, law_len, estimate: self.estimate, estimate_seq: self.estimate_seq }
+    }
+
+    pub fn restore(&mut self, snapshot: &ControllerSnapshot) -> Result<(), SnapshotError> {
+        self.controller.restore(&snapshot.law[..snapshot.law_len])?;
+        self.estimate = snapshot.estimate;
+        self.estimate_seq = snapshot.estimate_seq;
+        Ok(())
+    }
+}
+
+/// z_d(t_k) for cycle `seq`, as the gate and the controller compute it.
+pub fn reference(
+    trajectory: &PaperTrajectory,
+    seq: u64,
+    dt: f64,
+) -> Result<JointReference<N_JOINTS>, crate::kinematics::IkSolveError> {
+    trajectory.joint_reference(laws::cycle_time(seq, dt))
+}
+
+/// Room for a law's own values in a snapshot.
+pub const SNAPSHOT_LAW_CAPACITY: usize = 48;
+
+/// A snapshot that cannot be taken back.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum SnapshotError {
+    #[error("layout version {found}, this build reads version {expected}")]
+    Version { expected: u32, found: u32 },
+    #[error("{found} values, the layout has {expected}")]
+    Length { expected: usize, found: usize },
+    #[error("value {index} is not finite")]
+    NonFinite { index: usize },
+    #[error("value {index} = {value} is not a valid {what}")]
+    BadValue { index: usize, value: f64, what: &'static str },
+    #[error("the law's state: {0}")]
+    Law(#[from] CheckpointRestoreError),
+}
+
+/// A typed snapshot's flat layout: a version, and the values in a fixed order. Every value must be finite.
+pub trait SnapshotLayout: Sized {
+    /// Bumped whenever the order or meaning of the values changes: a restarted process refuses another version.
+    const VERSION: u32;
+
+    /// Writes the values into `out`; returns how many.
+    fn encode(&self, out: &mut [f64]) -> usize;
+
+    /// Reads values written by `encode` of the same version.
+    fn decode(values: &[f64]) -> Result<Self, SnapshotError>;
+}
+
+fn check_finite(values: &[f64]) -> Result<(), SnapshotError> {
+    match values.iter().position(|v| !v.is_finite()) {
+        Some(index) => Err(SnapshotError::NonFinite { index }),
+        None => Ok(()),
+    }
+}
+
+fn seq_value(values: &[f64], index: usize) -> Result<u64, SnapshotError> {
+    let value = values[index];
+    if value >= 0.0 && value.fract() == 0.0 && value < 2f64.powi(53) {
+        Ok(value as u64)
+    } else {
+        Err(SnapshotError::BadValue { index, value, what: "cycle seq" })
+    }
+}
+
+fn vector(values: &[f64], at: usize) -> Vector3<f64> {
+    Vector3::new(values[at], values[at + 1], values[at + 2])
+}
+
+fn joint_state(values: &[f64], at: usize) -> JointState<N_JOINTS> {
+    JointState { position: vector(values, at), velocity: vector(values, at + 3) }
+}
+
+/// The observer's checkpoint: the law's own values, the newest finite state and its seq, the estimate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ObserverSnapshot {
+    pub law: [f64; SNAPSHOT_LAW_CAPACITY],
+    pub law_len: usize,
+    pub previous: Option<(u64, JointState<N_JOINTS>)>,
+    pub estimate: Vector3<f64>,
+}
+
+/// Values after the law's in an observer snapshot: has-previous (1), its seq (1), x (6), estimate (3).
+const OBSERVER_TAIL: usize = 11;
+
+impl SnapshotLayout for ObserverSnapshot {
+    const VERSION: u32 = 1;
+
+    fn encode(&self, out: &mut [f64]) -> usize {
+        let n = self.law_len;
+        out[..n].copy_from_slice(&self.law[..n]);
+        let (seq, state) = self.previous.unwrap_or((0, JointState::zeros()));
+        out[n] = f64::from(u8::from(self.previous.is_some()));
+        out[n + 1] = seq as f64;
+        out[n + 2..n + 5].copy_from_slice(state.position.as_slice());
+        out[n + 5..n + 8].copy_from_slice(state.velocity.as_slice());
+        out[n + 8..n + 11].copy_from_slice(self.estimate.as_slice());
+        n + OBSERVER_TAIL
+    }
+
+    fn decode(values: &[f64]) -> Result<Self, SnapshotError> {
+        check_finite(values)?;
+        let law_len = values.len().checked_sub(OBSERVER_TAIL).filter(|n| *n <= SNAPSHOT_LAW_CAPACITY).ok_or(
+            SnapshotError::Length { expected: OBSERVER_TAIL, found: values.len() },
+        )?;
+        let tail = &values[law_len..];
+        let previous = match tail[0] {
+            0.0 => None,
+            1.0 => Some((seq_value(tail, 1).map_err(|e| offset(e, law_len))?, joint_state(tail, 2))),
+            value => return Err(SnapshotError::BadValue { index: law_len, value, what: "flag (0 or 1)" }),
+        };
+        let mut law = [0.0; SNAPSHOT_LAW_CAPACITY];
+        law[..law_len].copy_from_slice(&values[..law_len]);
+        Ok(Self { law, law_len, previous, estimate: vector(tail, 8) })
+    }
+}
+
+fn offset(error: SnapshotError, by: usize) -> SnapshotError {
+    match error {
+        SnapshotError::BadValue { index, value, what } => SnapshotError::BadValue { index: index + by, value, what },
+        SnapshotError::NonFinite { index } => SnapshotError::NonFinite { index: index + by },
+        other => other,
+    }
+}
+
+/// The controller's checkpoint: the law's own values, the last good estimate and its seq.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ControllerSnapshot {
+    pub law: [f64; SNAPSHOT_LAW_CAPACITY],
+    pub law_len: usize,
+    pub estimate: Vector3<f64>,
+    pub estimate_seq: u64,
+}
+
+/// Values after the law's in a controller snapshot: estimate (3), its seq (1).
+const CONTROLLER_TAIL: usize = 4;
+
+impl SnapshotLayout for ControllerSnapshot {
+    const VERSION: u32 = 1;
+
+    fn encode(&self, out: &mut [f64]) -> usize {
+        let n = self.law_len;
+        out[..n].copy_from_slice(&self.law[..n]);
+        out[n..n + 3].copy_from_slice(self.estimate.as_slice());
+        out[n + 3] = self.estimate_seq as f64;
+        n + CONTROLLER_TAIL
+    }
+
+    fn decode(values: &[f64]) -> Result<Self, SnapshotError> {
+        check_finite(values)?;
+        let law_len = values.len().checked_sub(CONTROLLER_TAIL).filter(|n| *n <= SNAPSHOT_LAW_CAPACITY).ok_or(
+            SnapshotError::Length { expected: CONTROLLER_TAIL, found: values.len() },
+        )?;
+        let tail = &values[law_len..];
+        let mut law = [0.0; SNAPSHOT_LAW_CAPACITY];
+        law[..law_len].copy_from_slice(&values[..law_len]);
+        let estimate_seq = seq_value(tail, 3).map_err(|e| offset(e, law_len))?;
+        Ok(Self { law, law_len, estimate: vector(tail, 0), estimate_seq })
+    }
+}
+
+/// The plant's checkpoint: x_(k+1), and what was applied over k (torque, true uncertainty, source).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PlantSnapshot {
+    pub state: JointState<N_JOINTS>,
+    pub applied: Vector3<f64>,
+    pub uncertainty: Vector3<f64>,
+    pub source: CommandSource,
+}
+
+const PLANT_LEN: usize = 13;
+
+impl SnapshotLayout for PlantSnapshot {
+    const VERSION: u32 = 1;
+
+    fn encode(&self, out: &mut [f64]) -> usize {
+        out[..3].copy_from_slice(self.state.position.as_slice());
+        out[3..6].copy_from_slice(self.state.velocity.as_slice());
+        out[6..9].copy_from_slice(self.applied.as_slice());
+        out[9..12].copy_from_slice(self.uncertainty.as_slice());
+        out[12] = f64::from(self.source.code());
+        PLANT_LEN
+    }
+
+    fn decode(values: &[f64]) -> Result<Self, SnapshotError> {
+        if values.len() != PLANT_LEN {
+            return Err(SnapshotError::Length { expected: PLANT_LEN, found: values.len() });
+        }
+        check_finite(values)?;
+        let code = values[12];
+        let source = (code.fract() == 0.0 && code >= 0.0)
+            .then(|| CommandSource::try_from(code as u32).ok())
+            .flatten()
+            .ok_or(SnapshotError::BadValue { index: 12, value: code, what: "command source code" })?;
+        Ok(Self { state: joint_state(values, 0), applied: vector(values, 6), uncertainty: vector(values, 9), source })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scenario() -> Scenario {
+        Scenario::preset("paper").expect("paper loads")
+    }
+
+    fn round_trip<T: SnapshotLayout + PartialEq + std::fmt::Debug>(snapshot: &T) -> Vec<f64> {
+        let mut values = [0.0; 64];
+        let n = snapshot.encode(&mut values);
+        let back = T::decode(&values[..n]).expect("decodes");
+        assert_eq!(&back, snapshot);
+        values[..n].to_vec()
+    }
+
+    #[test]
+    fn snapshots_round_trip_and_refuse_corrupt_values() {
+        let s = scenario();
+        let initial = laws::initial_state(&s).expect("initial state");
+        let mut observe = ObserveStage::new(AnyObserver::new(&s, s.observer, &initial));
+        observe.observe(0, &initial, &Vector3::zeros(), s.dt);
+        observe.observe(1, &initial, &Vector3::new(1.0, 2.0, 3.0), s.dt);
+        let values = round_trip(&observe.snapshot());
+        let mut control = ControlStage::new(&s);
+        control.control(0, &initial, CommandSource::HoldStartup, Some(Vector3::new(0.1, 0.2, 0.3)));
+        round_trip(&control.snapshot());
+        let plant = PlantSnapshot {
+            state: initial,
+            applied: Vector3::new(1.0, -2.0, 3.0),
+            uncertainty: Vector3::zeros(),
+            source: CommandSource::RepeatLast,
+        };
+        let plant_values = round_trip(&plant);
+
+        let mut nan = values.clone();
+        nan[3] = f64::NAN;
+        assert_eq!(ObserverSnapshot::decode(&nan), Err(SnapshotError::NonFinite { index: 3 }));
+        let mut flag = values.clone();
+        let flag_at = flag.len() - OBSERVER_TAIL;
+        flag[flag_at] = 0.5;
+        assert!(matches!(ObserverSnapshot::decode(&flag), Err(SnapshotError::BadValue { index, .. }) if index == flag_at));
+        let mut source = plant_values.clone();
+        source[12] = 7.0;
+        assert!(matches!(PlantSnapshot::decode(&source), Err(SnapshotError::BadValue { index: 12, .. })));
+        assert_eq!(
+            PlantSnapshot::decode(&plant_values[..12]),
+            Err(SnapshotError::Length { expected: PLANT_LEN, found: 12 })
+        );
+        // An observer's law state is no controller's: the law refuses the length.
+        let mut restored = ObserveStage::new(AnyObserver::new(&s, s.observer, &initial));
+        let foreign = ObserverSnapshot { law_len: 2, ..observe.snapshot() };
+        assert!(matches!(restored.restore(&foreign), Err(SnapshotError::Law(_))));
+    }
+
+    #[test]
+    fn a_failed_step_gives_a_nan_torque_and_a_failed_update_keeps_the_estimate() {
+        let s = scenario();
+        let initial = laws::initial_state(&s).expect("initial state");
+        let mut control = ControlStage::new(&s);
+        let mut broken = initial;
+        corrupt(&mut broken.position);
+        let out = control.control(0, &broken, CommandSource::HoldStartup, Some(Vector3::zeros()));
+        assert!(out.torque.iter().all(|v| v.is_nan()));
+        assert_eq!(out.flags & FLAG_CONTROLLER_ERROR, FLAG_CONTROLLER_ERROR);
+        let out = control.control(1, &initial, CommandSource::HoldInvalid, Some(Vector3::repeat(f64::NAN)));
+        assert!(out.torque.iter().all(|v| v.is_finite()));
+        assert_eq!(out.flags & FLAG_DEGRADED, FLAG_DEGRADED);
+
+        let mut observe = ObserveStage::new(AnyObserver::new(&s, s.observer, &initial));
+        assert_eq!(observe.observe(0, &initial, &Vector3::zeros(), s.dt).continuity, Continuity::Initial);
+        let before = observe.estimate();
+        let kept = observe.observe(1, &initial, &Vector3::repeat(f64::NAN), s.dt);
+        assert_eq!((kept.estimate, kept.continuity), (before, Continuity::Advanced));
+        // A non-finite x_k is not advanced from: the next cycle is a gap.
+        observe.observe(2, &broken, &Vector3::zeros(), s.dt);
+        assert_eq!(observe.observe(3, &initial, &Vector3::zeros(), s.dt).continuity, Continuity::Gap);
+    }
+}
