@@ -468,6 +468,69 @@ mod tests {
     }
 
     #[test]
+    fn source_codes_round_trip_and_the_startup_code_is_the_wires() {
+        for source in CommandSource::ALL {
+            assert_eq!(CommandSource::try_from(source.code()), Ok(source));
+        }
+        for code in [0, 7, 9, u32::MAX] {
+            assert_eq!(CommandSource::try_from(code), Err(UnknownSourceCode(code)));
+        }
+        assert_eq!(CommandSource::HoldStartup.code(), 5);
+    }
+
+    /// Feeds the watchdog a script ('c' a valid command from the controller, 'h' a valid hold from the gate,
+    /// 'x' a command over the limit, '-' nothing by the deadline) and returns what it applied: c controller,
+    /// H the gate's hold, R repeat, W its own hold.
+    fn watchdog_run(script: &str, repeat_last_on_miss: bool) -> String {
+        let gains = HoldGains { stiffness: Vector2::new(10.0, 10.0), damping: Vector2::new(1.0, 1.0) };
+        let policy =
+            PolicyParams { latch_after_misses: 3, release_after_healthy: 4, safety_envelope: 0.5, repeat_last_on_miss };
+        let mut watchdog = DriveWatchdog::new(HoldLaw::new(gains, Free), Vector2::new(100.0, 100.0), policy);
+        let state = JointState { position: Vector2::new(0.1, 0.2), velocity: Vector2::zeros() };
+        script
+            .chars()
+            .map(|c| {
+                let command = match c {
+                    'c' => Some((Vector2::new(1.0, 2.0), CommandSource::Controller)),
+                    'h' => Some((Vector2::new(0.5, 0.5), CommandSource::HoldDeadline)),
+                    'x' => Some((Vector2::new(1000.0, 0.0), CommandSource::Controller)),
+                    '-' => None,
+                    other => panic!("bad script letter {other}"),
+                };
+                let (torque, source) = watchdog.apply(&state, command);
+                match source {
+                    CommandSource::Controller => 'c',
+                    CommandSource::HoldDeadline => 'H',
+                    CommandSource::RepeatLast => {
+                        assert_eq!(torque, Vector2::new(1.0, 2.0), "the repeat is the controller's last torque");
+                        'R'
+                    }
+                    CommandSource::PlantWatchdog => 'W',
+                    other => panic!("unexpected source {other:?}"),
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_drive_watchdog_follows_the_gates_policy() {
+        let cases = [
+            // Misses in a row repeat the last controller torque until the latch threshold, then hold.
+            ("c--c", true, "cRRc"),
+            ("c---", true, "cRRW"),
+            // Nothing to repeat at start-up, after a hold or after an invalid command.
+            ("-c", true, "Wc"),
+            ("h-", true, "HW"),
+            ("cx-", true, "cWW"),
+            // Without the repeat, every miss holds.
+            ("c-c", false, "cWc"),
+        ];
+        for (script, repeat, expected) in cases {
+            assert_eq!(watchdog_run(script, repeat), expected, "script {script} repeat {repeat}");
+        }
+    }
+
+    #[test]
     fn hold_latches_the_position_where_it_began() {
         let mut gate = gate();
         let start = JointState { position: Vector2::new(0.1, 0.2), velocity: Vector2::zeros() };

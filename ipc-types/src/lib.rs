@@ -738,7 +738,7 @@ mod tests {
         check_roundtrip(ProcessKind::ALL);
         check_roundtrip(FaultKind::ALL);
 
-        let cases: [(Result<(), CodeDecodeError>, &str, u32); 4] = [
+        let cases: [(Result<(), CodeDecodeError>, &str, u32); 2] = [
             (ProcessKind::try_from(0).map(|_| ()), "ProcessKind", 0),
             (FaultKind::try_from(u32::MAX).map(|_| ()), "FaultKind", u32::MAX),
         ];
@@ -752,8 +752,8 @@ mod tests {
     fn zeroed_samples_do_not_decode_as_valid() {
         // SAFETY: all fields are integers or floats, for which all-zero bytes are valid.
         let command: ActuatorCommand = unsafe { core::mem::zeroed() };
-        assert!(command.source().is_err());
-        assert!(ActuatorCommand::default().source().unwrap().is_hold());
+        assert_eq!(command.source, 0, "0 is no command source's code");
+        assert_eq!(ActuatorCommand::default().source, SOURCE_CODE_HOLD_STARTUP);
         assert!(PlantState::default().true_uncertainty.iter().all(|u| u.is_nan()));
     }
 

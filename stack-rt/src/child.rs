@@ -143,6 +143,8 @@ pub enum ChildError {
     #[error("checkpoint: {0}")]
     Restore(#[from] RestoreError),
     #[error("{context}: {source}")]
+    Config { context: String, source: Box<dyn std::error::Error + Send + Sync> },
+    #[error("{context}: {source}")]
     Role { context: String, source: Box<dyn std::error::Error + Send + Sync> },
 }
 
@@ -150,6 +152,28 @@ impl ChildError {
     /// A role's own error, with what it was doing.
     pub fn role(context: impl Into<String>, source: impl std::error::Error + Send + Sync + 'static) -> Self {
         Self::Role { context: context.into(), source: Box::new(source) }
+    }
+
+    /// A role's configuration (its scenario, its model) is unusable: the process does not start.
+    pub fn config(context: impl Into<String>, source: impl std::error::Error + Send + Sync + 'static) -> Self {
+        Self::Config { context: context.into(), source: Box::new(source) }
+    }
+
+    /// 2 for what keeps the process from starting (command line, configuration, the parent), 1 for a failure of
+    /// the running loop.
+    pub fn exit_code(&self) -> u8 {
+        match self {
+            Self::Scenario { .. }
+            | Self::Settings { .. }
+            | Self::Config { .. }
+            | Self::RunTag { .. }
+            | Self::Root { .. }
+            | Self::DeathSignal
+            | Self::ParentGone
+            | Self::StopHandler(_)
+            | Self::Node(_) => 2,
+            _ => 1,
+        }
     }
 
     fn port(what: impl Into<String>) -> impl FnOnce(PortCreateError) -> Self {
@@ -310,8 +334,8 @@ fn self_name(_args: &ChildArgs) -> String {
     std::env::args().next().and_then(|a| a.rsplit('/').next().map(str::to_owned)).unwrap_or_else(|| "child".into())
 }
 
-/// A child's whole life: start-up, `run`, clean exit. Start-up errors exit with 2, run errors with 1; either way
-/// the message names the process and the cause.
+/// A child's whole life: start-up, `run`, clean exit. Start-up and configuration errors exit with 2, failures of
+/// the loop with 1 ([`ChildError::exit_code`]); either way the message names the process and the cause.
 pub fn run_child(
     process: ProcessKind,
     args: ChildArgs,
@@ -320,8 +344,8 @@ pub fn run_child(
     let name = format!("{}-proc", process.as_str());
     let ctx = match start_child(process, args) {
         Ok(ctx) => ctx,
-        Err(message) => {
-            eprintln!("{name}: {message}");
+        Err(error) => {
+            eprintln!("{name}: {error}");
             return std::process::ExitCode::from(2);
         }
     };
@@ -329,9 +353,9 @@ pub fn run_child(
     ctx.finish();
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(message) => {
-            eprintln!("{name}: {message}");
-            std::process::ExitCode::FAILURE
+        Err(error) => {
+            eprintln!("{name}: {error}");
+            std::process::ExitCode::from(error.exit_code())
         }
     }
 }
