@@ -1,4 +1,4 @@
-//! The APPTMC law (29) and the sliding-mode baselines the paper compares it with (notes section 5).
+//! The APPTMC law (29) and the sliding-mode baselines the paper compares it with (docs/method.md, "The baselines").
 
 use nalgebra::SVector;
 
@@ -59,7 +59,7 @@ pub struct ApptmcParams {
     pub rearm_fill: f64,
 }
 
-/// Adaptive prescribed performance tracking motion control, Eq. (29) expanded as erratum 6:
+/// Adaptive prescribed performance tracking motion control, Eq. (29) expanded as decision 18 of docs/method.md:
 /// u = C0 p' + g0 + H0 (zd'' + P_bar + Delta_hat - Theta^-1 (N + u_astw)).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Apptmc<M, const N: usize> {
@@ -222,7 +222,7 @@ impl<M: Dynamics<N>, const N: usize> Apptmc<M, N> {
     }
 }
 
-/// Which sliding-mode baseline (notes section 5).
+/// Which sliding-mode baseline (docs/method.md, "The baselines").
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum BaselineKind {
     /// SMC [7]: s = e' + c e, v = -c e'.

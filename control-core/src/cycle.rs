@@ -4,7 +4,7 @@
 //! |---|---|---|
 //! | [`ObserveStage::observe`] | `observer-proc` | Delta_hat_k from x_(k-1), x_k and the torque applied over k-1 |
 //! | [`ControlStage::control`] | `controller-proc` | u_k from x_k, z_d(t_k) and Delta_hat_k |
-//! | [`Gate::decide`](crate::safety::Gate::decide) | the supervisor | u_k, the previous command once, or the hold |
+//! | [`Gate::decide`](crate::safety::Gate::decide) | the supervisor | u_k, the previous command (a miss, under the latch threshold), or the hold |
 //! | [`DriveWatchdog::apply`](crate::safety::DriveWatchdog::apply) | `plant-proc` | what the drive applies over k |
 //! | [`Plant::step`](crate::plant::Plant::step) | `plant-proc` | x_(k+1) |
 //!

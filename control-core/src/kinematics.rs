@@ -1,6 +1,6 @@
 //! Position kinematics of the paper's 3-DOF arm: forward map, Jacobian, its derivative and analytic inverse.
 //!
-//! Convention as in [`crate::model::arm3`] (IMPLEMENTATION-NOTES.md, section 1): q1 yaws about the vertical z0,
+//! Convention as in [`crate::model::arm3`] (docs/method.md, "The arm"): q1 yaws about the vertical z0,
 //! q2 is link 2's elevation above the horizontal, q3 the elbow angle relative to link 2. The end effector sits at
 //!
 //! r = l2 cos q2 + l3 cos(q2 + q3),  X = r cos q1,  Y = r sin q1,  Z = l1 + l2 sin q2 + l3 sin(q2 + q3).

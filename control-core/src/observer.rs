@@ -57,7 +57,7 @@ fn usosmo_injections(alpha: f64, z2_tilde: f64) -> (f64, f64) {
     (psi1, psi2)
 }
 
-/// The uniform second-order sliding mode observer of Eq. (10) with erratum 1:
+/// The uniform second-order sliding mode observer of Eq. (10) with decision 13 of docs/method.md:
 /// z2_hat' = J u + W - Delta_hat + theta1 Psi1(z2_tilde), Delta_hat' = -theta2 Psi2(z2_tilde), z2_tilde = z2 - z2_hat.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Usosmo<M, const N: usize> {
@@ -72,7 +72,7 @@ pub struct Usosmo<M, const N: usize> {
 }
 
 impl<M: Dynamics<N>, const N: usize> Usosmo<M, N> {
-    /// Starts at z2_hat(0) = p'(0) + `velocity_offset` and Delta_hat(0) = `initial_estimate` (erratum 9).
+    /// Starts at z2_hat(0) = p'(0) + `velocity_offset` and Delta_hat(0) = `initial_estimate` (decision 21 of docs/method.md).
     pub fn new(
         params: UsosmoParams,
         model: M,
@@ -91,7 +91,7 @@ impl<M: Dynamics<N>, const N: usize> Usosmo<M, N> {
     }
 }
 
-/// Constants of the TOSMO (notes section 5): Levant's gains k1 = 3 L^(1/3), k2 = 1.5 L^(1/2), k3 = 1.1 L.
+/// Constants of the TOSMO (docs/method.md, "The baselines"): Levant's gains k1 = 3 L^(1/3), k2 = 1.5 L^(1/2), k3 = 1.1 L.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TosmoParams {
     pub k1: f64,

@@ -120,7 +120,7 @@ impl<const N: usize> Envelope<N> {
     }
 
     /// P(t), P'(t), P''(t) of Eqs. (15), (19), (22): P_u where sign(z_e z_e(0)) >= 0, P_l where it is negative
-    /// (erratum 3: at 0 the upper function is used).
+    /// (decision 15 of docs/method.md: at 0 the upper function is used).
     pub fn select(&self, time: f64, error: &SVector<f64, N>) -> EnvelopeValue<N> {
         let decay = (-self.decay_rate * (time - self.anchor_time).max(0.0)).exp();
         let r = self.decay_rate;
@@ -147,7 +147,7 @@ pub struct TransformedError<const N: usize> {
     pub position: SVector<f64, N>,
     /// q2 = q1' = Theta (z_e2 - 2 P' atan(q1) / pi), Eq. (20).
     pub velocity: SVector<f64, N>,
-    /// Theta = pi (1 + q1^2) / (2 P), Eq. (24) with erratum 2 (diagonal, one entry per joint).
+    /// Theta = pi (1 + q1^2) / (2 P), Eq. (24) with decision 14 of docs/method.md (diagonal, one entry per joint).
     pub gain: SVector<f64, N>,
     /// P_bar of Eq. (24).
     pub offset: SVector<f64, N>,

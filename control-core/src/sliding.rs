@@ -75,7 +75,7 @@ pub struct SuperTwistingParams {
     pub delta_omega: f64,
     /// rho_0(0).
     pub rho_initial: f64,
-    /// The cap on rho_0 (erratum 8); infinity for none.
+    /// The cap on rho_0 (decision 20 of docs/method.md); infinity for none.
     pub rho_max: f64,
 }
 

@@ -258,7 +258,7 @@ pub struct PlantState {
     pub flags: u32,
     /// Simulation time at t_k, s.
     pub sim_time: f64,
-    /// Simulation truth of the lumped uncertainty over k-1, N m; NaN when not available.
+    /// Simulation truth of the lumped uncertainty over k-1, rad/s^2; NaN when not available.
     pub true_uncertainty: [f64; N_JOINTS],
     /// How late the plant woke for tick t_k, ns.
     pub tick_lateness_ns: u64,
@@ -292,7 +292,7 @@ impl Default for PlantState {
 #[type_name("robot_stack.Estimate.v1")]
 pub struct Estimate {
     pub header: Header,
-    /// Estimated lumped uncertainty, N m.
+    /// Estimated lumped uncertainty Delta_hat, rad/s^2.
     pub delta_hat: [f64; N_JOINTS],
     /// [`estimate_flags`] bits.
     pub flags: u32,

@@ -1,6 +1,6 @@
 //! Closed-form rigid-body dynamics of the paper's 3-DOF anthropomorphic arm (Table 2).
 //!
-//! Convention (IMPLEMENTATION-NOTES.md, section 1): an RRR arm whose joint 1 yaws about the vertical z0 and whose
+//! Convention (docs/method.md, "The arm"): an RRR arm whose joint 1 yaws about the vertical z0 and whose
 //! joints 2 and 3 pitch about parallel horizontal axes. Denavit-Hartenberg rows:
 //!
 //! | joint | a  | alpha | d  | theta |
