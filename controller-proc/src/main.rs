@@ -48,8 +48,8 @@ struct Controller {
 impl Controller {
     fn new(ctx: &ChildContext) -> Result<Self, ChildError> {
         let scenario = Scenario::from_file(&ctx.args.scenario, None)
-            .map_err(|e| ChildError::role(format!("scenario {}", ctx.args.scenario.display()), e))?;
-        let initial = laws::initial_state(&scenario).map_err(|e| ChildError::role("initial state", e))?;
+            .map_err(|e| ChildError::config(format!("scenario {}", ctx.args.scenario.display()), e))?;
+        let initial = laws::initial_state(&scenario).map_err(|e| ChildError::config("initial state", e))?;
         Ok(Self {
             stage: ControlStage::new(&scenario),
             estimate_in: ctx.inlet("estimate topic", &ctx.names.estimate(), 0)?,

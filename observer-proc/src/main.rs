@@ -38,8 +38,8 @@ struct Observer {
 impl Observer {
     fn new(ctx: &ChildContext) -> Result<Self, ChildError> {
         let scenario = Scenario::from_file(&ctx.args.scenario, None)
-            .map_err(|e| ChildError::role(format!("scenario {}", ctx.args.scenario.display()), e))?;
-        let initial = laws::initial_state(&scenario).map_err(|e| ChildError::role("initial state", e))?;
+            .map_err(|e| ChildError::config(format!("scenario {}", ctx.args.scenario.display()), e))?;
+        let initial = laws::initial_state(&scenario).map_err(|e| ChildError::config("initial state", e))?;
         let stage = ObserveStage::new(AnyObserver::new(&scenario, scenario.observer, &initial));
         Ok(Self { stage, initial, dt: scenario.dt })
     }

@@ -61,8 +61,8 @@ struct SimulatedArm {
 impl SimulatedArm {
     fn new(ctx: &ChildContext) -> Result<(Self, Scenario), ChildError> {
         let scenario = Scenario::from_file(&ctx.args.scenario, None)
-            .map_err(|e| ChildError::role(format!("scenario {}", ctx.args.scenario.display()), e))?;
-        let initial = laws::initial_state(&scenario).map_err(|e| ChildError::role("initial state", e))?;
+            .map_err(|e| ChildError::config(format!("scenario {}", ctx.args.scenario.display()), e))?;
+        let initial = laws::initial_state(&scenario).map_err(|e| ChildError::config("initial state", e))?;
         let arm = Self {
             plant: laws::plant(&scenario, initial),
             watchdog: DriveWatchdog::new(laws::hold_law(&scenario), scenario.torque_limit, scenario.policy),
