@@ -3,7 +3,7 @@
 
 use crate::support::{
     offline, run_args, run_stack, spawn_supervisor, stack_lock, timeout_for, RunOutput, StackRun, TempDir,
-    TRAJECTORY_COLUMNS,
+    CONTROLLER, TRAJECTORY_COLUMNS,
 };
 
 fn args(extra: &[&str]) -> Vec<String> {
@@ -41,6 +41,36 @@ fn lockstep_gives_the_offline_trajectory_bit_for_bit() {
     for (label, extra, duration_s) in cases {
         check_lockstep(label, extra, duration_s);
     }
+}
+
+/// Faults that make a stage fail: a NaN torque (the gate rejects it: an invalid hold, the law re-arms after it),
+/// a NaN estimate (the controller runs degraded on the last one), and a NaN in the published state (the
+/// observer cannot advance from it, the law's step fails on it, the error is not finite: the hold latches until
+/// the controller has been healthy long enough). The offline run injects the same faults in the same stages; the
+/// two must agree bit for bit, sources included.
+#[test]
+fn a_failing_law_observer_and_state_give_the_same_run_offline_and_in_lockstep() {
+    let _stack = stack_lock();
+    let tmp = TempDir::new("faulted-lockstep");
+    let duration_s = 4.0;
+    let faults = args(&["--inject", "nan:controller@1s", "--inject", "nan:observer@1.5s", "--inject", "nan:plant@2s"]);
+    let reference = offline(&tmp, "offline", duration_s, &faults);
+    let run = run_stack(&tmp, "lockstep", "lockstep", duration_s, &faults);
+    assert_eq!(run.text("trajectory_sha256"), reference.text("trajectory_sha256"), "trajectories differ");
+    assert_eq!(run.telemetry.len(), reference.telemetry.len());
+    let mut fallbacks = 0;
+    for row in 0..reference.telemetry.len() {
+        let (got, want) = (run.telemetry.source(row), reference.telemetry.source(row));
+        assert_eq!(got, want, "seq {row}: the lockstep run applied {got}, the offline run {want}");
+        fallbacks += usize::from(want != CONTROLLER);
+        for column in ["tau1", "tau2", "tau3"] {
+            assert_eq!(run.telemetry.get(row, column), reference.telemetry.get(row, column), "seq {row}: {column}");
+        }
+    }
+    // The faults did bite: an invalid hold at 1 s, and a latched hold of several cycles after 2 s.
+    assert_eq!(reference.telemetry.source(1000), "hold_invalid", "the NaN torque at 1 s is held as invalid");
+    assert_eq!(reference.telemetry.source(2000), "hold_latched", "the NaN state at 2 s latches the hold");
+    assert!(fallbacks > 2, "only {fallbacks} fallback cycles");
 }
 
 /// The index of the first row that was not an offline cycle, if any.
