@@ -1,9 +1,10 @@
-//! The command line shared by every subcommand: which scenario, which laws, where to write.
+//! The command-line arguments shared by the subcommands: which scenario, which laws.
 
 use std::path::PathBuf;
 
 use clap::{Args, ValueEnum};
 use control_core::scenario::{ControllerKind, ObserverKind, Scenario, ScenarioLoadError};
+use stack_supervisor::setup::ScenarioChoice;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum PresetArg {
@@ -76,68 +77,19 @@ pub struct ScenarioArgs {
 }
 
 impl ScenarioArgs {
+    /// The choice these arguments make.
+    pub fn choice(&self) -> ScenarioChoice {
+        ScenarioChoice {
+            scenario: self.scenario.clone(),
+            preset: self.preset.map(PresetArg::name),
+            controller: self.controller.map(Into::into),
+            observer: self.observer.map(Into::into),
+            duration: self.duration,
+        }
+    }
+
     /// Loads and validates the scenario with the command line's overrides.
     pub fn load(&self) -> Result<Scenario, ScenarioLoadError> {
-        let preset = self.preset.map(PresetArg::name);
-        let mut scenario = match &self.scenario {
-            Some(path) => Scenario::from_file(path, preset)?,
-            None => Scenario::preset(preset.unwrap_or("paper"))?,
-        };
-        if let Some(duration) = self.duration {
-            scenario = scenario.with_duration(duration).map_err(|e| match e {
-                ScenarioLoadError::Invalid { value, reason, .. } => {
-                    ScenarioLoadError::Invalid { key: "--duration".into(), value, reason }
-                }
-                other => other,
-            })?;
-        }
-        let controller = self.controller.map_or(scenario.controller, Into::into);
-        let observer = self.observer.map_or(scenario.observer, Into::into);
-        Ok(scenario.with_laws(controller, observer))
-    }
-}
-
-/// The output folder: the given one, or `runs/<what>-<UTC time>`.
-pub fn output_dir(out: &Option<PathBuf>, what: &str) -> std::io::Result<PathBuf> {
-    let dir = match out {
-        Some(dir) => dir.clone(),
-        None => {
-            let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
-            let (days, rem) = (secs / 86_400, secs % 86_400);
-            let (y, m, d) = civil_from_days(days as i64);
-            PathBuf::from(format!(
-                "runs/{what}-{y:04}{m:02}{d:02}-{:02}{:02}{:02}",
-                rem / 3600,
-                rem / 60 % 60,
-                rem % 60
-            ))
-        }
-    };
-    std::fs::create_dir_all(&dir)?;
-    Ok(dir)
-}
-
-/// Days since 1970-01-01 to (year, month, day), proleptic Gregorian (H. Hinnant's algorithm).
-pub(crate) fn civil_from_days(days: i64) -> (i64, u32, u32) {
-    let z = days + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z.rem_euclid(146_097);
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let d = (doy - (153 * mp + 2) / 5 + 1) as u32;
-    let m = if mp < 10 { mp + 3 } else { mp - 9 } as u32;
-    (yoe + era * 400 + i64::from(m <= 2), m, d)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::civil_from_days;
-
-    #[test]
-    fn civil_dates() {
-        for (days, expected) in [(0, (1970, 1, 1)), (19_723, (2024, 1, 1)), (20_800, (2026, 12, 13))] {
-            assert_eq!(civil_from_days(days), expected);
-        }
+        self.choice().load()
     }
 }

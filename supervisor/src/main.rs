@@ -4,20 +4,14 @@
 //! - `compare`: the four controllers on both presets beside Table 5, and the observer comparison.
 //! - `run`: the multi-process stack (plant, observer, controller as child processes, the gate here).
 
-mod bench;
-mod clean;
 mod cli;
-mod faultbench;
-mod latency;
-mod offline;
-mod plots;
-mod report;
-mod stack;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+use stack_bench::{bench, faultbench};
+use stack_supervisor::{clean, latency, offline, setup, stack};
 
 #[derive(Debug, Parser)]
 #[command(name = "supervisor", version, about = "APPTMC real-time control stack: run, compare and supervise")]
@@ -123,10 +117,10 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Faultbench { scenario, kills, target, spacing, out, bin_dir } => (|| {
             let scenario = scenario.load().map_err(|e| e.to_string())?;
-            let out_dir = cli::output_dir(&out, "faultbench").map_err(|e| e.to_string())?;
+            let out_dir = setup::output_dir(out.as_deref(), "faultbench").map_err(|e| e.to_string())?;
             let bin_dir = match bin_dir {
                 Some(dir) => dir,
-                None => stack::children::default_bin_dir()?,
+                None => stack::default_bin_dir()?,
             };
             let budget = latency::Budget::from_toml_str(latency::DEFAULT_BUDGET_TOML).map_err(|e| e.to_string())?;
             let options = stack::StackOptions {
@@ -159,7 +153,7 @@ fn main() -> ExitCode {
         Command::Offline { scenario, out } => scenario
             .load()
             .map_err(|e| e.to_string())
-            .and_then(|s| cli::output_dir(&out, "offline").map_err(|e| e.to_string()).map(|d| (s, d)))
+            .and_then(|s| setup::output_dir(out.as_deref(), "offline").map_err(|e| e.to_string()).map(|d| (s, d)))
             .and_then(|(s, d)| offline::offline(&s, &d)),
         Command::Bench { args } => bench::bench_command(&args),
         Command::BenchPeer { args } => bench::peer_command(&args),
@@ -167,7 +161,7 @@ fn main() -> ExitCode {
             let args = cli::ScenarioArgs { scenario, preset: None, controller: None, observer: None, duration: None };
             args.load()
                 .map_err(|e| e.to_string())
-                .and_then(|s| cli::output_dir(&out, "compare").map_err(|e| e.to_string()).map(|d| (s, d)))
+                .and_then(|s| setup::output_dir(out.as_deref(), "compare").map_err(|e| e.to_string()).map(|d| (s, d)))
                 .and_then(|(s, d)| offline::compare(&s, &d))
         }
     };
@@ -204,18 +198,19 @@ fn run_command(command: Command) -> Result<ExitCode, String> {
     let injections = inject
         .iter()
         .map(|spec| stack::inject::parse_injection(spec, scenario.dt, scenario.cycles))
-        .collect::<Result<Vec<_>, _>>()?;
-    if injections.len() > stack::gate::MAX_INJECTIONS {
-        return Err(format!("--inject: at most {} injections per run", stack::gate::MAX_INJECTIONS));
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| e.to_string())?;
+    if injections.len() > stack::MAX_INJECTIONS {
+        return Err(format!("--inject: at most {} injections per run", stack::MAX_INJECTIONS));
     }
     if mode == stack_rt::child::Mode::Lockstep && !injections.is_empty() {
         return Err("--inject needs --mode realtime (lockstep has no deadlines to miss)".into());
     }
     let bin_dir = match bin_dir {
         Some(dir) => dir,
-        None => stack::children::default_bin_dir()?,
+        None => stack::default_bin_dir()?,
     };
-    let out_dir = cli::output_dir(&out, "run").map_err(|e| e.to_string())?;
+    let out_dir = setup::output_dir(out.as_deref(), "run").map_err(|e| e.to_string())?;
     let options = stack::StackOptions {
         scenario,
         mode,
@@ -228,7 +223,7 @@ fn run_command(command: Command) -> Result<ExitCode, String> {
         pin: !no_pin,
     };
     let stop = stack_rt::install_stop_handler().map_err(|e| format!("stop handler: {e}"))?;
-    let run = stack::gate::run_stack(&options, &stop)?;
+    let run = stack::run_stack(&options, &stop)?;
     let (summary, verdict) = stack::report::write_stack_outputs(&options, &run)?;
     stack::report::print_report(&options, &run, &summary, &verdict, &out_dir);
     Ok(if fail_on_budget && !verdict.pass { ExitCode::FAILURE } else { ExitCode::SUCCESS })

@@ -5,7 +5,8 @@ use std::io::{BufWriter, Write};
 use std::path::Path;
 
 use control_core::metrics::{ControlFigures, CycleRecord};
-use control_core::scenario::ControllerKind;
+use control_core::scenario::{ControllerKind, Scenario};
+use serde_json::json;
 
 /// Table 5 of the paper: E_x, E_y, E_z (m), E_1, E_2, E_3 (rad).
 pub fn table5(controller: ControllerKind) -> [f64; 6] {
@@ -116,4 +117,23 @@ pub fn control_report(controller: ControllerKind, preset: &str, figures: &Contro
 pub fn write_json(path: &Path, value: &serde_json::Value) -> std::io::Result<()> {
     let text = serde_json::to_string_pretty(value).map_err(std::io::Error::other)?;
     std::fs::write(path, text + "\n")
+}
+
+/// The summary.json object of an offline-style run's control figures.
+pub fn figures_json(scenario: &Scenario, figures: &ControlFigures) -> serde_json::Value {
+    let mut value = serde_json::to_value(figures).unwrap_or_default();
+    if let Some(map) = value.as_object_mut() {
+        map.insert("preset".into(), json!(scenario.preset_name()));
+        map.insert("controller".into(), json!(scenario.controller.name()));
+        let paper = table5(scenario.controller);
+        map.insert(
+            "paper_table5".into(),
+            json!({"x": paper[0], "y": paper[1], "z": paper[2], "joint": [paper[3], paper[4], paper[5]]}),
+        );
+        if let Some(observer) = map.get_mut("observer").and_then(|o| o.as_object_mut()) {
+            observer.insert("kind".into(), json!(scenario.observer.name()));
+            observer.insert("shadow_kind".into(), json!(scenario.observer.other().name()));
+        }
+    }
+    value
 }

@@ -3,33 +3,13 @@
 use std::path::{Path, PathBuf};
 
 use control_core::laws;
-use control_core::metrics::ControlFigures;
 use control_core::scenario::{ControllerKind, ObserverKind, Scenario};
 use control_core::sim::{run_offline, OfflineOptions, OfflineRun, ShadowObserver};
 use nalgebra::Vector3;
 use serde_json::json;
 
 use crate::plots::{self, RunSeries};
-use crate::report;
-
-/// The summary.json object of an offline-style run's control figures.
-pub fn figures_json(scenario: &Scenario, figures: &ControlFigures) -> serde_json::Value {
-    let mut value = serde_json::to_value(figures).unwrap_or_default();
-    if let Some(map) = value.as_object_mut() {
-        map.insert("preset".into(), json!(scenario.preset_name()));
-        map.insert("controller".into(), json!(scenario.controller.name()));
-        let paper = report::table5(scenario.controller);
-        map.insert(
-            "paper_table5".into(),
-            json!({"x": paper[0], "y": paper[1], "z": paper[2], "joint": [paper[3], paper[4], paper[5]]}),
-        );
-        if let Some(observer) = map.get_mut("observer").and_then(|o| o.as_object_mut()) {
-            observer.insert("kind".into(), json!(scenario.observer.name()));
-            observer.insert("shadow_kind".into(), json!(scenario.observer.other().name()));
-        }
-    }
-    value
-}
+use crate::report::{self, figures_json};
 
 /// `supervisor offline`: one run, its telemetry, summary and figures.
 pub fn offline(scenario: &Scenario, dir: &Path) -> Result<(), String> {

@@ -154,27 +154,11 @@ pub fn load_average_text(load: Option<[f64; 3]>) -> String {
     load.map_or_else(|| "unknown".to_owned(), |[a, b, c]| format!("{a:.2} {b:.2} {c:.2}"))
 }
 
-/// The wall clock as `2026-12-13T05:01:02Z`.
-pub fn utc_now_text() -> String {
-    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
-    utc_text(secs)
-}
-
-fn utc_text(secs: u64) -> String {
-    let (days, rem) = (secs / 86_400, secs % 86_400);
-    let (y, m, d) = crate::cli::civil_from_days(days as i64);
-    format!("{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}Z", rem / 3600, rem / 60 % 60, rem % 60)
-}
+pub use stack_supervisor::setup::utc_now_text;
 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn formats_utc_times() {
-        assert_eq!(utc_text(0), "1970-01-01T00:00:00Z");
-        assert_eq!(utc_text(20_800 * 86_400 + 3_723), "2026-12-13T01:02:03Z");
-    }
 
     #[test]
     fn reads_idle_and_steal_time_from_proc_stat() {

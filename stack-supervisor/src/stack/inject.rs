@@ -1,6 +1,7 @@
 //! `--inject KIND:TARGET@TIME[+DURATION]`: fault injection specs, parsed and validated before anything runs.
 
 use ipc_types::ProcessKind;
+use stack_rt::{NS_PER_MS, NS_PER_S, NS_PER_US};
 
 /// What to do to the target.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -26,6 +27,9 @@ impl FaultAction {
     }
 }
 
+/// The most injections one run takes.
+pub const MAX_INJECTIONS: usize = 256;
+
 /// One scheduled fault.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Injection {
@@ -40,13 +44,13 @@ pub struct Injection {
 /// A duration like `5s`, `50ms`, `700us`, in nanoseconds.
 fn parse_duration_ns(text: &str) -> Option<u64> {
     let (number, scale) = if let Some(n) = text.strip_suffix("ms") {
-        (n, 1e6)
+        (n, NS_PER_MS as f64)
     } else if let Some(n) = text.strip_suffix("us") {
-        (n, 1e3)
+        (n, NS_PER_US as f64)
     } else if let Some(n) = text.strip_suffix("ns") {
         (n, 1.0)
     } else if let Some(n) = text.strip_suffix('s') {
-        (n, 1e9)
+        (n, NS_PER_S as f64)
     } else {
         return None;
     };
@@ -54,46 +58,85 @@ fn parse_duration_ns(text: &str) -> Option<u64> {
     (value.is_finite() && value >= 0.0).then(|| (value * scale).round() as u64)
 }
 
+/// Why an `--inject` spec was refused: the spec and what is wrong with it.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error(
+    "--inject {spec:?}: {problem} (expected KIND:TARGET@TIME[+DURATION], e.g. kill:controller@5s or stall:observer@8s+50ms)"
+)]
+pub struct InjectionError {
+    pub spec: String,
+    pub problem: InjectionProblem,
+}
+
+/// What is wrong with an `--inject` spec.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum InjectionProblem {
+    #[error("missing ':'")]
+    MissingColon,
+    #[error("missing '@'")]
+    MissingAt,
+    #[error("unknown kind {0:?}: one of kill, stall, nan, late")]
+    UnknownKind(String),
+    #[error("unknown target {0:?}: one of plant, observer, controller")]
+    UnknownTarget(String),
+    #[error("time {0:?} is not a duration like 5s or 1500ms")]
+    BadTime(String),
+    #[error("time {at} is outside the run (1 cycle .. {run_s} s)")]
+    OutsideRun { at: String, run_s: f64 },
+    #[error("duration {0:?} is not like 50ms or 700us")]
+    BadDuration(String),
+    #[error("the duration must be positive")]
+    ZeroDuration,
+    #[error("stall and late need +DURATION")]
+    NeedsDuration,
+    #[error("kill and nan take no duration")]
+    TakesNoDuration,
+}
+
+impl Injection {
+    /// Parses one `--inject` spec for a run of `cycles` cycles of `dt` seconds.
+    pub fn parse(spec: &str, dt: f64, cycles: u64) -> Result<Injection, InjectionError> {
+        parse_injection(spec, dt, cycles)
+    }
+}
+
 /// Parses one `--inject` spec for a run of `cycles` cycles of `dt` seconds.
-pub fn parse_injection(spec: &str, dt: f64, cycles: u64) -> Result<Injection, String> {
-    let bad = |reason: &str| {
-        format!("--inject {spec:?}: {reason} (expected KIND:TARGET@TIME[+DURATION], e.g. kill:controller@5s or stall:observer@8s+50ms)")
-    };
-    let (action_text, rest) = spec.split_once(':').ok_or_else(|| bad("missing ':'"))?;
-    let (target_text, when) = rest.split_once('@').ok_or_else(|| bad("missing '@'"))?;
+pub fn parse_injection(spec: &str, dt: f64, cycles: u64) -> Result<Injection, InjectionError> {
+    let bad = |problem: InjectionProblem| InjectionError { spec: spec.to_owned(), problem };
+    let (action_text, rest) = spec.split_once(':').ok_or_else(|| bad(InjectionProblem::MissingColon))?;
+    let (target_text, when) = rest.split_once('@').ok_or_else(|| bad(InjectionProblem::MissingAt))?;
     let action = match action_text {
         "kill" => FaultAction::Kill,
         "stall" => FaultAction::Stall,
         "nan" => FaultAction::Nan,
         "late" => FaultAction::Late,
-        other => return Err(bad(&format!("unknown kind {other:?}: one of kill, stall, nan, late"))),
+        other => return Err(bad(InjectionProblem::UnknownKind(other.to_owned()))),
     };
     let target = match target_text {
         "plant" => ProcessKind::Plant,
         "observer" => ProcessKind::Observer,
         "controller" => ProcessKind::Controller,
-        other => return Err(bad(&format!("unknown target {other:?}: one of plant, observer, controller"))),
+        other => return Err(bad(InjectionProblem::UnknownTarget(other.to_owned()))),
     };
     let (at_text, duration_text) = match when.split_once('+') {
         Some((a, d)) => (a, Some(d)),
         None => (when, None),
     };
-    let at_ns = parse_duration_ns(at_text)
-        .ok_or_else(|| bad(&format!("time {at_text:?} is not a duration like 5s or 1500ms")))?;
-    let at_seq = (at_ns as f64 / (dt * 1e9)).round() as u64;
+    let at_ns = parse_duration_ns(at_text).ok_or_else(|| bad(InjectionProblem::BadTime(at_text.to_owned())))?;
+    let at_seq = (at_ns as f64 / (dt * NS_PER_S as f64)).round() as u64;
     if at_seq == 0 || at_seq >= cycles {
-        return Err(bad(&format!("time {at_text} is outside the run (1 cycle .. {} s)", cycles as f64 * dt)));
+        return Err(bad(InjectionProblem::OutsideRun { at: at_text.to_owned(), run_s: cycles as f64 * dt }));
     }
     let duration_ns = match (action, duration_text) {
         (FaultAction::Stall | FaultAction::Late, Some(d)) => {
-            let ns = parse_duration_ns(d).ok_or_else(|| bad(&format!("duration {d:?} is not like 50ms or 700us")))?;
+            let ns = parse_duration_ns(d).ok_or_else(|| bad(InjectionProblem::BadDuration(d.to_owned())))?;
             if ns == 0 {
-                return Err(bad("the duration must be positive"));
+                return Err(bad(InjectionProblem::ZeroDuration));
             }
             ns
         }
-        (FaultAction::Stall | FaultAction::Late, None) => return Err(bad("stall and late need +DURATION")),
-        (FaultAction::Kill | FaultAction::Nan, Some(_)) => return Err(bad("kill and nan take no duration")),
+        (FaultAction::Stall | FaultAction::Late, None) => return Err(bad(InjectionProblem::NeedsDuration)),
+        (FaultAction::Kill | FaultAction::Nan, Some(_)) => return Err(bad(InjectionProblem::TakesNoDuration)),
         (FaultAction::Kill | FaultAction::Nan, None) => 0,
     };
     Ok(Injection { action, target, at_seq, duration_ns })
@@ -134,7 +177,7 @@ mod tests {
             ("late:controller@2s+0us", "must be positive"),
         ];
         for (spec, expected) in cases {
-            let err = parse_injection(spec, 0.001, 20_000).expect_err(spec);
+            let err = parse_injection(spec, 0.001, 20_000).expect_err(spec).to_string();
             assert!(err.contains(expected) && err.contains(spec), "{spec}: {err}");
         }
     }

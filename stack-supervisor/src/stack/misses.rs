@@ -14,7 +14,7 @@ use std::ops::Range;
 use control_core::safety::CommandSource;
 use ipc_types::{command_flags, estimate_flags};
 
-use super::gate::CycleTiming;
+use super::record::CycleTiming;
 
 /// A segment of the chain this long was not running: a healthy step or hop takes 5-40 us here (p50 to p99.9).
 pub const VM_STALL_NS: u64 = 200_000;

@@ -7,13 +7,12 @@ use std::path::Path;
 use control_core::laws;
 use serde_json::json;
 
-use super::gate::{CycleTiming, StackRun};
+use super::record::{CycleTiming, StackRun};
 use super::misses::{Miss, MissCounts, StallSite};
 use super::StackOptions;
 use crate::latency::{self, BudgetVerdict, HistogramSource};
-use crate::offline::figures_json;
 use crate::plots::{self, RunSeries};
-use crate::report::{self, ExtraColumns};
+use crate::report::{self, figures_json, ExtraColumns};
 
 struct TimingColumns<'a> {
     timings: &'a [CycleTiming],

@@ -33,9 +33,10 @@ use control_core::scenario::Scenario;
 use hdrhistogram::Histogram;
 use stack_rt::{monotonic_ns, CoreKeeper, RtRequest, StopSignal, NS_PER_MS, NS_PER_S, NS_PER_US};
 
-use crate::latency::{self, HistId, LatencySet};
-use crate::stack::gate::StackRun;
-use crate::stack::StackOptions;
+use stack_supervisor::latency::{self, HistId, LatencySet};
+use stack_supervisor::setup::{output_dir, ScenarioChoice};
+use stack_supervisor::stack::StackRun;
+use stack_supervisor::stack::StackOptions;
 use machine::{cpu_times, load_average, load_average_text, utc_now_text, Contention, CpuTimes, Machine};
 pub use pingpong::{run_peer, PeerArgs};
 use pingpong::{PeerLauncher, PingPongMode, PingPongRun, PingPongSpec, Until};
@@ -202,7 +203,7 @@ fn run_stack_thread(options: &StackOptions, stop: &StopSignal) -> Result<StackRu
     std::thread::scope(|scope| {
         std::thread::Builder::new()
             .name("bench-stack".into())
-            .spawn_scoped(scope, || crate::stack::gate::run_stack(options, stop))
+            .spawn_scoped(scope, || stack_supervisor::stack::run_stack(options, stop))
             .map_err(|e| format!("starting the stack thread: {e}"))?
             .join()
             .map_err(|_| "the stack thread panicked".to_string())?
@@ -281,18 +282,12 @@ pub fn bench_command(args: &BenchArgs) -> Result<(), String> {
             args.rounds, args.duration
         ));
     }
-    let scenario = crate::cli::ScenarioArgs {
-        scenario: args.scenario.clone(),
-        preset: None,
-        controller: None,
-        observer: None,
-        duration: Some(args.duration),
-    }
-    .load()
+    let scenario = ScenarioChoice { scenario: args.scenario.clone(), duration: Some(args.duration), ..Default::default() }
+        .load()
     .map_err(|e| e.to_string())?;
     let bin_dir = match &args.bin_dir {
         Some(dir) => dir.clone(),
-        None => crate::stack::children::default_bin_dir()?,
+        None => stack_supervisor::stack::children::default_bin_dir()?,
     };
     if !bin_dir.join("plant-proc").exists() {
         return Err(format!(
@@ -300,7 +295,7 @@ pub fn bench_command(args: &BenchArgs) -> Result<(), String> {
             bin_dir.display()
         ));
     }
-    let out_dir = crate::cli::output_dir(&args.out, "bench").map_err(|e| e.to_string())?;
+    let out_dir = output_dir(args.out.as_deref(), "bench").map_err(|e| e.to_string())?;
     let out_dir = std::fs::canonicalize(&out_dir).map_err(|e| format!("{}: {e}", out_dir.display()))?;
     let stop = stack_rt::install_stop_handler().map_err(|e| format!("stop handler: {e}"))?;
     let launcher = PeerLauncher::this_executable()?;
@@ -452,7 +447,7 @@ fn measure(
             plan.scenario.with_duration(slice_s).map_err(|e| format!("a stack slice of {slice_s} s: {e}"))?;
         let run = stack_options(&scenario, &stack_dir, &plan.bin_dir, true, true).and_then(|options| {
             let run = run_stack_thread(&options, stop)?;
-            if let Err(e) = crate::stack::report::write_stack_outputs(&options, &run) {
+            if let Err(e) = stack_supervisor::stack::report::write_stack_outputs(&options, &run) {
                 notes.push(format!("stack outputs in {}: {e}", stack_dir.display()));
             }
             Ok(run)

@@ -7,8 +7,8 @@ use control_core::scenario::Scenario;
 use ipc_types::ProcessKind;
 use serde_json::json;
 
-use crate::stack::inject::{FaultAction, Injection};
-use crate::stack::{gate, StackOptions};
+use stack_supervisor::stack::inject::{FaultAction, Injection};
+use stack_supervisor::stack::{self, StackOptions};
 
 /// A small deterministic generator for the kill cycles (xorshift64*).
 struct XorShift(u64);
@@ -68,8 +68,8 @@ pub fn faultbench(
         .collect();
     options.out_dir = dir.to_path_buf();
     let stop = stack_rt::install_stop_handler().map_err(|e| format!("stop handler: {e}"))?;
-    let run = gate::run_stack(&options, &stop)?;
-    let (summary, _) = crate::stack::report::write_stack_outputs(&options, &run)?;
+    let run = stack::run_stack(&options, &stop)?;
+    let (summary, _) = stack_supervisor::stack::report::write_stack_outputs(&options, &run)?;
     let mut restart: Vec<f64> = run.faults.iter().filter_map(|f| f.restart_ms).collect();
     let mut resume: Vec<f64> = run.faults.iter().filter_map(|f| f.resume_ms).collect();
     let mut error: Vec<f64> = run.faults.iter().map(|f| f.max_error_rad).collect();
@@ -108,7 +108,7 @@ pub fn faultbench(
         "percentiles": ["p50", "p90", "p99", "max"],
         "episodes": run.faults, "summary": summary,
     });
-    crate::report::write_json(&dir.join("faultbench.json"), &value).map_err(|e| e.to_string())?;
+    stack_supervisor::report::write_json(&dir.join("faultbench.json"), &value).map_err(|e| e.to_string())?;
     println!("wrote {}", dir.join("faultbench.json").display());
     Ok(())
 }

@@ -1,0 +1,12 @@
+//! Benchmarks of the control stack.
+//!
+//! - [`bench`]: every latency figure of the stack beside the floor it cannot beat on this machine: a 1 kHz
+//!   SCHED_FIFO thread and cyclictest, raw iceoryx2 round trips, then the stack itself, with one percentile
+//!   table, the target ratios, an HdrHistogram interval log and percentile plots.
+//! - [`faultbench`]: one child killed many times in one realtime run; restart and resume times and the largest
+//!   tracking error per episode.
+//!
+//! The stack runs come from [`stack_supervisor`].
+
+pub mod bench;
+pub mod faultbench;

@@ -1,0 +1,461 @@
+//! The per-cycle gate loop: wait for x_k, gate u_k against its deadline and limits, publish the actuator
+//! command, then (off the critical part of the cycle) complete cycle k-1's record for the recorder.
+
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+
+use rtrb::RingBuffer;
+
+use control_core::laws::{self, AnyObserver};
+use control_core::metrics::{CycleRecord, FLAG_DEGRADED, FLAG_REARMED};
+use control_core::observer::UncertaintyObserver;
+use control_core::safety::{Candidate, CommandSource, Gate};
+use control_core::state::JointState;
+use ipc_types::{
+    command_flags, state_flags, ActuatorCommand, ControlCommand, Estimate, FaultCommand, FaultKind, Header, PlantState,
+};
+use nalgebra::Vector3;
+use stack_rt::child::{self, Mode};
+use stack_rt::{monotonic_ns, Inlet, Woken, NS_PER_MS, NS_PER_US};
+
+use super::children::Shared;
+use super::episodes::fault_episodes;
+use super::inject::{FaultAction, MAX_INJECTIONS};
+use super::misses::{self, CycleWindows, MissCounts};
+use super::ports::{tend_restarts, CheckpointStore, Ports};
+use super::record::{CycleTiming, Pending, StackCounters, StackRun};
+use super::recorder::{record_cycles, RECORDER_RING};
+use super::StackOptions;
+use crate::latency;
+
+/// Completes cycle k-1's record with what the plant reports in x_k it applied over k-1, and, if u_(k-1) missed the
+/// deadline but has come since (`late`), with that command's stamps: they tell where the time went.
+fn complete_cycle(
+    mut done: Pending,
+    sample: &PlantState,
+    late: Option<(ControlCommand, u64)>,
+    counters: &mut StackCounters,
+) -> Pending {
+    if done.timing.command_sent_ns == 0 {
+        if let Some((c, _)) = late.filter(|(c, _)| c.header.seq == done.record.seq) {
+            done.timing.controller_state_recv_ns = c.state_recv_ns;
+            done.timing.controller_estimate_recv_ns = c.estimate_recv_ns;
+            done.timing.command_sent_ns = c.header.sent_ns;
+            done.timing.controller_compute_ns = c.compute_ns;
+        }
+    }
+    if done.record.seq + 1 == sample.header.seq {
+        let applied = Vector3::from(sample.applied_torque);
+        done.record.torque = applied;
+        done.record.uncertainty = Vector3::from(sample.true_uncertainty);
+        done.record.source = sample.applied_source().map_or(CommandSource::PlantWatchdog, child::source_from_wire);
+        if !applied.iter().all(|v| v.is_finite()) {
+            counters.non_finite_applied += 1;
+        }
+        if sample.command_seq == done.record.seq && sample.command_recv_ns != 0 {
+            done.timing.plant_command_recv_ns = sample.command_recv_ns;
+        }
+    }
+    done
+}
+
+/// Moves every queued command into `ring` (by seq) unless it is for a cycle before `current_seq`: those are
+/// late, counted, and the newest of them is returned (its stamps complete its cycle's record).
+fn drain_commands(
+    inlet: &mut Inlet<ControlCommand>,
+    ring: &mut [Option<(ControlCommand, u64)>; 8],
+    current_seq: u64,
+    counters: &mut StackCounters,
+) -> Result<Option<(ControlCommand, u64)>, String> {
+    let mut late = None;
+    while let Some(r) = inlet.receive().map_err(|e| format!("command topic: {e}"))? {
+        if r.value.header.seq >= current_seq {
+            ring[(r.value.header.seq % 8) as usize] = Some((r.value, r.recv_ns));
+        } else {
+            counters.late_commands += 1;
+            late = Some((r.value, r.recv_ns));
+        }
+    }
+    Ok(late)
+}
+
+/// Hands a finished cycle to the recorder thread. Realtime never waits for it: a full ring drops the cycle
+/// (counted as `telemetry_overflow`). Lockstep has no deadline and must record every cycle: it waits for room,
+/// as a chain that outruns the recorder (over 30,000 cycles/s) would otherwise fill the ring.
+fn hand_to_recorder(ring: &mut rtrb::Producer<Pending>, done: Pending, realtime: bool) -> bool {
+    let mut item = done;
+    loop {
+        match ring.push(item) {
+            Ok(()) => return true,
+            Err(rtrb::PushError::Full(back)) if !realtime && !ring.is_abandoned() => {
+                item = back;
+                std::thread::sleep(Duration::from_micros(200));
+            }
+            Err(_) => return false,
+        }
+    }
+}
+
+fn nan3() -> Vector3<f64> {
+    Vector3::repeat(f64::NAN)
+}
+
+/// The per-cycle loop. Every allocation happens before it (records and timings are preallocated).
+pub(super) fn gate_loop(
+    options: &StackOptions,
+    ports: &mut Ports,
+    store: &mut CheckpointStore,
+    shared: &Shared,
+    run_id: u64,
+    helper_core: Option<usize>,
+) -> Result<StackRun, String> {
+    let scenario = &options.scenario;
+    let realtime = options.mode == Mode::Realtime;
+    let cycles = scenario.cycles as usize;
+    let dt = scenario.dt;
+    let gate_budget_ns = scenario.file.stack.gate_budget_us * NS_PER_US;
+    let trajectory = laws::trajectory();
+    let initial = laws::initial_state(scenario).map_err(|e| format!("initial state: {e}"))?;
+    let mut gate = Gate::new(laws::hold_law(scenario), scenario.torque_limit, scenario.policy);
+    let mut shadow = AnyObserver::new(scenario, scenario.observer.other(), &initial);
+    let mut shadow_previous: Option<(u64, JointState<3>)> = None;
+    // Completed cycles go to the recorder thread through a wait-free ring: no allocation, no I/O and no
+    // histogram work on this thread.
+    let (mut to_recorder, from_gate) = RingBuffer::<Pending>::new(RECORDER_RING);
+    let recorder = {
+        let hlog_path = options.out_dir.join(latency::HLOG_FILE_NAME);
+        let capacity = cycles + 1;
+        std::thread::Builder::new()
+            .name("recorder".into())
+            .spawn(move || record_cycles(from_gate, capacity, &hlog_path, helper_core))
+            .map_err(|e| format!("starting the recorder thread: {e}"))?
+    };
+    let mut ring_overflow = 0u64;
+    let mut counters = StackCounters::default();
+    let mut pending: Option<Pending> = None;
+    let mut fault_sent = [false; MAX_INJECTIONS];
+    let mut estimates: [Option<(Estimate, u64)>; 8] = [None; 8];
+    // Commands by seq: one can come before the gate reaches its cycle (the gate runs last, and after a slow
+    // cycle it is one state behind the controller).
+    let mut commands: [Option<(ControlCommand, u64)>; 8] = [None; 8];
+    let mut expected_seq = 0u64;
+    let mut last_state_ns = monotonic_ns();
+    let silence_limit_ns = if realtime { 3_000 * NS_PER_MS } else { 30_000 * NS_PER_MS };
+    let mut finished = false;
+    let mut state_wait_deadline = 0u64;
+    let mut next_reference = None;
+
+    while !finished {
+        // 1. The next plant state (the only unbounded wait; it still wakes every few ms to tend restarts).
+        let received = loop {
+            if let Some(r) = ports.state.receive().map_err(|e| format!("state topic: {e}"))? {
+                break Some(r);
+            }
+            // Each cycle does this after its publish; here for as long as no state comes.
+            store.drain(ports);
+            tend_restarts(ports, store, shared);
+            if ports.state.take_warmup() {
+                // The chain's warm-up (ipc_types::WARMUP_RUN_ID): use the inlets once, answer the plant; a decision
+                // on a copy of the gate brings its code back into the caches before tick 0.
+                let mut warm = gate;
+                let _ = trajectory.joint_reference(0.0);
+                let _ = warm.decide(&initial, &Vector3::zeros(), Candidate::Arrived(Vector3::zeros()), false);
+                drain_commands(&mut ports.command, &mut commands, expected_seq, &mut counters)?;
+                while let Some(r) = ports.estimate.receive().map_err(|e| format!("estimate topic: {e}"))? {
+                    estimates[(r.value.header.seq % 8) as usize] = Some((r.value, r.recv_ns));
+                }
+                let template = ActuatorCommand {
+                    header: Header::warmup(),
+                    torque: [0.0; 3],
+                    source: ipc_types::CommandSource::HoldStartup.code(),
+                };
+                ports.actuator.publish_warmup(&template).map_err(|e| format!("warm-up actuator: {e}"))?;
+            }
+            if shared.gave_up.load(Ordering::Acquire) {
+                return Err(if realtime {
+                    "a child died more often than policy.max_restarts allows; the run ends with the arm held".into()
+                } else {
+                    "a child died in lockstep mode (no restarts there); see the logs folder".into()
+                });
+            }
+            let now = monotonic_ns();
+            if now.saturating_sub(last_state_ns) > silence_limit_ns && !shared.dead[0].load(Ordering::Acquire) {
+                return Err(format!("no plant state for {} ms", silence_limit_ns / NS_PER_MS));
+            }
+            // A coarse deadline, moved only when less than 1 ms away: moving the timer every cycle costs time.
+            if state_wait_deadline < now + NS_PER_MS {
+                state_wait_deadline = now + 5 * NS_PER_MS;
+            }
+            match ports.waiter.wait_until(state_wait_deadline).map_err(|e| format!("wait: {e:?}"))? {
+                Woken::Stop => break None,
+                Woken::Event(_) | Woken::Deadline => {}
+            }
+        };
+        let Some(received) = received else { break };
+        let sample = received.value;
+        last_state_ns = received.recv_ns;
+        let seq = sample.header.seq;
+        shared.seq.store(seq, Ordering::Release);
+        if seq > expected_seq {
+            counters.state_gaps += seq - expected_seq;
+        }
+        expected_seq = seq + 1;
+        if sample.flags & state_flags::FINAL != 0 || seq >= scenario.cycles {
+            if let Some(done) = pending.take() {
+                let late = drain_commands(&mut ports.command, &mut commands, seq, &mut counters)?;
+                let done = complete_cycle(done, &sample, late, &mut counters);
+                if !hand_to_recorder(&mut to_recorder, done, realtime) {
+                    ring_overflow += 1;
+                }
+            }
+            finished = true;
+            continue;
+        }
+        let state = child::joint_state(&sample);
+        let time = laws::cycle_time(seq, dt);
+        let tick_ns = sample.header.cycle_start_ns;
+        // The reference of cycle k was computed after cycle k-1's publish (it depends on k alone).
+        let reference = match next_reference.take() {
+            Some((reference_seq, reference)) if reference_seq == seq => reference,
+            _ => trajectory.joint_reference(time).map_err(|e| format!("reference at {time} s: {e}"))?,
+        };
+
+        // 2. The gate: u_k if it arrives by the deadline, is finite and within limits; hold otherwise.
+        let deadline = if realtime { tick_ns + gate_budget_ns } else { u64::MAX };
+        let mut command: Option<(ControlCommand, u64)>;
+        // A command for cycle k-1 that came after its deadline: its stamps complete k-1's record.
+        let mut late = None;
+        loop {
+            late = drain_commands(&mut ports.command, &mut commands, seq, &mut counters)?.or(late);
+            command = commands[(seq % 8) as usize].take().filter(|(c, _)| c.header.seq == seq);
+            if command.is_some() {
+                break;
+            }
+            let woken = if realtime {
+                ports.waiter.wait_until(deadline)
+            } else {
+                // Lockstep waits for u_k, but still notices a dead child or a stop.
+                if shared.gave_up.load(Ordering::Acquire) {
+                    return Err("a child died in lockstep mode (no restarts there); see the logs folder".into());
+                }
+                ports.waiter.wait_until(monotonic_ns() + 5 * NS_PER_MS)
+            };
+            match woken.map_err(|e| format!("wait: {e:?}"))? {
+                Woken::Stop => {
+                    finished = true;
+                    break;
+                }
+                Woken::Deadline if realtime => break,
+                Woken::Deadline | Woken::Event(_) => {}
+            }
+        }
+        // In-band faults go out shortly before their cycle, so that a child restarted in the meantime gets them.
+        for (idx, injection) in options.injections.iter().enumerate() {
+            let kind = match injection.action {
+                FaultAction::Nan => FaultKind::Nan,
+                FaultAction::Late => FaultKind::Late,
+                FaultAction::Kill | FaultAction::Stall => continue,
+            };
+            if fault_sent[idx] || seq + FAULT_LEAD_CYCLES < injection.at_seq {
+                continue;
+            }
+            fault_sent[idx] = true;
+            let command = FaultCommand {
+                header: Header::new(run_id, idx as u64, tick_ns),
+                target: injection.target.code(),
+                kind: kind.code(),
+                at_seq: injection.at_seq,
+                late_us: injection.duration_ns / NS_PER_US,
+            };
+            let _ = ports.fault.publish(&command);
+        }
+        let controller_dead = shared.dead[2].load(Ordering::Acquire) || shared.stalled[2].load(Ordering::Acquire);
+        let candidate = match &command {
+            Some((c, _)) => Candidate::Arrived(Vector3::from(c.torque)),
+            None => Candidate::Missing,
+        };
+        let position_error = state.position - reference.position;
+        let decision = gate.decide(&state, &position_error, candidate, controller_dead);
+        if decision.rejection.is_some() {
+            counters.invalid_commands += 1;
+        }
+        let actuator = ActuatorCommand {
+            header: Header::new(run_id, seq, tick_ns),
+            torque: decision.torque.into(),
+            source: child::source_to_wire(decision.source).code(),
+        };
+        let actuator_sent_ns =
+            ports.actuator.publish(&actuator).map_err(|e| format!("publishing actuator {seq}: {e}"))?;
+
+        // 3. Off the critical part of the cycle: cycle k-1's record, checkpoints, restarts, bookkeeping.
+        if let Some(done) = pending.take() {
+            let done = complete_cycle(done, &sample, late, &mut counters);
+            if !hand_to_recorder(&mut to_recorder, done, realtime) {
+                ring_overflow += 1;
+            }
+        }
+        store.drain(ports);
+        tend_restarts(ports, store, shared);
+        next_reference = trajectory.joint_reference(laws::cycle_time(seq + 1, dt)).ok().map(|r| (seq + 1, r));
+        while let Some(r) = ports.estimate.receive().map_err(|e| format!("estimate topic: {e}"))? {
+            estimates[(r.value.header.seq % 8) as usize] = Some((r.value, r.recv_ns));
+        }
+        let estimate = estimates[(seq % 8) as usize].filter(|(e, _)| e.header.seq == seq);
+        match shadow_previous {
+            Some((previous_seq, before)) if previous_seq + 1 == seq => {
+                let _ = shadow.update(&before, &Vector3::from(sample.applied_torque), &state, dt);
+            }
+            _ => {}
+        }
+        shadow_previous = Some((seq, state));
+        let (band_high, band_low, command_bits) = command.as_ref().map_or((nan3(), nan3(), 0), |(c, _)| {
+            (Vector3::from(c.upper_bound), Vector3::from(c.lower_bound), c.flags)
+        });
+        let mut flags = 0;
+        if command_bits & command_flags::ENVELOPE_REARMED != 0 {
+            flags |= FLAG_REARMED;
+        }
+        if command_bits & command_flags::DEGRADED != 0 {
+            flags |= FLAG_DEGRADED;
+            counters.degraded_cycles += 1;
+        }
+        let timing = CycleTiming {
+            tick_ns,
+            lateness_ns: sample.tick_lateness_ns,
+            state_sent_ns: sample.header.sent_ns,
+            supervisor_state_recv_ns: received.recv_ns,
+            observer_state_recv_ns: estimate.map_or(0, |(e, _)| e.state_recv_ns),
+            estimate_sent_ns: estimate.map_or(0, |(e, _)| e.header.sent_ns),
+            observer_compute_ns: estimate.map_or(0, |(e, _)| e.compute_ns),
+            controller_state_recv_ns: command.as_ref().map_or(0, |(c, _)| c.state_recv_ns),
+            controller_estimate_recv_ns: command.as_ref().map_or(0, |(c, _)| c.estimate_recv_ns),
+            command_sent_ns: command.as_ref().map_or(0, |(c, _)| c.header.sent_ns),
+            controller_compute_ns: command.as_ref().map_or(0, |(c, _)| c.compute_ns),
+            supervisor_command_recv_ns: command.as_ref().map_or(0, |(_, r)| *r),
+            actuator_sent_ns,
+            plant_command_recv_ns: 0,
+            gate_source: Some(decision.source),
+            command_flags: command_bits,
+            estimate_flags: estimate.map_or(0, |(e, _)| e.flags),
+        };
+        let record = CycleRecord {
+            seq,
+            time,
+            state,
+            reference,
+            band_high,
+            band_low,
+            uncertainty: nan3(),
+            estimate: estimate.map_or(nan3(), |(e, _)| Vector3::from(e.delta_hat)),
+            shadow_estimate: shadow.estimate(),
+            torque: decision.torque,
+            source: decision.source,
+            surface: nan3(),
+            flags,
+        };
+        pending = Some(Pending { record, timing });
+    }
+    if let Some(done) = pending.take() {
+        if !hand_to_recorder(&mut to_recorder, done, realtime) {
+            ring_overflow += 1;
+        }
+    }
+    drop(to_recorder);
+    let recorded = recorder.join().map_err(|_| "the recorder thread panicked".to_string())??;
+    let (records, timings, latency) = (recorded.records, recorded.timings, recorded.latency);
+    let c = recorded.counters;
+    counters.hold_cycles = c.hold_cycles;
+    counters.hold_deadline = c.hold_deadline;
+    counters.hold_invalid = c.hold_invalid;
+    counters.hold_latched = c.hold_latched;
+    counters.hold_plant_watchdog = c.hold_plant_watchdog;
+    counters.repeat_last = c.repeat_last;
+    counters.telemetry_overflow = ring_overflow;
+    // Cycles never received, never completed, or lost on the way to the recorder.
+    counters.lost_cycles = scenario.cycles.saturating_sub(records.len() as u64);
+    let counts = [ports.state.gate().counts(), ports.estimate.gate().counts(), ports.command.gate().counts()];
+    counters.dropped_other_run = counts.iter().map(|c| c.other_run).sum();
+    counters.dropped_stale = counts.iter().map(|c| c.stale).sum();
+    counters.dropped_duplicate = counts.iter().map(|c| c.duplicate).sum();
+    let faults = fault_episodes(&options.injections, &records, &timings, shared, dt);
+    let applied: Vec<CommandSource> = records.iter().map(|r| r.source).collect();
+    let injected: Vec<_> = faults.iter().map(|f| f.cycles.clone()).collect();
+    let misses = misses::classify(&timings, &applied, &injected, &CycleWindows::of(scenario));
+    let by_cause = MissCounts::of(&misses);
+    counters.deadline_misses = misses.len() as u64;
+    counters.deadline_misses_plant_wakeup = by_cause.plant_wakeup;
+    counters.deadline_misses_injected = by_cause.injected;
+    counters.deadline_misses_vcpu_away = by_cause.vcpu_away;
+    counters.deadline_misses_stack = by_cause.stack;
+    Ok(StackRun {
+        records,
+        timings,
+        latency,
+        counters,
+        faults,
+        misses,
+        restarts: [0; 3],
+        rt_warnings: Vec::new(),
+        kept_cores: Vec::new(),
+        child_exits: Vec::new(),
+        wall_time_s: 0.0,
+        prefix: String::new(),
+    })
+}
+
+/// How many cycles ahead of its cycle an in-band fault is sent.
+const FAULT_LEAD_CYCLES: u64 = 20;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use stack_rt::{create_node, Isolation, Outlet, SeqGate};
+
+    fn command(run_id: u64, seq: u64) -> ControlCommand {
+        ControlCommand {
+            header: Header::new(run_id, seq, seq * NS_PER_MS),
+            torque: [0.0; 3],
+            flags: 0,
+            estimate_seq: seq,
+            state_recv_ns: seq * NS_PER_MS + 10_000,
+            estimate_recv_ns: seq * NS_PER_MS + 20_000,
+            compute_ns: 5_000,
+            upper_bound: [0.0; 3],
+            lower_bound: [0.0; 3],
+        }
+    }
+
+    /// A command that comes before the gate reaches its cycle waits for it; one for a closed cycle is late,
+    /// counted, and handed back for its record. (Dropping the early one made every slow cycle two misses.)
+    #[test]
+    fn commands_ahead_of_the_gate_are_kept_and_late_ones_counted() {
+        let isolation = Isolation::unique("gt").expect("isolation");
+        let root = std::path::PathBuf::from(format!("/tmp/iox2-{}", isolation.run_tag()));
+        let isolation = isolation.with_root_path(&root).expect("root");
+        let config = isolation.config();
+        let names = isolation.service_names();
+        let run_id = 7;
+        {
+            let node = create_node(&config, "gate-test").expect("node");
+            let outlet = Outlet::<ControlCommand>::create(&node, &names.command()).expect("outlet");
+            let mut inlet =
+                Inlet::<ControlCommand>::create(&node, &names.command(), SeqGate::new(run_id)).expect("inlet");
+            let mut ring: [Option<(ControlCommand, u64)>; 8] = [None; 8];
+            let mut counters = StackCounters::default();
+            for seq in [3, 4, 5, 6] {
+                outlet.publish(&command(run_id, seq)).expect("publish");
+            }
+            // The gate is at cycle 5: 3 and 4 are late (4 comes back), 5 and 6 wait in the ring.
+            let late = drain_commands(&mut inlet, &mut ring, 5, &mut counters).expect("drain");
+            assert_eq!(late.map(|(c, _)| c.header.seq), Some(4));
+            assert_eq!(counters.late_commands, 2);
+            assert_eq!(ring[5].map(|(c, _)| c.header.seq), Some(5));
+            assert_eq!(ring[6].map(|(c, _)| c.header.seq), Some(6));
+            assert!(drain_commands(&mut inlet, &mut ring, 6, &mut counters).expect("drain").is_none());
+            assert_eq!(counters.late_commands, 2);
+        }
+        let _ = stack_rt::cleanup_dead_nodes(&config);
+        stack_rt::remove_run_residue(&config).expect("no residue");
+        let _ = std::fs::remove_dir_all(&root);
+    }
+}

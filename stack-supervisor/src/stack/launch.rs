@@ -1,0 +1,259 @@
+//! Setting up a stack run: its isolation and output folders, the children's command lines, spawning them in
+//! order with the ready handshake, then the gate loop on this thread, and tearing everything down.
+
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::Duration;
+
+use ipc_types::ProcessKind;
+use stack_rt::child::Mode;
+use stack_rt::{
+    apply_rt, create_node, monotonic_ns, set_ipc_log_level, CoreKeeper, Isolation, LogLevel, RtRequest, StopSignal,
+    NS_PER_MS,
+};
+
+use super::children::{self, child_index, Children, LaunchPlan, Shared, CHILDREN};
+use super::gate_loop::gate_loop;
+use super::ports::{CheckpointStore, Ports};
+use super::record::StackRun;
+use super::StackOptions;
+
+/// Opens /dev/cpu_dma_latency and writes 0 (the PM QoS request lasts while the file stays open).
+fn hold_zero_dma_latency() -> std::io::Result<std::fs::File> {
+    use std::io::Write;
+    let mut file = std::fs::OpenOptions::new().write(true).open("/dev/cpu_dma_latency")?;
+    file.write_all(&0i32.to_ne_bytes())?;
+    Ok(file)
+}
+
+/// A fresh run id: never 0, different per run.
+fn new_run_id() -> u64 {
+    let mixed = monotonic_ns() ^ (u64::from(std::process::id()) << 40) ^ 0x9e37_79b9_7f4a_7c15;
+    mixed.max(1)
+}
+
+/// Runs the stack as `options` says.
+pub fn run_stack(options: &StackOptions, stop: &StopSignal) -> Result<StackRun, String> {
+    let scenario = &options.scenario;
+    let started = std::time::Instant::now();
+    let run_id = new_run_id();
+    let isolation = Isolation::unique("ax").map_err(|e| format!("isolation: {e}"))?;
+    let root = std::path::PathBuf::from(format!("/tmp/iox2-{}", isolation.run_tag()));
+    let isolation = isolation.with_root_path(&root).map_err(|e| format!("isolation: {e}"))?;
+    let config = isolation.config();
+    let names = isolation.service_names();
+    let out_dir = std::fs::canonicalize(&options.out_dir).map_err(|e| format!("{}: {e}", options.out_dir.display()))?;
+    let scenario_path = out_dir.join("scenario.toml");
+    std::fs::write(&scenario_path, scenario.to_toml()).map_err(|e| format!("writing scenario.toml: {e}"))?;
+    let log_dir = out_dir.join("logs");
+    // Each run starts its children's logs afresh (restarts of a run append to them).
+    let _ = std::fs::remove_dir_all(&log_dir);
+    std::fs::create_dir_all(&log_dir).map_err(|e| format!("creating {}: {e}", log_dir.display()))?;
+
+    set_ipc_log_level(LogLevel::Warn);
+    // Like cyclictest: while the file is open with 0 written, idle CPUs stay out of deep sleep states, which on
+    // this VM cuts the wake-up of an idle core from ~100 us to ~20 us. Where it is denied the run goes on.
+    let mut dma_warning = None;
+    let _dma_latency = if options.realtime_setup && scenario.file.stack.zero_dma_latency {
+        match hold_zero_dma_latency() {
+            Ok(file) => Some(file),
+            Err(e) => {
+                dma_warning = Some(format!("supervisor: /dev/cpu_dma_latency: {e}; idle CPUs may wake slowly"));
+                None
+            }
+        }
+    } else {
+        None
+    };
+    // The stack's cores kept out of idle between cycles (realtime, pinned): a halted vCPU comes back cold.
+    let stack = &scenario.file.stack;
+    let keep = options.pin && options.mode == Mode::Realtime && stack.keep_core_awake;
+    let (keeper, keeper_errors) = if keep {
+        CoreKeeper::start(&[stack.cpu_plant, stack.cpu_observer, stack.cpu_controller, stack.cpu_supervisor])
+    } else {
+        CoreKeeper::start(&[])
+    };
+    let result = (|| {
+        let node = create_node(&config, "supervisor").map_err(|e| format!("iceoryx2 node: {e}"))?;
+        let mut ports = Ports::create(&node, &names, run_id, stop)?;
+        let outcome = drive(options, stop, &config, &isolation, run_id, &scenario_path, &log_dir, &mut ports);
+        drop(ports);
+        drop(node);
+        outcome
+    })();
+    // Whatever happened, no shared memory of this run stays behind.
+    let _ = stack_rt::cleanup_dead_nodes(&config);
+    let residue = stack_rt::remove_run_residue(&config);
+    let _ = std::fs::remove_dir_all(&root);
+    let mut run = result?;
+    run.rt_warnings.extend(dma_warning);
+    run.rt_warnings.extend(keeper_errors.iter().map(|e| format!("supervisor: {e}")));
+    run.kept_cores = keeper.kept_cores().to_vec();
+    drop(keeper);
+    if let Err(e) = residue {
+        run.child_exits.push(format!("iceoryx2 residue not removed: {e}"));
+    }
+    run.wall_time_s = started.elapsed().as_secs_f64();
+    run.prefix = isolation.file_prefix();
+    Ok(run)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn drive(
+    options: &StackOptions,
+    stop: &StopSignal,
+    config: &iceoryx2::config::Config,
+    isolation: &Isolation,
+    run_id: u64,
+    scenario_path: &std::path::Path,
+    log_dir: &std::path::Path,
+    ports: &mut Ports,
+) -> Result<StackRun, String> {
+    let scenario = &options.scenario;
+    let stack = &scenario.file.stack;
+    let mut common_args = vec![
+        "--run-tag".to_string(),
+        isolation.run_tag().to_string(),
+        "--root".into(),
+        isolation.root_path().display().to_string(),
+        "--run-id".into(),
+        run_id.to_string(),
+        "--scenario".into(),
+        scenario_path.display().to_string(),
+        "--mode".into(),
+        options.mode.name().into(),
+    ];
+    if options.realtime_setup {
+        if stack.lock_memory {
+            common_args.push("--lock-memory".into());
+        }
+    }
+    let pin = options.pin;
+    // The supervisor's helper threads (monitor, recorder) run at normal priority on a core the loop does not use.
+    let helper_core = pin.then(|| {
+        let cores = stack_rt::available_cores();
+        cores.iter().copied().find(|c| *c != stack.cpu_supervisor).unwrap_or(stack.cpu_supervisor)
+    });
+    let plan = LaunchPlan {
+        bin_dir: options.bin_dir.clone(),
+        log_dir: log_dir.to_path_buf(),
+        common_args,
+        cores: if pin {
+            [Some(stack.cpu_plant), Some(stack.cpu_observer), Some(stack.cpu_controller)]
+        } else {
+            [None; 3]
+        },
+        priorities: if options.realtime_setup { stack.child_priorities().map(Some) } else { [None; 3] },
+        restart: options.restart && options.mode == Mode::Realtime,
+        backoff_ms: scenario.file.policy.restart_backoff_ms,
+        max_restarts: scenario.file.policy.max_restarts,
+        window: Duration::from_secs_f64(scenario.file.policy.restart_window_s),
+    };
+    let mut store = CheckpointStore { latest: [None; 3], ready: [false; 3], restoring: [false; 3] };
+    let mut slots: [Option<std::process::Child>; 3] = [None, None, None];
+    let launched = launch(&plan, ports, &mut store, &mut slots, stop);
+    let shared = Arc::new(Shared::new(options.injections.len()));
+    if let Err(message) = launched {
+        let mut children = Children { slots };
+        children::stop_all(&mut children, Duration::from_millis(500));
+        return Err(message);
+    }
+    let monitor = {
+        let shared = Arc::clone(&shared);
+        let injections = options.injections.clone();
+        let config = config.clone();
+        let plan = plan.clone();
+        let children = Children { slots };
+        std::thread::Builder::new()
+            .name("monitor".into())
+            .spawn(move || children::monitor(children, plan, shared, injections, config))
+            .map_err(|e| format!("starting the monitor thread: {e}"))?
+    };
+    // The gate loop runs on this thread: pinned and at SCHED_FIFO where permitted.
+    let mut rt_warnings = Vec::new();
+    if options.realtime_setup {
+        let report = apply_rt(&RtRequest {
+            core: pin.then_some(stack.cpu_supervisor),
+            fifo_priority: Some(stack.realtime_priority),
+            lock_memory: stack.lock_memory,
+        });
+        rt_warnings.extend(report.denials().map(|d| format!("supervisor: {d}; running without it")));
+    }
+    let looped = gate_loop(options, ports, &mut store, &shared, run_id, helper_core);
+    shared.shutting_down.store(true, Ordering::Release);
+    let mut children = monitor.join().map_err(|_| "the monitor thread panicked".to_string())?;
+    let _ = stack_rt::set_normal_scheduling();
+    let exits = children::stop_all(&mut children, Duration::from_secs(2));
+    let mut run = looped?;
+    run.child_exits.extend(exits);
+    run.rt_warnings.extend(rt_warnings);
+    for kind in CHILDREN {
+        let log = log_dir.join(format!("{}.log", kind.as_str()));
+        if let Ok(text) = std::fs::read_to_string(&log) {
+            run.rt_warnings.extend(text.lines().filter(|l| l.contains("warning")).map(str::to_owned));
+        }
+    }
+    run.rt_warnings.sort();
+    run.rt_warnings.dedup();
+    run.restarts = [0, 1, 2].map(|i| shared.restarts[i].load(Ordering::Acquire));
+    Ok(run)
+}
+
+/// Spawns observer and controller, waits until they are ready, then the plant (which starts the clock).
+fn launch(
+    plan: &LaunchPlan,
+    ports: &mut Ports,
+    store: &mut CheckpointStore,
+    slots: &mut [Option<std::process::Child>; 3],
+    stop: &StopSignal,
+) -> Result<(), String> {
+    let wait_ready = |ports: &mut Ports,
+                      store: &mut CheckpointStore,
+                      slots: &mut [Option<std::process::Child>; 3],
+                      which: &[ProcessKind]| {
+        let until = monotonic_ns() + 10 * 1_000 * NS_PER_MS;
+        loop {
+            store.drain(ports);
+            if which.iter().all(|k| store.ready[child_index(*k)]) {
+                return Ok(());
+            }
+            for kind in which {
+                if let Some(child) = slots[child_index(*kind)].as_mut() {
+                    if let Ok(Some(status)) = child.try_wait() {
+                        return Err(format!(
+                            "{} exited during start-up ({status}); see {}",
+                            kind.as_str(),
+                            plan.log_dir.join(format!("{}.log", kind.as_str())).display()
+                        ));
+                    }
+                }
+            }
+            if stop.is_stop_requested() {
+                return Err("stopped during start-up".to_string());
+            }
+            if monotonic_ns() > until {
+                return Err(format!(
+                    "{:?} not ready within 10 s",
+                    which.iter().map(|k| k.as_str()).collect::<Vec<_>>()
+                ));
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    };
+    for kind in [ProcessKind::Observer, ProcessKind::Controller] {
+        slots[child_index(kind)] = Some(plan.spawn(kind, false, &[])?);
+    }
+    wait_ready(ports, store, slots, &[ProcessKind::Observer, ProcessKind::Controller])?;
+    // Tick 0 ahead by more than the plant's start-up and the gate loop's set-up take on this VM (with 30 ms the
+    // gate was at times 8 ms late for tick 0 and the plant's watchdog held the first cycles).
+    // On a half millisecond: the kernel's periodic tick (250 Hz, on whole milliseconds of CLOCK_MONOTONIC here)
+    // runs on a core kept awake, and a tick that lands in the plant's pre-wake or in the chain costs it ~20 us (the
+    // bench's floor thread on whole milliseconds met it every fourth wake-up). The cycle's busy part, t_k - 150 us
+    // to t_k + 50 us, stays 300 us clear of it.
+    let start_ns = (monotonic_ns() / NS_PER_MS + START_LEAD_MS) * NS_PER_MS + NS_PER_MS / 2;
+    slots[0] = Some(plan.spawn(ProcessKind::Plant, false, &["--start-ns".to_string(), start_ns.to_string()])?);
+    wait_ready(ports, store, slots, &[ProcessKind::Plant])
+}
+
+/// How far ahead of the plant's spawn its tick 0 lies.
+const START_LEAD_MS: u64 = 150;

@@ -1,0 +1,64 @@
+//! The multi-process stack. The supervisor launches the children ([`launch`]), starts the clock once they are
+//! ready, runs the per-cycle gate (safety layer 1) with the graded policy (layer 3) in [`gate_loop`], restarts
+//! dead children ([`children`]), records every cycle ([`recorder`]), and shuts everything down cleanly, leaving
+//! nothing under /dev/shm or iceoryx2's root. After the run, [`misses`] puts each missed deadline down to a
+//! cause, [`episodes`] measures each injected fault, and [`report`] writes and prints the outcome.
+
+pub mod children;
+pub mod episodes;
+pub mod gate_loop;
+pub mod inject;
+pub mod launch;
+pub mod misses;
+mod ports;
+pub mod record;
+pub mod recorder;
+pub mod report;
+
+use std::path::PathBuf;
+
+use control_core::scenario::Scenario;
+
+use crate::latency::Budget;
+
+pub use inject::{parse_injection, FaultAction, Injection, MAX_INJECTIONS};
+pub use children::default_bin_dir;
+pub use launch::run_stack;
+pub use stack_rt::child::Mode;
+pub use record::{CycleTiming, FaultEpisode, StackCounters, StackRun};
+
+/// Everything a stack run is asked for, validated.
+#[derive(Debug, Clone)]
+pub struct StackOptions {
+    pub scenario: Scenario,
+    pub mode: Mode,
+    pub out_dir: PathBuf,
+    pub budget: Budget,
+    pub injections: Vec<Injection>,
+    pub bin_dir: PathBuf,
+    /// Ask for pinning, SCHED_FIFO and mlockall (a clear warning where denied).
+    pub realtime_setup: bool,
+    /// Restart dead children (realtime only; in lockstep a death ends the run with an error).
+    pub restart: bool,
+    /// Pin the processes as the scenario's [stack] says (otherwise let the kernel place them).
+    pub pin: bool,
+}
+
+impl StackOptions {
+    /// A run of `scenario` in `mode` into `out_dir` (which must exist), with the children's binaries from
+    /// `bin_dir`, the default latency budget, no injections, and the real-time set-up, pinning and restarts that
+    /// `supervisor run` asks for by default.
+    pub fn new(scenario: Scenario, mode: Mode, out_dir: PathBuf, bin_dir: PathBuf) -> Self {
+        Self {
+            scenario,
+            mode,
+            out_dir,
+            budget: Budget::default_budget(),
+            injections: Vec::new(),
+            bin_dir,
+            realtime_setup: true,
+            restart: true,
+            pin: true,
+        }
+    }
+}

@@ -1,0 +1,118 @@
+//! The supervisor's ports, the children's checkpoints, and the hand-over of a checkpoint to a restarted child.
+
+use std::sync::atomic::Ordering;
+
+use ipc_types::{Checkpoint, ControlCommand, Estimate, FaultCommand, PlantState, ProcessKind, ActuatorCommand};
+use stack_rt::child::{CHECKPOINT_READY, CHECKPOINT_STATE};
+use stack_rt::{create_listener, Inlet, Outlet, SeqGate, StopSignal, Waiter};
+
+use super::children::Shared;
+
+/// The supervisor's ports.
+pub(super) struct Ports {
+    pub(super) state: Inlet<PlantState>,
+    pub(super) estimate: Inlet<Estimate>,
+    pub(super) command: Inlet<ControlCommand>,
+    pub(super) actuator: Outlet<ActuatorCommand>,
+    pub(super) fault: Outlet<FaultCommand>,
+    pub(super) checkpoints: [Inlet<Checkpoint>; 3],
+    pub(super) restores: [Outlet<Checkpoint>; 3],
+    pub(super) waiter: Waiter,
+}
+
+fn port_err(what: &str) -> impl Fn(stack_rt::PortCreateError) -> String + '_ {
+    move |e| format!("{what}: {e}")
+}
+
+impl Ports {
+    pub(super) fn create(
+        node: &stack_rt::IpcNode,
+        names: &ipc_types::ServiceNames,
+        run_id: u64,
+        stop: &StopSignal,
+    ) -> Result<Self, String> {
+        let gate = || SeqGate::new(run_id);
+        let checkpoint =
+            |kind| Inlet::create(node, &names.checkpoint(kind), gate()).map_err(port_err("checkpoint topic"));
+        let restore = |kind| Outlet::create(node, &names.restore(kind)).map_err(port_err("restore topic"));
+        let mut waiter = Waiter::new(stop).map_err(|e| format!("waiter: {e:?}"))?;
+        for event in [names.state().event, names.command().event] {
+            let listener = create_listener(node, &event).map_err(port_err("event"))?;
+            waiter.attach(listener).map_err(|e| format!("waiter: {e:?}"))?;
+        }
+        Ok(Self {
+            state: Inlet::create(node, &names.state(), gate()).map_err(port_err("state topic"))?,
+            estimate: Inlet::create(node, &names.estimate(), gate()).map_err(port_err("estimate topic"))?,
+            command: Inlet::create(node, &names.command(), gate()).map_err(port_err("command topic"))?,
+            actuator: Outlet::create(node, &names.actuator()).map_err(port_err("actuator topic"))?,
+            fault: Outlet::create(node, &names.fault()).map_err(port_err("fault topic"))?,
+            checkpoints: [
+                checkpoint(ProcessKind::Plant)?,
+                checkpoint(ProcessKind::Observer)?,
+                checkpoint(ProcessKind::Controller)?,
+            ],
+            restores: [
+                restore(ProcessKind::Plant)?,
+                restore(ProcessKind::Observer)?,
+                restore(ProcessKind::Controller)?,
+            ],
+            waiter,
+        })
+    }
+}
+
+/// The newest checkpoint of each child and whether it announced itself ready.
+pub(super) struct CheckpointStore {
+    pub(super) latest: [Option<Checkpoint>; 3],
+    pub(super) ready: [bool; 3],
+    /// A restart of this child is being tended.
+    pub(super) restoring: [bool; 3],
+}
+
+impl CheckpointStore {
+    pub(super) fn drain(&mut self, ports: &mut Ports) {
+        for child_idx in 0..3 {
+            while let Ok(Some(received)) = ports.checkpoints[child_idx].receive() {
+                // Any sample of an instance says it is up: its ready announcement can be overtaken by its first
+                // state checkpoint when the supervisor drains late.
+                match received.value.kind {
+                    CHECKPOINT_READY => self.ready[child_idx] = true,
+                    CHECKPOINT_STATE => {
+                        self.ready[child_idx] = true;
+                        self.latest[child_idx] = Some(received.value);
+                    }
+                    _ => {}
+                }
+            }
+        }
+    }
+}
+
+/// Hands a restarting child its checkpoint, and marks it alive again once its new instance is ready.
+pub(super) fn tend_restarts(ports: &mut Ports, store: &mut CheckpointStore, shared: &Shared) {
+    for child_idx in 0..3 {
+        if !shared.restore_pending[child_idx].load(Ordering::Acquire) {
+            store.restoring[child_idx] = false;
+            continue;
+        }
+        if !store.restoring[child_idx] {
+            // First sight of this restart: the old instance's ready flag no longer counts, and the new instance's
+            // samples start again from its ready announcement (seq 0), so the checkpoint gate starts afresh.
+            store.restoring[child_idx] = true;
+            store.ready[child_idx] = false;
+            let run_id = ports.checkpoints[child_idx].gate().run_id();
+            *ports.checkpoints[child_idx].gate_mut() = SeqGate::new(run_id);
+        }
+        if let Some(checkpoint) = store.latest[child_idx] {
+            let _ = ports.restores[child_idx].publish(&checkpoint);
+        }
+        let _ = ports.restores[child_idx].update_connections();
+        let respawned =
+            shared.respawn_ns[child_idx].load(Ordering::Acquire) > shared.death_ns[child_idx].load(Ordering::Acquire);
+        if respawned && store.ready[child_idx] {
+            shared.restore_pending[child_idx].store(false, Ordering::Release);
+            shared.dead[child_idx].store(false, Ordering::Release);
+            store.restoring[child_idx] = false;
+        }
+    }
+}

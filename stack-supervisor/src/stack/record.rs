@@ -1,0 +1,213 @@
+//! The record of a stack run: per-cycle timings, counters, fault episodes and the run as a whole.
+
+use control_core::metrics::CycleRecord;
+use control_core::safety::CommandSource;
+
+use super::misses::Miss;
+use crate::latency::LatencySet;
+
+/// Per-cycle timings the stack adds to the offline record (CLOCK_MONOTONIC ns; 0 when unknown).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct CycleTiming {
+    pub tick_ns: u64,
+    pub lateness_ns: u64,
+    pub state_sent_ns: u64,
+    pub supervisor_state_recv_ns: u64,
+    pub observer_state_recv_ns: u64,
+    pub estimate_sent_ns: u64,
+    pub observer_compute_ns: u64,
+    pub controller_state_recv_ns: u64,
+    pub controller_estimate_recv_ns: u64,
+    pub command_sent_ns: u64,
+    pub controller_compute_ns: u64,
+    pub supervisor_command_recv_ns: u64,
+    pub actuator_sent_ns: u64,
+    pub plant_command_recv_ns: u64,
+    /// What the gate decided (the plant may still have held on its own: see the record's source).
+    pub gate_source: Option<CommandSource>,
+    pub command_flags: u32,
+    pub estimate_flags: u32,
+}
+
+/// Counters of a stack run.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct StackCounters {
+    /// Cycles whose record is missing (seq gaps in the state stream, or never completed).
+    pub lost_cycles: u64,
+    /// Cycles whose u_k missed the gate's deadline (held or repeated), plus plant watchdog holds.
+    pub deadline_misses: u64,
+    /// Of those, the ones explained by none of the causes below (see [`misses`](super::misses)).
+    pub deadline_misses_stack: u64,
+    /// Of those, the ones whose plant tick woke so late that the chain could not make the deadline.
+    pub deadline_misses_plant_wakeup: u64,
+    /// Of those, the ones in which a process of the chain that had its input and was the highest-priority
+    /// runnable one did not run for [`VM_STALL_NS`](super::misses::VM_STALL_NS) or more: the vCPU was away (on
+    /// this VM a busy loop sees gaps of up to ~650 us that the guest does not account as steal).
+    pub deadline_misses_vcpu_away: u64,
+    /// Of those, the ones while an injected fault was in effect.
+    pub deadline_misses_injected: u64,
+    pub hold_cycles: u64,
+    pub hold_deadline: u64,
+    pub hold_invalid: u64,
+    pub hold_latched: u64,
+    pub hold_plant_watchdog: u64,
+    /// Cycles whose u_k missed the deadline and the previous command was applied again.
+    pub repeat_last: u64,
+    /// Cycles the controller ran on a stale estimate.
+    pub degraded_cycles: u64,
+    /// Commands that arrived after their cycle was closed.
+    pub late_commands: u64,
+    /// Samples dropped by the supervisor's inlets: another run's, stale, duplicate.
+    pub dropped_other_run: u64,
+    pub dropped_stale: u64,
+    pub dropped_duplicate: u64,
+    /// Commands rejected as non-finite or over the limits.
+    pub invalid_commands: u64,
+    /// Non-finite torques the plant applied (must be 0).
+    pub non_finite_applied: u64,
+    /// States the supervisor never received (seq gaps in its state stream).
+    pub state_gaps: u64,
+    /// Completed cycles the recorder could not take (its ring was full); they count as lost.
+    pub telemetry_overflow: u64,
+}
+
+/// One fault episode's measures.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct FaultEpisode {
+    pub kind: String,
+    pub target: String,
+    pub at_s: f64,
+    /// Injection -> first cycle the gate held (us).
+    pub detect_us: Option<f64>,
+    /// Injection -> the hold torque published (us).
+    pub hold_us: Option<f64>,
+    /// Injection -> the restarted process spawned (ms), for kills.
+    pub restart_ms: Option<f64>,
+    /// Injection -> control resumed: the controller's torque applied again (ms).
+    pub resume_ms: Option<f64>,
+    pub hold_cycles: u64,
+    /// Largest |z_e| on any joint from the injection to resume (rad).
+    pub max_error_rad: f64,
+    /// The cycles (indices in the record) in which the fault was in effect: injection to resume.
+    #[serde(skip)]
+    pub cycles: std::ops::Range<usize>,
+}
+
+/// Everything a stack run produced.
+pub struct StackRun {
+    pub records: Vec<CycleRecord>,
+    pub timings: Vec<CycleTiming>,
+    pub latency: LatencySet,
+    pub counters: StackCounters,
+    pub faults: Vec<FaultEpisode>,
+    /// Every missed cycle and what it is put down to.
+    pub misses: Vec<Miss>,
+    pub restarts: [u32; 3],
+    pub rt_warnings: Vec<String>,
+    /// The cores a [`CoreKeeper`] kept awake during the run (`stack.keep_core_awake`; realtime and pinned only).
+    pub kept_cores: Vec<usize>,
+    pub child_exits: Vec<String>,
+    pub wall_time_s: f64,
+    pub prefix: String,
+}
+
+impl StackCounters {
+    /// Adds the counters of another run (a measurement taken in slices).
+    pub fn add(&mut self, other: &StackCounters) {
+        // Destructured so that a new counter cannot be left out here.
+        let StackCounters {
+            lost_cycles: _,
+            deadline_misses: _,
+            deadline_misses_stack: _,
+            deadline_misses_plant_wakeup: _,
+            deadline_misses_vcpu_away: _,
+            deadline_misses_injected: _,
+            hold_cycles: _,
+            hold_deadline: _,
+            hold_invalid: _,
+            hold_latched: _,
+            hold_plant_watchdog: _,
+            repeat_last: _,
+            degraded_cycles: _,
+            late_commands: _,
+            dropped_other_run: _,
+            dropped_stale: _,
+            dropped_duplicate: _,
+            invalid_commands: _,
+            non_finite_applied: _,
+            state_gaps: _,
+            telemetry_overflow: _,
+        } = other;
+        self.lost_cycles += other.lost_cycles;
+        self.deadline_misses += other.deadline_misses;
+        self.deadline_misses_stack += other.deadline_misses_stack;
+        self.deadline_misses_plant_wakeup += other.deadline_misses_plant_wakeup;
+        self.deadline_misses_vcpu_away += other.deadline_misses_vcpu_away;
+        self.deadline_misses_injected += other.deadline_misses_injected;
+        self.hold_cycles += other.hold_cycles;
+        self.hold_deadline += other.hold_deadline;
+        self.hold_invalid += other.hold_invalid;
+        self.hold_latched += other.hold_latched;
+        self.hold_plant_watchdog += other.hold_plant_watchdog;
+        self.repeat_last += other.repeat_last;
+        self.degraded_cycles += other.degraded_cycles;
+        self.late_commands += other.late_commands;
+        self.dropped_other_run += other.dropped_other_run;
+        self.dropped_stale += other.dropped_stale;
+        self.dropped_duplicate += other.dropped_duplicate;
+        self.invalid_commands += other.invalid_commands;
+        self.non_finite_applied += other.non_finite_applied;
+        self.state_gaps += other.state_gaps;
+        self.telemetry_overflow += other.telemetry_overflow;
+    }
+}
+
+impl StackRun {
+    /// Appends a later run of the same measurement: records, timings and faults follow on; the latency totals
+    /// and the counters add up (intervals and budget are per run).
+    pub fn absorb(&mut self, later: StackRun) {
+        // The later run's misses point into its own record, which goes after this one's.
+        let offset = self.records.len();
+        self.misses.extend(later.misses.iter().map(|m| Miss { cycle_idx: m.cycle_idx + offset, ..*m }));
+        self.records.extend(later.records);
+        self.timings.extend(later.timings);
+        self.latency.add_totals(&later.latency);
+        self.counters.add(&later.counters);
+        self.faults.extend(later.faults);
+        for (mine, theirs) in self.restarts.iter_mut().zip(later.restarts) {
+            *mine += theirs;
+        }
+        self.rt_warnings
+            .extend(later.rt_warnings.into_iter().filter(|w| !self.rt_warnings.contains(w)).collect::<Vec<_>>());
+        self.child_exits.extend(later.child_exits);
+        for core in later.kept_cores {
+            if !self.kept_cores.contains(&core) {
+                self.kept_cores.push(core);
+            }
+        }
+        self.wall_time_s += later.wall_time_s;
+    }
+}
+
+/// The record under construction for cycle k (completed when state k+1 reports what was applied).
+pub(super) struct Pending {
+    pub(super) record: CycleRecord,
+    pub(super) timing: CycleTiming,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn counters_of_two_runs_add_up() {
+        let one =
+            StackCounters { deadline_misses: 3, deadline_misses_vcpu_away: 1, late_commands: 2, ..Default::default() };
+        let mut sum = StackCounters { deadline_misses: 4, telemetry_overflow: 5, ..Default::default() };
+        sum.add(&one);
+        assert_eq!(
+            (sum.deadline_misses, sum.deadline_misses_vcpu_away, sum.late_commands, sum.telemetry_overflow),
+            (7, 1, 2, 5)
+        );
+    }
+}
