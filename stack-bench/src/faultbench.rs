@@ -3,12 +3,14 @@
 
 use std::path::Path;
 
-use control_core::scenario::Scenario;
+use control_core::scenario::{Scenario, ScenarioLoadError};
+use stack_rt::StopSignalCreateError;
+use stack_supervisor::report::WriteError;
 use ipc_types::ProcessKind;
 use serde_json::json;
 
 use stack_supervisor::stack::inject::{FaultAction, Injection};
-use stack_supervisor::stack::{self, StackOptions};
+use stack_supervisor::stack::{self, StackError, StackOptions};
 
 /// A small deterministic generator for the kill cycles (xorshift64*).
 struct XorShift(u64);
@@ -32,6 +34,30 @@ fn distribution(values: &mut [f64]) -> Option<[f64; 4]> {
     Some([rank(0.5), rank(0.9), rank(0.99), values[values.len() - 1]])
 }
 
+/// The longest run the trajectory stays well-conditioned for (s).
+const MAX_RUN_S: f64 = 60.0;
+/// The shortest spacing between two kills (s): a restart and its resume take most of it.
+const MIN_SPACING_S: f64 = 0.2;
+
+/// Why `supervisor faultbench` failed.
+#[derive(Debug, thiserror::Error)]
+pub enum FaultbenchError {
+    #[error("--kills must be at least 1 and --spacing at least {MIN_SPACING_S} s")]
+    BadKillsOrSpacing,
+    #[error(
+        "{kills} kills {spacing_s} s apart need {duration_s:.0} s; the trajectory (32) stays well-conditioned for {MAX_RUN_S} s: use fewer kills or a smaller --spacing"
+    )]
+    TooLong { kills: u32, spacing_s: f64, duration_s: f64 },
+    #[error(transparent)]
+    Scenario(#[from] ScenarioLoadError),
+    #[error("stop handler: {0}")]
+    StopHandler(#[from] StopSignalCreateError),
+    #[error(transparent)]
+    Stack(#[from] StackError),
+    #[error(transparent)]
+    Write(#[from] WriteError),
+}
+
 /// Runs the benchmark. `options` comes from `supervisor run`'s own parsing (scenario, bin dir, rt flags).
 pub fn faultbench(
     mut options: StackOptions,
@@ -39,18 +65,18 @@ pub fn faultbench(
     target: ProcessKind,
     spacing_s: f64,
     dir: &Path,
-) -> Result<(), String> {
-    if kills == 0 || !(spacing_s >= 0.2) {
-        return Err("--kills must be at least 1 and --spacing at least 0.2 s".into());
+) -> Result<(), FaultbenchError> {
+    if kills == 0 || !(spacing_s >= MIN_SPACING_S) {
+        return Err(FaultbenchError::BadKillsOrSpacing);
     }
     let duration = 1.0 + f64::from(kills) * spacing_s + 1.0;
-    if duration > 60.0 {
-        return Err(format!("{kills} kills {spacing_s} s apart need {duration:.0} s; the trajectory (32) stays well-conditioned for 60 s: use fewer kills or a smaller --spacing"));
+    if duration > MAX_RUN_S {
+        return Err(FaultbenchError::TooLong { kills, spacing_s, duration_s: duration });
     }
     let mut file = options.scenario.file.clone();
     file.run.duration = duration;
     file.policy.max_restarts = kills + 10;
-    options.scenario = Scenario::validate(file).map_err(|e| e.to_string())?;
+    options.scenario = Scenario::validate(file)?;
     let dt = options.scenario.dt;
     let spacing_cycles = (spacing_s / dt).round() as u64;
     let mut rng = XorShift(0x5eed_1234_abcd_0001);
@@ -67,7 +93,7 @@ pub fn faultbench(
         })
         .collect();
     options.out_dir = dir.to_path_buf();
-    let stop = stack_rt::install_stop_handler().map_err(|e| format!("stop handler: {e}"))?;
+    let stop = stack_rt::install_stop_handler()?;
     let run = stack::run_stack(&options, &stop)?;
     let (summary, _) = stack_supervisor::stack::report::write_stack_outputs(&options, &run)?;
     let mut restart: Vec<f64> = run.faults.iter().filter_map(|f| f.restart_ms).collect();
@@ -108,7 +134,8 @@ pub fn faultbench(
         "percentiles": ["p50", "p90", "p99", "max"],
         "episodes": run.faults, "summary": summary,
     });
-    stack_supervisor::report::write_json(&dir.join("faultbench.json"), &value).map_err(|e| e.to_string())?;
+    stack_supervisor::report::write_json(&dir.join("faultbench.json"), &value)
+        .map_err(WriteError::file("faultbench.json"))?;
     println!("wrote {}", dir.join("faultbench.json").display());
     Ok(())
 }

@@ -3,28 +3,46 @@
 use std::path::{Path, PathBuf};
 
 use control_core::laws;
-use control_core::scenario::{ControllerKind, ObserverKind, Scenario};
-use control_core::sim::{run_offline, OfflineOptions, OfflineRun, ShadowObserver};
+use control_core::scenario::{ControllerKind, ObserverKind, Scenario, ScenarioLoadError};
+use control_core::sim::{run_offline, OfflineOptions, OfflineRun, OfflineRunError, ShadowObserver};
 use nalgebra::Vector3;
 use serde_json::json;
 
 use crate::plots::{self, RunSeries};
-use crate::report::{self, figures_json};
+use crate::report::{self, figures_json, WriteError};
+
+/// Why an offline run or the comparison failed.
+#[derive(Debug, thiserror::Error)]
+pub enum OfflineError {
+    #[error(transparent)]
+    Run(#[from] OfflineRunError),
+    #[error(transparent)]
+    Scenario(#[from] ScenarioLoadError),
+    #[error("{preset}/{controller}: {source}")]
+    Controller {
+        preset: &'static str,
+        controller: &'static str,
+        #[source]
+        source: OfflineRunError,
+    },
+    #[error(transparent)]
+    Write(#[from] WriteError),
+}
 
 /// `supervisor offline`: one run, its telemetry, summary and figures.
-pub fn offline(scenario: &Scenario, dir: &Path) -> Result<(), String> {
+pub fn offline(scenario: &Scenario, dir: &Path) -> Result<(), OfflineError> {
     let started = std::time::Instant::now();
-    let run = run_offline(scenario, &OfflineOptions::with_default_shadow(scenario)).map_err(|e| e.to_string())?;
+    let run = run_offline(scenario, &OfflineOptions::with_default_shadow(scenario))?;
     let elapsed = started.elapsed();
-    std::fs::write(dir.join("scenario.toml"), scenario.to_toml()).map_err(|e| format!("writing scenario.toml: {e}"))?;
+    std::fs::write(dir.join("scenario.toml"), scenario.to_toml()).map_err(WriteError::file("scenario.toml"))?;
     report::write_telemetry(&dir.join("telemetry.csv"), &run.records, None)
-        .map_err(|e| format!("writing telemetry.csv: {e}"))?;
+        .map_err(WriteError::file("telemetry.csv"))?;
     let mut summary = figures_json(scenario, &run.figures);
     if let Some(map) = summary.as_object_mut() {
         map.insert("mode".into(), json!("offline"));
         map.insert("wall_time_s".into(), json!(elapsed.as_secs_f64()));
     }
-    report::write_json(&dir.join("summary.json"), &summary).map_err(|e| format!("writing summary.json: {e}"))?;
+    report::write_json(&dir.join("summary.json"), &summary).map_err(WriteError::file("summary.json"))?;
     let kinematics = laws::trajectory().kinematics;
     let figures = plots::write_run_figures(
         dir,
@@ -33,7 +51,7 @@ pub fn offline(scenario: &Scenario, dir: &Path) -> Result<(), String> {
         Some(scenario.observer.other().name()),
         &kinematics,
     )
-    .map_err(|e| format!("writing figures: {e}"))?;
+    .map_err(WriteError::plot("figures"))?;
     print!("{}", report::control_report(scenario.controller, scenario.preset_name(), &run.figures));
     println!("  {} cycles in {:.1} ms of wall time", run.figures.cycles, elapsed.as_secs_f64() * 1e3);
     println!("wrote {} (telemetry.csv, summary.json, scenario.toml, {} figures)", dir.display(), figures.len());
@@ -53,7 +71,7 @@ pub struct ObserverCase {
 }
 
 /// Runs APPTMC with its USOSMO and, in the shadow, the observer under test started `initial_error` away.
-fn observer_case(scenario: &Scenario, kind: ObserverKind, initial_error: f64) -> Result<ObserverCase, String> {
+fn observer_case(scenario: &Scenario, kind: ObserverKind, initial_error: f64) -> Result<ObserverCase, OfflineError> {
     let options = OfflineOptions {
         shadow: Some(ShadowObserver {
             kind,
@@ -62,29 +80,29 @@ fn observer_case(scenario: &Scenario, kind: ObserverKind, initial_error: f64) ->
         }),
     };
     let run = run_offline(&scenario.with_laws(ControllerKind::Apptmc, ObserverKind::Usosmo), &options)
-        .map_err(|e| e.to_string())?;
+?;
     let error_curve =
         run.records.iter().step_by(10).map(|r| (r.time, (r.shadow_estimate - r.uncertainty).amax())).collect();
     Ok(ObserverCase { kind, initial_error, convergence_s: run.figures.observer.shadow_convergence_s, error_curve })
 }
 
 /// `supervisor compare`: the four controllers on both presets beside Table 5, and the observer comparison.
-pub fn compare(base: &Scenario, dir: &Path) -> Result<(), String> {
+pub fn compare(base: &Scenario, dir: &Path) -> Result<(), OfflineError> {
     let mut md = String::from("# Controller comparison (Table 5) and observer comparison\n\n");
     let mut presets_json = serde_json::Map::new();
     let kinematics = laws::trajectory().kinematics;
     let mut ranking_ok = true;
     for preset in ["paper", "tuned"] {
         let mut file = base.file.clone();
-        let tuned = Scenario::preset(preset).map_err(|e| e.to_string())?;
+        let tuned = Scenario::preset(preset)?;
         file.preset = preset.into();
         file.surface = tuned.file.surface.clone();
-        let scenario = Scenario::validate(file).map_err(|e| e.to_string())?;
+        let scenario = Scenario::validate(file)?;
         let mut runs: Vec<(ControllerKind, OfflineRun)> = Vec::new();
         for controller in ControllerKind::ALL {
             let s = scenario.with_laws(controller, ObserverKind::Usosmo);
             let run = run_offline(&s, &OfflineOptions { shadow: None })
-                .map_err(|e| format!("{preset}/{}: {e}", controller.name()))?;
+                .map_err(|source| OfflineError::Controller { preset, controller: controller.name(), source })?;
             runs.push((controller, run));
         }
         md.push_str(&format!(
@@ -139,13 +157,13 @@ pub fn compare(base: &Scenario, dir: &Path) -> Result<(), String> {
         let series: Vec<RunSeries> =
             runs.iter().map(|(k, r)| RunSeries { label: k.name(), records: &r.records }).collect();
         let sub = dir.join(preset);
-        std::fs::create_dir_all(&sub).map_err(|e| e.to_string())?;
-        plots::write_comparison_figures(&sub, &series, &kinematics).map_err(|e| e.to_string())?;
+        std::fs::create_dir_all(&sub).map_err(WriteError::file(sub.display().to_string()))?;
+        plots::write_comparison_figures(&sub, &series, &kinematics).map_err(WriteError::plot("comparison figures"))?;
         rows.insert("ranking_holds".into(), json!(holds));
         presets_json.insert(preset.into(), serde_json::Value::Object(rows));
     }
     // Observer comparison on the tuned preset's closed loop.
-    let tuned = Scenario::preset("tuned").map_err(|e| e.to_string())?;
+    let tuned = Scenario::preset("tuned")?;
     md.push_str("## Observer comparison: convergence time from three initial errors\n\n");
     md.push_str(&format!(
         "Delta_hat(0) = e0 on every joint; converged once max |Delta_hat - Delta| stays under {} rad/s^2. Closed loop: APPTMC with USOSMO (tuned preset); the observer under test runs in the shadow on the same signals.\n\n| e0 (rad/s^2) | USOSMO (s) | TOSMO (s) |\n|---|---|---|\n",
@@ -166,10 +184,10 @@ pub fn compare(base: &Scenario, dir: &Path) -> Result<(), String> {
         .iter()
         .map(|c| (format!("{} e0={}", c.kind.name().to_uppercase(), c.initial_error), c.error_curve.clone()))
         .collect();
-    plots::write_observer_convergence(dir, &curves).map_err(|e| e.to_string())?;
+    plots::write_observer_convergence(dir, &curves).map_err(WriteError::plot("observer convergence"))?;
     let value = json!({"presets": presets_json, "observer": observer_json, "ranking_holds": ranking_ok});
-    report::write_json(&dir.join("compare.json"), &value).map_err(|e| e.to_string())?;
-    std::fs::write(dir.join("compare.md"), &md).map_err(|e| e.to_string())?;
+    report::write_json(&dir.join("compare.json"), &value).map_err(WriteError::file("compare.json"))?;
+    std::fs::write(dir.join("compare.md"), &md).map_err(WriteError::file("compare.md"))?;
     print!("{md}");
     println!(
         "wrote {}",

@@ -8,6 +8,38 @@ use control_core::metrics::{ControlFigures, CycleRecord};
 use control_core::scenario::{ControllerKind, Scenario};
 use serde_json::json;
 
+use crate::plots::PlotError;
+
+/// Why an output of a run could not be written.
+#[derive(Debug, thiserror::Error)]
+pub enum WriteError {
+    #[error("writing {file}: {source}")]
+    File {
+        file: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("writing {what}: {source}")]
+    Plot {
+        what: &'static str,
+        #[source]
+        source: PlotError,
+    },
+}
+
+impl WriteError {
+    /// An error of writing `file` (named as the user sees it).
+    pub fn file(file: impl Into<String>) -> impl FnOnce(std::io::Error) -> Self {
+        let file = file.into();
+        move |source| Self::File { file, source }
+    }
+
+    /// An error of drawing `what`.
+    pub fn plot(what: &'static str) -> impl FnOnce(PlotError) -> Self {
+        move |source| Self::Plot { what, source }
+    }
+}
+
 /// Table 5 of the paper: E_x, E_y, E_z (m), E_1, E_2, E_3 (rad).
 pub fn table5(controller: ControllerKind) -> [f64; 6] {
     match controller {

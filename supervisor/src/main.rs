@@ -1,4 +1,5 @@
-//! `supervisor`: the stack's one user-facing command line.
+//! `supervisor`: the stack's one user-facing command line. The work is done by the `stack-supervisor` and
+//! `stack-bench` libraries; this binary parses the command line and prints what failed.
 //!
 //! - `offline`: the library composed in one process (the reference run).
 //! - `compare`: the four controllers on both presets beside Table 5, and the observer comparison.
@@ -10,7 +11,18 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+use control_core::scenario::ScenarioLoadError;
+use stack_bench::bench::{BenchError, PingPongError};
+use stack_bench::faultbench::FaultbenchError;
 use stack_bench::{bench, faultbench};
+use stack_rt::StopSignalCreateError;
+use stack_supervisor::latency::BudgetLoadError;
+use stack_supervisor::offline::OfflineError;
+use stack_supervisor::report::WriteError;
+use stack_supervisor::setup::OutputDirError;
+use stack_supervisor::stack::children::BinDirError;
+use stack_supervisor::stack::inject::InjectionError;
+use stack_supervisor::stack::StackError;
 use stack_supervisor::{clean, latency, offline, setup, stack};
 
 #[derive(Debug, Parser)]
@@ -111,31 +123,72 @@ enum Command {
     },
 }
 
+/// Why a command failed; printed as `supervisor: <message>` with exit status 2.
+#[derive(Debug, thiserror::Error)]
+enum CommandError {
+    #[error(transparent)]
+    Scenario(#[from] ScenarioLoadError),
+    #[error(transparent)]
+    OutputDir(#[from] OutputDirError),
+    #[error(transparent)]
+    BinDir(#[from] BinDirError),
+    #[error(transparent)]
+    Budget(#[from] BudgetLoadError),
+    #[error(transparent)]
+    Injection(#[from] InjectionError),
+    #[error("--inject: at most {} injections per run", stack::MAX_INJECTIONS)]
+    TooManyInjections,
+    #[error("--inject needs --mode realtime (lockstep has no deadlines to miss)")]
+    InjectionInLockstep,
+    #[error("stop handler: {0}")]
+    StopHandler(#[from] StopSignalCreateError),
+    #[error(transparent)]
+    Stack(#[from] StackError),
+    #[error(transparent)]
+    Write(#[from] WriteError),
+    #[error(transparent)]
+    Offline(#[from] OfflineError),
+    #[error(transparent)]
+    Bench(#[from] BenchError),
+    #[error(transparent)]
+    BenchPeer(#[from] PingPongError),
+    #[error(transparent)]
+    Faultbench(#[from] FaultbenchError),
+}
+
 fn main() -> ExitCode {
-    let cli = Cli::parse();
-    let mut cli_run = None;
-    let result = match cli.command {
-        Command::Faultbench { scenario, kills, target, spacing, out, bin_dir } => (|| {
-            let scenario = scenario.load().map_err(|e| e.to_string())?;
-            let out_dir = setup::output_dir(out.as_deref(), "faultbench").map_err(|e| e.to_string())?;
+    match run(Cli::parse().command) {
+        Ok(code) => code,
+        Err(error) => {
+            eprintln!("supervisor: {error}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+/// Runs one subcommand.
+fn run(command: Command) -> Result<ExitCode, CommandError> {
+    match command {
+        Command::Faultbench { scenario, kills, target, spacing, out, bin_dir } => {
+            let scenario = scenario.load()?;
+            let out_dir = setup::output_dir(out.as_deref(), "faultbench")?;
             let bin_dir = match bin_dir {
                 Some(dir) => dir,
                 None => stack::default_bin_dir()?,
             };
-            let budget = latency::Budget::from_toml_str(latency::DEFAULT_BUDGET_TOML).map_err(|e| e.to_string())?;
             let options = stack::StackOptions {
                 scenario,
                 mode: stack_rt::child::Mode::Realtime,
                 out_dir: out_dir.clone(),
-                budget,
+                budget: latency::Budget::default_budget(),
                 injections: Vec::new(),
                 bin_dir,
                 realtime_setup: true,
                 restart: true,
                 pin: true,
             };
-            faultbench::faultbench(options, kills, target.into(), spacing, &out_dir)
-        })(),
+            faultbench::faultbench(options, kills, target.into(), spacing, &out_dir)?;
+        }
         Command::Clean => {
             let lines = clean::clean();
             if lines.is_empty() {
@@ -144,73 +197,52 @@ fn main() -> ExitCode {
             for line in lines {
                 println!("{line}");
             }
-            Ok(())
         }
-        run @ Command::Run { .. } => {
-            cli_run = Some(run);
-            Ok(())
+        run @ Command::Run { .. } => return run_command(run),
+        Command::Offline { scenario, out } => {
+            let scenario = scenario.load()?;
+            let dir = setup::output_dir(out.as_deref(), "offline")?;
+            offline::offline(&scenario, &dir)?;
         }
-        Command::Offline { scenario, out } => scenario
-            .load()
-            .map_err(|e| e.to_string())
-            .and_then(|s| setup::output_dir(out.as_deref(), "offline").map_err(|e| e.to_string()).map(|d| (s, d)))
-            .and_then(|(s, d)| offline::offline(&s, &d)),
-        Command::Bench { args } => bench::bench_command(&args),
-        Command::BenchPeer { args } => bench::peer_command(&args),
+        Command::Bench { args } => bench::bench_command(&args)?,
+        Command::BenchPeer { args } => bench::peer_command(&args)?,
         Command::Compare { scenario, out } => {
             let args = cli::ScenarioArgs { scenario, preset: None, controller: None, observer: None, duration: None };
-            args.load()
-                .map_err(|e| e.to_string())
-                .and_then(|s| setup::output_dir(out.as_deref(), "compare").map_err(|e| e.to_string()).map(|d| (s, d)))
-                .and_then(|(s, d)| offline::compare(&s, &d))
-        }
-    };
-    let result = match result {
-        Ok(()) => Ok(ExitCode::SUCCESS),
-        Err(e) => Err(e),
-    };
-    let result = match (result, cli_run) {
-        (Ok(code), None) => Ok(code),
-        (Err(e), _) => Err(e),
-        (Ok(_), Some(run)) => run_command(run),
-    };
-    match result {
-        Ok(code) => code,
-        Err(message) => {
-            eprintln!("supervisor: {message}");
-            ExitCode::from(2)
+            let scenario = args.load()?;
+            let dir = setup::output_dir(out.as_deref(), "compare")?;
+            offline::compare(&scenario, &dir)?;
         }
     }
+    Ok(ExitCode::SUCCESS)
 }
 
 /// `supervisor run`.
-fn run_command(command: Command) -> Result<ExitCode, String> {
+fn run_command(command: Command) -> Result<ExitCode, CommandError> {
     let Command::Run { scenario, mode, out, budget, inject, bin_dir, no_rt, no_pin, no_restart, fail_on_budget } =
         command
     else {
-        return Err("not a run command".into());
+        unreachable!("run_command is called with `supervisor run` only");
     };
-    let scenario = scenario.load().map_err(|e| e.to_string())?;
+    let scenario = scenario.load()?;
     let budget = match &budget {
-        Some(path) => latency::Budget::from_path(path).map_err(|e| e.to_string())?,
-        None => latency::Budget::from_toml_str(latency::DEFAULT_BUDGET_TOML).map_err(|e| e.to_string())?,
+        Some(path) => latency::Budget::from_path(path)?,
+        None => latency::Budget::default_budget(),
     };
     let injections = inject
         .iter()
-        .map(|spec| stack::inject::parse_injection(spec, scenario.dt, scenario.cycles))
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(|e| e.to_string())?;
+        .map(|spec| stack::Injection::parse(spec, scenario.dt, scenario.cycles))
+        .collect::<Result<Vec<_>, _>>()?;
     if injections.len() > stack::MAX_INJECTIONS {
-        return Err(format!("--inject: at most {} injections per run", stack::MAX_INJECTIONS));
+        return Err(CommandError::TooManyInjections);
     }
     if mode == stack_rt::child::Mode::Lockstep && !injections.is_empty() {
-        return Err("--inject needs --mode realtime (lockstep has no deadlines to miss)".into());
+        return Err(CommandError::InjectionInLockstep);
     }
     let bin_dir = match bin_dir {
         Some(dir) => dir,
         None => stack::default_bin_dir()?,
     };
-    let out_dir = setup::output_dir(out.as_deref(), "run").map_err(|e| e.to_string())?;
+    let out_dir = setup::output_dir(out.as_deref(), "run")?;
     let options = stack::StackOptions {
         scenario,
         mode,
@@ -222,7 +254,7 @@ fn run_command(command: Command) -> Result<ExitCode, String> {
         restart: !no_restart,
         pin: !no_pin,
     };
-    let stop = stack_rt::install_stop_handler().map_err(|e| format!("stop handler: {e}"))?;
+    let stop = stack_rt::install_stop_handler()?;
     let run = stack::run_stack(&options, &stop)?;
     let (summary, verdict) = stack::report::write_stack_outputs(&options, &run)?;
     stack::report::print_report(&options, &run, &summary, &verdict, &out_dir);

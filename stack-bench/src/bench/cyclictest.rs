@@ -243,9 +243,39 @@ pub struct CyclictestRun {
     pub stderr: String,
 }
 
+/// How long cyclictest may run past its duration before it is killed.
+const OVERRUN_S: u64 = 30;
+
+/// Why a cyclictest run gave no histogram. `command` is the command line as run.
+#[derive(Debug, thiserror::Error)]
+pub enum CyclictestError {
+    #[error("starting `{command}`: {source}")]
+    Start {
+        command: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("cyclictest's {0} is not piped")]
+    NotPiped(&'static str),
+    #[error("waiting for cyclictest: {0}")]
+    Wait(#[source] std::io::Error),
+    #[error("`{command}` did not finish within its duration + {OVERRUN_S} s; killed")]
+    Overran { command: String },
+    #[error("`{command}` failed ({status}): {stderr}")]
+    Failed { command: String, status: std::process::ExitStatus, stderr: String },
+    #[error("`{command}`: {source}")]
+    Parse {
+        command: String,
+        #[source]
+        source: CyclictestParseError,
+    },
+    #[error("cyclictest printed no thread")]
+    NoThread,
+}
+
 /// Runs cyclictest as `spec` says and parses its histogram. A stop request sends it SIGINT (it then prints its
 /// histogram and exits); it is killed if it overruns its duration by 30 s.
-pub fn run(path: &Path, spec: &CyclictestSpec, stop: &StopSignal) -> Result<CyclictestRun, String> {
+pub fn run(path: &Path, spec: &CyclictestSpec, stop: &StopSignal) -> Result<CyclictestRun, CyclictestError> {
     let args = spec.args();
     let command_text = format!("{} {}", path.display(), args.join(" "));
     let mut child = Command::new(path)
@@ -254,10 +284,10 @@ pub fn run(path: &Path, spec: &CyclictestSpec, stop: &StopSignal) -> Result<Cycl
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
-        .map_err(|e| format!("starting `{command_text}`: {e}"))?;
+        .map_err(|source| CyclictestError::Start { command: command_text.clone(), source })?;
     // The histogram is larger than a pipe's buffer: read while it runs.
-    let mut stdout = child.stdout.take().ok_or("cyclictest's stdout is not piped")?;
-    let mut stderr = child.stderr.take().ok_or("cyclictest's stderr is not piped")?;
+    let mut stdout = child.stdout.take().ok_or(CyclictestError::NotPiped("stdout"))?;
+    let mut stderr = child.stderr.take().ok_or(CyclictestError::NotPiped("stderr"))?;
     let out_reader = std::thread::spawn(move || {
         let mut text = String::new();
         let _ = stdout.read_to_string(&mut text);
@@ -268,13 +298,13 @@ pub fn run(path: &Path, spec: &CyclictestSpec, stop: &StopSignal) -> Result<Cycl
         let _ = stderr.read_to_string(&mut text);
         text
     });
-    let deadline = Instant::now() + Duration::from_secs(spec.duration_s + 30);
+    let deadline = Instant::now() + Duration::from_secs(spec.duration_s + OVERRUN_S);
     let mut interrupted = false;
     let status = loop {
         match child.try_wait() {
             Ok(Some(status)) => break Ok(status),
             Ok(None) => {}
-            Err(e) => break Err(format!("waiting for cyclictest: {e}")),
+            Err(e) => break Err(CyclictestError::Wait(e)),
         }
         if stop.is_stop_requested() && !interrupted {
             interrupted = true;
@@ -284,7 +314,7 @@ pub fn run(path: &Path, spec: &CyclictestSpec, stop: &StopSignal) -> Result<Cycl
         if Instant::now() > deadline {
             let _ = child.kill();
             let _ = child.wait();
-            break Err(format!("`{command_text}` did not finish within its duration + 30 s; killed"));
+            break Err(CyclictestError::Overran { command: command_text.clone() });
         }
         std::thread::sleep(Duration::from_millis(20));
     };
@@ -292,10 +322,11 @@ pub fn run(path: &Path, spec: &CyclictestSpec, stop: &StopSignal) -> Result<Cycl
     let err = err_reader.join().unwrap_or_default();
     let status = status?;
     if !status.success() {
-        return Err(format!("`{command_text}` failed ({status}): {}", err.trim()));
+        return Err(CyclictestError::Failed { command: command_text, status, stderr: err.trim().to_owned() });
     }
-    let threads = parse_histogram(&out).map_err(|e| format!("`{command_text}`: {e}"))?;
-    let thread = threads.into_iter().next().ok_or("cyclictest printed no thread")?;
+    let threads =
+        parse_histogram(&out).map_err(|source| CyclictestError::Parse { command: command_text.clone(), source })?;
+    let thread = threads.into_iter().next().ok_or(CyclictestError::NoThread)?;
     let histogram = to_hdr(&thread, spec.range_us);
     Ok(CyclictestRun { command: command_text, thread, histogram, stderr: err })
 }

@@ -63,9 +63,18 @@ pub fn hold_zero_dma_latency() -> std::io::Result<std::fs::File> {
     Ok(file)
 }
 
+/// Why the floor thread gave no measurement.
+#[derive(Debug, thiserror::Error)]
+pub enum FloorError {
+    #[error("starting the floor thread: {0}")]
+    Thread(#[source] std::io::Error),
+    #[error("the floor thread panicked")]
+    Panicked,
+}
+
 /// Measures the floor on a fresh thread (so that pinning and SCHED_FIFO stay with it). The loop allocates
 /// nothing: the samples are preallocated for the whole duration.
-pub fn measure_floor(spec: &FloorSpec, stop: &StopSignal) -> Result<FloorRun, String> {
+pub fn measure_floor(spec: &FloorSpec, stop: &StopSignal) -> Result<FloorRun, FloorError> {
     let spec = *spec;
     let stop = stop.clone();
     std::thread::Builder::new()
@@ -118,9 +127,9 @@ pub fn measure_floor(spec: &FloorSpec, stop: &StopSignal) -> Result<FloorRun, St
             let _ = set_normal_scheduling();
             FloorRun { samples, skipped_periods, rt, dma_latency_error, keeper_error }
         })
-        .map_err(|e| format!("starting the floor thread: {e}"))?
+        .map_err(FloorError::Thread)?
         .join()
-        .map_err(|_| "the floor thread panicked".to_string())
+        .map_err(|_| FloorError::Panicked)
 }
 
 #[cfg(test)]

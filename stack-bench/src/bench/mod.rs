@@ -33,12 +33,18 @@ use control_core::scenario::Scenario;
 use hdrhistogram::Histogram;
 use stack_rt::{monotonic_ns, CoreKeeper, RtRequest, StopSignal, NS_PER_MS, NS_PER_S, NS_PER_US};
 
-use stack_supervisor::latency::{self, HistId, LatencySet};
+use control_core::scenario::ScenarioLoadError;
+use stack_rt::StopSignalCreateError;
+use stack_supervisor::latency::{self, HistId, LatencySet, LatencySetCreateError};
+use stack_supervisor::report::WriteError;
+use stack_supervisor::setup::OutputDirError;
+use stack_supervisor::stack::children::BinDirError;
+use stack_supervisor::stack::StackError;
 use stack_supervisor::setup::{output_dir, ScenarioChoice};
 use stack_supervisor::stack::StackRun;
 use stack_supervisor::stack::StackOptions;
 use machine::{cpu_times, load_average, load_average_text, utc_now_text, Contention, CpuTimes, Machine};
-pub use pingpong::{run_peer, PeerArgs};
+pub use pingpong::{run_peer, PeerArgs, PingPongError};
 use pingpong::{PeerLauncher, PingPongMode, PingPongRun, PingPongSpec, Until};
 
 /// Histogram of the floor thread's lateness in `bench.hlog`.
@@ -93,8 +99,83 @@ pub struct BenchArgs {
     pub bin_dir: Option<PathBuf>,
 }
 
+/// Why `supervisor bench` stopped without its report.
+#[derive(Debug, thiserror::Error)]
+pub enum BenchError {
+    #[error("--duration {0}: must be between 1 and 3600 s")]
+    Duration(f64),
+    #[error(
+        "--rounds {rounds} with --duration {duration}: each round's slice would be under 1 s; use fewer rounds or a longer duration"
+    )]
+    SliceTooShort { rounds: u32, duration: f64 },
+    #[error(transparent)]
+    Scenario(#[from] ScenarioLoadError),
+    #[error("a stack slice of {slice_s} s: {source}")]
+    Slice {
+        slice_s: f64,
+        #[source]
+        source: ScenarioLoadError,
+    },
+    #[error("variant scenario: {0}")]
+    Variant(#[source] ScenarioLoadError),
+    #[error(transparent)]
+    BinDir(#[from] BinDirError),
+    #[error("plant-proc not found in {} (build the workspace first: cargo build --release --workspace)", dir.display())]
+    NoChildren { dir: PathBuf },
+    #[error(transparent)]
+    OutputDir(#[from] OutputDirError),
+    #[error("{}: {source}", path.display())]
+    Canonicalize {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("creating {}: {source}", path.display())]
+    CreateDir {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("stop handler: {0}")]
+    StopHandler(#[from] StopSignalCreateError),
+    #[error("histograms: {0}")]
+    Histograms(#[from] LatencySetCreateError),
+    #[error("histogram {0} missing")]
+    MissingHistogram(String),
+    #[error("creating {}: {source}", path.display())]
+    CreateLog {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("writing {}: {source}", path.display())]
+    WriteLog {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error(transparent)]
+    Write(#[from] WriteError),
+    #[error(transparent)]
+    Floor(#[from] floor::FloorError),
+    #[error(transparent)]
+    PingPong(#[from] PingPongError),
+    #[error(transparent)]
+    Stack(#[from] StackError),
+    #[error("starting the stack thread: {0}")]
+    StackThread(#[source] std::io::Error),
+    #[error("the stack thread panicked")]
+    StackThreadPanicked,
+    #[error("no floor round ran")]
+    NoFloorRound,
+    #[error("no stack round ran")]
+    NoStackRound,
+    #[error("stopped")]
+    Stopped,
+}
+
 /// `supervisor bench-peer`: the far end of the ping-pong.
-pub fn peer_command(args: &PeerArgs) -> Result<(), String> {
+pub fn peer_command(args: &PeerArgs) -> Result<(), PingPongError> {
     run_peer(args)
 }
 
@@ -116,9 +197,9 @@ pub(crate) struct IntervalLog {
 }
 
 impl IntervalLog {
-    pub fn create(path: &Path, names: &[&str]) -> Result<IntervalLog, String> {
+    pub fn create(path: &Path, names: &[&str]) -> Result<IntervalLog, BenchError> {
         let start_ns = monotonic_ns();
-        let set = LatencySet::new(names, start_ns, SystemTime::now()).map_err(|e| format!("histograms: {e}"))?;
+        let set = LatencySet::new(names, start_ns, SystemTime::now())?;
         Ok(IntervalLog { set, path: path.to_path_buf(), interval_start_ns: start_ns })
     }
 
@@ -151,11 +232,11 @@ impl IntervalLog {
     }
 
     /// Closes the last interval and writes the log.
-    pub fn finish(&mut self) -> Result<(), String> {
+    pub fn finish(&mut self) -> Result<(), BenchError> {
         self.close_at(monotonic_ns());
-        let mut file =
-            std::fs::File::create(&self.path).map_err(|e| format!("creating {}: {e}", self.path.display()))?;
-        self.set.drain_log(&mut file).map_err(|e| format!("writing {}: {e}", self.path.display()))
+        let mut file = std::fs::File::create(&self.path)
+            .map_err(|source| BenchError::CreateLog { path: self.path.clone(), source })?;
+        self.set.drain_log(&mut file).map_err(|source| BenchError::WriteLog { path: self.path.clone(), source })
     }
 }
 
@@ -172,7 +253,7 @@ pub(crate) fn run_stack_once(
     realtime_setup: bool,
     pin: bool,
     stop: &StopSignal,
-) -> Result<StackRun, String> {
+) -> Result<StackRun, BenchError> {
     let options = stack_options(scenario, out_dir, bin_dir, realtime_setup, pin)?;
     run_stack_thread(&options, stop)
 }
@@ -183,9 +264,9 @@ fn stack_options(
     bin_dir: &Path,
     realtime_setup: bool,
     pin: bool,
-) -> Result<StackOptions, String> {
-    std::fs::create_dir_all(out_dir).map_err(|e| format!("creating {}: {e}", out_dir.display()))?;
-    let budget = latency::Budget::from_toml_str(latency::DEFAULT_BUDGET_TOML).map_err(|e| e.to_string())?;
+) -> Result<StackOptions, BenchError> {
+    std::fs::create_dir_all(out_dir).map_err(|source| BenchError::CreateDir { path: out_dir.to_path_buf(), source })?;
+    let budget = latency::Budget::default_budget();
     Ok(StackOptions {
         scenario: scenario.clone(),
         mode: stack_rt::child::Mode::Realtime,
@@ -199,14 +280,15 @@ fn stack_options(
     })
 }
 
-fn run_stack_thread(options: &StackOptions, stop: &StopSignal) -> Result<StackRun, String> {
+fn run_stack_thread(options: &StackOptions, stop: &StopSignal) -> Result<StackRun, BenchError> {
     std::thread::scope(|scope| {
-        std::thread::Builder::new()
+        let run = std::thread::Builder::new()
             .name("bench-stack".into())
             .spawn_scoped(scope, || stack_supervisor::stack::run_stack(options, stop))
-            .map_err(|e| format!("starting the stack thread: {e}"))?
+            .map_err(BenchError::StackThread)?
             .join()
-            .map_err(|_| "the stack thread panicked".to_string())?
+            .map_err(|_| BenchError::StackThreadPanicked)?;
+        Ok(run?)
     })
 }
 
@@ -232,7 +314,7 @@ struct Plan {
 /// How cyclictest went.
 enum CyclictestOutcome {
     NotInstalled,
-    Failed { version: Option<String>, command: String, error: String },
+    Failed { version: Option<String>, command: String, error: cyclictest::CyclictestError },
     Ran { version: Option<String>, run: cyclictest::CyclictestRun },
 }
 
@@ -244,10 +326,10 @@ struct Measured {
     floor: floor::FloorRun,
     cyclictest: CyclictestOutcome,
     event_spec: PingPongSpec,
-    event: Result<PingPongRun, String>,
+    event: Result<PingPongRun, PingPongError>,
     busy_spec: PingPongSpec,
-    busy: Result<PingPongRun, String>,
-    stack: Result<StackRun, String>,
+    busy: Result<PingPongRun, PingPongError>,
+    stack: Result<StackRun, BenchError>,
     variants: Option<Vec<variants::VariantRow>>,
     /// What else the machine did during each measurement.
     contention: Vec<(&'static str, Option<Contention>)>,
@@ -272,32 +354,26 @@ impl Meter {
 }
 
 /// `supervisor bench`.
-pub fn bench_command(args: &BenchArgs) -> Result<(), String> {
+pub fn bench_command(args: &BenchArgs) -> Result<(), BenchError> {
     if !(args.duration.is_finite() && (1.0..=3600.0).contains(&args.duration)) {
-        return Err(format!("--duration {}: must be between 1 and 3600 s", args.duration));
+        return Err(BenchError::Duration(args.duration));
     }
     if args.duration / f64::from(args.rounds) < 1.0 {
-        return Err(format!(
-            "--rounds {} with --duration {}: each round's slice would be under 1 s; use fewer rounds or a longer duration",
-            args.rounds, args.duration
-        ));
+        return Err(BenchError::SliceTooShort { rounds: args.rounds, duration: args.duration });
     }
     let scenario = ScenarioChoice { scenario: args.scenario.clone(), duration: Some(args.duration), ..Default::default() }
-        .load()
-    .map_err(|e| e.to_string())?;
+        .load()?;
     let bin_dir = match &args.bin_dir {
         Some(dir) => dir.clone(),
         None => stack_supervisor::stack::children::default_bin_dir()?,
     };
     if !bin_dir.join("plant-proc").exists() {
-        return Err(format!(
-            "plant-proc not found in {} (build the workspace first: cargo build --release --workspace)",
-            bin_dir.display()
-        ));
+        return Err(BenchError::NoChildren { dir: bin_dir });
     }
-    let out_dir = output_dir(args.out.as_deref(), "bench").map_err(|e| e.to_string())?;
-    let out_dir = std::fs::canonicalize(&out_dir).map_err(|e| format!("{}: {e}", out_dir.display()))?;
-    let stop = stack_rt::install_stop_handler().map_err(|e| format!("stop handler: {e}"))?;
+    let out_dir = output_dir(args.out.as_deref(), "bench")?;
+    let out_dir =
+        std::fs::canonicalize(&out_dir).map_err(|source| BenchError::Canonicalize { path: out_dir.clone(), source })?;
+    let stop = stack_rt::install_stop_handler()?;
     let launcher = PeerLauncher::this_executable()?;
     let machine = Machine::read();
     let home_core = scenario.file.stack.cpu_plant;
@@ -370,7 +446,7 @@ pub fn bench_command(args: &BenchArgs) -> Result<(), String> {
         load_start,
         load_end: load_average(),
     };
-    report::report(&context, &measured, &mut notes)
+    Ok(report::report(&context, &measured, &mut notes)?)
 }
 
 /// The measurements, one after another: floor thread, cyclictest, event ping-pong, busy-poll ping-pong, stack.
@@ -380,11 +456,11 @@ fn measure(
     launcher: &PeerLauncher,
     stop: &StopSignal,
     notes: &mut Vec<String>,
-) -> Result<Measured, String> {
+) -> Result<Measured, BenchError> {
     let stack = &plan.scenario.file.stack;
     let (home_core, peer_core) = (plan.home_core, plan.peer_core);
     let mut log = IntervalLog::create(&plan.out_dir.join("bench.hlog"), BENCH_HISTOGRAMS)?;
-    let id = |log: &IntervalLog, name: &str| log.set.id(name).ok_or_else(|| format!("histogram {name} missing"));
+    let id = |log: &IntervalLog, name: &str| log.set.id(name).ok_or_else(|| BenchError::MissingHistogram(name.into()));
 
     // 1. The floor thread, the same thread with the plant's pre-wake spin, and the stack, in `rounds` interleaved
     //    slices (ABAB...): the VM's noise drifts over minutes, and the targets compare these three.
@@ -404,7 +480,7 @@ fn measure(
     let pre_wake_ns = stack.plant_pre_wake_us * NS_PER_US;
     let mut contention = Vec::new();
     let mut floor_run: Option<floor::FloorRun> = None;
-    let mut stack_run: Option<Result<StackRun, String>> = None;
+    let mut stack_run: Option<Result<StackRun, BenchError>> = None;
     let mut interleaved = Contention::default();
     for round in 1..=rounds {
         eprintln!(
@@ -444,7 +520,7 @@ fn measure(
             plan.out_dir.join("stack").join(format!("round-{round}"))
         };
         let scenario =
-            plan.scenario.with_duration(slice_s).map_err(|e| format!("a stack slice of {slice_s} s: {e}"))?;
+            plan.scenario.with_duration(slice_s).map_err(|source| BenchError::Slice { slice_s, source })?;
         let run = stack_options(&scenario, &stack_dir, &plan.bin_dir, true, true).and_then(|options| {
             let run = run_stack_thread(&options, stop)?;
             if let Err(e) = stack_supervisor::stack::report::write_stack_outputs(&options, &run) {
@@ -467,8 +543,8 @@ fn measure(
         settle();
     }
     contention.push(("floor, pre-wake floor and stack (interleaved)", Some(interleaved)));
-    let floor_run = floor_run.ok_or("no floor round ran")?;
-    let stack_run = stack_run.ok_or("no stack round ran")?;
+    let floor_run = floor_run.ok_or(BenchError::NoFloorRound)?;
+    let stack_run = stack_run.ok_or(BenchError::NoStackRound)?;
     notes.extend(floor_run.rt.denials().map(|d| format!("floor thread: {d}")));
     notes.extend(floor_run.dma_latency_error.iter().map(|e| format!("floor thread: {e}")));
     notes.extend(floor_run.keeper_error.iter().map(|e| format!("floor thread: {e}")));
@@ -625,9 +701,9 @@ fn measure(
     })
 }
 
-fn check_stop(stop: &StopSignal) -> Result<(), String> {
+fn check_stop(stop: &StopSignal) -> Result<(), BenchError> {
     if stop.is_stop_requested() {
-        Err("stopped".into())
+        Err(BenchError::Stopped)
     } else {
         Ok(())
     }

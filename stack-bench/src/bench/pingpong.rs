@@ -15,7 +15,7 @@
 
 use std::io::Read;
 use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
 use clap::{Args, ValueEnum};
@@ -25,7 +25,8 @@ use stack_rt::child::RtArgs;
 use stack_rt::{
     apply_rt, create_listener, create_node, create_notifier, install_stop_handler, monotonic_ns, set_ipc_log_level,
     set_normal_scheduling, sleep_until_ns, IpcNode, IpcNotifier, IpcPublisher, IpcSubscriber, Isolation, LogLevel,
-    PubSubService, RtReport, RtRequest, StopSignal, Waiter, Woken, NS_PER_MS, NS_PER_S,
+    IsolationCreateError, NodeCreateError, PortCreateError, PubSubService, RtReport, RtRequest, StopSignal,
+    StopSignalCreateError, Waiter, WaiterError, Woken, NS_PER_MS, NS_PER_S,
 };
 
 /// The seq of the ping that tells the peer to stop.
@@ -136,8 +137,8 @@ pub struct PeerLauncher {
 
 impl PeerLauncher {
     /// This executable (the supervisor) with the hidden `bench-peer` subcommand.
-    pub fn this_executable() -> Result<PeerLauncher, String> {
-        let program = std::env::current_exe().map_err(|e| format!("locating the supervisor's executable: {e}"))?;
+    pub fn this_executable() -> Result<PeerLauncher, PingPongError> {
+        let program = std::env::current_exe().map_err(PingPongError::CurrentExe)?;
         Ok(PeerLauncher { program, leading_args: vec!["bench-peer".into()], args_env: None })
     }
 
@@ -156,16 +157,84 @@ impl PeerLauncher {
     }
 }
 
+/// Why a ping-pong (either end) failed.
+#[derive(Debug, thiserror::Error)]
+pub enum PingPongError {
+    #[error("refusing to busy-poll at SCHED_FIFO: RT throttling stalls a spinning FIFO thread ~50 ms a second")]
+    PeerBusyPollAtFifo,
+    #[error("a busy-poll ping-pong must not run at SCHED_FIFO (RT throttling)")]
+    BusyPollAtFifo,
+    #[error("stop handler: {0}")]
+    StopHandler(#[from] StopSignalCreateError),
+    /// The peer could not arrange to die with the initiator (prctl).
+    #[error("{0}")]
+    DieWithParent(String),
+    #[error("--run-tag {run_tag} --root {}: {source}", root.display())]
+    PeerIsolation {
+        run_tag: String,
+        root: PathBuf,
+        #[source]
+        source: IsolationCreateError,
+    },
+    #[error("isolation: {0}")]
+    Isolation(#[source] IsolationCreateError),
+    #[error("iceoryx2 node: {0}")]
+    Node(#[from] NodeCreateError),
+    /// An iceoryx2 call failed; `detail` is its error as iceoryx2 describes it.
+    #[error("{what}: {detail}")]
+    Ipc { what: String, detail: String },
+    #[error(transparent)]
+    Port(#[from] PortCreateError),
+    #[error("waiter: {0}")]
+    Waiter(#[source] WaiterError),
+    #[error("wait: {0}")]
+    Wait(#[source] WaiterError),
+    #[error("locating the supervisor's executable: {0}")]
+    CurrentExe(#[source] std::io::Error),
+    #[error("starting the ping-pong peer {}: {source}", program.display())]
+    SpawnPeer {
+        program: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("stopped")]
+    Stopped,
+    #[error("the peer exited during start-up ({0})")]
+    PeerExited(ExitStatus),
+    #[error("the peer did not answer within {} s", HANDSHAKE_TIMEOUT_NS / NS_PER_S)]
+    PeerSilent,
+    #[error("{lost} pongs in a row did not come back within {} s", PONG_TIMEOUT_NS as f64 / NS_PER_S as f64)]
+    PongsLost { lost: u64 },
+    #[error("starting the ping-pong thread: {0}")]
+    Thread(#[source] std::io::Error),
+    #[error("the ping-pong thread panicked")]
+    ThreadPanicked,
+    #[error("{mode} ping-pong: {source} (peer: {peer_exit}) {peer_stderr}")]
+    Measure {
+        mode: &'static str,
+        peer_exit: String,
+        peer_stderr: String,
+        #[source]
+        source: Box<PingPongError>,
+    },
+}
+
+impl PingPongError {
+    /// An iceoryx2 error of `what`, kept as iceoryx2's description of it.
+    fn ipc<E: std::fmt::Debug>(what: impl Into<String>) -> impl FnOnce(E) -> Self {
+        let what = what.into();
+        move |e| Self::Ipc { what, detail: format!("{e:?}") }
+    }
+}
+
 /// The peer's side of `supervisor bench-peer`: echoes every ping as a pong until the stop ping, a stop signal,
 /// or the initiator's exit.
-pub fn run_peer(args: &PeerArgs) -> Result<(), String> {
+pub fn run_peer(args: &PeerArgs) -> Result<(), PingPongError> {
     if args.mode == PingPongMode::BusyPoll && args.rt.fifo_priority.is_some() {
-        return Err(
-            "refusing to busy-poll at SCHED_FIFO: RT throttling stalls a spinning FIFO thread ~50 ms a second".into()
-        );
+        return Err(PingPongError::PeerBusyPollAtFifo);
     }
-    let stop = install_stop_handler().map_err(|e| format!("stop handler: {e}"))?;
-    stack_rt::child::die_with_parent(args.parent_pid)?;
+    let stop = install_stop_handler()?;
+    stack_rt::child::die_with_parent(args.parent_pid).map_err(PingPongError::DieWithParent)?;
     let rt = apply_rt(&args.rt.request());
     for denial in rt.denials() {
         eprintln!("bench-peer: warning: {denial}");
@@ -173,8 +242,8 @@ pub fn run_peer(args: &PeerArgs) -> Result<(), String> {
     set_ipc_log_level(LogLevel::Warn);
     let isolation = Isolation::new(&args.run_tag)
         .and_then(|i| i.with_root_path(&args.root))
-        .map_err(|e| format!("--run-tag {} --root {}: {e}", args.run_tag, args.root.display()))?;
-    let node = create_node(&isolation.config(), "bench-peer").map_err(|e| format!("iceoryx2 node: {e}"))?;
+        .map_err(|source| PingPongError::PeerIsolation { run_tag: args.run_tag.clone(), root: args.root.clone(), source })?;
+    let node = create_node(&isolation.config(), "bench-peer")?;
     let result = (|| {
         let mut ends = Ends::open(&node, isolation.run_tag(), Side::Peer, args.mode, &stop)?;
         echo(&mut ends, &stop, args.parent_pid)
@@ -188,10 +257,10 @@ fn parent_gone(parent_pid: Option<u32>) -> bool {
     parent_pid.is_some_and(|parent| unsafe { libc::getppid() } as u32 != parent)
 }
 
-fn echo(ends: &mut Ends, stop: &StopSignal, parent_pid: Option<u32>) -> Result<(), String> {
+fn echo(ends: &mut Ends, stop: &StopSignal, parent_pid: Option<u32>) -> Result<(), PingPongError> {
     let mut last_check_ns = monotonic_ns();
     loop {
-        while let Some(sample) = ends.subscriber.receive().map_err(|e| format!("receiving a ping: {e:?}"))? {
+        while let Some(sample) = ends.subscriber.receive().map_err(PingPongError::ipc("receiving a ping"))? {
             let header = *sample.payload();
             drop(sample);
             if header.seq == STOP_SEQ {
@@ -200,7 +269,7 @@ fn echo(ends: &mut Ends, stop: &StopSignal, parent_pid: Option<u32>) -> Result<(
             ends.send(header)?;
         }
         match &mut ends.waiter {
-            Some(waiter) => match waiter.wait_until(monotonic_ns() + NS_PER_S).map_err(|e| format!("wait: {e}"))? {
+            Some(waiter) => match waiter.wait_until(monotonic_ns() + NS_PER_S).map_err(PingPongError::Wait)? {
                 Woken::Stop => return Ok(()),
                 Woken::Deadline if parent_gone(parent_pid) => return Ok(()),
                 Woken::Deadline | Woken::Event(_) => {}
@@ -238,8 +307,8 @@ struct Ends {
     waiter: Option<Waiter>,
 }
 
-fn pubsub(node: &IpcNode, name: &str) -> Result<PubSubService<Header>, String> {
-    let service_name = ServiceName::new(name).map_err(|e| format!("service name `{name}`: {e:?}"))?;
+fn pubsub(node: &IpcNode, name: &str) -> Result<PubSubService<Header>, PingPongError> {
+    let service_name = ServiceName::new(name).map_err(PingPongError::ipc(format!("service name `{name}`")))?;
     node.service_builder(&service_name)
         .publish_subscribe::<Header>()
         .max_publishers(1)
@@ -249,7 +318,7 @@ fn pubsub(node: &IpcNode, name: &str) -> Result<PubSubService<Header>, String> {
         .subscriber_max_buffer_size(BUFFER_SIZE)
         .enable_safe_overflow(true)
         .open_or_create()
-        .map_err(|e| format!("service `{name}`: {e:?}"))
+        .map_err(PingPongError::ipc(format!("service `{name}`")))
 }
 
 fn event_spec(tag: &str, topic: &str) -> EventSpec {
@@ -257,36 +326,36 @@ fn event_spec(tag: &str, topic: &str) -> EventSpec {
 }
 
 impl Ends {
-    fn open(node: &IpcNode, tag: &str, side: Side, mode: PingPongMode, stop: &StopSignal) -> Result<Ends, String> {
+    fn open(node: &IpcNode, tag: &str, side: Side, mode: PingPongMode, stop: &StopSignal) -> Result<Ends, PingPongError> {
         let (out_topic, in_topic) = match side {
             Side::Initiator => ("ping", "pong"),
             Side::Peer => ("pong", "ping"),
         };
         let out_service = pubsub(node, &format!("{tag}/bench/{out_topic}"))?;
         let in_service = pubsub(node, &format!("{tag}/bench/{in_topic}"))?;
-        let publisher = out_service.publisher_builder().create().map_err(|e| format!("publisher: {e:?}"))?;
+        let publisher = out_service.publisher_builder().create().map_err(PingPongError::ipc("publisher"))?;
         let subscriber = in_service
             .subscriber_builder()
             .buffer_size(BUFFER_SIZE)
             .create()
-            .map_err(|e| format!("subscriber: {e:?}"))?;
+            .map_err(PingPongError::ipc("subscriber"))?;
         let (notifier, waiter) = match mode {
             PingPongMode::BusyPoll => (None, None),
             PingPongMode::Event => {
-                let notifier = create_notifier(node, &event_spec(tag, out_topic)).map_err(|e| e.to_string())?;
-                let listener = create_listener(node, &event_spec(tag, in_topic)).map_err(|e| e.to_string())?;
-                let mut waiter = Waiter::new(stop).map_err(|e| format!("waiter: {e}"))?;
-                waiter.attach(listener).map_err(|e| format!("waiter: {e}"))?;
+                let notifier = create_notifier(node, &event_spec(tag, out_topic))?;
+                let listener = create_listener(node, &event_spec(tag, in_topic))?;
+                let mut waiter = Waiter::new(stop).map_err(PingPongError::Waiter)?;
+                waiter.attach(listener).map_err(PingPongError::Waiter)?;
                 (Some(notifier), Some(waiter))
             }
         };
         Ok(Ends { publisher, subscriber, notifier, waiter })
     }
 
-    fn send(&self, header: Header) -> Result<(), String> {
-        self.publisher.send_copy(header).map_err(|e| format!("sending: {e:?}"))?;
+    fn send(&self, header: Header) -> Result<(), PingPongError> {
+        self.publisher.send_copy(header).map_err(PingPongError::ipc("sending"))?;
         if let Some(notifier) = &self.notifier {
-            notifier.notify().map_err(|e| format!("notifying: {e:?}"))?;
+            notifier.notify().map_err(PingPongError::ipc("notifying"))?;
         }
         Ok(())
     }
@@ -309,17 +378,17 @@ struct Initiator<'a> {
 
 impl Initiator<'_> {
     /// Sends ping `seq` for grid tick `tick_ns`; returns its send stamp t0.
-    fn ping(&self, seq: u64, tick_ns: u64) -> Result<u64, String> {
+    fn ping(&self, seq: u64, tick_ns: u64) -> Result<u64, PingPongError> {
         let sent_ns = monotonic_ns();
         self.ends.send(Header { run_id: self.run_id, seq, cycle_start_ns: tick_ns, sent_ns })?;
         Ok(sent_ns)
     }
 
     /// Waits until the pong of `seq` is in hand or `deadline_ns` passes. Pongs of earlier pings are discarded.
-    fn await_pong(&mut self, seq: u64, deadline_ns: u64) -> Result<Awaited, String> {
+    fn await_pong(&mut self, seq: u64, deadline_ns: u64) -> Result<Awaited, PingPongError> {
         let mut deadline_passed = false;
         loop {
-            while let Some(sample) = self.ends.subscriber.receive().map_err(|e| format!("receiving a pong: {e:?}"))? {
+            while let Some(sample) = self.ends.subscriber.receive().map_err(PingPongError::ipc("receiving a pong"))? {
                 let received_ns = monotonic_ns();
                 let header = *sample.payload();
                 drop(sample);
@@ -332,7 +401,7 @@ impl Initiator<'_> {
                 return Ok(Awaited::Timeout);
             }
             match &mut self.ends.waiter {
-                Some(waiter) => match waiter.wait_until(deadline_ns).map_err(|e| format!("wait: {e}"))? {
+                Some(waiter) => match waiter.wait_until(deadline_ns).map_err(PingPongError::Wait)? {
                     Woken::Stop => return Ok(Awaited::Stop),
                     // One more look: the pong may have come with the deadline.
                     Woken::Deadline => deadline_passed = true,
@@ -350,21 +419,21 @@ impl Initiator<'_> {
     }
 
     /// Pings until the peer answers (its ports may not be connected yet); returns the next seq.
-    fn handshake(&mut self, peer: &mut Child) -> Result<u64, String> {
+    fn handshake(&mut self, peer: &mut Child) -> Result<u64, PingPongError> {
         let give_up_ns = monotonic_ns() + HANDSHAKE_TIMEOUT_NS;
         let mut seq = 0;
         loop {
             let sent_ns = self.ping(seq, 0)?;
             match self.await_pong(seq, sent_ns + HANDSHAKE_RETRY_NS)? {
                 Awaited::Pong(_) => return Ok(seq + 1),
-                Awaited::Stop => return Err("stopped".into()),
+                Awaited::Stop => return Err(PingPongError::Stopped),
                 Awaited::Timeout => {}
             }
             if let Ok(Some(status)) = peer.try_wait() {
-                return Err(format!("the peer exited during start-up ({status})"));
+                return Err(PingPongError::PeerExited(status));
             }
             if monotonic_ns() > give_up_ns {
-                return Err("the peer did not answer within 10 s".into());
+                return Err(PingPongError::PeerSilent);
             }
             seq += 1;
         }
@@ -377,7 +446,7 @@ impl Initiator<'_> {
         spec: &PingPongSpec,
         first_seq: u64,
         on_sample: &mut dyn FnMut(u64, u64),
-    ) -> Result<(u64, u64, u64), String> {
+    ) -> Result<(u64, u64, u64), PingPongError> {
         let paced = spec.mode == PingPongMode::Event;
         let period_ns = spec.period_ns.max(1);
         let (mut round_trips, mut lost, mut consecutive_lost) = (0u64, 0u64, 0u64);
@@ -418,10 +487,10 @@ impl Initiator<'_> {
                         lost += 1;
                     }
                     if consecutive_lost >= MAX_CONSECUTIVE_LOST {
-                        return Err(format!("{consecutive_lost} pongs in a row did not come back within 1 s"));
+                        return Err(PingPongError::PongsLost { lost: consecutive_lost });
                     }
                 }
-                Awaited::Stop => return Err("stopped".into()),
+                Awaited::Stop => return Err(PingPongError::Stopped),
             }
             seq += 1;
             index += 1;
@@ -436,7 +505,7 @@ impl Initiator<'_> {
     }
 }
 
-fn spawn_peer(launcher: &PeerLauncher, isolation: &Isolation, spec: &PingPongSpec) -> Result<Child, String> {
+fn spawn_peer(launcher: &PeerLauncher, isolation: &Isolation, spec: &PingPongSpec) -> Result<Child, PingPongError> {
     let mut args = vec![
         "--run-tag".to_string(),
         isolation.run_tag().to_string(),
@@ -462,7 +531,7 @@ fn spawn_peer(launcher: &PeerLauncher, isolation: &Isolation, spec: &PingPongSpe
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
-        .map_err(|e| format!("starting the ping-pong peer {}: {e}", launcher.program.display()))
+        .map_err(|source| PingPongError::SpawnPeer { program: launcher.program.clone(), source })
 }
 
 /// Waits for the peer to exit (SIGKILL after the grace period); returns its exit and its stderr.
@@ -500,19 +569,19 @@ pub fn run_pingpong(
     launcher: &PeerLauncher,
     stop: &StopSignal,
     on_sample: &mut (dyn FnMut(u64, u64) + Send),
-) -> Result<PingPongRun, String> {
+) -> Result<PingPongRun, PingPongError> {
     if spec.mode == PingPongMode::BusyPoll
         && (spec.initiator.fifo_priority.is_some() || spec.peer.fifo_priority.is_some())
     {
-        return Err("a busy-poll ping-pong must not run at SCHED_FIFO (RT throttling)".into());
+        return Err(PingPongError::BusyPollAtFifo);
     }
     std::thread::scope(|scope| {
         std::thread::Builder::new()
             .name(format!("pingpong-{}", spec.mode.name()))
             .spawn_scoped(scope, || initiate(spec, launcher, stop, on_sample))
-            .map_err(|e| format!("starting the ping-pong thread: {e}"))?
+            .map_err(PingPongError::Thread)?
             .join()
-            .map_err(|_| "the ping-pong thread panicked".to_string())?
+            .map_err(|_| PingPongError::ThreadPanicked)?
     })
 }
 
@@ -521,15 +590,15 @@ fn initiate(
     launcher: &PeerLauncher,
     stop: &StopSignal,
     on_sample: &mut (dyn FnMut(u64, u64) + Send),
-) -> Result<PingPongRun, String> {
+) -> Result<PingPongRun, PingPongError> {
     set_ipc_log_level(LogLevel::Warn);
-    let isolation = Isolation::unique("bp").map_err(|e| format!("isolation: {e}"))?;
+    let isolation = Isolation::unique("bp").map_err(PingPongError::Isolation)?;
     let root = PathBuf::from(format!("/tmp/iox2-{}", isolation.run_tag()));
-    let isolation = isolation.with_root_path(&root).map_err(|e| format!("isolation: {e}"))?;
+    let isolation = isolation.with_root_path(&root).map_err(PingPongError::Isolation)?;
     let config = isolation.config();
     let run_id = (monotonic_ns() ^ (u64::from(std::process::id()) << 40)).max(1);
-    let outcome = (|| -> Result<PingPongRun, String> {
-        let node = create_node(&config, "bench-initiator").map_err(|e| format!("iceoryx2 node: {e}"))?;
+    let outcome = (|| -> Result<PingPongRun, PingPongError> {
+        let node = create_node(&config, "bench-initiator")?;
         // Every service exists before the peer opens it.
         let ends = Ends::open(&node, isolation.run_tag(), Side::Initiator, spec.mode, stop)?;
         let mut peer = spawn_peer(launcher, &isolation, spec)?;
@@ -543,8 +612,12 @@ fn initiate(
         let stale = initiator.stale;
         drop(initiator);
         drop(node);
-        let (round_trips, lost, measured_ns) = measured
-            .map_err(|e| format!("{} ping-pong: {e} (peer: {peer_exit}) {}", spec.mode.name(), peer_stderr.trim()))?;
+        let (round_trips, lost, measured_ns) = measured.map_err(|source| PingPongError::Measure {
+            mode: spec.mode.name(),
+            peer_exit: peer_exit.clone(),
+            peer_stderr: peer_stderr.trim().to_owned(),
+            source: Box::new(source),
+        })?;
         Ok(PingPongRun {
             mode: spec.mode,
             round_trips,
@@ -655,6 +728,6 @@ mod tests {
             warmup: 0,
         };
         let error = run_pingpong(&spec, &test_launcher(), &stop, &mut |_, _| {}).expect_err("refused");
-        assert!(error.contains("SCHED_FIFO"), "{error}");
+        assert!(error.to_string().contains("SCHED_FIFO"), "{error}");
     }
 }

@@ -6,7 +6,8 @@ use serde_json::json;
 use stack_rt::RtReport;
 
 use super::machine::{load_average_text, Contention, Machine};
-use super::pingpong::{PingPongRun, PingPongSpec};
+use super::pingpong::{PingPongError, PingPongRun, PingPongSpec};
+use stack_supervisor::report::WriteError;
 use super::{
     cyclictest, targets, variants, CyclictestOutcome, Measured, Plan, BUSY_POLL_ROUND_TRIP, EVENT_ROUND_TRIP,
     FLOOR_CYCLICTEST, FLOOR_PRE_WAKE, FLOOR_THREAD, HOPS,
@@ -130,7 +131,7 @@ fn rt_json(report: &RtReport) -> serde_json::Value {
 }
 
 /// Prints the report and writes bench.json and the plots.
-pub(super) fn report(ctx: &Context<'_>, m: &Measured, notes: &mut Vec<String>) -> Result<(), String> {
+pub(super) fn report(ctx: &Context<'_>, m: &Measured, notes: &mut Vec<String>) -> Result<(), WriteError> {
     let plan = ctx.plan;
     let rows = rows(m);
     let percentiles = |key: &str| -> Percentiles {
@@ -229,7 +230,7 @@ pub(super) fn report(ctx: &Context<'_>, m: &Measured, notes: &mut Vec<String>) -
 
     let summary = bench_json(ctx, m, &rows, &all_targets, notes);
     stack_supervisor::report::write_json(&plan.out_dir.join("bench.json"), &summary)
-        .map_err(|e| format!("writing bench.json: {e}"))?;
+        .map_err(WriteError::file("bench.json"))?;
     let mut written: Vec<String> = ["bench.json", "bench.hlog", "stack/"].map(String::from).to_vec();
     written.extend(write_plots(plan, m, &rows));
     if m.variants.is_some() {
@@ -239,7 +240,7 @@ pub(super) fn report(ctx: &Context<'_>, m: &Measured, notes: &mut Vec<String>) -
     Ok(())
 }
 
-fn pingpong_json(spec: &PingPongSpec, run: &Result<PingPongRun, String>) -> serde_json::Value {
+fn pingpong_json(spec: &PingPongSpec, run: &Result<PingPongRun, PingPongError>) -> serde_json::Value {
     match run {
         Ok(run) => json!({
             "mode": run.mode.name(),
@@ -254,7 +255,7 @@ fn pingpong_json(spec: &PingPongSpec, run: &Result<PingPongRun, String>) -> serd
             "peer_exit": run.peer_exit,
             "peer_warnings": run.peer_stderr.lines().collect::<Vec<_>>(),
         }),
-        Err(e) => json!({ "mode": spec.mode.name(), "error": e }),
+        Err(e) => json!({ "mode": spec.mode.name(), "error": e.to_string() }),
     }
 }
 
@@ -264,7 +265,7 @@ fn cyclictest_json(outcome: &CyclictestOutcome) -> serde_json::Value {
             json!({ "installed": false, "note": "not installed (Debian: apt-get install rt-tests)" })
         }
         CyclictestOutcome::Failed { version, command, error } => {
-            json!({ "installed": true, "version": version, "command": command, "error": error })
+            json!({ "installed": true, "version": version, "command": command, "error": error.to_string() })
         }
         CyclictestOutcome::Ran { version, run } => json!({
             "installed": true,
@@ -323,7 +324,7 @@ fn bench_json(
             "child_exits": run.child_exits,
             "wall_time_s": run.wall_time_s,
         }),
-        Err(e) => json!({ "error": e }),
+        Err(e) => json!({ "error": e.to_string() }),
     };
     let floor = &m.floor;
     json!({

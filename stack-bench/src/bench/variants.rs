@@ -12,7 +12,7 @@ use stack_rt::{StopSignal, NS_PER_MS};
 
 use super::floor::{self, FloorSpec};
 use super::machine::Contention;
-use super::{IntervalLog, Meter};
+use super::{BenchError, IntervalLog, Meter};
 use stack_supervisor::latency::{self, HistogramSource, Percentiles};
 
 /// Where the four processes run in a pinned variant.
@@ -26,7 +26,7 @@ pub enum CoreLayout {
 
 impl CoreLayout {
     /// The scenario with this layout in its [stack] section.
-    pub fn apply(self, scenario: &Scenario) -> Result<Scenario, String> {
+    pub fn apply(self, scenario: &Scenario) -> Result<Scenario, BenchError> {
         let mut file = scenario.file.clone();
         let s = &mut file.stack;
         match self {
@@ -38,7 +38,7 @@ impl CoreLayout {
                 (s.cpu_observer, s.cpu_controller) = (observer_controller, observer_controller);
             }
         }
-        Scenario::validate(file).map_err(|e| format!("variant scenario: {e}"))
+        Scenario::validate(file).map_err(BenchError::Variant)
     }
 
     pub fn describe(self) -> String {
@@ -255,10 +255,10 @@ pub struct VariantContext<'a> {
 
 /// Runs every floor variant, then every stack variant, one after another. Writes `variants/floor.hlog` and
 /// each stack variant's `variants/<slug>/latency.hlog`. A variant that fails is reported in its row.
-pub fn run_variants(ctx: &VariantContext<'_>, notes: &mut Vec<String>) -> Result<Vec<VariantRow>, String> {
+pub fn run_variants(ctx: &VariantContext<'_>, notes: &mut Vec<String>) -> Result<Vec<VariantRow>, BenchError> {
     let stack = &ctx.scenario.file.stack;
     let dir = ctx.out_dir.join("variants");
-    std::fs::create_dir_all(&dir).map_err(|e| format!("creating {}: {e}", dir.display()))?;
+    std::fs::create_dir_all(&dir).map_err(|source| BenchError::CreateDir { path: dir.clone(), source })?;
     let floors = floor_variants(stack.plant_pre_wake_us * stack_rt::NS_PER_US, stack.keep_core_awake);
     let (stacks, stack_notes) = stack_variants(stack, ctx.usable_cores);
     notes.extend(stack_notes);
@@ -269,7 +269,7 @@ pub fn run_variants(ctx: &VariantContext<'_>, notes: &mut Vec<String>) -> Result
     let mut log = IntervalLog::create(&dir.join("floor.hlog"), &tags)?;
     for (index, variant) in floors.iter().enumerate() {
         if ctx.stop.is_stop_requested() {
-            return Err("stopped".into());
+            return Err(BenchError::Stopped);
         }
         let core = variant.pinned.then_some(stack.cpu_plant);
         eprintln!("bench: variant {}/{total}: floor, {} ({} s)", index + 1, variant.name, ctx.duration_ns as f64 / 1e9);
@@ -296,7 +296,7 @@ pub fn run_variants(ctx: &VariantContext<'_>, notes: &mut Vec<String>) -> Result
         row.contention = meter.stop();
         match result {
             Ok(run) => {
-                let id = log.set.id(&variant.tag).ok_or("floor variant histogram missing")?;
+                let id = log.set.id(&variant.tag).ok_or_else(|| BenchError::MissingHistogram(variant.tag.clone()))?;
                 log.close_at(started_ns);
                 for &(at_ns, lateness_ns) in &run.samples {
                     log.record(id, at_ns, lateness_ns);
@@ -309,7 +309,7 @@ pub fn run_variants(ctx: &VariantContext<'_>, notes: &mut Vec<String>) -> Result
                 row.warnings.extend(run.rt.denials().map(|d| d.to_string()));
                 row.warnings.extend(run.dma_latency_error);
             }
-            Err(e) => row.error = Some(e),
+            Err(e) => row.error = Some(e.to_string()),
         }
         rows.push(row);
         super::settle();
@@ -318,7 +318,7 @@ pub fn run_variants(ctx: &VariantContext<'_>, notes: &mut Vec<String>) -> Result
 
     for (index, variant) in stacks.iter().enumerate() {
         if ctx.stop.is_stop_requested() {
-            return Err("stopped".into());
+            return Err(BenchError::Stopped);
         }
         eprintln!(
             "bench: variant {}/{total}: stack, {} ({} s)",
@@ -367,7 +367,7 @@ pub fn run_variants(ctx: &VariantContext<'_>, notes: &mut Vec<String>) -> Result
                 row.warnings.extend(run.rt_warnings.iter().cloned());
                 row.warnings.extend(run.child_exits.iter().cloned());
             }
-            Err(e) => row.error = Some(e),
+            Err(e) => row.error = Some(e.to_string()),
         }
         rows.push(row);
         super::settle();

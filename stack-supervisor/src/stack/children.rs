@@ -20,7 +20,13 @@ use super::inject::{FaultAction, Injection};
 /// The three children, indexed 0..3 in this order everywhere.
 pub const CHILDREN: [ProcessKind; 3] = [ProcessKind::Plant, ProcessKind::Observer, ProcessKind::Controller];
 
-pub fn child_index(kind: ProcessKind) -> usize {
+/// The plant's, the observer's and the controller's index in the per-child arrays.
+pub const PLANT_IDX: usize = child_index(ProcessKind::Plant);
+pub const OBSERVER_IDX: usize = child_index(ProcessKind::Observer);
+pub const CONTROLLER_IDX: usize = child_index(ProcessKind::Controller);
+
+/// Where `kind` is in [`CHILDREN`] and in every per-child array (the supervisor has no slot: 0).
+pub const fn child_index(kind: ProcessKind) -> usize {
     match kind {
         ProcessKind::Plant => 0,
         ProcessKind::Observer => 1,
@@ -36,6 +42,34 @@ fn binary_name(kind: ProcessKind) -> &'static str {
         ProcessKind::Controller => "controller-proc",
         ProcessKind::Supervisor => "supervisor",
     }
+}
+
+/// Why a child could not be spawned.
+#[derive(Debug, thiserror::Error)]
+pub enum SpawnError {
+    #[error("{binary} not found in {} (build the workspace first: cargo build --release --workspace)", dir.display())]
+    NotFound { binary: &'static str, dir: PathBuf },
+    #[error("opening the log of {kind}: {source}")]
+    OpenLog {
+        kind: &'static str,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("spawning {}: {source}", path.display())]
+    Spawn {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// Why the folder of the children's binaries could not be found.
+#[derive(Debug, thiserror::Error)]
+pub enum BinDirError {
+    #[error("locating the supervisor's executable: {0}")]
+    CurrentExe(#[source] std::io::Error),
+    #[error("the supervisor's executable has no folder")]
+    NoParent,
 }
 
 /// An instance that dies sooner than this after its start counts towards the crash-loop backoff.
@@ -95,20 +129,16 @@ pub struct LaunchPlan {
 
 impl LaunchPlan {
     /// Spawns `kind`; `resume` hands it its checkpoint; `extra` are process-specific arguments.
-    pub fn spawn(&self, kind: ProcessKind, resume: bool, extra: &[String]) -> Result<Child, String> {
+    pub fn spawn(&self, kind: ProcessKind, resume: bool, extra: &[String]) -> Result<Child, SpawnError> {
         let path = self.bin_dir.join(binary_name(kind));
         if !path.exists() {
-            return Err(format!(
-                "{} not found in {} (build the workspace first: cargo build --release --workspace)",
-                binary_name(kind),
-                self.bin_dir.display()
-            ));
+            return Err(SpawnError::NotFound { binary: binary_name(kind), dir: self.bin_dir.clone() });
         }
         let log = OpenOptions::new()
             .create(true)
             .append(true)
             .open(self.log_dir.join(format!("{}.log", kind.as_str())))
-            .map_err(|e| format!("opening the log of {}: {e}", kind.as_str()))?;
+            .map_err(|source| SpawnError::OpenLog { kind: kind.as_str(), source })?;
         let mut command = Command::new(&path);
         command.args(&self.common_args).args(extra).arg("--parent-pid").arg(std::process::id().to_string());
         if let Some(core) = self.cores[child_index(kind)] {
@@ -135,7 +165,7 @@ impl LaunchPlan {
                 Ok(())
             });
         }
-        command.spawn().map_err(|e| format!("spawning {}: {e}", path.display()))
+        command.spawn().map_err(|source| SpawnError::Spawn { path, source })
     }
 }
 
@@ -317,7 +347,7 @@ pub fn stop_all(children: &mut Children, grace: Duration) -> Vec<String> {
 }
 
 /// The folder of the running executable (where the children's binaries are built beside it).
-pub fn default_bin_dir() -> Result<PathBuf, String> {
-    let exe = std::env::current_exe().map_err(|e| format!("locating the supervisor's executable: {e}"))?;
-    exe.parent().map(Path::to_path_buf).ok_or_else(|| "the supervisor's executable has no folder".into())
+pub fn default_bin_dir() -> Result<PathBuf, BinDirError> {
+    let exe = std::env::current_exe().map_err(BinDirError::CurrentExe)?;
+    exe.parent().map(Path::to_path_buf).ok_or(BinDirError::NoParent)
 }

@@ -5,6 +5,7 @@ use std::sync::atomic::Ordering;
 use control_core::metrics::{CycleRecord, FLAG_DEGRADED};
 use control_core::safety::CommandSource;
 use ipc_types::ProcessKind;
+use stack_rt::NS_PER_MS;
 
 use super::children::Shared;
 use super::inject::{FaultAction, Injection};
@@ -45,9 +46,9 @@ pub(super) fn fault_episodes(
             let healthy =
                 |i: usize| records[i].source == CommandSource::Controller && records[i].flags & FLAG_DEGRADED == 0;
             // Cycles that began before the injection cannot show its effect (a stall may hit mid-cycle).
-            let first = (start..stop).find(|&i| affected(i) && timings[i].tick_ns + 1_000_000 >= injected_ns);
+            let first = (start..stop).find(|&i| affected(i) && timings[i].tick_ns + NS_PER_MS >= injected_ns);
             let first_hold =
-                (start..stop).find(|&i| records[i].source.is_hold() && timings[i].tick_ns + 1_000_000 >= injected_ns);
+                (start..stop).find(|&i| records[i].source.is_hold() && timings[i].tick_ns + NS_PER_MS >= injected_ns);
             let respawn_ns = shared.injection_respawn_ns[idx].load(Ordering::Acquire);
             let resume = match (injection.action, injection.target) {
                 // A resumed plant: the first cycle it ticks after its restart with the controller in charge.

@@ -16,15 +16,17 @@ use ipc_types::{
 };
 use nalgebra::Vector3;
 use stack_rt::child::{self, Mode};
-use stack_rt::{monotonic_ns, Inlet, Woken, NS_PER_MS, NS_PER_US};
+use control_core::kinematics::IkSolveError;
+use iceoryx2::port::ReceiveError;
+use stack_rt::{monotonic_ns, Inlet, PublishError, WaiterError, Woken, NS_PER_MS, NS_PER_US};
 
-use super::children::Shared;
+use super::children::{Shared, CONTROLLER_IDX, PLANT_IDX};
 use super::episodes::fault_episodes;
 use super::inject::{FaultAction, MAX_INJECTIONS};
 use super::misses::{self, CycleWindows, MissCounts};
 use super::ports::{tend_restarts, CheckpointStore, Ports};
 use super::record::{CycleTiming, Pending, StackCounters, StackRun};
-use super::recorder::{record_cycles, RECORDER_RING};
+use super::recorder::{record_cycles, RecorderError, RECORDER_RING};
 use super::StackOptions;
 use crate::latency;
 
@@ -63,14 +65,14 @@ fn complete_cycle(
 /// late, counted, and the newest of them is returned (its stamps complete its cycle's record).
 fn drain_commands(
     inlet: &mut Inlet<ControlCommand>,
-    ring: &mut [Option<(ControlCommand, u64)>; 8],
+    ring: &mut [Option<(ControlCommand, u64)>; SEQ_SLOTS],
     current_seq: u64,
     counters: &mut StackCounters,
-) -> Result<Option<(ControlCommand, u64)>, String> {
+) -> Result<Option<(ControlCommand, u64)>, GateLoopError> {
     let mut late = None;
-    while let Some(r) = inlet.receive().map_err(|e| format!("command topic: {e}"))? {
+    while let Some(r) = inlet.receive().map_err(GateLoopError::receive("command topic"))? {
         if r.value.header.seq >= current_seq {
-            ring[(r.value.header.seq % 8) as usize] = Some((r.value, r.recv_ns));
+            ring[slot(r.value.header.seq)] = Some((r.value, r.recv_ns));
         } else {
             counters.late_commands += 1;
             late = Some((r.value, r.recv_ns));
@@ -100,6 +102,62 @@ fn nan3() -> Vector3<f64> {
     Vector3::repeat(f64::NAN)
 }
 
+/// Slots of the gate loop's rings of estimates and commands by seq (a sample is at `seq % SEQ_SLOTS`): a few
+/// cycles ahead of the gate or behind it.
+const SEQ_SLOTS: usize = 8;
+
+/// The ring slot of cycle `seq`.
+fn slot(seq: u64) -> usize {
+    (seq % SEQ_SLOTS as u64) as usize
+}
+
+/// Why the gate loop stopped before the run's end.
+#[derive(Debug, thiserror::Error)]
+pub enum GateLoopError {
+    #[error("initial state: {0}")]
+    InitialState(#[source] IkSolveError),
+    #[error("reference at {time} s: {source}")]
+    Reference {
+        time: f64,
+        #[source]
+        source: IkSolveError,
+    },
+    #[error("starting the recorder thread: {0}")]
+    RecorderThread(#[source] std::io::Error),
+    #[error("the recorder thread panicked")]
+    RecorderPanicked,
+    #[error(transparent)]
+    Recorder(#[from] RecorderError),
+    #[error("{topic}: {source}")]
+    Receive {
+        topic: &'static str,
+        #[source]
+        source: ReceiveError,
+    },
+    #[error("warm-up actuator: {0}")]
+    WarmupActuator(#[source] PublishError),
+    #[error("publishing actuator {seq}: {source}")]
+    Actuator {
+        seq: u64,
+        #[source]
+        source: PublishError,
+    },
+    #[error("wait: {0}")]
+    Wait(#[from] WaiterError),
+    #[error("a child died more often than policy.max_restarts allows; the run ends with the arm held")]
+    GaveUp,
+    #[error("a child died in lockstep mode (no restarts there); see the logs folder")]
+    DiedInLockstep,
+    #[error("no plant state for {ms} ms")]
+    NoPlantState { ms: u64 },
+}
+
+impl GateLoopError {
+    fn receive(topic: &'static str) -> impl Fn(ReceiveError) -> Self {
+        move |source| Self::Receive { topic, source }
+    }
+}
+
 /// The per-cycle loop. Every allocation happens before it (records and timings are preallocated).
 pub(super) fn gate_loop(
     options: &StackOptions,
@@ -108,14 +166,14 @@ pub(super) fn gate_loop(
     shared: &Shared,
     run_id: u64,
     helper_core: Option<usize>,
-) -> Result<StackRun, String> {
+) -> Result<StackRun, GateLoopError> {
     let scenario = &options.scenario;
     let realtime = options.mode == Mode::Realtime;
     let cycles = scenario.cycles as usize;
     let dt = scenario.dt;
     let gate_budget_ns = scenario.file.stack.gate_budget_us * NS_PER_US;
     let trajectory = laws::trajectory();
-    let initial = laws::initial_state(scenario).map_err(|e| format!("initial state: {e}"))?;
+    let initial = laws::initial_state(scenario).map_err(GateLoopError::InitialState)?;
     let mut gate = Gate::new(laws::hold_law(scenario), scenario.torque_limit, scenario.policy);
     let mut shadow = AnyObserver::new(scenario, scenario.observer.other(), &initial);
     let mut shadow_previous: Option<(u64, JointState<3>)> = None;
@@ -128,16 +186,16 @@ pub(super) fn gate_loop(
         std::thread::Builder::new()
             .name("recorder".into())
             .spawn(move || record_cycles(from_gate, capacity, &hlog_path, helper_core))
-            .map_err(|e| format!("starting the recorder thread: {e}"))?
+            .map_err(GateLoopError::RecorderThread)?
     };
     let mut ring_overflow = 0u64;
     let mut counters = StackCounters::default();
     let mut pending: Option<Pending> = None;
     let mut fault_sent = [false; MAX_INJECTIONS];
-    let mut estimates: [Option<(Estimate, u64)>; 8] = [None; 8];
+    let mut estimates: [Option<(Estimate, u64)>; SEQ_SLOTS] = [None; SEQ_SLOTS];
     // Commands by seq: one can come before the gate reaches its cycle (the gate runs last, and after a slow
     // cycle it is one state behind the controller).
-    let mut commands: [Option<(ControlCommand, u64)>; 8] = [None; 8];
+    let mut commands: [Option<(ControlCommand, u64)>; SEQ_SLOTS] = [None; SEQ_SLOTS];
     let mut expected_seq = 0u64;
     let mut last_state_ns = monotonic_ns();
     let silence_limit_ns = if realtime { 3_000 * NS_PER_MS } else { 30_000 * NS_PER_MS };
@@ -148,7 +206,7 @@ pub(super) fn gate_loop(
     while !finished {
         // 1. The next plant state (the only unbounded wait; it still wakes every few ms to tend restarts).
         let received = loop {
-            if let Some(r) = ports.state.receive().map_err(|e| format!("state topic: {e}"))? {
+            if let Some(r) = ports.state.receive().map_err(GateLoopError::receive("state topic"))? {
                 break Some(r);
             }
             // Each cycle does this after its publish; here for as long as no state comes.
@@ -161,32 +219,32 @@ pub(super) fn gate_loop(
                 let _ = trajectory.joint_reference(0.0);
                 let _ = warm.decide(&initial, &Vector3::zeros(), Candidate::Arrived(Vector3::zeros()), false);
                 drain_commands(&mut ports.command, &mut commands, expected_seq, &mut counters)?;
-                while let Some(r) = ports.estimate.receive().map_err(|e| format!("estimate topic: {e}"))? {
-                    estimates[(r.value.header.seq % 8) as usize] = Some((r.value, r.recv_ns));
+                while let Some(r) = ports.estimate.receive().map_err(GateLoopError::receive("estimate topic"))? {
+                    estimates[slot(r.value.header.seq)] = Some((r.value, r.recv_ns));
                 }
                 let template = ActuatorCommand {
                     header: Header::warmup(),
                     torque: [0.0; 3],
                     source: ipc_types::CommandSource::HoldStartup.code(),
                 };
-                ports.actuator.publish_warmup(&template).map_err(|e| format!("warm-up actuator: {e}"))?;
+                ports.actuator.publish_warmup(&template).map_err(GateLoopError::WarmupActuator)?;
             }
             if shared.gave_up.load(Ordering::Acquire) {
                 return Err(if realtime {
-                    "a child died more often than policy.max_restarts allows; the run ends with the arm held".into()
+                    GateLoopError::GaveUp
                 } else {
-                    "a child died in lockstep mode (no restarts there); see the logs folder".into()
+                    GateLoopError::DiedInLockstep
                 });
             }
             let now = monotonic_ns();
-            if now.saturating_sub(last_state_ns) > silence_limit_ns && !shared.dead[0].load(Ordering::Acquire) {
-                return Err(format!("no plant state for {} ms", silence_limit_ns / NS_PER_MS));
+            if now.saturating_sub(last_state_ns) > silence_limit_ns && !shared.dead[PLANT_IDX].load(Ordering::Acquire) {
+                return Err(GateLoopError::NoPlantState { ms: silence_limit_ns / NS_PER_MS });
             }
             // A coarse deadline, moved only when less than 1 ms away: moving the timer every cycle costs time.
             if state_wait_deadline < now + NS_PER_MS {
                 state_wait_deadline = now + 5 * NS_PER_MS;
             }
-            match ports.waiter.wait_until(state_wait_deadline).map_err(|e| format!("wait: {e:?}"))? {
+            match ports.waiter.wait_until(state_wait_deadline)? {
                 Woken::Stop => break None,
                 Woken::Event(_) | Woken::Deadline => {}
             }
@@ -217,7 +275,7 @@ pub(super) fn gate_loop(
         // The reference of cycle k was computed after cycle k-1's publish (it depends on k alone).
         let reference = match next_reference.take() {
             Some((reference_seq, reference)) if reference_seq == seq => reference,
-            _ => trajectory.joint_reference(time).map_err(|e| format!("reference at {time} s: {e}"))?,
+            _ => trajectory.joint_reference(time).map_err(|source| GateLoopError::Reference { time, source })?,
         };
 
         // 2. The gate: u_k if it arrives by the deadline, is finite and within limits; hold otherwise.
@@ -227,7 +285,7 @@ pub(super) fn gate_loop(
         let mut late = None;
         loop {
             late = drain_commands(&mut ports.command, &mut commands, seq, &mut counters)?.or(late);
-            command = commands[(seq % 8) as usize].take().filter(|(c, _)| c.header.seq == seq);
+            command = commands[slot(seq)].take().filter(|(c, _)| c.header.seq == seq);
             if command.is_some() {
                 break;
             }
@@ -236,11 +294,11 @@ pub(super) fn gate_loop(
             } else {
                 // Lockstep waits for u_k, but still notices a dead child or a stop.
                 if shared.gave_up.load(Ordering::Acquire) {
-                    return Err("a child died in lockstep mode (no restarts there); see the logs folder".into());
+                    return Err(GateLoopError::DiedInLockstep);
                 }
                 ports.waiter.wait_until(monotonic_ns() + 5 * NS_PER_MS)
             };
-            match woken.map_err(|e| format!("wait: {e:?}"))? {
+            match woken? {
                 Woken::Stop => {
                     finished = true;
                     break;
@@ -269,7 +327,8 @@ pub(super) fn gate_loop(
             };
             let _ = ports.fault.publish(&command);
         }
-        let controller_dead = shared.dead[2].load(Ordering::Acquire) || shared.stalled[2].load(Ordering::Acquire);
+        let controller_dead =
+            shared.dead[CONTROLLER_IDX].load(Ordering::Acquire) || shared.stalled[CONTROLLER_IDX].load(Ordering::Acquire);
         let candidate = match &command {
             Some((c, _)) => Candidate::Arrived(Vector3::from(c.torque)),
             None => Candidate::Missing,
@@ -285,7 +344,7 @@ pub(super) fn gate_loop(
             source: child::source_to_wire(decision.source).code(),
         };
         let actuator_sent_ns =
-            ports.actuator.publish(&actuator).map_err(|e| format!("publishing actuator {seq}: {e}"))?;
+            ports.actuator.publish(&actuator).map_err(|source| GateLoopError::Actuator { seq, source })?;
 
         // 3. Off the critical part of the cycle: cycle k-1's record, checkpoints, restarts, bookkeeping.
         if let Some(done) = pending.take() {
@@ -297,10 +356,10 @@ pub(super) fn gate_loop(
         store.drain(ports);
         tend_restarts(ports, store, shared);
         next_reference = trajectory.joint_reference(laws::cycle_time(seq + 1, dt)).ok().map(|r| (seq + 1, r));
-        while let Some(r) = ports.estimate.receive().map_err(|e| format!("estimate topic: {e}"))? {
-            estimates[(r.value.header.seq % 8) as usize] = Some((r.value, r.recv_ns));
+        while let Some(r) = ports.estimate.receive().map_err(GateLoopError::receive("estimate topic"))? {
+            estimates[slot(r.value.header.seq)] = Some((r.value, r.recv_ns));
         }
-        let estimate = estimates[(seq % 8) as usize].filter(|(e, _)| e.header.seq == seq);
+        let estimate = estimates[slot(seq)].filter(|(e, _)| e.header.seq == seq);
         match shadow_previous {
             Some((previous_seq, before)) if previous_seq + 1 == seq => {
                 let _ = shadow.update(&before, &Vector3::from(sample.applied_torque), &state, dt);
@@ -361,7 +420,7 @@ pub(super) fn gate_loop(
         }
     }
     drop(to_recorder);
-    let recorded = recorder.join().map_err(|_| "the recorder thread panicked".to_string())??;
+    let recorded = recorder.join().map_err(|_| GateLoopError::RecorderPanicked)??;
     let (records, timings, latency) = (recorded.records, recorded.timings, recorded.latency);
     let c = recorded.counters;
     counters.hold_cycles = c.hold_cycles;
@@ -440,7 +499,7 @@ mod tests {
             let outlet = Outlet::<ControlCommand>::create(&node, &names.command()).expect("outlet");
             let mut inlet =
                 Inlet::<ControlCommand>::create(&node, &names.command(), SeqGate::new(run_id)).expect("inlet");
-            let mut ring: [Option<(ControlCommand, u64)>; 8] = [None; 8];
+            let mut ring: [Option<(ControlCommand, u64)>; SEQ_SLOTS] = [None; SEQ_SLOTS];
             let mut counters = StackCounters::default();
             for seq in [3, 4, 5, 6] {
                 outlet.publish(&command(run_id, seq)).expect("publish");

@@ -3,20 +3,64 @@
 
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
+use std::path::PathBuf;
+use std::process::ExitStatus;
 use std::time::Duration;
 
 use ipc_types::ProcessKind;
 use stack_rt::child::Mode;
 use stack_rt::{
-    apply_rt, create_node, monotonic_ns, set_ipc_log_level, CoreKeeper, Isolation, LogLevel, RtRequest, StopSignal,
-    NS_PER_MS,
+    apply_rt, create_node, monotonic_ns, set_ipc_log_level, CoreKeeper, Isolation, IsolationCreateError, LogLevel,
+    NodeCreateError, RtRequest, StopSignal, NS_PER_MS, NS_PER_S,
 };
 
-use super::children::{self, child_index, Children, LaunchPlan, Shared, CHILDREN};
-use super::gate_loop::gate_loop;
-use super::ports::{CheckpointStore, Ports};
+use super::children::{self, child_index, Children, LaunchPlan, Shared, SpawnError, CHILDREN, PLANT_IDX};
+use super::gate_loop::{gate_loop, GateLoopError};
+use super::ports::{CheckpointStore, Ports, PortsError};
 use super::record::StackRun;
 use super::StackOptions;
+
+/// Why a stack run could not be set up, launched, or run to its end.
+#[derive(Debug, thiserror::Error)]
+pub enum StackError {
+    #[error("isolation: {0}")]
+    Isolation(#[from] IsolationCreateError),
+    #[error("{}: {source}", path.display())]
+    OutDir {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("writing scenario.toml: {0}")]
+    WriteScenario(#[source] std::io::Error),
+    #[error("creating {}: {source}", path.display())]
+    CreateLogDir {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("iceoryx2 node: {0}")]
+    Node(#[from] NodeCreateError),
+    #[error(transparent)]
+    Ports(#[from] PortsError),
+    #[error(transparent)]
+    Spawn(#[from] SpawnError),
+    #[error("{} exited during start-up ({status}); see {}", kind.as_str(), log.display())]
+    ExitedDuringStartup { kind: ProcessKind, status: ExitStatus, log: PathBuf },
+    #[error("stopped during start-up")]
+    StoppedDuringStartup,
+    #[error("{:?} not ready within {READY_TIMEOUT_S} s", which.iter().map(|k| k.as_str()).collect::<Vec<_>>())]
+    NotReady { which: Vec<ProcessKind> },
+    #[error("starting the monitor thread: {0}")]
+    MonitorThread(#[source] std::io::Error),
+    #[error("the monitor thread panicked")]
+    MonitorPanicked,
+    #[error(transparent)]
+    GateLoop(#[from] GateLoopError),
+}
+
+/// How long a child may take from its spawn to its ready announcement.
+const READY_TIMEOUT_S: u64 = 10;
 
 /// Opens /dev/cpu_dma_latency and writes 0 (the PM QoS request lasts while the file stays open).
 fn hold_zero_dma_latency() -> std::io::Result<std::fs::File> {
@@ -33,22 +77,22 @@ fn new_run_id() -> u64 {
 }
 
 /// Runs the stack as `options` says.
-pub fn run_stack(options: &StackOptions, stop: &StopSignal) -> Result<StackRun, String> {
+pub fn run_stack(options: &StackOptions, stop: &StopSignal) -> Result<StackRun, StackError> {
     let scenario = &options.scenario;
     let started = std::time::Instant::now();
     let run_id = new_run_id();
-    let isolation = Isolation::unique("ax").map_err(|e| format!("isolation: {e}"))?;
+    let isolation = Isolation::unique("ax")?;
     let root = std::path::PathBuf::from(format!("/tmp/iox2-{}", isolation.run_tag()));
-    let isolation = isolation.with_root_path(&root).map_err(|e| format!("isolation: {e}"))?;
+    let isolation = isolation.with_root_path(&root)?;
     let config = isolation.config();
     let names = isolation.service_names();
-    let out_dir = std::fs::canonicalize(&options.out_dir).map_err(|e| format!("{}: {e}", options.out_dir.display()))?;
+    let out_dir = std::fs::canonicalize(&options.out_dir).map_err(|source| StackError::OutDir { path: options.out_dir.clone(), source })?;
     let scenario_path = out_dir.join("scenario.toml");
-    std::fs::write(&scenario_path, scenario.to_toml()).map_err(|e| format!("writing scenario.toml: {e}"))?;
+    std::fs::write(&scenario_path, scenario.to_toml()).map_err(StackError::WriteScenario)?;
     let log_dir = out_dir.join("logs");
     // Each run starts its children's logs afresh (restarts of a run append to them).
     let _ = std::fs::remove_dir_all(&log_dir);
-    std::fs::create_dir_all(&log_dir).map_err(|e| format!("creating {}: {e}", log_dir.display()))?;
+    std::fs::create_dir_all(&log_dir).map_err(|source| StackError::CreateLogDir { path: log_dir.clone(), source })?;
 
     set_ipc_log_level(LogLevel::Warn);
     // Like cyclictest: while the file is open with 0 written, idle CPUs stay out of deep sleep states, which on
@@ -74,7 +118,7 @@ pub fn run_stack(options: &StackOptions, stop: &StopSignal) -> Result<StackRun, 
         CoreKeeper::start(&[])
     };
     let result = (|| {
-        let node = create_node(&config, "supervisor").map_err(|e| format!("iceoryx2 node: {e}"))?;
+        let node = create_node(&config, "supervisor")?;
         let mut ports = Ports::create(&node, &names, run_id, stop)?;
         let outcome = drive(options, stop, &config, &isolation, run_id, &scenario_path, &log_dir, &mut ports);
         drop(ports);
@@ -108,7 +152,7 @@ fn drive(
     scenario_path: &std::path::Path,
     log_dir: &std::path::Path,
     ports: &mut Ports,
-) -> Result<StackRun, String> {
+) -> Result<StackRun, StackError> {
     let scenario = &options.scenario;
     let stack = &scenario.file.stack;
     let mut common_args = vec![
@@ -153,10 +197,10 @@ fn drive(
     let mut slots: [Option<std::process::Child>; 3] = [None, None, None];
     let launched = launch(&plan, ports, &mut store, &mut slots, stop);
     let shared = Arc::new(Shared::new(options.injections.len()));
-    if let Err(message) = launched {
+    if let Err(error) = launched {
         let mut children = Children { slots };
         children::stop_all(&mut children, Duration::from_millis(500));
-        return Err(message);
+        return Err(error);
     }
     let monitor = {
         let shared = Arc::clone(&shared);
@@ -167,7 +211,7 @@ fn drive(
         std::thread::Builder::new()
             .name("monitor".into())
             .spawn(move || children::monitor(children, plan, shared, injections, config))
-            .map_err(|e| format!("starting the monitor thread: {e}"))?
+            .map_err(StackError::MonitorThread)?
     };
     // The gate loop runs on this thread: pinned and at SCHED_FIFO where permitted.
     let mut rt_warnings = Vec::new();
@@ -181,7 +225,7 @@ fn drive(
     }
     let looped = gate_loop(options, ports, &mut store, &shared, run_id, helper_core);
     shared.shutting_down.store(true, Ordering::Release);
-    let mut children = monitor.join().map_err(|_| "the monitor thread panicked".to_string())?;
+    let mut children = monitor.join().map_err(|_| StackError::MonitorPanicked)?;
     let _ = stack_rt::set_normal_scheduling();
     let exits = children::stop_all(&mut children, Duration::from_secs(2));
     let mut run = looped?;
@@ -206,12 +250,12 @@ fn launch(
     store: &mut CheckpointStore,
     slots: &mut [Option<std::process::Child>; 3],
     stop: &StopSignal,
-) -> Result<(), String> {
+) -> Result<(), StackError> {
     let wait_ready = |ports: &mut Ports,
                       store: &mut CheckpointStore,
                       slots: &mut [Option<std::process::Child>; 3],
                       which: &[ProcessKind]| {
-        let until = monotonic_ns() + 10 * 1_000 * NS_PER_MS;
+        let until = monotonic_ns() + READY_TIMEOUT_S * NS_PER_S;
         loop {
             store.drain(ports);
             if which.iter().all(|k| store.ready[child_index(*k)]) {
@@ -220,22 +264,16 @@ fn launch(
             for kind in which {
                 if let Some(child) = slots[child_index(*kind)].as_mut() {
                     if let Ok(Some(status)) = child.try_wait() {
-                        return Err(format!(
-                            "{} exited during start-up ({status}); see {}",
-                            kind.as_str(),
-                            plan.log_dir.join(format!("{}.log", kind.as_str())).display()
-                        ));
+                        let log = plan.log_dir.join(format!("{}.log", kind.as_str()));
+                        return Err(StackError::ExitedDuringStartup { kind: *kind, status, log });
                     }
                 }
             }
             if stop.is_stop_requested() {
-                return Err("stopped during start-up".to_string());
+                return Err(StackError::StoppedDuringStartup);
             }
             if monotonic_ns() > until {
-                return Err(format!(
-                    "{:?} not ready within 10 s",
-                    which.iter().map(|k| k.as_str()).collect::<Vec<_>>()
-                ));
+                return Err(StackError::NotReady { which: which.to_vec() });
             }
             std::thread::sleep(Duration::from_millis(1));
         }
@@ -251,7 +289,7 @@ fn launch(
     // bench's floor thread on whole milliseconds met it every fourth wake-up). The cycle's busy part, t_k - 150 us
     // to t_k + 50 us, stays 300 us clear of it.
     let start_ns = (monotonic_ns() / NS_PER_MS + START_LEAD_MS) * NS_PER_MS + NS_PER_MS / 2;
-    slots[0] = Some(plan.spawn(ProcessKind::Plant, false, &["--start-ns".to_string(), start_ns.to_string()])?);
+    slots[PLANT_IDX] = Some(plan.spawn(ProcessKind::Plant, false, &["--start-ns".to_string(), start_ns.to_string()])?);
     wait_ready(ports, store, slots, &[ProcessKind::Plant])
 }
 

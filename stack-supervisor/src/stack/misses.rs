@@ -13,6 +13,7 @@ use std::ops::Range;
 
 use control_core::safety::CommandSource;
 use ipc_types::{command_flags, estimate_flags};
+use stack_rt::{NS_PER_S, NS_PER_US};
 
 use super::record::CycleTiming;
 
@@ -126,9 +127,9 @@ pub struct CycleWindows {
 impl CycleWindows {
     pub fn of(scenario: &control_core::scenario::Scenario) -> Self {
         let stack = &scenario.file.stack;
-        let us = |v: u64| v * 1_000;
+        let us = |v: u64| v * NS_PER_US;
         CycleWindows {
-            period_ns: (scenario.dt * 1e9).round() as u64,
+            period_ns: (scenario.dt * NS_PER_S as f64).round() as u64,
             gate_budget_ns: us(stack.gate_budget_us),
             controller_wait_ns: us(stack.controller_wait_us),
             watchdog_ns: us(stack.watchdog_us),

@@ -23,7 +23,8 @@ use crate::latency::Budget;
 
 pub use inject::{parse_injection, FaultAction, Injection, MAX_INJECTIONS};
 pub use children::default_bin_dir;
-pub use launch::run_stack;
+pub use launch::{run_stack, StackError};
+pub use ports::PortsError;
 pub use stack_rt::child::Mode;
 pub use record::{CycleTiming, FaultEpisode, StackCounters, StackRun};
 

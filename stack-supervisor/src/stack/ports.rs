@@ -4,7 +4,7 @@ use std::sync::atomic::Ordering;
 
 use ipc_types::{Checkpoint, ControlCommand, Estimate, FaultCommand, PlantState, ProcessKind, ActuatorCommand};
 use stack_rt::child::{CHECKPOINT_READY, CHECKPOINT_STATE};
-use stack_rt::{create_listener, Inlet, Outlet, SeqGate, StopSignal, Waiter};
+use stack_rt::{create_listener, Inlet, Outlet, PortCreateError, SeqGate, StopSignal, Waiter, WaiterError};
 
 use super::children::Shared;
 
@@ -20,8 +20,21 @@ pub(super) struct Ports {
     pub(super) waiter: Waiter,
 }
 
-fn port_err(what: &str) -> impl Fn(stack_rt::PortCreateError) -> String + '_ {
-    move |e| format!("{what}: {e}")
+/// Why the supervisor's ports could not be made.
+#[derive(Debug, thiserror::Error)]
+pub enum PortsError {
+    #[error("{what}: {source}")]
+    Port {
+        what: &'static str,
+        #[source]
+        source: PortCreateError,
+    },
+    #[error("waiter: {0}")]
+    Waiter(#[from] WaiterError),
+}
+
+fn port_err(what: &'static str) -> impl Fn(PortCreateError) -> PortsError {
+    move |source| PortsError::Port { what, source }
 }
 
 impl Ports {
@@ -30,15 +43,15 @@ impl Ports {
         names: &ipc_types::ServiceNames,
         run_id: u64,
         stop: &StopSignal,
-    ) -> Result<Self, String> {
+    ) -> Result<Self, PortsError> {
         let gate = || SeqGate::new(run_id);
         let checkpoint =
             |kind| Inlet::create(node, &names.checkpoint(kind), gate()).map_err(port_err("checkpoint topic"));
         let restore = |kind| Outlet::create(node, &names.restore(kind)).map_err(port_err("restore topic"));
-        let mut waiter = Waiter::new(stop).map_err(|e| format!("waiter: {e:?}"))?;
+        let mut waiter = Waiter::new(stop)?;
         for event in [names.state().event, names.command().event] {
             let listener = create_listener(node, &event).map_err(port_err("event"))?;
-            waiter.attach(listener).map_err(|e| format!("waiter: {e:?}"))?;
+            waiter.attach(listener)?;
         }
         Ok(Self {
             state: Inlet::create(node, &names.state(), gate()).map_err(port_err("state topic"))?,

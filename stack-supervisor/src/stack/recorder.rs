@@ -1,19 +1,41 @@
 //! The recorder thread: takes completed cycles off the gate loop's ring, keeps the record, counts the holds and
 //! feeds the latency histograms and their interval log.
 
+use std::path::PathBuf;
 use std::time::{Duration, SystemTime};
 
 use rtrb::Consumer;
 
 use control_core::metrics::CycleRecord;
 use control_core::safety::CommandSource;
-use stack_rt::{monotonic_ns, NS_PER_MS};
+use stack_rt::{monotonic_ns, NS_PER_S};
 
 use super::record::{CycleTiming, Pending, StackCounters};
-use crate::latency::{self, HistId, LatencySet};
+use crate::latency::{self, HistId, LatencySet, LatencySetCreateError};
 
 /// Completed cycles the ring between the gate loop and the recorder holds (several seconds at 1 kHz).
 pub(super) const RECORDER_RING: usize = 8192;
+
+/// Why the recorder could not keep the record or write the interval log.
+#[derive(Debug, thiserror::Error)]
+pub enum RecorderError {
+    #[error("creating {}: {source}", path.display())]
+    CreateLog {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("histograms: {0}")]
+    Histograms(#[from] LatencySetCreateError),
+    #[error("histogram {0} missing")]
+    MissingHistogram(&'static str),
+    #[error("writing {}: {source}", path.display())]
+    WriteLog {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+}
 
 /// What the recorder thread built.
 pub(super) struct Recorded {
@@ -30,7 +52,7 @@ pub(super) fn record_cycles(
     capacity: usize,
     hlog_path: &std::path::Path,
     helper_core: Option<usize>,
-) -> Result<Recorded, String> {
+) -> Result<Recorded, RecorderError> {
     // Move to the helper core first, while still at the gate thread's SCHED_FIFO priority: demoted to normal
     // priority on the gate's core, this thread would not run again while the real-time chain keeps that core
     // busy (lockstep does, for the whole run), and the ring would overflow.
@@ -38,9 +60,8 @@ pub(super) fn record_cycles(
         let _ = stack_rt::pin_current_thread(core);
     }
     let _ = stack_rt::set_normal_scheduling();
-    let mut hlog = std::fs::File::create(hlog_path).map_err(|e| format!("creating {}: {e}", hlog_path.display()))?;
-    let mut latency = LatencySet::new(latency::STACK_HISTOGRAMS, monotonic_ns(), SystemTime::now())
-        .map_err(|e| format!("histograms: {e}"))?;
+    let mut hlog = std::fs::File::create(hlog_path).map_err(|source| RecorderError::CreateLog { path: hlog_path.to_path_buf(), source })?;
+    let mut latency = LatencySet::new(latency::STACK_HISTOGRAMS, monotonic_ns(), SystemTime::now())?;
     let hists = Hists::new(&latency)?;
     let mut records = Vec::with_capacity(capacity);
     let mut timings = Vec::with_capacity(capacity);
@@ -53,7 +74,7 @@ pub(super) fn record_cycles(
                 if interval_start_ns == 0 {
                     interval_start_ns = tick_ns;
                 }
-                if tick_ns.saturating_sub(interval_start_ns) >= 1_000 * NS_PER_MS {
+                if tick_ns.saturating_sub(interval_start_ns) >= NS_PER_S {
                     interval_start_ns = tick_ns;
                     if latency.tick_interval(tick_ns).is_ok() {
                         let _ = latency.drain_log(&mut hlog);
@@ -68,7 +89,7 @@ pub(super) fn record_cycles(
         }
     }
     let _ = latency.tick_interval(monotonic_ns());
-    latency.drain_log(&mut hlog).map_err(|e| format!("writing {}: {e}", hlog_path.display()))?;
+    latency.drain_log(&mut hlog).map_err(|source| RecorderError::WriteLog { path: hlog_path.to_path_buf(), source })?;
     Ok(Recorded { records, timings, latency, counters })
 }
 
@@ -88,8 +109,8 @@ struct Hists {
 }
 
 impl Hists {
-    fn new(set: &LatencySet) -> Result<Self, String> {
-        let id = |name: &str| set.id(name).ok_or_else(|| format!("histogram {name} missing"));
+    fn new(set: &LatencySet) -> Result<Self, RecorderError> {
+        let id = |name: &'static str| set.id(name).ok_or(RecorderError::MissingHistogram(name));
         Ok(Self {
             lateness: id(latency::PLANT_TICK_LATENESS)?,
             state_to_observer: id(latency::HOP_STATE_TO_OBSERVER)?,

@@ -8,11 +8,12 @@ use control_core::laws;
 use serde_json::json;
 
 use super::record::{CycleTiming, StackRun};
+use super::children::{CONTROLLER_IDX, OBSERVER_IDX, PLANT_IDX};
 use super::misses::{Miss, MissCounts, StallSite};
 use super::StackOptions;
 use crate::latency::{self, BudgetVerdict, HistogramSource};
 use crate::plots::{self, RunSeries};
-use crate::report::{self, figures_json, ExtraColumns};
+use crate::report::{self, figures_json, ExtraColumns, WriteError};
 
 struct TimingColumns<'a> {
     timings: &'a [CycleTiming],
@@ -77,7 +78,7 @@ pub fn budget_counters(run: &StackRun) -> std::collections::BTreeMap<String, u64
 pub fn write_stack_outputs(
     options: &StackOptions,
     run: &StackRun,
-) -> Result<(serde_json::Value, BudgetVerdict), String> {
+) -> Result<(serde_json::Value, BudgetVerdict), WriteError> {
     let dir = &options.out_dir;
     let scenario = &options.scenario;
     let mut per_cycle = vec![None; run.timings.len()];
@@ -88,8 +89,8 @@ pub fn write_stack_outputs(
     }
     let columns = TimingColumns { timings: &run.timings, misses: per_cycle };
     report::write_telemetry(&dir.join("telemetry.csv"), &run.records, Some(&columns))
-        .map_err(|e| format!("writing telemetry.csv: {e}"))?;
-    write_misses(&dir.join(MISSES_FILE_NAME), run).map_err(|e| format!("writing {MISSES_FILE_NAME}: {e}"))?;
+        .map_err(WriteError::file("telemetry.csv"))?;
+    write_misses(&dir.join(MISSES_FILE_NAME), run).map_err(WriteError::file(MISSES_FILE_NAME))?;
     let kinematics = laws::trajectory().kinematics;
     let figures = control_core::metrics::control_figures(
         &run.records,
@@ -119,7 +120,11 @@ pub fn write_stack_outputs(
         map.insert("faults".into(), serde_json::to_value(&run.faults).unwrap_or_default());
         map.insert(
             "restarts".into(),
-            json!({"plant": run.restarts[0], "observer": run.restarts[1], "controller": run.restarts[2]}),
+            json!({
+                "plant": run.restarts[PLANT_IDX],
+                "observer": run.restarts[OBSERVER_IDX],
+                "controller": run.restarts[CONTROLLER_IDX]
+            }),
         );
         map.insert("rt_warnings".into(), json!(run.rt_warnings));
         map.insert("kept_cores".into(), json!(run.kept_cores));
@@ -127,7 +132,7 @@ pub fn write_stack_outputs(
         map.insert("wall_time_s".into(), json!(run.wall_time_s));
         map.insert("records".into(), json!(run.records.len()));
     }
-    report::write_json(&dir.join("summary.json"), &summary).map_err(|e| format!("writing summary.json: {e}"))?;
+    report::write_json(&dir.join("summary.json"), &summary).map_err(WriteError::file("summary.json"))?;
     plots::write_run_figures(
         dir,
         &RunSeries { label: scenario.controller.name(), records: &run.records },
@@ -135,7 +140,7 @@ pub fn write_stack_outputs(
         Some(scenario.observer.other().name()),
         &kinematics,
     )
-    .map_err(|e| format!("writing figures: {e}"))?;
+    .map_err(WriteError::plot("figures"))?;
     let series: Vec<(String, hdrhistogram::Histogram<u64>)> = [
         latency::END_TO_END,
         latency::PLANT_TICK_LATENESS,
@@ -152,7 +157,7 @@ pub fn write_stack_outputs(
             &format!("latency percentiles ({} mode)", options.mode.name()),
             &series,
         )
-        .map_err(|e| format!("writing the percentile plot: {e}"))?;
+        .map_err(WriteError::plot("the percentile plot"))?;
     }
     Ok((summary, verdict))
 }
@@ -241,7 +246,7 @@ pub fn print_report(
     );
     println!(
         "dropped samples: other run {} | stale {} | duplicate {} | invalid commands {} | late commands {} | restarts plant {} observer {} controller {}",
-        c.dropped_other_run, c.dropped_stale, c.dropped_duplicate, c.invalid_commands, c.late_commands, run.restarts[0], run.restarts[1], run.restarts[2]
+        c.dropped_other_run, c.dropped_stale, c.dropped_duplicate, c.invalid_commands, c.late_commands, run.restarts[PLANT_IDX], run.restarts[OBSERVER_IDX], run.restarts[CONTROLLER_IDX]
     );
     for f in &run.faults {
         let ms = |v: Option<f64>, unit: &str| v.map_or("-".to_string(), |v| format!("{v:.1} {unit}"));
