@@ -167,10 +167,8 @@ fn drive(
         "--mode".into(),
         options.mode.name().into(),
     ];
-    if options.realtime_setup {
-        if stack.lock_memory {
-            common_args.push("--lock-memory".into());
-        }
+    if options.realtime_setup && stack.lock_memory {
+        common_args.push("--lock-memory".into());
     }
     let pin = options.pin;
     // The supervisor's helper threads (monitor, recorder) run at normal priority on a core the loop does not use.

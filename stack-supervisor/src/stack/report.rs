@@ -149,7 +149,7 @@ pub fn write_stack_outputs(
         latency::HOP_ACTUATOR_TO_PLANT,
     ]
     .iter()
-    .filter_map(|name| run.latency.histogram(name).filter(|h| h.len() > 0).map(|h| (name.to_string(), h.clone())))
+    .filter_map(|name| run.latency.histogram(name).filter(|h| !h.is_empty()).map(|h| (name.to_string(), h.clone())))
     .collect();
     if !series.is_empty() {
         plots::write_percentile_plot(
