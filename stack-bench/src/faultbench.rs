@@ -4,10 +4,10 @@
 use std::path::Path;
 
 use control_core::scenario::{Scenario, ScenarioLoadError};
-use stack_rt::StopSignalCreateError;
-use stack_supervisor::report::WriteError;
 use ipc_types::ProcessKind;
 use serde_json::json;
+use stack_rt::StopSignalCreateError;
+use stack_supervisor::report::WriteError;
 
 use stack_supervisor::stack::inject::{FaultAction, Injection};
 use stack_supervisor::stack::{self, StackError, StackOptions};

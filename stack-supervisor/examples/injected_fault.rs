@@ -30,7 +30,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for episode in &run.faults {
         println!(
             "{} {} at {:.3} s: held after {:?} us, restarted after {:?} ms, resumed after {:?} ms, {} held cycles",
-            episode.kind, episode.target, episode.at_s, episode.hold_us, episode.restart_ms, episode.resume_ms,
+            episode.kind,
+            episode.target,
+            episode.at_s,
+            episode.hold_us,
+            episode.restart_ms,
+            episode.resume_ms,
             episode.hold_cycles
         );
     }

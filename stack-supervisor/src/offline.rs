@@ -79,8 +79,7 @@ fn observer_case(scenario: &Scenario, kind: ObserverKind, initial_error: f64) ->
             estimate: Vector3::repeat(initial_error),
         }),
     };
-    let run = run_offline(&scenario.with_laws(ControllerKind::Apptmc, ObserverKind::Usosmo), &options)
-?;
+    let run = run_offline(&scenario.with_laws(ControllerKind::Apptmc, ObserverKind::Usosmo), &options)?;
     let error_curve =
         run.records.iter().step_by(10).map(|r| (r.time, (r.shadow_estimate - r.uncertainty).amax())).collect();
     Ok(ObserverCase { kind, initial_error, convergence_s: run.figures.observer.shadow_convergence_s, error_curve })
@@ -101,8 +100,11 @@ pub fn compare(base: &Scenario, dir: &Path) -> Result<(), OfflineError> {
         let mut runs: Vec<(ControllerKind, OfflineRun)> = Vec::new();
         for controller in ControllerKind::ALL {
             let s = scenario.with_laws(controller, ObserverKind::Usosmo);
-            let run = run_offline(&s, &OfflineOptions { shadow: None })
-                .map_err(|source| OfflineError::Controller { preset, controller: controller.name(), source })?;
+            let run = run_offline(&s, &OfflineOptions { shadow: None }).map_err(|source| OfflineError::Controller {
+                preset,
+                controller: controller.name(),
+                source,
+            })?;
             runs.push((controller, run));
         }
         md.push_str(&format!(

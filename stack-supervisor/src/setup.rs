@@ -56,8 +56,7 @@ pub struct OutputDirError {
 /// `20261213-050102`: a run folder's time stamp.
 const RUN_DIR_STAMP: &[BorrowedFormatItem<'static>] = format_description!("[year][month][day]-[hour][minute][second]");
 /// `2026-12-13T05:01:02Z`.
-const ISO_UTC: &[BorrowedFormatItem<'static>] =
-    format_description!("[year]-[month]-[day]T[hour]:[minute]:[second]Z");
+const ISO_UTC: &[BorrowedFormatItem<'static>] = format_description!("[year]-[month]-[day]T[hour]:[minute]:[second]Z");
 
 /// The output folder, created: the given one, or `runs/<what>-<UTC time>`.
 pub fn output_dir(out: Option<&Path>, what: &str) -> Result<PathBuf, OutputDirError> {

@@ -34,18 +34,18 @@ use hdrhistogram::Histogram;
 use stack_rt::{monotonic_ns, CoreKeeper, RtRequest, StopSignal, NS_PER_MS, NS_PER_S, NS_PER_US};
 
 use control_core::scenario::ScenarioLoadError;
+use machine::{cpu_times, load_average, load_average_text, utc_now_text, Contention, CpuTimes, Machine};
+pub use pingpong::{run_peer, PeerArgs, PingPongError};
+use pingpong::{PeerLauncher, PingPongMode, PingPongRun, PingPongSpec, Until};
 use stack_rt::StopSignalCreateError;
 use stack_supervisor::latency::{self, HistId, LatencySet, LatencySetCreateError};
 use stack_supervisor::report::WriteError;
 use stack_supervisor::setup::OutputDirError;
+use stack_supervisor::setup::{output_dir, ScenarioChoice};
 use stack_supervisor::stack::children::BinDirError;
 use stack_supervisor::stack::StackError;
-use stack_supervisor::setup::{output_dir, ScenarioChoice};
-use stack_supervisor::stack::StackRun;
 use stack_supervisor::stack::StackOptions;
-use machine::{cpu_times, load_average, load_average_text, utc_now_text, Contention, CpuTimes, Machine};
-pub use pingpong::{run_peer, PeerArgs, PingPongError};
-use pingpong::{PeerLauncher, PingPongMode, PingPongRun, PingPongSpec, Until};
+use stack_supervisor::stack::StackRun;
 
 /// Histogram of the floor thread's lateness in `bench.hlog`.
 pub const FLOOR_THREAD: &str = "floor_thread";
@@ -361,8 +361,9 @@ pub fn bench_command(args: &BenchArgs) -> Result<(), BenchError> {
     if args.duration / f64::from(args.rounds) < 1.0 {
         return Err(BenchError::SliceTooShort { rounds: args.rounds, duration: args.duration });
     }
-    let scenario = ScenarioChoice { scenario: args.scenario.clone(), duration: Some(args.duration), ..Default::default() }
-        .load()?;
+    let scenario =
+        ScenarioChoice { scenario: args.scenario.clone(), duration: Some(args.duration), ..Default::default() }
+            .load()?;
     let bin_dir = match &args.bin_dir {
         Some(dir) => dir.clone(),
         None => stack_supervisor::stack::children::default_bin_dir()?,
@@ -519,8 +520,7 @@ fn measure(
         } else {
             plan.out_dir.join("stack").join(format!("round-{round}"))
         };
-        let scenario =
-            plan.scenario.with_duration(slice_s).map_err(|source| BenchError::Slice { slice_s, source })?;
+        let scenario = plan.scenario.with_duration(slice_s).map_err(|source| BenchError::Slice { slice_s, source })?;
         let run = stack_options(&scenario, &stack_dir, &plan.bin_dir, true, true).and_then(|options| {
             let run = run_stack_thread(&options, stop)?;
             if let Err(e) = stack_supervisor::stack::report::write_stack_outputs(&options, &run) {

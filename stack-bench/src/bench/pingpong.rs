@@ -24,8 +24,8 @@ use ipc_types::{EventSpec, Header, EVENT_QOS};
 use stack_rt::child::RtArgs;
 use stack_rt::{
     apply_rt, create_listener, create_node, create_notifier, install_stop_handler, monotonic_ns, set_ipc_log_level,
-    set_normal_scheduling, sleep_until_ns, IpcNode, IpcNotifier, IpcPublisher, IpcSubscriber, Isolation, LogLevel,
-    IsolationCreateError, NodeCreateError, PortCreateError, PubSubService, RtReport, RtRequest, StopSignal,
+    set_normal_scheduling, sleep_until_ns, IpcNode, IpcNotifier, IpcPublisher, IpcSubscriber, Isolation,
+    IsolationCreateError, LogLevel, NodeCreateError, PortCreateError, PubSubService, RtReport, RtRequest, StopSignal,
     StopSignalCreateError, Waiter, WaiterError, Woken, NS_PER_MS, NS_PER_S,
 };
 
@@ -240,9 +240,9 @@ pub fn run_peer(args: &PeerArgs) -> Result<(), PingPongError> {
         eprintln!("bench-peer: warning: {denial}");
     }
     set_ipc_log_level(LogLevel::Warn);
-    let isolation = Isolation::new(&args.run_tag)
-        .and_then(|i| i.with_root_path(&args.root))
-        .map_err(|source| PingPongError::PeerIsolation { run_tag: args.run_tag.clone(), root: args.root.clone(), source })?;
+    let isolation = Isolation::new(&args.run_tag).and_then(|i| i.with_root_path(&args.root)).map_err(|source| {
+        PingPongError::PeerIsolation { run_tag: args.run_tag.clone(), root: args.root.clone(), source }
+    })?;
     let node = create_node(&isolation.config(), "bench-peer")?;
     let result = (|| {
         let mut ends = Ends::open(&node, isolation.run_tag(), Side::Peer, args.mode, &stop)?;
@@ -326,7 +326,13 @@ fn event_spec(tag: &str, topic: &str) -> EventSpec {
 }
 
 impl Ends {
-    fn open(node: &IpcNode, tag: &str, side: Side, mode: PingPongMode, stop: &StopSignal) -> Result<Ends, PingPongError> {
+    fn open(
+        node: &IpcNode,
+        tag: &str,
+        side: Side,
+        mode: PingPongMode,
+        stop: &StopSignal,
+    ) -> Result<Ends, PingPongError> {
         let (out_topic, in_topic) = match side {
             Side::Initiator => ("ping", "pong"),
             Side::Peer => ("pong", "ping"),

@@ -7,12 +7,12 @@ use stack_rt::RtReport;
 
 use super::machine::{load_average_text, Contention, Machine};
 use super::pingpong::{PingPongError, PingPongRun, PingPongSpec};
-use stack_supervisor::report::WriteError;
 use super::{
     cyclictest, targets, variants, CyclictestOutcome, Measured, Plan, BUSY_POLL_ROUND_TRIP, EVENT_ROUND_TRIP,
     FLOOR_CYCLICTEST, FLOOR_PRE_WAKE, FLOOR_THREAD, HOPS,
 };
 use stack_supervisor::latency::{self, HistogramSource, Percentiles};
+use stack_supervisor::report::WriteError;
 
 /// Other processes' CPU (or steal) above this share of one core during a measurement make it "perturbed" (the
 /// kernel's own interrupt work for the stack is 2 to 4 % here).

@@ -1,4 +1,4 @@
-//! The bench's targets (issue 5): every figure next to the floor it cannot beat, as a ratio.
+//! The bench's targets: every figure next to the floor it cannot beat, as a ratio.
 //!
 //! - The plant's tick lateness within 1.2x of the floor (a thread on the same grid, core and priority) at p50
 //!   and at p99, in the same run.

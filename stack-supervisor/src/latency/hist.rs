@@ -355,7 +355,6 @@ mod tests {
         assert!(set.tick_interval(T0_NS + SECOND_NS).is_ok());
     }
 
-
     #[test]
     fn record_allocates_nothing() {
         let mut set = set_of(STACK_HISTOGRAMS);

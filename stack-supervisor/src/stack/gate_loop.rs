@@ -6,18 +6,18 @@ use std::time::Duration;
 
 use rtrb::RingBuffer;
 
+use control_core::kinematics::IkSolveError;
 use control_core::laws::{self, AnyObserver};
 use control_core::metrics::{CycleRecord, FLAG_DEGRADED, FLAG_REARMED};
 use control_core::observer::UncertaintyObserver;
 use control_core::safety::{Candidate, CommandSource, Gate};
 use control_core::state::JointState;
+use iceoryx2::port::ReceiveError;
 use ipc_types::{
     command_flags, state_flags, ActuatorCommand, ControlCommand, Estimate, FaultCommand, FaultKind, Header, PlantState,
 };
 use nalgebra::Vector3;
 use stack_rt::child::{self, Mode};
-use control_core::kinematics::IkSolveError;
-use iceoryx2::port::ReceiveError;
 use stack_rt::{monotonic_ns, Inlet, PublishError, WaiterError, Woken, NS_PER_MS, NS_PER_US};
 
 use super::children::{Shared, CONTROLLER_IDX, PLANT_IDX};
@@ -230,11 +230,7 @@ pub(super) fn gate_loop(
                 ports.actuator.publish_warmup(&template).map_err(GateLoopError::WarmupActuator)?;
             }
             if shared.gave_up.load(Ordering::Acquire) {
-                return Err(if realtime {
-                    GateLoopError::GaveUp
-                } else {
-                    GateLoopError::DiedInLockstep
-                });
+                return Err(if realtime { GateLoopError::GaveUp } else { GateLoopError::DiedInLockstep });
             }
             let now = monotonic_ns();
             if now.saturating_sub(last_state_ns) > silence_limit_ns && !shared.dead[PLANT_IDX].load(Ordering::Acquire) {
@@ -327,8 +323,8 @@ pub(super) fn gate_loop(
             };
             let _ = ports.fault.publish(&command);
         }
-        let controller_dead =
-            shared.dead[CONTROLLER_IDX].load(Ordering::Acquire) || shared.stalled[CONTROLLER_IDX].load(Ordering::Acquire);
+        let controller_dead = shared.dead[CONTROLLER_IDX].load(Ordering::Acquire)
+            || shared.stalled[CONTROLLER_IDX].load(Ordering::Acquire);
         let candidate = match &command {
             Some((c, _)) => Candidate::Arrived(Vector3::from(c.torque)),
             None => Candidate::Missing,

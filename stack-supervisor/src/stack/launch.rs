@@ -1,10 +1,10 @@
 //! Setting up a stack run: its isolation and output folders, the children's command lines, spawning them in
 //! order with the ready handshake, then the gate loop on this thread, and tearing everything down.
 
-use std::sync::atomic::Ordering;
-use std::sync::Arc;
 use std::path::PathBuf;
 use std::process::ExitStatus;
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
 use std::time::Duration;
 
 use ipc_types::ProcessKind;
@@ -86,7 +86,8 @@ pub fn run_stack(options: &StackOptions, stop: &StopSignal) -> Result<StackRun, 
     let isolation = isolation.with_root_path(&root)?;
     let config = isolation.config();
     let names = isolation.service_names();
-    let out_dir = std::fs::canonicalize(&options.out_dir).map_err(|source| StackError::OutDir { path: options.out_dir.clone(), source })?;
+    let out_dir = std::fs::canonicalize(&options.out_dir)
+        .map_err(|source| StackError::OutDir { path: options.out_dir.clone(), source })?;
     let scenario_path = out_dir.join("scenario.toml");
     std::fs::write(&scenario_path, scenario.to_toml()).map_err(StackError::WriteScenario)?;
     let log_dir = out_dir.join("logs");
@@ -287,7 +288,8 @@ fn launch(
     // bench's floor thread on whole milliseconds met it every fourth wake-up). The cycle's busy part, t_k - 150 us
     // to t_k + 50 us, stays 300 us clear of it.
     let start_ns = (monotonic_ns() / NS_PER_MS + START_LEAD_MS) * NS_PER_MS + NS_PER_MS / 2;
-    slots[PLANT_IDX] = Some(plan.spawn(ProcessKind::Plant, false, &["--start-ns".to_string(), start_ns.to_string()])?);
+    slots[PLANT_IDX] =
+        Some(plan.spawn(ProcessKind::Plant, false, &["--start-ns".to_string(), start_ns.to_string()])?);
     wait_ready(ports, store, slots, &[ProcessKind::Plant])
 }
 

@@ -21,12 +21,12 @@ use control_core::scenario::Scenario;
 
 use crate::latency::Budget;
 
-pub use inject::{parse_injection, FaultAction, Injection, MAX_INJECTIONS};
 pub use children::default_bin_dir;
+pub use inject::{parse_injection, FaultAction, Injection, MAX_INJECTIONS};
 pub use launch::{run_stack, StackError};
 pub use ports::PortsError;
-pub use stack_rt::child::Mode;
 pub use record::{CycleTiming, FaultEpisode, StackCounters, StackRun};
+pub use stack_rt::child::Mode;
 
 /// Everything a stack run is asked for, validated.
 #[derive(Debug, Clone)]

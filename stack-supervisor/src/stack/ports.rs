@@ -2,7 +2,7 @@
 
 use std::sync::atomic::Ordering;
 
-use ipc_types::{Checkpoint, ControlCommand, Estimate, FaultCommand, PlantState, ProcessKind, ActuatorCommand};
+use ipc_types::{ActuatorCommand, Checkpoint, ControlCommand, Estimate, FaultCommand, PlantState, ProcessKind};
 use stack_rt::child::{CHECKPOINT_READY, CHECKPOINT_STATE};
 use stack_rt::{create_listener, Inlet, Outlet, PortCreateError, SeqGate, StopSignal, Waiter, WaiterError};
 

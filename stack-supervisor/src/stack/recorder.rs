@@ -60,7 +60,8 @@ pub(super) fn record_cycles(
         let _ = stack_rt::pin_current_thread(core);
     }
     let _ = stack_rt::set_normal_scheduling();
-    let mut hlog = std::fs::File::create(hlog_path).map_err(|source| RecorderError::CreateLog { path: hlog_path.to_path_buf(), source })?;
+    let mut hlog = std::fs::File::create(hlog_path)
+        .map_err(|source| RecorderError::CreateLog { path: hlog_path.to_path_buf(), source })?;
     let mut latency = LatencySet::new(latency::STACK_HISTOGRAMS, monotonic_ns(), SystemTime::now())?;
     let hists = Hists::new(&latency)?;
     let mut records = Vec::with_capacity(capacity);

@@ -7,9 +7,9 @@ use std::path::Path;
 use control_core::laws;
 use serde_json::json;
 
-use super::record::{CycleTiming, StackRun};
 use super::children::{CONTROLLER_IDX, OBSERVER_IDX, PLANT_IDX};
 use super::misses::{Miss, MissCounts, StallSite};
+use super::record::{CycleTiming, StackRun};
 use super::StackOptions;
 use crate::latency::{self, BudgetVerdict, HistogramSource};
 use crate::plots::{self, RunSeries};
