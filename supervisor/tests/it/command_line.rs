@@ -31,7 +31,7 @@ fn bad_command_lines_and_scenarios_fail_naming_the_problem() {
         (vec![Text("run"), Text("--inject"), Text("late:controller@1s+0us")], "the duration must be positive"),
         (
             vec![Text("run"), Text("--mode"), Text("lockstep"), Text("--inject"), Text("kill:controller@1s")],
-            "needs --mode realtime",
+            "kill and stall need --mode realtime",
         ),
         (vec![Text("run"), Text("--scenario"), Fixture("unknown_key.toml")], "run.durration"),
         (vec![Text("run"), Text("--scenario"), Fixture("unknown_section.toml")], "unknown field `gains`"),

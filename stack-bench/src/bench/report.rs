@@ -1,17 +1,19 @@
 //! What `supervisor bench` prints and writes: the one percentile table, the targets, the variant table, the
 //! notes, `bench.json` and the percentile plots.
 
+use stack_supervisor::setup::StackSection;
 use hdrhistogram::Histogram;
 use serde_json::json;
 use stack_rt::RtReport;
 
 use super::machine::{load_average_text, Contention, Machine};
-use super::pingpong::{PingPongRun, PingPongSpec};
+use super::pingpong::{PingPongError, PingPongRun, PingPongSpec};
 use super::{
     cyclictest, targets, variants, CyclictestOutcome, Measured, Plan, BUSY_POLL_ROUND_TRIP, EVENT_ROUND_TRIP,
     FLOOR_CYCLICTEST, FLOOR_PRE_WAKE, FLOOR_THREAD, HOPS,
 };
-use crate::latency::{self, HistogramSource, Percentiles};
+use stack_supervisor::latency::{self, HistogramSource, Percentiles};
+use stack_supervisor::report::WriteError;
 
 /// Other processes' CPU (or steal) above this share of one core during a measurement make it "perturbed" (the
 /// kernel's own interrupt work for the stack is 2 to 4 % here).
@@ -130,7 +132,7 @@ fn rt_json(report: &RtReport) -> serde_json::Value {
 }
 
 /// Prints the report and writes bench.json and the plots.
-pub(super) fn report(ctx: &Context<'_>, m: &Measured, notes: &mut Vec<String>) -> Result<(), String> {
+pub(super) fn report(ctx: &Context<'_>, m: &Measured, notes: &mut Vec<String>) -> Result<(), WriteError> {
     let plan = ctx.plan;
     let rows = rows(m);
     let percentiles = |key: &str| -> Percentiles {
@@ -228,8 +230,8 @@ pub(super) fn report(ctx: &Context<'_>, m: &Measured, notes: &mut Vec<String>) -
     println!("load average at the end: {} ({})", load_average_text(ctx.load_end), ctx.finished_utc);
 
     let summary = bench_json(ctx, m, &rows, &all_targets, notes);
-    crate::report::write_json(&plan.out_dir.join("bench.json"), &summary)
-        .map_err(|e| format!("writing bench.json: {e}"))?;
+    stack_supervisor::report::write_json(&plan.out_dir.join("bench.json"), &summary)
+        .map_err(WriteError::file("bench.json"))?;
     let mut written: Vec<String> = ["bench.json", "bench.hlog", "stack/"].map(String::from).to_vec();
     written.extend(write_plots(plan, m, &rows));
     if m.variants.is_some() {
@@ -239,7 +241,7 @@ pub(super) fn report(ctx: &Context<'_>, m: &Measured, notes: &mut Vec<String>) -
     Ok(())
 }
 
-fn pingpong_json(spec: &PingPongSpec, run: &Result<PingPongRun, String>) -> serde_json::Value {
+fn pingpong_json(spec: &PingPongSpec, run: &Result<PingPongRun, PingPongError>) -> serde_json::Value {
     match run {
         Ok(run) => json!({
             "mode": run.mode.name(),
@@ -254,7 +256,7 @@ fn pingpong_json(spec: &PingPongSpec, run: &Result<PingPongRun, String>) -> serd
             "peer_exit": run.peer_exit,
             "peer_warnings": run.peer_stderr.lines().collect::<Vec<_>>(),
         }),
-        Err(e) => json!({ "mode": spec.mode.name(), "error": e }),
+        Err(e) => json!({ "mode": spec.mode.name(), "error": e.to_string() }),
     }
 }
 
@@ -264,7 +266,7 @@ fn cyclictest_json(outcome: &CyclictestOutcome) -> serde_json::Value {
             json!({ "installed": false, "note": "not installed (Debian: apt-get install rt-tests)" })
         }
         CyclictestOutcome::Failed { version, command, error } => {
-            json!({ "installed": true, "version": version, "command": command, "error": error })
+            json!({ "installed": true, "version": version, "command": command, "error": error.to_string() })
         }
         CyclictestOutcome::Ran { version, run } => json!({
             "installed": true,
@@ -291,7 +293,7 @@ fn bench_json(
     notes: &[String],
 ) -> serde_json::Value {
     let (plan, machine) = (ctx.plan, ctx.machine);
-    let stack = &plan.scenario.file.stack;
+    let stack = plan.scenario.stack();
     let latency_us: serde_json::Map<String, serde_json::Value> = rows
         .iter()
         .map(|r| {
@@ -323,7 +325,7 @@ fn bench_json(
             "child_exits": run.child_exits,
             "wall_time_s": run.wall_time_s,
         }),
-        Err(e) => json!({ "error": e }),
+        Err(e) => json!({ "error": e.to_string() }),
     };
     let floor = &m.floor;
     json!({
@@ -420,7 +422,7 @@ fn write_plots(plan: &Plan, m: &Measured, rows: &[Row]) -> Vec<String> {
         if series.is_empty() {
             continue;
         }
-        match crate::plots::write_percentile_plot(&plan.out_dir.join(file), title, series) {
+        match stack_supervisor::plots::write_percentile_plot(&plan.out_dir.join(file), title, series) {
             Ok(()) => written.push((*file).to_string()),
             Err(e) => println!("  note: {file}: {e}"),
         }

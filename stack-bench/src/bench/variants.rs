@@ -5,15 +5,17 @@
 
 use std::path::Path;
 
-use control_core::scenario::{Scenario, StackSection};
+use control_core::scenario::Scenario;
+use stack_rt::StackSettings;
+use stack_supervisor::setup::StackSection;
 use hdrhistogram::Histogram;
 use serde::Serialize;
 use stack_rt::{StopSignal, NS_PER_MS};
 
 use super::floor::{self, FloorSpec};
 use super::machine::Contention;
-use super::{IntervalLog, Meter};
-use crate::latency::{self, HistogramSource, Percentiles};
+use super::{BenchError, IntervalLog, Meter};
+use stack_supervisor::latency::{self, HistogramSource, Percentiles};
 
 /// Where the four processes run in a pinned variant.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -26,9 +28,9 @@ pub enum CoreLayout {
 
 impl CoreLayout {
     /// The scenario with this layout in its [stack] section.
-    pub fn apply(self, scenario: &Scenario) -> Result<Scenario, String> {
-        let mut file = scenario.file.clone();
-        let s = &mut file.stack;
+    pub fn apply(self, scenario: &Scenario) -> Result<Scenario, BenchError> {
+        let mut scenario = scenario.clone();
+        let mut s = scenario.stack();
         match self {
             CoreLayout::OneCore(core) => {
                 (s.cpu_plant, s.cpu_observer, s.cpu_controller, s.cpu_supervisor) = (core, core, core, core);
@@ -38,7 +40,8 @@ impl CoreLayout {
                 (s.cpu_observer, s.cpu_controller) = (observer_controller, observer_controller);
             }
         }
-        Scenario::validate(file).map_err(|e| format!("variant scenario: {e}"))
+        scenario.set_stack(&s);
+        Ok(scenario)
     }
 
     pub fn describe(self) -> String {
@@ -97,7 +100,7 @@ fn sched_name(fifo: bool) -> &'static str {
 
 /// The stack's variants on this machine: FIFO and OTHER, each pinned on one core, pinned on two cores (when a
 /// second core is usable) and unpinned. The notes say what could not be run.
-pub fn stack_variants(stack: &StackSection, usable_cores: &[usize]) -> (Vec<StackVariant>, Vec<String>) {
+pub fn stack_variants(stack: &StackSettings, usable_cores: &[usize]) -> (Vec<StackVariant>, Vec<String>) {
     let home = stack.cpu_plant;
     let other = usable_cores.iter().copied().find(|&c| c != home);
     let mut notes = Vec::new();
@@ -255,12 +258,12 @@ pub struct VariantContext<'a> {
 
 /// Runs every floor variant, then every stack variant, one after another. Writes `variants/floor.hlog` and
 /// each stack variant's `variants/<slug>/latency.hlog`. A variant that fails is reported in its row.
-pub fn run_variants(ctx: &VariantContext<'_>, notes: &mut Vec<String>) -> Result<Vec<VariantRow>, String> {
-    let stack = &ctx.scenario.file.stack;
+pub fn run_variants(ctx: &VariantContext<'_>, notes: &mut Vec<String>) -> Result<Vec<VariantRow>, BenchError> {
+    let stack = ctx.scenario.stack();
     let dir = ctx.out_dir.join("variants");
-    std::fs::create_dir_all(&dir).map_err(|e| format!("creating {}: {e}", dir.display()))?;
+    std::fs::create_dir_all(&dir).map_err(|source| BenchError::CreateDir { path: dir.clone(), source })?;
     let floors = floor_variants(stack.plant_pre_wake_us * stack_rt::NS_PER_US, stack.keep_core_awake);
-    let (stacks, stack_notes) = stack_variants(stack, ctx.usable_cores);
+    let (stacks, stack_notes) = stack_variants(&stack, ctx.usable_cores);
     notes.extend(stack_notes);
     let total = floors.len() + stacks.len();
     let mut rows = Vec::with_capacity(total);
@@ -269,7 +272,7 @@ pub fn run_variants(ctx: &VariantContext<'_>, notes: &mut Vec<String>) -> Result
     let mut log = IntervalLog::create(&dir.join("floor.hlog"), &tags)?;
     for (index, variant) in floors.iter().enumerate() {
         if ctx.stop.is_stop_requested() {
-            return Err("stopped".into());
+            return Err(BenchError::Stopped);
         }
         let core = variant.pinned.then_some(stack.cpu_plant);
         eprintln!("bench: variant {}/{total}: floor, {} ({} s)", index + 1, variant.name, ctx.duration_ns as f64 / 1e9);
@@ -296,7 +299,7 @@ pub fn run_variants(ctx: &VariantContext<'_>, notes: &mut Vec<String>) -> Result
         row.contention = meter.stop();
         match result {
             Ok(run) => {
-                let id = log.set.id(&variant.tag).ok_or("floor variant histogram missing")?;
+                let id = log.set.id(&variant.tag).ok_or_else(|| BenchError::MissingHistogram(variant.tag.clone()))?;
                 log.close_at(started_ns);
                 for &(at_ns, lateness_ns) in &run.samples {
                     log.record(id, at_ns, lateness_ns);
@@ -309,7 +312,7 @@ pub fn run_variants(ctx: &VariantContext<'_>, notes: &mut Vec<String>) -> Result
                 row.warnings.extend(run.rt.denials().map(|d| d.to_string()));
                 row.warnings.extend(run.dma_latency_error);
             }
-            Err(e) => row.error = Some(e),
+            Err(e) => row.error = Some(e.to_string()),
         }
         rows.push(row);
         super::settle();
@@ -318,7 +321,7 @@ pub fn run_variants(ctx: &VariantContext<'_>, notes: &mut Vec<String>) -> Result
 
     for (index, variant) in stacks.iter().enumerate() {
         if ctx.stop.is_stop_requested() {
-            return Err("stopped".into());
+            return Err(BenchError::Stopped);
         }
         eprintln!(
             "bench: variant {}/{total}: stack, {} ({} s)",
@@ -338,7 +341,9 @@ pub fn run_variants(ctx: &VariantContext<'_>, notes: &mut Vec<String>) -> Result
             None => Ok(ctx.scenario.clone()),
         }
         .map(|mut scenario| {
-            scenario.file.stack.keep_core_awake = variant.keep_awake;
+            let mut stack = scenario.stack();
+            stack.keep_core_awake = variant.keep_awake;
+            scenario.set_stack(&stack);
             scenario
         });
         let meter = Meter::start();
@@ -367,7 +372,7 @@ pub fn run_variants(ctx: &VariantContext<'_>, notes: &mut Vec<String>) -> Result
                 row.warnings.extend(run.rt_warnings.iter().cloned());
                 row.warnings.extend(run.child_exits.iter().cloned());
             }
-            Err(e) => row.error = Some(e),
+            Err(e) => row.error = Some(e.to_string()),
         }
         rows.push(row);
         super::settle();
@@ -457,8 +462,8 @@ pub fn best_variants(rows: &[VariantRow]) -> Vec<String> {
 mod tests {
     use super::*;
 
-    fn paper_stack() -> StackSection {
-        Scenario::preset("paper").expect("paper loads").file.stack
+    fn paper_stack() -> StackSettings {
+        StackSettings::default()
     }
 
     #[test]
@@ -498,10 +503,10 @@ mod tests {
     fn layouts_rewrite_the_stack_section() {
         let paper = Scenario::preset("paper").expect("paper loads");
         let two = CoreLayout::TwoCores { plant_supervisor: 1, observer_controller: 0 }.apply(&paper).expect("valid");
-        let s = &two.file.stack;
+        let s = two.stack();
         assert_eq!((s.cpu_plant, s.cpu_observer, s.cpu_controller, s.cpu_supervisor), (1, 0, 0, 1));
         let one = CoreLayout::OneCore(0).apply(&paper).expect("valid");
-        let s = &one.file.stack;
+        let s = one.stack();
         assert_eq!((s.cpu_plant, s.cpu_observer, s.cpu_controller, s.cpu_supervisor), (0, 0, 0, 0));
         // Nothing else changes.
         assert_eq!(two.file.run, paper.file.run);
@@ -528,7 +533,7 @@ mod tests {
         assert_eq!(kept, [true, true, false, false, true, false]);
         assert_eq!(floor_variants(0, true).len(), 5, "no pre-wake variant without a pre-wake");
         assert_eq!(floor_variants(0, false)[1].tag, "floor_fifo_pinned_awake");
-        assert!(crate::latency::LatencySet::new(&tags, 0, std::time::SystemTime::now()).is_ok());
+        assert!(stack_supervisor::latency::LatencySet::new(&tags, 0, std::time::SystemTime::now()).is_ok());
     }
 
     #[test]
