@@ -1,0 +1,275 @@
+//! A lockstep chain in one process: plant, observer, controller and gate, each in its own thread with its own
+//! iceoryx2 node, pass the stack's wire samples over stack-rt ports and run the paper's laws from control-core.
+//!
+//! plant --PlantState--> observer --Estimate--> controller --ControlCommand--> gate --ActuatorCommand--> plant
+//!   (the controller and the gate read the PlantState too)
+//!
+//! No role keeps time: each one blocks in its `Waiter` until its input for cycle k is there, so the chain runs as
+//! fast as the samples travel. Then the same scenario runs in one loop (`control_core::sim::run_offline`) and the
+//! torques of the two must agree bit for bit.
+//!
+//! `cargo run --release -p examples --example lockstep_chain -- --cycles 2000`
+
+use std::sync::{Arc, Barrier};
+use std::thread::{self, JoinHandle};
+use std::time::{Duration, Instant};
+
+use control_core::controller::ControlInput;
+use control_core::laws::{self, AnyController, AnyObserver};
+use control_core::observer::UncertaintyObserver;
+use control_core::safety::{Candidate, Gate};
+use control_core::scenario::Scenario;
+use control_core::sim::{run_offline, OfflineOptions};
+use ipc_types::{ActuatorCommand, CommandSource, ControlCommand, Estimate, EventSpec, Header, PlantState, WirePayload};
+use nalgebra::Vector3;
+use stack_rt::child::{joint_state, source_to_wire};
+use stack_rt::{create_listener, create_node, monotonic_ns, Inlet, IpcNode, Isolation, Outlet, SeqGate, StopSignal};
+use stack_rt::{Waiter, Woken, NS_PER_S};
+
+const RUN_ID: u64 = 1;
+/// Not a clock: only a guard, so that a broken chain fails instead of hanging.
+const STALL_LIMIT_NS: u64 = 5 * NS_PER_S;
+
+/// What the four roles share: the run's isolation and scenario, one stop signal (a failing role wakes the others
+/// with it) and the start line (every subscriber exists before the plant sends cycle 0).
+#[derive(Clone)]
+struct Chain {
+    isolation: Isolation,
+    scenario: Scenario,
+    stop: StopSignal,
+    start: Arc<Barrier>,
+}
+
+/// `map_err` for any error that displays: "what: error".
+fn why<E: std::fmt::Display>(what: &'static str) -> impl FnOnce(E) -> String {
+    move |e| format!("{what}: {e}")
+}
+
+impl Chain {
+    /// A node and a waiter woken by the given events (the role's inputs).
+    fn node(&self, name: &str, inputs: &[EventSpec]) -> Result<(IpcNode, Waiter), String> {
+        let node = create_node(&self.isolation.config(), name).map_err(why("node"))?;
+        let mut waiter = Waiter::new(&self.stop).map_err(why("waiter"))?;
+        for event in inputs {
+            waiter.attach(create_listener(&node, event).map_err(why("listener"))?).map_err(why("listener"))?;
+        }
+        Ok((node, waiter))
+    }
+
+    /// Waits at the start line with the other roles (also when this role's setup failed, which stops them all).
+    fn started<T>(&self, setup: Result<T, String>) -> Result<T, String> {
+        self.start.wait();
+        if setup.is_err() {
+            self.stop.request_stop();
+        }
+        setup
+    }
+
+    fn cycles(&self) -> u64 {
+        self.scenario.cycles
+    }
+}
+
+/// The sample of cycle `seq` on `inlet`, waiting as long as it takes.
+fn receive<T: WirePayload>(waiter: &mut Waiter, inlet: &mut Inlet<T>, seq: u64) -> Result<T, String> {
+    loop {
+        // Look in the queue before waiting: the waiter drains every listener it holds, so this topic's wake-up
+        // may have been consumed while the role waited for another input.
+        if let Some(received) = inlet.receive().map_err(|e| format!("receive: {e:?}"))? {
+            let got = received.value.header().seq;
+            return if got == seq { Ok(received.value) } else { Err(format!("cycle {seq} expected, {got} came")) };
+        }
+        match waiter.wait_until(monotonic_ns() + STALL_LIMIT_NS).map_err(why("wait"))? {
+            Woken::Event(_) => {}
+            Woken::Deadline => return Err(format!("no input for cycle {seq} in 5 s")),
+            Woken::Stop => return Err("stopped by another role".into()),
+        }
+    }
+}
+
+/// x_k out, u_k in, one Euler step. Returns how long the cycles took.
+fn plant(chain: &Chain) -> Result<Duration, String> {
+    let (s, names) = (&chain.scenario, chain.isolation.service_names());
+    let (_node, state_out, mut actuator_in, mut waiter) = chain.started((|| {
+        let (node, waiter) = chain.node("plant", &[names.actuator().event])?;
+        let state_out = Outlet::create(&node, &names.state()).map_err(why("state"))?;
+        let actuator_in = Inlet::create(&node, &names.actuator(), SeqGate::new(RUN_ID)).map_err(why("actuator"))?;
+        Ok((node, state_out, actuator_in, waiter))
+    })())?;
+    let mut plant = laws::plant(s, laws::initial_state(s).map_err(why("x_0"))?);
+    let (mut applied, mut source) = ([0.0; 3], CommandSource::HoldStartup.code());
+    let started = Instant::now();
+    for seq in 0..chain.cycles() {
+        let header = Header::new(RUN_ID, seq, 0);
+        let (position, velocity) = (plant.state.position.into(), plant.state.velocity.into());
+        let state = PlantState {
+            header,
+            position,
+            velocity,
+            applied_torque: applied,
+            applied_source: source,
+            ..Default::default()
+        };
+        state_out.publish(&state).map_err(why("publish state"))?;
+        let command = receive(&mut waiter, &mut actuator_in, seq)?;
+        plant.step(&Vector3::from(command.torque), laws::cycle_time(seq, s.dt), s.dt).map_err(why("plant step"))?;
+        (applied, source) = (command.torque, command.source);
+    }
+    Ok(started.elapsed())
+}
+
+/// Delta_hat_k from x_(k-1), the torque applied over k-1 and x_k.
+fn observer(chain: &Chain) -> Result<(), String> {
+    let (s, names) = (&chain.scenario, chain.isolation.service_names());
+    let (_node, mut state_in, estimate_out, mut waiter) = chain.started((|| {
+        let (node, waiter) = chain.node("observer", &[names.state().event])?;
+        let state_in = Inlet::create(&node, &names.state(), SeqGate::new(RUN_ID)).map_err(why("state"))?;
+        let estimate_out = Outlet::create(&node, &names.estimate()).map_err(why("estimate"))?;
+        Ok((node, state_in, estimate_out, waiter))
+    })())?;
+    let initial = laws::initial_state(s).map_err(why("x_0"))?;
+    let mut observer = AnyObserver::new(s, s.observer, &initial);
+    let (mut estimate, mut previous) = (observer.estimate(), None);
+    for seq in 0..chain.cycles() {
+        let sample = receive(&mut waiter, &mut state_in, seq)?;
+        let current = joint_state(&sample);
+        if let Some(before) = previous {
+            // A failed update keeps the last estimate, as the offline runner does.
+            if let Ok(e) = observer.update(&before, &Vector3::from(sample.applied_torque), &current, s.dt) {
+                estimate = e;
+            }
+        }
+        previous = Some(current);
+        let header = Header::new(RUN_ID, seq, 0);
+        estimate_out
+            .publish(&Estimate { header, delta_hat: estimate.into(), ..Default::default() })
+            .map_err(why("publish"))?;
+    }
+    Ok(())
+}
+
+/// u_k from x_k, the reference at t_k and Delta_hat_k.
+fn controller(chain: &Chain) -> Result<(), String> {
+    let (s, names) = (&chain.scenario, chain.isolation.service_names());
+    let (_node, mut state_in, mut estimate_in, command_out, mut waiter) = chain.started((|| {
+        let (node, waiter) = chain.node("controller", &[names.state().event, names.estimate().event])?;
+        let state_in = Inlet::create(&node, &names.state(), SeqGate::new(RUN_ID)).map_err(why("state"))?;
+        let estimate_in = Inlet::create(&node, &names.estimate(), SeqGate::new(RUN_ID)).map_err(why("estimate"))?;
+        let command_out = Outlet::create(&node, &names.command()).map_err(why("command"))?;
+        Ok((node, state_in, estimate_in, command_out, waiter))
+    })())?;
+    let trajectory = laws::trajectory();
+    let mut law = AnyController::new(s, s.controller);
+    for seq in 0..chain.cycles() {
+        let sample = receive(&mut waiter, &mut state_in, seq)?;
+        let estimate = receive(&mut waiter, &mut estimate_in, seq)?;
+        // Control resumes after a hold: the envelope re-arms (a no-op before the first step).
+        if sample.applied_source().is_ok_and(|source| source.is_hold()) {
+            law.request_rearm();
+        }
+        let time = laws::cycle_time(seq, s.dt);
+        let reference = trajectory.joint_reference(time).map_err(why("reference"))?;
+        let state = joint_state(&sample);
+        let input =
+            ControlInput { time, state, reference, uncertainty_estimate: Vector3::from(estimate.delta_hat), dt: s.dt };
+        // A failed step sends NaN, which the gate rejects (as in the stack).
+        let torque = law.step(&input).map_or([f64::NAN; 3], |out| out.torque.into());
+        let command =
+            ControlCommand { header: Header::new(RUN_ID, seq, 0), torque, estimate_seq: seq, ..Default::default() };
+        command_out.publish(&command).map_err(why("publish"))?;
+    }
+    Ok(())
+}
+
+/// The actuator command: u_k if it is finite and within the limits, the hold torque otherwise. Returns every
+/// torque it sent.
+fn gate(chain: &Chain) -> Result<Vec<[f64; 3]>, String> {
+    let (s, names) = (&chain.scenario, chain.isolation.service_names());
+    let (_node, mut state_in, mut command_in, actuator_out, mut waiter) = chain.started((|| {
+        let (node, waiter) = chain.node("gate", &[names.state().event, names.command().event])?;
+        let state_in = Inlet::create(&node, &names.state(), SeqGate::new(RUN_ID)).map_err(why("state"))?;
+        let command_in = Inlet::create(&node, &names.command(), SeqGate::new(RUN_ID)).map_err(why("command"))?;
+        let actuator_out = Outlet::create(&node, &names.actuator()).map_err(why("actuator"))?;
+        Ok((node, state_in, command_in, actuator_out, waiter))
+    })())?;
+    let trajectory = laws::trajectory();
+    let mut gate = Gate::new(laws::hold_law(s), s.torque_limit, s.policy);
+    let mut torques = Vec::with_capacity(chain.cycles() as usize);
+    for seq in 0..chain.cycles() {
+        let state = joint_state(&receive(&mut waiter, &mut state_in, seq)?);
+        let command = receive(&mut waiter, &mut command_in, seq)?;
+        let reference = trajectory.joint_reference(laws::cycle_time(seq, s.dt)).map_err(why("reference"))?;
+        let candidate = Candidate::Arrived(Vector3::from(command.torque));
+        let decision = gate.decide(&state, &(state.position - reference.position), candidate, false);
+        let source = source_to_wire(decision.source).code();
+        let actuator = ActuatorCommand { header: Header::new(RUN_ID, seq, 0), torque: decision.torque.into(), source };
+        actuator_out.publish(&actuator).map_err(why("publish"))?;
+        torques.push(actuator.torque);
+    }
+    Ok(torques)
+}
+
+/// Runs `role` in its own thread; if it fails, the stop signal wakes the other roles.
+fn spawn<T: Send + 'static>(chain: &Chain, role: fn(&Chain) -> Result<T, String>) -> JoinHandle<Result<T, String>> {
+    let chain = chain.clone();
+    thread::spawn(move || role(&chain).inspect_err(|_| chain.stop.request_stop()))
+}
+
+fn join<T>(role: JoinHandle<Result<T, String>>) -> Result<T, String> {
+    role.join().map_err(|_| "a role panicked".to_string())?
+}
+
+fn run(cycles: u64) -> Result<(), String> {
+    let paper = Scenario::preset("paper").map_err(why("scenario"))?;
+    let scenario = paper.with_duration(cycles as f64 * paper.dt).map_err(why("scenario"))?;
+    let isolation = Isolation::unique("chain").map_err(why("isolation"))?;
+    println!("run tag: {}", isolation.run_tag());
+    let stop = StopSignal::new().map_err(why("stop signal"))?;
+    let chain = Chain { isolation, scenario, stop, start: Arc::new(Barrier::new(4)) };
+    let roles = (spawn(&chain, plant), spawn(&chain, observer), spawn(&chain, controller), spawn(&chain, gate));
+    let (elapsed, observed, controlled, torques) = (join(roles.0), join(roles.1), join(roles.2), join(roles.3));
+    // Every node is gone: remove iceoryx2's per-prefix management segment, so nothing is left in /dev/shm.
+    stack_rt::remove_run_residue(&chain.isolation.config()).map_err(why("cleanup"))?;
+    let (elapsed, torques) = (elapsed?, torques?);
+    (observed?, controlled?);
+    let cycles = chain.cycles();
+    println!(
+        "chain: {cycles} cycles in {:.3} s, {:.0} cycles/s",
+        elapsed.as_secs_f64(),
+        cycles as f64 / elapsed.as_secs_f64()
+    );
+
+    let offline = run_offline(&chain.scenario, &OfflineOptions { shadow: None }).map_err(why("offline"))?;
+    let bits = |t: &[f64]| t.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+    let differs = (0..offline.records.len().max(torques.len())).find(|&k| {
+        let chained = torques.get(k).map(|t| bits(t));
+        chained != offline.records.get(k).map(|r| bits(r.torque.as_slice()))
+    });
+    println!("bit-identical: {}", if differs.is_none() { "yes" } else { "no" });
+    match differs {
+        None => Ok(()),
+        Some(k) => Err(format!(
+            "the torques differ from cycle {k} on ({} chain, {} offline cycles)",
+            torques.len(),
+            offline.records.len()
+        )),
+    }
+}
+
+fn main() {
+    let mut args = std::env::args().skip(1);
+    let cycles = match (args.next().as_deref(), args.next(), args.next()) {
+        (None, _, _) => Ok(2000),
+        (Some("--cycles"), Some(n), None) => n.parse::<u64>().map_err(|e| format!("--cycles {n:?}: {e}")),
+        (Some(flag), _, _) => Err(format!("unexpected arguments from {flag:?}")),
+    };
+    let result =
+        cycles.and_then(|cycles| if cycles == 0 { Err("--cycles must be at least 1".into()) } else { Ok(cycles) });
+    let Ok(cycles) = result.map_err(|e| eprintln!("lockstep_chain: {e}\nusage: lockstep_chain [--cycles N]")) else {
+        std::process::exit(2);
+    };
+    if let Err(message) = run(cycles) {
+        eprintln!("lockstep_chain: {message}");
+        std::process::exit(1);
+    }
+}
