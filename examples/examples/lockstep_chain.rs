@@ -64,10 +64,6 @@ impl Chain {
         }
         setup
     }
-
-    fn cycles(&self) -> u64 {
-        self.scenario.cycles
-    }
 }
 
 /// The sample of cycle `seq` on `inlet`, waiting as long as it takes.
@@ -99,7 +95,7 @@ fn plant(chain: &Chain) -> Result<Duration, String> {
     let mut plant = laws::plant(s, laws::initial_state(s).map_err(why("x_0"))?);
     let (mut applied, mut source) = ([0.0; 3], CommandSource::HoldStartup.code());
     let started = Instant::now();
-    for seq in 0..chain.cycles() {
+    for seq in 0..s.cycles {
         let header = Header::new(RUN_ID, seq, 0);
         let (position, velocity) = (plant.state.position.into(), plant.state.velocity.into());
         let state = PlantState {
@@ -130,7 +126,7 @@ fn observer(chain: &Chain) -> Result<(), String> {
     let initial = laws::initial_state(s).map_err(why("x_0"))?;
     let mut observer = AnyObserver::new(s, s.observer, &initial);
     let (mut estimate, mut previous) = (observer.estimate(), None);
-    for seq in 0..chain.cycles() {
+    for seq in 0..s.cycles {
         let sample = receive(&mut waiter, &mut state_in, seq)?;
         let current = joint_state(&sample);
         if let Some(before) = previous {
@@ -160,7 +156,7 @@ fn controller(chain: &Chain) -> Result<(), String> {
     })())?;
     let trajectory = laws::trajectory();
     let mut law = AnyController::new(s, s.controller);
-    for seq in 0..chain.cycles() {
+    for seq in 0..s.cycles {
         let sample = receive(&mut waiter, &mut state_in, seq)?;
         let estimate = receive(&mut waiter, &mut estimate_in, seq)?;
         // Control resumes after a hold: the envelope re-arms (a no-op before the first step).
@@ -194,8 +190,8 @@ fn gate(chain: &Chain) -> Result<Vec<[f64; 3]>, String> {
     })())?;
     let trajectory = laws::trajectory();
     let mut gate = Gate::new(laws::hold_law(s), s.torque_limit, s.policy);
-    let mut torques = Vec::with_capacity(chain.cycles() as usize);
-    for seq in 0..chain.cycles() {
+    let mut torques = Vec::with_capacity(s.cycles as usize);
+    for seq in 0..s.cycles {
         let state = joint_state(&receive(&mut waiter, &mut state_in, seq)?);
         let command = receive(&mut waiter, &mut command_in, seq)?;
         let reference = trajectory.joint_reference(laws::cycle_time(seq, s.dt)).map_err(why("reference"))?;
@@ -231,8 +227,9 @@ fn run(cycles: u64) -> Result<(), String> {
     // Every node is gone: remove iceoryx2's per-prefix management segment, so nothing is left in /dev/shm.
     stack_rt::remove_run_residue(&chain.isolation.config()).map_err(why("cleanup"))?;
     let (elapsed, torques) = (elapsed?, torques?);
-    (observed?, controlled?);
-    let cycles = chain.cycles();
+    observed?;
+    controlled?;
+    let cycles = chain.scenario.cycles;
     println!(
         "chain: {cycles} cycles in {:.3} s, {:.0} cycles/s",
         elapsed.as_secs_f64(),
@@ -257,15 +254,14 @@ fn run(cycles: u64) -> Result<(), String> {
 }
 
 fn main() {
-    let mut args = std::env::args().skip(1);
-    let cycles = match (args.next().as_deref(), args.next(), args.next()) {
-        (None, _, _) => Ok(2000),
-        (Some("--cycles"), Some(n), None) => n.parse::<u64>().map_err(|e| format!("--cycles {n:?}: {e}")),
-        (Some(flag), _, _) => Err(format!("unexpected arguments from {flag:?}")),
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let cycles = match args.as_slice() {
+        [] => Some(2000),
+        [flag, n] if flag == "--cycles" => n.parse::<u64>().ok().filter(|&n| n > 0),
+        _ => None,
     };
-    let result =
-        cycles.and_then(|cycles| if cycles == 0 { Err("--cycles must be at least 1".into()) } else { Ok(cycles) });
-    let Ok(cycles) = result.map_err(|e| eprintln!("lockstep_chain: {e}\nusage: lockstep_chain [--cycles N]")) else {
+    let Some(cycles) = cycles else {
+        eprintln!("lockstep_chain: bad arguments {args:?}\nusage: lockstep_chain [--cycles N] (N at least 1)");
         std::process::exit(2);
     };
     if let Err(message) = run(cycles) {
