@@ -75,6 +75,7 @@ fn run_supervisor(folder: &Path) -> Result<(), String> {
             None => std::thread::sleep(Duration::from_millis(50)),
         }
     };
+    println!("supervisor run (pid {}): {status}", child.id());
     if !status.success() {
         return Err(format!("supervisor exited with {status}; see {}", log.display()));
     }
