@@ -20,7 +20,9 @@ use control_core::observer::UncertaintyObserver;
 use control_core::safety::{Candidate, Gate};
 use control_core::scenario::Scenario;
 use control_core::sim::{run_offline, OfflineOptions};
-use ipc_types::{ActuatorCommand, CommandSource, ControlCommand, Estimate, EventSpec, Header, PlantState, WirePayload};
+use ipc_types::{
+    ActuatorCommand, CommandSource, ControlCommand, Estimate, EventSpec, Header, PlantState, TopicSpec, WirePayload,
+};
 use nalgebra::Vector3;
 use stack_rt::child::{joint_state, source_to_wire};
 use stack_rt::{create_listener, create_node, monotonic_ns, Inlet, IpcNode, Isolation, Outlet, SeqGate, StopSignal};
@@ -66,6 +68,15 @@ impl Chain {
     }
 }
 
+/// An inlet on `spec` that accepts this run's samples only.
+fn inlet<T: WirePayload>(node: &IpcNode, spec: &TopicSpec<T>) -> Result<Inlet<T>, String> {
+    Inlet::create(node, spec, SeqGate::new(RUN_ID)).map_err(|e| format!("{}: {e}", spec.name))
+}
+
+fn outlet<T: WirePayload>(node: &IpcNode, spec: &TopicSpec<T>) -> Result<Outlet<T>, String> {
+    Outlet::create(node, spec).map_err(|e| format!("{}: {e}", spec.name))
+}
+
 /// The sample of cycle `seq` on `inlet`, waiting as long as it takes.
 fn receive<T: WirePayload>(waiter: &mut Waiter, inlet: &mut Inlet<T>, seq: u64) -> Result<T, String> {
     loop {
@@ -88,8 +99,8 @@ fn plant(chain: &Chain) -> Result<Duration, String> {
     let (s, names) = (&chain.scenario, chain.isolation.service_names());
     let (_node, state_out, mut actuator_in, mut waiter) = chain.started((|| {
         let (node, waiter) = chain.node("plant", &[names.actuator().event])?;
-        let state_out = Outlet::create(&node, &names.state()).map_err(why("state"))?;
-        let actuator_in = Inlet::create(&node, &names.actuator(), SeqGate::new(RUN_ID)).map_err(why("actuator"))?;
+        let state_out = outlet(&node, &names.state())?;
+        let actuator_in = inlet(&node, &names.actuator())?;
         Ok((node, state_out, actuator_in, waiter))
     })())?;
     let mut plant = laws::plant(s, laws::initial_state(s).map_err(why("x_0"))?);
@@ -119,8 +130,8 @@ fn observer(chain: &Chain) -> Result<(), String> {
     let (s, names) = (&chain.scenario, chain.isolation.service_names());
     let (_node, mut state_in, estimate_out, mut waiter) = chain.started((|| {
         let (node, waiter) = chain.node("observer", &[names.state().event])?;
-        let state_in = Inlet::create(&node, &names.state(), SeqGate::new(RUN_ID)).map_err(why("state"))?;
-        let estimate_out = Outlet::create(&node, &names.estimate()).map_err(why("estimate"))?;
+        let state_in = inlet(&node, &names.state())?;
+        let estimate_out = outlet(&node, &names.estimate())?;
         Ok((node, state_in, estimate_out, waiter))
     })())?;
     let initial = laws::initial_state(s).map_err(why("x_0"))?;
@@ -149,9 +160,9 @@ fn controller(chain: &Chain) -> Result<(), String> {
     let (s, names) = (&chain.scenario, chain.isolation.service_names());
     let (_node, mut state_in, mut estimate_in, command_out, mut waiter) = chain.started((|| {
         let (node, waiter) = chain.node("controller", &[names.state().event, names.estimate().event])?;
-        let state_in = Inlet::create(&node, &names.state(), SeqGate::new(RUN_ID)).map_err(why("state"))?;
-        let estimate_in = Inlet::create(&node, &names.estimate(), SeqGate::new(RUN_ID)).map_err(why("estimate"))?;
-        let command_out = Outlet::create(&node, &names.command()).map_err(why("command"))?;
+        let state_in = inlet(&node, &names.state())?;
+        let estimate_in = inlet(&node, &names.estimate())?;
+        let command_out = outlet(&node, &names.command())?;
         Ok((node, state_in, estimate_in, command_out, waiter))
     })())?;
     let trajectory = laws::trajectory();
@@ -183,9 +194,9 @@ fn gate(chain: &Chain) -> Result<Vec<[f64; 3]>, String> {
     let (s, names) = (&chain.scenario, chain.isolation.service_names());
     let (_node, mut state_in, mut command_in, actuator_out, mut waiter) = chain.started((|| {
         let (node, waiter) = chain.node("gate", &[names.state().event, names.command().event])?;
-        let state_in = Inlet::create(&node, &names.state(), SeqGate::new(RUN_ID)).map_err(why("state"))?;
-        let command_in = Inlet::create(&node, &names.command(), SeqGate::new(RUN_ID)).map_err(why("command"))?;
-        let actuator_out = Outlet::create(&node, &names.actuator()).map_err(why("actuator"))?;
+        let state_in = inlet(&node, &names.state())?;
+        let command_in = inlet(&node, &names.command())?;
+        let actuator_out = outlet(&node, &names.actuator())?;
         Ok((node, state_in, command_in, actuator_out, waiter))
     })())?;
     let trajectory = laws::trajectory();
