@@ -212,6 +212,8 @@ pub struct Gate<M, const N: usize> {
     pub breach_limit: f64,
     /// The command applied in the previous cycle if it was the controller's (the one a miss may repeat).
     pub last_accepted: Option<SVector<f64, N>>,
+    /// The newest finite measured position: a hold that begins on a corrupt measurement latches this one.
+    pub last_finite_position: Option<SVector<f64, N>>,
 }
 
 impl<M: Dynamics<N>, const N: usize> Gate<M, N> {
@@ -225,6 +227,7 @@ impl<M: Dynamics<N>, const N: usize> Gate<M, N> {
             latched: false,
             breach_limit: policy.safety_envelope,
             last_accepted: None,
+            last_finite_position: None,
         }
     }
 
@@ -243,7 +246,14 @@ impl<M: Dynamics<N>, const N: usize> Gate<M, N> {
         candidate: Candidate<N>,
         fault: bool,
     ) -> GateDecision<N> {
-        let error = position_error.amax();
+        // The largest |error| over the joints; NaN if any is NaN (a corrupt measurement is a breach).
+        let error = position_error.iter().fold(0.0_f64, |worst, e| {
+            if worst.is_nan() || e.is_nan() {
+                f64::NAN
+            } else {
+                worst.max(e.abs())
+            }
+        });
         if error <= self.policy.safety_envelope {
             self.breach_limit = self.policy.safety_envelope;
         }
@@ -288,12 +298,26 @@ impl<M: Dynamics<N>, const N: usize> Gate<M, N> {
             }
             _ => {
                 let source = if self.latched { CommandSource::HoldLatched } else { cause };
-                GateDecision { torque: self.hold.torque(state), source, rejection, latched_now, released_now }
+                GateDecision { torque: self.hold_torque(state), source, rejection, latched_now, released_now }
             }
         };
         // Only a command applied in the previous cycle may be repeated: a hold in between ends the chain.
         self.last_accepted = decision.source.is_repeatable().then_some(decision.torque);
+        if state.is_finite() {
+            self.last_finite_position = Some(state.position);
+        }
         decision
+    }
+
+    /// The hold torque at `state`; on a corrupt measurement, at the last finite position at rest (so that a
+    /// hold beginning then latches where the arm was, not at the origin).
+    fn hold_torque(&mut self, state: &JointState<N>) -> SVector<f64, N> {
+        match self.last_finite_position {
+            Some(position) if !state.is_finite() => {
+                self.hold.torque(&JointState { position, velocity: SVector::zeros() })
+            }
+            _ => self.hold.torque(state),
+        }
     }
 }
 
@@ -401,7 +425,8 @@ mod tests {
     }
 
     /// Feeds a script of candidates ('g' good, 'm' missing, 'n' NaN, 'd' good but a process is dead, 'b' good but
-    /// the error breaches the envelope) and returns the sources as letters: c controller, D deadline, I invalid, L latched.
+    /// the error breaches the envelope, 'x' good but the error is NaN) and returns the sources as letters:
+    /// c controller, D deadline, I invalid, L latched.
     fn run(script: &str) -> String {
         run_with(script, false)
     }
@@ -418,6 +443,7 @@ mod tests {
                     'n' => (Candidate::Arrived(Vector2::new(f64::NAN, 1.0)), false, 0.01),
                     'd' => (Candidate::Arrived(Vector2::new(1.0, 1.0)), true, 0.01),
                     'b' => (Candidate::Arrived(Vector2::new(1.0, 1.0)), false, 0.9),
+                    'x' => (Candidate::Arrived(Vector2::new(1.0, 1.0)), false, f64::NAN),
                     other => panic!("bad script letter {other}"),
                 };
                 match gate.decide(&state, &Vector2::new(error, 0.0), candidate, fault).source {
@@ -445,6 +471,9 @@ mod tests {
             ("gdgggggg", "cLLLLccc"),
             // A breach latches and keeps the hold while it lasts.
             ("gbbggggg", "cLLLLLcc"),
+            // A non-finite error (a corrupt measurement) is a breach.
+            ("gxgggggg", "cLLLLccc"),
+            ("gxxggggg", "cLLLLLcc"),
         ];
         for (script, expected) in cases {
             assert_eq!(run(script), expected, "script {script}");
@@ -528,6 +557,18 @@ mod tests {
         for (script, repeat, expected) in cases {
             assert_eq!(watchdog_run(script, repeat), expected, "script {script} repeat {repeat}");
         }
+    }
+
+    #[test]
+    fn a_hold_that_begins_on_a_corrupt_measurement_latches_the_last_finite_position() {
+        let mut gate = gate();
+        let good = JointState { position: Vector2::new(0.1, 0.2), velocity: Vector2::zeros() };
+        let corrupt = JointState { position: Vector2::new(f64::NAN, 0.2), velocity: Vector2::zeros() };
+        gate.decide(&good, &Vector2::zeros(), Candidate::Arrived(Vector2::new(1.0, 1.0)), false);
+        let held = gate.decide(&corrupt, &Vector2::new(f64::NAN, 0.0), Candidate::Missing, false);
+        assert_eq!(held.source, CommandSource::HoldLatched, "a NaN error is a breach");
+        assert_eq!(gate.hold.latched, Some(good.position));
+        assert_eq!(held.torque, Vector2::zeros(), "at rest at the last finite position, no gravity here");
     }
 
     #[test]
