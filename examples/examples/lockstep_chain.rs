@@ -4,9 +4,11 @@
 //! plant --PlantState--> observer --Estimate--> controller --ControlCommand--> gate --ActuatorCommand--> plant
 //!   (the controller and the gate read the PlantState too)
 //!
-//! No role keeps time: each one blocks in its `Waiter` until its input for cycle k is there, so the chain runs as
-//! fast as the samples travel. Then the same scenario runs in one loop (`control_core::sim::run_offline`) and the
-//! torques of the two must agree bit for bit.
+//! Each role runs its stage of `control_core::cycle` (observe, control, the gate, the drive watchdog and the
+//! plant step), the same functions the stack's processes and the offline runner call. No role keeps time: each
+//! one blocks in its `Waiter` until its input for cycle k is there, so the chain runs as fast as the samples
+//! travel. Then the same scenario runs in one loop (`control_core::sim::run_offline`) and the torques of the two
+//! must agree bit for bit.
 //!
 //! `cargo run --release -p examples --example lockstep_chain -- --cycles 2000`
 
@@ -14,17 +16,14 @@ use std::sync::{Arc, Barrier};
 use std::thread::{self, JoinHandle};
 use std::time::{Duration, Instant};
 
-use control_core::controller::ControlInput;
-use control_core::laws::{self, AnyController, AnyObserver};
-use control_core::observer::UncertaintyObserver;
-use control_core::safety::{Candidate, Gate};
+use control_core::cycle::{self, ControlStage, ObserveStage};
+use control_core::laws::{self, AnyObserver};
+use control_core::safety::{Candidate, CommandSource, DriveWatchdog, Gate};
 use control_core::scenario::Scenario;
 use control_core::sim::{run_offline, OfflineOptions};
-use ipc_types::{
-    ActuatorCommand, CommandSource, ControlCommand, Estimate, EventSpec, Header, PlantState, TopicSpec, WirePayload,
-};
+use control_core::state::JointState;
+use ipc_types::{ActuatorCommand, ControlCommand, Estimate, EventSpec, Header, PlantState, TopicSpec, WirePayload};
 use nalgebra::Vector3;
-use stack_rt::child::{joint_state, source_to_wire};
 use stack_rt::{create_listener, create_node, monotonic_ns, Inlet, IpcNode, Isolation, Outlet, SeqGate, StopSignal};
 use stack_rt::{Waiter, Woken, NS_PER_S};
 
@@ -40,6 +39,11 @@ struct Chain {
     scenario: Scenario,
     stop: StopSignal,
     start: Arc<Barrier>,
+}
+
+/// x_k of a state sample.
+fn joint_state(sample: &PlantState) -> JointState<3> {
+    JointState { position: sample.position.into(), velocity: sample.velocity.into() }
 }
 
 /// `map_err` for any error that displays: "what: error".
@@ -94,7 +98,7 @@ fn receive<T: WirePayload>(waiter: &mut Waiter, inlet: &mut Inlet<T>, seq: u64) 
     }
 }
 
-/// x_k out, u_k in, one Euler step. Returns how long the cycles took.
+/// x_k out, u_k in, the drive watchdog, one Euler step. Returns how long the cycles took.
 fn plant(chain: &Chain) -> Result<Duration, String> {
     let (s, names) = (&chain.scenario, chain.isolation.service_names());
     let (_node, state_out, mut actuator_in, mut waiter) = chain.started((|| {
@@ -104,7 +108,8 @@ fn plant(chain: &Chain) -> Result<Duration, String> {
         Ok((node, state_out, actuator_in, waiter))
     })())?;
     let mut plant = laws::plant(s, laws::initial_state(s).map_err(why("x_0"))?);
-    let (mut applied, mut source) = ([0.0; 3], CommandSource::HoldStartup.code());
+    // Without a deadline the watchdog never fires; it still checks each command against the limits.
+    let mut watchdog = DriveWatchdog::new(laws::hold_law(s), s.torque_limit, s.policy);
     let started = Instant::now();
     for seq in 0..s.cycles {
         let header = Header::new(RUN_ID, seq, 0);
@@ -113,14 +118,15 @@ fn plant(chain: &Chain) -> Result<Duration, String> {
             header,
             position,
             velocity,
-            applied_torque: applied,
-            applied_source: source,
+            applied_torque: watchdog.applied.into(),
+            applied_source: watchdog.applied_source.code(),
             ..Default::default()
         };
         state_out.publish(&state).map_err(why("publish state"))?;
         let command = receive(&mut waiter, &mut actuator_in, seq)?;
-        plant.step(&Vector3::from(command.torque), laws::cycle_time(seq, s.dt), s.dt).map_err(why("plant step"))?;
-        (applied, source) = (command.torque, command.source);
+        let source = CommandSource::try_from(command.source).unwrap_or(CommandSource::HoldInvalid);
+        let (torque, _) = watchdog.apply(&plant.state, Some((Vector3::from(command.torque), source)));
+        plant.step(&torque, laws::cycle_time(seq, s.dt), s.dt).map_err(why("plant step"))?;
     }
     Ok(started.elapsed())
 }
@@ -135,18 +141,10 @@ fn observer(chain: &Chain) -> Result<(), String> {
         Ok((node, state_in, estimate_out, waiter))
     })())?;
     let initial = laws::initial_state(s).map_err(why("x_0"))?;
-    let mut observer = AnyObserver::new(s, s.observer, &initial);
-    let (mut estimate, mut previous) = (observer.estimate(), None);
+    let mut stage = ObserveStage::new(AnyObserver::new(s, s.observer, &initial));
     for seq in 0..s.cycles {
         let sample = receive(&mut waiter, &mut state_in, seq)?;
-        let current = joint_state(&sample);
-        if let Some(before) = previous {
-            // A failed update keeps the last estimate, as the offline runner does.
-            if let Ok(e) = observer.update(&before, &Vector3::from(sample.applied_torque), &current, s.dt) {
-                estimate = e;
-            }
-        }
-        previous = Some(current);
+        let estimate = stage.observe(seq, &joint_state(&sample), &sample.applied_torque.into(), s.dt).estimate;
         let header = Header::new(RUN_ID, seq, 0);
         estimate_out
             .publish(&Estimate { header, delta_hat: estimate.into(), ..Default::default() })
@@ -165,22 +163,14 @@ fn controller(chain: &Chain) -> Result<(), String> {
         let command_out = outlet(&node, &names.command())?;
         Ok((node, state_in, estimate_in, command_out, waiter))
     })())?;
-    let trajectory = laws::trajectory();
-    let mut law = AnyController::new(s, s.controller);
+    let mut stage = ControlStage::new(s);
     for seq in 0..s.cycles {
         let sample = receive(&mut waiter, &mut state_in, seq)?;
         let estimate = receive(&mut waiter, &mut estimate_in, seq)?;
-        // Control resumes after a hold: the envelope re-arms (a no-op before the first step).
-        if sample.applied_source().is_ok_and(|source| source.is_hold()) {
-            law.request_rearm();
-        }
-        let time = laws::cycle_time(seq, s.dt);
-        let reference = trajectory.joint_reference(time).map_err(why("reference"))?;
-        let state = joint_state(&sample);
-        let input =
-            ControlInput { time, state, reference, uncertainty_estimate: Vector3::from(estimate.delta_hat), dt: s.dt };
-        // A failed step sends NaN, which the gate rejects (as in the stack).
-        let torque = law.step(&input).map_or([f64::NAN; 3], |out| out.torque.into());
+        // After a hold the envelope re-arms; a failed step gives NaN, which the gate rejects in the same cycle.
+        let applied = CommandSource::try_from(sample.applied_source).unwrap_or(CommandSource::Controller);
+        let control = stage.control(seq, &joint_state(&sample), applied, Some(estimate.delta_hat.into()));
+        let torque = control.torque.into();
         let command =
             ControlCommand { header: Header::new(RUN_ID, seq, 0), torque, estimate_seq: seq, ..Default::default() };
         command_out.publish(&command).map_err(why("publish"))?;
@@ -188,8 +178,8 @@ fn controller(chain: &Chain) -> Result<(), String> {
     Ok(())
 }
 
-/// The actuator command: u_k if it is finite and within the limits, the hold torque otherwise. Returns every
-/// torque it sent.
+/// The actuator command: u_k if it is finite and within the limits, else the graded policy's fallback. Returns
+/// every torque it sent.
 fn gate(chain: &Chain) -> Result<Vec<[f64; 3]>, String> {
     let (s, names) = (&chain.scenario, chain.isolation.service_names());
     let (_node, mut state_in, mut command_in, actuator_out, mut waiter) = chain.started((|| {
@@ -205,10 +195,10 @@ fn gate(chain: &Chain) -> Result<Vec<[f64; 3]>, String> {
     for seq in 0..s.cycles {
         let state = joint_state(&receive(&mut waiter, &mut state_in, seq)?);
         let command = receive(&mut waiter, &mut command_in, seq)?;
-        let reference = trajectory.joint_reference(laws::cycle_time(seq, s.dt)).map_err(why("reference"))?;
+        let reference = cycle::reference(&trajectory, seq, s.dt).map_err(why("reference"))?;
         let candidate = Candidate::Arrived(Vector3::from(command.torque));
         let decision = gate.decide(&state, &(state.position - reference.position), candidate, false);
-        let source = source_to_wire(decision.source).code();
+        let source = decision.source.code();
         let actuator = ActuatorCommand { header: Header::new(RUN_ID, seq, 0), torque: decision.torque.into(), source };
         actuator_out.publish(&actuator).map_err(why("publish"))?;
         torques.push(actuator.torque);
@@ -247,7 +237,8 @@ fn run(cycles: u64) -> Result<(), String> {
         cycles as f64 / elapsed.as_secs_f64()
     );
 
-    let offline = run_offline(&chain.scenario, &OfflineOptions { shadow: None }).map_err(why("offline"))?;
+    let offline =
+        run_offline(&chain.scenario, &OfflineOptions { shadow: None, faults: Vec::new() }).map_err(why("offline"))?;
     let bits = |t: &[f64]| t.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
     let differs = (0..offline.records.len().max(torques.len())).find(|&k| {
         let chained = torques.get(k).map(|t| bits(t));

@@ -35,7 +35,8 @@
 //! # }
 //! ```
 //!
-//! `examples/injected_fault.rs` runs the stack in realtime mode with a fault injected and prints the episode.
+//! The workspace's `examples` crate has programs to copy: a pub/sub pair on the stack's ports, a lockstep chain of
+//! the cycle's stages, and a run with an injected fault.
 
 pub mod clean;
 pub mod latency;
