@@ -6,9 +6,9 @@ use std::time::Duration;
 
 use rtrb::RingBuffer;
 
+use control_core::cycle::ObserveStage;
 use control_core::kinematics::IkSolveError;
 use control_core::laws::{self, AnyObserver};
-use control_core::cycle::ObserveStage;
 use control_core::metrics::{CycleRecord, FLAG_CONTROLLER_ERROR, FLAG_DEGRADED, FLAG_REARMED};
 use control_core::safety::{Candidate, CommandSource, Gate};
 use control_core::state::JointState;
@@ -28,8 +28,8 @@ use super::ports::{tend_restarts, CheckpointStore, Ports};
 use super::record::{CycleTiming, Pending, StackCounters, StackRun};
 use super::recorder::{record_cycles, RecorderError, RECORDER_RING};
 use super::StackOptions;
-use crate::setup::StackSection;
 use crate::latency;
+use crate::setup::StackSection;
 
 /// Completes cycle k-1's record with what the plant reports in x_k it applied over k-1, and, if u_(k-1) missed the
 /// deadline but has come since (`late`), with that command's stamps: they tell where the time went.
@@ -81,6 +81,18 @@ fn drain_commands(
         }
     }
     Ok(late)
+}
+
+/// How often the waits without a deadline of their own wake to look at the children and the stop request.
+const GUARD_PERIOD_NS: u64 = 5 * NS_PER_MS;
+
+/// The guard deadline for a wait at `now_ns`: moved only when less than 1 ms away, because moving the timer costs
+/// a timer programming (on this VM an exit to the hypervisor), which every cycle would otherwise pay.
+fn guard_deadline(guard_ns: &mut u64, now_ns: u64) -> u64 {
+    if *guard_ns < now_ns + NS_PER_MS {
+        *guard_ns = now_ns + GUARD_PERIOD_NS;
+    }
+    *guard_ns
 }
 
 /// Hands a finished cycle to the recorder thread. Realtime never waits for it: a full ring drops the cycle
@@ -201,7 +213,8 @@ pub(super) fn gate_loop(
     let mut last_state_ns = monotonic_ns();
     let silence_limit_ns = if realtime { 3_000 * NS_PER_MS } else { 30_000 * NS_PER_MS };
     let mut finished = false;
-    let mut state_wait_deadline = 0u64;
+    // The guard deadline of the waits that have no deadline of their own (the next state; u_k in lockstep).
+    let mut guard_ns = 0u64;
     let mut next_reference = None;
 
     while !finished {
@@ -237,11 +250,7 @@ pub(super) fn gate_loop(
             if now.saturating_sub(last_state_ns) > silence_limit_ns && !shared.dead[PLANT_IDX].load(Ordering::Acquire) {
                 return Err(GateLoopError::NoPlantState { ms: silence_limit_ns / NS_PER_MS });
             }
-            // A coarse deadline, moved only when less than 1 ms away: moving the timer every cycle costs time.
-            if state_wait_deadline < now + NS_PER_MS {
-                state_wait_deadline = now + 5 * NS_PER_MS;
-            }
-            match ports.waiter.wait_until(state_wait_deadline)? {
+            match ports.waiter.wait_until(guard_deadline(&mut guard_ns, now))? {
                 Woken::Stop => break None,
                 Woken::Event(_) | Woken::Deadline => {}
             }
@@ -293,7 +302,7 @@ pub(super) fn gate_loop(
                 if shared.gave_up.load(Ordering::Acquire) {
                     return Err(GateLoopError::DiedInLockstep);
                 }
-                ports.waiter.wait_until(monotonic_ns() + 5 * NS_PER_MS)
+                ports.waiter.wait_until(guard_deadline(&mut guard_ns, monotonic_ns()))
             };
             match woken? {
                 Woken::Stop => {
