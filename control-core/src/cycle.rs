@@ -66,13 +66,7 @@ impl ObserveStage {
 
     /// Delta_hat_k from x_k (`state`, as published) and the torque applied over k-1. The observer advances only
     /// from x_(k-1); a failed update (a non-finite input) keeps the last estimate.
-    pub fn observe(
-        &mut self,
-        seq: u64,
-        state: &JointState<N_JOINTS>,
-        applied: &Vector3<f64>,
-        dt: f64,
-    ) -> Observation {
+    pub fn observe(&mut self, seq: u64, state: &JointState<N_JOINTS>, applied: &Vector3<f64>, dt: f64) -> Observation {
         let continuity = match self.previous {
             Some((previous_seq, before)) if previous_seq + 1 == seq => {
                 if let Ok(estimate) = self.observer.update(&before, applied, state, dt) {
@@ -174,7 +168,8 @@ impl ControlStage {
         }
         let time = laws::cycle_time(seq, self.dt);
         let output = self.trajectory.joint_reference(time).ok().and_then(|reference| {
-            let input = ControlInput { time, state: *state, reference, uncertainty_estimate: self.estimate, dt: self.dt };
+            let input =
+                ControlInput { time, state: *state, reference, uncertainty_estimate: self.estimate, dt: self.dt };
             self.controller.step(&input).ok()
         });
         match output {
@@ -182,11 +177,23 @@ impl ControlStage {
                 if out.rearmed {
                     flags |= FLAG_REARMED;
                 }
-                Control { torque: out.torque, band_high: out.band_high, band_low: out.band_low, surface: out.surface, flags }
+                Control {
+                    torque: out.torque,
+                    band_high: out.band_high,
+                    band_low: out.band_low,
+                    surface: out.surface,
+                    flags,
+                }
             }
             None => {
                 let nan = Vector3::repeat(f64::NAN);
-                Control { torque: nan, band_high: nan, band_low: nan, surface: nan, flags: flags | FLAG_CONTROLLER_ERROR }
+                Control {
+                    torque: nan,
+                    band_high: nan,
+                    band_low: nan,
+                    surface: nan,
+                    flags: flags | FLAG_CONTROLLER_ERROR,
+                }
             }
         }
     }
@@ -309,9 +316,11 @@ impl SnapshotLayout for ObserverSnapshot {
 
     fn decode(values: &[f64]) -> Result<Self, SnapshotError> {
         check_finite(values)?;
-        let law_len = values.len().checked_sub(OBSERVER_TAIL).filter(|n| *n <= SNAPSHOT_LAW_CAPACITY).ok_or(
-            SnapshotError::Length { expected: OBSERVER_TAIL, found: values.len() },
-        )?;
+        let law_len = values
+            .len()
+            .checked_sub(OBSERVER_TAIL)
+            .filter(|n| *n <= SNAPSHOT_LAW_CAPACITY)
+            .ok_or(SnapshotError::Length { expected: OBSERVER_TAIL, found: values.len() })?;
         let tail = &values[law_len..];
         let previous = match tail[0] {
             0.0 => None,
@@ -357,9 +366,11 @@ impl SnapshotLayout for ControllerSnapshot {
 
     fn decode(values: &[f64]) -> Result<Self, SnapshotError> {
         check_finite(values)?;
-        let law_len = values.len().checked_sub(CONTROLLER_TAIL).filter(|n| *n <= SNAPSHOT_LAW_CAPACITY).ok_or(
-            SnapshotError::Length { expected: CONTROLLER_TAIL, found: values.len() },
-        )?;
+        let law_len = values
+            .len()
+            .checked_sub(CONTROLLER_TAIL)
+            .filter(|n| *n <= SNAPSHOT_LAW_CAPACITY)
+            .ok_or(SnapshotError::Length { expected: CONTROLLER_TAIL, found: values.len() })?;
         let tail = &values[law_len..];
         let mut law = [0.0; SNAPSHOT_LAW_CAPACITY];
         law[..law_len].copy_from_slice(&values[..law_len]);
@@ -446,7 +457,9 @@ mod tests {
         let mut flag = values.clone();
         let flag_at = flag.len() - OBSERVER_TAIL;
         flag[flag_at] = 0.5;
-        assert!(matches!(ObserverSnapshot::decode(&flag), Err(SnapshotError::BadValue { index, .. }) if index == flag_at));
+        assert!(
+            matches!(ObserverSnapshot::decode(&flag), Err(SnapshotError::BadValue { index, .. }) if index == flag_at)
+        );
         let mut source = plant_values.clone();
         source[12] = 7.0;
         assert!(matches!(PlantSnapshot::decode(&source), Err(SnapshotError::BadValue { index: 12, .. })));

@@ -61,7 +61,9 @@ impl Controller {
     }
 
     fn drain_estimates(&mut self) -> Result<(), ChildError> {
-        while let Some(r) = self.estimate_in.receive().map_err(|source| ChildError::Receive { what: "an estimate", source })? {
+        while let Some(r) =
+            self.estimate_in.receive().map_err(|source| ChildError::Receive { what: "an estimate", source })?
+        {
             self.pending_estimate = Some((r.value, r.recv_ns));
         }
         Ok(())
@@ -173,7 +175,9 @@ impl StateTask for Controller {
             flags,
             estimate_seq: self.stage.estimate_seq(),
             state_recv_ns: received.recv_ns,
-            estimate_recv_ns: estimate.filter(|(e, _)| e.iter().all(|v| v.is_finite())).map_or(0, |(_, recv_ns)| recv_ns),
+            estimate_recv_ns: estimate
+                .filter(|(e, _)| e.iter().all(|v| v.is_finite()))
+                .map_or(0, |(_, recv_ns)| recv_ns),
             compute_ns: monotonic_ns().saturating_sub(started),
             upper_bound: control.band_high.into(),
             lower_bound: control.band_low.into(),

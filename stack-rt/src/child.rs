@@ -205,8 +205,9 @@ pub fn start_child(process: ProcessKind, args: ChildArgs) -> Result<ChildContext
     let path = args.scenario.display().to_string();
     let text = std::fs::read_to_string(&args.scenario)
         .map_err(|e| ChildError::Scenario { path: path.clone(), message: e.to_string() })?;
-    let document: toml::Table =
-        text.parse().map_err(|e: toml::de::Error| ChildError::Scenario { path: path.clone(), message: e.to_string() })?;
+    let document: toml::Table = text
+        .parse()
+        .map_err(|e: toml::de::Error| ChildError::Scenario { path: path.clone(), message: e.to_string() })?;
     let settings = StackSettings::from_section(document.get(crate::settings::SECTION), None)
         .map_err(|source| ChildError::Settings { path, source })?;
     let stop = install_stop_handler()?;
@@ -218,8 +219,8 @@ pub fn start_child(process: ProcessKind, args: ChildArgs) -> Result<ChildContext
         eprintln!("{}: warning: {denial}; running without it", process.as_str());
     }
     set_ipc_log_level(LogLevel::Warn);
-    let mut isolation = Isolation::new(&args.run_tag)
-        .map_err(|source| ChildError::RunTag { tag: args.run_tag.clone(), source })?;
+    let mut isolation =
+        Isolation::new(&args.run_tag).map_err(|source| ChildError::RunTag { tag: args.run_tag.clone(), source })?;
     if let Some(root) = &args.root {
         isolation = isolation
             .with_root_path(root)
@@ -243,7 +244,8 @@ impl ChildContext {
     /// Creates `process`'s checkpoint outlet, the fault inlet and a waiter that wakes on `events`.
     pub fn common_ports(&self, process: ProcessKind, events: &[EventSpec]) -> Result<CommonPorts, ChildError> {
         let (node, names) = (&self.node, &self.names);
-        let checkpoint = Outlet::create(node, &names.checkpoint(process)).map_err(ChildError::port("checkpoint topic"))?;
+        let checkpoint =
+            Outlet::create(node, &names.checkpoint(process)).map_err(ChildError::port("checkpoint topic"))?;
         let fault = Inlet::create(node, &names.fault(), SeqGate::new(self.args.run_id))
             .map_err(ChildError::port("fault topic"))?;
         let mut waiter = Waiter::new(&self.stop)?;
@@ -270,7 +272,8 @@ impl ChildContext {
         spec: &ipc_types::TopicSpec<T>,
         first_seq: u64,
     ) -> Result<Inlet<T>, ChildError> {
-        Inlet::create(&self.node, spec, SeqGate::starting_at(self.args.run_id, first_seq)).map_err(ChildError::port(what))
+        Inlet::create(&self.node, spec, SeqGate::starting_at(self.args.run_id, first_seq))
+            .map_err(ChildError::port(what))
     }
 
     /// Whether the supervisor that launched this child is gone (it was killed: this child is an orphan).
@@ -383,13 +386,22 @@ pub fn wait_for_restore(ctx: &ChildContext, process: ProcessKind, version: u32) 
 }
 
 /// Refuses a checkpoint of another process, of another kind or of another layout version.
-pub fn check_checkpoint(checkpoint: Checkpoint, process: ProcessKind, version: u32) -> Result<Checkpoint, RestoreError> {
+pub fn check_checkpoint(
+    checkpoint: Checkpoint,
+    process: ProcessKind,
+    version: u32,
+) -> Result<Checkpoint, RestoreError> {
     if checkpoint.process != process.code() {
-        let found = checkpoint.process().map_or_else(|_| format!("process code {}", checkpoint.process), |p| p.to_string());
+        let found =
+            checkpoint.process().map_or_else(|_| format!("process code {}", checkpoint.process), |p| p.to_string());
         return Err(RestoreError::Foreign { expected: process, found });
     }
     if !is_state_checkpoint(checkpoint.kind) || checkpoint.kind != state_checkpoint_kind(version) {
-        return Err(RestoreError::Version { process, expected: version, found: checkpoint.kind >> CHECKPOINT_VERSION_SHIFT });
+        return Err(RestoreError::Version {
+            process,
+            expected: version,
+            found: checkpoint.kind >> CHECKPOINT_VERSION_SHIFT,
+        });
     }
     Ok(checkpoint)
 }

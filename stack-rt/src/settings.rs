@@ -108,7 +108,10 @@ impl StackSettings {
                 return Err(invalid(
                     "plant_pre_wake_us",
                     self.plant_pre_wake_us,
-                    format!("must be at most half the period run.dt ({} us): the spin would take the core", period_us / 2),
+                    format!(
+                        "must be at most half the period run.dt ({} us): the spin would take the core",
+                        period_us / 2
+                    ),
                 ));
             }
         }

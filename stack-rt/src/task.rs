@@ -264,7 +264,9 @@ pub fn run_clock_task<T: ClockTask>(ctx: &ChildContext, mut task: T, plan: Clock
     life.output.publish_warmup(&template).map_err(|source| ChildError::Publish { what: "warm-up", source })?;
     match warm_up_answer(&mut actuator, &mut life.common.waiter, warm_up_until, &mut late_commands)? {
         None => return Ok(()),
-        Some(false) => eprintln!("{}-proc: note: no answer to the warm-up state in time; cycle 0 may be slow", T::PROCESS),
+        Some(false) => {
+            eprintln!("{}-proc: note: no answer to the warm-up state in time; cycle 0 may be slow", T::PROCESS)
+        }
         Some(true) => {}
     }
     // The grid: tick k at grid_origin + k period. A resumed task puts its next seq on the next tick from now.
@@ -279,7 +281,8 @@ pub fn run_clock_task<T: ClockTask>(ctx: &ChildContext, mut task: T, plan: Clock
             // with the sleep, not after the publish. No spin after a cycle the watchdog closed: the chain is
             // late, and the core is better left to it.
             let pre_wake = if watchdog_closed_last { 0 } else { pre_wake_ns };
-            let woken = life.common.waiter.sleep_until(tick_ns.saturating_sub(pre_wake), Some(tick_ns + watchdog_ns))?;
+            let woken =
+                life.common.waiter.sleep_until(tick_ns.saturating_sub(pre_wake), Some(tick_ns + watchdog_ns))?;
             if woken == Woken::Stop {
                 return Ok(());
             }

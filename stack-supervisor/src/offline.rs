@@ -4,7 +4,9 @@ use std::path::{Path, PathBuf};
 
 use control_core::laws;
 use control_core::scenario::{ControllerKind, ObserverKind, Scenario, ScenarioLoadError};
-use control_core::sim::{run_offline, FaultedStage, NanFault, OfflineOptions, OfflineRun, OfflineRunError, ShadowObserver};
+use control_core::sim::{
+    run_offline, FaultedStage, NanFault, OfflineOptions, OfflineRun, OfflineRunError, ShadowObserver,
+};
 use ipc_types::ProcessKind;
 use nalgebra::Vector3;
 use serde_json::json;
@@ -129,11 +131,8 @@ pub fn compare(base: &Scenario, dir: &Path) -> Result<(), OfflineError> {
         let mut runs: Vec<(ControllerKind, OfflineRun)> = Vec::new();
         for controller in ControllerKind::ALL {
             let s = scenario.with_laws(controller, ObserverKind::Usosmo);
-            let run = run_offline(&s, &OfflineOptions { shadow: None, faults: Vec::new() }).map_err(|source| OfflineError::Controller {
-                preset,
-                controller: controller.name(),
-                source,
-            })?;
+            let run = run_offline(&s, &OfflineOptions { shadow: None, faults: Vec::new() })
+                .map_err(|source| OfflineError::Controller { preset, controller: controller.name(), source })?;
             runs.push((controller, run));
         }
         md.push_str(&format!(

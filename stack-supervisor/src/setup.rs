@@ -43,10 +43,12 @@ impl ScenarioChoice {
         let observer = self.observer.unwrap_or(scenario.observer);
         let mut scenario = scenario.with_laws(controller, observer);
         let period_us = (scenario.dt * 1e6).round() as u64;
-        let stack = StackSettings::from_section(scenario.deployment.get(settings::SECTION), Some(period_us))
-            .map_err(|e| match e {
-                SettingsError::Key { key, message } => ScenarioLoadError::Key { key, message },
-                SettingsError::Invalid { key, value, reason } => ScenarioLoadError::Invalid { key, value, reason },
+        let stack =
+            StackSettings::from_section(scenario.deployment.get(settings::SECTION), Some(period_us)).map_err(|e| {
+                match e {
+                    SettingsError::Key { key, message } => ScenarioLoadError::Key { key, message },
+                    SettingsError::Invalid { key, value, reason } => ScenarioLoadError::Invalid { key, value, reason },
+                }
             })?;
         scenario.set_stack(&stack);
         Ok(scenario)

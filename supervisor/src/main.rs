@@ -246,7 +246,11 @@ fn run_command(command: Command) -> Result<ExitCode, CommandError> {
     }
     if let Some(process_fault) = injections.iter().find(|i| i.action.needs_processes()) {
         if mode == stack_rt::child::Mode::Lockstep {
-            return Err(CommandError::InjectionInLockstep(format!("{}:{}", process_fault.action.name(), process_fault.target)));
+            return Err(CommandError::InjectionInLockstep(format!(
+                "{}:{}",
+                process_fault.action.name(),
+                process_fault.target
+            )));
         }
     }
     let bin_dir = match bin_dir {

@@ -12,8 +12,11 @@ pub const HOLD_DRIFT_BOUND: f64 = 0.02;
 /// |p - p_hold| on any joint after the first 0.5 s (the arm first brakes from its speed) and over the whole hold.
 fn hold_drift(preset: &str, from_s: f64) -> (f64, f64) {
     let scenario = Scenario::preset(preset).expect("preset");
-    let lead_in = run_offline(&scenario.with_duration(from_s).expect("duration"), &OfflineOptions { shadow: None, faults: Vec::new() })
-        .expect("runs");
+    let lead_in = run_offline(
+        &scenario.with_duration(from_s).expect("duration"),
+        &OfflineOptions { shadow: None, faults: Vec::new() },
+    )
+    .expect("runs");
     let start = lead_in.records.last().expect("records").state;
     let mut plant = laws::plant(&scenario, start);
     let mut gate = Gate::new(laws::hold_law(&scenario), scenario.torque_limit, scenario.policy);

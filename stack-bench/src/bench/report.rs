@@ -1,10 +1,10 @@
 //! What `supervisor bench` prints and writes: the one percentile table, the targets, the variant table, the
 //! notes, `bench.json` and the percentile plots.
 
-use stack_supervisor::setup::StackSection;
 use hdrhistogram::Histogram;
 use serde_json::json;
 use stack_rt::RtReport;
+use stack_supervisor::setup::StackSection;
 
 use super::machine::{load_average_text, Contention, Machine};
 use super::pingpong::{PingPongError, PingPongRun, PingPongSpec};

@@ -6,11 +6,11 @@
 use std::path::Path;
 
 use control_core::scenario::Scenario;
-use stack_rt::StackSettings;
-use stack_supervisor::setup::StackSection;
 use hdrhistogram::Histogram;
 use serde::Serialize;
+use stack_rt::StackSettings;
 use stack_rt::{StopSignal, NS_PER_MS};
+use stack_supervisor::setup::StackSection;
 
 use super::floor::{self, FloorSpec};
 use super::machine::Contention;

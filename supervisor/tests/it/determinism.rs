@@ -2,8 +2,8 @@
 //! its first cycle that was not nominal, and two stacks side by side do not hear each other.
 
 use crate::support::{
-    offline, run_args, run_stack, spawn_supervisor, stack_lock, timeout_for, RunOutput, StackRun, TempDir,
-    CONTROLLER, TRAJECTORY_COLUMNS,
+    offline, run_args, run_stack, spawn_supervisor, stack_lock, timeout_for, RunOutput, StackRun, TempDir, CONTROLLER,
+    TRAJECTORY_COLUMNS,
 };
 
 fn args(extra: &[&str]) -> Vec<String> {
