@@ -32,7 +32,14 @@ struct Args {
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    child::run_child(ProcessKind::Controller, args.child, |ctx| task::run_state_task(ctx, Controller::new(ctx)?))
+    child::run_child(ProcessKind::Controller, args.child, load_scenario, |ctx, scenario| {
+        task::run_state_task(ctx, Controller::new(ctx, &scenario)?)
+    })
+}
+
+fn load_scenario(args: &ChildArgs) -> Result<Scenario, ChildError> {
+    Scenario::from_file(&args.scenario, None)
+        .map_err(|e| ChildError::config(format!("scenario {}", args.scenario.display()), e))
 }
 
 struct Controller {
@@ -46,12 +53,10 @@ struct Controller {
 }
 
 impl Controller {
-    fn new(ctx: &ChildContext) -> Result<Self, ChildError> {
-        let scenario = Scenario::from_file(&ctx.args.scenario, None)
-            .map_err(|e| ChildError::config(format!("scenario {}", ctx.args.scenario.display()), e))?;
-        let initial = laws::initial_state(&scenario).map_err(|e| ChildError::config("initial state", e))?;
+    fn new(ctx: &ChildContext, scenario: &Scenario) -> Result<Self, ChildError> {
+        let initial = laws::initial_state(scenario).map_err(|e| ChildError::config("initial state", e))?;
         Ok(Self {
-            stage: ControlStage::new(&scenario),
+            stage: ControlStage::new(scenario),
             estimate_in: ctx.inlet("estimate topic", &ctx.names.estimate(), 0)?,
             pending_estimate: None,
             initial,

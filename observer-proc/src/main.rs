@@ -13,7 +13,7 @@ use control_core::scenario::Scenario;
 use control_core::state::JointState;
 use ipc_types::{estimate_flags, Estimate, Header, PlantState, ProcessKind, ServiceNames, TopicSpec};
 use nalgebra::Vector3;
-use stack_rt::child::{self, ChildArgs, ChildContext, ChildError};
+use stack_rt::child::{self, ChildArgs, ChildError};
 use stack_rt::task::{self, CycleContext, StateTask, Task};
 use stack_rt::{monotonic_ns, Received};
 
@@ -26,7 +26,7 @@ struct Args {
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    child::run_child(ProcessKind::Observer, args.child, |ctx| task::run_state_task(ctx, Observer::new(ctx)?))
+    child::run_child(ProcessKind::Observer, args.child, Observer::new, task::run_state_task)
 }
 
 struct Observer {
@@ -36,9 +36,9 @@ struct Observer {
 }
 
 impl Observer {
-    fn new(ctx: &ChildContext) -> Result<Self, ChildError> {
-        let scenario = Scenario::from_file(&ctx.args.scenario, None)
-            .map_err(|e| ChildError::config(format!("scenario {}", ctx.args.scenario.display()), e))?;
+    fn new(args: &ChildArgs) -> Result<Self, ChildError> {
+        let scenario = Scenario::from_file(&args.scenario, None)
+            .map_err(|e| ChildError::config(format!("scenario {}", args.scenario.display()), e))?;
         let initial = laws::initial_state(&scenario).map_err(|e| ChildError::config("initial state", e))?;
         let stage = ObserveStage::new(AnyObserver::new(&scenario, scenario.observer, &initial));
         Ok(Self { stage, initial, dt: scenario.dt })

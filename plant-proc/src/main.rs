@@ -16,7 +16,7 @@ use control_core::safety::{CommandSource, DriveWatchdog};
 use control_core::scenario::Scenario;
 use ipc_types::{state_flags, ActuatorCommand, Header, PlantState, ProcessKind, ServiceNames, TopicSpec};
 use nalgebra::Vector3;
-use stack_rt::child::{self, ChildArgs, ChildContext, ChildError};
+use stack_rt::child::{self, ChildArgs, ChildError};
 use stack_rt::task::{self, ClockPlan, ClockTask, Task, Tick, DEFAULT_START_DELAY_NS};
 use stack_rt::{monotonic_ns, Received, NS_PER_US};
 
@@ -33,8 +33,7 @@ struct Args {
 fn main() -> ExitCode {
     let args = Args::parse();
     let start_ns = args.start_ns;
-    child::run_child(ProcessKind::Plant, args.child, |ctx| {
-        let (arm, scenario) = SimulatedArm::new(ctx)?;
+    child::run_child(ProcessKind::Plant, args.child, SimulatedArm::new, |ctx, (arm, scenario)| {
         let plan = ClockPlan {
             period_ns: (scenario.dt * 1e9).round() as u64,
             watchdog_ns: ctx.settings.watchdog_us * NS_PER_US,
@@ -59,9 +58,9 @@ struct SimulatedArm {
 }
 
 impl SimulatedArm {
-    fn new(ctx: &ChildContext) -> Result<(Self, Scenario), ChildError> {
-        let scenario = Scenario::from_file(&ctx.args.scenario, None)
-            .map_err(|e| ChildError::config(format!("scenario {}", ctx.args.scenario.display()), e))?;
+    fn new(args: &ChildArgs) -> Result<(Self, Scenario), ChildError> {
+        let scenario = Scenario::from_file(&args.scenario, None)
+            .map_err(|e| ChildError::config(format!("scenario {}", args.scenario.display()), e))?;
         let initial = laws::initial_state(&scenario).map_err(|e| ChildError::config("initial state", e))?;
         let arm = Self {
             plant: laws::plant(&scenario, initial),

@@ -339,12 +339,23 @@ fn self_name(_args: &ChildArgs) -> String {
 
 /// A child's whole life: start-up, `run`, clean exit. Start-up and configuration errors exit with 2, failures of
 /// the loop with 1 ([`ChildError::exit_code`]); either way the message names the process and the cause.
-pub fn run_child(
+///
+/// `configure` reads the role's own configuration (its scenario) before anything of the run is created, so that
+/// a bad one leaves nothing behind; `run` gets what it returned.
+pub fn run_child<C>(
     process: ProcessKind,
     args: ChildArgs,
-    run: impl FnOnce(&ChildContext) -> Result<(), ChildError>,
+    configure: impl FnOnce(&ChildArgs) -> Result<C, ChildError>,
+    run: impl FnOnce(&ChildContext, C) -> Result<(), ChildError>,
 ) -> std::process::ExitCode {
     let name = format!("{}-proc", process.as_str());
+    let config = match configure(&args) {
+        Ok(config) => config,
+        Err(error) => {
+            eprintln!("{name}: {error}");
+            return std::process::ExitCode::from(2);
+        }
+    };
     let ctx = match start_child(process, args) {
         Ok(ctx) => ctx,
         Err(error) => {
@@ -352,7 +363,7 @@ pub fn run_child(
             return std::process::ExitCode::from(2);
         }
     };
-    let result = run(&ctx);
+    let result = run(&ctx, config);
     ctx.finish();
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -16,16 +16,18 @@ fn bad_invocations_name_the_problem() {
     let bad_scenario = dir.join("bad.toml");
     std::fs::write(&bad_scenario, "[ppf]\nupper_initial = -1.0\n").expect("write");
     let bad = bad_scenario.to_str().expect("utf-8 path");
+    // A tag of this test's own: a child that refuses to start must leave nothing of the run behind.
+    let tag = &format!("controller-cli-{}", std::process::id());
     let cases: [(&[&str], i32, &str); 4] = [
         (
-            &["--run-tag", "t1", "--run-id", "1", "--scenario", "/nonexistent.toml", "--mode", "realtime"],
+            &["--run-tag", tag, "--run-id", "1", "--scenario", "/nonexistent.toml", "--mode", "realtime"],
             2,
             "/nonexistent.toml",
         ),
-        (&["--run-tag", "t1", "--run-id", "1", "--scenario", bad, "--mode", "lockstep"], 2, "ppf.upper_initial"),
-        (&["--run-tag", "t1", "--run-id", "1", "--scenario", bad, "--mode", "fast"], 2, "fast"),
+        (&["--run-tag", tag, "--run-id", "1", "--scenario", bad, "--mode", "lockstep"], 2, "ppf.upper_initial"),
+        (&["--run-tag", tag, "--run-id", "1", "--scenario", bad, "--mode", "fast"], 2, "fast"),
         (
-            &["--run-tag", "t1", "--run-id", "1", "--scenario", bad, "--mode", "lockstep", "--fifo-priority", "high"],
+            &["--run-tag", tag, "--run-id", "1", "--scenario", bad, "--mode", "lockstep", "--fifo-priority", "high"],
             2,
             "--fifo-priority",
         ),
@@ -35,5 +37,11 @@ fn bad_invocations_name_the_problem() {
         assert_eq!(got, Some(code), "{args:?}: {stderr}");
         assert!(stderr.contains(expected), "{args:?}: stderr lacks {expected:?}: {stderr}");
     }
+    let left: Vec<_> = std::fs::read_dir("/dev/shm")
+        .expect("/dev/shm")
+        .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))
+        .filter(|name| name.contains(tag.as_str()))
+        .collect();
+    assert!(left.is_empty(), "a refused start left {left:?} in /dev/shm");
     let _ = std::fs::remove_dir_all(&dir);
 }
