@@ -243,6 +243,8 @@ pub enum SnapshotError {
     Version { expected: u32, found: u32 },
     #[error("{found} values, the layout has {expected}")]
     Length { expected: usize, found: usize },
+    #[error("{found} values, the layout has {min} to {max}")]
+    LengthRange { min: usize, max: usize, found: usize },
     #[error("value {index} is not finite")]
     NonFinite { index: usize },
     #[error("value {index} = {value} is not a valid {what}")]
@@ -277,6 +279,15 @@ fn seq_value(values: &[f64], index: usize) -> Result<u64, SnapshotError> {
     } else {
         Err(SnapshotError::BadValue { index, value, what: "cycle seq" })
     }
+}
+
+/// The number of the law's own values in a snapshot of `values` that ends in `tail` values of the stage's.
+fn law_len(values: &[f64], tail: usize) -> Result<usize, SnapshotError> {
+    values.len().checked_sub(tail).filter(|n| *n <= SNAPSHOT_LAW_CAPACITY).ok_or(SnapshotError::LengthRange {
+        min: tail,
+        max: tail + SNAPSHOT_LAW_CAPACITY,
+        found: values.len(),
+    })
 }
 
 fn vector(values: &[f64], at: usize) -> Vector3<f64> {
@@ -316,11 +327,7 @@ impl SnapshotLayout for ObserverSnapshot {
 
     fn decode(values: &[f64]) -> Result<Self, SnapshotError> {
         check_finite(values)?;
-        let law_len = values
-            .len()
-            .checked_sub(OBSERVER_TAIL)
-            .filter(|n| *n <= SNAPSHOT_LAW_CAPACITY)
-            .ok_or(SnapshotError::Length { expected: OBSERVER_TAIL, found: values.len() })?;
+        let law_len = law_len(values, OBSERVER_TAIL)?;
         let tail = &values[law_len..];
         let previous = match tail[0] {
             0.0 => None,
@@ -366,11 +373,7 @@ impl SnapshotLayout for ControllerSnapshot {
 
     fn decode(values: &[f64]) -> Result<Self, SnapshotError> {
         check_finite(values)?;
-        let law_len = values
-            .len()
-            .checked_sub(CONTROLLER_TAIL)
-            .filter(|n| *n <= SNAPSHOT_LAW_CAPACITY)
-            .ok_or(SnapshotError::Length { expected: CONTROLLER_TAIL, found: values.len() })?;
+        let law_len = law_len(values, CONTROLLER_TAIL)?;
         let tail = &values[law_len..];
         let mut law = [0.0; SNAPSHOT_LAW_CAPACITY];
         law[..law_len].copy_from_slice(&values[..law_len]);

@@ -127,7 +127,7 @@ mod tests {
 
     #[test]
     fn integrand_with_paper_exponents() {
-        // Erratum 5: exponents 3/2, 1 and 1/3.
+        // Decision 17 of docs/method.md: exponents 3/2, 1 and 1/3.
         for (q1, q2) in [(0.1, 0.2), (-0.3, 0.05), (0.0, -1.0), (2.0, 0.0)] {
             let expected = signed_power(10.0 * (signed_power(q2, 1.5) + 50.0 * q1), 1.0 / 3.0);
             assert!((surface_integrand(&PAPER_SURFACE, q1, q2) - expected).abs() < 1e-12);

@@ -32,14 +32,17 @@ struct Args {
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    child::run_child(ProcessKind::Controller, args.child, load_scenario, |ctx, scenario| {
-        task::run_state_task(ctx, Controller::new(ctx, &scenario)?)
+    child::run_child(ProcessKind::Controller, args.child, load_scenario, |ctx, (scenario, initial)| {
+        task::run_state_task(ctx, Controller::new(ctx, &scenario, initial)?)
     })
 }
 
-fn load_scenario(args: &ChildArgs) -> Result<Scenario, ChildError> {
-    Scenario::from_file(&args.scenario, None)
-        .map_err(|e| ChildError::config(format!("scenario {}", args.scenario.display()), e))
+/// The scenario and x_0, read before anything of the run is created.
+fn load_scenario(args: &ChildArgs) -> Result<(Scenario, JointState<3>), ChildError> {
+    let scenario = Scenario::from_file(&args.scenario, None)
+        .map_err(|e| ChildError::config(format!("scenario {}", args.scenario.display()), e))?;
+    let initial = laws::initial_state(&scenario).map_err(|e| ChildError::config("initial state", e))?;
+    Ok((scenario, initial))
 }
 
 struct Controller {
@@ -53,8 +56,7 @@ struct Controller {
 }
 
 impl Controller {
-    fn new(ctx: &ChildContext, scenario: &Scenario) -> Result<Self, ChildError> {
-        let initial = laws::initial_state(scenario).map_err(|e| ChildError::config("initial state", e))?;
+    fn new(ctx: &ChildContext, scenario: &Scenario, initial: JointState<3>) -> Result<Self, ChildError> {
         Ok(Self {
             stage: ControlStage::new(scenario),
             estimate_in: ctx.inlet("estimate topic", &ctx.names.estimate(), 0)?,

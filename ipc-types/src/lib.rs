@@ -168,7 +168,8 @@ pub mod command_flags {
     pub const ENVELOPE_REARMED: u32 = 1 << 1;
     /// The controller resumed from a checkpoint in this cycle.
     pub const RESTORED: u32 = 1 << 2;
-    /// The torque was clipped to the torque limits.
+    /// Reserved: a controller that clips its torque to the limits sets it (the controllers here never clip: the
+    /// gate rejects a torque over the limits).
     pub const SATURATED: u32 = 1 << 3;
     /// The control step failed (a non-finite input, or the law's transform undefined): `torque` is NaN, and the
     /// gate holds in this cycle.

@@ -34,8 +34,13 @@ fn main() -> ExitCode {
     let args = Args::parse();
     let start_ns = args.start_ns;
     child::run_child(ProcessKind::Plant, args.child, SimulatedArm::new, |ctx, (arm, scenario)| {
+        let period_ns = (scenario.dt * 1e9).round() as u64;
+        // The deadlines must fit in the period (the supervisor checks it too; this plant may run alone).
+        ctx.settings
+            .validate(Some(period_ns / NS_PER_US))
+            .map_err(|e| ChildError::config(format!("scenario {}", ctx.args.scenario.display()), e))?;
         let plan = ClockPlan {
-            period_ns: (scenario.dt * 1e9).round() as u64,
+            period_ns,
             watchdog_ns: ctx.settings.watchdog_us * NS_PER_US,
             pre_wake_ns: ctx.settings.plant_pre_wake_us * NS_PER_US,
             first_tick_ns: start_ns.unwrap_or_else(|| monotonic_ns() + DEFAULT_START_DELAY_NS),

@@ -138,6 +138,8 @@ pub enum ChildError {
     Waiter(#[from] WaiterError),
     #[error("publishing {what}: {source}")]
     Publish { what: &'static str, source: PublishError },
+    #[error("publishing cycle {seq} on {topic}: {source}")]
+    PublishCycle { topic: String, seq: u64, source: PublishError },
     #[error("receiving {what}: {source}")]
     Receive { what: &'static str, source: iceoryx2::port::ReceiveError },
     #[error("checkpoint: {0}")]
@@ -193,6 +195,8 @@ pub enum RestoreError {
     Receive(#[from] iceoryx2::port::ReceiveError),
     #[error("the checkpoint is {found}'s, not {expected}'s")]
     Foreign { expected: ProcessKind, found: String },
+    #[error("{process}'s checkpoint is of kind {kind}, not a state checkpoint")]
+    NotState { process: ProcessKind, kind: u32 },
     #[error("{process}'s checkpoint has layout version {found}; this build reads version {expected}")]
     Version { process: ProcessKind, expected: u32, found: u32 },
     #[error("{process}'s checkpoint (layout version {version}) is corrupt: {source}")]
@@ -407,7 +411,10 @@ pub fn check_checkpoint(
             checkpoint.process().map_or_else(|_| format!("process code {}", checkpoint.process), |p| p.to_string());
         return Err(RestoreError::Foreign { expected: process, found });
     }
-    if !is_state_checkpoint(checkpoint.kind) || checkpoint.kind != state_checkpoint_kind(version) {
+    if !is_state_checkpoint(checkpoint.kind) {
+        return Err(RestoreError::NotState { process, kind: checkpoint.kind });
+    }
+    if checkpoint.kind != state_checkpoint_kind(version) {
         return Err(RestoreError::Version {
             process,
             expected: version,
@@ -486,7 +493,8 @@ mod tests {
         let message = check_checkpoint(ours, ProcessKind::Observer, 4).unwrap_err().to_string();
         assert!(message.contains("layout version 3; this build reads version 4"), "{message}");
         let ready = Checkpoint::new(header, ProcessKind::Observer, CHECKPOINT_READY, &[]).unwrap();
-        assert!(check_checkpoint(ready, ProcessKind::Observer, 0).is_err());
+        let message = check_checkpoint(ready, ProcessKind::Observer, 0).unwrap_err().to_string();
+        assert!(message.contains("kind 1, not a state checkpoint"), "{message}");
         assert!(is_state_checkpoint(state_checkpoint_kind(7)) && !is_state_checkpoint(CHECKPOINT_READY));
     }
 

@@ -169,7 +169,7 @@ mod tests {
             ("[stack]\nplant_pre_wake_us = 600", &["stack.plant_pre_wake_us", "600", "half the period"]),
             ("[stack]\nrealtime_priority = 97", &["stack.realtime_priority", "97", "1..=96"]),
             ("[stack]\ncontroller_wait_us = 700", &["stack.controller_wait_us", "700", "gate_budget_us"]),
-            ("[stack]\nwatchdog_typo = 1", &["stack", "watchdog_typo"]),
+            ("[stack]\nwatchdog_typo = 1", &["key `stack.watchdog_typo`: unknown field `watchdog_typo`"]),
             ("[stack]\ncpu_plant = -1", &["stack.cpu_plant"]),
         ];
         for (text, needles) in cases {

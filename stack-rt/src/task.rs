@@ -159,8 +159,12 @@ impl<T: Task> Life<T> {
         }
     }
 
-    fn publish(&self, output: &T::Output) -> Result<u64, ChildError> {
-        self.output.publish(output).map_err(|source| ChildError::Publish { what: "the cycle's output", source })
+    fn publish(&self, names: &ServiceNames, output: &T::Output) -> Result<u64, ChildError> {
+        self.output.publish(output).map_err(|source| ChildError::PublishCycle {
+            topic: T::output_topic(names).name,
+            seq: output.header().seq,
+            source,
+        })
     }
 
     /// After the cycle's publish, off the part of the cycle that counts: the checkpoint, and the faults that
@@ -226,7 +230,7 @@ pub fn run_state_task<T: StateTask>(ctx: &ChildContext, mut task: T) -> Result<(
         restored = false;
         let seq = received.value.header.seq;
         life.act_out_fault(seq, &mut output);
-        life.publish(&output)?;
+        life.publish(&ctx.names, &output)?;
         life.after_publish(&task, Header::new(ctx.args.run_id, seq, received.value.header.cycle_start_ns));
     }
 }
@@ -316,7 +320,7 @@ pub fn run_clock_task<T: ClockTask>(ctx: &ChildContext, mut task: T, plan: Clock
         sample.flags |= flags;
         sample.tick_lateness_ns = lateness_ns;
         life.act_out_fault(seq, &mut sample);
-        life.publish(&sample)?;
+        life.publish(&ctx.names, &sample)?;
         if final_cycle {
             if slipped_ticks > 0 {
                 eprintln!(

@@ -13,7 +13,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use ipc_types::ProcessKind;
-use stack_rt::{cleanup_dead_nodes, monotonic_ns};
+use stack_rt::{cleanup_dead_nodes, monotonic_ns, NS_PER_MS};
 
 use super::inject::{FaultAction, Injection};
 
@@ -270,7 +270,7 @@ pub fn monitor(
                     quick_deaths[child_idx] = 0;
                 }
                 let backoff = plan.backoff_ms << quick_deaths[child_idx].min(6);
-                resume_at[child_idx] = Some((monotonic_ns() + backoff * 1_000_000, *kind));
+                resume_at[child_idx] = Some((monotonic_ns() + backoff * NS_PER_MS, *kind));
                 shared.restore_pending[child_idx].store(true, Ordering::Release);
             }
         }

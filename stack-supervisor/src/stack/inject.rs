@@ -97,6 +97,8 @@ pub enum InjectionProblem {
     NeedsDuration,
     #[error("kill and nan take no duration")]
     TakesNoDuration,
+    #[error("late is for the observer or the controller: the plant is the clock (stall it to make its ticks late)")]
+    LatePlant,
 }
 
 impl Injection {
@@ -145,6 +147,9 @@ pub fn parse_injection(spec: &str, dt: f64, cycles: u64) -> Result<Injection, In
         (FaultAction::Kill | FaultAction::Nan, Some(_)) => return Err(bad(InjectionProblem::TakesNoDuration)),
         (FaultAction::Kill | FaultAction::Nan, None) => 0,
     };
+    if action == FaultAction::Late && target == ProcessKind::Plant {
+        return Err(bad(InjectionProblem::LatePlant));
+    }
     Ok(Injection { action, target, at_seq, duration_ns })
 }
 

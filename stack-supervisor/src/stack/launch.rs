@@ -24,6 +24,8 @@ use crate::setup::StackSection;
 /// Why a stack run could not be set up, launched, or run to its end.
 #[derive(Debug, thiserror::Error)]
 pub enum StackError {
+    #[error(transparent)]
+    Settings(#[from] stack_rt::SettingsError),
     #[error("isolation: {0}")]
     Isolation(#[from] IsolationCreateError),
     #[error("{}: {source}", path.display())]
@@ -80,6 +82,9 @@ fn new_run_id() -> u64 {
 /// Runs the stack as `options` says.
 pub fn run_stack(options: &StackOptions, stop: &StopSignal) -> Result<StackRun, StackError> {
     let scenario = &options.scenario;
+    // A scenario that did not come through `ScenarioChoice::load` gets its [stack] section checked here.
+    let period_us = (scenario.dt * 1e6).round() as u64;
+    stack_rt::StackSettings::from_section(scenario.deployment.get(stack_rt::settings::SECTION), Some(period_us))?;
     let started = std::time::Instant::now();
     let run_id = new_run_id();
     let isolation = Isolation::unique("ax")?;

@@ -29,6 +29,7 @@ fn bad_command_lines_and_scenarios_fail_naming_the_problem() {
         (vec![Text("run"), Text("--inject"), Text("stall:observer@1s+soon")], "duration \"soon\""),
         (vec![Text("run"), Text("--inject"), Text("nan:controller@1s+2ms")], "kill and nan take no duration"),
         (vec![Text("run"), Text("--inject"), Text("late:controller@1s+0us")], "the duration must be positive"),
+        (vec![Text("run"), Text("--inject"), Text("late:plant@1s+200us")], "the plant is the clock"),
         (
             vec![Text("run"), Text("--mode"), Text("lockstep"), Text("--inject"), Text("kill:controller@1s")],
             "kill and stall need --mode realtime",
