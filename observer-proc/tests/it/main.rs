@@ -1,6 +1,8 @@
 //! observer-proc run alone: bad command lines and scenario files fail before anything starts, naming the cause.
 //! (This test also makes `cargo test --workspace` build the binary, which the supervisor's stack tests launch.)
 
+mod restore;
+
 use std::process::Command;
 
 /// Runs the binary with `args`; returns (exit code, stderr).
