@@ -8,7 +8,7 @@ use hdrhistogram::serialization::interval_log::Tag;
 use hdrhistogram::Histogram;
 use serde::{Deserialize, Serialize};
 
-use super::hlog::{IntervalCloseError, IntervalLog};
+use super::hlog::{IntervalCloseError, IntervalLog, Slot};
 use super::{HIGHEST_TRACKABLE_NS, LOWEST_DISCERNIBLE_NS, NS_PER_US, SIGNIFICANT_DIGITS};
 
 /// Handle of one histogram of a [`LatencySet`], from [`LatencySet::id`] or [`LatencySet::ids`].
@@ -26,13 +26,6 @@ pub enum LatencySetCreateError {
     DuplicateName { name: String },
     #[error("cannot create a latency histogram from {low} ns to {high} ns with {digits} significant digits: {reason}")]
     Histogram { low: u64, high: u64, digits: u8, reason: String },
-}
-
-/// One named histogram: the open interval and the run total.
-pub(super) struct Slot {
-    pub(super) name: String,
-    pub(super) interval: Histogram<u64>,
-    pub(super) total: Histogram<u64>,
 }
 
 /// A fixed set of named latency histograms (ns), with interval logging.

@@ -8,7 +8,14 @@ use std::time::{Duration, SystemTime};
 use hdrhistogram::serialization::interval_log::{IntervalLogWriterBuilder, Tag};
 use hdrhistogram::serialization::{V2DeflateSerializeError, V2DeflateSerializer};
 
-use super::hist::Slot;
+use hdrhistogram::Histogram;
+
+/// One named histogram of the set: the open interval (what the log writes and clears) and the run total.
+pub(super) struct Slot {
+    pub(super) name: String,
+    pub(super) interval: Histogram<u64>,
+    pub(super) total: Histogram<u64>,
+}
 
 /// Why an interval could not be written to the interval log. The interval is closed all the same: the
 /// histograms that failed are missing from the log, their samples are still in the totals.

@@ -16,103 +16,10 @@ use ipc_types::{command_flags, estimate_flags};
 use stack_rt::{NS_PER_S, NS_PER_US};
 
 use super::record::CycleTiming;
+pub use super::record::{Miss, MissCause, StallSite};
 
 /// A segment of the chain this long was not running: a healthy step or hop takes 5-40 us here (p50 to p99.9).
 pub const VM_STALL_NS: u64 = 200_000;
-
-/// What a missed cycle is put down to, in this order of precedence.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum MissCause {
-    /// The plant's tick woke so late (half the gate's budget or more) that the chain could not make the deadline.
-    PlantWakeup,
-    /// An injected fault (`--inject`) was in effect.
-    Injected,
-    /// A process that had its input and was the highest-priority runnable one did not run for [`VM_STALL_NS`]
-    /// or more (see the module's doc).
-    VcpuAway,
-    /// None of the above: the stack's own slowness.
-    Stack,
-}
-
-impl MissCause {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            MissCause::PlantWakeup => "plant_wakeup",
-            MissCause::Injected => "injected",
-            MissCause::VcpuAway => "vcpu_away",
-            MissCause::Stack => "stack",
-        }
-    }
-}
-
-/// Where in the chain the vCPU was away.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, serde::Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum StallSite {
-    /// The plant, from its tick to its publish of x_k.
-    PlantStep,
-    /// x_k published, the observer not yet running.
-    StateToObserver,
-    /// The observer, from x_k to its publish of Delta_hat_k.
-    ObserverStep,
-    /// The observer had x_k and published nothing for it: it next ran when x_(k+1) was there.
-    ObserverSkipped,
-    /// Delta_hat_k published, the controller not yet running.
-    EstimateToController,
-    /// The controller, from its last input to its publish of u_k.
-    ControllerStep,
-    /// The controller had its input and published nothing for cycle k: it next ran for k+1.
-    ControllerSkipped,
-    /// u_k published, the gate not yet running.
-    CommandToGate,
-    /// The gate, from u_k to its publish of the actuator command.
-    GateStep,
-    /// The actuator command published, the plant not running before its watchdog.
-    ActuatorToPlant,
-}
-
-impl StallSite {
-    pub const ALL: [StallSite; 10] = [
-        StallSite::PlantStep,
-        StallSite::StateToObserver,
-        StallSite::ObserverStep,
-        StallSite::ObserverSkipped,
-        StallSite::EstimateToController,
-        StallSite::ControllerStep,
-        StallSite::ControllerSkipped,
-        StallSite::CommandToGate,
-        StallSite::GateStep,
-        StallSite::ActuatorToPlant,
-    ];
-
-    pub fn as_str(self) -> &'static str {
-        match self {
-            StallSite::PlantStep => "plant_step",
-            StallSite::StateToObserver => "state_to_observer",
-            StallSite::ObserverStep => "observer_step",
-            StallSite::ObserverSkipped => "observer_skipped",
-            StallSite::EstimateToController => "estimate_to_controller",
-            StallSite::ControllerStep => "controller_step",
-            StallSite::ControllerSkipped => "controller_skipped",
-            StallSite::CommandToGate => "command_to_gate",
-            StallSite::GateStep => "gate_step",
-            StallSite::ActuatorToPlant => "actuator_to_plant",
-        }
-    }
-}
-
-/// One missed cycle and the evidence for its cause.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
-pub struct Miss {
-    /// Index of the cycle in the run's record.
-    pub cycle_idx: usize,
-    pub cause: MissCause,
-    /// For [`MissCause::VcpuAway`], the segment that stalled (the longest, if several did).
-    pub site: Option<StallSite>,
-    /// The evidence: the tick's lateness for a late plant, the stalled segment's length for the vCPU (ns).
-    pub evidence_ns: u64,
-}
 
 /// The cycle's time windows (from the scenario's `[stack]` section).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
