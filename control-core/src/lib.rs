@@ -5,6 +5,7 @@
 
 pub mod controller;
 pub mod cycle;
+pub mod feasibility;
 pub mod kinematics;
 pub mod laws;
 pub mod metrics;

@@ -38,6 +38,8 @@ pub enum ScenarioLoadError {
     UnknownPreset { name: String },
     #[error("scenario key `{key}` = {value}: {reason}")]
     Invalid { key: String, value: String, reason: String },
+    #[error("scenario cannot be run: {0}")]
+    Infeasible(#[from] crate::feasibility::Infeasible),
 }
 
 /// Which control law runs.
@@ -220,6 +222,7 @@ pub struct BaselineSection {
 #[serde(deny_unknown_fields)]
 pub struct LimitsSection {
     pub torque: [f64; 3],
+    pub min_manipulability: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -277,6 +280,8 @@ pub struct Scenario {
     pub observer_estimate: Vector3<f64>,
     pub baseline: BaselineParams,
     pub torque_limit: Vector3<f64>,
+    /// The reference must keep |det J| at or above this (m^3): see [`crate::feasibility`].
+    pub min_manipulability: f64,
     pub hold: HoldGains<3>,
     pub policy: PolicyParams,
     pub metrics: MetricsWindow,
@@ -533,6 +538,12 @@ impl Scenario {
             observer_estimate: check_vec("observer_initial.estimate", f.observer_initial.estimate, any, "")?,
             baseline,
             torque_limit: check_vec("limits.torque", f.limits.torque, positive, "must be positive")?,
+            min_manipulability: check(
+                "limits.min_manipulability",
+                f.limits.min_manipulability,
+                non_negative,
+                "must not be negative",
+            )?,
             hold: HoldGains {
                 stiffness: check_vec("hold.stiffness", f.hold.stiffness, non_negative, "must not be negative")?,
                 damping: check_vec("hold.damping", f.hold.damping, non_negative, "must not be negative")?,

@@ -25,7 +25,8 @@ pub struct ScenarioChoice {
 }
 
 impl ScenarioChoice {
-    /// Loads and validates the scenario with the overrides. A bad duration is reported as `--duration`.
+    /// Loads and validates the scenario with the overrides, and checks that its reference can be tracked over the
+    /// whole run ([`control_core::feasibility`]). A bad duration is reported as `--duration`.
     pub fn load(&self) -> Result<Scenario, ScenarioLoadError> {
         let mut scenario = match &self.scenario {
             Some(path) => Scenario::from_file(path, self.preset)?,
@@ -51,6 +52,7 @@ impl ScenarioChoice {
                 }
             })?;
         scenario.set_stack(&stack);
+        control_core::feasibility::check(&scenario)?;
         Ok(scenario)
     }
 }

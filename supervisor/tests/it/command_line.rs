@@ -31,6 +31,14 @@ fn bad_command_lines_and_scenarios_fail_naming_the_problem() {
         (vec![Text("run"), Text("--inject"), Text("late:controller@1s+0us")], "the duration must be positive"),
         (vec![Text("run"), Text("--inject"), Text("late:plant@1s+200us")], "the plant is the clock"),
         (
+            vec![Text("run"), Text("--duration"), Text("190")],
+            "scenario cannot be run: the reference comes too close to a singularity at t = 84.6",
+        ),
+        (
+            vec![Text("offline"), Text("--duration"), Text("190")],
+            "scenario cannot be run: the reference comes too close to a singularity",
+        ),
+        (
             vec![Text("run"), Text("--mode"), Text("lockstep"), Text("--inject"), Text("kill:controller@1s")],
             "kill and stall need --mode realtime",
         ),

@@ -1,0 +1,115 @@
+//! Whether a scenario's reference can be tracked at all, checked over the whole run before anything runs: every
+//! target within reach (inverse kinematics), the arm away from its singularities (manipulability |det J| above
+//! the scenario's floor), and the torque the nominal model needs along the reference, H0(q_d) q_d'' +
+//! C0(q_d, q_d') q_d' + g0(q_d), within the torque limits. Feedback needs torque on top of that, so a reference
+//! that fails here cannot be tracked by any law; one that passes may still be too demanding for a given one.
+
+use nalgebra::Vector3;
+
+use crate::kinematics::IkSolveError;
+use crate::laws;
+use crate::model::Dynamics;
+use crate::scenario::Scenario;
+
+/// Why the reference cannot be tracked; the first violation in time.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum Infeasible {
+    #[error("the reference leaves the arm's reach at t = {time:.3} s: {source}")]
+    Unreachable { time: f64, source: IkSolveError },
+    #[error(
+        "the reference comes too close to a singularity at t = {time:.3} s: manipulability |det J| = {manipulability:.3e} \
+         m^3 is under limits.min_manipulability = {floor:.3e} m^3"
+    )]
+    NearSingular { time: f64, manipulability: f64, floor: f64 },
+    #[error(
+        "the reference needs {value:.1} N m on joint {joint} at t = {time:.3} s, beyond limits.torque[{joint_idx}] = \
+         {limit:.1} N m (the nominal model's torque along the reference, before any feedback)",
+        joint = joint_idx + 1
+    )]
+    Torque { time: f64, joint_idx: usize, value: f64, limit: f64 },
+}
+
+/// The margins a feasible reference kept.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Feasibility {
+    /// The smallest manipulability along the reference and when (m^3, s).
+    pub min_manipulability: (f64, f64),
+    /// The largest share of the torque limit the reference needs on each joint (|tau_j| / limit_j).
+    pub torque_share: Vector3<f64>,
+}
+
+/// Checks the reference at every cycle of the run.
+pub fn check(scenario: &Scenario) -> Result<Feasibility, Infeasible> {
+    let trajectory = laws::trajectory();
+    let model = laws::nominal_model(scenario);
+    let limit = scenario.torque_limit;
+    let floor = scenario.min_manipulability;
+    let mut min_manipulability = (f64::INFINITY, 0.0);
+    let mut torque_share = Vector3::zeros();
+    for seq in 0..scenario.cycles {
+        let time = laws::cycle_time(seq, scenario.dt);
+        let reference = trajectory.joint_reference(time).map_err(|source| Infeasible::Unreachable { time, source })?;
+        let (q, dq, ddq) = (reference.position, reference.velocity, reference.acceleration);
+        let manipulability = trajectory.kinematics.jacobian(&q).determinant().abs();
+        if manipulability < min_manipulability.0 {
+            min_manipulability = (manipulability, time);
+        }
+        if !(manipulability >= floor) {
+            return Err(Infeasible::NearSingular { time, manipulability, floor });
+        }
+        let torque = model.mass_matrix(&q) * ddq + model.coriolis_matrix(&q, &dq) * dq + model.gravity_vector(&q);
+        for joint_idx in 0..3 {
+            let value = torque[joint_idx];
+            if !(value.abs() <= limit[joint_idx]) {
+                return Err(Infeasible::Torque { time, joint_idx, value, limit: limit[joint_idx] });
+            }
+            torque_share[joint_idx] = f64::max(torque_share[joint_idx], value.abs() / limit[joint_idx]);
+        }
+    }
+    Ok(Feasibility { min_manipulability, torque_share })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_papers_run_is_feasible_with_margin() {
+        let scenario = Scenario::preset("paper").expect("paper loads");
+        let feasible = check(&scenario).expect("the paper's 20 s are feasible");
+        assert!(feasible.min_manipulability.0 > 10.0 * scenario.min_manipulability, "{feasible:?}");
+        assert!(feasible.torque_share.iter().all(|share| *share < 0.5), "{feasible:?}");
+    }
+
+    #[test]
+    fn eq_32_run_past_its_base_axis_crossing_is_refused_there() {
+        // Eq. (32) run long enough passes near the base axis (about t = 84.8 s), where joint 1 would have to spin:
+        // the manipulability floor refuses it first, the torque limit a little later.
+        let long = Scenario::preset("paper").expect("paper loads").with_duration(190.0).expect("190 s");
+        match check(&long) {
+            Err(Infeasible::NearSingular { time, manipulability, floor }) => {
+                assert!((84.5..85.0).contains(&time), "refused at {time} s");
+                assert!(manipulability < floor);
+            }
+            other => panic!("expected the singularity refusal, got {other:?}"),
+        }
+        let mut without_floor = long.clone();
+        without_floor.min_manipulability = 0.0;
+        match check(&without_floor) {
+            Err(Infeasible::Torque { time, joint_idx: 0, value, limit }) => {
+                assert!((84.5..85.0).contains(&time), "refused at {time} s");
+                assert!(value.abs() > limit);
+            }
+            other => panic!("expected a torque refusal on joint 1, got {other:?}"),
+        }
+        let message = check(&without_floor).unwrap_err().to_string();
+        assert!(message.contains("on joint 1 at t = 84.8"), "{message}");
+    }
+
+    #[test]
+    fn a_floor_above_the_references_manipulability_is_refused() {
+        let scenario = Scenario::from_toml_str("[limits]\nmin_manipulability = 0.3", None).expect("the floor loads");
+        let error = check(&scenario).expect_err("the reference dips under 0.3");
+        assert!(matches!(error, Infeasible::NearSingular { floor, .. } if floor == 0.3), "{error}");
+    }
+}
