@@ -1,7 +1,7 @@
 <?xml version="1.0"?>
 <!--
   The 3-DOF anthropomorphic arm of the APPTMC paper, Table 2 (its "mm" read as metres).
-  Convention: see control-core/src/model/arm3.rs and IMPLEMENTATION-NOTES.md section 1.
+  Convention: see control-core/src/model/arm3.rs and docs/method.md ("The arm").
   DH rows: joint1 a=0 alpha=+pi/2 d=l1 theta=q1; joint2 a=l2; joint3 a=l3; l1=0.25, l2=0.7, l3=0.6 m.
   Each link frame sits at its proximal joint with z along that joint's axis; links 2 and 3 have x along the link.
   Centres of mass and inertias (about the centre of mass, diagonal in the link frame) are Table 2's values exactly.
