@@ -45,18 +45,30 @@ pub struct HoldLaw<M, const N: usize> {
     pub model: M,
     /// The latched position, if a hold is in progress.
     pub latched: Option<SVector<f64, N>>,
+    /// The newest finite measured position ([`HoldLaw::observe`]): a hold that begins on a corrupt measurement
+    /// latches this one, not the origin.
+    pub last_finite: Option<SVector<f64, N>>,
 }
 
 impl<M: Dynamics<N>, const N: usize> HoldLaw<M, N> {
     pub fn new(gains: HoldGains<N>, model: M) -> Self {
-        Self { gains, model, latched: None }
+        Self { gains, model, latched: None, last_finite: None }
     }
 
-    /// The hold torque at `state`; latches the position at the first call after `release`.
-    /// A non-finite state falls back to the last latched position with zero velocity feedback.
+    /// Notes the cycle's measured state, held or not; its caller does this every cycle.
+    pub fn observe(&mut self, state: &JointState<N>) {
+        if state.is_finite() {
+            self.last_finite = Some(state.position);
+        }
+    }
+
+    /// The hold torque at `state`; latches the position at the first call after `release`. A non-finite state
+    /// holds towards the latched position (or the last finite one, at the start of a hold) at rest, with no
+    /// velocity feedback.
     pub fn torque(&mut self, state: &JointState<N>) -> SVector<f64, N> {
         let finite = state.is_finite();
-        let target = *self.latched.get_or_insert(if finite { state.position } else { SVector::zeros() });
+        let fallback = self.last_finite.unwrap_or_else(SVector::zeros);
+        let target = *self.latched.get_or_insert(if finite { state.position } else { fallback });
         let (position, velocity) = if finite { (state.position, state.velocity) } else { (target, SVector::zeros()) };
         self.model.gravity_vector(&position) + self.gains.stiffness.component_mul(&(target - position))
             - self.gains.damping.component_mul(&velocity)
@@ -212,8 +224,6 @@ pub struct Gate<M, const N: usize> {
     pub breach_limit: f64,
     /// The command applied in the previous cycle if it was the controller's (the one a miss may repeat).
     pub last_accepted: Option<SVector<f64, N>>,
-    /// The newest finite measured position: a hold that begins on a corrupt measurement latches this one.
-    pub last_finite_position: Option<SVector<f64, N>>,
 }
 
 impl<M: Dynamics<N>, const N: usize> Gate<M, N> {
@@ -227,7 +237,6 @@ impl<M: Dynamics<N>, const N: usize> Gate<M, N> {
             latched: false,
             breach_limit: policy.safety_envelope,
             last_accepted: None,
-            last_finite_position: None,
         }
     }
 
@@ -298,26 +307,13 @@ impl<M: Dynamics<N>, const N: usize> Gate<M, N> {
             }
             _ => {
                 let source = if self.latched { CommandSource::HoldLatched } else { cause };
-                GateDecision { torque: self.hold_torque(state), source, rejection, latched_now, released_now }
+                GateDecision { torque: self.hold.torque(state), source, rejection, latched_now, released_now }
             }
         };
         // Only a command applied in the previous cycle may be repeated: a hold in between ends the chain.
         self.last_accepted = decision.source.is_repeatable().then_some(decision.torque);
-        if state.is_finite() {
-            self.last_finite_position = Some(state.position);
-        }
+        self.hold.observe(state);
         decision
-    }
-
-    /// The hold torque at `state`; on a corrupt measurement, at the last finite position at rest (so that a
-    /// hold beginning then latches where the arm was, not at the origin).
-    fn hold_torque(&mut self, state: &JointState<N>) -> SVector<f64, N> {
-        match self.last_finite_position {
-            Some(position) if !state.is_finite() => {
-                self.hold.torque(&JointState { position, velocity: SVector::zeros() })
-            }
-            _ => self.hold.torque(state),
-        }
     }
 }
 
@@ -373,6 +369,7 @@ impl<M: Dynamics<N>, const N: usize> DriveWatchdog<M, N> {
             }
         };
         self.misses_in_a_row = if command.is_some() { 0 } else { self.misses_in_a_row + 1 };
+        self.hold.observe(state);
         (self.applied, self.applied_source) = applied;
         applied
     }
@@ -569,6 +566,15 @@ mod tests {
         assert_eq!(held.source, CommandSource::HoldLatched, "a NaN error is a breach");
         assert_eq!(gate.hold.latched, Some(good.position));
         assert_eq!(held.torque, Vector2::zeros(), "at rest at the last finite position, no gravity here");
+
+        // The drive watchdog's hold is the same law: a hold it starts on a corrupt measurement latches there too.
+        let gains = HoldGains { stiffness: Vector2::new(10.0, 10.0), damping: Vector2::new(1.0, 1.0) };
+        let policy = gate.policy;
+        let mut watchdog = DriveWatchdog::new(HoldLaw::new(gains, Free), Vector2::new(100.0, 100.0), policy);
+        watchdog.apply(&good, Some((Vector2::new(1.0, 1.0), CommandSource::Controller)));
+        let (torque, source) = watchdog.apply(&corrupt, Some((Vector2::new(f64::NAN, 0.0), CommandSource::Controller)));
+        assert_eq!((source, watchdog.hold.latched), (CommandSource::PlantWatchdog, Some(good.position)));
+        assert_eq!(torque, Vector2::zeros());
     }
 
     #[test]
