@@ -39,8 +39,7 @@ fn main() -> ExitCode {
 
 /// The scenario and x_0, read before anything of the run is created.
 fn load_scenario(args: &ChildArgs) -> Result<(Scenario, JointState<3>), ChildError> {
-    let scenario = Scenario::from_file(&args.scenario, None)
-        .map_err(|e| ChildError::config(format!("scenario {}", args.scenario.display()), e))?;
+    let scenario = args.load_scenario(|path| Scenario::from_file(path, None))?;
     let initial = laws::initial_state(&scenario).map_err(|e| ChildError::config("initial state", e))?;
     Ok((scenario, initial))
 }

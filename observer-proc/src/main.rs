@@ -37,8 +37,7 @@ struct Observer {
 
 impl Observer {
     fn new(args: &ChildArgs) -> Result<Self, ChildError> {
-        let scenario = Scenario::from_file(&args.scenario, None)
-            .map_err(|e| ChildError::config(format!("scenario {}", args.scenario.display()), e))?;
+        let scenario = args.load_scenario(|path| Scenario::from_file(path, None))?;
         let initial = laws::initial_state(&scenario).map_err(|e| ChildError::config("initial state", e))?;
         let stage = ObserveStage::new(AnyObserver::new(&scenario, scenario.observer, &initial));
         Ok(Self { stage, initial, dt: scenario.dt })

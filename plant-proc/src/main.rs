@@ -36,9 +36,7 @@ fn main() -> ExitCode {
     child::run_child(ProcessKind::Plant, args.child, SimulatedArm::new, |ctx, (arm, scenario)| {
         let period_ns = (scenario.dt * 1e9).round() as u64;
         // The deadlines must fit in the period (the supervisor checks it too; this plant may run alone).
-        ctx.settings
-            .validate(Some(period_ns / NS_PER_US))
-            .map_err(|e| ChildError::config(format!("scenario {}", ctx.args.scenario.display()), e))?;
+        ctx.settings.validate(Some(period_ns / NS_PER_US)).map_err(|e| ctx.args.scenario_error(e))?;
         let plan = ClockPlan {
             period_ns,
             watchdog_ns: ctx.settings.watchdog_us * NS_PER_US,
@@ -64,8 +62,7 @@ struct SimulatedArm {
 
 impl SimulatedArm {
     fn new(args: &ChildArgs) -> Result<(Self, Scenario), ChildError> {
-        let scenario = Scenario::from_file(&args.scenario, None)
-            .map_err(|e| ChildError::config(format!("scenario {}", args.scenario.display()), e))?;
+        let scenario = args.load_scenario(|path| Scenario::from_file(path, None))?;
         let initial = laws::initial_state(&scenario).map_err(|e| ChildError::config("initial state", e))?;
         let arm = Self {
             plant: laws::plant(&scenario, initial),

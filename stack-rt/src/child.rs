@@ -80,6 +80,21 @@ pub struct ChildArgs {
     pub parent_pid: Option<u32>,
 }
 
+impl ChildArgs {
+    /// Reads the role's configuration from the `--scenario` file with `load`; an error names the file.
+    pub fn load_scenario<C, E>(&self, load: impl FnOnce(&std::path::Path) -> Result<C, E>) -> Result<C, ChildError>
+    where
+        E: std::error::Error + Send + Sync + 'static,
+    {
+        load(&self.scenario).map_err(|e| self.scenario_error(e))
+    }
+
+    /// A configuration error about the `--scenario` file.
+    pub fn scenario_error(&self, source: impl std::error::Error + Send + Sync + 'static) -> ChildError {
+        ChildError::config(format!("scenario {}", self.scenario.display()), source)
+    }
+}
+
 /// Everything a child has after start-up.
 pub struct ChildContext {
     pub args: ChildArgs,
