@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use rtrb::RingBuffer;
 
-use control_core::cycle::ObserveStage;
+use control_core::cycle::{self, ObserveStage};
 use control_core::kinematics::IkSolveError;
 use control_core::laws::{self, AnyObserver};
 use control_core::metrics::{CycleRecord, FLAG_CONTROLLER_ERROR, FLAG_DEGRADED, FLAG_REARMED};
@@ -281,7 +281,7 @@ pub(super) fn gate_loop(
         // The reference of cycle k was computed after cycle k-1's publish (it depends on k alone).
         let reference = match next_reference.take() {
             Some((reference_seq, reference)) if reference_seq == seq => reference,
-            _ => trajectory.joint_reference(time).map_err(|source| GateLoopError::Reference { time, source })?,
+            _ => cycle::reference(&trajectory, seq, dt).map_err(|source| GateLoopError::Reference { time, source })?,
         };
 
         // 2. The gate: u_k if it arrives by the deadline, is finite and within limits; hold otherwise.
@@ -361,7 +361,7 @@ pub(super) fn gate_loop(
         }
         store.drain(ports);
         tend_restarts(ports, store, shared);
-        next_reference = trajectory.joint_reference(laws::cycle_time(seq + 1, dt)).ok().map(|r| (seq + 1, r));
+        next_reference = cycle::reference(&trajectory, seq + 1, dt).ok().map(|r| (seq + 1, r));
         while let Some(r) = ports.estimate.receive().map_err(GateLoopError::receive("estimate topic"))? {
             estimates[slot(r.value.header.seq)] = Some((r.value, r.recv_ns));
         }
