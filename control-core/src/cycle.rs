@@ -13,7 +13,7 @@
 //! the processes run these same functions on the same values, offline == lockstep holds on every path: a law
 //! that fails, an observer that fails, a missed command, a hold and the re-arm after it.
 
-use nalgebra::Vector3;
+use nalgebra::SVector;
 
 use crate::controller::ControlInput;
 use crate::laws::{self, AnyController, AnyObserver};
@@ -22,13 +22,10 @@ use crate::observer::{CheckpointRestoreError, UncertaintyObserver};
 use crate::safety::CommandSource;
 use crate::scenario::Scenario;
 use crate::state::{JointReference, JointState};
-use crate::trajectory::PaperTrajectory;
-
-/// The joints of the arm the stages run.
-pub const N_JOINTS: usize = 3;
+use crate::trajectory::Reference;
 
 /// What an injected `nan` fault does to a stage's output: its first joint's value becomes NaN, for one cycle.
-pub fn corrupt(values: &mut Vector3<f64>) {
+pub fn corrupt<const N: usize>(values: &mut SVector<f64, N>) {
     values[0] = f64::NAN;
 }
 
@@ -45,28 +42,28 @@ pub enum Continuity {
 
 /// The observer's output for cycle k.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Observation {
-    pub estimate: Vector3<f64>,
+pub struct Observation<const N: usize> {
+    pub estimate: SVector<f64, N>,
     pub continuity: Continuity,
 }
 
 /// The observer between cycles: the law, the last finite state it saw and the estimate it gives.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ObserveStage {
-    pub observer: AnyObserver,
+pub struct ObserveStage<const N: usize> {
+    pub observer: AnyObserver<N>,
     /// x_j and its seq j: the newest finite state seen.
-    previous: Option<(u64, JointState<N_JOINTS>)>,
-    estimate: Vector3<f64>,
+    previous: Option<(u64, JointState<N>)>,
+    estimate: SVector<f64, N>,
 }
 
-impl ObserveStage {
-    pub fn new(observer: AnyObserver) -> Self {
+impl<const N: usize> ObserveStage<N> {
+    pub fn new(observer: AnyObserver<N>) -> Self {
         Self { estimate: observer.estimate(), observer, previous: None }
     }
 
     /// Delta_hat_k from x_k (`state`, as published) and the torque applied over k-1. The observer advances only
     /// from x_(k-1); a failed update (a non-finite input) keeps the last estimate.
-    pub fn observe(&mut self, seq: u64, state: &JointState<N_JOINTS>, applied: &Vector3<f64>, dt: f64) -> Observation {
+    pub fn observe(&mut self, seq: u64, state: &JointState<N>, applied: &SVector<f64, N>, dt: f64) -> Observation<N> {
         let continuity = match self.previous {
             Some((previous_seq, before)) if previous_seq + 1 == seq => {
                 if let Ok(estimate) = self.observer.update(&before, applied, state, dt) {
@@ -83,25 +80,25 @@ impl ObserveStage {
         Observation { estimate: self.estimate, continuity }
     }
 
-    pub fn estimate(&self) -> Vector3<f64> {
+    pub fn estimate(&self) -> SVector<f64, N> {
         self.estimate
     }
 
     /// One observation on a copy: code and data come into the caches, nothing changes.
-    pub fn warm_up(&self, initial: &JointState<N_JOINTS>, dt: f64) {
+    pub fn warm_up(&self, initial: &JointState<N>, dt: f64) {
         let mut copy = *self;
         copy.previous = Some((0, *initial));
-        let _ = copy.observe(1, initial, &Vector3::zeros(), dt);
+        let _ = copy.observe(1, initial, &SVector::zeros(), dt);
     }
 
-    pub fn snapshot(&self) -> ObserverSnapshot {
+    pub fn snapshot(&self) -> ObserverSnapshot<N> {
         let mut law = [0.0; SNAPSHOT_LAW_CAPACITY];
         let law_len = self.observer.save(&mut law);
         ObserverSnapshot { law, law_len, previous: self.previous, estimate: self.estimate }
     }
 
     /// Takes the state of `snapshot`; the law refuses one of another kind or size.
-    pub fn restore(&mut self, snapshot: &ObserverSnapshot) -> Result<(), SnapshotError> {
+    pub fn restore(&mut self, snapshot: &ObserverSnapshot<N>) -> Result<(), SnapshotError> {
         self.observer.restore(&snapshot.law[..snapshot.law_len])?;
         self.previous = snapshot.previous;
         self.estimate = snapshot.estimate;
@@ -111,35 +108,35 @@ impl ObserveStage {
 
 /// The controller's output for cycle k.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Control {
+pub struct Control<const N: usize> {
     /// u_k (N m); NaN on every joint when the step failed: the gate rejects it as invalid in the same cycle.
-    pub torque: Vector3<f64>,
+    pub torque: SVector<f64, N>,
     /// The band in use (rad); NaN when the step failed.
-    pub band_high: Vector3<f64>,
-    pub band_low: Vector3<f64>,
+    pub band_high: SVector<f64, N>,
+    pub band_low: SVector<f64, N>,
     /// The law's sliding variable; NaN when the step failed.
-    pub surface: Vector3<f64>,
+    pub surface: SVector<f64, N>,
     /// `metrics::FLAG_*` bits: re-armed, degraded (no fresh estimate), the step failed.
     pub flags: u32,
 }
 
 /// The controller between cycles: the law, the trajectory and the last good estimate it ran on.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ControlStage {
-    pub controller: AnyController,
-    pub trajectory: PaperTrajectory,
-    estimate: Vector3<f64>,
+pub struct ControlStage<const N: usize> {
+    pub controller: AnyController<N>,
+    pub trajectory: Reference<N>,
+    estimate: SVector<f64, N>,
     estimate_seq: u64,
     dt: f64,
 }
 
-impl ControlStage {
+impl<const N: usize> ControlStage<N> {
     /// The scenario's controller, starting from the observer's initial estimate.
     pub fn new(scenario: &Scenario) -> Self {
         Self {
             controller: AnyController::new(scenario, scenario.controller),
-            trajectory: laws::trajectory(),
-            estimate: scenario.observer_estimate,
+            trajectory: laws::trajectory(scenario),
+            estimate: laws::joints(&scenario.observer_estimate),
             estimate_seq: 0,
             dt: scenario.dt,
         }
@@ -151,10 +148,10 @@ impl ControlStage {
     pub fn control(
         &mut self,
         seq: u64,
-        state: &JointState<N_JOINTS>,
+        state: &JointState<N>,
         applied_source: CommandSource,
-        estimate: Option<Vector3<f64>>,
-    ) -> Control {
+        estimate: Option<SVector<f64, N>>,
+    ) -> Control<N> {
         if applied_source.is_hold() {
             self.controller.request_rearm();
         }
@@ -186,7 +183,7 @@ impl ControlStage {
                 }
             }
             None => {
-                let nan = Vector3::repeat(f64::NAN);
+                let nan = SVector::repeat(f64::NAN);
                 Control {
                     torque: nan,
                     band_high: nan,
@@ -205,18 +202,18 @@ impl ControlStage {
 
     /// One step on a copy from `initial` at t = 0: code, data and lazily bound libm symbols come into the
     /// caches, nothing changes.
-    pub fn warm_up(&self, initial: &JointState<N_JOINTS>) {
+    pub fn warm_up(&self, initial: &JointState<N>) {
         let mut copy = *self;
         let _ = copy.control(0, initial, CommandSource::Controller, Some(self.estimate));
     }
 
-    pub fn snapshot(&self) -> ControllerSnapshot {
+    pub fn snapshot(&self) -> ControllerSnapshot<N> {
         let mut law = [0.0; SNAPSHOT_LAW_CAPACITY];
         let law_len = self.controller.save(&mut law);
         ControllerSnapshot { law, law_len, estimate: self.estimate, estimate_seq: self.estimate_seq }
     }
 
-    pub fn restore(&mut self, snapshot: &ControllerSnapshot) -> Result<(), SnapshotError> {
+    pub fn restore(&mut self, snapshot: &ControllerSnapshot<N>) -> Result<(), SnapshotError> {
         self.controller.restore(&snapshot.law[..snapshot.law_len])?;
         self.estimate = snapshot.estimate;
         self.estimate_seq = snapshot.estimate_seq;
@@ -225,16 +222,16 @@ impl ControlStage {
 }
 
 /// z_d(t_k) for cycle `seq`, as the gate and the controller compute it.
-pub fn reference(
-    trajectory: &PaperTrajectory,
+pub fn reference<const N: usize>(
+    trajectory: &Reference<N>,
     seq: u64,
     dt: f64,
-) -> Result<JointReference<N_JOINTS>, crate::kinematics::IkSolveError> {
+) -> Result<JointReference<N>, crate::kinematics::IkSolveError> {
     trajectory.joint_reference(laws::cycle_time(seq, dt))
 }
 
-/// Room for a law's own values in a snapshot.
-pub const SNAPSHOT_LAW_CAPACITY: usize = 48;
+/// Room for a law's own values in a snapshot: the APPTMC's phase, anchor time and seven values per joint.
+pub const SNAPSHOT_LAW_CAPACITY: usize = 2 + 7 * crate::MAX_JOINTS;
 
 /// A snapshot that cannot be taken back.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
@@ -290,28 +287,30 @@ fn law_len(values: &[f64], tail: usize) -> Result<usize, SnapshotError> {
     })
 }
 
-fn vector(values: &[f64], at: usize) -> Vector3<f64> {
-    Vector3::new(values[at], values[at + 1], values[at + 2])
+fn vector<const N: usize>(values: &[f64], at: usize) -> SVector<f64, N> {
+    SVector::from_column_slice(&values[at..at + N])
 }
 
-fn joint_state(values: &[f64], at: usize) -> JointState<N_JOINTS> {
-    JointState { position: vector(values, at), velocity: vector(values, at + 3) }
+fn joint_state<const N: usize>(values: &[f64], at: usize) -> JointState<N> {
+    JointState { position: vector(values, at), velocity: vector(values, at + N) }
 }
 
 /// The observer's checkpoint: the law's own values, the newest finite state and its seq, the estimate.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ObserverSnapshot {
+pub struct ObserverSnapshot<const N: usize> {
     pub law: [f64; SNAPSHOT_LAW_CAPACITY],
     pub law_len: usize,
-    pub previous: Option<(u64, JointState<N_JOINTS>)>,
-    pub estimate: Vector3<f64>,
+    pub previous: Option<(u64, JointState<N>)>,
+    pub estimate: SVector<f64, N>,
 }
 
-/// Values after the law's in an observer snapshot: has-previous (1), its seq (1), x (6), estimate (3).
-const OBSERVER_TAIL: usize = 11;
+/// Values after the law's in an observer snapshot: has-previous (1), its seq (1), x (2 N), estimate (N).
+const fn observer_tail(n_joints: usize) -> usize {
+    2 + 3 * n_joints
+}
 
-impl SnapshotLayout for ObserverSnapshot {
-    const VERSION: u32 = 1;
+impl<const N: usize> SnapshotLayout for ObserverSnapshot<N> {
+    const VERSION: u32 = 2;
 
     fn encode(&self, out: &mut [f64]) -> usize {
         let n = self.law_len;
@@ -319,15 +318,15 @@ impl SnapshotLayout for ObserverSnapshot {
         let (seq, state) = self.previous.unwrap_or((0, JointState::zeros()));
         out[n] = f64::from(u8::from(self.previous.is_some()));
         out[n + 1] = seq as f64;
-        out[n + 2..n + 5].copy_from_slice(state.position.as_slice());
-        out[n + 5..n + 8].copy_from_slice(state.velocity.as_slice());
-        out[n + 8..n + 11].copy_from_slice(self.estimate.as_slice());
-        n + OBSERVER_TAIL
+        out[n + 2..n + 2 + N].copy_from_slice(state.position.as_slice());
+        out[n + 2 + N..n + 2 + 2 * N].copy_from_slice(state.velocity.as_slice());
+        out[n + 2 + 2 * N..n + 2 + 3 * N].copy_from_slice(self.estimate.as_slice());
+        n + observer_tail(N)
     }
 
     fn decode(values: &[f64]) -> Result<Self, SnapshotError> {
         check_finite(values)?;
-        let law_len = law_len(values, OBSERVER_TAIL)?;
+        let law_len = law_len(values, observer_tail(N))?;
         let tail = &values[law_len..];
         let previous = match tail[0] {
             0.0 => None,
@@ -336,7 +335,7 @@ impl SnapshotLayout for ObserverSnapshot {
         };
         let mut law = [0.0; SNAPSHOT_LAW_CAPACITY];
         law[..law_len].copy_from_slice(&values[..law_len]);
-        Ok(Self { law, law_len, previous, estimate: vector(tail, 8) })
+        Ok(Self { law, law_len, previous, estimate: vector(tail, 2 + 2 * N) })
     }
 }
 
@@ -350,72 +349,78 @@ fn offset(error: SnapshotError, by: usize) -> SnapshotError {
 
 /// The controller's checkpoint: the law's own values, the last good estimate and its seq.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ControllerSnapshot {
+pub struct ControllerSnapshot<const N: usize> {
     pub law: [f64; SNAPSHOT_LAW_CAPACITY],
     pub law_len: usize,
-    pub estimate: Vector3<f64>,
+    pub estimate: SVector<f64, N>,
     pub estimate_seq: u64,
 }
 
-/// Values after the law's in a controller snapshot: estimate (3), its seq (1).
-const CONTROLLER_TAIL: usize = 4;
-
-impl SnapshotLayout for ControllerSnapshot {
-    const VERSION: u32 = 1;
+impl<const N: usize> SnapshotLayout for ControllerSnapshot<N> {
+    const VERSION: u32 = 2;
 
     fn encode(&self, out: &mut [f64]) -> usize {
         let n = self.law_len;
         out[..n].copy_from_slice(&self.law[..n]);
-        out[n..n + 3].copy_from_slice(self.estimate.as_slice());
-        out[n + 3] = self.estimate_seq as f64;
-        n + CONTROLLER_TAIL
+        out[n..n + N].copy_from_slice(self.estimate.as_slice());
+        out[n + N] = self.estimate_seq as f64;
+        n + N + 1
     }
 
     fn decode(values: &[f64]) -> Result<Self, SnapshotError> {
         check_finite(values)?;
-        let law_len = law_len(values, CONTROLLER_TAIL)?;
+        // Values after the law's: the estimate (N), its seq (1).
+        let law_len = law_len(values, N + 1)?;
         let tail = &values[law_len..];
         let mut law = [0.0; SNAPSHOT_LAW_CAPACITY];
         law[..law_len].copy_from_slice(&values[..law_len]);
-        let estimate_seq = seq_value(tail, 3).map_err(|e| offset(e, law_len))?;
+        let estimate_seq = seq_value(tail, N).map_err(|e| offset(e, law_len))?;
         Ok(Self { law, law_len, estimate: vector(tail, 0), estimate_seq })
     }
 }
 
 /// The plant's checkpoint: x_(k+1), and what was applied over k (torque, true uncertainty, source).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct PlantSnapshot {
-    pub state: JointState<N_JOINTS>,
-    pub applied: Vector3<f64>,
-    pub uncertainty: Vector3<f64>,
+pub struct PlantSnapshot<const N: usize> {
+    pub state: JointState<N>,
+    pub applied: SVector<f64, N>,
+    pub uncertainty: SVector<f64, N>,
     pub source: CommandSource,
 }
 
-const PLANT_LEN: usize = 13;
+/// Values in a plant snapshot: x (2 N), applied torque (N), uncertainty (N), source code (1).
+const fn plant_len(n_joints: usize) -> usize {
+    4 * n_joints + 1
+}
 
-impl SnapshotLayout for PlantSnapshot {
-    const VERSION: u32 = 1;
+impl<const N: usize> SnapshotLayout for PlantSnapshot<N> {
+    const VERSION: u32 = 2;
 
     fn encode(&self, out: &mut [f64]) -> usize {
-        out[..3].copy_from_slice(self.state.position.as_slice());
-        out[3..6].copy_from_slice(self.state.velocity.as_slice());
-        out[6..9].copy_from_slice(self.applied.as_slice());
-        out[9..12].copy_from_slice(self.uncertainty.as_slice());
-        out[12] = f64::from(self.source.code());
-        PLANT_LEN
+        out[..N].copy_from_slice(self.state.position.as_slice());
+        out[N..2 * N].copy_from_slice(self.state.velocity.as_slice());
+        out[2 * N..3 * N].copy_from_slice(self.applied.as_slice());
+        out[3 * N..4 * N].copy_from_slice(self.uncertainty.as_slice());
+        out[4 * N] = f64::from(self.source.code());
+        plant_len(N)
     }
 
     fn decode(values: &[f64]) -> Result<Self, SnapshotError> {
-        if values.len() != PLANT_LEN {
-            return Err(SnapshotError::Length { expected: PLANT_LEN, found: values.len() });
+        if values.len() != plant_len(N) {
+            return Err(SnapshotError::Length { expected: plant_len(N), found: values.len() });
         }
         check_finite(values)?;
-        let code = values[12];
+        let code = values[4 * N];
         let source = (code.fract() == 0.0 && code >= 0.0)
             .then(|| CommandSource::try_from(code as u32).ok())
             .flatten()
-            .ok_or(SnapshotError::BadValue { index: 12, value: code, what: "command source code" })?;
-        Ok(Self { state: joint_state(values, 0), applied: vector(values, 6), uncertainty: vector(values, 9), source })
+            .ok_or(SnapshotError::BadValue { index: 4 * N, value: code, what: "command source code" })?;
+        Ok(Self {
+            state: joint_state(values, 0),
+            applied: vector(values, 2 * N),
+            uncertainty: vector(values, 3 * N),
+            source,
+        })
     }
 }
 
@@ -438,37 +443,37 @@ mod tests {
     #[test]
     fn snapshots_round_trip_and_refuse_corrupt_values() {
         let s = scenario();
-        let initial = laws::initial_state(&s).expect("initial state");
+        let initial = laws::initial_state::<3>(&s).expect("initial state");
         let mut observe = ObserveStage::new(AnyObserver::new(&s, s.observer, &initial));
-        observe.observe(0, &initial, &Vector3::zeros(), s.dt);
-        observe.observe(1, &initial, &Vector3::new(1.0, 2.0, 3.0), s.dt);
+        observe.observe(0, &initial, &SVector::<f64, 3>::zeros(), s.dt);
+        observe.observe(1, &initial, &SVector::<f64, 3>::new(1.0, 2.0, 3.0), s.dt);
         let values = round_trip(&observe.snapshot());
-        let mut control = ControlStage::new(&s);
-        control.control(0, &initial, CommandSource::HoldStartup, Some(Vector3::new(0.1, 0.2, 0.3)));
+        let mut control = ControlStage::<3>::new(&s);
+        control.control(0, &initial, CommandSource::HoldStartup, Some(SVector::<f64, 3>::new(0.1, 0.2, 0.3)));
         round_trip(&control.snapshot());
         let plant = PlantSnapshot {
             state: initial,
-            applied: Vector3::new(1.0, -2.0, 3.0),
-            uncertainty: Vector3::zeros(),
+            applied: SVector::<f64, 3>::new(1.0, -2.0, 3.0),
+            uncertainty: SVector::<f64, 3>::zeros(),
             source: CommandSource::RepeatLast,
         };
         let plant_values = round_trip(&plant);
 
         let mut nan = values.clone();
         nan[3] = f64::NAN;
-        assert_eq!(ObserverSnapshot::decode(&nan), Err(SnapshotError::NonFinite { index: 3 }));
+        assert_eq!(ObserverSnapshot::<3>::decode(&nan), Err(SnapshotError::NonFinite { index: 3 }));
         let mut flag = values.clone();
-        let flag_at = flag.len() - OBSERVER_TAIL;
+        let flag_at = flag.len() - observer_tail(3);
         flag[flag_at] = 0.5;
         assert!(
-            matches!(ObserverSnapshot::decode(&flag), Err(SnapshotError::BadValue { index, .. }) if index == flag_at)
+            matches!(ObserverSnapshot::<3>::decode(&flag), Err(SnapshotError::BadValue { index, .. }) if index == flag_at)
         );
         let mut source = plant_values.clone();
         source[12] = 7.0;
-        assert!(matches!(PlantSnapshot::decode(&source), Err(SnapshotError::BadValue { index: 12, .. })));
+        assert!(matches!(PlantSnapshot::<3>::decode(&source), Err(SnapshotError::BadValue { index: 12, .. })));
         assert_eq!(
-            PlantSnapshot::decode(&plant_values[..12]),
-            Err(SnapshotError::Length { expected: PLANT_LEN, found: 12 })
+            PlantSnapshot::<3>::decode(&plant_values[..12]),
+            Err(SnapshotError::Length { expected: plant_len(3), found: 12 })
         );
         // An observer's law state is no controller's: the law refuses the length.
         let mut restored = ObserveStage::new(AnyObserver::new(&s, s.observer, &initial));
@@ -479,24 +484,24 @@ mod tests {
     #[test]
     fn a_failed_step_gives_a_nan_torque_and_a_failed_update_keeps_the_estimate() {
         let s = scenario();
-        let initial = laws::initial_state(&s).expect("initial state");
-        let mut control = ControlStage::new(&s);
+        let initial = laws::initial_state::<3>(&s).expect("initial state");
+        let mut control = ControlStage::<3>::new(&s);
         let mut broken = initial;
         corrupt(&mut broken.position);
-        let out = control.control(0, &broken, CommandSource::HoldStartup, Some(Vector3::zeros()));
+        let out = control.control(0, &broken, CommandSource::HoldStartup, Some(SVector::<f64, 3>::zeros()));
         assert!(out.torque.iter().all(|v| v.is_nan()));
         assert_eq!(out.flags & FLAG_CONTROLLER_ERROR, FLAG_CONTROLLER_ERROR);
-        let out = control.control(1, &initial, CommandSource::HoldInvalid, Some(Vector3::repeat(f64::NAN)));
+        let out = control.control(1, &initial, CommandSource::HoldInvalid, Some(SVector::<f64, 3>::repeat(f64::NAN)));
         assert!(out.torque.iter().all(|v| v.is_finite()));
         assert_eq!(out.flags & FLAG_DEGRADED, FLAG_DEGRADED);
 
         let mut observe = ObserveStage::new(AnyObserver::new(&s, s.observer, &initial));
-        assert_eq!(observe.observe(0, &initial, &Vector3::zeros(), s.dt).continuity, Continuity::Initial);
+        assert_eq!(observe.observe(0, &initial, &SVector::<f64, 3>::zeros(), s.dt).continuity, Continuity::Initial);
         let before = observe.estimate();
-        let kept = observe.observe(1, &initial, &Vector3::repeat(f64::NAN), s.dt);
+        let kept = observe.observe(1, &initial, &SVector::<f64, 3>::repeat(f64::NAN), s.dt);
         assert_eq!((kept.estimate, kept.continuity), (before, Continuity::Advanced));
         // A non-finite x_k is not advanced from: the next cycle is a gap.
-        observe.observe(2, &broken, &Vector3::zeros(), s.dt);
-        assert_eq!(observe.observe(3, &initial, &Vector3::zeros(), s.dt).continuity, Continuity::Gap);
+        observe.observe(2, &broken, &SVector::<f64, 3>::zeros(), s.dt);
+        assert_eq!(observe.observe(3, &initial, &SVector::<f64, 3>::zeros(), s.dt).continuity, Continuity::Gap);
     }
 }

@@ -4,8 +4,6 @@
 //! C0(q_d, q_d') q_d' + g0(q_d), within the torque limits. Feedback needs torque on top of that, so a reference
 //! that fails here cannot be tracked by any law; one that passes may still be too demanding for a given one.
 
-use nalgebra::Vector3;
-
 use crate::kinematics::IkSolveError;
 use crate::laws;
 use crate::model::Dynamics;
@@ -17,10 +15,20 @@ pub enum Infeasible {
     #[error("the reference leaves the arm's reach at t = {time:.3} s: {source}")]
     Unreachable { time: f64, source: IkSolveError },
     #[error(
-        "the reference comes too close to a singularity at t = {time:.3} s: manipulability |det J| = {manipulability:.3e} \
-         m^3 is under limits.min_manipulability = {floor:.3e} m^3"
+        "the reference comes too close to a singularity at t = {time:.3} s: manipulability {manipulability:.3e} \
+         is under limits.min_manipulability = {floor:.3e}"
     )]
     NearSingular { time: f64, manipulability: f64, floor: f64 },
+    #[error(
+        "the reference puts joint {joint} at {value:.4} at t = {time:.3} s, outside its limits [{lower:.4}, {upper:.4}]",
+        joint = joint_idx + 1
+    )]
+    Position { time: f64, joint_idx: usize, value: f64, lower: f64, upper: f64 },
+    #[error(
+        "the reference moves joint {joint} at {value:.4} per s at t = {time:.3} s, beyond its velocity limit {limit:.4}",
+        joint = joint_idx + 1
+    )]
+    Velocity { time: f64, joint_idx: usize, value: f64, limit: f64 },
     #[error(
         "the reference needs {value:.1} N m on joint {joint} at t = {time:.3} s, beyond limits.torque[{joint_idx}] = \
          {limit:.1} N m (the nominal model's torque along the reference, before any feedback)",
@@ -30,35 +38,63 @@ pub enum Infeasible {
 }
 
 /// The margins a feasible reference kept.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Feasibility {
-    /// The smallest manipulability along the reference and when (m^3, s).
+    /// The smallest manipulability along the reference and when (s).
     pub min_manipulability: (f64, f64),
     /// The largest share of the torque limit the reference needs on each joint (|tau_j| / limit_j).
-    pub torque_share: Vector3<f64>,
+    pub torque_share: Vec<f64>,
 }
 
-/// Checks the reference at every cycle of the run.
+/// Checks the reference at every cycle of the run (for a periodic reference, of its first period if the run is
+/// longer: every later period repeats it).
 pub fn check(scenario: &Scenario) -> Result<Feasibility, Infeasible> {
-    let trajectory = laws::trajectory();
-    let model = laws::nominal_model(scenario);
-    let limit = scenario.torque_limit;
+    crate::with_joints!(scenario.n_joints, N => check_joints::<N>(scenario))
+}
+
+fn check_joints<const N: usize>(scenario: &Scenario) -> Result<Feasibility, Infeasible> {
+    let trajectory = laws::trajectory::<N>(scenario);
+    let model = laws::nominal_model::<N>(scenario);
+    let limit = laws::torque_limit::<N>(scenario);
+    let lower = laws::joints::<N>(&scenario.joint_limits.lower);
+    let upper = laws::joints::<N>(&scenario.joint_limits.upper);
+    let velocity_limit = laws::joints::<N>(&scenario.joint_limits.velocity);
     let floor = scenario.min_manipulability;
+    let cycles = match trajectory.period() {
+        Some(period) => scenario.cycles.min((period / scenario.dt).ceil() as u64 + 1),
+        None => scenario.cycles,
+    };
     let mut min_manipulability = (f64::INFINITY, 0.0);
-    let mut torque_share = Vector3::zeros();
-    for seq in 0..scenario.cycles {
+    let mut torque_share = vec![0.0; N];
+    for seq in 0..cycles {
         let time = laws::cycle_time(seq, scenario.dt);
         let reference = trajectory.joint_reference(time).map_err(|source| Infeasible::Unreachable { time, source })?;
         let (q, dq, ddq) = (reference.position, reference.velocity, reference.acceleration);
-        let manipulability = trajectory.kinematics.jacobian(&q).determinant().abs();
+        let manipulability = model.manipulability(&q);
         if manipulability < min_manipulability.0 {
             min_manipulability = (manipulability, time);
         }
         if !(manipulability >= floor) {
             return Err(Infeasible::NearSingular { time, manipulability, floor });
         }
+        for joint_idx in 0..N {
+            let value = q[joint_idx];
+            if !(lower[joint_idx] <= value && value <= upper[joint_idx]) {
+                return Err(Infeasible::Position {
+                    time,
+                    joint_idx,
+                    value,
+                    lower: lower[joint_idx],
+                    upper: upper[joint_idx],
+                });
+            }
+            let value = dq[joint_idx];
+            if !(value.abs() <= velocity_limit[joint_idx]) {
+                return Err(Infeasible::Velocity { time, joint_idx, value, limit: velocity_limit[joint_idx] });
+            }
+        }
         let torque = model.mass_matrix(&q) * ddq + model.coriolis_matrix(&q, &dq) * dq + model.gravity_vector(&q);
-        for joint_idx in 0..3 {
+        for joint_idx in 0..N {
             let value = torque[joint_idx];
             if !(value.abs() <= limit[joint_idx]) {
                 return Err(Infeasible::Torque { time, joint_idx, value, limit: limit[joint_idx] });

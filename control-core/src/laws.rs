@@ -1,34 +1,48 @@
-//! The laws selected by a scenario, behind one enum each, built from a validated `Scenario`.
+//! The laws selected by a scenario, behind one enum each, built from a validated `Scenario` for the arm's N.
 //!
 //! Enums rather than trait objects: no allocation, and a process holds exactly one of each.
 
-use nalgebra::{SVector, Vector3};
+use nalgebra::{DVector, SVector};
 
+use crate::arm::ArmModel;
 use crate::controller::{Apptmc, ControlInput, ControlOutput, ControlStepError, SlidingModeBaseline};
 use crate::kinematics::Arm3Kinematics;
-use crate::model::arm3::Arm3;
 use crate::model::ArmParams;
 use crate::observer::{CheckpointRestoreError, ObserverUpdateError, Tosmo, UncertaintyObserver, Usosmo};
-use crate::plant::Plant;
+use crate::plant::{Plant, PlantUncertainty};
 use crate::ppf::Envelope;
-use crate::safety::HoldLaw;
+use crate::safety::{DriveWatchdog, Gate, HoldGains, HoldLaw};
 use crate::scenario::{ControllerKind, ObserverKind, Scenario};
 use crate::state::JointState;
-use crate::trajectory::PaperTrajectory;
+use crate::trajectory::{PaperTrajectory, Reference};
 
-/// The arm's true model, from Table 2.
-pub fn true_model() -> Arm3 {
-    Arm3::new(ArmParams::paper())
+/// A per-joint scenario value as the arm's vector; the scenario has validated its length, and `N` is the
+/// scenario's `n_joints` (see [`crate::with_joints!`]).
+pub fn joints<const N: usize>(values: &DVector<f64>) -> SVector<f64, N> {
+    assert_eq!(values.len(), N, "a scenario's per-joint values have n_joints entries");
+    SVector::from_column_slice(values.as_slice())
+}
+
+/// The arm's true model.
+pub fn true_model<const N: usize>(scenario: &Scenario) -> ArmModel<N> {
+    assert_eq!(scenario.n_joints, N, "the program's N is the scenario's n_joints");
+    ArmModel::paper().expect("a scenario on the paper's arm has 3 joints")
 }
 
 /// The nominal model the observer, the controller and the hold law use: H0 = (1 - model_error) H.
-pub fn nominal_model(scenario: &Scenario) -> Arm3 {
-    true_model().scaled(scenario.nominal_scale)
+pub fn nominal_model<const N: usize>(scenario: &Scenario) -> ArmModel<N> {
+    true_model(scenario).scaled(scenario.nominal_scale)
 }
 
-/// The trajectory (32) on the paper's arm.
-pub fn trajectory() -> PaperTrajectory {
+/// The paper's trajectory (32) on the paper's arm.
+pub fn paper_trajectory() -> PaperTrajectory {
     PaperTrajectory::new(Arm3Kinematics::from_params(&ArmParams::paper()))
+}
+
+/// The scenario's reference z_d(t).
+pub fn trajectory<const N: usize>(scenario: &Scenario) -> Reference<N> {
+    assert_eq!(scenario.n_joints, N, "the program's N is the scenario's n_joints");
+    Reference::Paper(paper_trajectory())
 }
 
 /// t_k = k dt, computed the same way in every process.
@@ -38,37 +52,64 @@ pub fn cycle_time(seq: u64, dt: f64) -> f64 {
 }
 
 /// x_0: the reference at t = 0 plus the scenario's initial errors.
-pub fn initial_state(scenario: &Scenario) -> Result<JointState<3>, crate::kinematics::IkSolveError> {
-    let reference = trajectory().joint_reference(0.0)?;
+pub fn initial_state<const N: usize>(scenario: &Scenario) -> Result<JointState<N>, crate::kinematics::IkSolveError> {
+    let reference = trajectory::<N>(scenario).joint_reference(0.0)?;
     Ok(JointState {
-        position: reference.position + scenario.initial_position_error,
-        velocity: reference.velocity + scenario.initial_velocity_error,
+        position: reference.position + joints::<N>(&scenario.initial_position_error),
+        velocity: reference.velocity + joints::<N>(&scenario.initial_velocity_error),
     })
 }
 
+/// Friction and disturbance of the scenario.
+pub fn uncertainty<const N: usize>(scenario: &Scenario) -> PlantUncertainty<N> {
+    let u = &scenario.uncertainty;
+    PlantUncertainty {
+        friction_coulomb: joints(&u.friction_coulomb),
+        friction_viscous: joints(&u.friction_viscous),
+        disturbance_amplitude: joints(&u.disturbance_amplitude),
+        disturbance_frequency: u.disturbance_frequency,
+    }
+}
+
 /// The plant of the scenario, at x_0.
-pub fn plant(scenario: &Scenario, initial: JointState<3>) -> Plant<Arm3, 3> {
-    Plant::new(true_model(), nominal_model(scenario), scenario.uncertainty, initial)
+pub fn plant<const N: usize>(scenario: &Scenario, initial: JointState<N>) -> Plant<ArmModel<N>, N> {
+    Plant::new(true_model(scenario), nominal_model(scenario), uncertainty(scenario), initial)
 }
 
 /// The paper's band anchored at t = 0 with z_e(0): what `ppf_violations` counts against.
-pub fn paper_band(scenario: &Scenario) -> Envelope<3> {
-    Envelope::new(&scenario.apptmc.ppf, 0.0, &scenario.initial_position_error)
+pub fn paper_band<const N: usize>(scenario: &Scenario) -> Envelope<N> {
+    Envelope::new(&scenario.apptmc.ppf, 0.0, &joints(&scenario.initial_position_error))
 }
 
 /// The hold law of the scenario.
-pub fn hold_law(scenario: &Scenario) -> HoldLaw<Arm3, 3> {
-    HoldLaw::new(scenario.hold, nominal_model(scenario))
+pub fn hold_law<const N: usize>(scenario: &Scenario) -> HoldLaw<ArmModel<N>, N> {
+    let gains = HoldGains { stiffness: joints(&scenario.hold_stiffness), damping: joints(&scenario.hold_damping) };
+    HoldLaw::new(gains, nominal_model(scenario))
+}
+
+/// The torque limits the gate and the drive watchdog enforce (N m).
+pub fn torque_limit<const N: usize>(scenario: &Scenario) -> SVector<f64, N> {
+    joints(&scenario.torque_limit)
+}
+
+/// The supervisor's gate of the scenario.
+pub fn gate<const N: usize>(scenario: &Scenario) -> Gate<ArmModel<N>, N> {
+    Gate::new(hold_law(scenario), torque_limit(scenario), scenario.policy)
+}
+
+/// The plant's drive watchdog of the scenario.
+pub fn drive_watchdog<const N: usize>(scenario: &Scenario) -> DriveWatchdog<ArmModel<N>, N> {
+    DriveWatchdog::new(hold_law(scenario), torque_limit(scenario), scenario.policy)
 }
 
 /// Any of the four controllers.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub enum AnyController {
-    Apptmc(Apptmc<Arm3, 3>),
-    Baseline(SlidingModeBaseline<Arm3>, Envelope<3>),
+pub enum AnyController<const N: usize> {
+    Apptmc(Apptmc<ArmModel<N>, N>),
+    Baseline(SlidingModeBaseline<ArmModel<N>>, Envelope<N>),
 }
 
-impl AnyController {
+impl<const N: usize> AnyController<N> {
     pub fn new(scenario: &Scenario, kind: ControllerKind) -> Self {
         let model = nominal_model(scenario);
         match kind.baseline() {
@@ -79,7 +120,7 @@ impl AnyController {
         }
     }
 
-    pub fn step(&mut self, input: &ControlInput<3>) -> Result<ControlOutput<3>, ControlStepError> {
+    pub fn step(&mut self, input: &ControlInput<N>) -> Result<ControlOutput<N>, ControlStepError> {
         match self {
             Self::Apptmc(law) => law.step(input),
             Self::Baseline(law, band) => law.step(input, band),
@@ -111,20 +152,20 @@ impl AnyController {
 
 /// Either observer.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub enum AnyObserver {
-    Usosmo(Usosmo<Arm3, 3>),
-    Tosmo(Tosmo<Arm3, 3>),
+pub enum AnyObserver<const N: usize> {
+    Usosmo(Usosmo<ArmModel<N>, N>),
+    Tosmo(Tosmo<ArmModel<N>, N>),
 }
 
-impl AnyObserver {
+impl<const N: usize> AnyObserver<N> {
     /// The scenario's observer of `kind`, started at x_0 with the scenario's initial observer errors.
-    pub fn new(scenario: &Scenario, kind: ObserverKind, initial: &JointState<3>) -> Self {
+    pub fn new(scenario: &Scenario, kind: ObserverKind, initial: &JointState<N>) -> Self {
         Self::with_initial_error(
             scenario,
             kind,
             initial,
-            &scenario.observer_velocity_error,
-            &scenario.observer_estimate,
+            &joints(&scenario.observer_velocity_error),
+            &joints(&scenario.observer_estimate),
         )
     }
 
@@ -132,9 +173,9 @@ impl AnyObserver {
     pub fn with_initial_error(
         scenario: &Scenario,
         kind: ObserverKind,
-        initial: &JointState<3>,
-        velocity_error: &Vector3<f64>,
-        estimate: &Vector3<f64>,
+        initial: &JointState<N>,
+        velocity_error: &SVector<f64, N>,
+        estimate: &SVector<f64, N>,
     ) -> Self {
         let model = nominal_model(scenario);
         match kind {
@@ -146,21 +187,21 @@ impl AnyObserver {
     }
 }
 
-impl UncertaintyObserver<3> for AnyObserver {
+impl<const N: usize> UncertaintyObserver<N> for AnyObserver<N> {
     fn update(
         &mut self,
-        previous: &JointState<3>,
-        applied_torque: &SVector<f64, 3>,
-        current: &JointState<3>,
+        previous: &JointState<N>,
+        applied_torque: &SVector<f64, N>,
+        current: &JointState<N>,
         dt: f64,
-    ) -> Result<SVector<f64, 3>, ObserverUpdateError> {
+    ) -> Result<SVector<f64, N>, ObserverUpdateError> {
         match self {
             Self::Usosmo(o) => o.update(previous, applied_torque, current, dt),
             Self::Tosmo(o) => o.update(previous, applied_torque, current, dt),
         }
     }
 
-    fn estimate(&self) -> SVector<f64, 3> {
+    fn estimate(&self) -> SVector<f64, N> {
         match self {
             Self::Usosmo(o) => o.estimate(),
             Self::Tosmo(o) => o.estimate(),

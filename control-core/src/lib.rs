@@ -1,8 +1,15 @@
-//! The APPTMC paper's method, its baselines and the 3-DOF arm as plain library code.
+//! The APPTMC paper's method, its baselines and the arms it runs on as plain library code.
 //!
 //! No I/O, no clock, no IPC, no logging and no allocation per step: every `step` works on
 //! fixed-size nalgebra types. The processes and the offline runner compose these pieces.
+//!
+//! The laws and the stages are generic over the number of joints N; a program reads the arm at start-up and
+//! picks its N once with [`with_joints!`]. Records and reports, which are not on the step path, carry
+//! [`MAX_JOINTS`] values per joint vector ([`Joints`]) and the run's joint count beside them.
 
+use nalgebra::SVector;
+
+pub mod arm;
 pub mod controller;
 pub mod cycle;
 pub mod feasibility;
@@ -20,3 +27,45 @@ pub mod sim;
 pub mod sliding;
 pub mod state;
 pub mod trajectory;
+
+/// The most joints an arm may have: every program is built for N = 1..=MAX_JOINTS.
+pub const MAX_JOINTS: usize = 7;
+
+/// A joint vector padded to [`MAX_JOINTS`]: the first n values are the arm's, the rest zero (records, reports).
+pub type Joints = SVector<f64, MAX_JOINTS>;
+
+/// `values` padded with zeros to [`MAX_JOINTS`].
+pub fn pad<const N: usize>(values: &SVector<f64, N>) -> Joints {
+    let mut out = Joints::zeros();
+    out.fixed_rows_mut::<N>(0).copy_from(values);
+    out
+}
+
+/// The first N values of a padded joint vector.
+pub fn unpad<const N: usize>(values: &Joints) -> SVector<f64, N> {
+    values.fixed_rows::<N>(0).into_owned()
+}
+
+/// Runs `$body` with `$n` (a runtime joint count, validated to 1..=[`MAX_JOINTS`]) bound to the const `$N`:
+/// the one place a program turns the arm's joint count into a type.
+///
+/// ```
+/// fn zeros<const N: usize>() -> usize { nalgebra::SVector::<f64, N>::zeros().len() }
+/// let n = 6;
+/// assert_eq!(control_core::with_joints!(n, N => zeros::<N>()), 6);
+/// ```
+#[macro_export]
+macro_rules! with_joints {
+    ($n:expr, $N:ident => $body:expr) => {
+        match $n {
+            1 => { const $N: usize = 1; $body }
+            2 => { const $N: usize = 2; $body }
+            3 => { const $N: usize = 3; $body }
+            4 => { const $N: usize = 4; $body }
+            5 => { const $N: usize = 5; $body }
+            6 => { const $N: usize = 6; $body }
+            7 => { const $N: usize = 7; $body }
+            other => unreachable!("{other} joints: a scenario is validated to 1..={} joints", $crate::MAX_JOINTS),
+        }
+    };
+}

@@ -5,15 +5,14 @@
 
 use std::path::Path;
 
-use nalgebra::Vector3;
+use nalgebra::DVector;
 use serde::{Deserialize, Serialize};
 
 use crate::controller::{ApptmcParams, BaselineKind, BaselineParams};
 use crate::metrics::MetricsWindow;
 use crate::observer::{TosmoParams, UsosmoParams};
-use crate::plant::PlantUncertainty;
 use crate::ppf::PpfParams;
-use crate::safety::{HoldGains, PolicyParams};
+use crate::safety::PolicyParams;
 use crate::sliding::{SuperTwistingParams, SurfaceParams};
 
 /// The embedded paper scenario: every key, Table 4's gains.
@@ -102,6 +101,29 @@ impl ObserverKind {
 
 // ---- The file as written (serde) ----
 
+/// A per-joint key: one value for every joint, or a list with one value per joint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum PerJoint {
+    All(f64),
+    Each(Vec<f64>),
+}
+
+impl PerJoint {
+    /// The values for `n_joints` joints: a single value repeated, or the list if it has exactly that many.
+    fn values(&self, key: &str, n_joints: usize) -> Result<Vec<f64>, ScenarioLoadError> {
+        match self {
+            Self::All(value) => Ok(vec![*value; n_joints]),
+            Self::Each(values) if values.len() == n_joints => Ok(values.clone()),
+            Self::Each(values) => Err(invalid(
+                key,
+                format!("{values:?}"),
+                &format!("has {} values, the arm has {n_joints} joints (give {n_joints} values, or one for all)", values.len()),
+            )),
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ScenarioFile {
@@ -141,16 +163,16 @@ pub struct ArmSection {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct InitialSection {
-    pub position_error: [f64; 3],
-    pub velocity_error: [f64; 3],
+    pub position_error: PerJoint,
+    pub velocity_error: PerJoint,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct UncertaintySection {
-    pub friction_coulomb: [f64; 3],
-    pub friction_viscous: [f64; 3],
-    pub disturbance_amplitude: [f64; 3],
+    pub friction_coulomb: PerJoint,
+    pub friction_viscous: PerJoint,
+    pub disturbance_amplitude: PerJoint,
     pub disturbance_frequency: f64,
 }
 
@@ -203,8 +225,8 @@ pub struct TosmoSection {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ObserverInitialSection {
-    pub velocity_error: [f64; 3],
-    pub estimate: [f64; 3],
+    pub velocity_error: PerJoint,
+    pub estimate: PerJoint,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -221,15 +243,15 @@ pub struct BaselineSection {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LimitsSection {
-    pub torque: [f64; 3],
+    pub torque: PerJoint,
     pub min_manipulability: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct HoldSection {
-    pub stiffness: [f64; 3],
-    pub damping: [f64; 3],
+    pub stiffness: PerJoint,
+    pub damping: PerJoint,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -270,21 +292,56 @@ pub struct Scenario {
     pub observer: ObserverKind,
     /// 1 - model_error: the nominal model is this times the true one.
     pub nominal_scale: f64,
-    pub initial_position_error: Vector3<f64>,
-    pub initial_velocity_error: Vector3<f64>,
-    pub uncertainty: PlantUncertainty<3>,
+    /// The arm's number of joints: the length of every per-joint value below.
+    pub n_joints: usize,
+    pub initial_position_error: DVector<f64>,
+    pub initial_velocity_error: DVector<f64>,
+    pub uncertainty: UncertaintyValues,
     pub apptmc: ApptmcParams,
     pub usosmo: UsosmoParams,
     pub tosmo: TosmoParams,
-    pub observer_velocity_error: Vector3<f64>,
-    pub observer_estimate: Vector3<f64>,
+    pub observer_velocity_error: DVector<f64>,
+    pub observer_estimate: DVector<f64>,
     pub baseline: BaselineParams,
-    pub torque_limit: Vector3<f64>,
+    pub torque_limit: DVector<f64>,
+    /// The arm's joint position and velocity limits (from its URDF; unbounded for the paper's arm).
+    pub joint_limits: JointLimits,
     /// The reference must keep |det J| at or above this (m^3): see [`crate::feasibility`].
     pub min_manipulability: f64,
-    pub hold: HoldGains<3>,
+    /// Kp and Kd of the hold law (N m / rad, N m s / rad).
+    pub hold_stiffness: DVector<f64>,
+    pub hold_damping: DVector<f64>,
     pub policy: PolicyParams,
     pub metrics: MetricsWindow,
+}
+
+/// Friction and disturbance of Table 3, per joint ([`crate::plant::PlantUncertainty`] for the arm's N).
+#[derive(Debug, Clone, PartialEq)]
+pub struct UncertaintyValues {
+    pub friction_coulomb: DVector<f64>,
+    pub friction_viscous: DVector<f64>,
+    pub disturbance_amplitude: DVector<f64>,
+    /// rad/s.
+    pub disturbance_frequency: f64,
+}
+
+/// Joint position and velocity limits, per joint (rad or m, rad/s or m/s); infinite where there is none.
+#[derive(Debug, Clone, PartialEq)]
+pub struct JointLimits {
+    pub lower: DVector<f64>,
+    pub upper: DVector<f64>,
+    pub velocity: DVector<f64>,
+}
+
+impl JointLimits {
+    /// No limits on `n_joints` joints.
+    pub fn unbounded(n_joints: usize) -> Self {
+        Self {
+            lower: DVector::repeat(n_joints, f64::NEG_INFINITY),
+            upper: DVector::repeat(n_joints, f64::INFINITY),
+            velocity: DVector::repeat(n_joints, f64::INFINITY),
+        }
+    }
 }
 
 fn invalid(key: &str, value: impl core::fmt::Display, reason: &str) -> ScenarioLoadError {
@@ -302,16 +359,19 @@ fn check(key: &str, value: f64, test: impl Fn(f64) -> bool, reason: &str) -> Res
     Ok(value)
 }
 
-fn check_vec(
+/// Checks a per-joint key: `n_joints` values (or one for all), each finite and passing `test`.
+fn check_joints(
     key: &str,
-    value: [f64; 3],
+    value: &PerJoint,
+    n_joints: usize,
     test: impl Fn(f64) -> bool,
     reason: &str,
-) -> Result<Vector3<f64>, ScenarioLoadError> {
-    for (joint_idx, v) in value.iter().enumerate() {
+) -> Result<DVector<f64>, ScenarioLoadError> {
+    let values = value.values(key, n_joints)?;
+    for (joint_idx, v) in values.iter().enumerate() {
         check(&format!("{key}[{joint_idx}]"), *v, &test, reason)?;
     }
-    Ok(Vector3::from(value))
+    Ok(DVector::from_vec(values))
 }
 
 fn positive(v: f64) -> bool {
@@ -404,6 +464,7 @@ impl Scenario {
     /// Checks every value and builds the domain types.
     pub fn validate(file: ScenarioFile) -> Result<Self, ScenarioLoadError> {
         let f = &file;
+        let n_joints = 3;
         let duration = check("run.duration", f.run.duration, positive, "must be positive")?;
         let dt = check("run.dt", f.run.dt, |v| v > 0.0 && v <= 0.01, "must be in (0, 0.01] s")?;
         let cycles_f = (duration / dt).round();
@@ -432,7 +493,7 @@ impl Scenario {
                 "must not exceed ppf.lower_initial (P1 >= P_inf)",
             ));
         }
-        let initial_position_error = check_vec("initial.position_error", f.initial.position_error, any, "")?;
+        let initial_position_error = check_joints("initial.position_error", &f.initial.position_error, n_joints, any, "")?;
         for (joint_idx, e) in initial_position_error.iter().enumerate() {
             if *e == 0.0 || e.abs() >= ppf.upper_initial {
                 return Err(invalid(
@@ -484,20 +545,16 @@ impl Scenario {
             use_estimate: b.use_estimate,
         };
         let u = &f.uncertainty;
-        let uncertainty = PlantUncertainty {
-            friction_coulomb: check_vec(
-                "uncertainty.friction_coulomb",
-                u.friction_coulomb,
+        let uncertainty = UncertaintyValues {
+            friction_coulomb: check_joints("uncertainty.friction_coulomb", &u.friction_coulomb, n_joints,
                 non_negative,
                 "must not be negative",
             )?,
-            friction_viscous: check_vec(
-                "uncertainty.friction_viscous",
-                u.friction_viscous,
+            friction_viscous: check_joints("uncertainty.friction_viscous", &u.friction_viscous, n_joints,
                 non_negative,
                 "must not be negative",
             )?,
-            disturbance_amplitude: check_vec("uncertainty.disturbance_amplitude", u.disturbance_amplitude, any, "")?,
+            disturbance_amplitude: check_joints("uncertainty.disturbance_amplitude", &u.disturbance_amplitude, n_joints, any, "")?,
             disturbance_frequency: check(
                 "uncertainty.disturbance_frequency",
                 u.disturbance_frequency,
@@ -520,34 +577,32 @@ impl Scenario {
             duration,
             dt,
             cycles: cycles_f as u64,
+            n_joints,
             controller: f.run.controller,
             observer: f.run.observer,
             nominal_scale: 1.0 - model_error,
             initial_position_error,
-            initial_velocity_error: check_vec("initial.velocity_error", f.initial.velocity_error, any, "")?,
+            initial_velocity_error: check_joints("initial.velocity_error", &f.initial.velocity_error, n_joints, any, "")?,
             uncertainty,
             apptmc: ApptmcParams { ppf, surface, super_twisting, rearm_fill },
             usosmo,
             tosmo,
-            observer_velocity_error: check_vec(
-                "observer_initial.velocity_error",
-                f.observer_initial.velocity_error,
+            observer_velocity_error: check_joints("observer_initial.velocity_error", &f.observer_initial.velocity_error, n_joints,
                 any,
                 "",
             )?,
-            observer_estimate: check_vec("observer_initial.estimate", f.observer_initial.estimate, any, "")?,
+            observer_estimate: check_joints("observer_initial.estimate", &f.observer_initial.estimate, n_joints, any, "")?,
             baseline,
-            torque_limit: check_vec("limits.torque", f.limits.torque, positive, "must be positive")?,
+            torque_limit: check_joints("limits.torque", &f.limits.torque, n_joints, positive, "must be positive")?,
+            joint_limits: JointLimits::unbounded(n_joints),
             min_manipulability: check(
                 "limits.min_manipulability",
                 f.limits.min_manipulability,
                 non_negative,
                 "must not be negative",
             )?,
-            hold: HoldGains {
-                stiffness: check_vec("hold.stiffness", f.hold.stiffness, non_negative, "must not be negative")?,
-                damping: check_vec("hold.damping", f.hold.damping, non_negative, "must not be negative")?,
-            },
+            hold_stiffness: check_joints("hold.stiffness", &f.hold.stiffness, n_joints, non_negative, "must not be negative")?,
+            hold_damping: check_joints("hold.damping", &f.hold.damping, n_joints, non_negative, "must not be negative")?,
             policy: PolicyParams {
                 latch_after_misses: p.latch_after_misses,
                 release_after_healthy: p.release_after_healthy,

@@ -3,14 +3,15 @@
 //! reference the lockstep and realtime modes are compared with, bit for bit. It runs the same stages
 //! ([`crate::cycle`]) as the processes, so the two agree by construction.
 
-use nalgebra::Vector3;
+use nalgebra::DVector;
 
 use crate::cycle::{self, ControlStage, ObserveStage};
 use crate::kinematics::IkSolveError;
 use crate::laws::{self, AnyObserver};
-use crate::metrics::{self, CycleRecord};
+use crate::metrics::{self, pad_reference, pad_state, CycleRecord};
 use crate::plant::PlantStepError;
-use crate::safety::{Candidate, DriveWatchdog, Gate};
+use crate::safety::Candidate;
+use crate::{pad, Joints};
 use crate::scenario::{ObserverKind, Scenario};
 
 /// The offline run could not go on.
@@ -23,11 +24,11 @@ pub enum OfflineRunError {
 }
 
 /// A shadow observer: runs beside the active one on the same signals, for the comparison figures.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct ShadowObserver {
     pub kind: ObserverKind,
-    pub velocity_error: Vector3<f64>,
-    pub estimate: Vector3<f64>,
+    pub velocity_error: DVector<f64>,
+    pub estimate: DVector<f64>,
 }
 
 /// The stage whose output an injected fault corrupts.
@@ -64,8 +65,8 @@ impl OfflineOptions {
         Self {
             shadow: Some(ShadowObserver {
                 kind: scenario.observer.other(),
-                velocity_error: scenario.observer_velocity_error,
-                estimate: scenario.observer_estimate,
+                velocity_error: scenario.observer_velocity_error.clone(),
+                estimate: scenario.observer_estimate.clone(),
             }),
             faults: Vec::new(),
         }
@@ -86,19 +87,28 @@ pub struct OfflineRun {
 /// Runs the scenario for its `cycles`: the stages of [`cycle`] in the stack's order (plant -> observer ->
 /// controller -> gate -> drive watchdog -> plant step), on the values the processes would exchange.
 pub fn run_offline(scenario: &Scenario, options: &OfflineOptions) -> Result<OfflineRun, OfflineRunError> {
-    let trajectory = laws::trajectory();
-    let initial = laws::initial_state(scenario).map_err(|source| OfflineRunError::Reference { time: 0.0, source })?;
+    crate::with_joints!(scenario.n_joints, N => run_offline_joints::<N>(scenario, options))
+}
+
+fn run_offline_joints<const N: usize>(
+    scenario: &Scenario,
+    options: &OfflineOptions,
+) -> Result<OfflineRun, OfflineRunError> {
+    let trajectory = laws::trajectory::<N>(scenario);
+    let initial =
+        laws::initial_state::<N>(scenario).map_err(|source| OfflineRunError::Reference { time: 0.0, source })?;
     let mut plant = laws::plant(scenario, initial);
     let mut observe = ObserveStage::new(AnyObserver::new(scenario, scenario.observer, &initial));
-    let mut shadow = options.shadow.map(|s| {
-        ObserveStage::new(AnyObserver::with_initial_error(scenario, s.kind, &initial, &s.velocity_error, &s.estimate))
+    let mut shadow = options.shadow.as_ref().map(|s| {
+        let (velocity_error, estimate) = (laws::joints(&s.velocity_error), laws::joints(&s.estimate));
+        ObserveStage::new(AnyObserver::with_initial_error(scenario, s.kind, &initial, &velocity_error, &estimate))
     });
-    let mut control = ControlStage::new(scenario);
-    let mut gate = Gate::new(laws::hold_law(scenario), scenario.torque_limit, scenario.policy);
-    let mut watchdog = DriveWatchdog::new(laws::hold_law(scenario), scenario.torque_limit, scenario.policy);
+    let mut control = ControlStage::<N>::new(scenario);
+    let mut gate = laws::gate::<N>(scenario);
+    let mut watchdog = laws::drive_watchdog::<N>(scenario);
     let dt = scenario.dt;
     let mut records = Vec::with_capacity(scenario.cycles as usize);
-    let nan = Vector3::repeat(f64::NAN);
+    let nan = Joints::repeat(f64::NAN);
     for seq in 0..scenario.cycles {
         let time = laws::cycle_time(seq, dt);
         let mut state = plant.state;
@@ -109,7 +119,8 @@ pub fn run_offline(scenario: &Scenario, options: &OfflineOptions) -> Result<Offl
         if options.faulted(FaultedStage::Observer, seq) {
             cycle::corrupt(&mut estimate);
         }
-        let shadow_estimate = shadow.as_mut().map_or(nan, |s| s.observe(seq, &state, &watchdog.applied, dt).estimate);
+        let shadow_estimate =
+            shadow.as_mut().map_or(nan, |s| pad(&s.observe(seq, &state, &watchdog.applied, dt).estimate));
         let mut command = control.control(seq, &state, watchdog.applied_source, Some(estimate));
         if options.faulted(FaultedStage::Controller, seq) {
             cycle::corrupt(&mut command.torque);
@@ -123,20 +134,24 @@ pub fn run_offline(scenario: &Scenario, options: &OfflineOptions) -> Result<Offl
         records.push(CycleRecord {
             seq,
             time,
-            state,
-            reference,
-            band_high: command.band_high,
-            band_low: command.band_low,
-            uncertainty: step.uncertainty,
-            estimate,
+            state: pad_state(&state),
+            reference: pad_reference(&reference),
+            band_high: pad(&command.band_high),
+            band_low: pad(&command.band_low),
+            uncertainty: pad(&step.uncertainty),
+            estimate: pad(&estimate),
             shadow_estimate,
-            torque,
+            torque: pad(&torque),
             source,
-            surface: command.surface,
+            surface: pad(&command.surface),
             flags: command.flags,
         });
     }
-    let figures =
-        metrics::control_figures(&records, &trajectory.kinematics, &laws::paper_band(scenario), &scenario.metrics);
+    let figures = metrics::control_figures(
+        &records,
+        &laws::true_model::<N>(scenario),
+        &laws::paper_band::<N>(scenario),
+        &scenario.metrics,
+    );
     Ok(OfflineRun { records, figures })
 }

@@ -1,6 +1,7 @@
-//! The paper's end-effector trajectory (32) and its joint-space reference through the arm's inverse kinematics.
+//! The reference z_d(t) a run tracks: the paper's end-effector trajectory (32) through the arm's inverse
+//! kinematics, for the paper's arm.
 
-use nalgebra::Vector3;
+use nalgebra::{SVector, Vector3};
 
 use crate::kinematics::{Arm3Kinematics, IkSolveError};
 use crate::state::JointReference;
@@ -40,6 +41,44 @@ impl PaperTrajectory {
         let (position, velocity, acceleration) =
             self.kinematics.joint_reference(&c.position, &c.velocity, &c.acceleration)?;
         Ok(JointReference { position, velocity, acceleration })
+    }
+}
+
+/// The joint reference of a run, for the arm's N joints; `Copy`, and evaluated without allocating.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Reference<const N: usize> {
+    /// Eq. (32) on the paper's arm (N = 3), solved per cycle by the analytic inverse kinematics.
+    Paper(PaperTrajectory),
+}
+
+impl<const N: usize> Reference<N> {
+    /// z_d(t) with its first two derivatives at `time` (s).
+    pub fn joint_reference(&self, time: f64) -> Result<JointReference<N>, IkSolveError> {
+        match self {
+            Self::Paper(paper) => {
+                let r = paper.joint_reference(time)?;
+                let widen = |v: &Vector3<f64>| SVector::<f64, N>::from_fn(|i, _| v[i]);
+                Ok(JointReference {
+                    position: widen(&r.position),
+                    velocity: widen(&r.velocity),
+                    acceleration: widen(&r.acceleration),
+                })
+            }
+        }
+    }
+
+    /// The period, for a reference that repeats (it then runs for any duration).
+    pub fn period(&self) -> Option<f64> {
+        match self {
+            Self::Paper(_) => None,
+        }
+    }
+
+    /// The tip's Cartesian reference at `time`, for references given as a tip path.
+    pub fn cartesian(&self, time: f64) -> Option<CartesianReference> {
+        match self {
+            Self::Paper(paper) => Some(paper.cartesian(time)),
+        }
     }
 }
 

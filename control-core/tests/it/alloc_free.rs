@@ -6,7 +6,7 @@ use std::cell::Cell;
 use control_core::controller::ControlInput;
 use control_core::laws::{self, AnyController, AnyObserver};
 use control_core::observer::UncertaintyObserver;
-use control_core::safety::{Candidate, Gate};
+use control_core::safety::Candidate;
 use control_core::scenario::{ControllerKind, ObserverKind, Scenario};
 
 struct CountingAllocator;
@@ -40,13 +40,23 @@ fn allocations() -> u64 {
 /// Runs `cycles` cycles of plant, observer, controller and gate with the library's step functions only.
 fn cycle_allocations(controller_kind: ControllerKind, observer_kind: ObserverKind, cycles: u64) -> u64 {
     let scenario = Scenario::preset("tuned").expect("preset").with_laws(controller_kind, observer_kind);
-    let trajectory = laws::trajectory();
-    let initial = laws::initial_state(&scenario).expect("reachable");
+    cycle_allocations_joints::<3>(&scenario, controller_kind, observer_kind, cycles)
+}
+
+fn cycle_allocations_joints<const N: usize>(
+    scenario: &Scenario,
+    controller_kind: ControllerKind,
+    observer_kind: ObserverKind,
+    cycles: u64,
+) -> u64 {
+    let scenario = scenario.clone();
+    let trajectory = laws::trajectory::<N>(&scenario);
+    let initial = laws::initial_state::<N>(&scenario).expect("reachable");
     let mut plant = laws::plant(&scenario, initial);
     let mut observer = AnyObserver::new(&scenario, observer_kind, &initial);
-    let mut controller = AnyController::new(&scenario, controller_kind);
-    let mut gate = Gate::new(laws::hold_law(&scenario), scenario.torque_limit, scenario.policy);
-    let mut checkpoint = [0.0f64; 64];
+    let mut controller = AnyController::<N>::new(&scenario, controller_kind);
+    let mut gate = laws::gate::<N>(&scenario);
+    let mut checkpoint = [0.0f64; 128];
     let mut previous = None;
     let mut estimate = observer.estimate();
     let mut count_from = None;

@@ -1,7 +1,10 @@
 //! The hold torque keeps the arm still under the full model error, friction and disturbance.
 
 use control_core::laws;
-use control_core::safety::{Candidate, Gate};
+use control_core::metrics::CycleRecord;
+use control_core::safety::Candidate;
+use control_core::state::JointState;
+use control_core::unpad;
 use control_core::scenario::Scenario;
 use control_core::sim::{run_offline, OfflineOptions};
 
@@ -17,9 +20,13 @@ fn hold_drift(preset: &str, from_s: f64) -> (f64, f64) {
         &OfflineOptions { shadow: None, faults: Vec::new() },
     )
     .expect("runs");
-    let start = lead_in.records.last().expect("records").state;
-    let mut plant = laws::plant(&scenario, start);
-    let mut gate = Gate::new(laws::hold_law(&scenario), scenario.torque_limit, scenario.policy);
+    hold_drift_joints::<3>(&scenario, from_s, lead_in.records.last().expect("records"))
+}
+
+fn hold_drift_joints<const N: usize>(scenario: &Scenario, from_s: f64, last: &CycleRecord) -> (f64, f64) {
+    let start = JointState::<N> { position: unpad(&last.state.position), velocity: unpad(&last.state.velocity) };
+    let mut plant = laws::plant(scenario, start);
+    let mut gate = laws::gate::<N>(scenario);
     let dt = scenario.dt;
     let (mut settled, mut overall) = (0.0f64, 0.0f64);
     let first = (from_s / dt).round() as u64;
@@ -27,7 +34,7 @@ fn hold_drift(preset: &str, from_s: f64) -> (f64, f64) {
     for k in 0..5000u64 {
         let time = (first + k) as f64 * dt;
         let state = plant.state;
-        let decision = gate.decide(&state, &nalgebra::Vector3::zeros(), Candidate::Missing, false);
+        let decision = gate.decide(&state, &nalgebra::SVector::zeros(), Candidate::Missing, false);
         let hold_position = *latched.get_or_insert(state.position);
         plant.step(&decision.torque, time, dt).expect("steps");
         let drift = (plant.state.position - hold_position).amax();
