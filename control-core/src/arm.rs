@@ -55,7 +55,11 @@ impl<const N: usize> ArmModel<N> {
         match self {
             Self::Paper(arm) => Self::Paper(arm.scaled(factor)),
             Self::Chain(chain) => {
-                let links = chain.links().map(|l| crate::model::LinkInertial { mass: l.mass * factor, inertia: l.inertia * factor, ..l });
+                let links = chain.links().map(|l| crate::model::LinkInertial {
+                    mass: l.mass * factor,
+                    inertia: l.inertia * factor,
+                    ..l
+                });
                 Self::Chain(SerialChain::new(*chain.joints(), links, *chain.gravity()))
             }
         }

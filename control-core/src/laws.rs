@@ -222,3 +222,38 @@ impl<const N: usize> UncertaintyObserver<N> for AnyObserver<N> {
         }
     }
 }
+
+/// The arm of a scenario for code off the step path (reports, plots), which works on padded joint vectors
+/// ([`crate::Joints`]) and learns the joint count at run time.
+pub struct ArmView {
+    n_joints: usize,
+    tip: Box<dyn Fn(&crate::Joints) -> nalgebra::Vector3<f64> + Send + Sync>,
+}
+
+impl ArmView {
+    /// The scenario's true arm.
+    pub fn of(scenario: &Scenario) -> Self {
+        crate::with_joints!(scenario.n_joints, N => {
+            let model = true_model::<N>(scenario);
+            Self {
+                n_joints: N,
+                tip: Box::new(move |q: &crate::Joints| model.tip_position(&crate::unpad::<N>(q))),
+            }
+        })
+    }
+
+    pub fn n_joints(&self) -> usize {
+        self.n_joints
+    }
+
+    /// The tip's position in the base frame at the joint position `q` (m).
+    pub fn tip_position(&self, q: &crate::Joints) -> nalgebra::Vector3<f64> {
+        (self.tip)(q)
+    }
+}
+
+impl std::fmt::Debug for ArmView {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ArmView").field("n_joints", &self.n_joints).finish_non_exhaustive()
+    }
+}

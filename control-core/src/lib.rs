@@ -58,13 +58,34 @@ pub fn unpad<const N: usize>(values: &Joints) -> SVector<f64, N> {
 macro_rules! with_joints {
     ($n:expr, $N:ident => $body:expr) => {
         match $n {
-            1 => { const $N: usize = 1; $body }
-            2 => { const $N: usize = 2; $body }
-            3 => { const $N: usize = 3; $body }
-            4 => { const $N: usize = 4; $body }
-            5 => { const $N: usize = 5; $body }
-            6 => { const $N: usize = 6; $body }
-            7 => { const $N: usize = 7; $body }
+            1 => {
+                const $N: usize = 1;
+                $body
+            }
+            2 => {
+                const $N: usize = 2;
+                $body
+            }
+            3 => {
+                const $N: usize = 3;
+                $body
+            }
+            4 => {
+                const $N: usize = 4;
+                $body
+            }
+            5 => {
+                const $N: usize = 5;
+                $body
+            }
+            6 => {
+                const $N: usize = 6;
+                $body
+            }
+            7 => {
+                const $N: usize = 7;
+                $body
+            }
             other => unreachable!("{other} joints: a scenario is validated to 1..={} joints", $crate::MAX_JOINTS),
         }
     };

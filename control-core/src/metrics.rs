@@ -146,11 +146,7 @@ pub struct MetricsWindow {
     pub observer_threshold: f64,
 }
 
-fn convergence_time(
-    records: &[CycleRecord],
-    estimate: impl Fn(&CycleRecord) -> Joints,
-    threshold: f64,
-) -> Option<f64> {
+fn convergence_time(records: &[CycleRecord], estimate: impl Fn(&CycleRecord) -> Joints, threshold: f64) -> Option<f64> {
     let mut converged_at = None;
     for r in records {
         let error = (estimate(r) - r.uncertainty).amax();
@@ -252,4 +248,14 @@ pub fn control_figures<const N: usize>(
         rearm_cycles,
         trajectory_sha256: hasher.finish(),
     }
+}
+
+/// [`control_figures`] of a run of `scenario`, on its arm and its paper band.
+pub fn scenario_figures(records: &[CycleRecord], scenario: &crate::scenario::Scenario) -> ControlFigures {
+    crate::with_joints!(scenario.n_joints, N => control_figures(
+        records,
+        &crate::laws::true_model::<N>(scenario),
+        &crate::laws::paper_band::<N>(scenario),
+        &scenario.metrics,
+    ))
 }

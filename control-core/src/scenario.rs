@@ -118,7 +118,10 @@ impl PerJoint {
             Self::Each(values) => Err(invalid(
                 key,
                 format!("{values:?}"),
-                &format!("has {} values, the arm has {n_joints} joints (give {n_joints} values, or one for all)", values.len()),
+                &format!(
+                    "has {} values, the arm has {n_joints} joints (give {n_joints} values, or one for all)",
+                    values.len()
+                ),
             )),
         }
     }
@@ -493,7 +496,8 @@ impl Scenario {
                 "must not exceed ppf.lower_initial (P1 >= P_inf)",
             ));
         }
-        let initial_position_error = check_joints("initial.position_error", &f.initial.position_error, n_joints, any, "")?;
+        let initial_position_error =
+            check_joints("initial.position_error", &f.initial.position_error, n_joints, any, "")?;
         for (joint_idx, e) in initial_position_error.iter().enumerate() {
             if *e == 0.0 || e.abs() >= ppf.upper_initial {
                 return Err(invalid(
@@ -546,15 +550,27 @@ impl Scenario {
         };
         let u = &f.uncertainty;
         let uncertainty = UncertaintyValues {
-            friction_coulomb: check_joints("uncertainty.friction_coulomb", &u.friction_coulomb, n_joints,
+            friction_coulomb: check_joints(
+                "uncertainty.friction_coulomb",
+                &u.friction_coulomb,
+                n_joints,
                 non_negative,
                 "must not be negative",
             )?,
-            friction_viscous: check_joints("uncertainty.friction_viscous", &u.friction_viscous, n_joints,
+            friction_viscous: check_joints(
+                "uncertainty.friction_viscous",
+                &u.friction_viscous,
+                n_joints,
                 non_negative,
                 "must not be negative",
             )?,
-            disturbance_amplitude: check_joints("uncertainty.disturbance_amplitude", &u.disturbance_amplitude, n_joints, any, "")?,
+            disturbance_amplitude: check_joints(
+                "uncertainty.disturbance_amplitude",
+                &u.disturbance_amplitude,
+                n_joints,
+                any,
+                "",
+            )?,
             disturbance_frequency: check(
                 "uncertainty.disturbance_frequency",
                 u.disturbance_frequency,
@@ -582,16 +598,31 @@ impl Scenario {
             observer: f.run.observer,
             nominal_scale: 1.0 - model_error,
             initial_position_error,
-            initial_velocity_error: check_joints("initial.velocity_error", &f.initial.velocity_error, n_joints, any, "")?,
+            initial_velocity_error: check_joints(
+                "initial.velocity_error",
+                &f.initial.velocity_error,
+                n_joints,
+                any,
+                "",
+            )?,
             uncertainty,
             apptmc: ApptmcParams { ppf, surface, super_twisting, rearm_fill },
             usosmo,
             tosmo,
-            observer_velocity_error: check_joints("observer_initial.velocity_error", &f.observer_initial.velocity_error, n_joints,
+            observer_velocity_error: check_joints(
+                "observer_initial.velocity_error",
+                &f.observer_initial.velocity_error,
+                n_joints,
                 any,
                 "",
             )?,
-            observer_estimate: check_joints("observer_initial.estimate", &f.observer_initial.estimate, n_joints, any, "")?,
+            observer_estimate: check_joints(
+                "observer_initial.estimate",
+                &f.observer_initial.estimate,
+                n_joints,
+                any,
+                "",
+            )?,
             baseline,
             torque_limit: check_joints("limits.torque", &f.limits.torque, n_joints, positive, "must be positive")?,
             joint_limits: JointLimits::unbounded(n_joints),
@@ -601,8 +632,20 @@ impl Scenario {
                 non_negative,
                 "must not be negative",
             )?,
-            hold_stiffness: check_joints("hold.stiffness", &f.hold.stiffness, n_joints, non_negative, "must not be negative")?,
-            hold_damping: check_joints("hold.damping", &f.hold.damping, n_joints, non_negative, "must not be negative")?,
+            hold_stiffness: check_joints(
+                "hold.stiffness",
+                &f.hold.stiffness,
+                n_joints,
+                non_negative,
+                "must not be negative",
+            )?,
+            hold_damping: check_joints(
+                "hold.damping",
+                &f.hold.damping,
+                n_joints,
+                non_negative,
+                "must not be negative",
+            )?,
             policy: PolicyParams {
                 latch_after_misses: p.latch_after_misses,
                 release_after_healthy: p.release_after_healthy,
@@ -617,6 +660,11 @@ impl Scenario {
             file,
             deployment: toml::Table::new(),
         })
+    }
+
+    /// Whether this is the paper's set-up: its arm and its trajectory (32), whose figures Table 5 compares.
+    pub fn is_paper_setup(&self) -> bool {
+        self.n_joints == 3
     }
 
     /// The preset's name.

@@ -11,8 +11,8 @@ use crate::laws::{self, AnyObserver};
 use crate::metrics::{self, pad_reference, pad_state, CycleRecord};
 use crate::plant::PlantStepError;
 use crate::safety::Candidate;
-use crate::{pad, Joints};
 use crate::scenario::{ObserverKind, Scenario};
+use crate::{pad, Joints};
 
 /// The offline run could not go on.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
@@ -147,11 +147,6 @@ fn run_offline_joints<const N: usize>(
             flags: command.flags,
         });
     }
-    let figures = metrics::control_figures(
-        &records,
-        &laws::true_model::<N>(scenario),
-        &laws::paper_band::<N>(scenario),
-        &scenario.metrics,
-    );
+    let figures = metrics::scenario_figures(&records, scenario);
     Ok(OfflineRun { records, figures })
 }

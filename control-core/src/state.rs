@@ -14,6 +14,15 @@ impl<const N: usize> JointState<N> {
         Self { position: SVector::zeros(), velocity: SVector::zeros() }
     }
 
+    /// The state from position and velocity arrays, or NaN on every joint when there are none (a sample of
+    /// another arm): every stage then treats it as a corrupt measurement.
+    pub fn from_arrays(arrays: Option<([f64; N], [f64; N])>) -> Self {
+        match arrays {
+            Some((position, velocity)) => Self { position: position.into(), velocity: velocity.into() },
+            None => Self { position: SVector::repeat(f64::NAN), velocity: SVector::repeat(f64::NAN) },
+        }
+    }
+
     /// Whether every entry is finite.
     pub fn is_finite(&self) -> bool {
         self.position.iter().chain(self.velocity.iter()).all(|v| v.is_finite())

@@ -15,10 +15,12 @@ use control_core::metrics::{FLAG_CONTROLLER_ERROR, FLAG_DEGRADED, FLAG_REARMED};
 use control_core::safety::CommandSource;
 use control_core::scenario::Scenario;
 use control_core::state::JointState;
+use control_core::with_joints;
 use ipc_types::{
     command_flags, ControlCommand, Estimate, EventSpec, Header, PlantState, ProcessKind, ServiceNames, TopicSpec,
 };
-use nalgebra::Vector3;
+use ipc_types::{joint_array, joints_of};
+use nalgebra::SVector;
 use stack_rt::child::{self, ChildArgs, ChildContext, ChildError, Mode};
 use stack_rt::task::{self, CycleContext, StateTask, Task};
 use stack_rt::{monotonic_ns, Inlet, Received, SeqGate, Woken, NS_PER_US};
@@ -32,30 +34,35 @@ struct Args {
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    child::run_child(ProcessKind::Controller, args.child, load_scenario, |ctx, (scenario, initial)| {
-        task::run_state_task(ctx, Controller::new(ctx, &scenario, initial)?)
-    })
+    child::run_child(
+        ProcessKind::Controller,
+        args.child,
+        load_scenario,
+        |ctx, scenario| with_joints!(scenario.n_joints, N => task::run_state_task(ctx, Controller::<N>::new(ctx, &scenario)?)),
+    )
 }
 
-/// The scenario and x_0, read before anything of the run is created.
-fn load_scenario(args: &ChildArgs) -> Result<(Scenario, JointState<3>), ChildError> {
+/// The scenario, with its x_0 checked, read before anything of the run is created.
+fn load_scenario(args: &ChildArgs) -> Result<Scenario, ChildError> {
     let scenario = args.load_scenario(|path| Scenario::from_file(path, None))?;
-    let initial = laws::initial_state(&scenario).map_err(|e| ChildError::config("initial state", e))?;
-    Ok((scenario, initial))
+    with_joints!(scenario.n_joints, N => laws::initial_state::<N>(&scenario).map(|_| ()))
+        .map_err(|e| ChildError::config("initial state", e))?;
+    Ok(scenario)
 }
 
-struct Controller {
-    stage: ControlStage,
+struct Controller<const N: usize> {
+    stage: ControlStage<N>,
     estimate_in: Inlet<Estimate>,
     /// The newest estimate received and not yet used, with its receive stamp.
     pending_estimate: Option<(Estimate, u64)>,
-    initial: JointState<3>,
+    initial: JointState<N>,
     run_id: u64,
     wait_ns: u64,
 }
 
-impl Controller {
-    fn new(ctx: &ChildContext, scenario: &Scenario, initial: JointState<3>) -> Result<Self, ChildError> {
+impl<const N: usize> Controller<N> {
+    fn new(ctx: &ChildContext, scenario: &Scenario) -> Result<Self, ChildError> {
+        let initial = laws::initial_state::<N>(scenario).map_err(|e| ChildError::config("initial state", e))?;
         Ok(Self {
             stage: ControlStage::new(scenario),
             estimate_in: ctx.inlet("estimate topic", &ctx.names.estimate(), 0)?,
@@ -83,13 +90,16 @@ impl Controller {
         waiter: &mut stack_rt::Waiter,
         seq: u64,
         deadline_ns: u64,
-    ) -> Result<Option<Option<(Vector3<f64>, u64)>>, ChildError> {
+    ) -> Result<Option<Option<(SVector<f64, N>, u64)>>, ChildError> {
         loop {
             self.drain_estimates()?;
             if let Some((estimate, recv_ns)) = self.pending_estimate {
                 if estimate.header.seq == seq {
                     self.pending_estimate = None;
-                    return Ok(Some(Some((estimate.delta_hat.into(), recv_ns))));
+                    // An estimate of another number of joints is no estimate: the law runs degraded.
+                    let delta_hat = joints_of::<N>(&estimate.delta_hat, estimate.n_joints)
+                        .map_or(SVector::repeat(f64::NAN), SVector::from);
+                    return Ok(Some(Some((delta_hat, recv_ns))));
                 }
                 if estimate.header.seq > seq {
                     return Ok(Some(None));
@@ -106,9 +116,9 @@ impl Controller {
     }
 }
 
-impl Task for Controller {
+impl<const N: usize> Task for Controller<N> {
     const PROCESS: ProcessKind = ProcessKind::Controller;
-    const CHECKPOINT_VERSION: u32 = ControllerSnapshot::VERSION;
+    const CHECKPOINT_VERSION: u32 = ControllerSnapshot::<N>::VERSION;
     type Output = ControlCommand;
 
     fn output_topic(names: &ServiceNames) -> TopicSpec<ControlCommand> {
@@ -123,9 +133,7 @@ impl Task for Controller {
     }
 
     fn corrupt(output: &mut ControlCommand) {
-        let mut torque = Vector3::from(output.torque);
-        control_core::cycle::corrupt(&mut torque);
-        output.torque = torque.into();
+        output.torque[0] = f64::NAN;
     }
 
     fn save(&self, out: &mut [f64]) -> usize {
@@ -133,11 +141,11 @@ impl Task for Controller {
     }
 
     fn restore(&mut self, values: &[f64]) -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
-        Ok(self.stage.restore(&ControllerSnapshot::decode(values)?)?)
+        Ok(self.stage.restore(&ControllerSnapshot::<N>::decode(values)?)?)
     }
 }
 
-impl StateTask for Controller {
+impl<const N: usize> StateTask for Controller<N> {
     fn extra_events(names: &ServiceNames) -> Vec<EventSpec> {
         vec![names.estimate().event]
     }
@@ -161,7 +169,7 @@ impl StateTask for Controller {
         let deadline = if cx.mode == Mode::Realtime { tick_ns + self.wait_ns } else { u64::MAX };
         let Some(estimate) = self.wait_for_estimate(cx.waiter, seq, deadline)? else { return Ok(None) };
         let started = monotonic_ns();
-        let state = JointState { position: sample.position.into(), velocity: sample.velocity.into() };
+        let state = JointState::<N>::from_arrays(sample.joint_state());
         // An unknown source code is no hold: the law does not re-arm on it.
         let applied_source = CommandSource::try_from(sample.applied_source).unwrap_or(CommandSource::Controller);
         let control = self.stage.control(seq, &state, applied_source, estimate.map(|(e, _)| e));
@@ -177,7 +185,9 @@ impl StateTask for Controller {
         }
         Ok(Some(ControlCommand {
             header: Header::new(self.run_id, seq, tick_ns),
-            torque: control.torque.into(),
+            n_joints: N as u32,
+            reserved: 0,
+            torque: joint_array(&control.torque.into()),
             flags,
             estimate_seq: self.stage.estimate_seq(),
             state_recv_ns: received.recv_ns,
@@ -185,8 +195,8 @@ impl StateTask for Controller {
                 .filter(|(e, _)| e.iter().all(|v| v.is_finite()))
                 .map_or(0, |(_, recv_ns)| recv_ns),
             compute_ns: monotonic_ns().saturating_sub(started),
-            upper_bound: control.band_high.into(),
-            lower_bound: control.band_low.into(),
+            upper_bound: joint_array(&control.band_high.into()),
+            lower_bound: joint_array(&control.band_low.into()),
         }))
     }
 }

@@ -18,12 +18,15 @@ use std::time::{Duration, Instant};
 
 use control_core::cycle::{self, ControlStage, ObserveStage};
 use control_core::laws::{self, AnyObserver};
-use control_core::safety::{Candidate, CommandSource, DriveWatchdog, Gate};
+use control_core::safety::{Candidate, CommandSource};
 use control_core::scenario::Scenario;
 use control_core::sim::{run_offline, OfflineOptions};
 use control_core::state::JointState;
-use ipc_types::{ActuatorCommand, ControlCommand, Estimate, EventSpec, Header, PlantState, TopicSpec, WirePayload};
-use nalgebra::Vector3;
+use ipc_types::{
+    joint_array, joints_of, ActuatorCommand, ControlCommand, Estimate, EventSpec, Header, PlantState, TopicSpec,
+    WirePayload, MAX_JOINTS,
+};
+use nalgebra::SVector;
 use stack_rt::{create_listener, create_node, monotonic_ns, Inlet, IpcNode, Isolation, Outlet, SeqGate, StopSignal};
 use stack_rt::{Waiter, Woken, NS_PER_S};
 
@@ -41,9 +44,17 @@ struct Chain {
     start: Arc<Barrier>,
 }
 
+/// The paper's arm: three joints.
+const N: usize = 3;
+
 /// x_k of a state sample.
-fn joint_state(sample: &PlantState) -> JointState<3> {
-    JointState { position: sample.position.into(), velocity: sample.velocity.into() }
+fn joint_state(sample: &PlantState) -> JointState<N> {
+    JointState::from_arrays(sample.joint_state())
+}
+
+/// A joint array of a sample as the arm's vector (NaN if the sample is of another arm).
+fn joints(values: &[f64; MAX_JOINTS], n_joints: u32) -> SVector<f64, N> {
+    joints_of::<N>(values, n_joints).map_or(SVector::repeat(f64::NAN), SVector::from)
 }
 
 /// `map_err` for any error that displays: "what: error".
@@ -107,25 +118,25 @@ fn plant(chain: &Chain) -> Result<Duration, String> {
         let actuator_in = inlet(&node, &names.actuator())?;
         Ok((node, state_out, actuator_in, waiter))
     })())?;
-    let mut plant = laws::plant(s, laws::initial_state(s).map_err(why("x_0"))?);
+    let mut plant = laws::plant(s, laws::initial_state::<N>(s).map_err(why("x_0"))?);
     // Without a deadline the watchdog never fires; it still checks each command against the limits.
-    let mut watchdog = DriveWatchdog::new(laws::hold_law(s), s.torque_limit, s.policy);
+    let mut watchdog = laws::drive_watchdog::<N>(s);
     let started = Instant::now();
     for seq in 0..s.cycles {
         let header = Header::new(RUN_ID, seq, 0);
-        let (position, velocity) = (plant.state.position.into(), plant.state.velocity.into());
         let state = PlantState {
             header,
-            position,
-            velocity,
-            applied_torque: watchdog.applied.into(),
+            n_joints: N as u32,
+            position: joint_array(&plant.state.position.into()),
+            velocity: joint_array(&plant.state.velocity.into()),
+            applied_torque: joint_array(&watchdog.applied.into()),
             applied_source: watchdog.applied_source.code(),
             ..Default::default()
         };
         state_out.publish(&state).map_err(why("publish state"))?;
         let command = receive(&mut waiter, &mut actuator_in, seq)?;
         let source = CommandSource::try_from(command.source).unwrap_or(CommandSource::HoldInvalid);
-        let (torque, _) = watchdog.apply(&plant.state, Some((Vector3::from(command.torque), source)));
+        let (torque, _) = watchdog.apply(&plant.state, Some((joints(&command.torque, command.n_joints), source)));
         plant.step(&torque, laws::cycle_time(seq, s.dt), s.dt).map_err(why("plant step"))?;
     }
     Ok(started.elapsed())
@@ -140,14 +151,16 @@ fn observer(chain: &Chain) -> Result<(), String> {
         let estimate_out = outlet(&node, &names.estimate())?;
         Ok((node, state_in, estimate_out, waiter))
     })())?;
-    let initial = laws::initial_state(s).map_err(why("x_0"))?;
+    let initial = laws::initial_state::<N>(s).map_err(why("x_0"))?;
     let mut stage = ObserveStage::new(AnyObserver::new(s, s.observer, &initial));
     for seq in 0..s.cycles {
         let sample = receive(&mut waiter, &mut state_in, seq)?;
-        let estimate = stage.observe(seq, &joint_state(&sample), &sample.applied_torque.into(), s.dt).estimate;
+        let applied = joints(&sample.applied_torque, sample.n_joints);
+        let estimate = stage.observe(seq, &joint_state(&sample), &applied, s.dt).estimate;
         let header = Header::new(RUN_ID, seq, 0);
+        let delta_hat = joint_array(&estimate.into());
         estimate_out
-            .publish(&Estimate { header, delta_hat: estimate.into(), ..Default::default() })
+            .publish(&Estimate { header, n_joints: N as u32, delta_hat, ..Default::default() })
             .map_err(why("publish"))?;
     }
     Ok(())
@@ -163,16 +176,17 @@ fn controller(chain: &Chain) -> Result<(), String> {
         let command_out = outlet(&node, &names.command())?;
         Ok((node, state_in, estimate_in, command_out, waiter))
     })())?;
-    let mut stage = ControlStage::new(s);
+    let mut stage = ControlStage::<N>::new(s);
     for seq in 0..s.cycles {
         let sample = receive(&mut waiter, &mut state_in, seq)?;
         let estimate = receive(&mut waiter, &mut estimate_in, seq)?;
         // After a hold the envelope re-arms; a failed step gives NaN, which the gate rejects in the same cycle.
         let applied = CommandSource::try_from(sample.applied_source).unwrap_or(CommandSource::Controller);
-        let control = stage.control(seq, &joint_state(&sample), applied, Some(estimate.delta_hat.into()));
-        let torque = control.torque.into();
-        let command =
-            ControlCommand { header: Header::new(RUN_ID, seq, 0), torque, estimate_seq: seq, ..Default::default() };
+        let delta_hat = joints(&estimate.delta_hat, estimate.n_joints);
+        let control = stage.control(seq, &joint_state(&sample), applied, Some(delta_hat));
+        let torque = joint_array(&control.torque.into());
+        let header = Header::new(RUN_ID, seq, 0);
+        let command = ControlCommand { header, n_joints: N as u32, torque, estimate_seq: seq, ..Default::default() };
         command_out.publish(&command).map_err(why("publish"))?;
     }
     Ok(())
@@ -180,7 +194,7 @@ fn controller(chain: &Chain) -> Result<(), String> {
 
 /// The actuator command: u_k if it is finite and within the limits, else the graded policy's fallback. Returns
 /// every torque it sent.
-fn gate(chain: &Chain) -> Result<Vec<[f64; 3]>, String> {
+fn gate(chain: &Chain) -> Result<Vec<[f64; MAX_JOINTS]>, String> {
     let (s, names) = (&chain.scenario, chain.isolation.service_names());
     let (_node, mut state_in, mut command_in, actuator_out, mut waiter) = chain.started((|| {
         let (node, waiter) = chain.node("gate", &[names.state().event, names.command().event])?;
@@ -189,17 +203,18 @@ fn gate(chain: &Chain) -> Result<Vec<[f64; 3]>, String> {
         let actuator_out = outlet(&node, &names.actuator())?;
         Ok((node, state_in, command_in, actuator_out, waiter))
     })())?;
-    let trajectory = laws::trajectory();
-    let mut gate = Gate::new(laws::hold_law(s), s.torque_limit, s.policy);
+    let trajectory = laws::trajectory::<N>(s);
+    let mut gate = laws::gate::<N>(s);
     let mut torques = Vec::with_capacity(s.cycles as usize);
     for seq in 0..s.cycles {
         let state = joint_state(&receive(&mut waiter, &mut state_in, seq)?);
         let command = receive(&mut waiter, &mut command_in, seq)?;
         let reference = cycle::reference(&trajectory, seq, s.dt).map_err(why("reference"))?;
-        let candidate = Candidate::Arrived(Vector3::from(command.torque));
+        let candidate = Candidate::Arrived(joints(&command.torque, command.n_joints));
         let decision = gate.decide(&state, &(state.position - reference.position), candidate, false);
         let source = decision.source.code();
-        let actuator = ActuatorCommand { header: Header::new(RUN_ID, seq, 0), torque: decision.torque.into(), source };
+        let (header, torque) = (Header::new(RUN_ID, seq, 0), joint_array(&decision.torque.into()));
+        let actuator = ActuatorCommand { header, n_joints: N as u32, reserved: 0, torque, source };
         actuator_out.publish(&actuator).map_err(why("publish"))?;
         torques.push(actuator.torque);
     }

@@ -17,8 +17,27 @@ use core::marker::PhantomData;
 
 use iceoryx2::prelude::ZeroCopySend;
 
-/// Number of joints of the arm. All joint arrays on the wire have this length.
-pub const N_JOINTS: usize = 3;
+/// The most joints an arm may have. Every joint array on the wire has this length; a payload's `n_joints` says
+/// how many of its leading values are the arm's (the rest are zero).
+pub const MAX_JOINTS: usize = 7;
+
+/// The first `N` values of a joint array whose payload says it carries `n_joints`, or `None` if that is not `N`
+/// (a sample of another arm, or a zeroed one).
+pub fn joints_of<const N: usize>(values: &[f64; MAX_JOINTS], n_joints: u32) -> Option<[f64; N]> {
+    if n_joints as usize != N || N > MAX_JOINTS {
+        return None;
+    }
+    let mut out = [0.0; N];
+    out.copy_from_slice(&values[..N]);
+    Some(out)
+}
+
+/// A joint array carrying `values` (at most [`MAX_JOINTS`]), zero after them.
+pub fn joint_array<const N: usize>(values: &[f64; N]) -> [f64; MAX_JOINTS] {
+    let mut out = [0.0; MAX_JOINTS];
+    out[..N].copy_from_slice(values);
+    out
+}
 
 /// Capacity of the generic checkpoint blob, in `f64` values.
 pub const CHECKPOINT_CAPACITY: usize = 64;
@@ -244,15 +263,19 @@ impl_wire_payload!(PlantState, Estimate, ControlCommand, ActuatorCommand, Checkp
 /// State x_k published by the plant at t_k.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("robot_stack.PlantState.v1")]
+#[type_name("robot_stack.PlantState.v2")]
 pub struct PlantState {
     pub header: Header,
+    /// The arm's number of joints: the leading values of each joint array that are meaningful (1..=[`MAX_JOINTS`]).
+    pub n_joints: u32,
+    /// Zero; keeps the joint arrays 8-byte aligned without implicit padding.
+    pub reserved: u32,
     /// Joint positions, rad.
-    pub position: [f64; N_JOINTS],
+    pub position: [f64; MAX_JOINTS],
     /// Joint velocities, rad/s.
-    pub velocity: [f64; N_JOINTS],
+    pub velocity: [f64; MAX_JOINTS],
     /// Torque applied over cycle k-1, N m.
-    pub applied_torque: [f64; N_JOINTS],
+    pub applied_torque: [f64; MAX_JOINTS],
     /// command source code (`control_core::safety::CommandSource`) of `applied_torque`.
     pub applied_source: u32,
     /// [`state_flags`] bits.
@@ -260,7 +283,7 @@ pub struct PlantState {
     /// Simulation time at t_k, s.
     pub sim_time: f64,
     /// Simulation truth of the lumped uncertainty over k-1, rad/s^2; NaN when not available.
-    pub true_uncertainty: [f64; N_JOINTS],
+    pub true_uncertainty: [f64; MAX_JOINTS],
     /// How late the plant woke for tick t_k, ns.
     pub tick_lateness_ns: u64,
     /// CLOCK_MONOTONIC time at which actuator command k-1 reached the plant, ns (0: none).
@@ -273,13 +296,15 @@ impl Default for PlantState {
     fn default() -> Self {
         Self {
             header: Header::default(),
-            position: [0.0; N_JOINTS],
-            velocity: [0.0; N_JOINTS],
-            applied_torque: [0.0; N_JOINTS],
+            n_joints: 0,
+            reserved: 0,
+            position: [0.0; MAX_JOINTS],
+            velocity: [0.0; MAX_JOINTS],
+            applied_torque: [0.0; MAX_JOINTS],
             applied_source: SOURCE_CODE_HOLD_STARTUP,
             flags: 0,
             sim_time: 0.0,
-            true_uncertainty: [f64::NAN; N_JOINTS],
+            true_uncertainty: [f64::NAN; MAX_JOINTS],
             tick_lateness_ns: 0,
             command_recv_ns: 0,
             command_seq: 0,
@@ -287,14 +312,25 @@ impl Default for PlantState {
     }
 }
 
+impl PlantState {
+    /// Position and velocity for an arm of `N` joints, or `None` if the state is of another number of joints.
+    pub fn joint_state<const N: usize>(&self) -> Option<([f64; N], [f64; N])> {
+        Some((joints_of(&self.position, self.n_joints)?, joints_of(&self.velocity, self.n_joints)?))
+    }
+}
+
 /// Uncertainty estimate Delta_hat_k published by the observer.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("robot_stack.Estimate.v1")]
+#[type_name("robot_stack.Estimate.v2")]
 pub struct Estimate {
     pub header: Header,
+    /// The arm's number of joints: the leading values of each joint array that are meaningful (1..=[`MAX_JOINTS`]).
+    pub n_joints: u32,
+    /// Zero; keeps the joint arrays 8-byte aligned without implicit padding.
+    pub reserved: u32,
     /// Estimated lumped uncertainty Delta_hat, rad/s^2.
-    pub delta_hat: [f64; N_JOINTS],
+    pub delta_hat: [f64; MAX_JOINTS],
     /// [`estimate_flags`] bits.
     pub flags: u32,
     /// CLOCK_MONOTONIC time at which state k reached the observer, ns.
@@ -306,11 +342,15 @@ pub struct Estimate {
 /// Control command u_k published by the controller.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("robot_stack.ControlCommand.v1")]
+#[type_name("robot_stack.ControlCommand.v2")]
 pub struct ControlCommand {
     pub header: Header,
+    /// The arm's number of joints: the leading values of each joint array that are meaningful (1..=[`MAX_JOINTS`]).
+    pub n_joints: u32,
+    /// Zero; keeps the joint arrays 8-byte aligned without implicit padding.
+    pub reserved: u32,
     /// Commanded joint torque, N m.
-    pub torque: [f64; N_JOINTS],
+    pub torque: [f64; MAX_JOINTS],
     /// [`command_flags`] bits.
     pub flags: u32,
     /// Seq of the estimate that was used.
@@ -322,26 +362,36 @@ pub struct ControlCommand {
     /// Time spent in the control law, ns.
     pub compute_ns: u64,
     /// Upper bound of the prescribed band in use, rad (telemetry).
-    pub upper_bound: [f64; N_JOINTS],
+    pub upper_bound: [f64; MAX_JOINTS],
     /// Lower bound of the prescribed band in use, rad (telemetry).
-    pub lower_bound: [f64; N_JOINTS],
+    pub lower_bound: [f64; MAX_JOINTS],
 }
 
 /// Actuator command k published by the supervisor gate: what the plant shall apply.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("robot_stack.ActuatorCommand.v1")]
+#[type_name("robot_stack.ActuatorCommand.v2")]
 pub struct ActuatorCommand {
     pub header: Header,
+    /// The arm's number of joints: the leading values of each joint array that are meaningful (1..=[`MAX_JOINTS`]).
+    pub n_joints: u32,
+    /// Zero; keeps the joint arrays 8-byte aligned without implicit padding.
+    pub reserved: u32,
     /// Joint torque to apply over [t_k, t_(k+1)], N m.
-    pub torque: [f64; N_JOINTS],
+    pub torque: [f64; MAX_JOINTS],
     /// command source code (`control_core::safety::CommandSource`).
     pub source: u32,
 }
 
 impl Default for ActuatorCommand {
     fn default() -> Self {
-        Self { header: Header::default(), torque: [0.0; N_JOINTS], source: SOURCE_CODE_HOLD_STARTUP }
+        Self {
+            header: Header::default(),
+            n_joints: 0,
+            reserved: 0,
+            torque: [0.0; MAX_JOINTS],
+            source: SOURCE_CODE_HOLD_STARTUP,
+        }
     }
 }
 
@@ -697,7 +747,8 @@ mod tests {
         ];
         for name in names {
             assert!(name.starts_with("robot_stack."), "{name}");
-            assert!(name.ends_with(".v1"), "{name}");
+            let version = name.rsplit_once(".v").map(|(_, v)| v).unwrap_or("");
+            assert!(!version.is_empty() && version.bytes().all(|b| b.is_ascii_digit()), "{name}");
         }
         let mut sorted = names.to_vec();
         sorted.sort_unstable();
@@ -710,10 +761,10 @@ mod tests {
         // Sizes are part of the type identity iceoryx2 checks; pin them so a change is deliberate.
         let cases: [(&str, usize, usize); 7] = [
             ("Header", size_of::<Header>(), 32),
-            ("PlantState", size_of::<PlantState>(), 32 + 72 + 8 + 8 + 24 + 24),
-            ("Estimate", size_of::<Estimate>(), 32 + 24 + 8 + 16),
-            ("ControlCommand", size_of::<ControlCommand>(), 32 + 24 + 8 + 32 + 48),
-            ("ActuatorCommand", size_of::<ActuatorCommand>(), 32 + 24 + 8),
+            ("PlantState", size_of::<PlantState>(), 32 + 8 + 3 * 56 + 8 + 8 + 56 + 24),
+            ("Estimate", size_of::<Estimate>(), 32 + 8 + 56 + 8 + 16),
+            ("ControlCommand", size_of::<ControlCommand>(), 32 + 8 + 56 + 8 + 32 + 2 * 56),
+            ("ActuatorCommand", size_of::<ActuatorCommand>(), 32 + 8 + 56 + 8),
             ("Checkpoint", size_of::<Checkpoint>(), 32 + 16 + 8 * CHECKPOINT_CAPACITY),
             ("FaultCommand", size_of::<FaultCommand>(), 32 + 8 + 16),
         ];

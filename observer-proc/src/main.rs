@@ -11,8 +11,11 @@ use control_core::cycle::{Continuity, ObserveStage, ObserverSnapshot, SnapshotLa
 use control_core::laws::{self, AnyObserver};
 use control_core::scenario::Scenario;
 use control_core::state::JointState;
-use ipc_types::{estimate_flags, Estimate, Header, PlantState, ProcessKind, ServiceNames, TopicSpec};
-use nalgebra::Vector3;
+use control_core::with_joints;
+use ipc_types::{
+    estimate_flags, joint_array, joints_of, Estimate, Header, PlantState, ProcessKind, ServiceNames, TopicSpec,
+};
+use nalgebra::SVector;
 use stack_rt::child::{self, ChildArgs, ChildError};
 use stack_rt::task::{self, CycleContext, StateTask, Task};
 use stack_rt::{monotonic_ns, Received};
@@ -26,27 +29,39 @@ struct Args {
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    child::run_child(ProcessKind::Observer, args.child, Observer::new, task::run_state_task)
+    child::run_child(
+        ProcessKind::Observer,
+        args.child,
+        load_scenario,
+        |ctx, scenario| with_joints!(scenario.n_joints, N => task::run_state_task(ctx, Observer::<N>::new(&scenario)?)),
+    )
 }
 
-struct Observer {
-    stage: ObserveStage,
-    initial: JointState<3>,
+/// The scenario, with its x_0 checked, read before anything of the run is created.
+fn load_scenario(args: &ChildArgs) -> Result<Scenario, ChildError> {
+    let scenario = args.load_scenario(|path| Scenario::from_file(path, None))?;
+    with_joints!(scenario.n_joints, N => laws::initial_state::<N>(&scenario).map(|_| ()))
+        .map_err(|e| ChildError::config("initial state", e))?;
+    Ok(scenario)
+}
+
+struct Observer<const N: usize> {
+    stage: ObserveStage<N>,
+    initial: JointState<N>,
     dt: f64,
 }
 
-impl Observer {
-    fn new(args: &ChildArgs) -> Result<Self, ChildError> {
-        let scenario = args.load_scenario(|path| Scenario::from_file(path, None))?;
-        let initial = laws::initial_state(&scenario).map_err(|e| ChildError::config("initial state", e))?;
-        let stage = ObserveStage::new(AnyObserver::new(&scenario, scenario.observer, &initial));
+impl<const N: usize> Observer<N> {
+    fn new(scenario: &Scenario) -> Result<Self, ChildError> {
+        let initial = laws::initial_state::<N>(scenario).map_err(|e| ChildError::config("initial state", e))?;
+        let stage = ObserveStage::new(AnyObserver::new(scenario, scenario.observer, &initial));
         Ok(Self { stage, initial, dt: scenario.dt })
     }
 }
 
-impl Task for Observer {
+impl<const N: usize> Task for Observer<N> {
     const PROCESS: ProcessKind = ProcessKind::Observer;
-    const CHECKPOINT_VERSION: u32 = ObserverSnapshot::VERSION;
+    const CHECKPOINT_VERSION: u32 = ObserverSnapshot::<N>::VERSION;
     type Output = Estimate;
 
     fn output_topic(names: &ServiceNames) -> TopicSpec<Estimate> {
@@ -59,9 +74,7 @@ impl Task for Observer {
     }
 
     fn corrupt(output: &mut Estimate) {
-        let mut delta_hat = Vector3::from(output.delta_hat);
-        control_core::cycle::corrupt(&mut delta_hat);
-        output.delta_hat = delta_hat.into();
+        output.delta_hat[0] = f64::NAN;
     }
 
     fn save(&self, out: &mut [f64]) -> usize {
@@ -69,11 +82,11 @@ impl Task for Observer {
     }
 
     fn restore(&mut self, values: &[f64]) -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
-        Ok(self.stage.restore(&ObserverSnapshot::decode(values)?)?)
+        Ok(self.stage.restore(&ObserverSnapshot::<N>::decode(values)?)?)
     }
 }
 
-impl StateTask for Observer {
+impl<const N: usize> StateTask for Observer<N> {
     fn process(
         &mut self,
         cx: &mut CycleContext<'_>,
@@ -81,8 +94,10 @@ impl StateTask for Observer {
     ) -> Result<Option<Estimate>, ChildError> {
         let started = monotonic_ns();
         let sample = &received.value;
-        let state = JointState { position: sample.position.into(), velocity: sample.velocity.into() };
-        let observation = self.stage.observe(sample.header.seq, &state, &sample.applied_torque.into(), self.dt);
+        let state = JointState::<N>::from_arrays(sample.joint_state());
+        let applied =
+            joints_of::<N>(&sample.applied_torque, sample.n_joints).map_or(SVector::repeat(f64::NAN), SVector::from);
+        let observation = self.stage.observe(sample.header.seq, &state, &applied, self.dt);
         let mut flags = if cx.restored { estimate_flags::RESTORED } else { 0 };
         flags |= match observation.continuity {
             Continuity::Advanced => 0,
@@ -91,7 +106,9 @@ impl StateTask for Observer {
         };
         Ok(Some(Estimate {
             header: Header::new(sample.header.run_id, sample.header.seq, sample.header.cycle_start_ns),
-            delta_hat: observation.estimate.into(),
+            n_joints: N as u32,
+            reserved: 0,
+            delta_hat: joint_array(&observation.estimate.into()),
             flags,
             state_recv_ns: received.recv_ns,
             compute_ns: monotonic_ns().saturating_sub(started),

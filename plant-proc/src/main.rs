@@ -8,14 +8,17 @@
 use std::process::ExitCode;
 
 use clap::Parser;
+use control_core::arm::ArmModel;
 use control_core::cycle::{PlantSnapshot, SnapshotLayout};
 use control_core::laws;
-use control_core::model::arm3::Arm3;
 use control_core::plant::Plant;
 use control_core::safety::{CommandSource, DriveWatchdog};
 use control_core::scenario::Scenario;
-use ipc_types::{state_flags, ActuatorCommand, Header, PlantState, ProcessKind, ServiceNames, TopicSpec};
-use nalgebra::Vector3;
+use control_core::with_joints;
+use ipc_types::{
+    joint_array, joints_of, state_flags, ActuatorCommand, Header, PlantState, ProcessKind, ServiceNames, TopicSpec,
+};
+use nalgebra::SVector;
 use stack_rt::child::{self, ChildArgs, ChildError};
 use stack_rt::task::{self, ClockPlan, ClockTask, Task, Tick, DEFAULT_START_DELAY_NS};
 use stack_rt::{monotonic_ns, Received, NS_PER_US};
@@ -33,7 +36,7 @@ struct Args {
 fn main() -> ExitCode {
     let args = Args::parse();
     let start_ns = args.start_ns;
-    child::run_child(ProcessKind::Plant, args.child, SimulatedArm::new, |ctx, (arm, scenario)| {
+    child::run_child(ProcessKind::Plant, args.child, load_scenario, |ctx, scenario| {
         let period_ns = (scenario.dt * 1e9).round() as u64;
         // The deadlines must fit in the period (the supervisor checks it too; this plant may run alone).
         ctx.settings.validate(Some(period_ns / NS_PER_US)).map_err(|e| ctx.args.scenario_error(e))?;
@@ -44,41 +47,47 @@ fn main() -> ExitCode {
             first_tick_ns: start_ns.unwrap_or_else(|| monotonic_ns() + DEFAULT_START_DELAY_NS),
             cycles: scenario.cycles,
         };
-        task::run_clock_task(ctx, arm, plan)
+        with_joints!(scenario.n_joints, N => task::run_clock_task(ctx, SimulatedArm::<N>::new(&scenario)?, plan))
     })
 }
 
+/// The scenario, with its x_0 checked, read before anything of the run is created.
+fn load_scenario(args: &ChildArgs) -> Result<Scenario, ChildError> {
+    let scenario = args.load_scenario(|path| Scenario::from_file(path, None))?;
+    with_joints!(scenario.n_joints, N => laws::initial_state::<N>(&scenario).map(|_| ()))
+        .map_err(|e| ChildError::config("initial state", e))?;
+    Ok(scenario)
+}
+
 /// The arm of the scenario, its drive watchdog, and what the next state reports of the last cycle.
-struct SimulatedArm {
-    plant: Plant<Arm3, 3>,
-    watchdog: DriveWatchdog<Arm3, 3>,
+struct SimulatedArm<const N: usize> {
+    plant: Plant<ArmModel<N>, N>,
+    watchdog: DriveWatchdog<ArmModel<N>, N>,
     /// The true lumped uncertainty over the last cycle.
-    uncertainty: Vector3<f64>,
+    uncertainty: SVector<f64, N>,
     /// The receive stamp and seq of the last command that came.
     command_recv_ns: u64,
     command_seq: u64,
     dt: f64,
 }
 
-impl SimulatedArm {
-    fn new(args: &ChildArgs) -> Result<(Self, Scenario), ChildError> {
-        let scenario = args.load_scenario(|path| Scenario::from_file(path, None))?;
-        let initial = laws::initial_state(&scenario).map_err(|e| ChildError::config("initial state", e))?;
-        let arm = Self {
-            plant: laws::plant(&scenario, initial),
-            watchdog: DriveWatchdog::new(laws::hold_law(&scenario), scenario.torque_limit, scenario.policy),
-            uncertainty: Vector3::repeat(f64::NAN),
+impl<const N: usize> SimulatedArm<N> {
+    fn new(scenario: &Scenario) -> Result<Self, ChildError> {
+        let initial = laws::initial_state::<N>(scenario).map_err(|e| ChildError::config("initial state", e))?;
+        Ok(Self {
+            plant: laws::plant(scenario, initial),
+            watchdog: laws::drive_watchdog(scenario),
+            uncertainty: SVector::repeat(f64::NAN),
             command_recv_ns: 0,
             command_seq: 0,
             dt: scenario.dt,
-        };
-        Ok((arm, scenario))
+        })
     }
 }
 
-impl Task for SimulatedArm {
+impl<const N: usize> Task for SimulatedArm<N> {
     const PROCESS: ProcessKind = ProcessKind::Plant;
-    const CHECKPOINT_VERSION: u32 = PlantSnapshot::VERSION;
+    const CHECKPOINT_VERSION: u32 = PlantSnapshot::<N>::VERSION;
     type Output = PlantState;
 
     fn output_topic(names: &ServiceNames) -> TopicSpec<PlantState> {
@@ -94,9 +103,7 @@ impl Task for SimulatedArm {
     }
 
     fn corrupt(output: &mut PlantState) {
-        let mut position = Vector3::from(output.position);
-        control_core::cycle::corrupt(&mut position);
-        output.position = position.into();
+        output.position[0] = f64::NAN;
     }
 
     fn save(&self, out: &mut [f64]) -> usize {
@@ -110,7 +117,7 @@ impl Task for SimulatedArm {
     }
 
     fn restore(&mut self, values: &[f64]) -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
-        let snapshot = PlantSnapshot::decode(values)?;
+        let snapshot = PlantSnapshot::<N>::decode(values)?;
         self.plant.state = snapshot.state;
         self.watchdog.applied = snapshot.applied;
         self.watchdog.applied_source = snapshot.source;
@@ -119,7 +126,7 @@ impl Task for SimulatedArm {
     }
 }
 
-impl ClockTask for SimulatedArm {
+impl<const N: usize> ClockTask for SimulatedArm<N> {
     fn state(&mut self, tick: &Tick) -> PlantState {
         let mut flags = state_flags::SIMULATED;
         if self.watchdog.applied_source == CommandSource::PlantWatchdog {
@@ -127,13 +134,15 @@ impl ClockTask for SimulatedArm {
         }
         PlantState {
             header: Header::default(),
-            position: self.plant.state.position.into(),
-            velocity: self.plant.state.velocity.into(),
-            applied_torque: self.watchdog.applied.into(),
+            n_joints: N as u32,
+            reserved: 0,
+            position: joint_array(&self.plant.state.position.into()),
+            velocity: joint_array(&self.plant.state.velocity.into()),
+            applied_torque: joint_array(&self.watchdog.applied.into()),
             applied_source: self.watchdog.applied_source.code(),
             flags,
             sim_time: laws::cycle_time(tick.seq, self.dt),
-            true_uncertainty: self.uncertainty.into(),
+            true_uncertainty: joint_array(&self.uncertainty.into()),
             tick_lateness_ns: tick.lateness_ns,
             command_recv_ns: self.command_recv_ns,
             command_seq: self.command_seq,
@@ -142,11 +151,14 @@ impl ClockTask for SimulatedArm {
 
     fn apply(&mut self, tick: &Tick, command: Option<&Received<ActuatorCommand>>) -> Result<(), ChildError> {
         let command = command.map(|received| {
+            let value = &received.value;
             self.command_recv_ns = received.recv_ns;
-            self.command_seq = received.value.header.seq;
-            // A source code this build does not know is an invalid command: the watchdog holds on it.
-            let source = CommandSource::try_from(received.value.source).unwrap_or(CommandSource::HoldInvalid);
-            (Vector3::from(received.value.torque), source)
+            self.command_seq = value.header.seq;
+            // A source code this build does not know, or a command for another number of joints, is an invalid
+            // command: the torque is NaN, so the watchdog holds on it.
+            let source = CommandSource::try_from(value.source).unwrap_or(CommandSource::HoldInvalid);
+            let torque = joints_of::<N>(&value.torque, value.n_joints).map_or(SVector::repeat(f64::NAN), SVector::from);
+            (torque, source)
         });
         let (torque, _) = self.watchdog.apply(&self.plant.state, command);
         let time = laws::cycle_time(tick.seq, self.dt);

@@ -8,7 +8,7 @@ use control_core::sim::{
     run_offline, FaultedStage, NanFault, OfflineOptions, OfflineRun, OfflineRunError, ShadowObserver,
 };
 use ipc_types::ProcessKind;
-use nalgebra::Vector3;
+use nalgebra::DVector;
 use serde_json::json;
 
 use crate::plots::{self, RunSeries};
@@ -65,7 +65,7 @@ pub fn offline(scenario: &Scenario, faults: &[NanFault], dir: &Path) -> Result<(
     let run = run_offline(scenario, &options)?;
     let elapsed = started.elapsed();
     std::fs::write(dir.join("scenario.toml"), scenario.to_toml()).map_err(WriteError::file("scenario.toml"))?;
-    report::write_telemetry(&dir.join("telemetry.csv"), &run.records, None)
+    report::write_telemetry(&dir.join("telemetry.csv"), &run.records, scenario.n_joints, None)
         .map_err(WriteError::file("telemetry.csv"))?;
     let mut summary = figures_json(scenario, &run.figures);
     if let Some(map) = summary.as_object_mut() {
@@ -73,16 +73,19 @@ pub fn offline(scenario: &Scenario, faults: &[NanFault], dir: &Path) -> Result<(
         map.insert("wall_time_s".into(), json!(elapsed.as_secs_f64()));
     }
     report::write_json(&dir.join("summary.json"), &summary).map_err(WriteError::file("summary.json"))?;
-    let kinematics = laws::trajectory().kinematics;
+    let arm = laws::ArmView::of(scenario);
     let figures = plots::write_run_figures(
         dir,
         &RunSeries { label: scenario.controller.name(), records: &run.records },
         scenario.observer.name(),
         Some(scenario.observer.other().name()),
-        &kinematics,
+        &arm,
     )
     .map_err(WriteError::plot("figures"))?;
-    print!("{}", report::control_report(scenario.controller, scenario.preset_name(), &run.figures));
+    print!(
+        "{}",
+        report::control_report(scenario.controller, scenario.preset_name(), &run.figures, scenario.is_paper_setup())
+    );
     println!("  {} cycles in {:.1} ms of wall time", run.figures.cycles, elapsed.as_secs_f64() * 1e3);
     println!("wrote {} (telemetry.csv, summary.json, scenario.toml, {} figures)", dir.display(), figures.len());
     Ok(())
@@ -105,8 +108,8 @@ fn observer_case(scenario: &Scenario, kind: ObserverKind, initial_error: f64) ->
     let options = OfflineOptions {
         shadow: Some(ShadowObserver {
             kind,
-            velocity_error: Vector3::zeros(),
-            estimate: Vector3::repeat(initial_error),
+            velocity_error: DVector::zeros(scenario.n_joints),
+            estimate: DVector::repeat(scenario.n_joints, initial_error),
         }),
         faults: Vec::new(),
     };
@@ -120,7 +123,7 @@ fn observer_case(scenario: &Scenario, kind: ObserverKind, initial_error: f64) ->
 pub fn compare(base: &Scenario, dir: &Path) -> Result<(), OfflineError> {
     let mut md = String::from("# Controller comparison (Table 5) and observer comparison\n\n");
     let mut presets_json = serde_json::Map::new();
-    let kinematics = laws::trajectory().kinematics;
+    let arm = laws::ArmView::of(base);
     let mut ranking_ok = true;
     for preset in ["paper", "tuned"] {
         let mut file = base.file.clone();
@@ -151,8 +154,8 @@ pub fn compare(base: &Scenario, dir: &Path) -> Result<(), OfflineError> {
             md.push_str(&format!(
                 " {} | {} | {} |\n",
                 f.ppf_violations,
-                f.chattering.mean.map(|v| format!("{v:.3}")).join(", "),
-                f.max_error_after.map(report::sci).join(", ")
+                f.chattering.mean.iter().map(|v| format!("{v:.3}")).collect::<Vec<_>>().join(", "),
+                f.max_error_after.iter().map(|v| report::sci(*v)).collect::<Vec<_>>().join(", ")
             ));
             md.push_str(&format!("| {} (paper) |", controller.name().to_uppercase()));
             for v in paper {
@@ -188,7 +191,7 @@ pub fn compare(base: &Scenario, dir: &Path) -> Result<(), OfflineError> {
             runs.iter().map(|(k, r)| RunSeries { label: k.name(), records: &r.records }).collect();
         let sub = dir.join(preset);
         std::fs::create_dir_all(&sub).map_err(WriteError::file(sub.display().to_string()))?;
-        plots::write_comparison_figures(&sub, &series, &kinematics).map_err(WriteError::plot("comparison figures"))?;
+        plots::write_comparison_figures(&sub, &series, &arm).map_err(WriteError::plot("comparison figures"))?;
         rows.insert("ranking_holds".into(), json!(holds));
         presets_json.insert(preset.into(), serde_json::Value::Object(rows));
     }

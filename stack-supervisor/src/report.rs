@@ -50,10 +50,10 @@ pub fn table5(controller: ControllerKind) -> [f64; 6] {
     }
 }
 
-/// The six RMSE figures of a run in Table 5's order.
-pub fn rmse_row(figures: &ControlFigures) -> [f64; 6] {
+/// The RMSE figures of a run in Table 5's order: E_x, E_y, E_z, then one per joint.
+pub fn rmse_row(figures: &ControlFigures) -> Vec<f64> {
     let r = &figures.rmse;
-    [r.x, r.y, r.z, r.joint[0], r.joint[1], r.joint[2]]
+    [r.x, r.y, r.z].into_iter().chain(r.joint.iter().copied()).collect()
 }
 
 /// Extra per-cycle columns the stack adds to the offline ones.
@@ -65,13 +65,24 @@ pub trait ExtraColumns {
 }
 
 /// Writes `telemetry.csv`. Values are written with Rust's shortest round-trip formatting, so they read back exactly.
-pub fn write_telemetry(path: &Path, records: &[CycleRecord], extra: Option<&dyn ExtraColumns>) -> std::io::Result<()> {
+///
+/// Columns: `seq,t`, then `p1..pN, dp1..dpN, pd1..pdN, e1..eN, upper1..upperN, lower1..lowerN, delta1..deltaN,
+/// delta_hat1..delta_hatN, tau1..tauN`, `source`, `delta_hat_shadow1..N, s1..sN`, `flags`, for the arm's N joints.
+pub fn write_telemetry(
+    path: &Path,
+    records: &[CycleRecord],
+    n_joints: usize,
+    extra: Option<&dyn ExtraColumns>,
+) -> std::io::Result<()> {
     let mut out = BufWriter::new(File::create(path)?);
+    let columns = |names: &[&str]| -> String {
+        names.iter().flat_map(|name| (1..=n_joints).map(move |j| format!(",{name}{j}"))).collect()
+    };
     write!(
         out,
-        "seq,t,p1,p2,p3,dp1,dp2,dp3,pd1,pd2,pd3,e1,e2,e3,upper1,upper2,upper3,lower1,lower2,lower3,\
-         delta1,delta2,delta3,delta_hat1,delta_hat2,delta_hat3,tau1,tau2,tau3,source,\
-         delta_hat_shadow1,delta_hat_shadow2,delta_hat_shadow3,s1,s2,s3,flags"
+        "seq,t{},source{},flags",
+        columns(&["p", "dp", "pd", "e", "upper", "lower", "delta", "delta_hat", "tau"]),
+        columns(&["delta_hat_shadow", "s"])
     )?;
     if let Some(extra) = extra {
         write!(out, "{}", extra.header())?;
@@ -91,11 +102,15 @@ pub fn write_telemetry(path: &Path, records: &[CycleRecord], extra: Option<&dyn 
             &r.estimate,
             &r.torque,
         ] {
-            write!(out, ",{},{},{}", v[0], v[1], v[2])?;
+            for value in v.iter().take(n_joints) {
+                write!(out, ",{value}")?;
+            }
         }
         write!(out, ",{}", r.source.name())?;
         for v in [&r.shadow_estimate, &r.surface] {
-            write!(out, ",{},{},{}", v[0], v[1], v[2])?;
+            for value in v.iter().take(n_joints) {
+                write!(out, ",{value}")?;
+            }
         }
         write!(out, ",{}", r.flags)?;
         if let Some(extra) = extra {
@@ -115,21 +130,35 @@ pub fn sci(value: f64) -> String {
     }
 }
 
-/// The control figures as printed lines beside Table 5.
-pub fn control_report(controller: ControllerKind, preset: &str, figures: &ControlFigures) -> String {
+/// The names of [`rmse_row`]'s figures with their units.
+pub fn rmse_names(n_joints: usize) -> Vec<String> {
+    ["E_x (m)", "E_y (m)", "E_z (m)"]
+        .into_iter()
+        .map(str::to_owned)
+        .chain((1..=n_joints).map(|j| format!("E_{j} (rad)")))
+        .collect()
+}
+
+/// The control figures as printed lines, beside Table 5 when the run is the paper's set-up (`paper`).
+pub fn control_report(controller: ControllerKind, preset: &str, figures: &ControlFigures, paper: bool) -> String {
     let ours = rmse_row(figures);
-    let paper = table5(controller);
     let mut s = String::new();
     s.push_str(&format!(
         "control figures ({} on preset `{}`, RMSE over t >= 2 s, Eq. 33)\n",
         controller.name(),
         preset
     ));
-    s.push_str(&format!("  {:<8} {:>12} {:>12} {:>8}\n", "measure", "this run", "Table 5", "ratio"));
-    for (name, (a, b)) in
-        ["E_x (m)", "E_y (m)", "E_z (m)", "E_1 (rad)", "E_2 (rad)", "E_3 (rad)"].iter().zip(ours.iter().zip(paper))
-    {
-        s.push_str(&format!("  {:<10} {:>12} {:>12} {:>8.2}\n", name, sci(*a), sci(b), a / b));
+    let names = rmse_names(figures.rmse.joint.len());
+    if paper {
+        s.push_str(&format!("  {:<8} {:>12} {:>12} {:>8}\n", "measure", "this run", "Table 5", "ratio"));
+        for (name, (a, b)) in names.iter().zip(ours.iter().zip(table5(controller))) {
+            s.push_str(&format!("  {:<10} {:>12} {:>12} {:>8.2}\n", name, sci(*a), sci(b), a / b));
+        }
+    } else {
+        s.push_str(&format!("  {:<8} {:>12}\n", "measure", "this run"));
+        for (name, a) in names.iter().zip(&ours) {
+            s.push_str(&format!("  {:<10} {:>12}\n", name, sci(*a)));
+        }
     }
     s.push_str(&format!(
         "  band (14) violations: {} cycles {:?} per joint; re-armed {} cycles; held {} cycles\n",
@@ -139,7 +168,7 @@ pub fn control_report(controller: ControllerKind, preset: &str, figures: &Contro
         "  observer convergence: {} (shadow: {}); chattering mean |dtau| {:?} N m\n",
         figures.observer.convergence_s.map_or("never".into(), |t| format!("{t:.3} s")),
         figures.observer.shadow_convergence_s.map_or("none".into(), |t| format!("{t:.3} s")),
-        figures.chattering.mean.map(|v| (v * 1e4).round() / 1e4),
+        figures.chattering.mean.iter().map(|v| (v * 1e4).round() / 1e4).collect::<Vec<_>>(),
     ));
     s.push_str(&format!("  trajectory_sha256 {}\n", figures.trajectory_sha256));
     s
@@ -157,11 +186,14 @@ pub fn figures_json(scenario: &Scenario, figures: &ControlFigures) -> serde_json
     if let Some(map) = value.as_object_mut() {
         map.insert("preset".into(), json!(scenario.preset_name()));
         map.insert("controller".into(), json!(scenario.controller.name()));
-        let paper = table5(scenario.controller);
-        map.insert(
-            "paper_table5".into(),
-            json!({"x": paper[0], "y": paper[1], "z": paper[2], "joint": [paper[3], paper[4], paper[5]]}),
-        );
+        map.insert("n_joints".into(), json!(scenario.n_joints));
+        if scenario.is_paper_setup() {
+            let paper = table5(scenario.controller);
+            map.insert(
+                "paper_table5".into(),
+                json!({"x": paper[0], "y": paper[1], "z": paper[2], "joint": [paper[3], paper[4], paper[5]]}),
+            );
+        }
         if let Some(observer) = map.get_mut("observer").and_then(|o| o.as_object_mut()) {
             observer.insert("kind".into(), json!(scenario.observer.name()));
             observer.insert("shadow_kind".into(), json!(scenario.observer.other().name()));

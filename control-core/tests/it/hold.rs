@@ -3,10 +3,10 @@
 use control_core::laws;
 use control_core::metrics::CycleRecord;
 use control_core::safety::Candidate;
-use control_core::state::JointState;
-use control_core::unpad;
 use control_core::scenario::Scenario;
 use control_core::sim::{run_offline, OfflineOptions};
+use control_core::state::JointState;
+use control_core::unpad;
 
 /// The drift the hold law is specified to stay within over 5 s (rad, any joint).
 pub const HOLD_DRIFT_BOUND: f64 = 0.02;

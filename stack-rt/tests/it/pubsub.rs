@@ -17,7 +17,8 @@ const RUN_ID: u64 = 0xC0FFEE;
 fn state(run_id: u64, seq: u64) -> PlantState {
     PlantState {
         header: Header::new(run_id, seq, monotonic_ns()),
-        position: [seq as f64, 1.0, 2.0],
+        n_joints: 3,
+        position: ipc_types::joint_array(&[seq as f64, 1.0, 2.0]),
         ..PlantState::default()
     }
 }
@@ -92,7 +93,7 @@ fn two_threads_ping_pong_through_outlet_inlet_and_waiter() {
             }
         };
         assert_eq!(estimate.header.seq, seq);
-        assert_eq!(estimate.delta_hat, [seq as f64, 1.0, 2.0]);
+        assert_eq!(estimate.delta_hat, ipc_types::joint_array(&[seq as f64, 1.0, 2.0]));
         assert!(estimate.state_recv_ns >= sent_ns);
     }
     stop.request_stop();

@@ -36,7 +36,8 @@ mod tests {
     /// A run of `n_cycles` cycles of `dt` seconds on the paper's trajectory: an error decaying inside an
     /// exponential band with a little chattering, a sinusoidal uncertainty and two observers converging to it.
     fn synthetic_records(n_cycles: u64, dt: f64) -> Result<Vec<CycleRecord>, Box<dyn std::error::Error>> {
-        let trajectory = control_core::laws::trajectory();
+        let scenario = control_core::scenario::Scenario::preset("paper")?;
+        let trajectory = control_core::laws::trajectory::<3>(&scenario);
         let mut records = Vec::new();
         for seq in 0..n_cycles {
             let time = seq as f64 * dt;
@@ -56,23 +57,25 @@ mod tests {
             let torque: [f64; 3] = std::array::from_fn(|joint_idx| {
                 (5.0 - joint_idx as f64) * (time + joint_idx as f64).cos() + 0.3 * chatter
             });
+            let reference = control_core::metrics::pad_reference(&reference);
             let mut position = reference.position;
             for (joint_idx, joint_error) in error.iter().enumerate() {
                 position[joint_idx] += joint_error;
             }
+            let pad = |v: [f64; 3]| control_core::pad(&nalgebra::Vector3::from(v));
             records.push(CycleRecord {
                 seq,
                 time,
                 state: control_core::state::JointState { position, velocity: reference.velocity },
                 reference,
-                band_high: band.into(),
-                band_low: band.map(|edge| -edge).into(),
-                uncertainty: uncertainty.into(),
-                estimate: estimate.into(),
-                shadow_estimate: shadow_estimate.into(),
-                torque: torque.into(),
+                band_high: pad(band),
+                band_low: pad(band.map(|edge| -edge)),
+                uncertainty: pad(uncertainty),
+                estimate: pad(estimate),
+                shadow_estimate: pad(shadow_estimate),
+                torque: pad(torque),
                 source: CommandSource::Controller,
-                surface: error.into(),
+                surface: pad(error),
                 flags: 0,
             });
         }
@@ -111,7 +114,7 @@ mod tests {
         cleanup(&dir)?;
         let records = synthetic_records(800, 1e-3)?;
         let run = RunSeries { label: "APPTMC", records: &records };
-        let kinematics = control_core::laws::trajectory().kinematics;
+        let kinematics = control_core::laws::ArmView::of(&control_core::scenario::Scenario::preset("paper")?);
         let written = write_run_figures(&dir, &run, "USOSMO", Some("TOSMO"), &kinematics)?;
         let expected = [
             ("fig04_observer_estimates.svg", "Fig. 4: lumped uncertainty"),
@@ -142,13 +145,13 @@ mod tests {
         cleanup(&dir)?;
         let mut records = synthetic_records(300, 1e-3)?;
         for record in &mut records {
-            record.shadow_estimate = [f64::NAN; 3].into();
-            record.uncertainty = [f64::NAN; 3].into();
-            record.band_high = [f64::NAN; 3].into();
-            record.band_low = [f64::NAN; 3].into();
+            record.shadow_estimate = control_core::Joints::repeat(f64::NAN);
+            record.uncertainty = control_core::Joints::repeat(f64::NAN);
+            record.band_high = control_core::Joints::repeat(f64::NAN);
+            record.band_low = control_core::Joints::repeat(f64::NAN);
         }
         let run = RunSeries { label: "SMC", records: &records };
-        let kinematics = control_core::laws::trajectory().kinematics;
+        let kinematics = control_core::laws::ArmView::of(&control_core::scenario::Scenario::preset("paper")?);
         let written = write_run_figures(&dir, &run, "TOSMO", None, &kinematics)?;
         assert_eq!(written.len(), 8);
         check_svg(&dir.join("fig04_observer_estimates.svg"), "Fig. 4")?;
@@ -164,11 +167,11 @@ mod tests {
         let mut records = synthetic_records(1, 1e-3)?;
         for record in &mut records {
             record.state.position = record.reference.position;
-            record.torque = [0.0; 3].into();
+            record.torque = control_core::Joints::zeros();
             record.estimate = record.uncertainty;
         }
         let run = RunSeries { label: "still", records: &records };
-        let kinematics = control_core::laws::trajectory().kinematics;
+        let kinematics = control_core::laws::ArmView::of(&control_core::scenario::Scenario::preset("paper")?);
         let written = write_run_figures(&dir, &run, "USOSMO", Some("TOSMO"), &kinematics)?;
         for path in &written {
             check_svg(path, "still")?;
@@ -189,7 +192,7 @@ mod tests {
             record.torque *= 1.5;
         }
         let runs = [RunSeries { label: "APPTMC", records: &proposed }, RunSeries { label: "SMC", records: &baseline }];
-        let kinematics = control_core::laws::trajectory().kinematics;
+        let kinematics = control_core::laws::ArmView::of(&control_core::scenario::Scenario::preset("paper")?);
         let written = write_comparison_figures(&dir, &runs, &kinematics)?;
         let expected = [
             ("cmp_joint1_error.svg", "Joint 1 tracking error"),
@@ -255,7 +258,7 @@ mod tests {
     fn empty_inputs_are_errors() -> TestResult {
         let dir = test_directory("empty");
         cleanup(&dir)?;
-        let kinematics = control_core::laws::trajectory().kinematics;
+        let kinematics = control_core::laws::ArmView::of(&control_core::scenario::Scenario::preset("paper")?);
         let run = RunSeries { label: "none", records: &[] };
         assert!(matches!(write_run_figures(&dir, &run, "USOSMO", None, &kinematics), Err(PlotError::EmptyRun { .. })));
         assert!(matches!(write_comparison_figures(&dir, &[], &kinematics), Err(PlotError::NoRuns)));

@@ -4,7 +4,7 @@
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 
-use control_core::kinematics::Arm3Kinematics;
+use control_core::laws::ArmView;
 use control_core::metrics::CycleRecord;
 use plotters::prelude::*;
 
@@ -32,7 +32,7 @@ pub fn write_run_figures(
     run: &RunSeries,
     active_observer: &str,
     shadow_observer: Option<&str>,
-    kinematics: &Arm3Kinematics,
+    arm: &ArmView,
 ) -> Result<Vec<PathBuf>, PlotError> {
     let records = run.records;
     if records.is_empty() {
@@ -43,7 +43,7 @@ pub fn write_run_figures(
     let shadow_label = shadow_observer.unwrap_or("shadow observer");
 
     // Figure 4: the true lumped uncertainty and the two estimates, one panel per joint.
-    let panels: Vec<Panel> = (0..3)
+    let panels: Vec<Panel> = (0..arm.n_joints())
         .map(|joint_idx| {
             let mut lines = vec![
                 Line::new(
@@ -76,7 +76,7 @@ pub fn write_run_figures(
     let (start_s, end_s) = time_extent(records);
     let settled_s = start_s + TRANSIENT_FRACTION * (end_s - start_s);
     let mut panels = Vec::new();
-    for joint_idx in 0..3 {
+    for joint_idx in 0..arm.n_joints() {
         let mut lines = vec![Line::new(
             format!("{active_observer} (active)"),
             time_series(records, |record| record.estimate[joint_idx] - record.uncertainty[joint_idx]),
@@ -102,14 +102,18 @@ pub fn write_run_figures(
     written.push(path);
 
     // Figures 6-8: each joint's tracking error inside its prescribed band.
-    for joint_idx in 0..3 {
+    for joint_idx in 0..arm.n_joints() {
         let mut lines = band_lines(records, joint_idx, "prescribed band");
         lines.push(Line::new(
             format!("p{0} − pd{0}", joint_idx + 1),
             time_series(records, |record| record.position_error()[joint_idx]),
             LineStyle::solid(SERIES_COLORS[0], 1),
         ));
-        let path = dir.join(format!("fig{:02}_joint{}_error.svg", 6 + joint_idx, joint_idx + 1));
+        let path = if arm.n_joints() == 3 {
+            dir.join(format!("fig{:02}_joint{}_error.svg", 6 + joint_idx, joint_idx + 1))
+        } else {
+            dir.join(format!("joint{}_error.svg", joint_idx + 1))
+        };
         let caption = format!(
             "Fig. {}: joint {} tracking error and prescribed band — {}",
             6 + joint_idx,
@@ -121,15 +125,15 @@ pub fn write_run_figures(
     }
 
     // Figure 9: the end-effector path against the reference.
-    let reference_path = tip_path(records, kinematics, PathSource::Reference);
-    let actual_path = tip_path(records, kinematics, PathSource::Measured);
+    let reference_path = tip_path(records, arm, PathSource::Reference);
+    let actual_path = tip_path(records, arm, PathSource::Measured);
     let path = dir.join("fig09_path_3d.svg");
     let caption = format!("Fig. 9: end-effector path vs reference — {}", run.label);
     write_path_figure(&path, &caption, &reference_path, &[(run.label.to_string(), actual_path)])?;
     written.push(path);
 
     // Figure 10: the Cartesian errors of the end effector.
-    let cartesian_errors = cartesian_error_series(records, kinematics);
+    let cartesian_errors = cartesian_error_series(records, arm);
     let panels: Vec<Panel> = AXIS_NAMES
         .iter()
         .zip(cartesian_errors)
@@ -147,7 +151,7 @@ pub fn write_run_figures(
     written.push(path);
 
     // Figure 11: the applied torques.
-    let panels: Vec<Panel> = (0..3)
+    let panels: Vec<Panel> = (0..arm.n_joints())
         .map(|joint_idx| {
             Panel::new(
                 format!("joint {}", joint_idx + 1),
@@ -172,11 +176,7 @@ pub fn write_run_figures(
 /// missing) and returns the files written, in order.
 ///
 /// The prescribed band drawn in the joint-error figures is the first run's, labelled with its name.
-pub fn write_comparison_figures(
-    dir: &Path,
-    runs: &[RunSeries],
-    kinematics: &Arm3Kinematics,
-) -> Result<Vec<PathBuf>, PlotError> {
+pub fn write_comparison_figures(dir: &Path, runs: &[RunSeries], arm: &ArmView) -> Result<Vec<PathBuf>, PlotError> {
     let Some(first_run) = runs.first() else {
         return Err(PlotError::NoRuns);
     };
@@ -188,7 +188,7 @@ pub fn write_comparison_figures(
     let (start_s, end_s) = time_extent(first_run.records);
     let run_style = |run_idx: usize| LineStyle::solid(SERIES_COLORS[run_idx % SERIES_COLORS.len()], 1);
 
-    for joint_idx in 0..3 {
+    for joint_idx in 0..arm.n_joints() {
         let band_label = format!("prescribed band ({})", first_run.label);
         let mut lines = band_lines(first_run.records, joint_idx, &band_label);
         for (run_idx, run) in runs.iter().enumerate() {
@@ -204,17 +204,15 @@ pub fn write_comparison_figures(
         written.push(path);
     }
 
-    let reference_path = tip_path(first_run.records, kinematics, PathSource::Reference);
-    let actual_paths: Vec<(String, Vec<[f64; 3]>)> = runs
-        .iter()
-        .map(|run| (run.label.to_string(), tip_path(run.records, kinematics, PathSource::Measured)))
-        .collect();
+    let reference_path = tip_path(first_run.records, arm, PathSource::Reference);
+    let actual_paths: Vec<(String, Vec<[f64; 3]>)> =
+        runs.iter().map(|run| (run.label.to_string(), tip_path(run.records, arm, PathSource::Measured))).collect();
     let path = dir.join("cmp_path_3d.svg");
     write_path_figure(&path, "End-effector paths vs reference: controller comparison", &reference_path, &actual_paths)?;
     written.push(path);
 
     let run_errors: Vec<[Vec<(f64, f64)>; 3]> =
-        runs.iter().map(|run| cartesian_error_series(run.records, kinematics)).collect();
+        runs.iter().map(|run| cartesian_error_series(run.records, arm)).collect();
     let panels: Vec<Panel> = AXIS_NAMES
         .iter()
         .enumerate()
@@ -233,7 +231,7 @@ pub fn write_comparison_figures(
     write_whole_and_steady_figure(&path, caption, panels, (start_s, end_s))?;
     written.push(path);
 
-    let panels: Vec<Panel> = (0..3)
+    let panels: Vec<Panel> = (0..arm.n_joints())
         .map(|joint_idx| {
             let lines = runs
                 .iter()
@@ -505,7 +503,7 @@ enum PathSource {
 }
 
 /// The end-effector position X(q) of every record, with q the positions `source` picks (m).
-fn tip_path(records: &[CycleRecord], kinematics: &Arm3Kinematics, source: PathSource) -> Vec<[f64; 3]> {
+fn tip_path(records: &[CycleRecord], arm: &ArmView, source: PathSource) -> Vec<[f64; 3]> {
     records
         .iter()
         .map(|record| {
@@ -513,7 +511,7 @@ fn tip_path(records: &[CycleRecord], kinematics: &Arm3Kinematics, source: PathSo
                 PathSource::Measured => &record.state.position,
                 PathSource::Reference => &record.reference.position,
             };
-            let tip = kinematics.forward_kinematics(joint_position);
+            let tip = arm.tip_position(joint_position);
             [tip[0], tip[1], tip[2]]
         })
         .filter(|tip| tip.iter().all(|coordinate| coordinate.is_finite()))
@@ -521,11 +519,11 @@ fn tip_path(records: &[CycleRecord], kinematics: &Arm3Kinematics, source: PathSo
 }
 
 /// The X, Y, Z errors X(p) - X(pd) of the end effector over time (m).
-fn cartesian_error_series(records: &[CycleRecord], kinematics: &Arm3Kinematics) -> [Vec<(f64, f64)>; 3] {
+fn cartesian_error_series(records: &[CycleRecord], arm: &ArmView) -> [Vec<(f64, f64)>; 3] {
     let mut errors: [Vec<(f64, f64)>; 3] = Default::default();
     for record in records {
-        let actual = kinematics.forward_kinematics(&record.state.position);
-        let desired = kinematics.forward_kinematics(&record.reference.position);
+        let actual = arm.tip_position(&record.state.position);
+        let desired = arm.tip_position(&record.reference.position);
         for (axis_idx, axis_errors) in errors.iter_mut().enumerate() {
             axis_errors.push((record.time, actual[axis_idx] - desired[axis_idx]));
         }

@@ -9,14 +9,18 @@ use rtrb::RingBuffer;
 use control_core::cycle::{self, ObserveStage};
 use control_core::kinematics::IkSolveError;
 use control_core::laws::{self, AnyObserver};
-use control_core::metrics::{CycleRecord, FLAG_CONTROLLER_ERROR, FLAG_DEGRADED, FLAG_REARMED};
-use control_core::safety::{Candidate, CommandSource, Gate};
+use control_core::metrics::{
+    pad_reference, pad_state, CycleRecord, FLAG_CONTROLLER_ERROR, FLAG_DEGRADED, FLAG_REARMED,
+};
+use control_core::safety::{Candidate, CommandSource};
 use control_core::state::JointState;
+use control_core::{pad, with_joints, Joints};
 use iceoryx2::port::ReceiveError;
 use ipc_types::{
-    command_flags, state_flags, ActuatorCommand, ControlCommand, Estimate, FaultCommand, FaultKind, Header, PlantState,
+    command_flags, joint_array, joints_of, state_flags, ActuatorCommand, ControlCommand, Estimate, FaultCommand,
+    FaultKind, Header, PlantState,
 };
-use nalgebra::Vector3;
+use nalgebra::SVector;
 use stack_rt::child::Mode;
 use stack_rt::{monotonic_ns, Inlet, PublishError, WaiterError, Woken, NS_PER_MS, NS_PER_US};
 
@@ -48,9 +52,10 @@ fn complete_cycle(
         }
     }
     if done.record.seq + 1 == sample.header.seq {
-        let applied = Vector3::from(sample.applied_torque);
+        // The wire's joint arrays are padded as the record's are.
+        let applied = Joints::from(sample.applied_torque);
         done.record.torque = applied;
-        done.record.uncertainty = Vector3::from(sample.true_uncertainty);
+        done.record.uncertainty = Joints::from(sample.true_uncertainty);
         // A code this build does not know is the plant's own doing: counted as its hold.
         done.record.source = CommandSource::try_from(sample.applied_source).unwrap_or(CommandSource::PlantWatchdog);
         if !applied.iter().all(|v| v.is_finite()) {
@@ -112,8 +117,13 @@ fn hand_to_recorder(ring: &mut rtrb::Producer<Pending>, done: Pending, realtime:
     }
 }
 
-fn nan3() -> Vector3<f64> {
-    Vector3::repeat(f64::NAN)
+fn nan() -> Joints {
+    Joints::repeat(f64::NAN)
+}
+
+/// A joint array of a sample as the arm's vector: NaN on every joint if the sample is of another arm.
+fn joints_or_nan<const N: usize>(values: &[f64; ipc_types::MAX_JOINTS], n_joints: u32) -> SVector<f64, N> {
+    joints_of::<N>(values, n_joints).map_or(SVector::repeat(f64::NAN), SVector::from)
 }
 
 /// Slots of the gate loop's rings of estimates and commands by seq (a sample is at `seq % SEQ_SLOTS`): a few
@@ -181,14 +191,25 @@ pub(super) fn gate_loop(
     run_id: u64,
     helper_core: Option<usize>,
 ) -> Result<StackRun, GateLoopError> {
+    with_joints!(options.scenario.n_joints, N => gate_loop_joints::<N>(options, ports, store, shared, run_id, helper_core))
+}
+
+fn gate_loop_joints<const N: usize>(
+    options: &StackOptions,
+    ports: &mut Ports,
+    store: &mut CheckpointStore,
+    shared: &Shared,
+    run_id: u64,
+    helper_core: Option<usize>,
+) -> Result<StackRun, GateLoopError> {
     let scenario = &options.scenario;
     let realtime = options.mode == Mode::Realtime;
     let cycles = scenario.cycles as usize;
     let dt = scenario.dt;
     let gate_budget_ns = scenario.stack().gate_budget_us * NS_PER_US;
-    let trajectory = laws::trajectory();
-    let initial = laws::initial_state(scenario).map_err(GateLoopError::InitialState)?;
-    let mut gate = Gate::new(laws::hold_law(scenario), scenario.torque_limit, scenario.policy);
+    let trajectory = laws::trajectory::<N>(scenario);
+    let initial = laws::initial_state::<N>(scenario).map_err(GateLoopError::InitialState)?;
+    let mut gate = laws::gate::<N>(scenario);
     let mut shadow = ObserveStage::new(AnyObserver::new(scenario, scenario.observer.other(), &initial));
     // Completed cycles go to the recorder thread through a wait-free ring: no allocation, no I/O and no
     // histogram work on this thread.
@@ -231,14 +252,16 @@ pub(super) fn gate_loop(
                 // on a copy of the gate brings its code back into the caches before tick 0.
                 let mut warm = gate;
                 let _ = trajectory.joint_reference(0.0);
-                let _ = warm.decide(&initial, &Vector3::zeros(), Candidate::Arrived(Vector3::zeros()), false);
+                let _ = warm.decide(&initial, &SVector::zeros(), Candidate::Arrived(SVector::zeros()), false);
                 drain_commands(&mut ports.command, &mut commands, expected_seq, &mut counters)?;
                 while let Some(r) = ports.estimate.receive().map_err(GateLoopError::receive("estimate topic"))? {
                     estimates[slot(r.value.header.seq)] = Some((r.value, r.recv_ns));
                 }
                 let template = ActuatorCommand {
                     header: Header::warmup(),
-                    torque: [0.0; 3],
+                    n_joints: N as u32,
+                    reserved: 0,
+                    torque: [0.0; ipc_types::MAX_JOINTS],
                     source: CommandSource::HoldStartup.code(),
                 };
                 ports.actuator.publish_warmup(&template).map_err(GateLoopError::WarmupActuator)?;
@@ -275,7 +298,7 @@ pub(super) fn gate_loop(
             finished = true;
             continue;
         }
-        let state = JointState { position: sample.position.into(), velocity: sample.velocity.into() };
+        let state = JointState::<N>::from_arrays(sample.joint_state());
         let time = laws::cycle_time(seq, dt);
         let tick_ns = sample.header.cycle_start_ns;
         // The reference of cycle k was computed after cycle k-1's publish (it depends on k alone).
@@ -336,7 +359,7 @@ pub(super) fn gate_loop(
         let controller_dead = shared.dead[CONTROLLER_IDX].load(Ordering::Acquire)
             || shared.stalled[CONTROLLER_IDX].load(Ordering::Acquire);
         let candidate = match &command {
-            Some((c, _)) => Candidate::Arrived(Vector3::from(c.torque)),
+            Some((c, _)) => Candidate::Arrived(joints_or_nan::<N>(&c.torque, c.n_joints)),
             None => Candidate::Missing,
         };
         let position_error = state.position - reference.position;
@@ -346,7 +369,9 @@ pub(super) fn gate_loop(
         }
         let actuator = ActuatorCommand {
             header: Header::new(run_id, seq, tick_ns),
-            torque: decision.torque.into(),
+            n_joints: N as u32,
+            reserved: 0,
+            torque: joint_array(&decision.torque.into()),
             source: decision.source.code(),
         };
         let actuator_sent_ns =
@@ -366,10 +391,11 @@ pub(super) fn gate_loop(
             estimates[slot(r.value.header.seq)] = Some((r.value, r.recv_ns));
         }
         let estimate = estimates[slot(seq)].filter(|(e, _)| e.header.seq == seq);
-        let shadow_estimate = shadow.observe(seq, &state, &Vector3::from(sample.applied_torque), dt).estimate;
-        let (band_high, band_low, command_bits) = command.as_ref().map_or((nan3(), nan3(), 0), |(c, _)| {
-            (Vector3::from(c.upper_bound), Vector3::from(c.lower_bound), c.flags)
-        });
+        let applied = joints_or_nan::<N>(&sample.applied_torque, sample.n_joints);
+        let shadow_estimate = pad(&shadow.observe(seq, &state, &applied, dt).estimate);
+        let (band_high, band_low, command_bits) = command
+            .as_ref()
+            .map_or((nan(), nan(), 0), |(c, _)| (Joints::from(c.upper_bound), Joints::from(c.lower_bound), c.flags));
         let mut flags = 0;
         if command_bits & command_flags::ENVELOPE_REARMED != 0 {
             flags |= FLAG_REARMED;
@@ -403,16 +429,16 @@ pub(super) fn gate_loop(
         let record = CycleRecord {
             seq,
             time,
-            state,
-            reference,
+            state: pad_state(&state),
+            reference: pad_reference(&reference),
             band_high,
             band_low,
-            uncertainty: nan3(),
-            estimate: estimate.map_or(nan3(), |(e, _)| Vector3::from(e.delta_hat)),
+            uncertainty: nan(),
+            estimate: estimate.map_or(nan(), |(e, _)| Joints::from(e.delta_hat)),
             shadow_estimate,
-            torque: decision.torque,
+            torque: pad(&decision.torque),
             source: decision.source,
-            surface: nan3(),
+            surface: nan(),
             flags,
         };
         pending = Some(Pending { record, timing });
@@ -476,14 +502,16 @@ mod tests {
     fn command(run_id: u64, seq: u64) -> ControlCommand {
         ControlCommand {
             header: Header::new(run_id, seq, seq * NS_PER_MS),
-            torque: [0.0; 3],
+            n_joints: 3,
+            reserved: 0,
+            torque: [0.0; ipc_types::MAX_JOINTS],
             flags: 0,
             estimate_seq: seq,
             state_recv_ns: seq * NS_PER_MS + 10_000,
             estimate_recv_ns: seq * NS_PER_MS + 20_000,
             compute_ns: 5_000,
-            upper_bound: [0.0; 3],
-            lower_bound: [0.0; 3],
+            upper_bound: [0.0; ipc_types::MAX_JOINTS],
+            lower_bound: [0.0; ipc_types::MAX_JOINTS],
         }
     }
 

@@ -88,16 +88,10 @@ pub fn write_stack_outputs(
         }
     }
     let columns = TimingColumns { timings: &run.timings, misses: per_cycle };
-    report::write_telemetry(&dir.join("telemetry.csv"), &run.records, Some(&columns))
+    report::write_telemetry(&dir.join("telemetry.csv"), &run.records, scenario.n_joints, Some(&columns))
         .map_err(WriteError::file("telemetry.csv"))?;
     write_misses(&dir.join(MISSES_FILE_NAME), run).map_err(WriteError::file(MISSES_FILE_NAME))?;
-    let kinematics = laws::trajectory().kinematics;
-    let figures = control_core::metrics::control_figures(
-        &run.records,
-        &kinematics,
-        &laws::paper_band(scenario),
-        &scenario.metrics,
-    );
+    let figures = control_core::metrics::scenario_figures(&run.records, scenario);
     let verdict = options.budget.evaluate(&run.latency, &budget_counters(run));
     let mut summary = figures_json(scenario, &figures);
     let latency_us: serde_json::Map<String, serde_json::Value> =
@@ -138,7 +132,7 @@ pub fn write_stack_outputs(
         &RunSeries { label: scenario.controller.name(), records: &run.records },
         scenario.observer.name(),
         Some(scenario.observer.other().name()),
-        &kinematics,
+        &laws::ArmView::of(scenario),
     )
     .map_err(WriteError::plot("figures"))?;
     let series: Vec<(String, hdrhistogram::Histogram<u64>)> = [
@@ -208,13 +202,7 @@ pub fn print_report(
     dir: &Path,
 ) {
     let scenario = &options.scenario;
-    let kinematics = laws::trajectory().kinematics;
-    let figures = control_core::metrics::control_figures(
-        &run.records,
-        &kinematics,
-        &laws::paper_band(scenario),
-        &scenario.metrics,
-    );
+    let figures = control_core::metrics::scenario_figures(&run.records, scenario);
     println!(
         "stack run: {} mode, {} cycles recorded of {}, {:.2} s wall time",
         options.mode.name(),
@@ -225,7 +213,10 @@ pub fn print_report(
     for warning in &run.rt_warnings {
         println!("  warning: {warning}");
     }
-    print!("{}", report::control_report(scenario.controller, scenario.preset_name(), &figures));
+    print!(
+        "{}",
+        report::control_report(scenario.controller, scenario.preset_name(), &figures, scenario.is_paper_setup())
+    );
     println!(
         "latency (us)          {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>8}",
         "p50", "p90", "p99", "p99.9", "p99.99", "max", "count"
