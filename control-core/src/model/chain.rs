@@ -1,30 +1,67 @@
-//! A generic serial chain of revolute joints with Newton-Euler and composite-rigid-body dynamics.
+//! A generic serial chain of revolute and prismatic joints: Newton-Euler and composite-rigid-body dynamics,
+//! forward kinematics and the geometric Jacobian of its tip.
 //!
 //! This is the independent check of the closed form in [`super::arm3`]: the same arm, loaded from its URDF, must give
-//! the same H(p), C(p, p') p' and g(p). It works for any number of joints N and any joint origins, axes and full
-//! (non-diagonal) link inertias. Every algorithm keeps its work arrays on the stack, so nothing allocates.
+//! the same H(p), C(p, p') p' and g(p). It works for any number of joints N, any joint origins and axes and full
+//! (non-diagonal) link inertias. Every per-step method keeps its work arrays on the stack, so nothing allocates.
 //!
-//! Conventions (as in URDF): joint i's frame is its parent link's frame moved by the fixed `origin`, then rotated by
-//! q_i about `axis`; link i's frame is that rotated joint frame. Link 0's parent is the fixed base, whose frame is the
-//! world frame. Gravity is a vector in the base frame (default (0, 0, -9.81) m/s^2).
+//! Conventions (as in URDF): joint i's frame is its parent link's frame moved by the fixed `origin`; link i's frame
+//! is that joint frame rotated by q_i about `axis` (revolute, q_i in rad) or translated by q_i along `axis`
+//! (prismatic, q_i in m). Link 0's parent is the fixed base, whose frame is the world frame. The tip frame is the
+//! last link's frame moved by the fixed `tip_offset`. Gravity is a vector in the base frame (default
+//! (0, 0, -9.81) m/s^2). Jacobians map q' to the tip origin's linear velocity (rows 0..3) and the tip's angular
+//! velocity (rows 3..6), both in base-frame axes (Pinocchio's `LOCAL_WORLD_ALIGNED`).
 
-use nalgebra::{Isometry3, Matrix3, SMatrix, SVector, Unit, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Matrix3, SMatrix, SVector, Translation3, Unit, UnitQuaternion, Vector3, Vector6};
 
 use super::{Dynamics, STANDARD_GRAVITY};
 
-/// A revolute joint: where it sits on its parent link and about which axis it turns.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct RevoluteJoint {
-    /// Pose of the joint frame in the parent link's frame at zero joint angle.
-    pub origin: Isometry3<f64>,
-    /// Rotation axis, a unit vector in the joint frame.
-    pub axis: Unit<Vector3<f64>>,
+/// How a joint moves its child link.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum JointKind {
+    /// Rotation about the axis by q (rad); URDF `revolute` and `continuous`.
+    Revolute,
+    /// Translation along the axis by q (m); URDF `prismatic`.
+    Prismatic,
 }
 
-impl RevoluteJoint {
-    /// Pose of the child link's frame in the parent link's frame at joint angle `angle` (rad).
-    pub fn child_pose(&self, angle: f64) -> Isometry3<f64> {
-        self.origin * UnitQuaternion::from_axis_angle(&self.axis, angle)
+/// One joint of a chain: where it sits on its parent link, along which axis it moves and how.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ChainJoint {
+    /// Pose of the joint frame in the parent link's frame at q = 0.
+    pub origin: Isometry3<f64>,
+    /// Rotation or translation axis, a unit vector in the joint frame (and in the child link's frame).
+    pub axis: Unit<Vector3<f64>>,
+    /// Revolute or prismatic.
+    pub kind: JointKind,
+}
+
+impl ChainJoint {
+    /// A revolute joint.
+    pub fn revolute(origin: Isometry3<f64>, axis: Unit<Vector3<f64>>) -> Self {
+        Self { origin, axis, kind: JointKind::Revolute }
+    }
+
+    /// A prismatic joint.
+    pub fn prismatic(origin: Isometry3<f64>, axis: Unit<Vector3<f64>>) -> Self {
+        Self { origin, axis, kind: JointKind::Prismatic }
+    }
+
+    /// Pose of the child link's frame in the joint frame at joint position `position` (rad or m).
+    pub fn motion(&self, position: f64) -> Isometry3<f64> {
+        match self.kind {
+            JointKind::Revolute => {
+                Isometry3::from_parts(Translation3::identity(), UnitQuaternion::from_axis_angle(&self.axis, position))
+            }
+            JointKind::Prismatic => {
+                Isometry3::from_parts(Translation3::from(self.axis.into_inner() * position), UnitQuaternion::identity())
+            }
+        }
+    }
+
+    /// Pose of the child link's frame in the parent link's frame at joint position `position` (rad or m).
+    pub fn child_pose(&self, position: f64) -> Isometry3<f64> {
+        self.origin * self.motion(position)
     }
 }
 
@@ -48,6 +85,11 @@ impl LinkInertial {
     /// A link with a diagonal inertia tensor [xx, yy, zz] about its centre of mass.
     pub fn with_diagonal_inertia(mass: f64, center_of_mass: Vector3<f64>, inertia_diagonal: [f64; 3]) -> Self {
         Self { mass, center_of_mass, inertia: Matrix3::from_diagonal(&Vector3::from(inertia_diagonal)) }
+    }
+
+    /// Whether the body has neither mass nor rotational inertia.
+    pub fn is_empty(&self) -> bool {
+        self.mass == 0.0 && self.inertia.iter().all(|v| *v == 0.0)
     }
 
     /// The same body expressed in another frame: `pose` maps this body's frame into the new frame.
@@ -101,26 +143,30 @@ fn parallel_axis(mass: f64, offset: &Vector3<f64>) -> Matrix3<f64> {
 struct WorldGeometry<const N: usize> {
     /// Joint axes z_i in the world frame.
     axes: [Vector3<f64>; N],
-    /// Joint origins o_i (points on the axes) in the world frame.
+    /// Joint frame origins o_i in the world frame (points on the axes of revolute joints).
     origins: [Vector3<f64>; N],
     /// Link centres of mass c_i in the world frame.
     centers: [Vector3<f64>; N],
     /// Link inertias about their centres of mass, world axes.
     inertias: [Matrix3<f64>; N],
+    /// Pose of the tip frame in the world frame.
+    tip: Isometry3<f64>,
 }
 
-/// A serial chain of N revolute joints, each followed by one rigid link.
+/// A serial chain of N revolute or prismatic joints, each followed by one rigid link, and a tip frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SerialChain<const N: usize> {
-    joints: [RevoluteJoint; N],
+    joints: [ChainJoint; N],
     links: [LinkInertial; N],
     gravity: Vector3<f64>,
+    tip_offset: Isometry3<f64>,
 }
 
 impl<const N: usize> SerialChain<N> {
-    /// A chain from its joints and links (link i is the child of joint i) and the gravity vector in the base frame (m/s^2).
-    pub fn new(joints: [RevoluteJoint; N], links: [LinkInertial; N], gravity: Vector3<f64>) -> Self {
-        Self { joints, links, gravity }
+    /// A chain from its joints and links (link i is the child of joint i) and the gravity vector in the base frame
+    /// (m/s^2). The tip frame is the last link's frame; see [`SerialChain::with_tip_offset`].
+    pub fn new(joints: [ChainJoint; N], links: [LinkInertial; N], gravity: Vector3<f64>) -> Self {
+        Self { joints, links, gravity, tip_offset: Isometry3::identity() }
     }
 
     /// The standard gravity vector (0, 0, -9.81) m/s^2 of a base frame whose z points up.
@@ -133,8 +179,13 @@ impl<const N: usize> SerialChain<N> {
         Self { gravity, ..self }
     }
 
+    /// The same chain with the tip frame at `tip_offset` in the last link's frame (with N = 0: in the base frame).
+    pub fn with_tip_offset(self, tip_offset: Isometry3<f64>) -> Self {
+        Self { tip_offset, ..self }
+    }
+
     /// The joints, base to tip.
-    pub fn joints(&self) -> &[RevoluteJoint; N] {
+    pub fn joints(&self) -> &[ChainJoint; N] {
         &self.joints
     }
 
@@ -148,6 +199,11 @@ impl<const N: usize> SerialChain<N> {
         &self.gravity
     }
 
+    /// Pose of the tip frame in the last link's frame.
+    pub fn tip_offset(&self) -> &Isometry3<f64> {
+        &self.tip_offset
+    }
+
     /// Pose of every link frame in the base frame (forward kinematics).
     pub fn link_poses(&self, position: &SVector<f64, N>) -> [Isometry3<f64>; N] {
         let mut poses = [Isometry3::identity(); N];
@@ -159,43 +215,133 @@ impl<const N: usize> SerialChain<N> {
         poses
     }
 
-    /// Joint torques by the recursive Newton-Euler algorithm: tau = H(p) p'' + C(p, p') p' + g(p), Eq. (1).
+    /// Pose of the tip frame in the base frame (forward kinematics).
+    pub fn tip_pose(&self, position: &SVector<f64, N>) -> Isometry3<f64> {
+        let mut pose = Isometry3::identity();
+        for (joint_idx, joint) in self.joints.iter().enumerate() {
+            pose *= joint.child_pose(position[joint_idx]);
+        }
+        pose * self.tip_offset
+    }
+
+    /// Geometric Jacobian of the tip frame's origin p in the base frame: tip velocity [v; w] = J(q) q'.
     ///
-    /// Forward pass, in each link's frame (R_i maps link i to its parent, p_i is joint i's origin in the parent,
-    /// z_i its axis): w_i = R_i^T w_(i-1) + z_i q_i', w_i' = R_i^T w_(i-1)' + z_i q_i'' + (R_i^T w_(i-1)) x z_i q_i',
-    /// a_i = R_i^T (a_(i-1) + w_(i-1)' x p_i + w_(i-1) x (w_(i-1) x p_i)), with a_0 = -gravity so that gravity is
-    /// included. Backward pass: f_i = R_(i+1) f_(i+1) + m_i a_ci, n_i = I_i w_i' + w_i x I_i w_i + R_(i+1) n_(i+1)
-    /// + c_i x m_i a_ci + p_(i+1) x R_(i+1) f_(i+1), tau_i = z_i . n_i.
+    /// Column i is [z_i x (p - o_i); z_i] for a revolute joint and [z_i; 0] for a prismatic one, with z_i the joint
+    /// axis and o_i the joint frame's origin in the base frame.
+    pub fn jacobian(&self, position: &SVector<f64, N>) -> SMatrix<f64, 6, N> {
+        let geometry = self.world_geometry(position);
+        let tip = geometry.tip.translation.vector;
+        let mut jacobian = SMatrix::<f64, 6, N>::zeros();
+        for joint_idx in 0..N {
+            let z = geometry.axes[joint_idx];
+            let (linear, angular) = match self.joints[joint_idx].kind {
+                JointKind::Revolute => (z.cross(&(tip - geometry.origins[joint_idx])), z),
+                JointKind::Prismatic => (z, Vector3::zeros()),
+            };
+            jacobian.fixed_view_mut::<3, 1>(0, joint_idx).copy_from(&linear);
+            jacobian.fixed_view_mut::<3, 1>(3, joint_idx).copy_from(&angular);
+        }
+        jacobian
+    }
+
+    /// J'(q, q') q': the tip's classical acceleration [a; w'] (base frame) when q'' = 0, so that the tip
+    /// acceleration is J(q) q'' + J'(q, q') q'.
+    ///
+    /// Forward pass in the base frame from the fixed base (w = w' = a = 0), with r the vector from the previous link
+    /// origin to this one: a <- a + w' x r + w x (w x r); a revolute joint then adds w' <- w' + w x z q', w <- w + z q';
+    /// a prismatic joint adds a <- a + 2 w x z q'. The tip is carried like a link origin.
+    pub fn jacobian_dot_times_velocity(&self, position: &SVector<f64, N>, velocity: &SVector<f64, N>) -> Vector6<f64> {
+        let mut pose = Isometry3::identity();
+        let mut w = Vector3::zeros();
+        let mut dw = Vector3::zeros();
+        let mut a = Vector3::zeros();
+        for (joint_idx, joint) in self.joints.iter().enumerate() {
+            let joint_frame = pose * joint.origin;
+            let z = joint_frame.rotation * joint.axis.into_inner();
+            let next = joint_frame * joint.motion(position[joint_idx]);
+            let r = next.translation.vector - pose.translation.vector;
+            a += dw.cross(&r) + w.cross(&w.cross(&r));
+            let rate = z * velocity[joint_idx];
+            match joint.kind {
+                JointKind::Revolute => {
+                    dw += w.cross(&rate);
+                    w += rate;
+                }
+                JointKind::Prismatic => a += w.cross(&rate) * 2.0,
+            }
+            pose = next;
+        }
+        let tip = pose * self.tip_offset;
+        let r = tip.translation.vector - pose.translation.vector;
+        a += dw.cross(&r) + w.cross(&w.cross(&r));
+        Vector6::new(a.x, a.y, a.z, dw.x, dw.y, dw.z)
+    }
+
+    /// Joint torques (N m, or N for a prismatic joint) by the recursive Newton-Euler algorithm:
+    /// tau = H(p) p'' + C(p, p') p' + g(p), Eq. (1).
+    ///
+    /// Forward pass, in each link's frame (R_i maps link i to its parent, p_i is link i's origin in the parent,
+    /// z_i the joint axis): a_i = R_i^T (a_(i-1) + w_(i-1)' x p_i + w_(i-1) x (w_(i-1) x p_i)), with a_0 = -gravity
+    /// so that gravity is included. Revolute: w_i = R_i^T w_(i-1) + z_i q_i',
+    /// w_i' = R_i^T w_(i-1)' + z_i q_i'' + (R_i^T w_(i-1)) x z_i q_i'. Prismatic: w_i = R_i^T w_(i-1),
+    /// w_i' = R_i^T w_(i-1)', a_i += z_i q_i'' + 2 w_i x z_i q_i'. Backward pass: f_i = R_(i+1) f_(i+1) + m_i a_ci,
+    /// n_i = I_i w_i' + w_i x I_i w_i + R_(i+1) n_(i+1) + c_i x m_i a_ci + p_(i+1) x R_(i+1) f_(i+1);
+    /// tau_i = z_i . n_i (revolute) or z_i . f_i (prismatic).
     pub fn inverse_dynamics(
         &self,
         position: &SVector<f64, N>,
         velocity: &SVector<f64, N>,
         acceleration: &SVector<f64, N>,
     ) -> SVector<f64, N> {
+        self.newton_euler(position, velocity, acceleration, &self.gravity)
+    }
+
+    /// Newton-Euler with a given gravity vector (see [`SerialChain::inverse_dynamics`]).
+    fn newton_euler(
+        &self,
+        position: &SVector<f64, N>,
+        velocity: &SVector<f64, N>,
+        acceleration: &SVector<f64, N>,
+        gravity: &Vector3<f64>,
+    ) -> SVector<f64, N> {
         let mut rotations = [Matrix3::identity(); N];
+        let mut offsets = [Vector3::zeros(); N];
         let mut forces = [Vector3::zeros(); N];
         let mut moments = [Vector3::zeros(); N];
         // Angular velocity, angular acceleration and linear acceleration of the parent frame, in the parent frame.
         let mut w = Vector3::zeros();
         let mut dw = Vector3::zeros();
-        let mut a = -self.gravity;
+        let mut a = -gravity;
         for joint_idx in 0..N {
             let joint = &self.joints[joint_idx];
             let link = &self.links[joint_idx];
-            let r = *joint.child_pose(position[joint_idx]).rotation.to_rotation_matrix().matrix();
+            let pose = joint.child_pose(position[joint_idx]);
+            let r = *pose.rotation.to_rotation_matrix().matrix();
             let rt = r.transpose();
-            let p = joint.origin.translation.vector;
+            let p = pose.translation.vector;
             let z = joint.axis.into_inner();
-            let a_i = rt * (a + dw.cross(&p) + w.cross(&w.cross(&p)));
+            let a_carried = rt * (a + dw.cross(&p) + w.cross(&w.cross(&p)));
             let w_inherited = rt * w;
-            let spin = z * velocity[joint_idx];
-            let w_i = w_inherited + spin;
-            let dw_i = rt * dw + z * acceleration[joint_idx] + w_inherited.cross(&spin);
+            let dw_inherited = rt * dw;
+            let rate = z * velocity[joint_idx];
+            let (w_i, dw_i, a_i) = match joint.kind {
+                JointKind::Revolute => (
+                    w_inherited + rate,
+                    dw_inherited + z * acceleration[joint_idx] + w_inherited.cross(&rate),
+                    a_carried,
+                ),
+                JointKind::Prismatic => (
+                    w_inherited,
+                    dw_inherited,
+                    a_carried + z * acceleration[joint_idx] + w_inherited.cross(&rate) * 2.0,
+                ),
+            };
             let c = link.center_of_mass;
             let a_c = a_i + dw_i.cross(&c) + w_i.cross(&w_i.cross(&c));
             forces[joint_idx] = a_c * link.mass;
             moments[joint_idx] = link.inertia * dw_i + w_i.cross(&(link.inertia * w_i));
             rotations[joint_idx] = r;
+            offsets[joint_idx] = p;
             w = w_i;
             dw = dw_i;
             a = a_i;
@@ -205,17 +351,20 @@ impl<const N: usize> SerialChain<N> {
         let mut f_child = Vector3::zeros();
         let mut n_child = Vector3::zeros();
         for joint_idx in (0..N).rev() {
-            let (f_in_parent, n_in_parent, p_child) = match self.joints.get(joint_idx + 1) {
-                Some(child) => {
-                    let r = rotations[joint_idx + 1];
-                    (r * f_child, r * n_child, child.origin.translation.vector)
-                }
-                None => (Vector3::zeros(), Vector3::zeros(), Vector3::zeros()),
+            let (f_in_parent, n_in_parent, p_child) = if joint_idx + 1 < N {
+                let r = rotations[joint_idx + 1];
+                (r * f_child, r * n_child, offsets[joint_idx + 1])
+            } else {
+                (Vector3::zeros(), Vector3::zeros(), Vector3::zeros())
             };
             let c = self.links[joint_idx].center_of_mass;
             let f_i = forces[joint_idx] + f_in_parent;
             let n_i = moments[joint_idx] + n_in_parent + c.cross(&forces[joint_idx]) + p_child.cross(&f_in_parent);
-            torque[joint_idx] = n_i.dot(&self.joints[joint_idx].axis);
+            let joint = &self.joints[joint_idx];
+            torque[joint_idx] = match joint.kind {
+                JointKind::Revolute => n_i.dot(&joint.axis),
+                JointKind::Prismatic => f_i.dot(&joint.axis),
+            };
             f_child = f_i;
             n_child = n_i;
         }
@@ -225,6 +374,11 @@ impl<const N: usize> SerialChain<N> {
     /// Bias torques C(p, p') p' + g(p) = RNEA(p, p', 0).
     pub fn bias_vector(&self, position: &SVector<f64, N>, velocity: &SVector<f64, N>) -> SVector<f64, N> {
         self.inverse_dynamics(position, velocity, &SVector::zeros())
+    }
+
+    /// Centripetal and Coriolis torques C(p, p') p' = RNEA(p, p', 0) without gravity (one pass, no C matrix).
+    pub fn coriolis_times_velocity(&self, position: &SVector<f64, N>, velocity: &SVector<f64, N>) -> SVector<f64, N> {
+        self.newton_euler(position, velocity, &SVector::zeros(), &Vector3::zeros())
     }
 
     /// Kinetic energy 1/2 p'^T H(p) p' (J).
@@ -240,23 +394,29 @@ impl<const N: usize> SerialChain<N> {
 
     /// Partial derivatives dH/dq_k of the mass matrix, k = 0..N, computed exactly.
     ///
-    /// H = sum_b (m_b Jv_b^T Jv_b + Jw_b^T I_b Jw_b), with columns Jv_b,i = z_i x (c_b - o_i) and Jw_b,i = z_i for
-    /// i <= b. Turning joint k rotates everything beyond it about z_k through o_k: dz_i/dq_k = z_k x z_i and
-    /// do_i/dq_k = z_k x (o_i - o_k) for i > k, dc_b/dq_k = z_k x (c_b - o_k) and dI_b/dq_k = skew(z_k) I_b - I_b skew(z_k)
-    /// for b >= k. Differentiating H term by term with these gives dH/dq_k without finite differences.
+    /// H = sum_b (m_b Jv_b^T Jv_b + Jw_b^T I_b Jw_b), with columns Jv_b,i = z_i x (c_b - o_i), Jw_b,i = z_i for a
+    /// revolute joint i <= b and Jv_b,i = z_i, Jw_b,i = 0 for a prismatic one. Moving joint k moves everything beyond
+    /// it. A revolute k rotates it about z_k through o_k: dz_i/dq_k = z_k x z_i and do_i/dq_k = z_k x (o_i - o_k) for
+    /// i > k, dc_b/dq_k = z_k x (c_b - o_k) and dI_b/dq_k = skew(z_k) I_b - I_b skew(z_k) for b >= k. A prismatic k
+    /// translates it along z_k: do_i/dq_k = z_k (i > k), dc_b/dq_k = z_k, and no axis or inertia turns.
+    /// Differentiating H term by term with these gives dH/dq_k without finite differences.
     pub fn mass_matrix_derivatives(&self, position: &SVector<f64, N>) -> [SMatrix<f64, N, N>; N] {
         let geometry = self.world_geometry(position);
         let mut derivatives = [SMatrix::<f64, N, N>::zeros(); N];
         for (k, derivative) in derivatives.iter_mut().enumerate() {
             let z_k = geometry.axes[k];
             let o_k = geometry.origins[k];
+            let revolute_k = self.joints[k].kind == JointKind::Revolute;
             for b in k..N {
                 let link = &self.links[b];
                 let c_b = geometry.centers[b];
                 let inertia = geometry.inertias[b];
-                let dc_b = z_k.cross(&(c_b - o_k));
-                let z_k_cross = z_k.cross_matrix();
-                let d_inertia = z_k_cross * inertia - inertia * z_k_cross;
+                let (dc_b, d_inertia) = if revolute_k {
+                    let z_k_cross = z_k.cross_matrix();
+                    (z_k.cross(&(c_b - o_k)), z_k_cross * inertia - inertia * z_k_cross)
+                } else {
+                    (z_k, Matrix3::zeros())
+                };
                 let mut jv = SMatrix::<f64, 3, N>::zeros();
                 let mut jw = SMatrix::<f64, 3, N>::zeros();
                 let mut d_jv = SMatrix::<f64, 3, N>::zeros();
@@ -264,15 +424,23 @@ impl<const N: usize> SerialChain<N> {
                 for i in 0..=b {
                     let z_i = geometry.axes[i];
                     let o_i = geometry.origins[i];
-                    let (dz_i, do_i) = if i > k {
-                        (z_k.cross(&z_i), z_k.cross(&(o_i - o_k)))
-                    } else {
-                        (Vector3::zeros(), Vector3::zeros())
+                    let (dz_i, do_i) = match (i > k, revolute_k) {
+                        (false, _) => (Vector3::zeros(), Vector3::zeros()),
+                        (true, true) => (z_k.cross(&z_i), z_k.cross(&(o_i - o_k))),
+                        (true, false) => (Vector3::zeros(), z_k),
                     };
-                    jv.set_column(i, &z_i.cross(&(c_b - o_i)));
-                    jw.set_column(i, &z_i);
-                    d_jv.set_column(i, &(dz_i.cross(&(c_b - o_i)) + z_i.cross(&(dc_b - do_i))));
-                    d_jw.set_column(i, &dz_i);
+                    match self.joints[i].kind {
+                        JointKind::Revolute => {
+                            jv.set_column(i, &z_i.cross(&(c_b - o_i)));
+                            jw.set_column(i, &z_i);
+                            d_jv.set_column(i, &(dz_i.cross(&(c_b - o_i)) + z_i.cross(&(dc_b - do_i))));
+                            d_jw.set_column(i, &dz_i);
+                        }
+                        JointKind::Prismatic => {
+                            jv.set_column(i, &z_i);
+                            d_jv.set_column(i, &dz_i);
+                        }
+                    }
                 }
                 let translational = d_jv.transpose() * jv * link.mass;
                 let rotational = d_jw.transpose() * inertia * jw;
@@ -286,24 +454,26 @@ impl<const N: usize> SerialChain<N> {
         derivatives
     }
 
-    /// Axes, origins, centres of mass and inertias of every joint and link in the base frame.
+    /// Axes, origins, centres of mass and inertias of every joint and link, and the tip pose, in the base frame.
     fn world_geometry(&self, position: &SVector<f64, N>) -> WorldGeometry<N> {
         let mut geometry = WorldGeometry {
             axes: [Vector3::zeros(); N],
             origins: [Vector3::zeros(); N],
             centers: [Vector3::zeros(); N],
             inertias: [Matrix3::zeros(); N],
+            tip: Isometry3::identity(),
         };
         let mut pose = Isometry3::identity();
         for (joint_idx, (joint, link)) in self.joints.iter().zip(self.links.iter()).enumerate() {
             let joint_frame = pose * joint.origin;
             geometry.axes[joint_idx] = joint_frame.rotation * joint.axis.into_inner();
             geometry.origins[joint_idx] = joint_frame.translation.vector;
-            pose = joint_frame * UnitQuaternion::from_axis_angle(&joint.axis, position[joint_idx]);
+            pose = joint_frame * joint.motion(position[joint_idx]);
             let world = link.transformed(&pose);
             geometry.centers[joint_idx] = world.center_of_mass;
             geometry.inertias[joint_idx] = world.inertia;
         }
+        geometry.tip = pose * self.tip_offset;
         geometry
     }
 
@@ -318,8 +488,13 @@ impl<const N: usize> SerialChain<N> {
         let mut jv = SMatrix::<f64, 3, N>::zeros();
         let mut jw = SMatrix::<f64, 3, N>::zeros();
         for i in 0..=link_idx {
-            jv.set_column(i, &geometry.axes[i].cross(&(geometry.centers[link_idx] - geometry.origins[i])));
-            jw.set_column(i, &geometry.axes[i]);
+            match self.joints[i].kind {
+                JointKind::Revolute => {
+                    jv.set_column(i, &geometry.axes[i].cross(&(geometry.centers[link_idx] - geometry.origins[i])));
+                    jw.set_column(i, &geometry.axes[i]);
+                }
+                JointKind::Prismatic => jv.set_column(i, &geometry.axes[i]),
+            }
         }
         (jv, jw)
     }
@@ -328,9 +503,10 @@ impl<const N: usize> SerialChain<N> {
 impl<const N: usize> Dynamics<N> for SerialChain<N> {
     /// Mass matrix by the composite-rigid-body algorithm, in the base frame.
     ///
-    /// Composite body j is links j..N rigidly joined: mass M_j, centre C_j, inertia Ic_j about C_j. A unit
-    /// acceleration of joint j alone needs the wrench f = M_j z_j x (C_j - o_j), n = Ic_j z_j (about C_j); joint
-    /// i <= j feels H_ij = z_i . (n + (C_j - o_i) x f), and H_ji = H_ij.
+    /// Composite body j is links j..N rigidly joined: mass M_j, centre C_j, inertia Ic_j about C_j. A unit rate of
+    /// joint j alone gives it the momentum f = M_j z_j x (C_j - o_j), n = Ic_j z_j (about C_j) if j is revolute, or
+    /// f = M_j z_j, n = 0 if prismatic. Joint i <= j feels H_ij = z_i . (n + (C_j - o_i) x f) if revolute or
+    /// H_ij = z_i . f if prismatic, and H_ji = H_ij.
     fn mass_matrix(&self, position: &SVector<f64, N>) -> SMatrix<f64, N, N> {
         let geometry = self.world_geometry(position);
         let mut h = SMatrix::<f64, N, N>::zeros();
@@ -343,10 +519,19 @@ impl<const N: usize> Dynamics<N> for SerialChain<N> {
                 (composite_mass, &composite_center, &composite_inertia),
             );
             let z_j = geometry.axes[j];
-            let f = z_j.cross(&(composite_center - geometry.origins[j])) * composite_mass;
-            let n = composite_inertia * z_j;
+            let (f, n) = match self.joints[j].kind {
+                JointKind::Revolute => {
+                    (z_j.cross(&(composite_center - geometry.origins[j])) * composite_mass, composite_inertia * z_j)
+                }
+                JointKind::Prismatic => (z_j * composite_mass, Vector3::zeros()),
+            };
             for i in 0..=j {
-                let value = geometry.axes[i].dot(&(n + (composite_center - geometry.origins[i]).cross(&f)));
+                let value = match self.joints[i].kind {
+                    JointKind::Revolute => {
+                        geometry.axes[i].dot(&(n + (composite_center - geometry.origins[i]).cross(&f)))
+                    }
+                    JointKind::Prismatic => geometry.axes[i].dot(&f),
+                };
                 h[(i, j)] = value;
                 h[(j, i)] = value;
             }
@@ -386,13 +571,28 @@ mod tests {
 
     /// A single pendulum: a horizontal axis (y), a point-like bob of mass m at distance l along x plus a spin inertia.
     fn pendulum(mass: f64, length: f64, spin_inertia: f64) -> SerialChain<1> {
-        let joint = RevoluteJoint { origin: Isometry3::identity(), axis: Vector3::y_axis() };
+        let joint = ChainJoint::revolute(Isometry3::identity(), Vector3::y_axis());
         let link = LinkInertial::with_diagonal_inertia(mass, Vector3::new(length, 0.0, 0.0), [0.0, spin_inertia, 0.0]);
         SerialChain::new([joint], [link], SerialChain::<1>::standard_gravity())
     }
 
-    /// An irregular 4-joint chain: skewed axes, rotated and offset origins, full inertia tensors, tilted gravity.
+    /// An irregular 4-joint chain: skewed axes, rotated and offset origins, full inertia tensors, tilted gravity,
+    /// an offset tip.
     fn irregular_chain() -> SerialChain<4> {
+        irregular_chain_of([JointKind::Revolute; 4])
+    }
+
+    /// The irregular chain with joints 1 and 3 prismatic.
+    fn mixed_chain() -> SerialChain<4> {
+        irregular_chain_of([JointKind::Revolute, JointKind::Prismatic, JointKind::Revolute, JointKind::Prismatic])
+    }
+
+    /// Both test chains.
+    fn test_chains() -> [SerialChain<4>; 2] {
+        [irregular_chain(), mixed_chain()]
+    }
+
+    fn irregular_chain_of(kinds: [JointKind; 4]) -> SerialChain<4> {
         let axes = [
             Vector3::new(0.0, 0.0, 1.0),
             Vector3::new(0.3, 1.0, -0.2),
@@ -405,17 +605,18 @@ mod tests {
         let coms = [[0.0, 0.01, 0.1], [0.2, -0.03, 0.02], [0.15, 0.05, -0.04], [0.05, 0.0, 0.08]];
         let diagonals = [[0.05, 0.06, 0.04], [0.02, 0.12, 0.11], [0.01, 0.05, 0.045], [0.004, 0.006, 0.007]];
         let inertia_rpys = [[0.3, 0.1, -0.2], [0.0, 0.5, 0.4], [1.0, -0.2, 0.3], [-0.6, 0.0, 0.9]];
-        let mut joints = [RevoluteJoint { origin: Isometry3::identity(), axis: Vector3::z_axis() }; 4];
+        let mut joints = [ChainJoint::revolute(Isometry3::identity(), Vector3::z_axis()); 4];
         let mut links = [LinkInertial::zero(); 4];
         for idx in 0..4 {
             let [x, y, z] = offsets[idx];
             let [roll, pitch, yaw] = rpys[idx];
-            joints[idx] = RevoluteJoint {
+            joints[idx] = ChainJoint {
                 origin: Isometry3::from_parts(
                     Translation3::new(x, y, z),
                     UnitQuaternion::from_euler_angles(roll, pitch, yaw),
                 ),
                 axis: Unit::new_normalize(axes[idx]),
+                kind: kinds[idx],
             };
             let [roll, pitch, yaw] = inertia_rpys[idx];
             let r = Rotation3::from_euler_angles(roll, pitch, yaw);
@@ -426,7 +627,11 @@ mod tests {
                 inertia: r.matrix() * diagonal * r.matrix().transpose(),
             };
         }
-        SerialChain::new(joints, links, Vector3::new(0.5, -1.0, -9.7))
+        let tip = Isometry3::from_parts(
+            Translation3::new(0.1, -0.2, 0.25),
+            UnitQuaternion::from_euler_angles(0.3, -0.5, 1.2),
+        );
+        SerialChain::new(joints, links, Vector3::new(0.5, -1.0, -9.7)).with_tip_offset(tip)
     }
 
     const STATES: [([f64; 4], [f64; 4], [f64; 4]); 4] = [
@@ -461,73 +666,80 @@ mod tests {
 
     #[test]
     fn composite_rigid_body_matches_jacobian_form() {
-        let chain = irregular_chain();
-        for case in &STATES {
-            let (q, _, _) = vectors(case);
-            let mut expected = SMatrix::<f64, 4, 4>::zeros();
-            let geometry = chain.world_geometry(&q);
-            for (link_idx, link) in chain.links().iter().enumerate() {
-                let (jv, jw) = chain.center_of_mass_jacobians(&q, link_idx);
-                expected += jv.transpose() * jv * link.mass + jw.transpose() * geometry.inertias[link_idx] * jw;
+        for chain in test_chains() {
+            for case in &STATES {
+                let (q, _, _) = vectors(case);
+                let mut expected = SMatrix::<f64, 4, 4>::zeros();
+                let geometry = chain.world_geometry(&q);
+                for (link_idx, link) in chain.links().iter().enumerate() {
+                    let (jv, jw) = chain.center_of_mass_jacobians(&q, link_idx);
+                    expected += jv.transpose() * jv * link.mass + jw.transpose() * geometry.inertias[link_idx] * jw;
+                }
+                let h = chain.mass_matrix(&q);
+                assert!(max_abs(&(h - expected)) < 1e-12, "CRBA differs at {q:?}");
+                assert!(max_abs(&(h - h.transpose())) < 1e-15);
+                assert!(h.cholesky().is_some(), "H not positive definite at {q:?}");
             }
-            let h = chain.mass_matrix(&q);
-            assert!(max_abs(&(h - expected)) < 1e-12, "CRBA differs at {q:?}");
-            assert!(max_abs(&(h - h.transpose())) < 1e-15);
-            assert!(h.cholesky().is_some(), "H not positive definite at {q:?}");
         }
     }
 
     #[test]
     fn newton_euler_equals_mass_matrix_coriolis_and_gravity() {
-        let chain = irregular_chain();
-        for case in &STATES {
-            let (q, dq, ddq) = vectors(case);
-            let tau = chain.inverse_dynamics(&q, &dq, &ddq);
-            let expected = chain.mass_matrix(&q) * ddq + chain.coriolis_matrix(&q, &dq) * dq + chain.gravity_vector(&q);
-            assert!((tau - expected).amax() < 1e-10, "RNEA differs by {} at {q:?}", (tau - expected).amax());
-            let coriolis_torque = chain.bias_vector(&q, &dq) - chain.gravity_vector(&q);
-            assert!((chain.coriolis_matrix(&q, &dq) * dq - coriolis_torque).amax() < 1e-10);
+        for chain in test_chains() {
+            for case in &STATES {
+                let (q, dq, ddq) = vectors(case);
+                let tau = chain.inverse_dynamics(&q, &dq, &ddq);
+                let expected =
+                    chain.mass_matrix(&q) * ddq + chain.coriolis_matrix(&q, &dq) * dq + chain.gravity_vector(&q);
+                assert!((tau - expected).amax() < 1e-10, "RNEA differs by {} at {q:?}", (tau - expected).amax());
+                let coriolis_torque = chain.bias_vector(&q, &dq) - chain.gravity_vector(&q);
+                assert!((chain.coriolis_matrix(&q, &dq) * dq - coriolis_torque).amax() < 1e-10);
+            }
         }
     }
 
     #[test]
     fn mass_matrix_derivatives_match_central_differences() {
-        let chain = irregular_chain();
-        let step = 1e-6;
-        for case in &STATES {
-            let (q, _, _) = vectors(case);
-            let exact = chain.mass_matrix_derivatives(&q);
-            for (k, derivative) in exact.iter().enumerate() {
-                let dq = SVector::<f64, 4>::ith(k, step);
-                let numeric = (chain.mass_matrix(&(q + dq)) - chain.mass_matrix(&(q - dq))) / (2.0 * step);
-                assert!(max_abs(&(derivative - numeric)) < 1e-8, "dH/dq{k} differs at {q:?}");
+        for chain in test_chains() {
+            let step = 1e-6;
+            for case in &STATES {
+                let (q, _, _) = vectors(case);
+                let exact = chain.mass_matrix_derivatives(&q);
+                for (k, derivative) in exact.iter().enumerate() {
+                    let dq = SVector::<f64, 4>::ith(k, step);
+                    let numeric = (chain.mass_matrix(&(q + dq)) - chain.mass_matrix(&(q - dq))) / (2.0 * step);
+                    let error = max_abs(&(derivative - numeric));
+                    assert!(error < 1e-8 * max_abs(derivative).max(1.0), "dH/dq{k} differs by {error} at {q:?}");
+                }
             }
         }
     }
 
     #[test]
     fn mass_matrix_derivative_minus_twice_coriolis_is_skew() {
-        let chain = irregular_chain();
-        let step = 1e-6;
-        for case in &STATES {
-            let (q, dq, _) = vectors(case);
-            let h_dot = (chain.mass_matrix(&(q + dq * step)) - chain.mass_matrix(&(q - dq * step))) / (2.0 * step);
-            let n = h_dot - chain.coriolis_matrix(&q, &dq) * 2.0;
-            assert!(max_abs(&(n + n.transpose())) < 1e-7, "H' - 2C not skew at {q:?}");
+        for chain in test_chains() {
+            let step = 1e-6;
+            for case in &STATES {
+                let (q, dq, _) = vectors(case);
+                let h_dot = (chain.mass_matrix(&(q + dq * step)) - chain.mass_matrix(&(q - dq * step))) / (2.0 * step);
+                let n = h_dot - chain.coriolis_matrix(&q, &dq) * 2.0;
+                assert!(max_abs(&(n + n.transpose())) < 1e-7, "H' - 2C not skew at {q:?}");
+            }
         }
     }
 
     #[test]
     fn gravity_is_the_gradient_of_potential_energy() {
-        let chain = irregular_chain();
-        let step = 1e-6;
-        for case in &STATES {
-            let (q, _, _) = vectors(case);
-            let g = chain.gravity_vector(&q);
-            for joint_idx in 0..4 {
-                let dq = SVector::<f64, 4>::ith(joint_idx, step);
-                let slope = (chain.potential_energy(&(q + dq)) - chain.potential_energy(&(q - dq))) / (2.0 * step);
-                assert!((slope - g[joint_idx]).abs() < 1e-7, "dV/dq{joint_idx} = {slope}, g = {}", g[joint_idx]);
+        for chain in test_chains() {
+            let step = 1e-6;
+            for case in &STATES {
+                let (q, _, _) = vectors(case);
+                let g = chain.gravity_vector(&q);
+                for joint_idx in 0..4 {
+                    let dq = SVector::<f64, 4>::ith(joint_idx, step);
+                    let slope = (chain.potential_energy(&(q + dq)) - chain.potential_energy(&(q - dq))) / (2.0 * step);
+                    assert!((slope - g[joint_idx]).abs() < 1e-7, "dV/dq{joint_idx} = {slope}, g = {}", g[joint_idx]);
+                }
             }
         }
     }
@@ -543,6 +755,74 @@ mod tests {
             expected = expected * joint.origin.to_homogeneous() * turn;
             let error = (poses[joint_idx].to_homogeneous() - expected).amax();
             assert!(error < 1e-14, "pose {joint_idx} differs by {error}");
+        }
+    }
+
+    #[test]
+    fn prismatic_poses_translate_along_the_axis() {
+        let chain = mixed_chain();
+        let (q, _, _) = vectors(&STATES[2]);
+        let poses = chain.link_poses(&q);
+        let mut expected = Matrix4::identity();
+        for (joint_idx, joint) in chain.joints().iter().enumerate() {
+            let motion = match joint.kind {
+                JointKind::Revolute => Rotation3::from_axis_angle(&joint.axis, q[joint_idx]).to_homogeneous(),
+                JointKind::Prismatic => Translation3::from(joint.axis.into_inner() * q[joint_idx]).to_homogeneous(),
+            };
+            expected = expected * joint.origin.to_homogeneous() * motion;
+            assert!((poses[joint_idx].to_homogeneous() - expected).amax() < 1e-14);
+        }
+        let tip = expected * chain.tip_offset().to_homogeneous();
+        assert!((chain.tip_pose(&q).to_homogeneous() - tip).amax() < 1e-14);
+    }
+
+    /// Tip velocity [v; w] by central differences of the tip pose along q'.
+    fn tip_velocity_by_differences(chain: &SerialChain<4>, q: &SVector<f64, 4>, dq: &SVector<f64, 4>) -> Vector6<f64> {
+        let step = 1e-6;
+        let ahead = chain.tip_pose(&(q + dq * step));
+        let behind = chain.tip_pose(&(q - dq * step));
+        let v = (ahead.translation.vector - behind.translation.vector) / (2.0 * step);
+        // w = vee(R' R^T), with R' by differences.
+        let rotation = chain.tip_pose(q).rotation.to_rotation_matrix();
+        let d_rotation = (ahead.rotation.to_rotation_matrix().matrix() - behind.rotation.to_rotation_matrix().matrix())
+            / (2.0 * step);
+        let w_cross = d_rotation * rotation.matrix().transpose();
+        Vector6::new(v.x, v.y, v.z, w_cross[(2, 1)], w_cross[(0, 2)], w_cross[(1, 0)])
+    }
+
+    #[test]
+    fn jacobian_maps_joint_rates_to_tip_velocity() {
+        for chain in test_chains() {
+            for case in &STATES {
+                let (q, dq, _) = vectors(case);
+                let expected = tip_velocity_by_differences(&chain, &q, &dq);
+                let error = (chain.jacobian(&q) * dq - expected).amax();
+                assert!(error < 1e-8, "J q' differs from the tip velocity by {error} at {q:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn jacobian_dot_times_velocity_matches_differences_of_the_jacobian() {
+        let step = 1e-6;
+        for chain in test_chains() {
+            for case in &STATES {
+                let (q, dq, _) = vectors(case);
+                let d_jacobian = (chain.jacobian(&(q + dq * step)) - chain.jacobian(&(q - dq * step))) / (2.0 * step);
+                let error = (chain.jacobian_dot_times_velocity(&q, &dq) - d_jacobian * dq).amax();
+                assert!(error < 1e-7, "J' q' differs by {error} at {q:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn coriolis_times_velocity_is_the_newton_euler_bias_without_gravity() {
+        for chain in test_chains() {
+            for case in &STATES {
+                let (q, dq, _) = vectors(case);
+                let expected = chain.coriolis_matrix(&q, &dq) * dq;
+                assert!((chain.coriolis_times_velocity(&q, &dq) - expected).amax() < 1e-10);
+            }
         }
     }
 

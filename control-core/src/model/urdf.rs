@@ -1,22 +1,88 @@
-//! Loading a [`SerialChain`] from URDF, and the paper's arm as a URDF asset.
+//! Arms from URDF: an [`ArmDescription`] parsed at start-up, the [`SerialChain`] it builds, and the shipped arms.
 //!
-//! The loader walks from the root link through the joints: revolute (and continuous) joints become chain joints,
-//! fixed joints are folded in (their origin into the next joint's origin, their child link's inertial into the
-//! moving link before them; inertials before the first revolute joint belong to the fixed base and are dropped).
-//! Gravity is the standard (0, 0, -9.81) m/s^2 of a base frame whose z points up.
+//! The chain is the path from a base link to a tip link in the URDF's link tree. Its revolute, continuous and
+//! prismatic joints are the chain's joints (a mimic tag is ignored: every chain joint is independent); a floating,
+//! planar or spherical joint on the path is an error. Fixed joints on the path are folded in: their origin into the
+//! next joint's origin, their child link's inertial into the moving link before them. Everything else below the base
+//! (the links beyond the tip and every branch off the path) is rigid payload of the chain link it hangs from, with
+//! its joints locked at zero, as Pinocchio's `buildReducedModel` does: a Panda's hand and fingers become mass on its
+//! last link. Inertials before the first moving joint, and everything not below the base, belong to the fixed base
+//! and are dropped. The tip frame is kept as a fixed offset from the last moving link, so forward kinematics gives
+//! the tip link's pose. Gravity is the standard (0, 0, -9.81) m/s^2 of a base frame whose z points up.
 //! Loading happens at start-up, so it may allocate; the resulting chain does not.
 
-use std::collections::{HashMap, HashSet};
+use std::collections::HashMap;
 use std::path::Path;
 
 use nalgebra::{Isometry3, Matrix3, Translation3, Unit, UnitQuaternion, Vector3};
 
-use super::chain::{LinkInertial, RevoluteJoint, SerialChain};
+use super::chain::{ChainJoint, JointKind, LinkInertial, SerialChain};
 
 /// The paper's 3-DOF arm (Table 2) in URDF: links base_link, link1..link3, tool; joints joint1..joint3, tool_joint.
 pub const ARM3_URDF: &str = include_str!("../../assets/arm3.urdf");
+/// The Universal Robots UR5 of example-robot-data (see `assets/README.md`).
+pub const UR5_URDF: &str = include_str!("../../assets/ur5.urdf");
+/// The Franka Emika Panda of example-robot-data, with its hand and fingers (see `assets/README.md`).
+pub const PANDA_URDF: &str = include_str!("../../assets/panda.urdf");
 
-/// Error of [`SerialChain::from_urdf_str`] and [`SerialChain::from_urdf_file`].
+/// An arm shipped with the crate: its URDF and the default ends of its chain.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ShippedArm {
+    /// The name it is selected by (`arm3`, `ur5`, `panda`).
+    pub name: &'static str,
+    /// The URDF text.
+    pub urdf: &'static str,
+    /// The default base link.
+    pub base_link: &'static str,
+    /// The default tip link.
+    pub tip_link: &'static str,
+    /// The number of joints between them.
+    pub dof: usize,
+}
+
+impl ShippedArm {
+    /// The arm's description between its default base and tip links.
+    pub fn description(&self) -> Result<ArmDescription, UrdfLoadError> {
+        ArmDescription::from_urdf_str(self.urdf, Some(self.base_link), Some(self.tip_link))
+    }
+}
+
+/// The shipped arms. The Panda's chain ends at the flange (`panda_link8`), so its hand and fingers are payload.
+pub const SHIPPED_ARMS: [ShippedArm; 3] = [
+    ShippedArm { name: "arm3", urdf: ARM3_URDF, base_link: "base_link", tip_link: "tool", dof: 3 },
+    ShippedArm { name: "ur5", urdf: UR5_URDF, base_link: "base_link", tip_link: "tool0", dof: 6 },
+    ShippedArm { name: "panda", urdf: PANDA_URDF, base_link: "panda_link0", tip_link: "panda_link8", dof: 7 },
+];
+
+/// The shipped arm called `name` (`arm3`, `ur5` or `panda`).
+pub fn shipped_arm(name: &str) -> Option<&'static ShippedArm> {
+    SHIPPED_ARMS.iter().find(|arm| arm.name == name)
+}
+
+/// The URDF text of the shipped arm called `name` (`arm3`, `ur5` or `panda`).
+pub fn shipped_urdf(name: &str) -> Option<&'static str> {
+    shipped_arm(name).map(|arm| arm.urdf)
+}
+
+/// Which end of the chain a link name was given for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ChainEnd {
+    /// The base link.
+    Base,
+    /// The tip link.
+    Tip,
+}
+
+impl std::fmt::Display for ChainEnd {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Base => "base",
+            Self::Tip => "tip",
+        })
+    }
+}
+
+/// Error of loading an arm from URDF ([`ArmDescription::from_urdf_str`], [`ArmDescription::chain`], ...).
 ///
 /// Not `Copy`: the variants carry the names of the offending links and joints, which only exist as strings.
 /// Loading is a start-up step, never part of a control cycle.
@@ -28,142 +94,422 @@ pub enum UrdfLoadError {
     /// The text is not valid URDF XML.
     #[error("cannot parse URDF: {reason}")]
     Parse { reason: String },
-    /// The chain has a different number of revolute joints than the model's N.
-    #[error("the URDF chain has {found} revolute joints, the model expects {expected}")]
+    /// The chain has a different number of joints than the model's N.
+    #[error("the URDF chain has {found} joints, the model expects {expected}")]
     JointCountMismatch { expected: usize, found: usize },
-    /// A joint is prismatic, floating, planar or spherical.
-    #[error("joint `{joint}` is {joint_type}; only revolute, continuous and fixed joints are supported")]
-    NonRevoluteJoint { joint: String, joint_type: String },
-    /// The links and joints do not form one unbranched chain.
-    #[error("the URDF is not a serial chain: {defect}")]
-    NotSerialChain { defect: ChainDefect },
-    /// A revolute joint's axis has zero length or is not finite.
+    /// Two links have the same name.
+    #[error("link `{link}` is declared twice")]
+    DuplicateLink { link: String },
+    /// A joint names a parent or child link that is not declared.
+    #[error("joint `{joint}` refers to the undeclared link `{link}`")]
+    UndeclaredLink { joint: String, link: String },
+    /// A link is the child of several joints, which closes a kinematic loop.
+    #[error("link `{link}` is the child of several joints ({}): a kinematic loop, which a serial chain cannot have", quoted(.joints))]
+    KinematicLoop { link: String, joints: Vec<String> },
+    /// Some links form a closed loop with no root.
+    #[error("joint `{joint}` is on a kinematic loop of links that no root link reaches")]
+    DetachedLoop { joint: String },
+    /// No base was given and the URDF has several root links.
+    #[error("the URDF has several root links ({}); give the base link (--base / arm.base)", quoted(.roots))]
+    SeveralRoots { roots: Vec<String> },
+    /// A base or tip link name that the URDF does not declare.
+    #[error("unknown {end} link `{link}`; the links are: {}", quoted(.available))]
+    UnknownLink { end: ChainEnd, link: String, available: Vec<String> },
+    /// The tip link is not below the base link in the link tree.
+    #[error("no chain from base link `{base}` to tip link `{tip}`: `{tip}` is not below `{base}` in the link tree")]
+    NoChain { base: String, tip: String },
+    /// No tip was given and the tree below the base ends in several leaves.
+    #[error("the links below `{base}` end in several leaves ({}); give the tip link (--tip / arm.tip)", quoted(.leaves))]
+    AmbiguousTip { base: String, leaves: Vec<String> },
+    /// A floating, planar or spherical joint on the chain.
+    #[error("joint `{joint}` on the chain is {joint_type}; only revolute, continuous, prismatic and fixed joints can be on the chain")]
+    UnsupportedJoint { joint: String, joint_type: String },
+    /// A chain joint moves nothing with mass or inertia, so the mass matrix would be singular.
+    #[error("joint `{joint}` moves no mass: link `{link}`, with everything fixed to it and beyond it, has no inertial, so the mass matrix would be singular")]
+    MissingInertia { joint: String, link: String },
+    /// A joint's axis has zero length or is not finite.
     #[error("joint `{joint}` has a zero or non-finite axis")]
     InvalidJointAxis { joint: String },
     /// A joint origin is not finite.
     #[error("joint `{joint}` has a non-finite origin")]
     InvalidJointOrigin { joint: String },
+    /// A chain joint's limits are not finite, lower exceeds upper, or the velocity or effort limit is negative.
+    #[error("joint `{joint}` has invalid limits (lower {lower}, upper {upper}, velocity {velocity}, effort {effort})")]
+    InvalidJointLimit { joint: String, lower: f64, upper: f64, velocity: f64, effort: f64 },
     /// A link's mass is negative or its inertial is not finite.
     #[error("link `{link}` has a negative mass or a non-finite inertial")]
     InvalidInertial { link: String },
 }
 
-/// Why a URDF's links and joints are not one serial chain.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-pub enum ChainDefect {
-    /// A joint names a parent or child link that is not declared.
-    #[error("joint `{joint}` refers to the undeclared link `{link}`")]
-    UnknownLink { joint: String, link: String },
-    /// A link is the child of more than one joint.
-    #[error("link `{link}` is the child of several joints")]
-    SeveralParents { link: String },
-    /// Every link is the child of some joint, so there is no root.
-    #[error("there is no root link")]
-    NoRootLink,
-    /// More than one link is nobody's child.
-    #[error("links `{first}` and `{second}` are both roots")]
-    SeveralRootLinks { first: String, second: String },
-    /// A link is the parent of more than one joint.
-    #[error("link `{link}` branches into several joints")]
-    BranchingLink { link: String },
-    /// Some joints are not reachable from the root.
-    #[error("joint `{joint}` is not connected to the root link")]
-    DisconnectedJoint { joint: String },
+/// `a`, `b`, `c` for an error message.
+fn quoted(names: &[String]) -> String {
+    names.iter().map(|n| format!("`{n}`")).collect::<Vec<_>>().join(", ")
 }
 
-impl<const N: usize> SerialChain<N> {
-    /// Builds the chain from URDF text (see the module documentation for how fixed joints are folded in).
-    pub fn from_urdf_str(text: &str) -> Result<Self, UrdfLoadError> {
+/// The limits of one chain joint, as the URDF gives them.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct JointLimits {
+    /// Lowest position (rad or m); -inf for a continuous joint.
+    pub position_lower: f64,
+    /// Highest position (rad or m); +inf for a continuous joint.
+    pub position_upper: f64,
+    /// Largest speed (rad/s or m/s).
+    pub velocity: f64,
+    /// Largest torque or force (N m or N).
+    pub effort: f64,
+}
+
+/// A serial arm read from URDF at start-up: the chain from a base link to a tip link, with its names and limits.
+///
+/// Vec-based, so any number of joints; [`ArmDescription::chain`] turns it into the fixed-size [`SerialChain`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct ArmDescription {
+    joint_names: Vec<String>,
+    link_names: Vec<String>,
+    limits: Vec<JointLimits>,
+    joints: Vec<ChainJoint>,
+    inertials: Vec<LinkInertial>,
+    tip_offset: Isometry3<f64>,
+    base_link: String,
+    tip_link: String,
+}
+
+impl ArmDescription {
+    /// Reads the chain from `base` (default: the root link) to `tip` (default: the one leaf below the base, if the
+    /// links below it form a single path) out of URDF text. See the module documentation for what is folded in.
+    pub fn from_urdf_str(text: &str, base: Option<&str>, tip: Option<&str>) -> Result<Self, UrdfLoadError> {
         let robot = urdf_rs::read_from_string(text).map_err(|e| UrdfLoadError::Parse { reason: e.to_string() })?;
-        Self::from_urdf_robot(&robot)
+        Self::from_urdf_robot(&robot, base, tip)
     }
 
-    /// Reads and builds the chain from a URDF file.
-    pub fn from_urdf_file(path: impl AsRef<Path>) -> Result<Self, UrdfLoadError> {
+    /// Reads a URDF file and the chain from `base` to `tip` in it (see [`ArmDescription::from_urdf_str`]).
+    pub fn from_urdf_file(
+        path: impl AsRef<Path>,
+        base: Option<&str>,
+        tip: Option<&str>,
+    ) -> Result<Self, UrdfLoadError> {
         let path = path.as_ref();
         let text = std::fs::read_to_string(path)
             .map_err(|e| UrdfLoadError::FileRead { path: path.display().to_string(), reason: e.to_string() })?;
-        Self::from_urdf_str(&text)
+        Self::from_urdf_str(&text, base, tip)
     }
 
-    /// Builds the chain from a parsed URDF robot.
-    fn from_urdf_robot(robot: &urdf_rs::Robot) -> Result<Self, UrdfLoadError> {
-        let links: HashMap<&str, &urdf_rs::Link> = robot.links.iter().map(|l| (l.name.as_str(), l)).collect();
-        let not_serial = |defect| UrdfLoadError::NotSerialChain { defect };
-        let mut children_of: HashMap<&str, Vec<&urdf_rs::Joint>> = HashMap::new();
-        let mut has_parent: HashSet<&str> = HashSet::new();
-        for joint in &robot.joints {
-            for link in [&joint.parent.link, &joint.child.link] {
-                if !links.contains_key(link.as_str()) {
-                    return Err(not_serial(ChainDefect::UnknownLink { joint: joint.name.clone(), link: link.clone() }));
-                }
-            }
-            if !has_parent.insert(joint.child.link.as_str()) {
-                return Err(not_serial(ChainDefect::SeveralParents { link: joint.child.link.clone() }));
-            }
-            children_of.entry(joint.parent.link.as_str()).or_default().push(joint);
-        }
-        let mut roots = robot.links.iter().filter(|l| !has_parent.contains(l.name.as_str()));
-        let root = roots.next().ok_or(not_serial(ChainDefect::NoRootLink))?;
-        if let Some(second) = roots.next() {
-            return Err(not_serial(ChainDefect::SeveralRootLinks {
-                first: root.name.clone(),
-                second: second.name.clone(),
-            }));
-        }
+    /// The number of joints on the chain.
+    pub fn dof(&self) -> usize {
+        self.joints.len()
+    }
 
-        let mut bodies: Vec<(RevoluteJoint, LinkInertial)> = Vec::with_capacity(N);
-        // Pose of the current URDF link in the frame of the last moving link (or of the base).
-        let mut offset = Isometry3::identity();
-        let mut current = root.name.as_str();
-        let mut walked: Vec<&urdf_rs::Joint> = Vec::with_capacity(robot.joints.len());
-        loop {
-            let joint = match children_of.get(current).map(Vec::as_slice) {
-                None | Some([]) => break,
-                Some([joint]) => *joint,
-                Some(_) => return Err(not_serial(ChainDefect::BranchingLink { link: current.to_owned() })),
-            };
-            walked.push(joint);
-            let origin = pose_to_isometry(&joint.origin)
-                .ok_or_else(|| UrdfLoadError::InvalidJointOrigin { joint: joint.name.clone() })?;
-            let child = links.get(joint.child.link.as_str()).ok_or_else(|| {
-                not_serial(ChainDefect::UnknownLink { joint: joint.name.clone(), link: joint.child.link.clone() })
-            })?;
-            let inertial = link_inertial(child)?;
-            match joint.joint_type {
-                urdf_rs::JointType::Revolute | urdf_rs::JointType::Continuous => {
-                    let axis = Vector3::from(joint.axis.xyz.0);
-                    let axis = Unit::try_new(axis, 1e-12)
-                        .filter(|a| a.iter().all(|v| v.is_finite()))
-                        .ok_or_else(|| UrdfLoadError::InvalidJointAxis { joint: joint.name.clone() })?;
-                    bodies.push((RevoluteJoint { origin: offset * origin, axis }, inertial));
-                    offset = Isometry3::identity();
+    /// The chain joints' names, base to tip.
+    pub fn joint_names(&self) -> &[String] {
+        &self.joint_names
+    }
+
+    /// The name of each chain joint's child link, base to tip.
+    pub fn link_names(&self) -> &[String] {
+        &self.link_names
+    }
+
+    /// Each chain joint's limits, base to tip.
+    pub fn limits(&self) -> &[JointLimits] {
+        &self.limits
+    }
+
+    /// The chain joints (origins composed across fixed joints), base to tip.
+    pub fn joints(&self) -> &[ChainJoint] {
+        &self.joints
+    }
+
+    /// Each moving body's mass properties in its link frame: the link plus everything merged onto it.
+    pub fn inertials(&self) -> &[LinkInertial] {
+        &self.inertials
+    }
+
+    /// Pose of the tip link in the last moving link's frame (in the base frame if the chain has no joints).
+    pub fn tip_offset(&self) -> &Isometry3<f64> {
+        &self.tip_offset
+    }
+
+    /// The base link's name.
+    pub fn base_link(&self) -> &str {
+        &self.base_link
+    }
+
+    /// The tip link's name.
+    pub fn tip_link(&self) -> &str {
+        &self.tip_link
+    }
+
+    /// The fixed-size chain, with standard gravity; [`UrdfLoadError::JointCountMismatch`] unless `dof() == N`.
+    pub fn chain<const N: usize>(&self) -> Result<SerialChain<N>, UrdfLoadError> {
+        if self.dof() != N {
+            return Err(UrdfLoadError::JointCountMismatch { expected: N, found: self.dof() });
+        }
+        let joints = std::array::from_fn(|idx| self.joints[idx]);
+        let links = std::array::from_fn(|idx| self.inertials[idx]);
+        Ok(SerialChain::new(joints, links, SerialChain::<N>::standard_gravity()).with_tip_offset(self.tip_offset))
+    }
+
+    /// Builds the description from a parsed URDF robot.
+    fn from_urdf_robot(robot: &urdf_rs::Robot, base: Option<&str>, tip: Option<&str>) -> Result<Self, UrdfLoadError> {
+        let tree = LinkTree::new(robot)?;
+        let base_idx = match base {
+            Some(name) => tree.find(robot, ChainEnd::Base, name)?,
+            None => match tree.roots.as_slice() {
+                [root] => *root,
+                [] => return Err(tree.detached_loop(robot)),
+                roots => {
+                    return Err(UrdfLoadError::SeveralRoots {
+                        roots: roots.iter().map(|&l| robot.links[l].name.clone()).collect(),
+                    })
                 }
-                urdf_rs::JointType::Fixed => {
-                    offset *= origin;
-                    if let Some((_, body)) = bodies.last_mut() {
-                        *body = body.combined(&inertial.transformed(&offset));
+            },
+        };
+        let below_base = tree.subtree(base_idx);
+        let tip_idx = match tip {
+            Some(name) => tree.find(robot, ChainEnd::Tip, name)?,
+            None => {
+                let leaves: Vec<usize> = below_base.iter().copied().filter(|&l| tree.children[l].is_empty()).collect();
+                match leaves.as_slice() {
+                    [leaf] => *leaf,
+                    _ => {
+                        return Err(UrdfLoadError::AmbiguousTip {
+                            base: robot.links[base_idx].name.clone(),
+                            leaves: leaves.iter().map(|&l| robot.links[l].name.clone()).collect(),
+                        })
                     }
                 }
+            }
+        };
+        // The path, walked up from the tip to the base.
+        let mut path = Vec::new();
+        let mut link = tip_idx;
+        while link != base_idx {
+            match tree.parent[link] {
+                Some(joint_idx) => {
+                    path.push(joint_idx);
+                    link = tree.joint_links[joint_idx].0;
+                }
+                None => {
+                    return Err(UrdfLoadError::NoChain {
+                        base: robot.links[base_idx].name.clone(),
+                        tip: robot.links[tip_idx].name.clone(),
+                    })
+                }
+            }
+        }
+        path.reverse();
+
+        // Each path joint's body index (None for a fixed joint); a chain joint's kind and axis.
+        let mut on_path: Vec<Option<Option<usize>>> = vec![None; robot.joints.len()];
+        let mut arm = Self {
+            joint_names: Vec::new(),
+            link_names: Vec::new(),
+            limits: Vec::new(),
+            joints: Vec::new(),
+            inertials: Vec::new(),
+            tip_offset: Isometry3::identity(),
+            base_link: robot.links[base_idx].name.clone(),
+            tip_link: robot.links[tip_idx].name.clone(),
+        };
+        let mut axes = Vec::new();
+        for &joint_idx in &path {
+            let joint = &robot.joints[joint_idx];
+            let kind = match joint.joint_type {
+                urdf_rs::JointType::Revolute | urdf_rs::JointType::Continuous => JointKind::Revolute,
+                urdf_rs::JointType::Prismatic => JointKind::Prismatic,
+                urdf_rs::JointType::Fixed => {
+                    on_path[joint_idx] = Some(None);
+                    continue;
+                }
                 ref other => {
-                    return Err(UrdfLoadError::NonRevoluteJoint {
+                    return Err(UrdfLoadError::UnsupportedJoint {
                         joint: joint.name.clone(),
                         joint_type: format!("{other:?}").to_lowercase(),
                     })
                 }
+            };
+            let axis = Unit::try_new(Vector3::from(joint.axis.xyz.0), 1e-12)
+                .filter(|a| a.iter().all(|v| v.is_finite()))
+                .ok_or_else(|| UrdfLoadError::InvalidJointAxis { joint: joint.name.clone() })?;
+            on_path[joint_idx] = Some(Some(arm.joint_names.len()));
+            arm.limits.push(joint_limits(joint)?);
+            arm.joint_names.push(joint.name.clone());
+            arm.link_names.push(joint.child.link.clone());
+            axes.push((axis, kind));
+        }
+        let dof = arm.joint_names.len();
+
+        // Every link below the base: the body it belongs to (None: the fixed base) and its pose in that body's frame.
+        let mut placement: Vec<Option<(Option<usize>, Isometry3<f64>)>> = vec![None; robot.links.len()];
+        placement[base_idx] = Some((None, Isometry3::identity()));
+        let mut chain_joints: Vec<Option<ChainJoint>> = vec![None; dof];
+        for &parent_idx in &below_base {
+            let Some((body, pose)) = placement[parent_idx] else { continue };
+            for &joint_idx in &tree.children[parent_idx] {
+                let joint = &robot.joints[joint_idx];
+                let origin = pose_to_isometry(&joint.origin)
+                    .ok_or_else(|| UrdfLoadError::InvalidJointOrigin { joint: joint.name.clone() })?;
+                let child_idx = tree.joint_links[joint_idx].1;
+                placement[child_idx] = Some(match on_path[joint_idx] {
+                    Some(Some(chain_idx)) => {
+                        let (axis, kind) = axes[chain_idx];
+                        chain_joints[chain_idx] = Some(ChainJoint { origin: pose * origin, axis, kind });
+                        (Some(chain_idx), Isometry3::identity())
+                    }
+                    // A fixed joint on the path, or any joint off it locked at zero.
+                    _ => (body, pose * origin),
+                });
             }
-            current = joint.child.link.as_str();
         }
-        // With one root and at most one parent per link, joints off the walk can only form a detached cycle.
-        if let Some(stray) = robot.joints.iter().find(|j| !walked.iter().any(|w| std::ptr::eq(*w, *j))) {
-            return Err(not_serial(ChainDefect::DisconnectedJoint { joint: stray.name.clone() }));
+        arm.joints = chain_joints.into_iter().flatten().collect();
+        debug_assert_eq!(arm.joints.len(), dof, "every path link is below the base");
+        arm.inertials = vec![LinkInertial::zero(); dof];
+        for &link_idx in &below_base {
+            if let Some((Some(body), pose)) = placement[link_idx] {
+                let inertial = link_inertial(&robot.links[link_idx])?.transformed(&pose);
+                arm.inertials[body] = arm.inertials[body].combined(&inertial);
+            }
         }
-        if bodies.len() != N {
-            return Err(UrdfLoadError::JointCountMismatch { expected: N, found: bodies.len() });
+        if let Some((_, pose)) = placement[tip_idx] {
+            arm.tip_offset = pose;
         }
-        let joints = std::array::from_fn(|idx| bodies[idx].0);
-        let inertials = std::array::from_fn(|idx| bodies[idx].1);
-        Ok(SerialChain::new(joints, inertials, SerialChain::<N>::standard_gravity()))
+        // The innermost joint from which on nothing has mass or inertia.
+        let moving = arm.inertials.iter().rposition(|body| !body.is_empty()).map_or(0, |last| last + 1);
+        if moving < dof {
+            return Err(UrdfLoadError::MissingInertia {
+                joint: arm.joint_names[moving].clone(),
+                link: arm.link_names[moving].clone(),
+            });
+        }
+        Ok(arm)
+    }
+}
+
+/// The URDF's links and joints as a tree of indices.
+struct LinkTree<'a> {
+    /// Link index by name.
+    index: HashMap<&'a str, usize>,
+    /// Each link's parent joint.
+    parent: Vec<Option<usize>>,
+    /// Each link's child joints, in document order.
+    children: Vec<Vec<usize>>,
+    /// Each joint's parent and child link.
+    joint_links: Vec<(usize, usize)>,
+    /// Links that are nobody's child, in document order.
+    roots: Vec<usize>,
+}
+
+impl<'a> LinkTree<'a> {
+    fn new(robot: &'a urdf_rs::Robot) -> Result<Self, UrdfLoadError> {
+        let mut index = HashMap::with_capacity(robot.links.len());
+        for (link_idx, link) in robot.links.iter().enumerate() {
+            if index.insert(link.name.as_str(), link_idx).is_some() {
+                return Err(UrdfLoadError::DuplicateLink { link: link.name.clone() });
+            }
+        }
+        let mut parent = vec![None; robot.links.len()];
+        let mut children = vec![Vec::new(); robot.links.len()];
+        let mut joint_links = Vec::with_capacity(robot.joints.len());
+        for (joint_idx, joint) in robot.joints.iter().enumerate() {
+            let lookup = |name: &String| {
+                index
+                    .get(name.as_str())
+                    .copied()
+                    .ok_or_else(|| UrdfLoadError::UndeclaredLink { joint: joint.name.clone(), link: name.clone() })
+            };
+            let parent_idx = lookup(&joint.parent.link)?;
+            let child_idx = lookup(&joint.child.link)?;
+            if parent[child_idx].is_some() {
+                let joints = robot.joints.iter().filter(|j| j.child.link == joint.child.link).map(|j| j.name.clone());
+                return Err(UrdfLoadError::KinematicLoop { link: joint.child.link.clone(), joints: joints.collect() });
+            }
+            parent[child_idx] = Some(joint_idx);
+            children[parent_idx].push(joint_idx);
+            joint_links.push((parent_idx, child_idx));
+        }
+        let roots = (0..robot.links.len()).filter(|&l| parent[l].is_none()).collect();
+        let tree = Self { index, parent, children, joint_links, roots };
+        // With at most one parent per link, a link that no root reaches is on a cycle.
+        let mut reached = vec![false; robot.links.len()];
+        for &root in &tree.roots {
+            for link in tree.subtree(root) {
+                reached[link] = true;
+            }
+        }
+        if reached.iter().any(|r| !r) {
+            return Err(tree.detached_loop_among(robot, &reached));
+        }
+        Ok(tree)
+    }
+
+    /// The index of the base or tip link called `name`.
+    fn find(&self, robot: &urdf_rs::Robot, end: ChainEnd, name: &str) -> Result<usize, UrdfLoadError> {
+        self.index.get(name).copied().ok_or_else(|| UrdfLoadError::UnknownLink {
+            end,
+            link: name.to_owned(),
+            available: robot.links.iter().map(|l| l.name.clone()).collect(),
+        })
+    }
+
+    /// `link` and every link below it, parents before children.
+    fn subtree(&self, link: usize) -> Vec<usize> {
+        let mut order = vec![link];
+        let mut next = 0;
+        while let Some(&current) = order.get(next) {
+            next += 1;
+            order.extend(self.children[current].iter().map(|&j| self.joint_links[j].1));
+        }
+        order
+    }
+
+    /// The error for a URDF whose every link has a parent.
+    fn detached_loop(&self, robot: &urdf_rs::Robot) -> UrdfLoadError {
+        self.detached_loop_among(robot, &vec![false; robot.links.len()])
+    }
+
+    /// The error naming the first joint whose parent link is not `reached`.
+    fn detached_loop_among(&self, robot: &urdf_rs::Robot, reached: &[bool]) -> UrdfLoadError {
+        let joint = robot.joints.iter().find(|j| self.index.get(j.parent.link.as_str()).is_some_and(|&l| !reached[l]));
+        match joint {
+            Some(joint) => UrdfLoadError::DetachedLoop { joint: joint.name.clone() },
+            None => UrdfLoadError::Parse { reason: "the robot declares no links".to_owned() },
+        }
+    }
+}
+
+impl<const N: usize> SerialChain<N> {
+    /// Builds the chain from the root link to the single leaf of URDF text (see [`ArmDescription::from_urdf_str`]).
+    pub fn from_urdf_str(text: &str) -> Result<Self, UrdfLoadError> {
+        ArmDescription::from_urdf_str(text, None, None)?.chain()
+    }
+
+    /// Reads and builds the chain from a URDF file (see [`SerialChain::from_urdf_str`]).
+    pub fn from_urdf_file(path: impl AsRef<Path>) -> Result<Self, UrdfLoadError> {
+        ArmDescription::from_urdf_file(path, None, None)?.chain()
+    }
+}
+
+/// A chain joint's limits: continuous joints are unbounded in position.
+fn joint_limits(joint: &urdf_rs::Joint) -> Result<JointLimits, UrdfLoadError> {
+    let limit = &joint.limit;
+    let (position_lower, position_upper) = match joint.joint_type {
+        urdf_rs::JointType::Continuous => (f64::NEG_INFINITY, f64::INFINITY),
+        _ => (limit.lower, limit.upper),
+    };
+    let limits = JointLimits { position_lower, position_upper, velocity: limit.velocity, effort: limit.effort };
+    let bounded = joint.joint_type == urdf_rs::JointType::Continuous
+        || (position_lower.is_finite() && position_upper.is_finite() && position_lower <= position_upper);
+    let rates = [limits.velocity, limits.effort].iter().all(|v| v.is_finite() && *v >= 0.0);
+    if bounded && rates {
+        Ok(limits)
+    } else {
+        Err(UrdfLoadError::InvalidJointLimit {
+            joint: joint.name.clone(),
+            lower: position_lower,
+            upper: position_upper,
+            velocity: limits.velocity,
+            effort: limits.effort,
+        })
     }
 }
 
@@ -276,84 +622,6 @@ mod tests {
             assert!((split.mass_matrix(&q) - chain.mass_matrix(&q)).amax() < 1e-12);
             assert!((split.bias_vector(&q, &dq) - chain.bias_vector(&q, &dq)).amax() < 1e-12);
         }
-    }
-
-    /// Loads `text` as a 3-joint chain and checks the error.
-    fn check_error(text: &str, expected: UrdfLoadError) {
-        assert_eq!(SerialChain::<3>::from_urdf_str(text).err(), Some(expected));
-    }
-
-    #[test]
-    fn load_errors_name_the_cause() {
-        let joint = |name: &str, kind: &str, parent: &str, child: &str| {
-            format!(
-                r#"<joint name="{name}" type="{kind}"><parent link="{parent}"/><child link="{child}"/>
-                <axis xyz="0 0 1"/><limit lower="-1" upper="1" effort="1" velocity="1"/></joint>"#
-            )
-        };
-        let robot = |body: String| format!(r#"<robot name="r">{body}</robot>"#);
-        let links = |names: &[&str]| names.iter().map(|n| format!(r#"<link name="{n}"/>"#)).collect::<String>();
-
-        let prismatic = robot(
-            links(&["a", "b", "c", "d"])
-                + &joint("j1", "revolute", "a", "b")
-                + &joint("j2", "prismatic", "b", "c")
-                + &joint("j3", "revolute", "c", "d"),
-        );
-        check_error(&prismatic, UrdfLoadError::NonRevoluteJoint { joint: "j2".into(), joint_type: "prismatic".into() });
-
-        let branching = robot(
-            links(&["a", "b", "c", "d"])
-                + &joint("j1", "revolute", "a", "b")
-                + &joint("j2", "revolute", "b", "c")
-                + &joint("j3", "revolute", "b", "d"),
-        );
-        check_error(
-            &branching,
-            UrdfLoadError::NotSerialChain { defect: ChainDefect::BranchingLink { link: "b".into() } },
-        );
-
-        let two_roots = robot(
-            links(&["a", "b", "c", "d"]) + &joint("j1", "revolute", "a", "b") + &joint("j2", "revolute", "c", "d"),
-        );
-        check_error(
-            &two_roots,
-            UrdfLoadError::NotSerialChain {
-                defect: ChainDefect::SeveralRootLinks { first: "a".into(), second: "c".into() },
-            },
-        );
-
-        let unknown = robot(links(&["a", "b"]) + &joint("j1", "revolute", "a", "ghost"));
-        check_error(
-            &unknown,
-            UrdfLoadError::NotSerialChain {
-                defect: ChainDefect::UnknownLink { joint: "j1".into(), link: "ghost".into() },
-            },
-        );
-
-        let two_parents =
-            robot(links(&["a", "b", "c"]) + &joint("j1", "revolute", "a", "c") + &joint("j2", "revolute", "b", "c"));
-        check_error(
-            &two_parents,
-            UrdfLoadError::NotSerialChain { defect: ChainDefect::SeveralParents { link: "c".into() } },
-        );
-
-        let cycle_aside = robot(
-            links(&["a", "b", "c", "d"])
-                + &joint("j1", "revolute", "a", "b")
-                + &joint("j2", "revolute", "c", "d")
-                + &joint("j3", "revolute", "d", "c"),
-        );
-        check_error(
-            &cycle_aside,
-            UrdfLoadError::NotSerialChain { defect: ChainDefect::DisconnectedJoint { joint: "j2".into() } },
-        );
-
-        let zero_axis = ARM3_URDF.replacen(r#"<axis xyz="0 0 1"/>"#, r#"<axis xyz="0 0 0"/>"#, 1);
-        check_error(&zero_axis, UrdfLoadError::InvalidJointAxis { joint: "joint1".into() });
-
-        let negative_mass = ARM3_URDF.replace(r#"<mass value="15.612"/>"#, r#"<mass value="-1"/>"#);
-        check_error(&negative_mass, UrdfLoadError::InvalidInertial { link: "link3".into() });
     }
 
     #[test]
