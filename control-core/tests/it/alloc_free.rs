@@ -94,3 +94,30 @@ fn the_counter_counts() {
     drop(v);
     assert_eq!(allocations() - before, 1);
 }
+
+#[test]
+fn chain_dynamics_and_kinematics_allocate_nothing() {
+    use control_core::model::{shipped_arm, Dynamics, SerialChain};
+    use nalgebra::SVector;
+    let chain: SerialChain<7> = match shipped_arm("panda").map(|arm| arm.description().and_then(|d| d.chain())) {
+        Some(Ok(chain)) => chain,
+        other => panic!("the Panda loads: {other:?}"),
+    };
+    let mut q = SVector::<f64, 7>::from_column_slice(&[0.1, -0.4, 0.3, -1.8, 0.2, 1.6, 0.5]);
+    let dq = SVector::<f64, 7>::from_element(0.3);
+    let before = allocations();
+    let mut sink = 0.0;
+    for _ in 0..200 {
+        sink += chain.mass_matrix(&q)[(0, 0)]
+            + (chain.coriolis_matrix(&q, &dq) * dq)[1]
+            + chain.coriolis_times_velocity(&q, &dq)[2]
+            + chain.gravity_vector(&q)[3]
+            + chain.inverse_dynamics(&q, &dq, &dq)[4]
+            + chain.tip_pose(&q).translation.vector[0]
+            + chain.jacobian(&q)[(0, 5)]
+            + chain.jacobian_dot_times_velocity(&q, &dq)[0];
+        q += dq * 1e-3;
+    }
+    assert_eq!(allocations() - before, 0);
+    assert!(std::hint::black_box(sink).is_finite());
+}

@@ -1,5 +1,8 @@
-//! Integration tests of the control core: the paper's scenario end to end, allocation-free steps.
+//! Integration tests of the control core: the paper's scenario end to end, allocation-free steps, the arms from URDF
+//! against Pinocchio's values and the loader's errors.
 
 mod alloc_free;
 mod hold;
 mod paper;
+mod pin_fixtures;
+mod urdf_errors;
