@@ -4,8 +4,10 @@
 //! - `offline`: the library composed in one process (the reference run).
 //! - `compare`: the four controllers on both presets beside Table 5, and the observer comparison.
 //! - `run`: the multi-process stack (plant, observer, controller as child processes, the gate here).
+//! - `model`: an arm's dynamics and tip kinematics at one state, from a shipped arm or a URDF file.
 
 mod cli;
+mod model_cmd;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -113,6 +115,11 @@ enum Command {
         #[arg(long, value_name = "DIR")]
         bin_dir: Option<PathBuf>,
     },
+    /// Prints an arm's mass matrix, gravity and Coriolis torques, tip pose and Jacobian at one state.
+    Model {
+        #[command(flatten)]
+        args: model_cmd::ModelArgs,
+    },
     /// Removes the shared memory and root folders of runs whose supervisor was killed (SIGKILL), through
     /// iceoryx2's own cleanup.
     Clean,
@@ -158,6 +165,8 @@ enum CommandError {
     BenchPeer(#[from] PingPongError),
     #[error(transparent)]
     Faultbench(#[from] FaultbenchError),
+    #[error(transparent)]
+    Model(#[from] model_cmd::ModelCommandError),
 }
 
 fn main() -> ExitCode {
@@ -214,6 +223,7 @@ fn run(command: Command) -> Result<ExitCode, CommandError> {
             offline::offline(&scenario, &faults, &dir)?;
         }
         Command::Bench { args } => bench::bench_command(&args)?,
+        Command::Model { args } => model_cmd::model_command(&args)?,
         Command::BenchPeer { args } => bench::peer_command(&args)?,
         Command::Compare { scenario, out } => {
             let args = cli::ScenarioArgs { scenario, preset: None, controller: None, observer: None, duration: None };

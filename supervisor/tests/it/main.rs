@@ -9,6 +9,7 @@
 mod command_line;
 mod determinism;
 mod faults;
+mod model;
 mod shutdown;
 mod soak;
 mod support;
