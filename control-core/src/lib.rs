@@ -13,6 +13,7 @@ pub mod model;
 pub mod observer;
 pub mod plant;
 pub mod ppf;
+pub mod reference;
 pub mod safety;
 pub mod scenario;
 pub mod signal;
