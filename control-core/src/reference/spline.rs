@@ -413,6 +413,19 @@ mod tests {
     }
 
     #[test]
+    fn non_finite_times_do_not_panic() {
+        let knots = vec![0.0, 0.5, 1.0, 1.5];
+        let samples: Vec<Vector2<f64>> = knots.iter().map(|&t| sample(t)).collect();
+        let given = JointSpline::from_knots(knots, samples.clone(), SplineEnds::Natural).expect("builds");
+        let periodic =
+            JointSpline::uniform(0.0, 0.5, vec![samples[0], samples[1], samples[2], samples[0]], SplineEnds::Periodic)
+                .expect("builds");
+        for time in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+            let _ = (given.joint_reference(time), periodic.joint_reference(time));
+        }
+    }
+
+    #[test]
     fn bad_inputs_are_refused() {
         let two = || vec![Vector2::zeros(), Vector2::new(1.0, 1.0)];
         let check = |got: Result<JointSpline<2>, SplineBuildError>, expected: SplineBuildError| {

@@ -84,8 +84,8 @@ impl<const D: usize> Waypoints<D> {
         if time >= self.times[last] {
             return rest(last);
         }
-        // times[k] <= time < times[k + 1].
-        let k = self.times.partition_point(|&t| t <= time) - 1;
+        // times[k] <= time < times[k + 1]; a NaN time lands on segment 0 (and gives NaN), never out of bounds.
+        let k = self.times.partition_point(|&t| t <= time).saturating_sub(1).min(last - 1);
         let duration = self.times[k + 1] - self.times[k];
         let s = (time - self.times[k]) / duration;
         let delta = self.points[k + 1] - self.points[k];
@@ -153,6 +153,11 @@ mod tests {
             assert_c2_at(&|t| w.joint_reference(t), t, 1e-6);
         }
         assert_derivatives_consistent(&|t| w.joint_reference(t), 0.0, 3.0);
+    }
+
+    #[test]
+    fn a_nan_time_does_not_panic() {
+        assert!(example().joint_reference(f64::NAN).position[0].is_nan());
     }
 
     #[test]

@@ -94,3 +94,45 @@ fn the_counter_counts() {
     drop(v);
     assert_eq!(allocations() - before, 1);
 }
+
+#[test]
+fn trajectory_references_allocate_nothing() {
+    use control_core::kinematics::Arm3Kinematics;
+    use control_core::model::ArmParams;
+    use control_core::reference::{
+        parse_joint_csv, CartesianPath, Circle, IkTableSettings, JointTrajectory, TrajectorySpec, Waypoints,
+    };
+    use nalgebra::Vector3;
+
+    let arm = Arm3Kinematics::from_params(&ArmParams::paper());
+    let settings = IkTableSettings::new(Vector3::new(0.0, 1.0, -1.5), Vector3::zeros());
+    let circle = Circle::new(Vector3::new(0.5, 0.0, 0.5), 0.1, Vector3::y(), Vector3::z(), 1.5, 0.0).expect("valid");
+    let csv = "t,q1,q2,q3\n0,0,0,0\n0.3,0.1,0.2,0.3\n0.7,0.2,0.1,0.0\n2.0,0.0,0.0,0.1\n";
+    let waypoints = Waypoints::new(
+        vec![0.0, 0.5, 1.2, 1.9],
+        vec![Vector3::zeros(), Vector3::new(0.1, 0.2, 0.3), Vector3::new(0.3, 0.0, -0.2), Vector3::zeros()],
+    )
+    .expect("valid");
+    let specs = [
+        TrajectorySpec::Cartesian(CartesianPath::Circle(circle)),
+        TrajectorySpec::Paper,
+        TrajectorySpec::JointWaypoints(waypoints),
+        TrajectorySpec::JointTable(parse_joint_csv::<3>(csv).expect("parses")),
+    ];
+    for spec in specs {
+        let name = format!("{spec:?}").chars().take(40).collect::<String>();
+        let trajectory = JointTrajectory::new(spec, &arm, &settings, 2.0).expect("builds");
+        let before = allocations();
+        let mut sum = 0.0;
+        for seq in 0..2000u64 {
+            let time = seq as f64 * 1e-3 + 0.5e-3;
+            let reference = trajectory.joint_reference(time);
+            sum += reference.position[0] + reference.velocity[1] + reference.acceleration[2];
+            if let Some(tip) = trajectory.cartesian(time) {
+                sum += tip.position[0];
+            }
+        }
+        std::hint::black_box(sum);
+        assert_eq!(allocations() - before, 0, "{name}");
+    }
+}
