@@ -318,7 +318,7 @@ mod tests {
         let off_grid = (0..4000).map(|k| 0.0003 + k as f64 * 0.0011);
         let error = table_tracking_error(&arm, &table, |t| path.at(t), off_grid);
         assert!(error.position < 1e-6, "{error:?}");
-        assert!(error.velocity < 1e-5, "{error:?}");
+        assert!(error.velocity < 1e-7, "{error:?}");
         for t in [0.0, 2.0, 4.0, -2.0] {
             assert_c2_at(&|t| table.joint_reference(t), t, 1e-7);
         }
@@ -339,7 +339,7 @@ mod tests {
         let off_grid = (0..1500).map(|k| 0.00037 + k as f64 * 0.00113);
         let error = table_tracking_error(&arm, &table, |t| path.at(t), off_grid);
         assert!(error.position < 1e-6, "{error:?}");
-        assert!(error.velocity < 1e-5, "{error:?}");
+        assert!(error.velocity < 1e-7, "{error:?}");
     }
 
     #[test]

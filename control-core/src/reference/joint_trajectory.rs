@@ -199,7 +199,9 @@ mod tests {
             if let JointTrajectory::Cartesian { table, path } = &trajectory {
                 let times = (0..1000).map(|k| 0.00041 + k as f64 * 0.000997);
                 let error = table_tracking_error(&arm, table, |t| path.at(t), times);
-                assert!(error.position < 1e-6 && error.velocity < 1e-5, "{name}: {error:?}");
+                // Minimum-jerk waypoints step their jerk at every waypoint, which a cubic table follows to O(h^2)
+                // in velocity there (about 1e-7 m/s at h = 1 ms); the smooth paths do to about 1e-9 m/s.
+                assert!(error.position < 1e-6 && error.velocity < 1e-6, "{name}: {error:?}");
                 assert!(trajectory.cartesian(0.5).is_some());
             } else {
                 assert!(trajectory.cartesian(0.5).is_none());
