@@ -28,7 +28,7 @@ fn benches(c: &mut Criterion) {
 
 fn bench_arm<const N: usize>(c: &mut Criterion, scenario: &Scenario, arm: &str) {
     let (state, torque) = warmed_state::<N>(scenario);
-    let trajectory = laws::trajectory::<N>(scenario);
+    let trajectory = laws::trajectory::<N>(scenario).expect("reference");
     let time = 1.0;
     let reference = trajectory.joint_reference(time).expect("reachable");
     let estimate = nalgebra::SVector::<f64, N>::from_fn(|i, _| 0.5 * (i + 1) as f64);

@@ -9,7 +9,7 @@ use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
 
 use crate::kinematics::Arm3Kinematics;
 use crate::model::arm3::Arm3;
-use crate::model::{ArmParams, Dynamics, SerialChain};
+use crate::model::{ArmParams, Dynamics, LinkInertial, SerialChain};
 
 /// The model of an arm with N joints: dynamics (H, C, g) and the tip's position kinematics.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -55,12 +55,11 @@ impl<const N: usize> ArmModel<N> {
         match self {
             Self::Paper(arm) => Self::Paper(arm.scaled(factor)),
             Self::Chain(chain) => {
-                let links = chain.links().map(|l| crate::model::LinkInertial {
-                    mass: l.mass * factor,
-                    inertia: l.inertia * factor,
-                    ..l
-                });
-                Self::Chain(SerialChain::new(*chain.joints(), links, *chain.gravity()))
+                let links =
+                    chain.links().map(|l| LinkInertial { mass: l.mass * factor, inertia: l.inertia * factor, ..l });
+                Self::Chain(
+                    SerialChain::new(*chain.joints(), links, *chain.gravity()).with_tip_offset(*chain.tip_offset()),
+                )
             }
         }
     }
@@ -69,7 +68,7 @@ impl<const N: usize> ArmModel<N> {
     pub fn tip_position(&self, position: &SVector<f64, N>) -> Vector3<f64> {
         match self {
             Self::Paper(arm) => Arm3Kinematics::from_params(arm.params()).forward_kinematics(&to3(position)),
-            Self::Chain(chain) => chain.link_poses(position)[N - 1].translation.vector,
+            Self::Chain(chain) => chain.tip_pose(position).translation.vector,
         }
     }
 
@@ -80,7 +79,7 @@ impl<const N: usize> ArmModel<N> {
                 let j = Arm3Kinematics::from_params(arm.params()).jacobian(&to3(position));
                 SMatrix::from_fn(|r, c| j[(r, c)])
             }
-            Self::Chain(chain) => chain_position_jacobian(chain, position),
+            Self::Chain(chain) => chain.jacobian(position).fixed_rows::<3>(0).into_owned(),
         }
     }
 
@@ -117,15 +116,21 @@ impl<const N: usize> Dynamics<N> for ArmModel<N> {
             Self::Chain(chain) => chain.gravity_vector(position),
         }
     }
+
+    fn bias_torque(&self, position: &SVector<f64, N>, velocity: &SVector<f64, N>) -> SVector<f64, N> {
+        match self {
+            Self::Paper(arm) => from3(&arm.bias_torque(&to3(position), &to3(velocity))),
+            Self::Chain(chain) => chain.bias_vector(position, velocity),
+        }
+    }
 }
 
-/// J_p of a chain of revolute joints: column i is z_i x (p_tip - o_i), with the axis z_i and origin o_i of joint i
-/// in the base frame.
-fn chain_position_jacobian<const N: usize>(chain: &SerialChain<N>, position: &SVector<f64, N>) -> SMatrix<f64, 3, N> {
-    let poses = chain.link_poses(position);
-    let tip = poses[N - 1].translation.vector;
-    SMatrix::<f64, 3, N>::from_columns(&core::array::from_fn::<_, N, _>(|i| {
-        let axis = poses[i].rotation * chain.joints()[i].axis.into_inner();
-        axis.cross(&(tip - poses[i].translation.vector))
-    }))
+impl<const N: usize> crate::reference::TipKinematics<N> for ArmModel<N> {
+    fn tip_position(&self, q: &SVector<f64, N>) -> Vector3<f64> {
+        ArmModel::tip_position(self, q)
+    }
+
+    fn position_jacobian(&self, q: &SVector<f64, N>) -> SMatrix<f64, 3, N> {
+        ArmModel::position_jacobian(self, q)
+    }
 }

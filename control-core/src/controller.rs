@@ -158,8 +158,7 @@ impl<M: Dynamics<N>, const N: usize> Apptmc<M, N> {
         let (surface, integrand) = self.surface.evaluate(&transformed.position, &transformed.velocity, dt);
         let reaching = self.reaching.evaluate(&surface, dt);
         let inertia = self.model.mass_matrix(&state.position);
-        let bias = self.model.coriolis_matrix(&state.position, &state.velocity) * state.velocity
-            + self.model.gravity_vector(&state.position);
+        let bias = self.model.bias_torque(&state.position, &state.velocity);
         let mut acceleration = SVector::<f64, N>::zeros();
         for joint_idx in 0..N {
             acceleration[joint_idx] =
@@ -293,8 +292,7 @@ impl<M> SlidingModeBaseline<M> {
             acceleration[joint_idx] = reference.acceleration[joint_idx] + v - switching_gain * sign(s) + compensation;
         }
         let inertia = self.model.mass_matrix(&state.position);
-        let bias = self.model.coriolis_matrix(&state.position, &state.velocity) * state.velocity
-            + self.model.gravity_vector(&state.position);
+        let bias = self.model.bias_torque(&state.position, &state.velocity);
         let torque = bias + inertia * acceleration;
         if !torque.iter().all(|v| v.is_finite()) {
             return Err(ControlStepError::NonFiniteTorque);

@@ -22,7 +22,7 @@ use crate::observer::{CheckpointRestoreError, UncertaintyObserver};
 use crate::safety::CommandSource;
 use crate::scenario::Scenario;
 use crate::state::{JointReference, JointState};
-use crate::trajectory::Reference;
+use crate::trajectory::{Reference, ReferenceError};
 
 /// What an injected `nan` fault does to a stage's output: its first joint's value becomes NaN, for one cycle.
 pub fn corrupt<const N: usize>(values: &mut SVector<f64, N>) {
@@ -121,7 +121,7 @@ pub struct Control<const N: usize> {
 }
 
 /// The controller between cycles: the law, the trajectory and the last good estimate it ran on.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct ControlStage<const N: usize> {
     pub controller: AnyController<N>,
     pub trajectory: Reference<N>,
@@ -132,14 +132,14 @@ pub struct ControlStage<const N: usize> {
 
 impl<const N: usize> ControlStage<N> {
     /// The scenario's controller, starting from the observer's initial estimate.
-    pub fn new(scenario: &Scenario) -> Self {
-        Self {
+    pub fn new(scenario: &Scenario) -> Result<Self, ReferenceError> {
+        Ok(Self {
             controller: AnyController::new(scenario, scenario.controller),
-            trajectory: laws::trajectory(scenario),
+            trajectory: laws::trajectory(scenario)?,
             estimate: laws::joints(&scenario.observer_estimate),
             estimate_seq: 0,
             dt: scenario.dt,
-        }
+        })
     }
 
     /// u_k from x_k (`state`, as published), the source of the torque applied over k-1 (after a hold the law
@@ -203,7 +203,7 @@ impl<const N: usize> ControlStage<N> {
     /// One step on a copy from `initial` at t = 0: code, data and lazily bound libm symbols come into the
     /// caches, nothing changes.
     pub fn warm_up(&self, initial: &JointState<N>) {
-        let mut copy = *self;
+        let mut copy = self.clone();
         let _ = copy.control(0, initial, CommandSource::Controller, Some(self.estimate));
     }
 
@@ -448,7 +448,7 @@ mod tests {
         observe.observe(0, &initial, &SVector::<f64, 3>::zeros(), s.dt);
         observe.observe(1, &initial, &SVector::<f64, 3>::new(1.0, 2.0, 3.0), s.dt);
         let values = round_trip(&observe.snapshot());
-        let mut control = ControlStage::<3>::new(&s);
+        let mut control = ControlStage::<3>::new(&s).expect("reference");
         control.control(0, &initial, CommandSource::HoldStartup, Some(SVector::<f64, 3>::new(0.1, 0.2, 0.3)));
         round_trip(&control.snapshot());
         let plant = PlantSnapshot {
@@ -485,7 +485,7 @@ mod tests {
     fn a_failed_step_gives_a_nan_torque_and_a_failed_update_keeps_the_estimate() {
         let s = scenario();
         let initial = laws::initial_state::<3>(&s).expect("initial state");
-        let mut control = ControlStage::<3>::new(&s);
+        let mut control = ControlStage::<3>::new(&s).expect("reference");
         let mut broken = initial;
         corrupt(&mut broken.position);
         let out = control.control(0, &broken, CommandSource::HoldStartup, Some(SVector::<f64, 3>::zeros()));

@@ -12,6 +12,8 @@ use crate::scenario::Scenario;
 /// Why the reference cannot be tracked; the first violation in time.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
 pub enum Infeasible {
+    #[error("the reference cannot be built: {0}")]
+    Unbuildable(#[from] crate::reference::TrajectoryBuildError),
     #[error("the reference leaves the arm's reach at t = {time:.3} s: {source}")]
     Unreachable { time: f64, source: IkSolveError },
     #[error(
@@ -53,7 +55,10 @@ pub fn check(scenario: &Scenario) -> Result<Feasibility, Infeasible> {
 }
 
 fn check_joints<const N: usize>(scenario: &Scenario) -> Result<Feasibility, Infeasible> {
-    let trajectory = laws::trajectory::<N>(scenario);
+    let trajectory = laws::trajectory::<N>(scenario).map_err(|e| match e {
+        crate::trajectory::ReferenceError::Ik(source) => Infeasible::Unreachable { time: 0.0, source },
+        crate::trajectory::ReferenceError::Build(source) => Infeasible::Unbuildable(source),
+    })?;
     let model = laws::nominal_model::<N>(scenario);
     let limit = laws::torque_limit::<N>(scenario);
     let lower = laws::joints::<N>(&scenario.joint_limits.lower);
@@ -93,7 +98,7 @@ fn check_joints<const N: usize>(scenario: &Scenario) -> Result<Feasibility, Infe
                 return Err(Infeasible::Velocity { time, joint_idx, value, limit: velocity_limit[joint_idx] });
             }
         }
-        let torque = model.mass_matrix(&q) * ddq + model.coriolis_matrix(&q, &dq) * dq + model.gravity_vector(&q);
+        let torque = model.mass_matrix(&q) * ddq + model.bias_torque(&q, &dq);
         for joint_idx in 0..N {
             let value = torque[joint_idx];
             if !(value.abs() <= limit[joint_idx]) {

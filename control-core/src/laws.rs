@@ -11,10 +11,14 @@ use crate::model::ArmParams;
 use crate::observer::{CheckpointRestoreError, ObserverUpdateError, Tosmo, UncertaintyObserver, Usosmo};
 use crate::plant::{Plant, PlantUncertainty};
 use crate::ppf::Envelope;
+use crate::reference::{IkTableSettings, JointTrajectory, TrajectorySection};
 use crate::safety::{DriveWatchdog, Gate, HoldGains, HoldLaw};
+use crate::scenario::ArmChoice;
 use crate::scenario::{ControllerKind, ObserverKind, Scenario};
 use crate::state::JointState;
-use crate::trajectory::{PaperTrajectory, Reference};
+use crate::trajectory::{PaperTrajectory, Reference, ReferenceError};
+use std::path::Path;
+use std::sync::Arc;
 
 /// A per-joint scenario value as the arm's vector; the scenario has validated its length, and `N` is the
 /// scenario's `n_joints` (see [`crate::with_joints!`]).
@@ -26,7 +30,12 @@ pub fn joints<const N: usize>(values: &DVector<f64>) -> SVector<f64, N> {
 /// The arm's true model.
 pub fn true_model<const N: usize>(scenario: &Scenario) -> ArmModel<N> {
     assert_eq!(scenario.n_joints, N, "the program's N is the scenario's n_joints");
-    ArmModel::paper().expect("a scenario on the paper's arm has 3 joints")
+    match &scenario.arm {
+        ArmChoice::Paper => ArmModel::paper().expect("a scenario on the paper's arm has 3 joints"),
+        ArmChoice::Urdf(description) => {
+            ArmModel::Chain(description.chain::<N>().expect("a validated scenario's chain has n_joints joints"))
+        }
+    }
 }
 
 /// The nominal model the observer, the controller and the hold law use: H0 = (1 - model_error) H.
@@ -39,10 +48,27 @@ pub fn paper_trajectory() -> PaperTrajectory {
     PaperTrajectory::new(Arm3Kinematics::from_params(&ArmParams::paper()))
 }
 
-/// The scenario's reference z_d(t).
-pub fn trajectory<const N: usize>(scenario: &Scenario) -> Reference<N> {
+/// The scenario's reference z_d(t). On the paper's arm a tip path is solved per cycle in closed form; on an arm
+/// from a URDF it is tabulated here through the arm's inverse kinematics, from the scenario's posture.
+pub fn trajectory<const N: usize>(scenario: &Scenario) -> Result<Reference<N>, ReferenceError> {
     assert_eq!(scenario.n_joints, N, "the program's N is the scenario's n_joints");
-    Reference::Paper(paper_trajectory())
+    let spec = scenario.trajectory.validate::<N>(Path::new(".")).expect("a validated scenario's trajectory");
+    let analytic = match (&scenario.arm, &scenario.trajectory, &spec) {
+        (ArmChoice::Paper, TrajectorySection::Paper {}, _) => return Ok(Reference::Paper(paper_trajectory())),
+        (ArmChoice::Paper, _, crate::reference::TrajectorySpec::Cartesian(path)) => Some(path.clone()),
+        _ => None,
+    };
+    if let Some(path) = analytic {
+        return Ok(Reference::Analytic { path, kinematics: Arm3Kinematics::from_params(&ArmParams::paper()) });
+    }
+    let posture = joints::<N>(&scenario.posture);
+    let table = JointTrajectory::new(
+        spec,
+        &true_model::<N>(scenario),
+        &IkTableSettings::new(posture, posture),
+        scenario.duration,
+    )?;
+    Ok(Reference::Table(Arc::new(table)))
 }
 
 /// t_k = k dt, computed the same way in every process.
@@ -52,8 +78,8 @@ pub fn cycle_time(seq: u64, dt: f64) -> f64 {
 }
 
 /// x_0: the reference at t = 0 plus the scenario's initial errors.
-pub fn initial_state<const N: usize>(scenario: &Scenario) -> Result<JointState<N>, crate::kinematics::IkSolveError> {
-    let reference = trajectory::<N>(scenario).joint_reference(0.0)?;
+pub fn initial_state<const N: usize>(scenario: &Scenario) -> Result<JointState<N>, ReferenceError> {
+    let reference = trajectory::<N>(scenario)?.joint_reference(0.0)?;
     Ok(JointState {
         position: reference.position + joints::<N>(&scenario.initial_position_error),
         velocity: reference.velocity + joints::<N>(&scenario.initial_velocity_error),

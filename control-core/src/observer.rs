@@ -36,7 +36,7 @@ pub fn nominal_acceleration<M: Dynamics<N>, const N: usize>(
     torque: &SVector<f64, N>,
 ) -> Result<SVector<f64, N>, ObserverUpdateError> {
     let inertia: SMatrix<f64, N, N> = model.mass_matrix(position);
-    let bias = model.coriolis_matrix(position, velocity) * velocity + model.gravity_vector(position);
+    let bias = model.bias_torque(position, velocity);
     let cholesky = inertia.cholesky().ok_or(ObserverUpdateError::SingularInertia)?;
     Ok(cholesky.solve(&(torque - bias)))
 }

@@ -81,9 +81,7 @@ impl<M: Dynamics<N>, const N: usize> Plant<M, N> {
         }
         let JointState { position, velocity } = self.state;
         let inertia = self.truth.mass_matrix(&position);
-        let bias = self.truth.coriolis_matrix(&position, &velocity) * velocity
-            + self.truth.gravity_vector(&position)
-            + self.uncertainty.friction(&velocity);
+        let bias = self.truth.bias_torque(&position, &velocity) + self.uncertainty.friction(&velocity);
         let drive = torque - self.uncertainty.disturbance(time) - bias;
         let acceleration = inertia.cholesky().ok_or(PlantStepError::SingularInertia)?.solve(&drive);
         let predicted = nominal_acceleration(&self.nominal, &position, &velocity, torque)

@@ -5,13 +5,15 @@
 
 use std::path::Path;
 
-use nalgebra::DVector;
+use nalgebra::{DVector, SVector};
 use serde::{Deserialize, Serialize};
 
 use crate::controller::{ApptmcParams, BaselineKind, BaselineParams};
 use crate::metrics::MetricsWindow;
+use crate::model::{shipped_arm, ArmDescription, UrdfLoadError};
 use crate::observer::{TosmoParams, UsosmoParams};
 use crate::ppf::PpfParams;
+use crate::reference::{TrajectorySection, TrajectorySectionError};
 use crate::safety::PolicyParams;
 use crate::sliding::{SuperTwistingParams, SurfaceParams};
 
@@ -37,6 +39,10 @@ pub enum ScenarioLoadError {
     UnknownPreset { name: String },
     #[error("scenario key `{key}` = {value}: {reason}")]
     Invalid { key: String, value: String, reason: String },
+    #[error("scenario key `arm.urdf` = \"{urdf}\": {source}")]
+    Urdf { urdf: String, source: UrdfLoadError },
+    #[error(transparent)]
+    Trajectory(#[from] TrajectorySectionError),
     #[error("scenario cannot be run: {0}")]
     Infeasible(#[from] crate::feasibility::Infeasible),
 }
@@ -146,6 +152,7 @@ pub struct ScenarioFile {
     pub hold: HoldSection,
     pub metrics: MetricsSection,
     pub policy: PolicySection,
+    pub trajectory: TrajectorySection,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -161,6 +168,17 @@ pub struct RunSection {
 #[serde(deny_unknown_fields)]
 pub struct ArmSection {
     pub model_error: f64,
+    /// The arm: a shipped name (`arm3`, `ur5`, `panda`) or a URDF file. Absent: the paper's arm in closed form.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub urdf: Option<String>,
+    /// The chain's base and tip links (defaults: the shipped arm's, or the URDF's root and its one leaf).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub base: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tip: Option<String>,
+    /// The posture (rad or m per joint) inverse kinematics starts from and its null space pulls toward.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub posture: Option<PerJoint>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -246,15 +264,34 @@ pub struct BaselineSection {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LimitsSection {
-    pub torque: PerJoint,
+    /// Default for an arm from a URDF: its effort limits.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub torque: Option<PerJoint>,
     pub min_manipulability: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct HoldSection {
-    pub stiffness: PerJoint,
-    pub damping: PerJoint,
+    /// Default for an arm from a URDF: [`HOLD_BANDWIDTH`]^2 H_ii(posture) on the nominal model.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stiffness: Option<PerJoint>,
+    /// Default for an arm from a URDF: 2 [`HOLD_BANDWIDTH`] H_ii(posture) (critically damped).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub damping: Option<PerJoint>,
+}
+
+/// Natural frequency of the default hold law of an arm from a URDF (rad/s): Kp = w^2 H_ii, Kd = 2 w H_ii, so
+/// that each joint alone holds like a critically damped 5 Hz spring.
+pub const HOLD_BANDWIDTH: f64 = 2.0 * std::f64::consts::PI * 5.0;
+
+/// The arm a scenario runs on.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ArmChoice {
+    /// The paper's 3-DOF arm in closed form (Table 2).
+    Paper,
+    /// A serial chain from a URDF.
+    Urdf(ArmDescription),
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -287,6 +324,12 @@ pub struct Scenario {
     /// The sections of [`DEPLOYMENT_SECTIONS`] as the file had them: this crate does not read them, `to_toml`
     /// writes them back.
     pub deployment: toml::Table,
+    /// The arm.
+    pub arm: ArmChoice,
+    /// The reference the run tracks (validated; built for the arm's N by [`crate::laws::trajectory`]).
+    pub trajectory: TrajectorySection,
+    /// The posture inverse kinematics starts from and pulls toward (rad or m per joint).
+    pub posture: DVector<f64>,
     pub duration: f64,
     pub dt: f64,
     /// Number of cycles: round(duration / dt).
@@ -362,6 +405,51 @@ fn check(key: &str, value: f64, test: impl Fn(f64) -> bool, reason: &str) -> Res
     Ok(value)
 }
 
+/// The arm of the `[arm]` section: the paper's closed form, a shipped arm or a URDF file.
+fn arm_choice(section: &ArmSection) -> Result<ArmChoice, ScenarioLoadError> {
+    let Some(urdf) = &section.urdf else {
+        for (key, value) in [("arm.base", &section.base), ("arm.tip", &section.tip)] {
+            if let Some(value) = value {
+                return Err(invalid(key, value, "needs arm.urdf (the paper's arm has no links to choose)"));
+            }
+        }
+        return Ok(ArmChoice::Paper);
+    };
+    let (base, tip) = (section.base.as_deref(), section.tip.as_deref());
+    let description = match shipped_arm(urdf) {
+        Some(shipped) => ArmDescription::from_urdf_str(
+            shipped.urdf,
+            base.or(Some(shipped.base_link)),
+            tip.or(Some(shipped.tip_link)),
+        ),
+        None => ArmDescription::from_urdf_file(urdf, base, tip),
+    }
+    .map_err(|source| ScenarioLoadError::Urdf { urdf: urdf.clone(), source })?;
+    Ok(ArmChoice::Urdf(description))
+}
+
+/// A hold gain per joint from the arm's nominal inertia at `posture`: `factor` H0_ii(posture).
+fn default_hold_gain(
+    arm: &ArmChoice,
+    posture: &DVector<f64>,
+    nominal_scale: f64,
+    factor: f64,
+    key: &str,
+) -> Result<DVector<f64>, ScenarioLoadError> {
+    let ArmChoice::Urdf(description) = arm else {
+        return Err(invalid(key, "(missing)", "must be given for the paper's arm"));
+    };
+    crate::with_joints!(posture.len(), N => {
+        use crate::model::Dynamics;
+        let chain = description.chain::<N>().map_err(|source| ScenarioLoadError::Urdf {
+            urdf: description.base_link().to_owned(),
+            source,
+        })?;
+        let inertia = chain.mass_matrix(&SVector::<f64, N>::from_column_slice(posture.as_slice()));
+        Ok(DVector::from_iterator(N, inertia.diagonal().iter().map(|h| factor * nominal_scale * h)))
+    })
+}
+
 /// Checks a per-joint key: `n_joints` values (or one for all), each finite and passing `test`.
 fn check_joints(
     key: &str,
@@ -405,6 +493,29 @@ fn parse_table(text: &str) -> Result<toml::Table, ScenarioLoadError> {
     text.parse::<toml::Table>().map_err(|e| ScenarioLoadError::Syntax { message: e.to_string() })
 }
 
+/// The value at `keys` in `table`, if there is one.
+fn path_of<'a>(table: &'a toml::Table, keys: &[&str]) -> Option<&'a toml::Value> {
+    let (last, sections) = keys.split_last()?;
+    let mut current = table;
+    for key in sections {
+        current = current.get(*key)?.as_table()?;
+    }
+    current.get(*last)
+}
+
+/// Makes `arm.urdf` (unless it names a shipped arm) and `trajectory.file` absolute, relative to `base_dir`.
+fn resolve_paths(table: &mut toml::Table, base_dir: &Path) {
+    let base = std::path::absolute(base_dir).unwrap_or_else(|_| base_dir.to_path_buf());
+    for (section, key) in [("arm", "urdf"), ("trajectory", "file")] {
+        let Some(toml::Value::Table(t)) = table.get_mut(section) else { continue };
+        let Some(toml::Value::String(path)) = t.get_mut(key) else { continue };
+        if (section == "arm" && shipped_arm(path).is_some()) || Path::new(path.as_str()).is_absolute() {
+            continue;
+        }
+        *path = base.join(&*path).display().to_string();
+    }
+}
+
 /// The preset's full table.
 fn preset_table(name: &str) -> Result<toml::Table, ScenarioLoadError> {
     let mut base = parse_table(PAPER_TOML)?;
@@ -424,7 +535,19 @@ impl Scenario {
 
     /// Loads a scenario text: its `preset` key (or `preset_override`, or `paper`) is the base, the text overrides it.
     pub fn from_toml_str(text: &str, preset_override: Option<&str>) -> Result<Self, ScenarioLoadError> {
+        Self::from_toml_str_in(text, preset_override, Path::new("."))
+    }
+
+    /// As [`Scenario::from_toml_str`], with relative paths in the text (`arm.urdf`, `trajectory.file`) resolved
+    /// against `base_dir`; the resolved scenario carries them absolute, so that [`Scenario::to_toml`] written
+    /// anywhere loads back to the same scenario.
+    pub fn from_toml_str_in(
+        text: &str,
+        preset_override: Option<&str>,
+        base_dir: &Path,
+    ) -> Result<Self, ScenarioLoadError> {
         let mut overlay = parse_table(text)?;
+        resolve_paths(&mut overlay, base_dir);
         let named = match overlay.get("preset") {
             Some(toml::Value::String(name)) => Some(name.clone()),
             Some(other) => {
@@ -438,6 +561,21 @@ impl Scenario {
         let preset = preset_override.map(str::to_owned).or(named).unwrap_or_else(|| "paper".to_owned());
         let mut table = preset_table(&preset)?;
         overlay.insert("preset".into(), toml::Value::String(preset));
+        // Another arm than the preset's: the per-joint keys that come from the arm are derived from it unless the
+        // text gives them.
+        if path_of(&overlay, &["arm", "urdf"]).is_some() {
+            for (section, key) in [("limits", "torque"), ("hold", "stiffness"), ("hold", "damping")] {
+                if path_of(&overlay, &[section, key]).is_none() {
+                    if let Some(toml::Value::Table(t)) = table.get_mut(section) {
+                        t.remove(key);
+                    }
+                }
+            }
+        }
+        // A trajectory is replaced as a whole: the keys of one kind mean nothing to another.
+        if overlay.contains_key("trajectory") {
+            table.remove("trajectory");
+        }
         merge(&mut table, overlay);
         let mut deployment = toml::Table::new();
         for name in DEPLOYMENT_SECTIONS {
@@ -450,11 +588,12 @@ impl Scenario {
         Ok(Self { deployment, ..Self::validate(file)? })
     }
 
-    /// Loads a scenario file (see `from_toml_str`).
+    /// Loads a scenario file (see `from_toml_str`); relative paths in it are relative to its directory.
     pub fn from_file(path: &Path, preset_override: Option<&str>) -> Result<Self, ScenarioLoadError> {
         let text = std::fs::read_to_string(path)
             .map_err(|e| ScenarioLoadError::Io { path: path.display().to_string(), message: e.to_string() })?;
-        Self::from_toml_str(&text, preset_override)
+        let base_dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        Self::from_toml_str_in(&text, preset_override, base_dir)
     }
 
     /// The resolved scenario as TOML (every key), which loads back to the same scenario.
@@ -467,7 +606,41 @@ impl Scenario {
     /// Checks every value and builds the domain types.
     pub fn validate(file: ScenarioFile) -> Result<Self, ScenarioLoadError> {
         let f = &file;
-        let n_joints = 3;
+        let arm = arm_choice(&f.arm)?;
+        let n_joints = match &arm {
+            ArmChoice::Paper => 3,
+            ArmChoice::Urdf(description) => description.dof(),
+        };
+        if !(1..=crate::MAX_JOINTS).contains(&n_joints) {
+            return Err(invalid(
+                "arm.urdf",
+                f.arm.urdf.as_deref().unwrap_or(""),
+                &format!("its chain has {n_joints} joints; this build runs 1 to {} joints", crate::MAX_JOINTS),
+            ));
+        }
+        let joint_limits = match &arm {
+            ArmChoice::Paper => JointLimits::unbounded(n_joints),
+            ArmChoice::Urdf(description) => JointLimits {
+                lower: DVector::from_iterator(n_joints, description.limits().iter().map(|l| l.position_lower)),
+                upper: DVector::from_iterator(n_joints, description.limits().iter().map(|l| l.position_upper)),
+                velocity: DVector::from_iterator(n_joints, description.limits().iter().map(|l| l.velocity)),
+            },
+        };
+        let posture = match &f.arm.posture {
+            Some(posture) => check_joints("arm.posture", posture, n_joints, any, "")?,
+            // The middle of each joint's range (0 where a joint has none).
+            None => DVector::from_iterator(
+                n_joints,
+                joint_limits.lower.iter().zip(joint_limits.upper.iter()).map(|(lo, hi)| {
+                    if lo.is_finite() && hi.is_finite() {
+                        0.5 * (lo + hi)
+                    } else {
+                        0.0
+                    }
+                }),
+            ),
+        };
+        crate::with_joints!(n_joints, N => f.trajectory.validate::<N>(Path::new(".")).map(|_| ()))?;
         let duration = check("run.duration", f.run.duration, positive, "must be positive")?;
         let dt = check("run.dt", f.run.dt, |v| v > 0.0 && v <= 0.01, "must be in (0, 0.01] s")?;
         let cycles_f = (duration / dt).round();
@@ -594,6 +767,9 @@ impl Scenario {
             dt,
             cycles: cycles_f as u64,
             n_joints,
+            arm: arm.clone(),
+            trajectory: f.trajectory.clone(),
+            posture: posture.clone(),
             controller: f.run.controller,
             observer: f.run.observer,
             nominal_scale: 1.0 - model_error,
@@ -624,28 +800,45 @@ impl Scenario {
                 "",
             )?,
             baseline,
-            torque_limit: check_joints("limits.torque", &f.limits.torque, n_joints, positive, "must be positive")?,
-            joint_limits: JointLimits::unbounded(n_joints),
+            torque_limit: match (&f.limits.torque, &arm) {
+                (Some(torque), _) => check_joints("limits.torque", torque, n_joints, positive, "must be positive")?,
+                (None, ArmChoice::Urdf(description)) => {
+                    let effort = DVector::from_iterator(n_joints, description.limits().iter().map(|l| l.effort));
+                    if let Some(joint_idx) = effort.iter().position(|e| !(e.is_finite() && *e > 0.0)) {
+                        return Err(invalid(
+                            "limits.torque",
+                            "(from the URDF's effort limits)",
+                            &format!(
+                                "joint `{}` has no positive effort limit in the URDF: give limits.torque",
+                                description.joint_names()[joint_idx]
+                            ),
+                        ));
+                    }
+                    effort
+                }
+                (None, ArmChoice::Paper) => return Err(invalid("limits.torque", "(missing)", "must be given")),
+            },
+            joint_limits,
             min_manipulability: check(
                 "limits.min_manipulability",
                 f.limits.min_manipulability,
                 non_negative,
                 "must not be negative",
             )?,
-            hold_stiffness: check_joints(
-                "hold.stiffness",
-                &f.hold.stiffness,
-                n_joints,
-                non_negative,
-                "must not be negative",
-            )?,
-            hold_damping: check_joints(
-                "hold.damping",
-                &f.hold.damping,
-                n_joints,
-                non_negative,
-                "must not be negative",
-            )?,
+            hold_stiffness: match &f.hold.stiffness {
+                Some(k) => check_joints("hold.stiffness", k, n_joints, non_negative, "must not be negative")?,
+                None => default_hold_gain(
+                    &arm,
+                    &posture,
+                    1.0 - model_error,
+                    HOLD_BANDWIDTH * HOLD_BANDWIDTH,
+                    "hold.stiffness",
+                )?,
+            },
+            hold_damping: match &f.hold.damping {
+                Some(k) => check_joints("hold.damping", k, n_joints, non_negative, "must not be negative")?,
+                None => default_hold_gain(&arm, &posture, 1.0 - model_error, 2.0 * HOLD_BANDWIDTH, "hold.damping")?,
+            },
             policy: PolicyParams {
                 latch_after_misses: p.latch_after_misses,
                 release_after_healthy: p.release_after_healthy,
@@ -664,7 +857,12 @@ impl Scenario {
 
     /// Whether this is the paper's set-up: its arm and its trajectory (32), whose figures Table 5 compares.
     pub fn is_paper_setup(&self) -> bool {
-        self.n_joints == 3
+        self.arm == ArmChoice::Paper && matches!(self.trajectory, TrajectorySection::Paper {})
+    }
+
+    /// The arm's name as the file gives it (`paper` for the closed form).
+    pub fn arm_name(&self) -> &str {
+        self.file.arm.urdf.as_deref().unwrap_or("paper")
     }
 
     /// The preset's name.

@@ -19,6 +19,8 @@ use crate::{pad, Joints};
 pub enum OfflineRunError {
     #[error("the reference is unreachable at t = {time} s: {source}")]
     Reference { time: f64, source: IkSolveError },
+    #[error("the reference: {0}")]
+    Build(#[from] crate::trajectory::ReferenceError),
     #[error("the plant failed at t = {time} s: {source}")]
     Plant { time: f64, source: PlantStepError },
 }
@@ -94,16 +96,15 @@ fn run_offline_joints<const N: usize>(
     scenario: &Scenario,
     options: &OfflineOptions,
 ) -> Result<OfflineRun, OfflineRunError> {
-    let trajectory = laws::trajectory::<N>(scenario);
-    let initial =
-        laws::initial_state::<N>(scenario).map_err(|source| OfflineRunError::Reference { time: 0.0, source })?;
+    let trajectory = laws::trajectory::<N>(scenario)?;
+    let initial = laws::initial_state::<N>(scenario)?;
     let mut plant = laws::plant(scenario, initial);
     let mut observe = ObserveStage::new(AnyObserver::new(scenario, scenario.observer, &initial));
     let mut shadow = options.shadow.as_ref().map(|s| {
         let (velocity_error, estimate) = (laws::joints(&s.velocity_error), laws::joints(&s.estimate));
         ObserveStage::new(AnyObserver::with_initial_error(scenario, s.kind, &initial, &velocity_error, &estimate))
     });
-    let mut control = ControlStage::<N>::new(scenario);
+    let mut control = ControlStage::<N>::new(scenario)?;
     let mut gate = laws::gate::<N>(scenario);
     let mut watchdog = laws::drive_watchdog::<N>(scenario);
     let dt = scenario.dt;

@@ -1,9 +1,12 @@
 //! The reference z_d(t) a run tracks: the paper's end-effector trajectory (32) through the arm's inverse
 //! kinematics, for the paper's arm.
 
+use std::sync::Arc;
+
 use nalgebra::{SVector, Vector3};
 
 use crate::kinematics::{Arm3Kinematics, IkSolveError};
+use crate::reference::{CartesianPath, JointTrajectory, TrajectoryBuildError};
 use crate::state::JointReference;
 
 /// Eq. (32): X = 0.85 - 0.01 t, Y = 0.2 + 0.2 sin(0.5 t), Z = 0.7 + 0.2 cos(0.5 t) (m).
@@ -44,26 +47,45 @@ impl PaperTrajectory {
     }
 }
 
-/// The joint reference of a run, for the arm's N joints; `Copy`, and evaluated without allocating.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// The joint reference of a run, for the arm's N joints, evaluated without allocating. Cloning it allocates
+/// nothing for a tabulated reference (the table is shared).
+#[derive(Debug, Clone, PartialEq)]
 pub enum Reference<const N: usize> {
     /// Eq. (32) on the paper's arm (N = 3), solved per cycle by the analytic inverse kinematics.
     Paper(PaperTrajectory),
+    /// Another tip path on the paper's arm (N = 3), solved per cycle by the analytic inverse kinematics.
+    Analytic { path: CartesianPath, kinematics: Arm3Kinematics },
+    /// A joint-space reference (waypoints, a CSV table) or a tip path tabulated through the arm's inverse
+    /// kinematics before the run.
+    Table(Arc<JointTrajectory<N>>),
+}
+
+/// The reference of a scenario could not be built or evaluated.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum ReferenceError {
+    #[error(transparent)]
+    Ik(#[from] IkSolveError),
+    #[error(transparent)]
+    Build(#[from] TrajectoryBuildError),
+}
+
+fn widen<const N: usize>(r: &JointReference<3>) -> JointReference<N> {
+    let widen = |v: &Vector3<f64>| SVector::<f64, N>::from_fn(|i, _| v[i]);
+    JointReference { position: widen(&r.position), velocity: widen(&r.velocity), acceleration: widen(&r.acceleration) }
 }
 
 impl<const N: usize> Reference<N> {
     /// z_d(t) with its first two derivatives at `time` (s).
     pub fn joint_reference(&self, time: f64) -> Result<JointReference<N>, IkSolveError> {
         match self {
-            Self::Paper(paper) => {
-                let r = paper.joint_reference(time)?;
-                let widen = |v: &Vector3<f64>| SVector::<f64, N>::from_fn(|i, _| v[i]);
-                Ok(JointReference {
-                    position: widen(&r.position),
-                    velocity: widen(&r.velocity),
-                    acceleration: widen(&r.acceleration),
-                })
+            Self::Paper(paper) => Ok(widen(&paper.joint_reference(time)?)),
+            Self::Analytic { path, kinematics } => {
+                let c = path.at(time);
+                let (position, velocity, acceleration) =
+                    kinematics.joint_reference(&c.position, &c.velocity, &c.acceleration)?;
+                Ok(widen(&JointReference { position, velocity, acceleration }))
             }
+            Self::Table(table) => Ok(table.joint_reference(time)),
         }
     }
 
@@ -71,6 +93,8 @@ impl<const N: usize> Reference<N> {
     pub fn period(&self) -> Option<f64> {
         match self {
             Self::Paper(_) => None,
+            Self::Analytic { path, .. } => path.period(),
+            Self::Table(table) => table.period(),
         }
     }
 
@@ -78,6 +102,8 @@ impl<const N: usize> Reference<N> {
     pub fn cartesian(&self, time: f64) -> Option<CartesianReference> {
         match self {
             Self::Paper(paper) => Some(paper.cartesian(time)),
+            Self::Analytic { path, .. } => Some(path.at(time)),
+            Self::Table(table) => table.cartesian(time),
         }
     }
 }

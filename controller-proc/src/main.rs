@@ -64,7 +64,7 @@ impl<const N: usize> Controller<N> {
     fn new(ctx: &ChildContext, scenario: &Scenario) -> Result<Self, ChildError> {
         let initial = laws::initial_state::<N>(scenario).map_err(|e| ChildError::config("initial state", e))?;
         Ok(Self {
-            stage: ControlStage::new(scenario),
+            stage: ControlStage::new(scenario).map_err(|e| ChildError::config("reference", e))?,
             estimate_in: ctx.inlet("estimate topic", &ctx.names.estimate(), 0)?,
             pending_estimate: None,
             initial,

@@ -176,7 +176,7 @@ fn controller(chain: &Chain) -> Result<(), String> {
         let command_out = outlet(&node, &names.command())?;
         Ok((node, state_in, estimate_in, command_out, waiter))
     })())?;
-    let mut stage = ControlStage::<N>::new(s);
+    let mut stage = ControlStage::<N>::new(s).map_err(why("reference"))?;
     for seq in 0..s.cycles {
         let sample = receive(&mut waiter, &mut state_in, seq)?;
         let estimate = receive(&mut waiter, &mut estimate_in, seq)?;
@@ -203,7 +203,7 @@ fn gate(chain: &Chain) -> Result<Vec<[f64; MAX_JOINTS]>, String> {
         let actuator_out = outlet(&node, &names.actuator())?;
         Ok((node, state_in, command_in, actuator_out, waiter))
     })())?;
-    let trajectory = laws::trajectory::<N>(s);
+    let trajectory = laws::trajectory::<N>(s).map_err(why("reference"))?;
     let mut gate = laws::gate::<N>(s);
     let mut torques = Vec::with_capacity(s.cycles as usize);
     for seq in 0..s.cycles {

@@ -501,6 +501,11 @@ impl<const N: usize> SerialChain<N> {
 }
 
 impl<const N: usize> Dynamics<N> for SerialChain<N> {
+    /// C(p, p') p' + g(p) by one Newton-Euler pass ([`SerialChain::bias_vector`]), without forming C.
+    fn bias_torque(&self, position: &SVector<f64, N>, velocity: &SVector<f64, N>) -> SVector<f64, N> {
+        self.bias_vector(position, velocity)
+    }
+
     /// Mass matrix by the composite-rigid-body algorithm, in the base frame.
     ///
     /// Composite body j is links j..N rigidly joined: mass M_j, centre C_j, inertia Ic_j about C_j. A unit rate of

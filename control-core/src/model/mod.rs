@@ -11,6 +11,12 @@ pub trait Dynamics<const N: usize> {
     fn coriolis_matrix(&self, position: &SVector<f64, N>, velocity: &SVector<f64, N>) -> SMatrix<f64, N, N>;
     /// Gravity torque vector g(p).
     fn gravity_vector(&self, position: &SVector<f64, N>) -> SVector<f64, N>;
+
+    /// Bias torques C(p, p') p' + g(p): what every law and the plant need of C. A model with a cheaper way than
+    /// forming C (one Newton-Euler pass) overrides it.
+    fn bias_torque(&self, position: &SVector<f64, N>, velocity: &SVector<f64, N>) -> SVector<f64, N> {
+        self.coriolis_matrix(position, velocity) * velocity + self.gravity_vector(position)
+    }
 }
 
 pub mod arm3;

@@ -50,7 +50,7 @@ fn cycle_allocations_joints<const N: usize>(
     cycles: u64,
 ) -> u64 {
     let scenario = scenario.clone();
-    let trajectory = laws::trajectory::<N>(&scenario);
+    let trajectory = laws::trajectory::<N>(&scenario).expect("reference");
     let initial = laws::initial_state::<N>(&scenario).expect("reachable");
     let mut plant = laws::plant(&scenario, initial);
     let mut observer = AnyObserver::new(&scenario, observer_kind, &initial);

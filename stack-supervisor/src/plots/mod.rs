@@ -37,7 +37,7 @@ mod tests {
     /// exponential band with a little chattering, a sinusoidal uncertainty and two observers converging to it.
     fn synthetic_records(n_cycles: u64, dt: f64) -> Result<Vec<CycleRecord>, Box<dyn std::error::Error>> {
         let scenario = control_core::scenario::Scenario::preset("paper")?;
-        let trajectory = control_core::laws::trajectory::<3>(&scenario);
+        let trajectory = control_core::laws::trajectory::<3>(&scenario)?;
         let mut records = Vec::new();
         for seq in 0..n_cycles {
             let time = seq as f64 * dt;

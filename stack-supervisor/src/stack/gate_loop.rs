@@ -139,7 +139,7 @@ fn slot(seq: u64) -> usize {
 #[derive(Debug, thiserror::Error)]
 pub enum GateLoopError {
     #[error("initial state: {0}")]
-    InitialState(#[source] IkSolveError),
+    InitialState(#[source] control_core::trajectory::ReferenceError),
     #[error("reference at {time} s: {source}")]
     Reference {
         time: f64,
@@ -207,7 +207,7 @@ fn gate_loop_joints<const N: usize>(
     let cycles = scenario.cycles as usize;
     let dt = scenario.dt;
     let gate_budget_ns = scenario.stack().gate_budget_us * NS_PER_US;
-    let trajectory = laws::trajectory::<N>(scenario);
+    let trajectory = laws::trajectory::<N>(scenario).map_err(GateLoopError::InitialState)?;
     let initial = laws::initial_state::<N>(scenario).map_err(GateLoopError::InitialState)?;
     let mut gate = laws::gate::<N>(scenario);
     let mut shadow = ObserveStage::new(AnyObserver::new(scenario, scenario.observer.other(), &initial));
