@@ -48,6 +48,11 @@ pub fn paper_trajectory() -> PaperTrajectory {
     PaperTrajectory::new(Arm3Kinematics::from_params(&ArmParams::paper()))
 }
 
+/// Grid step of an inverse-kinematics table (s). The table is a C2 cubic spline through the solved samples, so
+/// its position error is of order h^4 |q''''|: under 1e-9 rad on the shipped paths, at a fifth of the build
+/// time of a 1 ms grid.
+pub const IK_TABLE_STEP: f64 = 0.005;
+
 /// The scenario's reference z_d(t). On the paper's arm a tip path is solved per cycle in closed form; on an arm
 /// from a URDF it is tabulated here through the arm's inverse kinematics, from the scenario's posture.
 pub fn trajectory<const N: usize>(scenario: &Scenario) -> Result<Reference<N>, ReferenceError> {
@@ -65,7 +70,7 @@ pub fn trajectory<const N: usize>(scenario: &Scenario) -> Result<Reference<N>, R
     let table = JointTrajectory::new(
         spec,
         &true_model::<N>(scenario),
-        &IkTableSettings::new(posture, posture),
+        &IkTableSettings { step: IK_TABLE_STEP, ..IkTableSettings::new(posture, posture) },
         scenario.duration,
     )?;
     Ok(Reference::Table(Arc::new(table)))

@@ -14,6 +14,7 @@ use control_core::metrics::{
 };
 use control_core::safety::{Candidate, CommandSource};
 use control_core::state::JointState;
+use control_core::trajectory::Reference;
 use control_core::{pad, with_joints, Joints};
 use iceoryx2::port::ReceiveError;
 use ipc_types::{
@@ -182,8 +183,23 @@ impl GateLoopError {
     }
 }
 
+/// What the gate loop needs built before the chain starts: the reference (a [`Reference`] of the arm's N, which
+/// for an arm from a URDF is an inverse-kinematics table that takes a while to build).
+pub(super) struct Prepared(Box<dyn std::any::Any + Send>);
+
+impl Prepared {
+    pub(super) fn new(options: &StackOptions) -> Result<Self, GateLoopError> {
+        let scenario = &options.scenario;
+        with_joints!(scenario.n_joints, N => {
+            let reference = laws::trajectory::<N>(scenario).map_err(GateLoopError::InitialState)?;
+            Ok(Self(Box::new(reference)))
+        })
+    }
+}
+
 /// The per-cycle loop. Every allocation happens before it (records and timings are preallocated).
 pub(super) fn gate_loop(
+    prepared: Prepared,
     options: &StackOptions,
     ports: &mut Ports,
     store: &mut CheckpointStore,
@@ -191,10 +207,14 @@ pub(super) fn gate_loop(
     run_id: u64,
     helper_core: Option<usize>,
 ) -> Result<StackRun, GateLoopError> {
-    with_joints!(options.scenario.n_joints, N => gate_loop_joints::<N>(options, ports, store, shared, run_id, helper_core))
+    with_joints!(options.scenario.n_joints, N => {
+        let trajectory = *prepared.0.downcast::<Reference<N>>().expect("prepared for the scenario's joint count");
+        gate_loop_joints::<N>(trajectory, options, ports, store, shared, run_id, helper_core)
+    })
 }
 
 fn gate_loop_joints<const N: usize>(
+    trajectory: Reference<N>,
     options: &StackOptions,
     ports: &mut Ports,
     store: &mut CheckpointStore,
@@ -207,7 +227,6 @@ fn gate_loop_joints<const N: usize>(
     let cycles = scenario.cycles as usize;
     let dt = scenario.dt;
     let gate_budget_ns = scenario.stack().gate_budget_us * NS_PER_US;
-    let trajectory = laws::trajectory::<N>(scenario).map_err(GateLoopError::InitialState)?;
     let initial = laws::initial_state::<N>(scenario).map_err(GateLoopError::InitialState)?;
     let mut gate = laws::gate::<N>(scenario);
     let mut shadow = ObserveStage::new(AnyObserver::new(scenario, scenario.observer.other(), &initial));

@@ -15,7 +15,7 @@ use stack_rt::{
 };
 
 use super::children::{self, child_index, Children, LaunchPlan, Shared, SpawnError, CHILDREN, PLANT_IDX};
-use super::gate_loop::{gate_loop, GateLoopError};
+use super::gate_loop::{gate_loop, GateLoopError, Prepared};
 use super::ports::{CheckpointStore, Ports, PortsError};
 use super::record::StackRun;
 use super::StackOptions;
@@ -200,6 +200,8 @@ fn drive(
     };
     let mut store = CheckpointStore { latest: [None; 3], ready: [false; 3], restoring: [false; 3] };
     let mut slots: [Option<std::process::Child>; 3] = [None, None, None];
+    // Built before the chain starts: the first tick must not wait for it.
+    let prepared = Prepared::new(options).map_err(StackError::GateLoop)?;
     let launched = launch(&plan, ports, &mut store, &mut slots, stop);
     let shared = Arc::new(Shared::new(options.injections.len()));
     if let Err(error) = launched {
@@ -228,7 +230,7 @@ fn drive(
         });
         rt_warnings.extend(report.denials().map(|d| format!("supervisor: {d}; running without it")));
     }
-    let looped = gate_loop(options, ports, &mut store, &shared, run_id, helper_core);
+    let looped = gate_loop(prepared, options, ports, &mut store, &shared, run_id, helper_core);
     shared.shutting_down.store(true, Ordering::Release);
     let mut children = monitor.join().map_err(|_| StackError::MonitorPanicked)?;
     let _ = stack_rt::set_normal_scheduling();
