@@ -22,6 +22,19 @@ pub const PAPER_TOML: &str = include_str!("../scenarios/paper.toml");
 /// The `tuned` overlay (sigma0 and sigma1 swapped).
 pub const TUNED_TOML: &str = include_str!("../scenarios/tuned.toml");
 
+/// Scenario files shipped with the stack, found by name (`--scenario panda`): the Panda and the UR5 on a
+/// circle, and the paper's arm on the second trajectory of its Figure 12.
+pub const SHIPPED_SCENARIOS: [(&str, &str); 3] = [
+    ("panda", include_str!("../scenarios/panda.toml")),
+    ("ur5", include_str!("../scenarios/ur5.toml")),
+    ("fig12", include_str!("../scenarios/fig12.toml")),
+];
+
+/// The text of the shipped scenario `name`.
+pub fn shipped_scenario(name: &str) -> Option<&'static str> {
+    SHIPPED_SCENARIOS.iter().find(|(n, _)| *n == name).map(|(_, text)| *text)
+}
+
 /// Sections of a scenario file that belong to the deployment, not to the control math: kept as they are
 /// ([`Scenario::deployment`]) for the crate that reads them (`[stack]`: `stack-rt`'s settings).
 pub const DEPLOYMENT_SECTIONS: &[&str] = &["stack"];
@@ -588,10 +601,24 @@ impl Scenario {
         Ok(Self { deployment, ..Self::validate(file)? })
     }
 
+    /// Loads a scenario by file or, when no such file exists, by the name of a shipped scenario
+    /// ([`SHIPPED_SCENARIOS`]).
+    pub fn from_file_or_name(path: &Path, preset_override: Option<&str>) -> Result<Self, ScenarioLoadError> {
+        match path.to_str().and_then(shipped_scenario) {
+            Some(text) if !path.exists() => Self::from_toml_str(text, preset_override),
+            _ => Self::from_file(path, preset_override),
+        }
+    }
+
     /// Loads a scenario file (see `from_toml_str`); relative paths in it are relative to its directory.
     pub fn from_file(path: &Path, preset_override: Option<&str>) -> Result<Self, ScenarioLoadError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| ScenarioLoadError::Io { path: path.display().to_string(), message: e.to_string() })?;
+        let text = std::fs::read_to_string(path).map_err(|e| {
+            let shipped: Vec<&str> = SHIPPED_SCENARIOS.iter().map(|(name, _)| *name).collect();
+            ScenarioLoadError::Io {
+                path: path.display().to_string(),
+                message: format!("{e} (nor is it a shipped scenario: {})", shipped.join(", ")),
+            }
+        })?;
         let base_dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
         Self::from_toml_str_in(&text, preset_override, base_dir)
     }

@@ -119,81 +119,111 @@ fn observer_case(scenario: &Scenario, kind: ObserverKind, initial_error: f64) ->
     Ok(ObserverCase { kind, initial_error, convergence_s: run.figures.observer.shadow_convergence_s, error_curve })
 }
 
-/// `supervisor compare`: the four controllers on both presets beside Table 5, and the observer comparison.
-pub fn compare(base: &Scenario, dir: &Path) -> Result<(), OfflineError> {
-    let mut md = String::from("# Controller comparison (Table 5) and observer comparison\n\n");
-    let mut presets_json = serde_json::Map::new();
-    let arm = laws::ArmView::of(base);
-    let mut ranking_ok = true;
-    for preset in ["paper", "tuned"] {
-        let mut file = base.file.clone();
-        let tuned = Scenario::preset(preset)?;
-        file.preset = preset.into();
-        file.surface = tuned.file.surface.clone();
-        let scenario = Scenario::validate(file)?;
-        let mut runs: Vec<(ControllerKind, OfflineRun)> = Vec::new();
-        for controller in ControllerKind::ALL {
-            let s = scenario.with_laws(controller, ObserverKind::Usosmo);
-            let run = run_offline(&s, &OfflineOptions { shadow: None, faults: Vec::new() })
-                .map_err(|source| OfflineError::Controller { preset, controller: controller.name(), source })?;
-            runs.push((controller, run));
+/// `base` with the sliding-surface gains of `preset` (the only keys the two presets differ in).
+fn with_surface_of(base: &Scenario, preset: &str) -> Result<Scenario, OfflineError> {
+    let mut file = base.file.clone();
+    file.preset = preset.into();
+    file.surface = Scenario::preset(preset)?.file.surface.clone();
+    Ok(Scenario::validate(file)?)
+}
+
+/// The four controllers on `scenario`: a table of their figures (beside Table 5 when the scenario is the paper's
+/// set-up), the ranking by mean joint RMSE, and the comparison figures in `figures_dir`. Returns the figures as
+/// JSON and whether the paper's ranking holds.
+fn controller_block(
+    md: &mut String,
+    title: &str,
+    scenario: &Scenario,
+    preset: &'static str,
+    figures_dir: &Path,
+) -> Result<(serde_json::Map<String, serde_json::Value>, bool), OfflineError> {
+    let mut runs: Vec<(ControllerKind, OfflineRun)> = Vec::new();
+    for controller in ControllerKind::ALL {
+        let s = scenario.with_laws(controller, ObserverKind::Usosmo);
+        let run = run_offline(&s, &OfflineOptions { shadow: None, faults: Vec::new() })
+            .map_err(|source| OfflineError::Controller { preset, controller: controller.name(), source })?;
+        runs.push((controller, run));
+    }
+    let names = report::rmse_names(scenario.n_joints);
+    md.push_str(&format!(
+        "{title}\n\n| controller | {} | band violations | chattering mean (N m) | max |z_e| after 2 s (rad) |\n|---|{}---|---|---|\n",
+        names.join(" | "),
+        "---|".repeat(names.len())
+    ));
+    let mut rows = serde_json::Map::new();
+    for (controller, run) in &runs {
+        let f = &run.figures;
+        md.push_str(&format!("| {} (this run) |", controller.name().to_uppercase()));
+        for v in report::rmse_row(f) {
+            md.push_str(&format!(" {} |", report::sci(v)));
         }
         md.push_str(&format!(
-            "## Preset `{preset}` (sigma0 = {}, sigma1 = {})\n\n| controller | E_x (m) | E_y (m) | E_z (m) | E_1 (rad) | E_2 (rad) | E_3 (rad) | band violations | chattering mean (N m) | max |z_e| after 2 s (rad) |\n|---|---|---|---|---|---|---|---|---|---|\n",
-            scenario.apptmc.surface.sigma0, scenario.apptmc.surface.sigma1
+            " {} | {} | {} |\n",
+            f.ppf_violations,
+            f.chattering.mean.iter().map(|v| format!("{v:.3}")).collect::<Vec<_>>().join(", "),
+            f.max_error_after.iter().map(|v| report::sci(*v)).collect::<Vec<_>>().join(", ")
         ));
-        let mut rows = serde_json::Map::new();
-        for (controller, run) in &runs {
-            let ours = report::rmse_row(&run.figures);
-            let paper = report::table5(*controller);
-            md.push_str(&format!("| {} (this run) |", controller.name().to_uppercase()));
-            for v in ours {
-                md.push_str(&format!(" {} |", report::sci(v)));
-            }
-            let f = &run.figures;
-            md.push_str(&format!(
-                " {} | {} | {} |\n",
-                f.ppf_violations,
-                f.chattering.mean.iter().map(|v| format!("{v:.3}")).collect::<Vec<_>>().join(", "),
-                f.max_error_after.iter().map(|v| report::sci(*v)).collect::<Vec<_>>().join(", ")
-            ));
+        if scenario.is_paper_setup() {
             md.push_str(&format!("| {} (paper) |", controller.name().to_uppercase()));
-            for v in paper {
+            for v in report::table5(*controller) {
                 md.push_str(&format!(" {} |", report::sci(v)));
             }
             md.push_str(" | | |\n");
-            rows.insert(
-                controller.name().into(),
-                figures_json(&scenario.with_laws(*controller, ObserverKind::Usosmo), f),
-            );
         }
-        // The paper's ranking, per joint RMSE: APPTMC < FTSMC <= TSMC < SMC.
-        let joint_mean = |c: ControllerKind| {
-            runs.iter().find(|(k, _)| *k == c).map_or(f64::NAN, |(_, r)| r.figures.rmse.joint.iter().sum::<f64>() / 3.0)
-        };
-        let (a, f, t, s) = (
-            joint_mean(ControllerKind::Apptmc),
-            joint_mean(ControllerKind::Ftsmc),
-            joint_mean(ControllerKind::Tsmc),
-            joint_mean(ControllerKind::Smc),
+        rows.insert(controller.name().into(), figures_json(&scenario.with_laws(*controller, ObserverKind::Usosmo), f));
+    }
+    // The paper's ranking, per joint RMSE: APPTMC < FTSMC <= TSMC < SMC.
+    let joint_mean = |c: ControllerKind| {
+        runs.iter()
+            .find(|(k, _)| *k == c)
+            .map_or(f64::NAN, |(_, r)| r.figures.rmse.joint.iter().sum::<f64>() / r.figures.rmse.joint.len() as f64)
+    };
+    let (a, f, t, s) = (
+        joint_mean(ControllerKind::Apptmc),
+        joint_mean(ControllerKind::Ftsmc),
+        joint_mean(ControllerKind::Tsmc),
+        joint_mean(ControllerKind::Smc),
+    );
+    let holds = a < f && f <= t && t < s;
+    md.push_str(&format!(
+        "\nRanking by mean joint RMSE: APPTMC {} < FTSMC {} <= TSMC {} < SMC {}: **{}**\n\n",
+        report::sci(a),
+        report::sci(f),
+        report::sci(t),
+        report::sci(s),
+        if holds { "holds" } else { "does not hold" }
+    ));
+    let series: Vec<RunSeries> = runs.iter().map(|(k, r)| RunSeries { label: k.name(), records: &r.records }).collect();
+    std::fs::create_dir_all(figures_dir).map_err(WriteError::file(figures_dir.display().to_string()))?;
+    plots::write_comparison_figures(figures_dir, &series, &laws::ArmView::of(scenario))
+        .map_err(WriteError::plot("comparison figures"))?;
+    rows.insert("ranking_holds".into(), json!(holds));
+    Ok((rows, holds))
+}
+
+/// `supervisor compare`: the four controllers on both presets beside Table 5, and the observer comparison.
+pub fn compare(base: &Scenario, dir: &Path) -> Result<(), OfflineError> {
+    let mut md = String::from("# Controller comparison (Table 5, Figure 12) and observer comparison\n\n");
+    let mut presets_json = serde_json::Map::new();
+    let mut ranking_ok = true;
+    for preset in ["paper", "tuned"] {
+        let scenario = with_surface_of(base, preset)?;
+        let title = format!(
+            "## Preset `{preset}` (sigma0 = {}, sigma1 = {})",
+            scenario.apptmc.surface.sigma0, scenario.apptmc.surface.sigma1
         );
-        let holds = a < f && f <= t && t < s;
+        let (rows, holds) = controller_block(&mut md, &title, &scenario, preset, &dir.join(preset))?;
         ranking_ok &= holds;
-        md.push_str(&format!(
-            "\nRanking by mean joint RMSE: APPTMC {} < FTSMC {} <= TSMC {} < SMC {}: **{}**\n\n",
-            report::sci(a),
-            report::sci(f),
-            report::sci(t),
-            report::sci(s),
-            if holds { "holds" } else { "does not hold" }
-        ));
-        let series: Vec<RunSeries> =
-            runs.iter().map(|(k, r)| RunSeries { label: k.name(), records: &r.records }).collect();
-        let sub = dir.join(preset);
-        std::fs::create_dir_all(&sub).map_err(WriteError::file(sub.display().to_string()))?;
-        plots::write_comparison_figures(&sub, &series, &arm).map_err(WriteError::plot("comparison figures"))?;
-        rows.insert("ranking_holds".into(), json!(holds));
         presets_json.insert(preset.into(), serde_json::Value::Object(rows));
+    }
+    // Figure 12: the same four laws on the paper's arm tracking a second trajectory.
+    let mut figure12_json = serde_json::Map::new();
+    let figure12 = Scenario::from_file_or_name(Path::new("fig12"), None)?;
+    for preset in ["paper", "tuned"] {
+        let scenario = with_surface_of(&figure12, preset)?;
+        let title = format!("## Figure 12: the second trajectory (a lemniscate), preset `{preset}`");
+        let (rows, _) = controller_block(&mut md, &title, &scenario, preset, &dir.join("fig12").join(preset))?;
+        figure12_json.insert(preset.into(), serde_json::Value::Object(rows));
     }
     // Observer comparison on the tuned preset's closed loop.
     let tuned = Scenario::preset("tuned")?;
@@ -218,7 +248,12 @@ pub fn compare(base: &Scenario, dir: &Path) -> Result<(), OfflineError> {
         .map(|c| (format!("{} e0={}", c.kind.name().to_uppercase(), c.initial_error), c.error_curve.clone()))
         .collect();
     plots::write_observer_convergence(dir, &curves).map_err(WriteError::plot("observer convergence"))?;
-    let value = json!({"presets": presets_json, "observer": observer_json, "ranking_holds": ranking_ok});
+    let value = json!({
+        "presets": presets_json,
+        "figure12": figure12_json,
+        "observer": observer_json,
+        "ranking_holds": ranking_ok,
+    });
     report::write_json(&dir.join("compare.json"), &value).map_err(WriteError::file("compare.json"))?;
     std::fs::write(dir.join("compare.md"), &md).map_err(WriteError::file("compare.md"))?;
     print!("{md}");

@@ -29,7 +29,7 @@ impl ScenarioChoice {
     /// whole run ([`control_core::feasibility`]). A bad duration is reported as `--duration`.
     pub fn load(&self) -> Result<Scenario, ScenarioLoadError> {
         let mut scenario = match &self.scenario {
-            Some(path) => Scenario::from_file(path, self.preset)?,
+            Some(path) => Scenario::from_file_or_name(path, self.preset)?,
             None => Scenario::preset(self.preset.unwrap_or("paper"))?,
         };
         if let Some(duration) = self.duration {

@@ -58,7 +58,8 @@ impl From<ObserverArg> for ObserverKind {
 /// Which scenario and laws a run uses.
 #[derive(Debug, Clone, Args)]
 pub struct ScenarioArgs {
-    /// A scenario TOML file (its `preset` key names the base; every other key overrides it).
+    /// A scenario TOML file (its `preset` key names the base; every other key overrides it), or the name of a
+    /// shipped one: panda, ur5, fig12.
     #[arg(long, value_name = "FILE")]
     pub scenario: Option<PathBuf>,
     /// The base preset (overrides the file's `preset` key). Default: paper.
