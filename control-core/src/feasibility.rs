@@ -42,7 +42,7 @@ pub enum Infeasible {
 /// The margins a feasible reference kept.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Feasibility {
-    /// The smallest manipulability along the reference and when (s).
+    /// The smallest manipulability along a tip path and when (s); infinite for a joint-space reference.
     pub min_manipulability: (f64, f64),
     /// The largest share of the torque limit the reference needs on each joint (|tau_j| / limit_j).
     pub torque_share: Vec<f64>,
@@ -69,18 +69,22 @@ fn check_joints<const N: usize>(scenario: &Scenario) -> Result<Feasibility, Infe
         Some(period) => scenario.cycles.min((period / scenario.dt).ceil() as u64 + 1),
         None => scenario.cycles,
     };
+    let tip_path = trajectory.cartesian(0.0).is_some();
     let mut min_manipulability = (f64::INFINITY, 0.0);
     let mut torque_share = vec![0.0; N];
     for seq in 0..cycles {
         let time = laws::cycle_time(seq, scenario.dt);
         let reference = trajectory.joint_reference(time).map_err(|source| Infeasible::Unreachable { time, source })?;
         let (q, dq, ddq) = (reference.position, reference.velocity, reference.acceleration);
-        let manipulability = model.manipulability(&q);
-        if manipulability < min_manipulability.0 {
-            min_manipulability = (manipulability, time);
-        }
-        if !(manipulability >= floor) {
-            return Err(Infeasible::NearSingular { time, manipulability, floor });
+        // A tip path needs the tip's Jacobian away from singular; a joint-space reference does not.
+        if tip_path {
+            let manipulability = model.manipulability(&q);
+            if manipulability < min_manipulability.0 {
+                min_manipulability = (manipulability, time);
+            }
+            if !(manipulability >= floor) {
+                return Err(Infeasible::NearSingular { time, manipulability, floor });
+            }
         }
         for joint_idx in 0..N {
             let value = q[joint_idx];

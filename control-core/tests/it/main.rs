@@ -2,6 +2,7 @@
 //! against Pinocchio's values and the loader's errors.
 
 mod alloc_free;
+mod arms;
 mod hold;
 mod paper;
 mod pin_fixtures;

@@ -30,13 +30,17 @@ fn check_lockstep(label: &str, extra: &[&str], duration_s: f64) {
 #[test]
 fn lockstep_gives_the_offline_trajectory_bit_for_bit() {
     // (case, extra arguments, duration): the paper scenario in full, then the other laws on a shorter run.
-    let cases: [(&str, &[&str], f64); 6] = [
+    let cases: [(&str, &[&str], f64); 9] = [
         ("paper-apptmc-usosmo", &[], 20.0),
         ("smc", &["--controller", "smc"], 5.0),
         ("tsmc", &["--controller", "tsmc"], 5.0),
         ("ftsmc", &["--controller", "ftsmc"], 5.0),
         ("tosmo", &["--observer", "tosmo"], 5.0),
         ("tuned", &["--preset", "tuned"], 5.0),
+        // Every shipped arm: 6 and 7 joints on the wire, and the paper's arm on its second trajectory.
+        ("ur5", &["--scenario", "ur5"], 5.0),
+        ("panda", &["--scenario", "panda"], 5.0),
+        ("fig12", &["--scenario", "fig12"], 5.0),
     ];
     for (label, extra, duration_s) in cases {
         check_lockstep(label, extra, duration_s);

@@ -385,9 +385,16 @@ impl Telemetry {
     }
 
     /// Every applied torque is finite.
+    /// The joint columns `{prefix}1..{prefix}N` of the file, for its arm's N joints.
+    pub fn joint_columns(&self, prefix: &str) -> Vec<String> {
+        (1..).map(|j| format!("{prefix}{j}")).take_while(|name| self.columns.contains_key(name)).collect()
+    }
+
     pub fn assert_applied_torque_finite(&self, label: &str) {
+        let names = self.joint_columns("tau");
+        assert!(!names.is_empty(), "{label}: telemetry.csv has no torque columns");
         for row in 0..self.len() {
-            for name in ["tau1", "tau2", "tau3"] {
+            for name in &names {
                 let tau = self.number(row, name);
                 assert!(tau.is_finite(), "{label}: seq {}: applied {name} = {tau}", self.seq(row));
             }
