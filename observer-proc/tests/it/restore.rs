@@ -11,7 +11,8 @@ use stack_rt::{create_node, remove_run_residue, Isolation, Outlet};
 
 const RUN_ID: u64 = 1;
 /// The observer's layout version (`control_core::cycle::ObserverSnapshot::VERSION`).
-const OBSERVER_VERSION: u32 = 1;
+const OBSERVER_VERSION: u32 =
+    <control_core::cycle::ObserverSnapshot<3> as control_core::cycle::SnapshotLayout>::VERSION;
 
 /// Starts `observer-proc --resume` and offers it `checkpoint` on its restore topic until it exits; returns its
 /// exit code and stderr.
@@ -84,7 +85,7 @@ fn a_foreign_other_version_or_corrupt_checkpoint_is_refused_naming_why() {
             checkpoint(ProcessKind::Controller, OBSERVER_VERSION, &good),
             "the checkpoint is controller's, not observer's",
         ),
-        ("version", checkpoint(ProcessKind::Observer, 9, &good), "layout version 9; this build reads version 1"),
+        ("version", checkpoint(ProcessKind::Observer, 9, &good), "layout version 9; this build reads version 2"),
         ("nan", checkpoint(ProcessKind::Observer, OBSERVER_VERSION, &nan), "is corrupt: value 3 is not finite"),
         ("flag", checkpoint(ProcessKind::Observer, OBSERVER_VERSION, &bad_flag), "value 9 = 0.5 is not a valid flag"),
         ("short", checkpoint(ProcessKind::Observer, OBSERVER_VERSION, &good[..5]), "5 values, the layout has 11 to"),
