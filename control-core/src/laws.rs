@@ -125,7 +125,12 @@ pub fn torque_limit<const N: usize>(scenario: &Scenario) -> SVector<f64, N> {
 
 /// The supervisor's gate of the scenario.
 pub fn gate<const N: usize>(scenario: &Scenario) -> Gate<ArmModel<N>, N> {
-    Gate::new(hold_law(scenario), torque_limit(scenario), scenario.policy)
+    let limits = &scenario.joint_limits;
+    Gate::new(hold_law(scenario), torque_limit(scenario), scenario.policy).with_joint_limits(
+        joints(&limits.lower),
+        joints(&limits.upper),
+        joints(&limits.velocity),
+    )
 }
 
 /// The plant's drive watchdog of the scenario.

@@ -224,6 +224,11 @@ pub struct Gate<M, const N: usize> {
     pub breach_limit: f64,
     /// The command applied in the previous cycle if it was the controller's (the one a miss may repeat).
     pub last_accepted: Option<SVector<f64, N>>,
+    /// Joint position range and speed limit (the arm's URDF limits; unbounded by default): a measured state
+    /// outside them is a breach, as a tracking error beyond the safety envelope is.
+    pub position_lower: SVector<f64, N>,
+    pub position_upper: SVector<f64, N>,
+    pub velocity_limit: SVector<f64, N>,
 }
 
 impl<M: Dynamics<N>, const N: usize> Gate<M, N> {
@@ -237,7 +242,23 @@ impl<M: Dynamics<N>, const N: usize> Gate<M, N> {
             latched: false,
             breach_limit: policy.safety_envelope,
             last_accepted: None,
+            position_lower: SVector::repeat(f64::NEG_INFINITY),
+            position_upper: SVector::repeat(f64::INFINITY),
+            velocity_limit: SVector::repeat(f64::INFINITY),
         }
+    }
+
+    /// The same gate enforcing joint position and speed limits.
+    pub fn with_joint_limits(self, lower: SVector<f64, N>, upper: SVector<f64, N>, velocity: SVector<f64, N>) -> Self {
+        Self { position_lower: lower, position_upper: upper, velocity_limit: velocity, ..self }
+    }
+
+    /// Whether `state` is inside the joint limits (false for a non-finite state).
+    pub fn within_joint_limits(&self, state: &JointState<N>) -> bool {
+        (0..N).all(|j| {
+            let (q, dq) = (state.position[j], state.velocity[j]);
+            self.position_lower[j] <= q && q <= self.position_upper[j] && dq.abs() <= self.velocity_limit[j]
+        })
     }
 
     /// Latches the hold now (a dead or stalled process, an operator request).
@@ -281,7 +302,7 @@ impl<M: Dynamics<N>, const N: usize> Gate<M, N> {
             self.consecutive_bad = self.consecutive_bad.saturating_add(1);
             self.healthy_streak = 0;
         }
-        let breach = !(error <= self.breach_limit);
+        let breach = !(error <= self.breach_limit) || !self.within_joint_limits(state);
         if fault || breach || self.consecutive_bad >= self.policy.latch_after_misses {
             self.latch();
         }
@@ -379,6 +400,26 @@ impl<M: Dynamics<N>, const N: usize> DriveWatchdog<M, N> {
 mod tests {
     use super::*;
     use nalgebra::Vector2;
+
+    #[test]
+    fn a_state_beyond_a_joint_limit_latches_the_hold() {
+        let mut gate =
+            gate().with_joint_limits(Vector2::new(-1.0, -1.0), Vector2::new(1.0, 1.0), Vector2::new(2.0, 2.0));
+        let torque = Candidate::Arrived(Vector2::new(1.0, 1.0));
+        let inside = JointState { position: Vector2::new(0.5, -0.9), velocity: Vector2::new(1.0, -1.9) };
+        assert_eq!(gate.decide(&inside, &Vector2::zeros(), torque, false).source, CommandSource::Controller);
+        let cases = [
+            JointState { position: Vector2::new(0.5, -1.1), velocity: Vector2::zeros() },
+            JointState { position: Vector2::new(0.5, 0.0), velocity: Vector2::new(2.5, 0.0) },
+        ];
+        for beyond in cases {
+            let mut gate = gate;
+            let decision = gate.decide(&beyond, &Vector2::zeros(), torque, false);
+            assert_eq!((decision.source, decision.latched_now), (CommandSource::HoldLatched, true), "{beyond:?}");
+            // Back inside the limits, the hold is released only after the healthy streak.
+            assert_eq!(gate.decide(&inside, &Vector2::zeros(), torque, false).source, CommandSource::HoldLatched);
+        }
+    }
 
     #[test]
     fn gate_rejects_non_finite_and_excessive_torques() {
