@@ -3,7 +3,6 @@
 
 use crate::support::{
     offline, run_args, run_stack, spawn_supervisor, stack_lock, timeout_for, RunOutput, StackRun, TempDir, CONTROLLER,
-    TRAJECTORY_COLUMNS,
 };
 
 fn args(extra: &[&str]) -> Vec<String> {
@@ -82,10 +81,12 @@ fn first_deviation(run: &RunOutput) -> Option<usize> {
     (0..run.telemetry.len()).find(|&row| !run.telemetry.is_nominal(row))
 }
 
-/// Rows 0..=last have the same p and p' as the reference, bit for bit.
+/// Rows 0..=last have the same p and p' as the reference, bit for bit, on every joint.
 fn assert_same_trajectory(run: &RunOutput, reference: &RunOutput, last: usize, label: &str) {
+    let columns = [run.telemetry.joint_columns("p"), run.telemetry.joint_columns("dp")].concat();
+    assert_eq!(columns, [reference.telemetry.joint_columns("p"), reference.telemetry.joint_columns("dp")].concat());
     for row in 0..=last {
-        for column in TRAJECTORY_COLUMNS {
+        for column in &columns {
             let (got, want) = (run.telemetry.get(row, column), reference.telemetry.get(row, column));
             assert_eq!(
                 got, want,
@@ -97,38 +98,46 @@ fn assert_same_trajectory(run: &RunOutput, reference: &RunOutput, last: usize, l
 
 #[test]
 fn realtime_records_every_cycle_and_follows_the_offline_trajectory_until_a_deviation() {
+    check_realtime("realtime", &[]);
+}
+
+#[test]
+fn a_seven_joint_arm_in_realtime_records_every_cycle_and_follows_the_offline_trajectory() {
+    check_realtime("realtime-panda", &["--scenario", "panda"]);
+}
+
+fn check_realtime(label: &str, extra: &[&str]) {
     let _stack = stack_lock();
-    let tmp = TempDir::new("realtime");
+    let tmp = TempDir::new(label);
     let duration_s = 4.0;
-    let reference = offline(&tmp, "offline", duration_s, &[]);
-    let run = run_stack(&tmp, "realtime", "realtime", duration_s, &[]);
+    let reference = offline(&tmp, "offline", duration_s, &args(extra));
+    let run = run_stack(&tmp, "realtime", "realtime", duration_s, &args(extra));
     assert_eq!(run.text("mode"), "realtime");
     match first_deviation(&run) {
         // x_k comes from commands up to k-1: the first non-nominal cycle's own state is still the offline one.
         Some(row) => {
             eprintln!(
-                "realtime: first non-nominal cycle {row} (source {}, gate {}, flags {}); compared up to it",
+                "{label}: first non-nominal cycle {row} (source {}, gate {}, flags {}); compared up to it",
                 run.telemetry.source(row),
                 run.telemetry.gate_source(row),
                 run.telemetry.flags(row)
             );
-            assert_same_trajectory(&run, &reference, row, "realtime");
+            assert_same_trajectory(&run, &reference, row, label);
         }
         None => {
-            assert_same_trajectory(&run, &reference, run.telemetry.len() - 1, "realtime");
+            assert_same_trajectory(&run, &reference, run.telemetry.len() - 1, label);
             assert_eq!(run.text("trajectory_sha256"), reference.text("trajectory_sha256"));
         }
     }
     // Sharper, and independent of how the cycles were labelled: x_(k+1) depends only on x_k and the torque
     // applied over k, so the trajectories agree up to and including the first cycle whose applied torque
     // differs from the offline run's.
-    let same_torque = |row: usize| {
-        ["tau1", "tau2", "tau3"].iter().all(|c| run.telemetry.get(row, c) == reference.telemetry.get(row, c))
-    };
+    let torques = run.telemetry.joint_columns("tau");
+    let same_torque = |row: usize| torques.iter().all(|c| run.telemetry.get(row, c) == reference.telemetry.get(row, c));
     let last = run.telemetry.len() - 1;
     let first_other_torque = (0..=last).find(|&row| !same_torque(row));
-    eprintln!("realtime: first torque other than offline's at {first_other_torque:?}");
-    assert_same_trajectory(&run, &reference, first_other_torque.unwrap_or(last), "realtime");
+    eprintln!("{label}: first torque other than offline's at {first_other_torque:?}");
+    assert_same_trajectory(&run, &reference, first_other_torque.unwrap_or(last), label);
     assert_every_miss_is_put_down_to_one_cause(&run);
     // The stack's cores were kept awake (stack.keep_core_awake, pinning and SCHED_IDLE need no privilege).
     let mut cores: Vec<u64> = ["cpu_plant", "cpu_observer", "cpu_controller", "cpu_supervisor"]

@@ -315,7 +315,6 @@ pub const HOLDS: [&str; 4] = ["hold_deadline", "hold_invalid", "hold_latched", "
 /// FLAG_DEGRADED of the record: the controller ran on a stale estimate.
 pub const FLAG_DEGRADED: u32 = 2;
 /// The state and velocity columns the trajectory hash covers.
-pub const TRAJECTORY_COLUMNS: [&str; 6] = ["p1", "p2", "p3", "dp1", "dp2", "dp3"];
 
 impl Telemetry {
     pub fn read(path: &Path) -> Self {
