@@ -1,10 +1,16 @@
-//! One step of each controller, each observer, the plant, the gate and the reference (criterion), per shipped
-//! arm. Target: each under 2 us on the 2-core VM at 7 joints. `cargo bench -p control-core --bench step`
+//! One step of each controller, each observer, the plant, the gate and the reference, and the model functions
+//! the steps call (H, C p' + g, g), per shipped arm: the paper's arm (3 joints, closed form), the UR5 (6) and the
+//! Panda (7) from their URDFs (criterion). Target: each step under 2 us on the 2-core VM at 7 joints.
+//! `cargo bench -p control-core --bench step` (a filter such as `panda-7/` selects one arm).
 
 use std::hint::black_box;
 
+use std::time::Duration;
+
 use control_core::controller::ControlInput;
 use control_core::laws::{self, AnyController, AnyObserver};
+use control_core::arm::ArmModel;
+use control_core::model::{shipped_arm, Dynamics, SerialChain};
 use control_core::observer::UncertaintyObserver;
 use control_core::safety::Candidate;
 use control_core::scenario::{ControllerKind, ObserverKind, Scenario};
@@ -21,9 +27,75 @@ fn warmed_state<const N: usize>(scenario: &Scenario) -> (JointState<N>, nalgebra
     (JointState { position: unpad(&last.state.position), velocity: unpad(&last.state.velocity) }, unpad(&last.torque))
 }
 
+/// The Panda (7 joints) tracking a vertical circle in front of it from its "ready" pose.
+const PANDA_TOML: &str = r#"
+preset = "tuned"
+
+[arm]
+urdf = "panda"
+posture = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]
+
+[initial]
+position_error = 0.005
+velocity_error = 0.0
+
+[uncertainty]
+friction_coulomb = 0.1
+friction_viscous = 0.5
+disturbance_amplitude = [2.0, 2.0, 2.0, 2.0, 1.0, 1.0, 1.0]
+disturbance_frequency = 1.0
+
+[observer_initial]
+velocity_error = 0.0
+estimate = 0.0
+
+[trajectory]
+kind = "circle"
+center = [0.45, 0.0, 0.45]
+radius = 0.1
+u = [0.0, 1.0, 0.0]
+v = [0.0, 0.0, 1.0]
+period = 8.0
+"#;
+
+/// The UR5 (6 joints) tracking a small vertical circle in front of it, elbow up.
+const UR5_TOML: &str = r#"
+preset = "tuned"
+
+[arm]
+urdf = "ur5"
+posture = [0.0, -1.2, 1.5, -1.9, -1.57, 0.0]
+
+[initial]
+position_error = 0.005
+velocity_error = 0.0
+
+[uncertainty]
+friction_coulomb = 0.1
+friction_viscous = 0.5
+disturbance_amplitude = [2.0, 2.0, 2.0, 1.0, 1.0, 1.0]
+disturbance_frequency = 1.0
+
+[observer_initial]
+velocity_error = 0.0
+estimate = 0.0
+
+[trajectory]
+kind = "circle"
+center = [0.4, 0.1, 0.4]
+radius = 0.05
+u = [0.0, 1.0, 0.0]
+v = [0.0, 0.0, 1.0]
+period = 8.0
+"#;
+
 fn benches(c: &mut Criterion) {
-    let scenario = Scenario::preset("tuned").expect("preset");
-    bench_arm::<3>(c, &scenario, "arm3");
+    let paper = Scenario::preset("tuned").expect("preset");
+    bench_arm::<3>(c, &paper, "arm3");
+    let ur5 = Scenario::from_toml_str(UR5_TOML, None).expect("the UR5 scenario loads");
+    bench_arm::<6>(c, &ur5, "ur5");
+    let panda = Scenario::from_toml_str(PANDA_TOML, None).expect("the Panda scenario loads");
+    bench_arm::<7>(c, &panda, "panda");
 }
 
 fn bench_arm<const N: usize>(c: &mut Criterion, scenario: &Scenario, arm: &str) {
@@ -33,6 +105,28 @@ fn bench_arm<const N: usize>(c: &mut Criterion, scenario: &Scenario, arm: &str) 
     let reference = trajectory.joint_reference(time).expect("reachable");
     let estimate = nalgebra::SVector::<f64, N>::from_fn(|i, _| 0.5 * (i + 1) as f64);
     let c = &mut c.benchmark_group(format!("{arm}-{N}"));
+    c.sample_size(50).warm_up_time(Duration::from_millis(300)).measurement_time(Duration::from_secs(1));
+
+    // The model functions on the nominal model, which is what the laws call.
+    let model = laws::nominal_model::<N>(scenario);
+    let (position, velocity) = (state.position, state.velocity);
+    c.bench_function("model/mass_matrix", |b| b.iter(|| model.mass_matrix(black_box(&position))));
+    c.bench_function("model/bias_torque", |b| {
+        b.iter(|| model.bias_torque(black_box(&position), black_box(&velocity)))
+    });
+    c.bench_function("model/gravity_vector", |b| b.iter(|| model.gravity_vector(black_box(&position))));
+    if let ArmModel::Paper(_) = model {
+        // The same arm as a chain from its URDF: the generic algorithms at 3 joints.
+        let chain: SerialChain<N> = shipped_arm("arm3")
+            .and_then(|arm| arm.description().ok())
+            .and_then(|description| description.chain::<N>().ok())
+            .expect("the shipped arm3 is a 3-joint chain");
+        c.bench_function("chain/mass_matrix", |b| b.iter(|| chain.mass_matrix(black_box(&position))));
+        c.bench_function("chain/bias_torque", |b| {
+            b.iter(|| chain.bias_torque(black_box(&position), black_box(&velocity)))
+        });
+        c.bench_function("chain/gravity_vector", |b| b.iter(|| chain.gravity_vector(black_box(&position))));
+    }
 
     c.bench_function("reference/joint_reference", |b| b.iter(|| trajectory.joint_reference(black_box(time))));
 
