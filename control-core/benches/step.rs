@@ -7,9 +7,9 @@ use std::hint::black_box;
 
 use std::time::Duration;
 
+use control_core::arm::ArmModel;
 use control_core::controller::ControlInput;
 use control_core::laws::{self, AnyController, AnyObserver};
-use control_core::arm::ArmModel;
 use control_core::model::{shipped_arm, Dynamics, SerialChain};
 use control_core::observer::UncertaintyObserver;
 use control_core::safety::Candidate;
@@ -111,9 +111,7 @@ fn bench_arm<const N: usize>(c: &mut Criterion, scenario: &Scenario, arm: &str) 
     let model = laws::nominal_model::<N>(scenario);
     let (position, velocity) = (state.position, state.velocity);
     c.bench_function("model/mass_matrix", |b| b.iter(|| model.mass_matrix(black_box(&position))));
-    c.bench_function("model/bias_torque", |b| {
-        b.iter(|| model.bias_torque(black_box(&position), black_box(&velocity)))
-    });
+    c.bench_function("model/bias_torque", |b| b.iter(|| model.bias_torque(black_box(&position), black_box(&velocity))));
     c.bench_function("model/gravity_vector", |b| b.iter(|| model.gravity_vector(black_box(&position))));
     if let ArmModel::Paper(_) = model {
         // The same arm as a chain from its URDF: the generic algorithms at 3 joints.

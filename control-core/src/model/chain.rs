@@ -138,6 +138,72 @@ fn parallel_axis(mass: f64, offset: &Vector3<f64>) -> Matrix3<f64> {
     (Matrix3::identity() * offset.norm_squared() - offset * offset.transpose()) * mass
 }
 
+/// A joint's fixed data in the form the per-step passes use, derived once from its [`ChainJoint`].
+///
+/// With k the unit axis and R0 the origin's rotation, Rodrigues' formula Rot(k, q) = k k^T + cos q (E - k k^T)
+/// + sin q [k]x gives the child link's rotation in the parent frame as R(q) = R0 Rot(k, q)
+/// = `fixed` + cos q `cosine` + sin q `sine`: one sine and cosine and no matrix product per joint.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct JointFrame {
+    /// R0 k k^T for a revolute joint, R0 for a prismatic one.
+    fixed: Matrix3<f64>,
+    /// R0 (E - k k^T) for a revolute joint, zero for a prismatic one.
+    cosine: Matrix3<f64>,
+    /// R0 [k]x for a revolute joint, zero for a prismatic one.
+    sine: Matrix3<f64>,
+    /// The origin's translation: the joint frame's origin in the parent link's frame.
+    translation: Vector3<f64>,
+    /// The axis in the parent link's frame, R0 k.
+    axis_in_parent: Vector3<f64>,
+    /// The axis k in the joint frame and in the child link's frame.
+    axis: Vector3<f64>,
+    kind: JointKind,
+}
+
+impl JointFrame {
+    fn new(joint: &ChainJoint) -> Self {
+        let r0 = *joint.origin.rotation.to_rotation_matrix().matrix();
+        let k = joint.axis.into_inner();
+        let (fixed, cosine, sine) = match joint.kind {
+            JointKind::Revolute => {
+                let outer = k * k.transpose();
+                (r0 * outer, r0 * (Matrix3::identity() - outer), r0 * k.cross_matrix())
+            }
+            JointKind::Prismatic => (r0, Matrix3::zeros(), Matrix3::zeros()),
+        };
+        Self {
+            fixed,
+            cosine,
+            sine,
+            translation: joint.origin.translation.vector,
+            axis_in_parent: r0 * k,
+            axis: k,
+            kind: joint.kind,
+        }
+    }
+
+    /// Rotation of the child link's frame in the parent link's frame at joint position `position`.
+    #[inline(always)]
+    fn rotation(&self, position: f64) -> Matrix3<f64> {
+        match self.kind {
+            JointKind::Revolute => {
+                let (sin, cos) = position.sin_cos();
+                self.fixed + self.cosine * cos + self.sine * sin
+            }
+            JointKind::Prismatic => self.fixed,
+        }
+    }
+
+    /// Origin of the child link's frame in the parent link's frame at joint position `position`.
+    #[inline(always)]
+    fn offset(&self, position: f64) -> Vector3<f64> {
+        match self.kind {
+            JointKind::Revolute => self.translation,
+            JointKind::Prismatic => self.translation + self.axis_in_parent * position,
+        }
+    }
+}
+
 /// World-frame (base-frame) geometry of the chain at one configuration.
 #[derive(Clone, Copy)]
 struct WorldGeometry<const N: usize> {
@@ -147,16 +213,26 @@ struct WorldGeometry<const N: usize> {
     origins: [Vector3<f64>; N],
     /// Link centres of mass c_i in the world frame.
     centers: [Vector3<f64>; N],
-    /// Link inertias about their centres of mass, world axes.
-    inertias: [Matrix3<f64>; N],
-    /// Pose of the tip frame in the world frame.
-    tip: Isometry3<f64>,
+    /// Link frame rotations in the world frame (link axes to world axes).
+    rotations: [Matrix3<f64>; N],
+    /// Origin of the tip frame in the world frame.
+    tip: Vector3<f64>,
+}
+
+impl<const N: usize> WorldGeometry<N> {
+    /// Inertia of link `link_idx` about its centre of mass, world axes: R I R^T.
+    fn inertia(&self, links: &[LinkInertial; N], link_idx: usize) -> Matrix3<f64> {
+        let r = &self.rotations[link_idx];
+        r * links[link_idx].inertia * r.transpose()
+    }
 }
 
 /// A serial chain of N revolute or prismatic joints, each followed by one rigid link, and a tip frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SerialChain<const N: usize> {
     joints: [ChainJoint; N],
+    /// The joints as the per-step passes use them; always `JointFrame::new` of `joints`.
+    frames: [JointFrame; N],
     links: [LinkInertial; N],
     gravity: Vector3<f64>,
     tip_offset: Isometry3<f64>,
@@ -166,7 +242,8 @@ impl<const N: usize> SerialChain<N> {
     /// A chain from its joints and links (link i is the child of joint i) and the gravity vector in the base frame
     /// (m/s^2). The tip frame is the last link's frame; see [`SerialChain::with_tip_offset`].
     pub fn new(joints: [ChainJoint; N], links: [LinkInertial; N], gravity: Vector3<f64>) -> Self {
-        Self { joints, links, gravity, tip_offset: Isometry3::identity() }
+        let frames = joints.map(|joint| JointFrame::new(&joint));
+        Self { joints, frames, links, gravity, tip_offset: Isometry3::identity() }
     }
 
     /// The standard gravity vector (0, 0, -9.81) m/s^2 of a base frame whose z points up.
@@ -230,7 +307,7 @@ impl<const N: usize> SerialChain<N> {
     /// axis and o_i the joint frame's origin in the base frame.
     pub fn jacobian(&self, position: &SVector<f64, N>) -> SMatrix<f64, 6, N> {
         let geometry = self.world_geometry(position);
-        let tip = geometry.tip.translation.vector;
+        let tip = geometry.tip;
         let mut jacobian = SMatrix::<f64, 6, N>::zeros();
         for joint_idx in 0..N {
             let z = geometry.axes[joint_idx];
@@ -304,7 +381,7 @@ impl<const N: usize> SerialChain<N> {
         acceleration: &SVector<f64, N>,
         gravity: &Vector3<f64>,
     ) -> SVector<f64, N> {
-        let mut rotations = [Matrix3::identity(); N];
+        let mut rotations = [Matrix3::zeros(); N];
         let mut offsets = [Vector3::zeros(); N];
         let mut forces = [Vector3::zeros(); N];
         let mut moments = [Vector3::zeros(); N];
@@ -313,16 +390,14 @@ impl<const N: usize> SerialChain<N> {
         let mut dw = Vector3::zeros();
         let mut a = -gravity;
         for joint_idx in 0..N {
-            let joint = &self.joints[joint_idx];
+            let joint = &self.frames[joint_idx];
             let link = &self.links[joint_idx];
-            let pose = joint.child_pose(position[joint_idx]);
-            let r = *pose.rotation.to_rotation_matrix().matrix();
-            let rt = r.transpose();
-            let p = pose.translation.vector;
-            let z = joint.axis.into_inner();
-            let a_carried = rt * (a + dw.cross(&p) + w.cross(&w.cross(&p)));
-            let w_inherited = rt * w;
-            let dw_inherited = rt * dw;
+            let r = joint.rotation(position[joint_idx]);
+            let p = joint.offset(position[joint_idx]);
+            let z = joint.axis;
+            let a_carried = r.tr_mul(&(a + dw.cross(&p) + w.cross(&w.cross(&p))));
+            let w_inherited = r.tr_mul(&w);
+            let dw_inherited = r.tr_mul(&dw);
             let rate = z * velocity[joint_idx];
             let (w_i, dw_i, a_i) = match joint.kind {
                 JointKind::Revolute => (
@@ -360,7 +435,7 @@ impl<const N: usize> SerialChain<N> {
             let c = self.links[joint_idx].center_of_mass;
             let f_i = forces[joint_idx] + f_in_parent;
             let n_i = moments[joint_idx] + n_in_parent + c.cross(&forces[joint_idx]) + p_child.cross(&f_in_parent);
-            let joint = &self.joints[joint_idx];
+            let joint = &self.frames[joint_idx];
             torque[joint_idx] = match joint.kind {
                 JointKind::Revolute => n_i.dot(&joint.axis),
                 JointKind::Prismatic => f_i.dot(&joint.axis),
@@ -410,7 +485,7 @@ impl<const N: usize> SerialChain<N> {
             for b in k..N {
                 let link = &self.links[b];
                 let c_b = geometry.centers[b];
-                let inertia = geometry.inertias[b];
+                let inertia = geometry.inertia(&self.links, b);
                 let (dc_b, d_inertia) = if revolute_k {
                     let z_k_cross = z_k.cross_matrix();
                     (z_k.cross(&(c_b - o_k)), z_k_cross * inertia - inertia * z_k_cross)
@@ -460,21 +535,42 @@ impl<const N: usize> SerialChain<N> {
             axes: [Vector3::zeros(); N],
             origins: [Vector3::zeros(); N],
             centers: [Vector3::zeros(); N],
-            inertias: [Matrix3::zeros(); N],
-            tip: Isometry3::identity(),
+            rotations: [Matrix3::zeros(); N],
+            tip: Vector3::zeros(),
         };
-        let mut pose = Isometry3::identity();
-        for (joint_idx, (joint, link)) in self.joints.iter().zip(self.links.iter()).enumerate() {
-            let joint_frame = pose * joint.origin;
-            geometry.axes[joint_idx] = joint_frame.rotation * joint.axis.into_inner();
-            geometry.origins[joint_idx] = joint_frame.translation.vector;
-            pose = joint_frame * joint.motion(position[joint_idx]);
-            let world = link.transformed(&pose);
-            geometry.centers[joint_idx] = world.center_of_mass;
-            geometry.inertias[joint_idx] = world.inertia;
+        // Rotation and origin of the parent link's frame in the world frame.
+        let mut rotation = Matrix3::identity();
+        let mut origin = Vector3::zeros();
+        for (joint_idx, (joint, link)) in self.frames.iter().zip(self.links.iter()).enumerate() {
+            let q = position[joint_idx];
+            let axis = rotation * joint.axis_in_parent;
+            let joint_origin = origin + rotation * joint.translation;
+            geometry.axes[joint_idx] = axis;
+            geometry.origins[joint_idx] = joint_origin;
+            origin = match joint.kind {
+                JointKind::Revolute => joint_origin,
+                JointKind::Prismatic => joint_origin + axis * q,
+            };
+            rotation *= joint.rotation(q);
+            geometry.centers[joint_idx] = origin + rotation * link.center_of_mass;
+            geometry.rotations[joint_idx] = rotation;
         }
-        geometry.tip = pose * self.tip_offset;
+        geometry.tip = origin + rotation * self.tip_offset.translation.vector;
         geometry
+    }
+
+    /// Each joint's unit twist in the base frame, about the base origin: [z; o x z] (revolute) or [0; z] (prismatic).
+    fn joint_twists(&self, geometry: &WorldGeometry<N>) -> [Vector6<f64>; N] {
+        std::array::from_fn(|idx| {
+            let z = geometry.axes[idx];
+            match self.frames[idx].kind {
+                JointKind::Revolute => {
+                    let m = geometry.origins[idx].cross(&z);
+                    Vector6::new(z.x, z.y, z.z, m.x, m.y, m.z)
+                }
+                JointKind::Prismatic => Vector6::new(0.0, 0.0, 0.0, z.x, z.y, z.z),
+            }
+        })
     }
 
     /// Linear and angular Jacobians of link `link_idx`'s centre of mass in the base frame (test cross-check of CRBA).
@@ -508,35 +604,33 @@ impl<const N: usize> Dynamics<N> for SerialChain<N> {
 
     /// Mass matrix by the composite-rigid-body algorithm, in the base frame.
     ///
-    /// Composite body j is links j..N rigidly joined: mass M_j, centre C_j, inertia Ic_j about C_j. A unit rate of
-    /// joint j alone gives it the momentum f = M_j z_j x (C_j - o_j), n = Ic_j z_j (about C_j) if j is revolute, or
-    /// f = M_j z_j, n = 0 if prismatic. Joint i <= j feels H_ij = z_i . (n + (C_j - o_i) x f) if revolute or
-    /// H_ij = z_i . f if prismatic, and H_ji = H_ij.
+    /// Joint i's unit motion is the twist s_i = [z_i; o_i x z_i] (angular velocity; velocity of the point at the
+    /// base origin) if revolute, s_i = [0; z_i] if prismatic. Composite body j is links j..N rigidly joined: mass
+    /// M_j, first moment h_j = sum m_b c_b and inertia I_j = sum (I_b + m_b (|c_b|^2 E - c_b c_b^T)) about the base
+    /// origin, each a plain sum over its links. Moving with a twist [w; v] it has the momentum f = M_j v + w x h_j,
+    /// L = I_j w + h_j x v (about the base origin), and joint i <= j feels H_ij = s_i . [L; f] for s_j, H_ji = H_ij.
     fn mass_matrix(&self, position: &SVector<f64, N>) -> SMatrix<f64, N, N> {
         let geometry = self.world_geometry(position);
+        let twists = self.joint_twists(&geometry);
         let mut h = SMatrix::<f64, N, N>::zeros();
         let mut composite_mass = 0.0;
-        let mut composite_center = Vector3::zeros();
+        let mut composite_moment = Vector3::zeros();
         let mut composite_inertia = Matrix3::zeros();
         for j in (0..N).rev() {
-            (composite_mass, composite_center, composite_inertia) = combine_bodies(
-                (self.links[j].mass, &geometry.centers[j], &geometry.inertias[j]),
-                (composite_mass, &composite_center, &composite_inertia),
-            );
-            let z_j = geometry.axes[j];
-            let (f, n) = match self.joints[j].kind {
-                JointKind::Revolute => {
-                    (z_j.cross(&(composite_center - geometry.origins[j])) * composite_mass, composite_inertia * z_j)
-                }
-                JointKind::Prismatic => (z_j * composite_mass, Vector3::zeros()),
-            };
+            let mass = self.links[j].mass;
+            let c = geometry.centers[j];
+            composite_mass += mass;
+            composite_moment += c * mass;
+            composite_inertia += geometry.inertia(&self.links, j)
+                + (Matrix3::from_diagonal_element(c.norm_squared()) - c * c.transpose()) * mass;
+            let s_j = &twists[j];
+            let w = s_j.fixed_rows::<3>(0).into_owned();
+            let v = s_j.fixed_rows::<3>(3).into_owned();
+            let f = v * composite_mass + w.cross(&composite_moment);
+            let l = composite_inertia * w + composite_moment.cross(&v);
+            let momentum = Vector6::new(l.x, l.y, l.z, f.x, f.y, f.z);
             for i in 0..=j {
-                let value = match self.joints[i].kind {
-                    JointKind::Revolute => {
-                        geometry.axes[i].dot(&(n + (composite_center - geometry.origins[i]).cross(&f)))
-                    }
-                    JointKind::Prismatic => geometry.axes[i].dot(&f),
-                };
+                let value = twists[i].dot(&momentum);
                 h[(i, j)] = value;
                 h[(j, i)] = value;
             }
@@ -563,9 +657,25 @@ impl<const N: usize> Dynamics<N> for SerialChain<N> {
         c
     }
 
-    /// Gravity torques g(p) = RNEA(p, 0, 0).
+    /// Gravity torques g(p) = RNEA(p, 0, 0), the gradient of the potential energy.
+    ///
+    /// Gravity pulls composite body j (links j..N: mass M_j, first moment h_j = sum m_b c_b) with the wrench
+    /// [h_j x gravity; M_j gravity] about the base origin, and joint j holds it against that: g_j = -s_j . wrench,
+    /// with s_j the joint's twist (see [`Dynamics::mass_matrix`]).
     fn gravity_vector(&self, position: &SVector<f64, N>) -> SVector<f64, N> {
-        self.inverse_dynamics(position, &SVector::zeros(), &SVector::zeros())
+        let geometry = self.world_geometry(position);
+        let twists = self.joint_twists(&geometry);
+        let mut torque = SVector::<f64, N>::zeros();
+        let mut composite_mass = 0.0;
+        let mut composite_moment = Vector3::zeros();
+        for j in (0..N).rev() {
+            composite_mass += self.links[j].mass;
+            composite_moment += geometry.centers[j] * self.links[j].mass;
+            let n = composite_moment.cross(&self.gravity);
+            let f = self.gravity * composite_mass;
+            torque[j] = -twists[j].dot(&Vector6::new(n.x, n.y, n.z, f.x, f.y, f.z));
+        }
+        torque
     }
 }
 
@@ -678,7 +788,8 @@ mod tests {
                 let geometry = chain.world_geometry(&q);
                 for (link_idx, link) in chain.links().iter().enumerate() {
                     let (jv, jw) = chain.center_of_mass_jacobians(&q, link_idx);
-                    expected += jv.transpose() * jv * link.mass + jw.transpose() * geometry.inertias[link_idx] * jw;
+                    expected += jv.transpose() * jv * link.mass
+                        + jw.transpose() * geometry.inertia(chain.links(), link_idx) * jw;
                 }
                 let h = chain.mass_matrix(&q);
                 assert!(max_abs(&(h - expected)) < 1e-12, "CRBA differs at {q:?}");
