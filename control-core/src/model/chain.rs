@@ -138,70 +138,106 @@ fn parallel_axis(mass: f64, offset: &Vector3<f64>) -> Matrix3<f64> {
     (Matrix3::identity() * offset.norm_squared() - offset * offset.transpose()) * mass
 }
 
-/// A joint's fixed data in the form the per-step passes use, derived once from its [`ChainJoint`].
+/// A joint and its link in the form the per-step passes use, derived once from the [`ChainJoint`] and the
+/// [`LinkInertial`].
 ///
-/// With k the unit axis and R0 the origin's rotation, Rodrigues' formula Rot(k, q) = k k^T + cos q (E - k k^T)
-/// + sin q [k]x gives the child link's rotation in the parent frame as R(q) = R0 Rot(k, q)
-/// = `fixed` + cos q `cosine` + sin q `sine`: one sine and cosine and no matrix product per joint.
+/// The passes work in each link's *aligned frame*: the link frame turned by a fixed rotation B (aligned axes to
+/// link axes) whose third axis is the joint axis, B e_z = k (B = E when k = e_z, as on most URDFs). Since
+/// Rot(k, q) B = B Rz(q), the aligned frame of link i sits in its parent's aligned frame at the rotation
+/// T Rz(q) with T = B_parent^T R0 B fixed: one sine and cosine and a mix of two columns per joint, and the joint
+/// axis is e_z in its own link's aligned frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct JointFrame {
-    /// R0 k k^T for a revolute joint, R0 for a prismatic one.
-    fixed: Matrix3<f64>,
-    /// R0 (E - k k^T) for a revolute joint, zero for a prismatic one.
-    cosine: Matrix3<f64>,
-    /// R0 [k]x for a revolute joint, zero for a prismatic one.
-    sine: Matrix3<f64>,
-    /// The origin's translation: the joint frame's origin in the parent link's frame.
+    /// T = B_parent^T R0 B: the aligned frame's rotation in the parent's aligned frame at q = 0.
+    rotation: Matrix3<f64>,
+    /// The origin's translation in the parent's aligned frame, B_parent^T t0.
     translation: Vector3<f64>,
-    /// The axis in the parent link's frame, R0 k.
-    axis_in_parent: Vector3<f64>,
-    /// The axis k in the joint frame and in the child link's frame.
-    axis: Vector3<f64>,
+    /// B: the aligned frame's axes in the link frame; its third column is the joint axis.
+    alignment: Matrix3<f64>,
+    /// The link's centre of mass in the aligned frame, B^T c.
+    center_of_mass: Vector3<f64>,
+    /// The link's inertia about its centre of mass, aligned axes, B^T I B.
+    inertia: Matrix3<f64>,
     kind: JointKind,
 }
 
 impl JointFrame {
-    fn new(joint: &ChainJoint) -> Self {
+    /// The frame of `joint` and `link`, with `parent_alignment` the parent link's B (E for the base).
+    fn new(joint: &ChainJoint, link: &LinkInertial, parent_alignment: &Matrix3<f64>) -> Self {
         let r0 = *joint.origin.rotation.to_rotation_matrix().matrix();
-        let k = joint.axis.into_inner();
-        let (fixed, cosine, sine) = match joint.kind {
-            JointKind::Revolute => {
-                let outer = k * k.transpose();
-                (r0 * outer, r0 * (Matrix3::identity() - outer), r0 * k.cross_matrix())
-            }
-            JointKind::Prismatic => (r0, Matrix3::zeros(), Matrix3::zeros()),
-        };
+        let alignment = alignment_of(&joint.axis);
         Self {
-            fixed,
-            cosine,
-            sine,
-            translation: joint.origin.translation.vector,
-            axis_in_parent: r0 * k,
-            axis: k,
+            rotation: parent_alignment.transpose() * r0 * alignment,
+            translation: parent_alignment.tr_mul(&joint.origin.translation.vector),
+            alignment,
+            center_of_mass: alignment.tr_mul(&link.center_of_mass),
+            inertia: rotate_inertia(&alignment.transpose(), &link.inertia),
             kind: joint.kind,
         }
     }
 
-    /// Rotation of the child link's frame in the parent link's frame at joint position `position`.
+    /// Rotation of the aligned frame in the parent's aligned frame at joint position q: T Rz(q) for a revolute
+    /// joint, T for a prismatic one, from `(sin q, cos q)` (see [`sines_and_cosines`]).
     #[inline(always)]
-    fn rotation(&self, position: f64) -> Matrix3<f64> {
+    fn rotation(&self, (sin, cos): (f64, f64)) -> Matrix3<f64> {
         match self.kind {
             JointKind::Revolute => {
-                let (sin, cos) = position.sin_cos();
-                self.fixed + self.cosine * cos + self.sine * sin
+                let t = &self.rotation;
+                let (x, y) = (t.column(0), t.column(1));
+                Matrix3::from_columns(&[x * cos + y * sin, y * cos - x * sin, t.column(2).into_owned()])
             }
-            JointKind::Prismatic => self.fixed,
+            JointKind::Prismatic => self.rotation,
         }
     }
 
-    /// Origin of the child link's frame in the parent link's frame at joint position `position`.
+    /// Origin of the link frame in the parent's aligned frame at joint position `position`.
     #[inline(always)]
     fn offset(&self, position: f64) -> Vector3<f64> {
         match self.kind {
             JointKind::Revolute => self.translation,
-            JointKind::Prismatic => self.translation + self.axis_in_parent * position,
+            JointKind::Prismatic => self.translation + self.rotation.column(2) * position,
         }
     }
+}
+
+/// (sin q_i, cos q_i) of every joint position, computed before a pass so that the pass itself calls nothing and
+/// keeps its vectors in registers.
+#[inline(always)]
+fn sines_and_cosines<const N: usize>(position: &SVector<f64, N>) -> [(f64, f64); N] {
+    std::array::from_fn(|idx| position[idx].sin_cos())
+}
+
+/// A rotation B with B e_z = `axis`: E for e_z itself, otherwise a right-handed frame completed from the axis (a
+/// signed permutation of E for an axis along x or y, so that nothing is rounded there).
+fn alignment_of(axis: &Unit<Vector3<f64>>) -> Matrix3<f64> {
+    let k = axis.into_inner();
+    if k == Vector3::z() {
+        return Matrix3::identity();
+    }
+    let helper = if k.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
+    let first = (helper - k * k.dot(&helper)).normalize();
+    Matrix3::from_columns(&[first, k.cross(&first), k])
+}
+
+/// R I R^T for a symmetric I: the upper triangle, mirrored, so that the result is exactly symmetric.
+#[inline(always)]
+fn rotate_inertia(r: &Matrix3<f64>, inertia: &Matrix3<f64>) -> Matrix3<f64> {
+    let a = r * inertia;
+    let entry = |i: usize, j: usize| a[(i, 0)] * r[(j, 0)] + a[(i, 1)] * r[(j, 1)] + a[(i, 2)] * r[(j, 2)];
+    let (xx, xy, xz, yy, yz, zz) = (entry(0, 0), entry(0, 1), entry(0, 2), entry(1, 1), entry(1, 2), entry(2, 2));
+    Matrix3::new(xx, xy, xz, xy, yy, yz, xz, yz, zz)
+}
+
+/// Where one link is in the world (base) frame, as [`SerialChain::walk`] hands it on.
+struct LinkPlacement<'a> {
+    /// Rotation of the link's aligned frame (see [`JointFrame`]).
+    rotation: &'a Matrix3<f64>,
+    /// The joint axis z.
+    axis: Vector3<f64>,
+    /// The joint frame's origin o (a point on the axis of a revolute joint).
+    joint_origin: Vector3<f64>,
+    /// The link's centre of mass c.
+    center: Vector3<f64>,
 }
 
 /// World-frame (base-frame) geometry of the chain at one configuration.
@@ -213,17 +249,17 @@ struct WorldGeometry<const N: usize> {
     origins: [Vector3<f64>; N],
     /// Link centres of mass c_i in the world frame.
     centers: [Vector3<f64>; N],
-    /// Link frame rotations in the world frame (link axes to world axes).
+    /// Rotations of the links' aligned frames in the world frame (see [`JointFrame`]).
     rotations: [Matrix3<f64>; N],
     /// Origin of the tip frame in the world frame.
     tip: Vector3<f64>,
 }
 
 impl<const N: usize> WorldGeometry<N> {
-    /// Inertia of link `link_idx` about its centre of mass, world axes: R I R^T.
-    fn inertia(&self, links: &[LinkInertial; N], link_idx: usize) -> Matrix3<f64> {
-        let r = &self.rotations[link_idx];
-        r * links[link_idx].inertia * r.transpose()
+    /// Inertia of link `link_idx` about its centre of mass, world axes.
+    #[inline(always)]
+    fn inertia(&self, frames: &[JointFrame; N], link_idx: usize) -> Matrix3<f64> {
+        rotate_inertia(&self.rotations[link_idx], &frames[link_idx].inertia)
     }
 }
 
@@ -231,7 +267,7 @@ impl<const N: usize> WorldGeometry<N> {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SerialChain<const N: usize> {
     joints: [ChainJoint; N],
-    /// The joints as the per-step passes use them; always `JointFrame::new` of `joints`.
+    /// The joints and links as the per-step passes use them, derived from `joints` and `links` by `new`.
     frames: [JointFrame; N],
     links: [LinkInertial; N],
     gravity: Vector3<f64>,
@@ -242,7 +278,13 @@ impl<const N: usize> SerialChain<N> {
     /// A chain from its joints and links (link i is the child of joint i) and the gravity vector in the base frame
     /// (m/s^2). The tip frame is the last link's frame; see [`SerialChain::with_tip_offset`].
     pub fn new(joints: [ChainJoint; N], links: [LinkInertial; N], gravity: Vector3<f64>) -> Self {
-        let frames = joints.map(|joint| JointFrame::new(&joint));
+        let mut parent_alignment = Matrix3::identity();
+        // `from_fn` builds the elements in index order, so each frame sees its parent's alignment.
+        let frames = std::array::from_fn(|idx| {
+            let frame = JointFrame::new(&joints[idx], &links[idx], &parent_alignment);
+            parent_alignment = frame.alignment;
+            frame
+        });
         Self { joints, frames, links, gravity, tip_offset: Isometry3::identity() }
     }
 
@@ -389,32 +431,29 @@ impl<const N: usize> SerialChain<N> {
         let mut w = Vector3::zeros();
         let mut dw = Vector3::zeros();
         let mut a = -gravity;
+        let turns = sines_and_cosines(position);
         for joint_idx in 0..N {
             let joint = &self.frames[joint_idx];
-            let link = &self.links[joint_idx];
-            let r = joint.rotation(position[joint_idx]);
+            let r = joint.rotation(turns[joint_idx]);
             let p = joint.offset(position[joint_idx]);
-            let z = joint.axis;
             let a_carried = r.tr_mul(&(a + dw.cross(&p) + w.cross(&w.cross(&p))));
             let w_inherited = r.tr_mul(&w);
             let dw_inherited = r.tr_mul(&dw);
-            let rate = z * velocity[joint_idx];
+            // In the aligned frame z = e_z, so z q' is (0, 0, q') and w x z q' is (w_y q', -w_x q', 0).
+            let (rate, rate_dot) = (velocity[joint_idx], acceleration[joint_idx]);
+            let turn = Vector3::new(w_inherited.y * rate, -w_inherited.x * rate, rate_dot);
             let (w_i, dw_i, a_i) = match joint.kind {
-                JointKind::Revolute => (
-                    w_inherited + rate,
-                    dw_inherited + z * acceleration[joint_idx] + w_inherited.cross(&rate),
-                    a_carried,
-                ),
-                JointKind::Prismatic => (
-                    w_inherited,
-                    dw_inherited,
-                    a_carried + z * acceleration[joint_idx] + w_inherited.cross(&rate) * 2.0,
-                ),
+                JointKind::Revolute => {
+                    (Vector3::new(w_inherited.x, w_inherited.y, w_inherited.z + rate), dw_inherited + turn, a_carried)
+                }
+                JointKind::Prismatic => {
+                    (w_inherited, dw_inherited, a_carried + Vector3::new(2.0 * turn.x, 2.0 * turn.y, turn.z))
+                }
             };
-            let c = link.center_of_mass;
+            let c = joint.center_of_mass;
             let a_c = a_i + dw_i.cross(&c) + w_i.cross(&w_i.cross(&c));
-            forces[joint_idx] = a_c * link.mass;
-            moments[joint_idx] = link.inertia * dw_i + w_i.cross(&(link.inertia * w_i));
+            forces[joint_idx] = a_c * self.links[joint_idx].mass;
+            moments[joint_idx] = joint.inertia * dw_i + w_i.cross(&(joint.inertia * w_i));
             rotations[joint_idx] = r;
             offsets[joint_idx] = p;
             w = w_i;
@@ -432,13 +471,13 @@ impl<const N: usize> SerialChain<N> {
             } else {
                 (Vector3::zeros(), Vector3::zeros(), Vector3::zeros())
             };
-            let c = self.links[joint_idx].center_of_mass;
+            let joint = &self.frames[joint_idx];
+            let c = joint.center_of_mass;
             let f_i = forces[joint_idx] + f_in_parent;
             let n_i = moments[joint_idx] + n_in_parent + c.cross(&forces[joint_idx]) + p_child.cross(&f_in_parent);
-            let joint = &self.frames[joint_idx];
             torque[joint_idx] = match joint.kind {
-                JointKind::Revolute => n_i.dot(&joint.axis),
-                JointKind::Prismatic => f_i.dot(&joint.axis),
+                JointKind::Revolute => n_i.z,
+                JointKind::Prismatic => f_i.z,
             };
             f_child = f_i;
             n_child = n_i;
@@ -485,7 +524,7 @@ impl<const N: usize> SerialChain<N> {
             for b in k..N {
                 let link = &self.links[b];
                 let c_b = geometry.centers[b];
-                let inertia = geometry.inertia(&self.links, b);
+                let inertia = geometry.inertia(&self.frames, b);
                 let (dc_b, d_inertia) = if revolute_k {
                     let z_k_cross = z_k.cross_matrix();
                     (z_k.cross(&(c_b - o_k)), z_k_cross * inertia - inertia * z_k_cross)
@@ -529,7 +568,7 @@ impl<const N: usize> SerialChain<N> {
         derivatives
     }
 
-    /// Axes, origins, centres of mass and inertias of every joint and link, and the tip pose, in the base frame.
+    /// Axes, origins, centres of mass and rotations of every joint and link, and the tip's origin, in the base frame.
     fn world_geometry(&self, position: &SVector<f64, N>) -> WorldGeometry<N> {
         let mut geometry = WorldGeometry {
             axes: [Vector3::zeros(); N],
@@ -538,39 +577,57 @@ impl<const N: usize> SerialChain<N> {
             rotations: [Matrix3::zeros(); N],
             tip: Vector3::zeros(),
         };
-        // Rotation and origin of the parent link's frame in the world frame.
+        let (rotation, origin) = self.walk(position, |joint_idx, link| {
+            geometry.axes[joint_idx] = link.axis;
+            geometry.origins[joint_idx] = link.joint_origin;
+            geometry.centers[joint_idx] = link.center;
+            geometry.rotations[joint_idx] = *link.rotation;
+        });
+        let last_alignment = self.frames.last().map_or(Matrix3::identity(), |frame| frame.alignment);
+        geometry.tip = origin + rotation * last_alignment.tr_mul(&self.tip_offset.translation.vector);
+        geometry
+    }
+
+    /// Forward kinematics from the base to the last link, handing each link's placement in the base frame to
+    /// `visit` in order; returns the last link's aligned rotation and origin (the base's with N = 0).
+    #[inline(always)]
+    fn walk(
+        &self,
+        position: &SVector<f64, N>,
+        mut visit: impl FnMut(usize, &LinkPlacement<'_>),
+    ) -> (Matrix3<f64>, Vector3<f64>) {
+        // Rotation of the parent link's aligned frame and origin of its frame in the world frame.
         let mut rotation = Matrix3::identity();
         let mut origin = Vector3::zeros();
-        for (joint_idx, (joint, link)) in self.frames.iter().zip(self.links.iter()).enumerate() {
+        let turns = sines_and_cosines(position);
+        for (joint_idx, joint) in self.frames.iter().enumerate() {
             let q = position[joint_idx];
-            let axis = rotation * joint.axis_in_parent;
             let joint_origin = origin + rotation * joint.translation;
-            geometry.axes[joint_idx] = axis;
-            geometry.origins[joint_idx] = joint_origin;
+            rotation *= joint.rotation(turns[joint_idx]);
+            // The axis is e_z of the aligned frame, which the joint's own motion leaves in place.
+            let axis = rotation.column(2).into_owned();
             origin = match joint.kind {
                 JointKind::Revolute => joint_origin,
                 JointKind::Prismatic => joint_origin + axis * q,
             };
-            rotation *= joint.rotation(q);
-            geometry.centers[joint_idx] = origin + rotation * link.center_of_mass;
-            geometry.rotations[joint_idx] = rotation;
+            let center = origin + rotation * joint.center_of_mass;
+            visit(joint_idx, &LinkPlacement { rotation: &rotation, axis, joint_origin, center });
         }
-        geometry.tip = origin + rotation * self.tip_offset.translation.vector;
-        geometry
+        (rotation, origin)
     }
 
-    /// Each joint's unit twist in the base frame, about the base origin: [z; o x z] (revolute) or [0; z] (prismatic).
-    fn joint_twists(&self, geometry: &WorldGeometry<N>) -> [Vector6<f64>; N] {
-        std::array::from_fn(|idx| {
-            let z = geometry.axes[idx];
-            match self.frames[idx].kind {
-                JointKind::Revolute => {
-                    let m = geometry.origins[idx].cross(&z);
-                    Vector6::new(z.x, z.y, z.z, m.x, m.y, m.z)
-                }
-                JointKind::Prismatic => Vector6::new(0.0, 0.0, 0.0, z.x, z.y, z.z),
+    /// Joint `joint_idx`'s unit twist in the base frame, about the base origin: [z; o x z] (revolute) or [0; z]
+    /// (prismatic), for its axis z through o.
+    #[inline(always)]
+    fn twist(&self, joint_idx: usize, axis: &Vector3<f64>, joint_origin: &Vector3<f64>) -> Vector6<f64> {
+        let z = axis;
+        match self.frames[joint_idx].kind {
+            JointKind::Revolute => {
+                let m = joint_origin.cross(z);
+                Vector6::new(z.x, z.y, z.z, m.x, m.y, m.z)
             }
-        })
+            JointKind::Prismatic => Vector6::new(0.0, 0.0, 0.0, z.x, z.y, z.z),
+        }
     }
 
     /// Linear and angular Jacobians of link `link_idx`'s centre of mass in the base frame (test cross-check of CRBA).
@@ -610,22 +667,28 @@ impl<const N: usize> Dynamics<N> for SerialChain<N> {
     /// origin, each a plain sum over its links. Moving with a twist [w; v] it has the momentum f = M_j v + w x h_j,
     /// L = I_j w + h_j x v (about the base origin), and joint i <= j feels H_ij = s_i . [L; f] for s_j, H_ji = H_ij.
     fn mass_matrix(&self, position: &SVector<f64, N>) -> SMatrix<f64, N, N> {
-        let geometry = self.world_geometry(position);
-        let twists = self.joint_twists(&geometry);
+        // Per link: its joint's twist, its first moment m c and its inertia about the base origin.
+        let mut twists = [Vector6::zeros(); N];
+        let mut moments = [Vector3::zeros(); N];
+        let mut inertias = [Matrix3::zeros(); N];
+        self.walk(position, |idx, link| {
+            let (mass, c) = (self.links[idx].mass, link.center);
+            twists[idx] = self.twist(idx, &link.axis, &link.joint_origin);
+            moments[idx] = c * mass;
+            let steiner = Matrix3::from_diagonal_element(c.norm_squared()) - c * c.transpose();
+            inertias[idx] = rotate_inertia(link.rotation, &self.frames[idx].inertia) + steiner * mass;
+        });
         let mut h = SMatrix::<f64, N, N>::zeros();
         let mut composite_mass = 0.0;
         let mut composite_moment = Vector3::zeros();
         let mut composite_inertia = Matrix3::zeros();
         for j in (0..N).rev() {
-            let mass = self.links[j].mass;
-            let c = geometry.centers[j];
-            composite_mass += mass;
-            composite_moment += c * mass;
-            composite_inertia += geometry.inertia(&self.links, j)
-                + (Matrix3::from_diagonal_element(c.norm_squared()) - c * c.transpose()) * mass;
+            composite_mass += self.links[j].mass;
+            composite_moment += moments[j];
+            composite_inertia += inertias[j];
             let s_j = &twists[j];
-            let w = s_j.fixed_rows::<3>(0).into_owned();
-            let v = s_j.fixed_rows::<3>(3).into_owned();
+            let w = Vector3::new(s_j[0], s_j[1], s_j[2]);
+            let v = Vector3::new(s_j[3], s_j[4], s_j[5]);
             let f = v * composite_mass + w.cross(&composite_moment);
             let l = composite_inertia * w + composite_moment.cross(&v);
             let momentum = Vector6::new(l.x, l.y, l.z, f.x, f.y, f.z);
@@ -663,14 +726,18 @@ impl<const N: usize> Dynamics<N> for SerialChain<N> {
     /// [h_j x gravity; M_j gravity] about the base origin, and joint j holds it against that: g_j = -s_j . wrench,
     /// with s_j the joint's twist (see [`Dynamics::mass_matrix`]).
     fn gravity_vector(&self, position: &SVector<f64, N>) -> SVector<f64, N> {
-        let geometry = self.world_geometry(position);
-        let twists = self.joint_twists(&geometry);
+        let mut twists = [Vector6::zeros(); N];
+        let mut moments = [Vector3::zeros(); N];
+        self.walk(position, |idx, link| {
+            twists[idx] = self.twist(idx, &link.axis, &link.joint_origin);
+            moments[idx] = link.center * self.links[idx].mass;
+        });
         let mut torque = SVector::<f64, N>::zeros();
         let mut composite_mass = 0.0;
         let mut composite_moment = Vector3::zeros();
         for j in (0..N).rev() {
             composite_mass += self.links[j].mass;
-            composite_moment += geometry.centers[j] * self.links[j].mass;
+            composite_moment += moments[j];
             let n = composite_moment.cross(&self.gravity);
             let f = self.gravity * composite_mass;
             torque[j] = -twists[j].dot(&Vector6::new(n.x, n.y, n.z, f.x, f.y, f.z));
@@ -789,7 +856,7 @@ mod tests {
                 for (link_idx, link) in chain.links().iter().enumerate() {
                     let (jv, jw) = chain.center_of_mass_jacobians(&q, link_idx);
                     expected += jv.transpose() * jv * link.mass
-                        + jw.transpose() * geometry.inertia(chain.links(), link_idx) * jw;
+                        + jw.transpose() * geometry.inertia(&chain.frames, link_idx) * jw;
                 }
                 let h = chain.mass_matrix(&q);
                 assert!(max_abs(&(h - expected)) < 1e-12, "CRBA differs at {q:?}");
