@@ -4,7 +4,7 @@
 //! `cargo bench -p control-core --bench step` (a filter such as `panda-7/` selects one arm).
 
 use std::hint::black_box;
-
+use std::path::Path;
 use std::time::Duration;
 
 use control_core::arm::ArmModel;
@@ -27,74 +27,13 @@ fn warmed_state<const N: usize>(scenario: &Scenario) -> (JointState<N>, nalgebra
     (JointState { position: unpad(&last.state.position), velocity: unpad(&last.state.velocity) }, unpad(&last.torque))
 }
 
-/// The Panda (7 joints) tracking a vertical circle in front of it from its "ready" pose.
-const PANDA_TOML: &str = r#"
-preset = "tuned"
-
-[arm]
-urdf = "panda"
-posture = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]
-
-[initial]
-position_error = 0.005
-velocity_error = 0.0
-
-[uncertainty]
-friction_coulomb = 0.1
-friction_viscous = 0.5
-disturbance_amplitude = [2.0, 2.0, 2.0, 2.0, 1.0, 1.0, 1.0]
-disturbance_frequency = 1.0
-
-[observer_initial]
-velocity_error = 0.0
-estimate = 0.0
-
-[trajectory]
-kind = "circle"
-center = [0.45, 0.0, 0.45]
-radius = 0.1
-u = [0.0, 1.0, 0.0]
-v = [0.0, 0.0, 1.0]
-period = 8.0
-"#;
-
-/// The UR5 (6 joints) tracking a small vertical circle in front of it, elbow up.
-const UR5_TOML: &str = r#"
-preset = "tuned"
-
-[arm]
-urdf = "ur5"
-posture = [0.0, -1.2, 1.5, -1.9, -1.57, 0.0]
-
-[initial]
-position_error = 0.005
-velocity_error = 0.0
-
-[uncertainty]
-friction_coulomb = 0.1
-friction_viscous = 0.5
-disturbance_amplitude = [2.0, 2.0, 2.0, 1.0, 1.0, 1.0]
-disturbance_frequency = 1.0
-
-[observer_initial]
-velocity_error = 0.0
-estimate = 0.0
-
-[trajectory]
-kind = "circle"
-center = [0.4, 0.1, 0.4]
-radius = 0.05
-u = [0.0, 1.0, 0.0]
-v = [0.0, 0.0, 1.0]
-period = 8.0
-"#;
-
 fn benches(c: &mut Criterion) {
     let paper = Scenario::preset("tuned").expect("preset");
     bench_arm::<3>(c, &paper, "arm3");
-    let ur5 = Scenario::from_toml_str(UR5_TOML, None).expect("the UR5 scenario loads");
+    // The shipped scenarios: each arm on its circle.
+    let ur5 = Scenario::from_file_or_name(Path::new("ur5"), None).expect("the UR5 scenario loads");
     bench_arm::<6>(c, &ur5, "ur5");
-    let panda = Scenario::from_toml_str(PANDA_TOML, None).expect("the Panda scenario loads");
+    let panda = Scenario::from_file_or_name(Path::new("panda"), None).expect("the Panda scenario loads");
     bench_arm::<7>(c, &panda, "panda");
 }
 
@@ -127,6 +66,8 @@ fn bench_arm<const N: usize>(c: &mut Criterion, scenario: &Scenario, arm: &str) 
     }
 
     c.bench_function("reference/joint_reference", |b| b.iter(|| trajectory.joint_reference(black_box(time))));
+    // Building the reference before the run: the inverse-kinematics table of a tip path on an arm from a URDF.
+    c.bench_function("reference/build", |b| b.iter(|| laws::trajectory::<N>(black_box(scenario))));
 
     for kind in ControllerKind::ALL {
         let mut controller = AnyController::<N>::new(scenario, kind);
