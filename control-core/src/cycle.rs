@@ -133,13 +133,18 @@ pub struct ControlStage<const N: usize> {
 impl<const N: usize> ControlStage<N> {
     /// The scenario's controller, starting from the observer's initial estimate.
     pub fn new(scenario: &Scenario) -> Result<Self, ReferenceError> {
-        Ok(Self {
+        Ok(Self::with_reference(scenario, laws::trajectory(scenario)?))
+    }
+
+    /// As [`ControlStage::new`], on a reference already built for the scenario.
+    pub fn with_reference(scenario: &Scenario, trajectory: Reference<N>) -> Self {
+        Self {
             controller: AnyController::new(scenario, scenario.controller),
-            trajectory: laws::trajectory(scenario)?,
+            trajectory,
             estimate: laws::joints(&scenario.observer_estimate),
             estimate_seq: 0,
             dt: scenario.dt,
-        })
+        }
     }
 
     /// u_k from x_k (`state`, as published), the source of the torque applied over k-1 (after a hold the law

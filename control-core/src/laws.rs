@@ -84,7 +84,15 @@ pub fn cycle_time(seq: u64, dt: f64) -> f64 {
 
 /// x_0: the reference at t = 0 plus the scenario's initial errors.
 pub fn initial_state<const N: usize>(scenario: &Scenario) -> Result<JointState<N>, ReferenceError> {
-    let reference = trajectory::<N>(scenario)?.joint_reference(0.0)?;
+    Ok(initial_state_on(scenario, &trajectory::<N>(scenario)?)?)
+}
+
+/// x_0 on an already built reference (building one may take tens of ms: see [`trajectory`]).
+pub fn initial_state_on<const N: usize>(
+    scenario: &Scenario,
+    reference: &Reference<N>,
+) -> Result<JointState<N>, crate::kinematics::IkSolveError> {
+    let reference = reference.joint_reference(0.0)?;
     Ok(JointState {
         position: reference.position + joints::<N>(&scenario.initial_position_error),
         velocity: reference.velocity + joints::<N>(&scenario.initial_velocity_error),

@@ -97,14 +97,15 @@ fn run_offline_joints<const N: usize>(
     options: &OfflineOptions,
 ) -> Result<OfflineRun, OfflineRunError> {
     let trajectory = laws::trajectory::<N>(scenario)?;
-    let initial = laws::initial_state::<N>(scenario)?;
+    let initial = laws::initial_state_on(scenario, &trajectory)
+        .map_err(|source| OfflineRunError::Reference { time: 0.0, source })?;
     let mut plant = laws::plant(scenario, initial);
     let mut observe = ObserveStage::new(AnyObserver::new(scenario, scenario.observer, &initial));
     let mut shadow = options.shadow.as_ref().map(|s| {
         let (velocity_error, estimate) = (laws::joints(&s.velocity_error), laws::joints(&s.estimate));
         ObserveStage::new(AnyObserver::with_initial_error(scenario, s.kind, &initial, &velocity_error, &estimate))
     });
-    let mut control = ControlStage::<N>::new(scenario)?;
+    let mut control = ControlStage::with_reference(scenario, trajectory.clone());
     let mut gate = laws::gate::<N>(scenario);
     let mut watchdog = laws::drive_watchdog::<N>(scenario);
     let dt = scenario.dt;

@@ -62,9 +62,11 @@ struct Controller<const N: usize> {
 
 impl<const N: usize> Controller<N> {
     fn new(ctx: &ChildContext, scenario: &Scenario) -> Result<Self, ChildError> {
-        let initial = laws::initial_state::<N>(scenario).map_err(|e| ChildError::config("initial state", e))?;
+        let reference = laws::trajectory::<N>(scenario).map_err(|e| ChildError::config("reference", e))?;
+        let initial =
+            laws::initial_state_on(scenario, &reference).map_err(|e| ChildError::config("initial state", e))?;
         Ok(Self {
-            stage: ControlStage::new(scenario).map_err(|e| ChildError::config("reference", e))?,
+            stage: ControlStage::with_reference(scenario, reference),
             estimate_in: ctx.inlet("estimate topic", &ctx.names.estimate(), 0)?,
             pending_estimate: None,
             initial,

@@ -227,7 +227,8 @@ fn gate_loop_joints<const N: usize>(
     let cycles = scenario.cycles as usize;
     let dt = scenario.dt;
     let gate_budget_ns = scenario.stack().gate_budget_us * NS_PER_US;
-    let initial = laws::initial_state::<N>(scenario).map_err(GateLoopError::InitialState)?;
+    let initial =
+        laws::initial_state_on(scenario, &trajectory).map_err(|source| GateLoopError::InitialState(source.into()))?;
     let mut gate = laws::gate::<N>(scenario);
     let mut shadow = ObserveStage::new(AnyObserver::new(scenario, scenario.observer.other(), &initial));
     // Completed cycles go to the recorder thread through a wait-free ring: no allocation, no I/O and no
