@@ -258,7 +258,7 @@ macro_rules! impl_wire_payload {
     };
 }
 
-impl_wire_payload!(PlantState, Estimate, ControlCommand, ActuatorCommand, Checkpoint, FaultCommand);
+impl_wire_payload!(PlantState, Estimate, ControlCommand, ActuatorCommand, Checkpoint, FaultCommand, StatusSample);
 
 /// State x_k published by the plant at t_k.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
@@ -490,6 +490,61 @@ impl FaultCommand {
     }
 }
 
+/// Bytes of JSON a [`StatusSample`] carries at most.
+pub const STATUS_JSON_CAPACITY: usize = 16 * 1024;
+
+/// The supervisor's live status, supervisor -> monitors, 10-20 times a second from a thread off the real-time
+/// path. The body is a UTF-8 JSON document (the supervisor's `LiveStatus`, versioned inside); a status that does
+/// not fit is not sent.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("robot_stack.Status.v1")]
+pub struct StatusSample {
+    /// `seq` counts status samples (not cycles); `cycle_start_ns` is the newest recorded cycle's tick.
+    pub header: Header,
+    /// Meaningful bytes of `json`.
+    pub len: u32,
+    pub reserved: u32,
+    pub json: [u8; STATUS_JSON_CAPACITY],
+}
+
+impl Default for StatusSample {
+    fn default() -> Self {
+        Self { header: Header::default(), len: 0, reserved: 0, json: [0; STATUS_JSON_CAPACITY] }
+    }
+}
+
+/// A status document longer than [`STATUS_JSON_CAPACITY`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StatusCapacityError {
+    pub len: usize,
+}
+
+impl fmt::Display for StatusCapacityError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "status of {} bytes exceeds the sample's capacity of {STATUS_JSON_CAPACITY}", self.len)
+    }
+}
+
+impl std::error::Error for StatusCapacityError {}
+
+impl StatusSample {
+    /// Copies `json` into the sample.
+    pub fn set_json(&mut self, json: &[u8]) -> Result<(), StatusCapacityError> {
+        if json.len() > STATUS_JSON_CAPACITY {
+            return Err(StatusCapacityError { len: json.len() });
+        }
+        self.json[..json.len()].copy_from_slice(json);
+        self.len = json.len() as u32;
+        Ok(())
+    }
+
+    /// The meaningful bytes (at most [`STATUS_JSON_CAPACITY`], whatever `len` claims).
+    pub fn json(&self) -> &[u8] {
+        &self.json[..(self.len as usize).min(STATUS_JSON_CAPACITY)]
+    }
+}
+
 // ---------------------------------------------------------------------------------------------
 // QoS
 // ---------------------------------------------------------------------------------------------
@@ -553,6 +608,19 @@ pub const FAULT_QOS: PubSubQos = PubSubQos {
     history_size: 0,
     subscriber_buffer_size: 8,
     subscriber_max_borrowed_samples: 2,
+    publisher_max_loaned_samples: 2,
+    safe_overflow: true,
+};
+
+/// Live status: monitors come and go and only want the newest; several may watch at once. A monitor that does not
+/// read costs the publisher nothing (its oldest sample is overwritten).
+pub const STATUS_QOS: PubSubQos = PubSubQos {
+    max_publishers: 1,
+    max_subscribers: 16,
+    max_nodes: 20,
+    history_size: 1,
+    subscriber_buffer_size: 2,
+    subscriber_max_borrowed_samples: 1,
     publisher_max_loaned_samples: 2,
     safe_overflow: true,
 };
@@ -703,6 +771,11 @@ impl ServiceNames {
         self.topic("fault", FAULT_QOS)
     }
 
+    /// The supervisor's live status: `"{prefix}/status"`.
+    pub fn status(&self) -> TopicSpec<StatusSample> {
+        self.topic("status", STATUS_QOS)
+    }
+
     /// Every topic of the run, as (name, event name) pairs; for listings and cleanup checks.
     pub fn all_names(&self) -> Vec<(String, String)> {
         fn pair<T>(spec: TopicSpec<T>) -> (String, String) {
@@ -714,6 +787,7 @@ impl ServiceNames {
             pair(self.command()),
             pair(self.actuator()),
             pair(self.fault()),
+            pair(self.status()),
         ];
         for process in [ProcessKind::Plant, ProcessKind::Observer, ProcessKind::Controller] {
             names.push(pair(self.checkpoint(process)));
@@ -744,6 +818,7 @@ mod tests {
             type_name_of::<ActuatorCommand>(),
             type_name_of::<Checkpoint>(),
             type_name_of::<FaultCommand>(),
+            type_name_of::<StatusSample>(),
         ];
         for name in names {
             assert!(name.starts_with("robot_stack."), "{name}");
@@ -837,6 +912,7 @@ mod tests {
             (names.checkpoint(ProcessKind::Controller).event.name, "run-1/event/checkpoint/controller"),
             (names.restore(ProcessKind::Observer).name, "run-1/restore/observer"),
             (names.fault().name, "run-1/fault"),
+            (names.status().name, "run-1/status"),
         ];
         for (actual, expected) in cases {
             assert_eq!(actual, expected);

@@ -10,6 +10,7 @@
 //!   ([`stack::StackRun`]), fault injection ([`stack::Injection`]), deadline-miss analysis and report.
 //! - [`offline`]: the reference run and the controller and observer comparison.
 //! - [`latency`]: the histogram set, its interval log and the latency budget.
+//! - [`live`]: the status of a running stack and the registry through which monitors find it.
 //! - [`plots`]: the paper's figures and the latency plots (SVG).
 //! - [`report`]: `telemetry.csv`, `summary.json` and the printed tables.
 //! - [`clean`]: removing what runs whose supervisor was killed left behind.
@@ -40,6 +41,7 @@
 
 pub mod clean;
 pub mod latency;
+pub mod live;
 pub mod offline;
 pub mod plots;
 pub mod report;

@@ -194,6 +194,26 @@ pub(super) struct Pending {
     pub(super) timing: CycleTiming,
 }
 
+/// Something that happened in a run, as the recorder streams it (the MCAP file's `/events`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+pub enum RunEvent {
+    /// Cycle `seq` missed its deadline.
+    Miss { seq: u64, cause: MissCause, site: Option<StallSite>, evidence_us: f64 },
+    /// From cycle `seq` the plant applied a hold (`source` names which).
+    HoldStarted { seq: u64, source: &'static str },
+    /// Cycle `seq` was the first after a hold of `cycles` cycles.
+    HoldEnded { seq: u64, cycles: u64 },
+    /// A child was spawned again (its `count`th restart).
+    Restart { seq: u64, process: &'static str, count: u32 },
+    /// The restart policy gave up on a child: the arm stays held.
+    GaveUp { seq: u64, process: &'static str },
+    /// An injected fault was acted out.
+    Fault { seq: u64, kind: String, target: String },
+    /// Cycles the recorder could not take (its ring was full); they count as lost.
+    Overflow { seq: u64, cycles: u64 },
+}
+
 // ---- Missed cycles: what each was put down to (classified in `misses`) ----
 
 /// What a missed cycle is put down to, in this order of precedence.
