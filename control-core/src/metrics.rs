@@ -146,17 +146,179 @@ pub struct MetricsWindow {
     pub observer_threshold: f64,
 }
 
-fn convergence_time(records: &[CycleRecord], estimate: impl Fn(&CycleRecord) -> Joints, threshold: f64) -> Option<f64> {
-    let mut converged_at = None;
-    for r in records {
-        let error = (estimate(r) - r.uncertainty).amax();
+/// The first time after which an estimate error stays under a threshold on every joint, followed cycle by cycle.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+struct Convergence {
+    since: Option<f64>,
+}
+
+impl Convergence {
+    fn push(&mut self, time: f64, error: f64, threshold: f64) {
         if !(error < threshold) {
-            converged_at = None;
-        } else if converged_at.is_none() {
-            converged_at = Some(r.time);
+            self.since = None;
+        } else if self.since.is_none() {
+            self.since = Some(time);
         }
     }
-    converged_at
+}
+
+/// The figures of a run built one record at a time, in order, in constant memory: what a run that never ends
+/// reports so far, and exactly what [`control_figures`] reports over the same records.
+#[derive(Debug, Clone)]
+pub struct FiguresAccumulator<const N: usize> {
+    arm: ArmModel<N>,
+    band: Envelope<N>,
+    window: MetricsWindow,
+    hasher: TrajectoryHasher,
+    sum_cart: Vector3<f64>,
+    sum_joint: SVector<f64, N>,
+    samples: u64,
+    violations: u64,
+    per_joint: [u64; N],
+    max_error: SVector<f64, N>,
+    chatter_sum: SVector<f64, N>,
+    chatter_max: SVector<f64, N>,
+    chatter_n: u64,
+    obs_sum: SVector<f64, N>,
+    obs_n: u64,
+    hold_cycles: u64,
+    rearm_cycles: u64,
+    cycles: u64,
+    convergence: Convergence,
+    shadow_convergence: Convergence,
+    shadow_seen: bool,
+    last_torque: Option<Joints>,
+}
+
+/// The figures of the records so far that a live view shows, per joint.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FiguresSoFar<const N: usize> {
+    /// Tracking RMSE after `rmse_from` (NaN before).
+    pub rmse: SVector<f64, N>,
+    /// Largest |error| after `rmse_from`.
+    pub max_error: SVector<f64, N>,
+    pub ppf_violations: u64,
+    pub cycles: u64,
+}
+
+impl<const N: usize> FiguresAccumulator<N> {
+    /// Figures on `arm` against the paper's `band` anchored at t = 0, measured over `window`.
+    pub fn new(arm: ArmModel<N>, band: Envelope<N>, window: MetricsWindow) -> Self {
+        Self {
+            arm,
+            band,
+            window,
+            hasher: TrajectoryHasher::new(),
+            sum_cart: Vector3::zeros(),
+            sum_joint: SVector::zeros(),
+            samples: 0,
+            violations: 0,
+            per_joint: [0; N],
+            max_error: SVector::zeros(),
+            chatter_sum: SVector::zeros(),
+            chatter_max: SVector::zeros(),
+            chatter_n: 0,
+            obs_sum: SVector::zeros(),
+            obs_n: 0,
+            hold_cycles: 0,
+            rearm_cycles: 0,
+            cycles: 0,
+            convergence: Convergence::default(),
+            shadow_convergence: Convergence::default(),
+            shadow_seen: false,
+            last_torque: None,
+        }
+    }
+
+    /// Adds the run's next record.
+    pub fn push(&mut self, r: &CycleRecord) {
+        self.hasher.update(&r.state, N);
+        self.cycles += 1;
+        let error: SVector<f64, N> = unpad(&r.position_error());
+        let (upper, lower) = self.band.bounds(r.time);
+        let mut outside = false;
+        for j in 0..N {
+            let signed = error[j] * self.band.reference_sign[j];
+            if !(-lower[j] < signed && signed < upper[j]) {
+                self.per_joint[j] += 1;
+                outside = true;
+            }
+        }
+        self.violations += u64::from(outside);
+        self.hold_cycles += u64::from(r.source.is_hold());
+        self.rearm_cycles += u64::from(r.flags & FLAG_REARMED != 0);
+        if r.time >= self.window.rmse_from - 1e-12 {
+            let arm = &self.arm;
+            let cart = arm.tip_position(&unpad(&r.state.position)) - arm.tip_position(&unpad(&r.reference.position));
+            self.sum_cart += cart.component_mul(&cart);
+            self.sum_joint += error.component_mul(&error);
+            self.samples += 1;
+            self.max_error = self.max_error.zip_map(&error, |m, e| m.max(e.abs()));
+            let obs: SVector<f64, N> = unpad(&(r.estimate - r.uncertainty));
+            if obs.iter().all(|v| v.is_finite()) {
+                self.obs_sum += obs.component_mul(&obs);
+                self.obs_n += 1;
+            }
+        }
+        if let Some(last) = self.last_torque.filter(|_| r.time >= self.window.chattering_from - 1e-12) {
+            let step: SVector<f64, N> = unpad(&(r.torque - last));
+            self.chatter_sum += step.abs();
+            self.chatter_max = self.chatter_max.zip_map(&step, |m, s| m.max(s.abs()));
+            self.chatter_n += 1;
+        }
+        self.last_torque = Some(r.torque);
+        let threshold = self.window.observer_threshold;
+        self.convergence.push(r.time, (r.estimate - r.uncertainty).amax(), threshold);
+        self.shadow_seen |= r.shadow_estimate[0].is_finite();
+        self.shadow_convergence.push(r.time, (r.shadow_estimate - r.uncertainty).amax(), threshold);
+    }
+
+    /// The per-joint figures so far.
+    pub fn so_far(&self) -> FiguresSoFar<N> {
+        let rms = |sum: f64| if self.samples == 0 { f64::NAN } else { (sum / self.samples as f64).sqrt() };
+        FiguresSoFar {
+            rmse: self.sum_joint.map(rms),
+            max_error: self.max_error,
+            ppf_violations: self.violations,
+            cycles: self.cycles,
+        }
+    }
+
+    /// The figures of every record pushed.
+    pub fn finish(&self) -> ControlFigures {
+        let rms = |sum: f64, n: u64| if n == 0 { f64::NAN } else { (sum / n as f64).sqrt() };
+        let samples = self.samples;
+        let chatter_n = self.chatter_n;
+        ControlFigures {
+            rmse: Rmse {
+                x: rms(self.sum_cart[0], samples),
+                y: rms(self.sum_cart[1], samples),
+                z: rms(self.sum_cart[2], samples),
+                joint: self.sum_joint.iter().map(|s| rms(*s, samples)).collect(),
+            },
+            ppf_violations: self.violations,
+            ppf_violations_per_joint: self.per_joint.to_vec(),
+            observer: ObserverFigures {
+                convergence_s: self.convergence.since,
+                shadow_convergence_s: if self.shadow_seen { self.shadow_convergence.since } else { None },
+                error_rms: self.obs_sum.iter().map(|s| rms(*s, self.obs_n)).collect(),
+                threshold: self.window.observer_threshold,
+            },
+            chattering: Chattering {
+                mean: self
+                    .chatter_sum
+                    .iter()
+                    .map(|s| if chatter_n == 0 { f64::NAN } else { s / chatter_n as f64 })
+                    .collect(),
+                max: self.chatter_max.iter().copied().collect(),
+            },
+            max_error_after: self.max_error.iter().copied().collect(),
+            cycles: self.cycles,
+            hold_cycles: self.hold_cycles,
+            rearm_cycles: self.rearm_cycles,
+            trajectory_sha256: self.hasher.clone().finish(),
+        }
+    }
 }
 
 /// Computes the figures of a run on an arm of N joints. `band` is the paper's band anchored at t = 0.
@@ -166,88 +328,20 @@ pub fn control_figures<const N: usize>(
     band: &Envelope<N>,
     window: &MetricsWindow,
 ) -> ControlFigures {
-    let mut hasher = TrajectoryHasher::new();
-    let mut sum_cart = Vector3::zeros();
-    let mut sum_joint = SVector::<f64, N>::zeros();
-    let mut samples = 0u64;
-    let mut violations = 0u64;
-    let mut per_joint = vec![0u64; N];
-    let mut max_error = vec![0.0f64; N];
-    let mut chatter_sum = vec![0.0f64; N];
-    let mut chatter_max = vec![0.0f64; N];
-    let mut chatter_n = 0u64;
-    let mut obs_sum = SVector::<f64, N>::zeros();
-    let mut obs_n = 0u64;
-    let mut hold_cycles = 0u64;
-    let mut rearm_cycles = 0u64;
-    for (idx, r) in records.iter().enumerate() {
-        hasher.update(&r.state, N);
-        let error: SVector<f64, N> = unpad(&r.position_error());
-        let (upper, lower) = band.bounds(r.time);
-        let mut outside = false;
-        for j in 0..N {
-            let signed = error[j] * band.reference_sign[j];
-            if !(-lower[j] < signed && signed < upper[j]) {
-                per_joint[j] += 1;
-                outside = true;
-            }
-        }
-        violations += u64::from(outside);
-        hold_cycles += u64::from(r.source.is_hold());
-        rearm_cycles += u64::from(r.flags & crate::metrics::FLAG_REARMED != 0);
-        if r.time >= window.rmse_from - 1e-12 {
-            let cart = arm.tip_position(&unpad(&r.state.position)) - arm.tip_position(&unpad(&r.reference.position));
-            sum_cart += cart.component_mul(&cart);
-            sum_joint += error.component_mul(&error);
-            samples += 1;
-            for j in 0..N {
-                max_error[j] = max_error[j].max(error[j].abs());
-            }
-            let obs: SVector<f64, N> = unpad(&(r.estimate - r.uncertainty));
-            if obs.iter().all(|v| v.is_finite()) {
-                obs_sum += obs.component_mul(&obs);
-                obs_n += 1;
-            }
-        }
-        if idx > 0 && r.time >= window.chattering_from - 1e-12 {
-            let step = r.torque - records[idx - 1].torque;
-            for j in 0..N {
-                chatter_sum[j] += step[j].abs();
-                chatter_max[j] = chatter_max[j].max(step[j].abs());
-            }
-            chatter_n += 1;
-        }
+    let mut figures = FiguresAccumulator::new(arm.clone(), band.clone(), *window);
+    for r in records {
+        figures.push(r);
     }
-    let rms = |sum: f64, n: u64| if n == 0 { f64::NAN } else { (sum / n as f64).sqrt() };
-    ControlFigures {
-        rmse: Rmse {
-            x: rms(sum_cart[0], samples),
-            y: rms(sum_cart[1], samples),
-            z: rms(sum_cart[2], samples),
-            joint: sum_joint.iter().map(|s| rms(*s, samples)).collect(),
-        },
-        ppf_violations: violations,
-        ppf_violations_per_joint: per_joint,
-        observer: ObserverFigures {
-            convergence_s: convergence_time(records, |r| r.estimate, window.observer_threshold),
-            shadow_convergence_s: if records.iter().any(|r| r.shadow_estimate[0].is_finite()) {
-                convergence_time(records, |r| r.shadow_estimate, window.observer_threshold)
-            } else {
-                None
-            },
-            error_rms: obs_sum.iter().map(|s| rms(*s, obs_n)).collect(),
-            threshold: window.observer_threshold,
-        },
-        chattering: Chattering {
-            mean: chatter_sum.iter().map(|s| if chatter_n == 0 { f64::NAN } else { s / chatter_n as f64 }).collect(),
-            max: chatter_max,
-        },
-        max_error_after: max_error,
-        cycles: records.len() as u64,
-        hold_cycles,
-        rearm_cycles,
-        trajectory_sha256: hasher.finish(),
-    }
+    figures.finish()
+}
+
+/// A [`FiguresAccumulator`] for a run of `scenario`, on its arm and its paper band.
+pub fn scenario_accumulator<const N: usize>(scenario: &crate::scenario::Scenario) -> FiguresAccumulator<N> {
+    FiguresAccumulator::new(
+        crate::laws::true_model::<N>(scenario),
+        crate::laws::paper_band::<N>(scenario),
+        scenario.metrics,
+    )
 }
 
 /// [`control_figures`] of a run of `scenario`, on its arm and its paper band.
