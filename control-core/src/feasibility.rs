@@ -14,6 +14,11 @@ use crate::scenario::Scenario;
 pub enum Infeasible {
     #[error("the reference cannot be built: {0}")]
     Unbuildable(#[from] crate::reference::TrajectoryBuildError),
+    #[error(
+        "run.duration = inf needs a reference that repeats (circle, lemniscate) or ends (waypoints, csv); this one \
+         goes on changing for ever (the paper's Eq. 32 drifts 0.01 m/s in x and leaves the workspace)"
+    )]
+    Endless,
     #[error("the reference leaves the arm's reach at t = {time:.3} s: {source}")]
     Unreachable { time: f64, source: IkSolveError },
     #[error(
@@ -49,7 +54,8 @@ pub struct Feasibility {
 }
 
 /// Checks the reference at every cycle of the run (for a periodic reference, of its first period if the run is
-/// longer: every later period repeats it).
+/// longer: every later period repeats it; for one that ends, up to a second after its end, from which it holds its
+/// last point).
 pub fn check(scenario: &Scenario) -> Result<Feasibility, Infeasible> {
     crate::with_joints!(scenario.n_joints, N => check_joints::<N>(scenario))
 }
@@ -65,9 +71,12 @@ fn check_joints<const N: usize>(scenario: &Scenario) -> Result<Feasibility, Infe
     let upper = laws::joints::<N>(&scenario.joint_limits.upper);
     let velocity_limit = laws::joints::<N>(&scenario.joint_limits.velocity);
     let floor = scenario.min_manipulability;
-    let cycles = match trajectory.period() {
-        Some(period) => scenario.cycles.min((period / scenario.dt).ceil() as u64 + 1),
-        None => scenario.cycles,
+    // A periodic reference repeats its first period; one that ends holds its last point after its end.
+    let cycles = match (trajectory.period(), trajectory.end_time()) {
+        (Some(period), _) => scenario.cycles.min((period / scenario.dt).ceil() as u64 + 1),
+        (None, Some(end)) => scenario.cycles.min(((end + 1.0) / scenario.dt).ceil() as u64 + 1),
+        (None, None) if scenario.until_stopped() => return Err(Infeasible::Endless),
+        (None, None) => scenario.cycles,
     };
     let tip_path = trajectory.cartesian(0.0).is_some();
     let mut min_manipulability = (f64::INFINITY, 0.0);

@@ -39,6 +39,9 @@ pub fn shipped_scenario(name: &str) -> Option<&'static str> {
 /// ([`Scenario::deployment`]) for the crate that reads them (`[stack]`: `stack-rt`'s settings).
 pub const DEPLOYMENT_SECTIONS: &[&str] = &["stack"];
 
+/// The cycle count of a run until stopped (`run.duration = inf`): no run reaches it.
+pub const UNTIL_STOPPED_CYCLES: u64 = u64::MAX;
+
 /// A scenario could not be loaded.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ScenarioLoadError {
@@ -343,9 +346,10 @@ pub struct Scenario {
     pub trajectory: TrajectorySection,
     /// The posture inverse kinematics starts from and pulls toward (rad or m per joint).
     pub posture: DVector<f64>,
+    /// Seconds; infinite for a run until stopped.
     pub duration: f64,
     pub dt: f64,
-    /// Number of cycles: round(duration / dt).
+    /// Number of cycles: round(duration / dt), or [`UNTIL_STOPPED_CYCLES`].
     pub cycles: u64,
     pub controller: ControllerKind,
     pub observer: ObserverKind,
@@ -668,10 +672,15 @@ impl Scenario {
             ),
         };
         crate::with_joints!(n_joints, N => f.trajectory.validate::<N>(Path::new(".")).map(|_| ()))?;
-        let duration = check("run.duration", f.run.duration, positive, "must be positive")?;
+        // `inf`: the run goes on until it is stopped.
+        let duration = if f.run.duration == f64::INFINITY {
+            f64::INFINITY
+        } else {
+            check("run.duration", f.run.duration, positive, "must be positive, or inf to run until stopped")?
+        };
         let dt = check("run.dt", f.run.dt, |v| v > 0.0 && v <= 0.01, "must be in (0, 0.01] s")?;
-        let cycles_f = (duration / dt).round();
-        if cycles_f < 1.0 || cycles_f > 1e9 {
+        let cycles_f = if duration.is_infinite() { UNTIL_STOPPED_CYCLES as f64 } else { (duration / dt).round() };
+        if duration.is_finite() && (cycles_f < 1.0 || cycles_f > 1e9) {
             return Err(invalid("run.duration", duration, "must span between 1 and 1e9 cycles of run.dt"));
         }
         let model_error =
@@ -792,7 +801,7 @@ impl Scenario {
         Ok(Self {
             duration,
             dt,
-            cycles: cycles_f as u64,
+            cycles: if duration.is_infinite() { UNTIL_STOPPED_CYCLES } else { cycles_f as u64 },
             n_joints,
             arm: arm.clone(),
             trajectory: f.trajectory.clone(),
@@ -905,6 +914,11 @@ impl Scenario {
         out.file.run.controller = controller;
         out.file.run.observer = observer;
         out
+    }
+
+    /// Whether the run goes on until it is stopped (`run.duration = inf`).
+    pub fn until_stopped(&self) -> bool {
+        self.duration.is_infinite()
     }
 
     /// A copy with another duration (the file is updated too).

@@ -23,6 +23,8 @@ pub enum OfflineRunError {
     Build(#[from] crate::trajectory::ReferenceError),
     #[error("the plant failed at t = {time} s: {source}")]
     Plant { time: f64, source: PlantStepError },
+    #[error("an offline run needs a finite run.duration (inf runs only in the stack, until it is stopped)")]
+    UntilStopped,
 }
 
 /// A shadow observer: runs beside the active one on the same signals, for the comparison figures.
@@ -89,6 +91,9 @@ pub struct OfflineRun {
 /// Runs the scenario for its `cycles`: the stages of [`cycle`] in the stack's order (plant -> observer ->
 /// controller -> gate -> drive watchdog -> plant step), on the values the processes would exchange.
 pub fn run_offline(scenario: &Scenario, options: &OfflineOptions) -> Result<OfflineRun, OfflineRunError> {
+    if scenario.until_stopped() {
+        return Err(OfflineRunError::UntilStopped);
+    }
     crate::with_joints!(scenario.n_joints, N => run_offline_joints::<N>(scenario, options))
 }
 

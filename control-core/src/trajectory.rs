@@ -98,6 +98,15 @@ impl<const N: usize> Reference<N> {
         }
     }
 
+    /// When a reference that ends reaches its last point (s); after it, the reference holds that point.
+    pub fn end_time(&self) -> Option<f64> {
+        match self {
+            Self::Paper(_) => None,
+            Self::Analytic { path, .. } => path.end_time(),
+            Self::Table(table) => table.end_time(),
+        }
+    }
+
     /// The tip's Cartesian reference at `time`, for references given as a tip path.
     pub fn cartesian(&self, time: f64) -> Option<CartesianReference> {
         match self {

@@ -38,6 +38,14 @@ impl CartesianPath {
         }
     }
 
+    /// When a path that ends reaches its last point (s).
+    pub fn end_time(&self) -> Option<f64> {
+        match self {
+            Self::Waypoints(waypoints) => Some(waypoints.end_time()),
+            Self::Paper(_) | Self::Circle(_) | Self::Lemniscate(_) => None,
+        }
+    }
+
     /// The period (s) of a closed path.
     pub fn period(&self) -> Option<f64> {
         match self {

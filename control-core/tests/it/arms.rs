@@ -195,3 +195,38 @@ fn bad_arm_and_joint_count_inputs_name_the_key() {
         }
     }
 }
+
+#[test]
+fn a_run_until_stopped_needs_a_reference_that_repeats_or_ends() {
+    use control_core::scenario::UNTIL_STOPPED_CYCLES;
+    let paper = Scenario::from_toml_str("[run]\nduration = inf\n", None).expect("loads");
+    assert!(paper.until_stopped());
+    assert_eq!(paper.cycles, UNTIL_STOPPED_CYCLES);
+    let again = Scenario::from_toml_str(&paper.to_toml(), None).expect("its own TOML loads");
+    assert!(again.until_stopped(), "inf survives the resolved scenario file");
+    assert!(matches!(feasibility::check(&paper), Err(Infeasible::Endless)), "the paper's path drifts for ever");
+    assert!(matches!(
+        run_offline(&paper, &OfflineOptions::with_default_shadow(&paper)),
+        Err(control_core::sim::OfflineRunError::UntilStopped)
+    ));
+
+    let panda = Scenario::from_file_or_name(std::path::Path::new("panda"), None)
+        .expect("loads")
+        .with_duration(f64::INFINITY)
+        .expect("inf is a duration");
+    feasibility::check(&panda).expect("a circle repeats");
+
+    let ends = "[run]\nduration = inf\n[trajectory]\nkind = \"waypoints\"\nspace = \"joint\"\ntimes = [0.0, 2.0]\n\
+                points = [[0.2, 0.9, -1.7], [0.4, 1.0, -1.6]]\n";
+    let ends = Scenario::from_toml_str(ends, None).expect("loads");
+    feasibility::check(&ends).expect("waypoints end and hold their last point");
+    let reference = control_core::laws::trajectory::<3>(&ends).expect("builds");
+    let late = reference.joint_reference(3600.0).expect("defined after the end");
+    assert_eq!(late.position.as_slice(), [0.4, 1.0, -1.6], "an hour later it holds the last point");
+    assert_eq!(late.velocity.norm(), 0.0);
+
+    for bad in ["-inf", "nan", "0.0"] {
+        let error = Scenario::from_toml_str(&format!("[run]\nduration = {bad}\n"), None).expect_err(bad).to_string();
+        assert!(error.contains("run.duration"), "{bad}: {error}");
+    }
+}
