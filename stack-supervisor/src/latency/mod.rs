@@ -13,11 +13,12 @@
 //!   [`BudgetVerdict`] that prints one PASS or FAIL line per check.
 //!
 //! The pieces: [`hist`] the histogram set and its ids, [`hlog`] the V2 interval log it writes, [`budget`] the
-//! budget and its verdict.
+//! budget and its verdict, [`rolling`] the last 1, 10 and 60 s of a run for the live status.
 
 pub mod budget;
 pub mod hist;
 pub mod hlog;
+pub mod rolling;
 
 pub use budget::{
     Budget, BudgetLine, BudgetLoadError, BudgetNote, BudgetUnit, BudgetVerdict, CountBound, HistogramSource,
