@@ -897,6 +897,14 @@ impl Scenario {
     }
 
     /// The arm's name as the file gives it (`paper` for the closed form).
+    /// The arm's joint names: the URDF's, or `joint1..jointN` for the paper's arm.
+    pub fn joint_names(&self) -> Vec<String> {
+        match &self.arm {
+            ArmChoice::Urdf(description) => description.joint_names().to_vec(),
+            ArmChoice::Paper => (1..=self.n_joints).map(|j| format!("joint{j}")).collect(),
+        }
+    }
+
     pub fn arm_name(&self) -> &str {
         self.file.arm.urdf.as_deref().unwrap_or("paper")
     }

@@ -15,6 +15,7 @@
 //! - [`report`]: `telemetry.csv`, `summary.json` and the printed tables.
 //! - [`clean`]: removing what runs whose supervisor was killed left behind.
 //! - [`setup`]: loading a scenario with overrides and naming the output folder.
+//! - [`stream`]: the files a run streams while it runs (rotated when asked).
 //!
 //! # Example
 //!
@@ -47,3 +48,4 @@ pub mod plots;
 pub mod report;
 pub mod setup;
 pub mod stack;
+pub mod stream;

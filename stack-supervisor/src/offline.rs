@@ -65,7 +65,7 @@ pub fn offline(scenario: &Scenario, faults: &[NanFault], dir: &Path) -> Result<(
     let run = run_offline(scenario, &options)?;
     let elapsed = started.elapsed();
     std::fs::write(dir.join("scenario.toml"), scenario.to_toml()).map_err(WriteError::file("scenario.toml"))?;
-    report::write_telemetry(&dir.join("telemetry.csv"), &run.records, scenario.n_joints, None)
+    report::write_telemetry(&dir.join("telemetry.csv"), &run.records, scenario.n_joints)
         .map_err(WriteError::file("telemetry.csv"))?;
     let mut summary = figures_json(scenario, &run.figures);
     if let Some(map) = summary.as_object_mut() {

@@ -56,66 +56,55 @@ pub fn rmse_row(figures: &ControlFigures) -> Vec<f64> {
     [r.x, r.y, r.z].into_iter().chain(r.joint.iter().copied()).collect()
 }
 
-/// Extra per-cycle columns the stack adds to the offline ones.
-pub trait ExtraColumns {
-    /// The header names, comma-separated, with a leading comma.
-    fn header(&self) -> &str;
-    /// Writes the row's extra values, each with a leading comma.
-    fn write_row(&self, index: usize, out: &mut dyn Write) -> std::io::Result<()>;
-}
-
-/// Writes `telemetry.csv`. Values are written with Rust's shortest round-trip formatting, so they read back exactly.
-///
-/// Columns: `seq,t`, then `p1..pN, dp1..dpN, pd1..pdN, e1..eN, upper1..upperN, lower1..lowerN, delta1..deltaN,
-/// delta_hat1..delta_hatN, tau1..tauN`, `source`, `delta_hat_shadow1..N, s1..sN`, `flags`, for the arm's N joints.
-pub fn write_telemetry(
-    path: &Path,
-    records: &[CycleRecord],
-    n_joints: usize,
-    extra: Option<&dyn ExtraColumns>,
-) -> std::io::Result<()> {
-    let mut out = BufWriter::new(File::create(path)?);
+/// The header line of `telemetry.csv` (without its newline): `seq,t`, then `p1..pN, dp1..dpN, pd1..pdN, e1..eN,
+/// upper1..upperN, lower1..lowerN, delta1..deltaN, delta_hat1..delta_hatN, tau1..tauN`, `source`,
+/// `delta_hat_shadow1..N, s1..sN`, `flags`, for the arm's N joints.
+pub fn telemetry_header(n_joints: usize) -> String {
     let columns = |names: &[&str]| -> String {
         names.iter().flat_map(|name| (1..=n_joints).map(move |j| format!(",{name}{j}"))).collect()
     };
-    write!(
-        out,
+    format!(
         "seq,t{},source{},flags",
         columns(&["p", "dp", "pd", "e", "upper", "lower", "delta", "delta_hat", "tau"]),
         columns(&["delta_hat_shadow", "s"])
-    )?;
-    if let Some(extra) = extra {
-        write!(out, "{}", extra.header())?;
+    )
+}
+
+/// One record as a `telemetry.csv` row (without its newline). Values are written with Rust's shortest round-trip
+/// formatting, so they read back exactly.
+pub fn write_record_row(out: &mut impl Write, r: &CycleRecord, n_joints: usize) -> std::io::Result<()> {
+    let e = r.position_error();
+    write!(out, "{},{}", r.seq, r.time)?;
+    for v in [
+        &r.state.position,
+        &r.state.velocity,
+        &r.reference.position,
+        &e,
+        &r.band_high,
+        &r.band_low,
+        &r.uncertainty,
+        &r.estimate,
+        &r.torque,
+    ] {
+        for value in v.iter().take(n_joints) {
+            write!(out, ",{value}")?;
+        }
     }
-    writeln!(out)?;
-    for (index, r) in records.iter().enumerate() {
-        let e = r.position_error();
-        write!(out, "{},{}", r.seq, r.time)?;
-        for v in [
-            &r.state.position,
-            &r.state.velocity,
-            &r.reference.position,
-            &e,
-            &r.band_high,
-            &r.band_low,
-            &r.uncertainty,
-            &r.estimate,
-            &r.torque,
-        ] {
-            for value in v.iter().take(n_joints) {
-                write!(out, ",{value}")?;
-            }
+    write!(out, ",{}", r.source.name())?;
+    for v in [&r.shadow_estimate, &r.surface] {
+        for value in v.iter().take(n_joints) {
+            write!(out, ",{value}")?;
         }
-        write!(out, ",{}", r.source.name())?;
-        for v in [&r.shadow_estimate, &r.surface] {
-            for value in v.iter().take(n_joints) {
-                write!(out, ",{value}")?;
-            }
-        }
-        write!(out, ",{}", r.flags)?;
-        if let Some(extra) = extra {
-            extra.write_row(index, &mut out)?;
-        }
+    }
+    write!(out, ",{}", r.flags)
+}
+
+/// Writes `telemetry.csv` of an offline run ([`telemetry_header`], then one [`write_record_row`] per record).
+pub fn write_telemetry(path: &Path, records: &[CycleRecord], n_joints: usize) -> std::io::Result<()> {
+    let mut out = BufWriter::new(File::create(path)?);
+    writeln!(out, "{}", telemetry_header(n_joints))?;
+    for r in records {
+        write_record_row(&mut out, r, n_joints)?;
         writeln!(out)?;
     }
     out.flush()

@@ -71,7 +71,7 @@ pub struct ScenarioArgs {
     /// The observer (overrides the scenario's run.observer).
     #[arg(long, value_enum)]
     pub observer: Option<ObserverArg>,
-    /// Run length in seconds (overrides the scenario's run.duration).
+    /// Run length in seconds (overrides the scenario's run.duration); `inf` runs until SIGINT or SIGTERM.
     // A negative value is taken as the value (and rejected with its reason), not as an unknown flag.
     #[arg(long, value_name = "S", allow_negative_numbers = true)]
     pub duration: Option<f64>,

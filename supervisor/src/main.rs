@@ -78,9 +78,13 @@ enum Command {
         /// Do not restart dead children (the run ends with the arm held).
         #[arg(long)]
         no_restart: bool,
-        /// Exit with status 1 when the budget fails.
+        /// Exit with status 1 when the budget (latency, counters and control health) fails.
         #[arg(long)]
         fail_on_budget: bool,
+        /// Start a new part of telemetry.csv and telemetry.mcap every so much plant time or every so many bytes:
+        /// 1h, 30m, 512MiB, 1GiB (parts are numbered telemetry-0000.csv, ...).
+        #[arg(long, value_name = "SPEC")]
+        rotate: Option<String>,
     },
     /// Measures the machine's latency floor (a 1 kHz SCHED_FIFO thread, cyclictest), raw iceoryx2 round trips
     /// and the stack side by side, and prints one percentile table with the stack / floor ratios.
@@ -147,6 +151,8 @@ enum CommandError {
     Budget(#[from] BudgetLoadError),
     #[error(transparent)]
     Injection(#[from] InjectionError),
+    #[error(transparent)]
+    Rotation(#[from] stack_supervisor::stream::rotate::RotationParseError),
     #[error("--inject: at most {} injections per run", stack::MAX_INJECTIONS)]
     TooManyInjections,
     #[error("--inject {0}: kill and stall need --mode realtime (lockstep has no deadlines and no restarts; it takes nan and late)")]
@@ -199,6 +205,7 @@ fn run(command: Command) -> Result<ExitCode, CommandError> {
                 realtime_setup: true,
                 restart: true,
                 pin: true,
+                rotation: None,
             };
             faultbench::faultbench(options, kills, target.into(), spacing, &out_dir)?;
         }
@@ -237,11 +244,23 @@ fn run(command: Command) -> Result<ExitCode, CommandError> {
 
 /// `supervisor run`.
 fn run_command(command: Command) -> Result<ExitCode, CommandError> {
-    let Command::Run { scenario, mode, out, budget, inject, bin_dir, no_rt, no_pin, no_restart, fail_on_budget } =
-        command
+    let Command::Run {
+        scenario,
+        mode,
+        out,
+        budget,
+        inject,
+        bin_dir,
+        no_rt,
+        no_pin,
+        no_restart,
+        fail_on_budget,
+        rotate,
+    } = command
     else {
         unreachable!("run_command is called with `supervisor run` only");
     };
+    let rotation = rotate.as_deref().map(stack_supervisor::stream::rotate::Rotation::parse).transpose()?;
     let scenario = scenario.load()?;
     let budget = match &budget {
         Some(path) => latency::Budget::from_path(path)?,
@@ -278,6 +297,7 @@ fn run_command(command: Command) -> Result<ExitCode, CommandError> {
         realtime_setup: !no_rt,
         restart: !no_restart,
         pin: !no_pin,
+        rotation,
     };
     let stop = stack_rt::install_stop_handler()?;
     let run = stack::run_stack(&options, &stop)?;

@@ -189,7 +189,7 @@ pub(super) fn report(ctx: &Context<'_>, m: &Measured, notes: &mut Vec<String>) -
         let c = &run.counters;
         println!(
             "stack: {} cycles recorded of {}, lost {}, deadline misses {} (late plant wake-up {}, vCPU away {}, stack {}), holds {}",
-            run.records.len(),
+            run.records,
             plan.scenario.cycles,
             c.lost_cycles,
             c.deadline_misses,
@@ -317,7 +317,7 @@ fn bench_json(
             "lock_memory": stack.lock_memory,
             "zero_dma_latency": stack.zero_dma_latency,
             "keep_core_awake": stack.keep_core_awake,
-            "records": run.records.len(),
+            "records": run.records,
             "cycles": plan.scenario.cycles,
             "counters": serde_json::to_value(run.counters).unwrap_or_default(),
             "restarts": {"plant": run.restarts[0], "observer": run.restarts[1], "controller": run.restarts[2]},

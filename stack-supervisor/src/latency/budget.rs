@@ -11,11 +11,22 @@ use serde::{Deserialize, Serialize};
 
 use super::hist::{ns_to_us, value_at_percentile_ns, LatencySet};
 
-/// What must hold after a run: bounds on latency percentiles and on counters.
+/// What must hold after a run: bounds on latency percentiles, on counters, and on the health of control.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Budget {
     pub latency: Vec<LatencyBound>,
     pub count: Vec<CountBound>,
+    pub control: Vec<ControlBound>,
+}
+
+/// A bound on one figure of control health supplied by the caller (`latched_hold_fraction`,
+/// `band_violation_fraction`, `max_tracking_error_rad`, ...).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ControlBound {
+    pub metric: String,
+    pub max: f64,
+    /// Reported but not part of the verdict.
+    pub informational: bool,
 }
 
 /// A bound on one percentile of one latency histogram.
@@ -73,6 +84,17 @@ struct BudgetFile {
     latency: Vec<LatencyEntry>,
     #[serde(default)]
     count: Vec<CountEntry>,
+    #[serde(default)]
+    control: Vec<ControlEntry>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ControlEntry {
+    metric: String,
+    max: f64,
+    #[serde(default)]
+    informational: bool,
 }
 
 #[derive(Deserialize)]
@@ -184,7 +206,22 @@ impl Budget {
             count.push(CountBound { metric: entry.metric, max: entry.max, informational: entry.informational });
         }
 
-        Ok(Budget { latency, count })
+        let mut control = Vec::with_capacity(file.control.len());
+        for (index, entry) in file.control.into_iter().enumerate() {
+            if entry.metric.is_empty() {
+                return Err(invalid(format!("control[{index}].metric"), "\"\"".into(), "must name a figure"));
+            }
+            if !(entry.max.is_finite() && entry.max >= 0.0) {
+                return Err(invalid(
+                    format!("control[{index}].max"),
+                    entry.max.to_string(),
+                    "must be finite and not negative",
+                ));
+            }
+            control.push(ControlBound { metric: entry.metric, max: entry.max, informational: entry.informational });
+        }
+
+        Ok(Budget { latency, count, control })
     }
 
     /// Reads and parses a budget file.
@@ -194,8 +231,8 @@ impl Budget {
         Budget::from_toml_str(&text)
     }
 
-    /// Checks every bound against the run-total histograms and the counters, one line per bound in file
-    /// order (latency bounds, then counters).
+    /// Checks every bound against the run-total histograms, the counters and the control figures, one line per
+    /// bound in file order (latency bounds, then counters, then control).
     ///
     /// A bound on a metric that is not there fails with the note "unknown metric", informational or not; a
     /// latency bound on an empty histogram fails with "no samples". The verdict passes when every line that
@@ -204,8 +241,9 @@ impl Budget {
         &self,
         histograms: &H,
         counters: &BTreeMap<String, u64>,
+        control: &BTreeMap<String, f64>,
     ) -> BudgetVerdict {
-        let mut lines = Vec::with_capacity(self.latency.len() + self.count.len());
+        let mut lines = Vec::with_capacity(self.latency.len() + self.count.len() + self.control.len());
         for bound in &self.latency {
             let description = format!("{} {}", bound.metric, bound.percentile);
             let (measured, pass, note) = match histograms.histogram(&bound.metric) {
@@ -241,6 +279,23 @@ impl Budget {
                 bound: bound.max as f64,
                 pass,
                 unit: BudgetUnit::Count,
+                informational: bound.informational,
+                note,
+            });
+        }
+        for bound in &self.control {
+            let (measured, pass, note) = match control.get(&bound.metric) {
+                None => (f64::NAN, false, Some(BudgetNote::UnknownMetric)),
+                // A figure that could not be measured (NaN) does not pass.
+                Some(&value) => (value, value <= bound.max, None),
+            };
+            let unit = if bound.metric.ends_with("_rad") { BudgetUnit::Rad } else { BudgetUnit::Fraction };
+            lines.push(BudgetLine {
+                description: bound.metric.clone(),
+                measured,
+                bound: bound.max,
+                pass,
+                unit,
                 informational: bound.informational,
                 note,
             });
@@ -299,6 +354,10 @@ pub enum BudgetUnit {
     Us,
     /// A plain count.
     Count,
+    /// A share of the run's cycles, 0 to 1.
+    Fraction,
+    /// Radians (or metres, for a prismatic joint).
+    Rad,
 }
 
 /// Why a budget line has nothing measured.
@@ -327,7 +386,8 @@ impl fmt::Display for BudgetLine {
         let verdict = if self.pass { "PASS" } else { "FAIL" };
         let unit = match self.unit {
             BudgetUnit::Us => " us",
-            BudgetUnit::Count => "",
+            BudgetUnit::Count | BudgetUnit::Fraction => "",
+            BudgetUnit::Rad => " rad",
         };
         match self.note {
             Some(note) => write!(f, "{verdict} {}: {note} (bound {}{unit})", self.description, self.bound)?,
@@ -336,6 +396,8 @@ impl fmt::Display for BudgetLine {
                 match self.unit {
                     BudgetUnit::Us => write!(f, "{verdict} {} = {:.1}{unit}", self.description, self.measured)?,
                     BudgetUnit::Count => write!(f, "{verdict} {} = {}", self.description, self.measured)?,
+                    BudgetUnit::Fraction => write!(f, "{verdict} {} = {:.4}", self.description, self.measured)?,
+                    BudgetUnit::Rad => write!(f, "{verdict} {} = {:.3e}{unit}", self.description, self.measured)?,
                 }
                 write!(f, " {relation} {}{unit}", self.bound)?;
             }
@@ -482,7 +544,7 @@ mod tests {
             max = 5
             "#,
         );
-        let verdict = budget.evaluate(&histograms, &counters);
+        let verdict = budget.evaluate(&histograms, &counters, &BTreeMap::new());
         // (description, pass, measured: None for NaN, note)
         let expected: &[(&str, bool, Option<f64>, Option<BudgetNote>)] = &[
             ("end_to_end p99", true, Some(990.0), None),
@@ -512,7 +574,7 @@ mod tests {
             latency: budget.latency.iter().filter(|b| b.max_us != 500.0 && b.metric != "end_to_edn").cloned().collect(),
             count: budget.count.iter().filter(|b| b.metric == DEADLINE_MISSES_STACK).cloned().collect(),
         };
-        let verdict = passing.evaluate(&histograms, &counters);
+        let verdict = passing.evaluate(&histograms, &counters, &BTreeMap::new());
         assert_eq!(verdict.lines.len(), 4, "{verdict}");
         assert!(verdict.pass, "{verdict}");
 
@@ -524,7 +586,7 @@ mod tests {
             max_us: 1.0,
             informational: true,
         });
-        assert!(!typo.evaluate(&histograms, &counters).pass);
+        assert!(!typo.evaluate(&histograms, &counters, &BTreeMap::new()).pass);
     }
 
     #[test]
@@ -536,11 +598,60 @@ mod tests {
         }
         let counters: BTreeMap<String, u64> =
             [(DEADLINE_MISSES_STACK.to_owned(), 0), (LOST_CYCLES.to_owned(), 0)].into_iter().collect();
-        let verdict = parse(DEFAULT_BUDGET_TOML).evaluate(&set, &counters);
+        let healthy: BTreeMap<String, f64> = [
+            ("latched_hold_fraction".to_owned(), 0.0),
+            ("band_violation_fraction".to_owned(), 0.0),
+            ("max_tracking_error_rad".to_owned(), 2e-4),
+        ]
+        .into_iter()
+        .collect();
+        let verdict = parse(DEFAULT_BUDGET_TOML).evaluate(&set, &counters, &healthy);
         assert!(verdict.pass, "{verdict}");
         check_hdr("p99.9", line(&verdict, "end_to_end p99.9").measured, 99.9);
         // The plant's lateness has no samples, and its line is informational.
         assert_eq!(line(&verdict, "plant_tick_lateness p99").note, Some(BudgetNote::NoSamples));
+    }
+
+    /// The default budget fails a run that lost control however good its latency: held for most of its cycles, out
+    /// of the band, or far off the reference; and a figure that is missing or NaN does not pass.
+    #[test]
+    fn the_default_budget_fails_a_run_that_lost_control() {
+        let mut set = set_of(STACK_HISTOGRAMS);
+        let e2e = id(&set, END_TO_END);
+        for v in 1..=1000 {
+            set.record(e2e, v * 100);
+        }
+        let counters: BTreeMap<String, u64> =
+            [(DEADLINE_MISSES_STACK.to_owned(), 0), (LOST_CYCLES.to_owned(), 0)].into_iter().collect();
+        let figures = |latched: f64, band: f64, error: f64| -> BTreeMap<String, f64> {
+            [
+                ("latched_hold_fraction".to_owned(), latched),
+                ("band_violation_fraction".to_owned(), band),
+                ("max_tracking_error_rad".to_owned(), error),
+            ]
+            .into_iter()
+            .collect()
+        };
+        let budget = parse(DEFAULT_BUDGET_TOML);
+        let cases = [
+            ("healthy", figures(0.0, 0.0, 2e-4), None),
+            ("held for every cycle", figures(1.0, 0.9888, 0.17), Some("latched_hold_fraction")),
+            ("lost a joint", figures(0.55, 0.5, 2.0), Some("max_tracking_error_rad")),
+            ("out of the band", figures(0.0, 0.2, 0.01), Some("band_violation_fraction")),
+            ("not measured", figures(0.0, 0.0, f64::NAN), Some("max_tracking_error_rad")),
+        ];
+        for (case, control, failing) in cases {
+            let verdict = budget.evaluate(&set, &counters, &control);
+            assert_eq!(verdict.pass, failing.is_none(), "{case}: {verdict}");
+            if let Some(metric) = failing {
+                assert!(!line(&verdict, metric).pass, "{case}: {verdict}");
+            }
+        }
+        let missing = budget.evaluate(&set, &counters, &BTreeMap::new());
+        assert_eq!(line(&missing, "latched_hold_fraction").note, Some(BudgetNote::UnknownMetric));
+        let printed = budget.evaluate(&set, &counters, &figures(0.55, 0.5, 2.0)).to_string();
+        assert!(printed.contains("FAIL latched_hold_fraction = 0.5500 > 0.01"), "{printed}");
+        assert!(printed.contains("FAIL max_tracking_error_rad = 2.000e0 rad > 0.05 rad"), "{printed}");
     }
 
     #[test]
@@ -586,7 +697,8 @@ mod tests {
         let budget = parse(
             "[[latency]]\nmetric = \"end_to_end\"\npercentile = 99\nmax_us = 250\n[[count]]\nmetric = \"x\"\nmax = 0\n",
         );
-        let json = serde_json::to_value(budget.evaluate(&histograms, &BTreeMap::new())).expect("verdict serializes");
+        let json = serde_json::to_value(budget.evaluate(&histograms, &BTreeMap::new(), &BTreeMap::new()))
+            .expect("verdict serializes");
         assert_eq!(json["pass"], false);
         let first = &json["lines"][0];
         assert_eq!(first["description"], "end_to_end p99");

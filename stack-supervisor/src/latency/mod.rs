@@ -21,8 +21,8 @@ pub mod hlog;
 pub mod rolling;
 
 pub use budget::{
-    Budget, BudgetLine, BudgetLoadError, BudgetNote, BudgetUnit, BudgetVerdict, CountBound, HistogramSource,
-    LatencyBound, PercentileRank,
+    Budget, BudgetLine, BudgetLoadError, BudgetNote, BudgetUnit, BudgetVerdict, ControlBound, CountBound,
+    HistogramSource, LatencyBound, PercentileRank,
 };
 pub use hist::{HistId, LatencySet, LatencySetCreateError, Percentiles};
 pub use hlog::IntervalCloseError;
@@ -112,6 +112,22 @@ max = 0
 [[count]]
 metric = "lost_cycles"
 max = 0
+
+# Control health: a run that lost control fails, however good its latency.
+# The share of cycles the gate's latched hold was in charge.
+[[control]]
+metric = "latched_hold_fraction"
+max = 0.01
+
+# The share of cycles some joint's error was outside the paper's band (14).
+[[control]]
+metric = "band_violation_fraction"
+max = 0.01
+
+# The largest tracking error on any joint after the metrics' start (metrics.rmse_from).
+[[control]]
+metric = "max_tracking_error_rad"
+max = 0.05
 "#;
 
 /// What the unit tests of the latency modules share.

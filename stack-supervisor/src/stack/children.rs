@@ -100,6 +100,8 @@ pub struct Shared {
     pub gave_up: AtomicBool,
     /// The run is ending: exits are expected.
     pub shutting_down: AtomicBool,
+    /// Completed cycles the gate loop could not hand to the recorder (its ring was full).
+    pub telemetry_overflow: AtomicU64,
 }
 
 impl Shared {

@@ -1,4 +1,10 @@
-//! Fault-episode analysis: what each injected fault did, measured from the record after the run.
+//! Fault-episode analysis: what each injected fault did, measured cycle by cycle as the recorder takes the cycles
+//! in order (in constant memory, so that a run of any length can carry faults).
+//!
+//! A cycle is affected by a fault on the controller or the plant when it was held; by a fault on the observer when
+//! the controller ran degraded (the design keeps control going on the last estimate) or it was held. An episode
+//! runs from the first cycle at its injection's seq until control resumed, or until the next injection's seq
+//! (an in-band fault, nan or late, shows in its own cycle or the next, or not at all).
 
 use std::sync::atomic::Ordering;
 
@@ -11,80 +17,155 @@ use super::children::Shared;
 use super::inject::{FaultAction, Injection};
 use super::record::{CycleTiming, FaultEpisode};
 
-/// Measures each injected fault from the record: detection, hold, restart, resume and the largest error.
-///
-/// A cycle is affected by a fault on the controller or the plant when it was held; by a fault on the observer when
-/// the controller ran degraded (the design keeps control going on the last estimate) or it was held.
-pub(super) fn fault_episodes(
-    injections: &[Injection],
-    records: &[CycleRecord],
-    timings: &[CycleTiming],
-    shared: &Shared,
-    dt: f64,
-) -> Vec<FaultEpisode> {
-    injections
-        .iter()
-        .enumerate()
-        .map(|(idx, injection)| {
-            let start = records.iter().position(|r| r.seq >= injection.at_seq).unwrap_or(records.len());
-            let next_at = injections.iter().skip(idx + 1).map(|i| i.at_seq).min().unwrap_or(u64::MAX);
-            let stop = records.iter().position(|r| r.seq >= next_at).unwrap_or(records.len());
-            let injected_ns = match injection.action {
-                FaultAction::Kill | FaultAction::Stall => shared.injected_ns[idx].load(Ordering::Acquire),
-                FaultAction::Nan | FaultAction::Late => timings.get(start).map_or(0, |t| t.tick_ns),
-            };
-            // An in-band fault shows in its own cycle or not at all.
-            let stop = match injection.action {
-                FaultAction::Nan | FaultAction::Late => stop.min(start + 2),
-                FaultAction::Kill | FaultAction::Stall => stop,
-            };
-            let since = |ns: u64| (ns > injected_ns && injected_ns != 0).then(|| (ns - injected_ns) as f64);
-            let affected = |i: usize| {
-                let r = &records[i];
-                r.source.is_fallback() || (injection.target == ProcessKind::Observer && r.flags & FLAG_DEGRADED != 0)
-            };
-            let healthy =
-                |i: usize| records[i].source == CommandSource::Controller && records[i].flags & FLAG_DEGRADED == 0;
-            // Cycles that began before the injection cannot show its effect (a stall may hit mid-cycle).
-            let first = (start..stop).find(|&i| affected(i) && timings[i].tick_ns + NS_PER_MS >= injected_ns);
-            let first_hold =
-                (start..stop).find(|&i| records[i].source.is_hold() && timings[i].tick_ns + NS_PER_MS >= injected_ns);
-            let respawn_ns = shared.injection_respawn_ns[idx].load(Ordering::Acquire);
-            let resume = match (injection.action, injection.target) {
+/// One injection's episode as far as the cycles seen so far tell.
+#[derive(Debug, Clone, Copy, Default)]
+struct Episode {
+    /// Record index of the first cycle at or after the injection's seq.
+    start: Option<usize>,
+    /// The first index no longer in the episode (resume or the episode's stop), once known.
+    end: Option<usize>,
+    /// The gate first decided differently because of the fault: its actuator stamp.
+    detect_ns: Option<u64>,
+    /// The first hold: when it reached the plant.
+    hold_ns: Option<u64>,
+    /// Control resumed: the actuator stamp of the first healthy cycle.
+    resume_ns: Option<u64>,
+    hold_cycles: u64,
+    max_error: f64,
+    /// The tick of the start cycle (in-band faults act in it).
+    start_tick_ns: u64,
+}
+
+/// The episodes of a run's injections, advanced one cycle at a time.
+pub(super) struct EpisodeTracker {
+    injections: Vec<Injection>,
+    episodes: Vec<Episode>,
+    /// For each injection, the seq of the next one (its episode stops there).
+    next_at: Vec<u64>,
+}
+
+impl EpisodeTracker {
+    pub(super) fn new(injections: &[Injection]) -> Self {
+        let next_at = (0..injections.len())
+            .map(|idx| injections.iter().skip(idx + 1).map(|i| i.at_seq).min().unwrap_or(u64::MAX))
+            .collect();
+        Self { injections: injections.to_vec(), episodes: vec![Episode::default(); injections.len()], next_at }
+    }
+
+    /// When injection `idx` was acted out (ns; 0 while unknown).
+    fn injected_ns(&self, idx: usize, shared: &Shared) -> u64 {
+        match self.injections[idx].action {
+            FaultAction::Kill | FaultAction::Stall => shared.injected_ns[idx].load(Ordering::Acquire),
+            FaultAction::Nan | FaultAction::Late => self.episodes[idx].start_tick_ns,
+        }
+    }
+
+    /// Takes cycle `cycle_idx` (records come in order). Returns the injections whose episode began with it.
+    pub(super) fn push(
+        &mut self,
+        cycle_idx: usize,
+        record: &CycleRecord,
+        timing: &CycleTiming,
+        shared: &Shared,
+    ) -> impl Iterator<Item = &Injection> + '_ {
+        let mut started = [false; super::inject::MAX_INJECTIONS];
+        for idx in 0..self.injections.len() {
+            let injection = self.injections[idx];
+            if self.episodes[idx].end.is_some() {
+                continue;
+            }
+            if self.episodes[idx].start.is_none() {
+                if record.seq < injection.at_seq {
+                    continue;
+                }
+                self.episodes[idx].start = Some(cycle_idx);
+                self.episodes[idx].start_tick_ns = timing.tick_ns;
+                if let Some(flag) = started.get_mut(idx) {
+                    *flag = true;
+                }
+            }
+            let start = self.episodes[idx].start.unwrap_or(cycle_idx);
+            let in_band = matches!(injection.action, FaultAction::Nan | FaultAction::Late);
+            if record.seq >= self.next_at[idx] || (in_band && cycle_idx >= start + 2) {
+                self.episodes[idx].end = Some(cycle_idx);
+                continue;
+            }
+            let injected_ns = self.injected_ns(idx, shared);
+            let affected = record.source.is_fallback()
+                || (injection.target == ProcessKind::Observer && record.flags & FLAG_DEGRADED != 0);
+            let healthy = record.source == CommandSource::Controller && record.flags & FLAG_DEGRADED == 0;
+            // A cycle that began before the injection cannot show its effect (a stall may hit mid-cycle).
+            let after_injection = timing.tick_ns + NS_PER_MS >= injected_ns;
+            let episode = &mut self.episodes[idx];
+            let resumed = match (injection.action, injection.target) {
                 // A resumed plant: the first cycle it ticks after its restart with the controller in charge.
                 (FaultAction::Kill, ProcessKind::Plant) => {
-                    (start..stop).find(|&i| timings[i].tick_ns > respawn_ns && respawn_ns > injected_ns && healthy(i))
+                    let respawn_ns = shared.injection_respawn_ns[idx].load(Ordering::Acquire);
+                    healthy && timing.tick_ns > respawn_ns && respawn_ns > injected_ns
                 }
-                _ => first.and_then(|f| (f..stop).find(|&i| healthy(i))),
+                _ => healthy && episode.detect_ns.is_some(),
             };
-            // Detected when the gate first decided differently because of the fault (hold, or degraded control).
-            let detect_ns = first.map(|i| timings[i].actuator_sent_ns);
-            let end = resume.unwrap_or(stop);
-            // The plant being dead, nothing is gated: the arm (simulated) stands still until the plant is back.
-            let first_hold = first_hold.filter(|&i| i <= end && injection.target != ProcessKind::Plant);
-            let max_error =
-                records[start.min(end)..end].iter().map(|r| r.position_error().amax()).fold(0.0f64, f64::max);
-            FaultEpisode {
-                kind: injection.action.name().into(),
-                target: injection.target.as_str().into(),
-                at_s: injection.at_seq as f64 * dt,
-                detect_us: detect_ns.and_then(since).map(|v| v / 1e3),
-                // The hold reached the plant (or, if the gate's command did not, the plant held on its own).
-                hold_us: first_hold
-                    .and_then(|i| {
-                        let t = &timings[i];
-                        since(if t.plant_command_recv_ns != 0 { t.plant_command_recv_ns } else { t.actuator_sent_ns })
-                    })
-                    .map(|v| v / 1e3),
-                restart_ms: (injection.action == FaultAction::Kill)
-                    .then(|| since(respawn_ns))
-                    .flatten()
-                    .map(|v| v / 1e6),
-                resume_ms: resume.and_then(|i| since(timings[i].actuator_sent_ns)).map(|v| v / 1e6),
-                hold_cycles: (start..end).filter(|&i| records[i].source.is_hold()).count() as u64,
-                max_error_rad: max_error,
-                cycles: start.min(end)..end,
+            if resumed {
+                episode.resume_ns = Some(timing.actuator_sent_ns);
+                episode.end = Some(cycle_idx);
+                continue;
             }
-        })
-        .collect()
+            if episode.detect_ns.is_none() && affected && after_injection {
+                episode.detect_ns = Some(timing.actuator_sent_ns);
+            }
+            // The plant being dead, nothing is gated: the arm (simulated) stands still until the plant is back.
+            if episode.hold_ns.is_none()
+                && record.source.is_hold()
+                && after_injection
+                && injection.target != ProcessKind::Plant
+            {
+                // The hold reached the plant (or, if the gate's command did not, the plant held on its own).
+                let reached = if timing.plant_command_recv_ns != 0 {
+                    timing.plant_command_recv_ns
+                } else {
+                    timing.actuator_sent_ns
+                };
+                episode.hold_ns = Some(reached);
+            }
+            episode.hold_cycles += u64::from(record.source.is_hold());
+            episode.max_error = episode.max_error.max(record.position_error().amax());
+        }
+        self.injections.iter().zip(started).filter(|(_, s)| *s).map(|(i, _)| i)
+    }
+
+    /// Whether an injected fault was in effect in cycle `cycle_idx`, the newest pushed.
+    pub(super) fn in_fault(&self, cycle_idx: usize) -> bool {
+        self.episodes.iter().any(|e| e.start.is_some_and(|s| s <= cycle_idx) && e.end.is_none_or(|end| cycle_idx < end))
+    }
+
+    /// The measures of every episode; those still open end with the record (`records` cycles).
+    pub(super) fn finish(&self, records: usize, shared: &Shared, dt: f64) -> Vec<FaultEpisode> {
+        self.injections
+            .iter()
+            .zip(&self.episodes)
+            .enumerate()
+            .map(|(idx, (injection, e))| {
+                let injected_ns = self.injected_ns(idx, shared);
+                let since = |ns: u64| (ns > injected_ns && injected_ns != 0).then(|| (ns - injected_ns) as f64);
+                let start = e.start.unwrap_or(records);
+                let end = e.end.unwrap_or(records).max(start);
+                let respawn_ns = shared.injection_respawn_ns[idx].load(Ordering::Acquire);
+                FaultEpisode {
+                    kind: injection.action.name().into(),
+                    target: injection.target.as_str().into(),
+                    at_s: injection.at_seq as f64 * dt,
+                    detect_us: e.detect_ns.and_then(since).map(|v| v / 1e3),
+                    hold_us: e.hold_ns.and_then(since).map(|v| v / 1e3),
+                    restart_ms: (injection.action == FaultAction::Kill)
+                        .then(|| since(respawn_ns))
+                        .flatten()
+                        .map(|v| v / 1e6),
+                    resume_ms: e.resume_ns.and_then(since).map(|v| v / 1e6),
+                    hold_cycles: e.hold_cycles,
+                    max_error_rad: e.max_error,
+                    cycles: start..end,
+                }
+            })
+            .collect()
+    }
 }

@@ -2,6 +2,7 @@
 //! command, then (off the critical part of the cycle) complete cycle k-1's record for the recorder.
 
 use std::sync::atomic::Ordering;
+use std::sync::Arc;
 use std::time::Duration;
 
 use rtrb::RingBuffer;
@@ -26,14 +27,13 @@ use stack_rt::child::Mode;
 use stack_rt::{monotonic_ns, Inlet, PublishError, WaiterError, Woken, NS_PER_MS, NS_PER_US};
 
 use super::children::{Shared, CONTROLLER_IDX, PLANT_IDX};
-use super::episodes::fault_episodes;
 use super::inject::{FaultAction, MAX_INJECTIONS};
-use super::misses::{self, CycleWindows, MissCounts};
+use super::misses::CycleWindows;
 use super::ports::{tend_restarts, CheckpointStore, Ports};
 use super::record::{CycleTiming, Pending, StackCounters, StackRun};
-use super::recorder::{record_cycles, RecorderError, RECORDER_RING};
+use super::recorder::{record_cycles, RecorderError, RecorderSetup, PLOT_CAPACITY, RECORDER_RING};
 use super::StackOptions;
-use crate::latency;
+use crate::live::LiveBoard;
 use crate::setup::StackSection;
 
 /// Completes cycle k-1's record with what the plant reports in x_k it applied over k-1, and, if u_(k-1) missed the
@@ -197,34 +197,36 @@ impl Prepared {
     }
 }
 
-/// The per-cycle loop. Every allocation happens before it (records and timings are preallocated).
+/// The per-cycle loop. Every allocation happens before it.
 pub(super) fn gate_loop(
     prepared: Prepared,
     options: &StackOptions,
     ports: &mut Ports,
     store: &mut CheckpointStore,
-    shared: &Shared,
+    shared: &Arc<Shared>,
     run_id: u64,
     helper_core: Option<usize>,
+    board: &Arc<LiveBoard>,
 ) -> Result<StackRun, GateLoopError> {
     with_joints!(options.scenario.n_joints, N => {
         let trajectory = *prepared.0.downcast::<Reference<N>>().expect("prepared for the scenario's joint count");
-        gate_loop_joints::<N>(trajectory, options, ports, store, shared, run_id, helper_core)
+        gate_loop_joints::<N>(trajectory, options, ports, store, shared, run_id, helper_core, board)
     })
 }
 
+#[allow(clippy::too_many_arguments)]
 fn gate_loop_joints<const N: usize>(
     trajectory: Reference<N>,
     options: &StackOptions,
     ports: &mut Ports,
     store: &mut CheckpointStore,
-    shared: &Shared,
+    shared: &Arc<Shared>,
     run_id: u64,
     helper_core: Option<usize>,
+    board: &Arc<LiveBoard>,
 ) -> Result<StackRun, GateLoopError> {
     let scenario = &options.scenario;
     let realtime = options.mode == Mode::Realtime;
-    let cycles = scenario.cycles as usize;
     let dt = scenario.dt;
     let gate_budget_ns = scenario.stack().gate_budget_us * NS_PER_US;
     let initial =
@@ -235,14 +237,26 @@ fn gate_loop_joints<const N: usize>(
     // histogram work on this thread.
     let (mut to_recorder, from_gate) = RingBuffer::<Pending>::new(RECORDER_RING);
     let recorder = {
-        let hlog_path = options.out_dir.join(latency::HLOG_FILE_NAME);
-        let capacity = cycles + 1;
+        let setup = RecorderSetup {
+            out_dir: options.out_dir.clone(),
+            helper_core,
+            n_joints: N,
+            dt,
+            rotation: options.rotation,
+            injections: options.injections.clone(),
+            windows: CycleWindows::of(scenario),
+            budget: options.budget.clone(),
+            board: Arc::clone(board),
+            shared: Arc::clone(shared),
+            plot_capacity: usize::try_from(scenario.cycles).unwrap_or(usize::MAX).min(PLOT_CAPACITY),
+        };
+        let figures = control_core::metrics::scenario_accumulator::<N>(scenario);
         std::thread::Builder::new()
             .name("recorder".into())
-            .spawn(move || record_cycles(from_gate, capacity, &hlog_path, helper_core))
+            .spawn(move || record_cycles::<N>(from_gate, setup, figures))
             .map_err(GateLoopError::RecorderThread)?
     };
-    let mut ring_overflow = 0u64;
+    let mut stopped = false;
     let mut counters = StackCounters::default();
     let mut pending: Option<Pending> = None;
     let mut fault_sent = [false; MAX_INJECTIONS];
@@ -294,7 +308,10 @@ fn gate_loop_joints<const N: usize>(
                 return Err(GateLoopError::NoPlantState { ms: silence_limit_ns / NS_PER_MS });
             }
             match ports.waiter.wait_until(guard_deadline(&mut guard_ns, now))? {
-                Woken::Stop => break None,
+                Woken::Stop => {
+                    stopped = true;
+                    break None;
+                }
                 Woken::Event(_) | Woken::Deadline => {}
             }
         };
@@ -312,7 +329,7 @@ fn gate_loop_joints<const N: usize>(
                 let late = drain_commands(&mut ports.command, &mut commands, seq, &mut counters)?;
                 let done = complete_cycle(done, &sample, late, &mut counters);
                 if !hand_to_recorder(&mut to_recorder, done, realtime) {
-                    ring_overflow += 1;
+                    shared.telemetry_overflow.fetch_add(1, Ordering::AcqRel);
                 }
             }
             finished = true;
@@ -349,6 +366,7 @@ fn gate_loop_joints<const N: usize>(
             };
             match woken? {
                 Woken::Stop => {
+                    stopped = true;
                     finished = true;
                     break;
                 }
@@ -401,7 +419,7 @@ fn gate_loop_joints<const N: usize>(
         if let Some(done) = pending.take() {
             let done = complete_cycle(done, &sample, late, &mut counters);
             if !hand_to_recorder(&mut to_recorder, done, realtime) {
-                ring_overflow += 1;
+                shared.telemetry_overflow.fetch_add(1, Ordering::AcqRel);
             }
         }
         store.drain(ports);
@@ -465,12 +483,11 @@ fn gate_loop_joints<const N: usize>(
     }
     if let Some(done) = pending.take() {
         if !hand_to_recorder(&mut to_recorder, done, realtime) {
-            ring_overflow += 1;
+            shared.telemetry_overflow.fetch_add(1, Ordering::AcqRel);
         }
     }
     drop(to_recorder);
     let recorded = recorder.join().map_err(|_| GateLoopError::RecorderPanicked)??;
-    let (records, timings, latency) = (recorded.records, recorded.timings, recorded.latency);
     let c = recorded.counters;
     counters.hold_cycles = c.hold_cycles;
     counters.hold_deadline = c.hold_deadline;
@@ -478,36 +495,38 @@ fn gate_loop_joints<const N: usize>(
     counters.hold_latched = c.hold_latched;
     counters.hold_plant_watchdog = c.hold_plant_watchdog;
     counters.repeat_last = c.repeat_last;
-    counters.telemetry_overflow = ring_overflow;
-    // Cycles never received, never completed, or lost on the way to the recorder.
-    counters.lost_cycles = scenario.cycles.saturating_sub(records.len() as u64);
+    counters.telemetry_overflow = shared.telemetry_overflow.load(Ordering::Acquire);
+    // Cycles never received, never completed, or lost on the way to the recorder: against the run's length, or
+    // against the cycles ticked when it was stopped.
+    let cycles_expected = if stopped { expected_seq } else { scenario.cycles };
+    counters.lost_cycles = cycles_expected.saturating_sub(recorded.records);
     let counts = [ports.state.gate().counts(), ports.estimate.gate().counts(), ports.command.gate().counts()];
     counters.dropped_other_run = counts.iter().map(|c| c.other_run).sum();
     counters.dropped_stale = counts.iter().map(|c| c.stale).sum();
     counters.dropped_duplicate = counts.iter().map(|c| c.duplicate).sum();
-    let faults = fault_episodes(&options.injections, &records, &timings, shared, dt);
-    let applied: Vec<CommandSource> = records.iter().map(|r| r.source).collect();
-    let injected: Vec<_> = faults.iter().map(|f| f.cycles.clone()).collect();
-    let misses = misses::classify(&timings, &applied, &injected, &CycleWindows::of(scenario));
-    let by_cause = MissCounts::of(&misses);
-    counters.deadline_misses = misses.len() as u64;
+    let by_cause = recorded.misses;
+    counters.deadline_misses = by_cause.total();
     counters.deadline_misses_plant_wakeup = by_cause.plant_wakeup;
     counters.deadline_misses_injected = by_cause.injected;
     counters.deadline_misses_vcpu_away = by_cause.vcpu_away;
     counters.deadline_misses_stack = by_cause.stack;
     Ok(StackRun {
-        records,
-        timings,
-        latency,
+        records: recorded.records,
+        cycles_expected,
+        figures: recorded.figures,
+        plot_stride: recorded.plot.stride,
+        plot: recorded.plot.records,
+        latency: recorded.latency,
         counters,
-        faults,
-        misses,
+        faults: recorded.faults,
+        miss_counts: by_cause,
         restarts: [0; 3],
         rt_warnings: Vec::new(),
         kept_cores: Vec::new(),
         child_exits: Vec::new(),
         wall_time_s: 0.0,
         prefix: String::new(),
+        stopped,
     })
 }
 

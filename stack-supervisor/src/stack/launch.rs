@@ -19,6 +19,7 @@ use super::gate_loop::{gate_loop, GateLoopError, Prepared};
 use super::ports::{CheckpointStore, Ports, PortsError};
 use super::record::StackRun;
 use super::StackOptions;
+use crate::live::{LiveBoard, LiveStatus, LiveVerdict, LIVE_STATUS_VERSION};
 use crate::setup::StackSection;
 
 /// Why a stack run could not be set up, launched, or run to its end.
@@ -204,6 +205,7 @@ fn drive(
     let prepared = Prepared::new(options).map_err(StackError::GateLoop)?;
     let launched = launch(&plan, ports, &mut store, &mut slots, stop);
     let shared = Arc::new(Shared::new(options.injections.len()));
+    let board = Arc::new(LiveBoard::new(initial_status(options, isolation)));
     if let Err(error) = launched {
         let mut children = Children { slots };
         children::stop_all(&mut children, Duration::from_millis(500));
@@ -230,7 +232,7 @@ fn drive(
         });
         rt_warnings.extend(report.denials().map(|d| format!("supervisor: {d}; running without it")));
     }
-    let looped = gate_loop(prepared, options, ports, &mut store, &shared, run_id, helper_core);
+    let looped = gate_loop(prepared, options, ports, &mut store, &shared, run_id, helper_core, &board);
     shared.shutting_down.store(true, Ordering::Release);
     let mut children = monitor.join().map_err(|_| StackError::MonitorPanicked)?;
     let _ = stack_rt::set_normal_scheduling();
@@ -248,6 +250,26 @@ fn drive(
     run.rt_warnings.dedup();
     run.restarts = [0, 1, 2].map(|i| shared.restarts[i].load(Ordering::Acquire));
     Ok(run)
+}
+
+/// The live status before the first cycle: what the run is.
+fn initial_status(options: &StackOptions, isolation: &Isolation) -> LiveStatus {
+    let scenario = &options.scenario;
+    LiveStatus {
+        version: LIVE_STATUS_VERSION,
+        run_tag: isolation.run_tag().to_owned(),
+        pid: std::process::id(),
+        out_dir: options.out_dir.display().to_string(),
+        state: "starting".into(),
+        mode: options.mode.name().into(),
+        arm: scenario.arm_name().into(),
+        controller: scenario.controller.name().into(),
+        observer: scenario.observer.name().into(),
+        joint_names: scenario.joint_names(),
+        duration_s: (!scenario.until_stopped()).then_some(scenario.duration),
+        verdict: LiveVerdict { pass: true, failures: Vec::new() },
+        ..LiveStatus::default()
+    }
 }
 
 /// Spawns observer and controller, waits until they are ready, then the plant (which starts the clock).

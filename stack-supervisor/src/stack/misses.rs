@@ -65,21 +65,37 @@ pub fn classify(
         .iter()
         .zip(applied)
         .enumerate()
-        .filter(|(_, (timing, source))| missed(timing, **source))
-        .map(|(cycle_idx, (timing, _))| {
-            let (cause, site, evidence_ns) = if timing.lateness_ns >= windows.gate_budget_ns / 2 {
-                (MissCause::PlantWakeup, None, timing.lateness_ns)
-            } else if injected.iter().any(|range| range.contains(&cycle_idx)) {
-                (MissCause::Injected, None, 0)
-            } else {
-                match longest_stall(timing, timings.get(cycle_idx + 1), windows) {
-                    Some((site, span_ns)) => (MissCause::VcpuAway, Some(site), span_ns),
-                    None => (MissCause::Stack, None, 0),
-                }
-            };
-            Miss { cycle_idx, cause, site, evidence_ns }
+        .filter_map(|(cycle_idx, (timing, source))| {
+            let in_fault = injected.iter().any(|range| range.contains(&cycle_idx));
+            classify_one(cycle_idx, timing, *source, timings.get(cycle_idx + 1), in_fault, windows)
         })
         .collect()
+}
+
+/// The miss of cycle `cycle_idx` and its cause, if it missed. `next` is the next recorded cycle's timing, and
+/// `in_fault` whether an injected fault was in effect in this cycle.
+pub fn classify_one(
+    cycle_idx: usize,
+    timing: &CycleTiming,
+    applied: CommandSource,
+    next: Option<&CycleTiming>,
+    in_fault: bool,
+    windows: &CycleWindows,
+) -> Option<Miss> {
+    if !missed(timing, applied) {
+        return None;
+    }
+    let (cause, site, evidence_ns) = if timing.lateness_ns >= windows.gate_budget_ns / 2 {
+        (MissCause::PlantWakeup, None, timing.lateness_ns)
+    } else if in_fault {
+        (MissCause::Injected, None, 0)
+    } else {
+        match longest_stall(timing, next, windows) {
+            Some((site, span_ns)) => (MissCause::VcpuAway, Some(site), span_ns),
+            None => (MissCause::Stack, None, 0),
+        }
+    };
+    Some(Miss { cycle_idx, cause, site, evidence_ns })
 }
 
 /// The longest segment of the cycle that stalled for [`VM_STALL_NS`] or more, if one did. `next` is the next
@@ -164,17 +180,38 @@ impl MissCounts {
     pub fn of(misses: &[Miss]) -> Self {
         let mut counts = MissCounts::default();
         for miss in misses {
-            match miss.cause {
-                MissCause::PlantWakeup => counts.plant_wakeup += 1,
-                MissCause::Injected => counts.injected += 1,
-                MissCause::VcpuAway => counts.vcpu_away += 1,
-                MissCause::Stack => counts.stack += 1,
-            }
-            if let Some(site) = miss.site {
-                counts.by_site[site as usize] += 1;
-            }
+            counts.add(miss);
         }
         counts
+    }
+
+    /// Counts one more miss.
+    pub fn add(&mut self, miss: &Miss) {
+        match miss.cause {
+            MissCause::PlantWakeup => self.plant_wakeup += 1,
+            MissCause::Injected => self.injected += 1,
+            MissCause::VcpuAway => self.vcpu_away += 1,
+            MissCause::Stack => self.stack += 1,
+        }
+        if let Some(site) = miss.site {
+            self.by_site[site as usize] += 1;
+        }
+    }
+
+    /// Every miss counted.
+    pub fn total(&self) -> u64 {
+        self.plant_wakeup + self.injected + self.vcpu_away + self.stack
+    }
+
+    /// Adds the counts of another run.
+    pub fn absorb(&mut self, other: &MissCounts) {
+        self.plant_wakeup += other.plant_wakeup;
+        self.injected += other.injected;
+        self.vcpu_away += other.vcpu_away;
+        self.stack += other.stack;
+        for (mine, theirs) in self.by_site.iter_mut().zip(other.by_site) {
+            *mine += theirs;
+        }
     }
 }
 

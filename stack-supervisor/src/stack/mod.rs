@@ -43,6 +43,8 @@ pub struct StackOptions {
     pub restart: bool,
     /// Pin the processes as the scenario's [stack] says (otherwise let the kernel place them).
     pub pin: bool,
+    /// Start new parts of the streamed telemetry files every so often (`--rotate`); None: one file each.
+    pub rotation: Option<crate::stream::rotate::Rotation>,
 }
 
 impl StackOptions {
@@ -60,6 +62,7 @@ impl StackOptions {
             realtime_setup: true,
             restart: true,
             pin: true,
+            rotation: None,
         }
     }
 }

@@ -1,6 +1,6 @@
 //! The record of a stack run: per-cycle timings, counters, fault episodes and the run as a whole.
 
-use control_core::metrics::CycleRecord;
+use control_core::metrics::{ControlFigures, CycleRecord};
 use control_core::safety::CommandSource;
 
 use crate::latency::LatencySet;
@@ -92,15 +92,23 @@ pub struct FaultEpisode {
     pub cycles: std::ops::Range<usize>,
 }
 
-/// Everything a stack run produced.
+/// Everything a stack run produced. The per-cycle record went to the run folder as it ran; what stays in memory
+/// is bounded whatever the run's length.
 pub struct StackRun {
-    pub records: Vec<CycleRecord>,
-    pub timings: Vec<CycleTiming>,
+    /// Cycles recorded.
+    pub records: u64,
+    /// The cycles a run of this length should have had: the scenario's, or those ticked before it was stopped.
+    pub cycles_expected: u64,
+    /// The control figures of every recorded cycle.
+    pub figures: ControlFigures,
+    /// Every `plot_stride`-th record, for the figures.
+    pub plot: Vec<CycleRecord>,
+    pub plot_stride: u64,
     pub latency: LatencySet,
     pub counters: StackCounters,
     pub faults: Vec<FaultEpisode>,
-    /// Every missed cycle and what it is put down to.
-    pub misses: Vec<Miss>,
+    /// The missed cycles by cause (each is in misses.csv and telemetry.csv).
+    pub miss_counts: super::misses::MissCounts,
     pub restarts: [u32; 3],
     pub rt_warnings: Vec<String>,
     /// The cores a [`CoreKeeper`] kept awake during the run (`stack.keep_core_awake`; realtime and pinned only).
@@ -108,6 +116,8 @@ pub struct StackRun {
     pub child_exits: Vec<String>,
     pub wall_time_s: f64,
     pub prefix: String,
+    /// Stopped by a signal before its end (or, for a run until stopped, at all).
+    pub stopped: bool,
 }
 
 impl StackCounters {
@@ -162,16 +172,14 @@ impl StackCounters {
 }
 
 impl StackRun {
-    /// Appends a later run of the same measurement: records, timings and faults follow on; the latency totals
-    /// and the counters add up (intervals and budget are per run).
+    /// Appends a later run of the same measurement: the counts, latency totals and counters add up and faults
+    /// follow on; the control figures and the plotted record stay this run's (intervals and budget are per run).
     pub fn absorb(&mut self, later: StackRun) {
-        // The later run's misses point into its own record, which goes after this one's.
-        let offset = self.records.len();
-        self.misses.extend(later.misses.iter().map(|m| Miss { cycle_idx: m.cycle_idx + offset, ..*m }));
-        self.records.extend(later.records);
-        self.timings.extend(later.timings);
+        self.records += later.records;
+        self.cycles_expected += later.cycles_expected;
         self.latency.add_totals(&later.latency);
         self.counters.add(&later.counters);
+        self.miss_counts.absorb(&later.miss_counts);
         self.faults.extend(later.faults);
         for (mine, theirs) in self.restarts.iter_mut().zip(later.restarts) {
             *mine += theirs;
@@ -185,6 +193,7 @@ impl StackRun {
             }
         }
         self.wall_time_s += later.wall_time_s;
+        self.stopped |= later.stopped;
     }
 }
 

@@ -1,22 +1,48 @@
-//! The recorder thread: takes completed cycles off the gate loop's ring, keeps the record, counts the holds and
-//! feeds the latency histograms and their interval log.
+//! The recorder thread: takes completed cycles off the gate loop's ring and streams them, in constant memory
+//! however long the run goes on: `telemetry.csv` (rotated when asked), `misses.csv`, the latency histograms and
+//! their interval log, the control figures accumulated cycle by cycle, the fault episodes, a decimated copy of
+//! the record for the figures, and the live status on the [`LiveBoard`].
+//!
+//! A cycle is processed once [`LOOKAHEAD`] newer ones have come (or the run ended): its miss is classified with
+//! the next cycle's stamps, and by then the monitor thread has stamped any kill or stall that hit it.
 
+use std::collections::VecDeque;
+use std::io::Write;
 use std::path::PathBuf;
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
 use std::time::{Duration, SystemTime};
 
 use rtrb::Consumer;
 
-use control_core::metrics::CycleRecord;
+use control_core::metrics::{ControlFigures, CycleRecord, FiguresAccumulator, FLAG_DEGRADED};
 use control_core::safety::CommandSource;
+use control_core::unpad;
 use stack_rt::{monotonic_ns, NS_PER_S};
 
-use super::record::{CycleTiming, Pending, StackCounters};
-use crate::latency::{self, HistId, LatencySet, LatencySetCreateError};
+use super::children::{Shared, CHILDREN};
+use super::episodes::EpisodeTracker;
+use super::inject::Injection;
+use super::misses::{self, CycleWindows, Miss, MissCounts};
+use super::record::{CycleTiming, FaultEpisode, Pending, RunEvent, StackCounters};
+use crate::latency::rolling::RollingLatency;
+use crate::latency::{self, Budget, HistId, LatencySet, LatencySetCreateError};
+use crate::live::{HoldsByCause, JointStatus, LiveBoard, LiveVerdict, MissesByCause};
+use crate::stream::rotate::{RotatingText, Rotation, StreamWriteError};
 
 /// Completed cycles the ring between the gate loop and the recorder holds (several seconds at 1 kHz).
 pub(super) const RECORDER_RING: usize = 8192;
 
-/// Why the recorder could not keep the record or write the interval log.
+/// Cycles the recorder stays behind the newest one it has taken.
+pub const LOOKAHEAD: usize = 128;
+
+/// The most records kept for the figures: beyond it, every other one is dropped and the stride doubles.
+pub const PLOT_CAPACITY: usize = 32_768;
+
+/// The name of the run folder's per-cycle file (numbered parts when rotated).
+pub const TELEMETRY_STEM: &str = "telemetry";
+
+/// Why the recorder could not keep the record or write its files.
 #[derive(Debug, thiserror::Error)]
 pub enum RecorderError {
     #[error("creating {}: {source}", path.display())]
@@ -35,63 +61,111 @@ pub enum RecorderError {
         #[source]
         source: std::io::Error,
     },
+    #[error(transparent)]
+    Stream(#[from] StreamWriteError),
+}
+
+/// What the recorder needs to know of the run.
+pub(super) struct RecorderSetup {
+    pub(super) out_dir: PathBuf,
+    pub(super) helper_core: Option<usize>,
+    pub(super) n_joints: usize,
+    pub(super) dt: f64,
+    pub(super) rotation: Option<Rotation>,
+    pub(super) injections: Vec<Injection>,
+    pub(super) windows: CycleWindows,
+    pub(super) budget: Budget,
+    pub(super) board: Arc<LiveBoard>,
+    pub(super) shared: Arc<Shared>,
+    /// Records kept for the figures at most (the run's length if shorter than [`PLOT_CAPACITY`]).
+    pub(super) plot_capacity: usize,
 }
 
 /// What the recorder thread built.
 pub(super) struct Recorded {
-    pub(super) records: Vec<CycleRecord>,
-    pub(super) timings: Vec<CycleTiming>,
+    pub(super) records: u64,
+    pub(super) figures: ControlFigures,
+    pub(super) plot: DecimatedRecords,
     pub(super) latency: LatencySet,
     pub(super) counters: StackCounters,
+    pub(super) faults: Vec<FaultEpisode>,
+    pub(super) misses: MissCounts,
 }
 
-/// The recorder thread: takes completed cycles off the ring, keeps the record, feeds the histograms and writes
-/// the interval log once a second of plant time. Runs at normal priority.
-pub(super) fn record_cycles(
-    mut from_gate: Consumer<Pending>,
+/// A copy of the record that keeps at most a fixed number of cycles, evenly spaced: every `stride`-th.
+#[derive(Debug, Clone, Default)]
+pub struct DecimatedRecords {
+    pub records: Vec<CycleRecord>,
+    pub stride: u64,
     capacity: usize,
-    hlog_path: &std::path::Path,
-    helper_core: Option<usize>,
+    seen: u64,
+}
+
+impl DecimatedRecords {
+    pub fn new(capacity: usize) -> Self {
+        Self { records: Vec::with_capacity(capacity.max(2)), stride: 1, capacity: capacity.max(2), seen: 0 }
+    }
+
+    /// Offers the run's next record.
+    pub fn push(&mut self, record: &CycleRecord) {
+        if self.seen % self.stride == 0 {
+            if self.records.len() == self.capacity {
+                // Keep the even ones: those at multiples of twice the stride.
+                let mut keep = 0;
+                for idx in (0..self.records.len()).step_by(2) {
+                    self.records[keep] = self.records[idx];
+                    keep += 1;
+                }
+                self.records.truncate(keep);
+                self.stride *= 2;
+            }
+            if self.seen % self.stride == 0 {
+                self.records.push(*record);
+            }
+        }
+        self.seen += 1;
+    }
+}
+
+/// The recorder thread: takes completed cycles off the ring until the gate loop drops its end. Runs at normal
+/// priority, on the helper core.
+pub(super) fn record_cycles<const N: usize>(
+    mut from_gate: Consumer<Pending>,
+    setup: RecorderSetup,
+    figures: FiguresAccumulator<N>,
 ) -> Result<Recorded, RecorderError> {
     // Move to the helper core first, while still at the gate thread's SCHED_FIFO priority: demoted to normal
     // priority on the gate's core, this thread would not run again while the real-time chain keeps that core
     // busy (lockstep does, for the whole run), and the ring would overflow.
-    if let Some(core) = helper_core {
+    if let Some(core) = setup.helper_core {
         let _ = stack_rt::pin_current_thread(core);
     }
     let _ = stack_rt::set_normal_scheduling();
-    let mut hlog = std::fs::File::create(hlog_path)
-        .map_err(|source| RecorderError::CreateLog { path: hlog_path.to_path_buf(), source })?;
-    let mut latency = LatencySet::new(latency::STACK_HISTOGRAMS, monotonic_ns(), SystemTime::now())?;
-    let hists = Hists::new(&latency)?;
-    let mut records = Vec::with_capacity(capacity);
-    let mut timings = Vec::with_capacity(capacity);
-    let mut counters = StackCounters::default();
-    let mut interval_start_ns = 0u64;
+    let mut recorder = Recorder::<N>::new(setup, figures)?;
+    let mut lookahead: VecDeque<Pending> = VecDeque::with_capacity(LOOKAHEAD + 1);
+    let mut outcome = Ok(());
     loop {
         match from_gate.pop() {
-            Ok(mut done) => {
-                let tick_ns = done.timing.tick_ns;
-                if interval_start_ns == 0 {
-                    interval_start_ns = tick_ns;
-                }
-                if tick_ns.saturating_sub(interval_start_ns) >= NS_PER_S {
-                    interval_start_ns = tick_ns;
-                    if latency.tick_interval(tick_ns).is_ok() {
-                        let _ = latency.drain_log(&mut hlog);
+            Ok(done) => {
+                lookahead.push_back(done);
+                if lookahead.len() > LOOKAHEAD {
+                    if let Some(oldest) = lookahead.pop_front() {
+                        outcome = outcome.and_then(|()| recorder.take(oldest, lookahead.front()));
                     }
                 }
-                finish_cycle(&mut done, &mut counters, &mut latency, &hists);
-                records.push(done.record);
-                timings.push(done.timing);
             }
             Err(_) if from_gate.is_abandoned() => break,
-            Err(_) => std::thread::sleep(Duration::from_millis(1)),
+            Err(_) => {
+                recorder.idle();
+                std::thread::sleep(Duration::from_millis(1));
+            }
         }
     }
-    let _ = latency.tick_interval(monotonic_ns());
-    latency.drain_log(&mut hlog).map_err(|source| RecorderError::WriteLog { path: hlog_path.to_path_buf(), source })?;
-    Ok(Recorded { records, timings, latency, counters })
+    while let Some(oldest) = lookahead.pop_front() {
+        outcome = outcome.and_then(|()| recorder.take(oldest, lookahead.front()));
+    }
+    outcome?;
+    recorder.finish()
 }
 
 /// Histogram ids of the stack's measures.
@@ -107,6 +181,9 @@ struct Hists {
     compute_controller: HistId,
     compute_supervisor: HistId,
     decision_after_tick: HistId,
+    /// The index in the rolling windows of each hop of [`Recorder::count_cycle`], in its order, and of the lateness.
+    live_hops: [Option<usize>; 8],
+    live_lateness: Option<usize>,
 }
 
 impl Hists {
@@ -124,43 +201,460 @@ impl Hists {
             compute_controller: id(latency::COMPUTE_CONTROLLER)?,
             compute_supervisor: id(latency::COMPUTE_SUPERVISOR)?,
             decision_after_tick: id(latency::GATE_DECISION_AFTER_TICK)?,
+            live_hops: [
+                latency::HOP_STATE_TO_OBSERVER,
+                latency::HOP_STATE_TO_CONTROLLER,
+                latency::HOP_ESTIMATE_TO_CONTROLLER,
+                latency::HOP_COMMAND_TO_SUPERVISOR,
+                latency::HOP_ACTUATOR_TO_PLANT,
+                latency::END_TO_END,
+                latency::COMPUTE_SUPERVISOR,
+                latency::GATE_DECISION_AFTER_TICK,
+            ]
+            .map(RollingLatency::index),
+            live_lateness: RollingLatency::index(latency::PLANT_TICK_LATENESS),
         })
     }
 }
 
-/// Counts the cycle's holds and feeds its latencies to the histograms (misses are classified after the run).
-fn finish_cycle(done: &mut Pending, counters: &mut StackCounters, latency: &mut LatencySet, h: &Hists) {
-    let t = &done.timing;
-    let source = done.record.source;
-    if source.is_hold() {
-        counters.hold_cycles += 1;
-    }
-    match source {
-        CommandSource::HoldDeadline => counters.hold_deadline += 1,
-        CommandSource::HoldInvalid => counters.hold_invalid += 1,
-        CommandSource::HoldLatched => counters.hold_latched += 1,
-        CommandSource::PlantWatchdog | CommandSource::HoldStartup => counters.hold_plant_watchdog += 1,
-        CommandSource::RepeatLast => counters.repeat_last += 1,
-        CommandSource::Controller => {}
-    }
-    let mut hop = |id: HistId, from: u64, to: u64| {
-        if from != 0 && to != 0 {
-            latency.record_elapsed(id, from, to);
+/// The header of the stack's timing columns, after the record's own (see [`crate::report::telemetry_header`]).
+pub const TIMING_HEADER: &str = ",gate_source,tick_lateness_us,observer_recv_us,estimate_sent_us,controller_recv_us,\
+    command_sent_us,supervisor_recv_us,actuator_sent_us,plant_recv_us,observer_compute_us,controller_compute_us,\
+    command_flags,estimate_flags,miss_cause,miss_site";
+
+/// The run folder's list of missed cycles.
+pub const MISSES_FILE_NAME: &str = "misses.csv";
+
+/// Writes the timing columns of one cycle, each with a leading comma.
+fn write_timing_columns(out: &mut Vec<u8>, t: &CycleTiming, miss: Option<&Miss>) -> std::io::Result<()> {
+    // Stamps relative to the cycle's tick, in microseconds; empty when unknown.
+    let rel = |out: &mut Vec<u8>, ns: u64| -> std::io::Result<()> {
+        if ns == 0 {
+            out.push(b',');
+            Ok(())
+        } else {
+            write!(out, ",{:.1}", (ns as f64 - t.tick_ns as f64) / 1e3)
         }
     };
-    hop(h.state_to_observer, t.state_sent_ns, t.observer_state_recv_ns);
-    hop(h.state_to_controller, t.state_sent_ns, t.controller_state_recv_ns);
-    hop(h.estimate_to_controller, t.estimate_sent_ns, t.controller_estimate_recv_ns);
-    hop(h.command_to_supervisor, t.command_sent_ns, t.supervisor_command_recv_ns);
-    hop(h.actuator_to_plant, t.actuator_sent_ns, t.plant_command_recv_ns);
-    hop(h.end_to_end, t.state_sent_ns, t.plant_command_recv_ns);
-    hop(h.compute_supervisor, t.supervisor_command_recv_ns.max(t.supervisor_state_recv_ns), t.actuator_sent_ns);
-    hop(h.decision_after_tick, t.tick_ns, t.actuator_sent_ns);
-    latency.record(h.lateness, t.lateness_ns);
-    if t.observer_compute_ns != 0 {
-        latency.record(h.compute_observer, t.observer_compute_ns);
+    write!(out, ",{},{:.1}", t.gate_source.map_or("", |s| s.name()), t.lateness_ns as f64 / 1e3)?;
+    for ns in [
+        t.observer_state_recv_ns,
+        t.estimate_sent_ns,
+        t.controller_state_recv_ns,
+        t.command_sent_ns,
+        t.supervisor_command_recv_ns,
+        t.actuator_sent_ns,
+        t.plant_command_recv_ns,
+    ] {
+        rel(out, ns)?;
     }
-    if t.controller_compute_ns != 0 {
-        latency.record(h.compute_controller, t.controller_compute_ns);
+    write!(
+        out,
+        ",{:.2},{:.2},{},{},{},{}",
+        t.observer_compute_ns as f64 / 1e3,
+        t.controller_compute_ns as f64 / 1e3,
+        t.command_flags,
+        t.estimate_flags,
+        miss.map_or("", |m| m.cause.as_str()),
+        miss.and_then(|m| m.site).map_or("", |s| s.as_str()),
+    )
+}
+
+struct Recorder<const N: usize> {
+    setup: RecorderSetup,
+    hlog: std::fs::File,
+    hlog_path: PathBuf,
+    latency: LatencySet,
+    hists: Hists,
+    rolling: RollingLatency,
+    telemetry: RotatingText,
+    misses_file: std::io::BufWriter<std::fs::File>,
+    misses_path: PathBuf,
+    row: Vec<u8>,
+    figures: FiguresAccumulator<N>,
+    plot: DecimatedRecords,
+    episodes: EpisodeTracker,
+    counters: StackCounters,
+    miss_counts: MissCounts,
+    records: u64,
+    last_seq: Option<u64>,
+    interval_start_ns: u64,
+    cycles_per_second: u64,
+    hold_run: u64,
+    seen_restarts: [u32; 3],
+    seen_gave_up: bool,
+    seen_overflow: u64,
+    newest: Option<CycleRecord>,
+}
+
+impl<const N: usize> Recorder<N> {
+    fn new(setup: RecorderSetup, figures: FiguresAccumulator<N>) -> Result<Self, RecorderError> {
+        let hlog_path = setup.out_dir.join(latency::HLOG_FILE_NAME);
+        let hlog = std::fs::File::create(&hlog_path)
+            .map_err(|source| RecorderError::CreateLog { path: hlog_path.clone(), source })?;
+        let latency = LatencySet::new(latency::STACK_HISTOGRAMS, monotonic_ns(), SystemTime::now())?;
+        let hists = Hists::new(&latency)?;
+        let header = format!("{}{TIMING_HEADER}", crate::report::telemetry_header(setup.n_joints));
+        let telemetry = RotatingText::create(&setup.out_dir, TELEMETRY_STEM, "csv", setup.rotation, header)?;
+        let misses_path = setup.out_dir.join(MISSES_FILE_NAME);
+        let mut misses_file = std::fs::File::create(&misses_path)
+            .map(std::io::BufWriter::new)
+            .map_err(|source| RecorderError::CreateLog { path: misses_path.clone(), source })?;
+        writeln!(misses_file, "seq,t,cause,site,evidence_us,tick_lateness_us")
+            .map_err(|source| RecorderError::WriteLog { path: misses_path.clone(), source })?;
+        let cycles_per_second = (1.0 / setup.dt).round().max(1.0) as u64;
+        Ok(Self {
+            episodes: EpisodeTracker::new(&setup.injections),
+            plot: DecimatedRecords::new(setup.plot_capacity),
+            hlog,
+            hlog_path,
+            latency,
+            hists,
+            rolling: RollingLatency::new(),
+            telemetry,
+            misses_file,
+            misses_path,
+            row: Vec::with_capacity(4096),
+            figures,
+            counters: StackCounters::default(),
+            miss_counts: MissCounts::default(),
+            records: 0,
+            last_seq: None,
+            interval_start_ns: 0,
+            cycles_per_second,
+            hold_run: 0,
+            seen_restarts: [0; 3],
+            seen_gave_up: false,
+            seen_overflow: 0,
+            newest: None,
+            setup,
+        })
+    }
+
+    fn event(&mut self, _log_time_ns: u64, _event: RunEvent) {}
+
+    /// Takes one cycle; `next` is the one after it, if already here.
+    fn take(&mut self, done: Pending, next: Option<&Pending>) -> Result<(), RecorderError> {
+        let Pending { record, timing } = done;
+        let cycle_idx = self.records as usize;
+        if let Some(last) = self.last_seq {
+            self.counters.lost_cycles += record.seq.saturating_sub(last + 1);
+        }
+        self.last_seq = Some(record.seq);
+        self.records += 1;
+        let tick_ns = timing.tick_ns;
+        // The interval log closes once a second of plant time.
+        if self.interval_start_ns == 0 {
+            self.interval_start_ns = tick_ns;
+        }
+        if tick_ns.saturating_sub(self.interval_start_ns) >= NS_PER_S {
+            self.interval_start_ns = tick_ns;
+            if self.latency.tick_interval(tick_ns).is_ok() {
+                let _ = self.latency.drain_log(&mut self.hlog);
+            }
+        }
+        self.count_cycle(&record, &timing);
+
+        let started: Vec<RunEvent> = self
+            .episodes
+            .push(cycle_idx, &record, &timing, &self.setup.shared)
+            .map(|i| RunEvent::Fault {
+                seq: record.seq,
+                kind: i.action.name().into(),
+                target: i.target.as_str().into(),
+            })
+            .collect();
+        for event in started {
+            self.event(tick_ns, event);
+        }
+        let in_fault = self.episodes.in_fault(cycle_idx);
+        let next_timing = next.map(|n| &n.timing);
+        let miss = misses::classify_one(cycle_idx, &timing, record.source, next_timing, in_fault, &self.setup.windows);
+        if let Some(miss) = &miss {
+            self.miss_counts.add(miss);
+            writeln!(
+                self.misses_file,
+                "{},{:.3},{},{},{:.1},{:.1}",
+                record.seq,
+                record.time,
+                miss.cause.as_str(),
+                miss.site.map_or("", |s| s.as_str()),
+                miss.evidence_ns as f64 / 1e3,
+                timing.lateness_ns as f64 / 1e3,
+            )
+            .map_err(|source| RecorderError::WriteLog { path: self.misses_path.clone(), source })?;
+            let event = RunEvent::Miss {
+                seq: record.seq,
+                cause: miss.cause,
+                site: miss.site,
+                evidence_us: miss.evidence_ns as f64 / 1e3,
+            };
+            self.event(tick_ns, event);
+        }
+        self.hold_events(&record, tick_ns);
+        self.process_events(record.seq, tick_ns);
+
+        if self.telemetry.due(record.time) {
+            self.telemetry.rotate(record.time)?;
+        }
+        self.row.clear();
+        let written = crate::report::write_record_row(&mut self.row, &record, self.setup.n_joints)
+            .and_then(|()| write_timing_columns(&mut self.row, &timing, miss.as_ref()));
+        // Writing into a Vec cannot fail; the file's errors come from write_line.
+        let _ = written;
+        self.telemetry.write_line(&self.row)?;
+
+        self.figures.push(&record);
+        self.plot.push(&record);
+        self.newest = Some(record);
+        if self.records % self.cycles_per_second == 0 {
+            self.rolling.close_second();
+        }
+        if self.records % (self.cycles_per_second / 10).max(1) == 0 {
+            self.publish_live(self.records % self.cycles_per_second == 0);
+        }
+        Ok(())
+    }
+
+    /// Counts the cycle's holds and feeds its latencies to the histograms.
+    fn count_cycle(&mut self, record: &CycleRecord, t: &CycleTiming) {
+        let c = &mut self.counters;
+        let source = record.source;
+        if source.is_hold() {
+            c.hold_cycles += 1;
+        }
+        match source {
+            CommandSource::HoldDeadline => c.hold_deadline += 1,
+            CommandSource::HoldInvalid => c.hold_invalid += 1,
+            CommandSource::HoldLatched => c.hold_latched += 1,
+            CommandSource::PlantWatchdog | CommandSource::HoldStartup => c.hold_plant_watchdog += 1,
+            CommandSource::RepeatLast => c.repeat_last += 1,
+            CommandSource::Controller => {}
+        }
+        if record.flags & FLAG_DEGRADED != 0 {
+            c.degraded_cycles += 1;
+        }
+        let h = &self.hists;
+        let hops = [
+            (h.state_to_observer, t.state_sent_ns, t.observer_state_recv_ns),
+            (h.state_to_controller, t.state_sent_ns, t.controller_state_recv_ns),
+            (h.estimate_to_controller, t.estimate_sent_ns, t.controller_estimate_recv_ns),
+            (h.command_to_supervisor, t.command_sent_ns, t.supervisor_command_recv_ns),
+            (h.actuator_to_plant, t.actuator_sent_ns, t.plant_command_recv_ns),
+            (h.end_to_end, t.state_sent_ns, t.plant_command_recv_ns),
+            (h.compute_supervisor, t.supervisor_command_recv_ns.max(t.supervisor_state_recv_ns), t.actuator_sent_ns),
+            (h.decision_after_tick, t.tick_ns, t.actuator_sent_ns),
+        ];
+        for ((id, from, to), live) in hops.into_iter().zip(h.live_hops) {
+            if from != 0 && to != 0 {
+                self.latency.record_elapsed(id, from, to);
+                if let Some(live) = live {
+                    self.rolling.record(live, to.saturating_sub(from));
+                }
+            }
+        }
+        self.latency.record(h.lateness, t.lateness_ns);
+        if let Some(live) = h.live_lateness {
+            self.rolling.record(live, t.lateness_ns);
+        }
+        if t.observer_compute_ns != 0 {
+            self.latency.record(h.compute_observer, t.observer_compute_ns);
+        }
+        if t.controller_compute_ns != 0 {
+            self.latency.record(h.compute_controller, t.controller_compute_ns);
+        }
+    }
+
+    fn hold_events(&mut self, record: &CycleRecord, tick_ns: u64) {
+        if record.source.is_hold() {
+            if self.hold_run == 0 {
+                self.event(tick_ns, RunEvent::HoldStarted { seq: record.seq, source: record.source.name() });
+            }
+            self.hold_run += 1;
+        } else if self.hold_run > 0 {
+            let cycles = std::mem::take(&mut self.hold_run);
+            self.event(tick_ns, RunEvent::HoldEnded { seq: record.seq, cycles });
+        }
+    }
+
+    /// Restarts, a given-up child and ring overflows, as the shared counters tell.
+    fn process_events(&mut self, seq: u64, tick_ns: u64) {
+        let shared = Arc::clone(&self.setup.shared);
+        for (idx, kind) in CHILDREN.iter().enumerate() {
+            let count = shared.restarts[idx].load(Ordering::Acquire);
+            if count > self.seen_restarts[idx] {
+                self.seen_restarts[idx] = count;
+                self.event(tick_ns, RunEvent::Restart { seq, process: kind.as_str(), count });
+            }
+        }
+        if !self.seen_gave_up && shared.gave_up.load(Ordering::Acquire) {
+            self.seen_gave_up = true;
+            let process =
+                (0..3).find(|&i| shared.dead[i].load(Ordering::Acquire)).map_or("a child", |i| CHILDREN[i].as_str());
+            self.event(tick_ns, RunEvent::GaveUp { seq, process });
+        }
+        let overflow = shared.telemetry_overflow.load(Ordering::Acquire);
+        if overflow > self.seen_overflow {
+            let cycles = overflow - self.seen_overflow;
+            self.seen_overflow = overflow;
+            self.event(tick_ns, RunEvent::Overflow { seq, cycles });
+        }
+    }
+
+    /// While no cycle comes: writes out what is buffered, so that the files are current.
+    fn idle(&mut self) {
+        let _ = self.telemetry.flush();
+        let _ = self.misses_file.flush();
+    }
+
+    /// The counters a budget names, as of now.
+    fn counters_so_far(&self) -> StackCounters {
+        let m = &self.miss_counts;
+        StackCounters {
+            deadline_misses: m.total(),
+            deadline_misses_stack: m.stack,
+            deadline_misses_plant_wakeup: m.plant_wakeup,
+            deadline_misses_vcpu_away: m.vcpu_away,
+            deadline_misses_injected: m.injected,
+            telemetry_overflow: self.setup.shared.telemetry_overflow.load(Ordering::Acquire),
+            ..self.counters
+        }
+    }
+
+    /// Puts the figures so far on the live board (`with_verdict`: the budget evaluated too, once a second).
+    fn publish_live(&mut self, with_verdict: bool) {
+        let Some(newest) = self.newest else { return };
+        let so_far = self.figures.so_far();
+        let counters = self.counters_so_far();
+        let verdict = with_verdict.then(|| {
+            let verdict = self.setup.budget.evaluate(
+                &self.latency,
+                &super::report::budget_counters(&counters),
+                &super::report::control_values(
+                    self.records,
+                    counters.hold_latched,
+                    so_far.ppf_violations,
+                    so_far.max_error.amax(),
+                ),
+            );
+            LiveVerdict {
+                pass: verdict.pass,
+                failures: verdict.lines.iter().filter(|l| !l.pass && !l.informational).map(|l| l.to_string()).collect(),
+            }
+        });
+        let error: nalgebra::SVector<f64, N> = unpad(&newest.position_error());
+        let joints: Vec<JointStatus> = (0..N)
+            .map(|j| {
+                let finite = |v: f64| v.is_finite().then_some(v);
+                JointStatus {
+                    position: newest.state.position[j],
+                    velocity: newest.state.velocity[j],
+                    reference: newest.reference.position[j],
+                    error: error[j],
+                    band_upper: finite(newest.band_high[j]),
+                    band_lower: finite(newest.band_low[j]),
+                    torque: newest.torque[j],
+                    max_error: so_far.max_error[j],
+                    rmse: so_far.rmse[j],
+                }
+            })
+            .collect();
+        let records = self.records;
+        let m = self.miss_counts;
+        let c = counters;
+        let windows = self.rolling.windows();
+        self.setup.board.update(|status| {
+            status.state = "running".into();
+            status.elapsed_s = newest.time;
+            status.seq = newest.seq;
+            status.cycles_recorded = records;
+            status.lost_cycles = c.lost_cycles + c.telemetry_overflow;
+            status.telemetry_overflow = c.telemetry_overflow;
+            status.degraded_cycles = c.degraded_cycles;
+            status.band_violations = so_far.ppf_violations;
+            if status.latency.len() != windows.len() {
+                status.latency = windows.to_vec();
+            } else {
+                status.latency.clone_from_slice(windows);
+            }
+            status.misses = MissesByCause {
+                total: m.total(),
+                plant_wakeup: m.plant_wakeup,
+                vcpu_away: m.vcpu_away,
+                injected: m.injected,
+                stack: m.stack,
+            };
+            status.holds = HoldsByCause {
+                total: c.hold_cycles + c.repeat_last,
+                deadline: c.hold_deadline,
+                invalid: c.hold_invalid,
+                latched: c.hold_latched,
+                plant_watchdog: c.hold_plant_watchdog,
+                repeat_last: c.repeat_last,
+            };
+            status.joints = joints;
+            if let Some(verdict) = verdict {
+                status.verdict = verdict;
+            }
+        });
+    }
+
+    fn finish(mut self) -> Result<Recorded, RecorderError> {
+        if self.hold_run > 0 {
+            let seq = self.last_seq.unwrap_or(0) + 1;
+            let cycles = self.hold_run;
+            self.event(0, RunEvent::HoldEnded { seq, cycles });
+        }
+        self.publish_live(true);
+        self.telemetry.flush()?;
+        self.misses_file
+            .flush()
+            .map_err(|source| RecorderError::WriteLog { path: self.misses_path.clone(), source })?;
+        let _ = self.latency.tick_interval(monotonic_ns());
+        let hlog_path = self.hlog_path.clone();
+        self.latency.drain_log(&mut self.hlog).map_err(|source| RecorderError::WriteLog { path: hlog_path, source })?;
+        let faults = self.episodes.finish(self.records as usize, &self.setup.shared, self.setup.dt);
+        Ok(Recorded {
+            records: self.records,
+            figures: self.figures.finish(),
+            plot: self.plot,
+            latency: self.latency,
+            counters: self.counters,
+            faults,
+            misses: self.miss_counts,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_decimated_record_stays_bounded_and_evenly_spaced() {
+        let mut plot = DecimatedRecords::new(8);
+        let mut record = CycleRecord {
+            seq: 0,
+            time: 0.0,
+            state: Default::default(),
+            reference: Default::default(),
+            band_high: Default::default(),
+            band_low: Default::default(),
+            uncertainty: Default::default(),
+            estimate: Default::default(),
+            shadow_estimate: Default::default(),
+            torque: Default::default(),
+            source: CommandSource::Controller,
+            surface: Default::default(),
+            flags: 0,
+        };
+        for seq in 0..100 {
+            record.seq = seq;
+            plot.push(&record);
+            assert!(plot.records.len() <= 8);
+        }
+        let seqs: Vec<u64> = plot.records.iter().map(|r| r.seq).collect();
+        assert_eq!(plot.stride, 16);
+        assert_eq!(seqs, [0, 16, 32, 48, 64, 80, 96]);
     }
 }

@@ -1,64 +1,23 @@
 //! What `supervisor run` writes and prints: telemetry with the stack's timing columns, summary.json with the
 //! control figures, latency percentiles, counters, faults and the budget verdict, and the figures.
 
-use std::io::Write;
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use control_core::laws;
 use serde_json::json;
 
 use super::children::{CONTROLLER_IDX, OBSERVER_IDX, PLANT_IDX};
-use super::misses::{Miss, MissCounts, StallSite};
-use super::record::{CycleTiming, StackRun};
+use super::misses::{MissCounts, StallSite};
+use super::record::{StackCounters, StackRun};
+use super::recorder::MISSES_FILE_NAME;
 use super::StackOptions;
 use crate::latency::{self, BudgetVerdict, HistogramSource};
 use crate::plots::{self, RunSeries};
-use crate::report::{self, figures_json, ExtraColumns, WriteError};
-
-struct TimingColumns<'a> {
-    timings: &'a [CycleTiming],
-    /// The miss of each cycle, if it missed.
-    misses: Vec<Option<Miss>>,
-}
-
-impl ExtraColumns for TimingColumns<'_> {
-    fn header(&self) -> &str {
-        ",gate_source,tick_lateness_us,observer_recv_us,estimate_sent_us,controller_recv_us,command_sent_us,\
-         supervisor_recv_us,actuator_sent_us,plant_recv_us,observer_compute_us,controller_compute_us,command_flags,estimate_flags,\
-         miss_cause,miss_site"
-    }
-
-    fn write_row(&self, index: usize, out: &mut dyn Write) -> std::io::Result<()> {
-        let t = &self.timings[index];
-        let miss = self.misses.get(index).copied().flatten();
-        // Stamps relative to the cycle's tick, in microseconds; empty when unknown.
-        let rel =
-            |ns: u64| if ns == 0 { String::new() } else { format!("{:.1}", (ns as f64 - t.tick_ns as f64) / 1e3) };
-        write!(
-            out,
-            ",{},{:.1},{},{},{},{},{},{},{},{:.2},{:.2},{},{},{},{}",
-            t.gate_source.map_or("", |s| s.name()),
-            t.lateness_ns as f64 / 1e3,
-            rel(t.observer_state_recv_ns),
-            rel(t.estimate_sent_ns),
-            rel(t.controller_state_recv_ns),
-            rel(t.command_sent_ns),
-            rel(t.supervisor_command_recv_ns),
-            rel(t.actuator_sent_ns),
-            rel(t.plant_command_recv_ns),
-            t.observer_compute_ns as f64 / 1e3,
-            t.controller_compute_ns as f64 / 1e3,
-            t.command_flags,
-            t.estimate_flags,
-            miss.map_or("", |m| m.cause.as_str()),
-            miss.and_then(|m| m.site).map_or("", |s| s.as_str()),
-        )
-    }
-}
+use crate::report::{self, figures_json, WriteError};
 
 /// The counters the budget can name.
-pub fn budget_counters(run: &StackRun) -> std::collections::BTreeMap<String, u64> {
-    let c = &run.counters;
+pub fn budget_counters(c: &StackCounters) -> BTreeMap<String, u64> {
     [
         (latency::DEADLINE_MISSES_STACK, c.deadline_misses_stack),
         (latency::LOST_CYCLES, c.lost_cycles),
@@ -74,6 +33,37 @@ pub fn budget_counters(run: &StackRun) -> std::collections::BTreeMap<String, u64
     .collect()
 }
 
+/// The control figures the budget's `[[control]]` bounds name, of a run of `records` cycles: the share of them
+/// the latched hold was in charge, the share outside the band, and the largest tracking error on any joint after
+/// the metrics' start. NaN (not measured, so failing) when nothing was recorded.
+pub fn control_values(
+    records: u64,
+    hold_latched: u64,
+    band_violations: u64,
+    max_error_rad: f64,
+) -> BTreeMap<String, f64> {
+    let share = |n: u64| if records == 0 { f64::NAN } else { n as f64 / records as f64 };
+    [
+        ("latched_hold_fraction", share(hold_latched)),
+        ("band_violation_fraction", share(band_violations)),
+        ("max_tracking_error_rad", if records == 0 { f64::NAN } else { max_error_rad }),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_owned(), v))
+    .collect()
+}
+
+/// The verdict of a finished run against `budget`.
+pub fn run_verdict(budget: &crate::latency::Budget, run: &StackRun) -> BudgetVerdict {
+    let max_error = run.figures.max_error_after.iter().copied().fold(0.0f64, f64::max);
+    let max_error = if run.figures.max_error_after.iter().any(|v| v.is_nan()) { f64::NAN } else { max_error };
+    budget.evaluate(
+        &run.latency,
+        &budget_counters(&run.counters),
+        &control_values(run.records, run.counters.hold_latched, run.figures.ppf_violations, max_error),
+    )
+}
+
 /// Writes telemetry.csv, summary.json and the figures; returns the summary and the verdict.
 pub fn write_stack_outputs(
     options: &StackOptions,
@@ -81,19 +71,9 @@ pub fn write_stack_outputs(
 ) -> Result<(serde_json::Value, BudgetVerdict), WriteError> {
     let dir = &options.out_dir;
     let scenario = &options.scenario;
-    let mut per_cycle = vec![None; run.timings.len()];
-    for miss in &run.misses {
-        if let Some(slot) = per_cycle.get_mut(miss.cycle_idx) {
-            *slot = Some(*miss);
-        }
-    }
-    let columns = TimingColumns { timings: &run.timings, misses: per_cycle };
-    report::write_telemetry(&dir.join("telemetry.csv"), &run.records, scenario.n_joints, Some(&columns))
-        .map_err(WriteError::file("telemetry.csv"))?;
-    write_misses(&dir.join(MISSES_FILE_NAME), run).map_err(WriteError::file(MISSES_FILE_NAME))?;
-    let figures = control_core::metrics::scenario_figures(&run.records, scenario);
-    let verdict = options.budget.evaluate(&run.latency, &budget_counters(run));
-    let mut summary = figures_json(scenario, &figures);
+    let figures = &run.figures;
+    let verdict = run_verdict(&options.budget, run);
+    let mut summary = figures_json(scenario, figures);
     let latency_us: serde_json::Map<String, serde_json::Value> =
         run.latency.summary().into_iter().map(|(k, v)| (k, serde_json::to_value(v).unwrap_or_default())).collect();
     if let Some(map) = summary.as_object_mut() {
@@ -106,7 +86,7 @@ pub fn write_stack_outputs(
             }
         }
         // The record's count of holds (the same definition as offline), beside the stack's counters.
-        let sites = MissCounts::of(&run.misses).by_site;
+        let sites = run.miss_counts.by_site;
         let sites: serde_json::Map<String, serde_json::Value> =
             StallSite::ALL.iter().map(|site| (site.as_str().to_string(), json!(sites[*site as usize]))).collect();
         map.insert("deadline_miss_stall_sites".into(), serde_json::Value::Object(sites));
@@ -124,12 +104,19 @@ pub fn write_stack_outputs(
         map.insert("kept_cores".into(), json!(run.kept_cores));
         map.insert("child_exits".into(), json!(run.child_exits));
         map.insert("wall_time_s".into(), json!(run.wall_time_s));
-        map.insert("records".into(), json!(run.records.len()));
+        map.insert("records".into(), json!(run.records));
+        map.insert("cycles_expected".into(), json!(run.cycles_expected));
+        map.insert("stopped".into(), json!(run.stopped));
+        map.insert("duration_s".into(), json!((!scenario.until_stopped()).then_some(scenario.duration)));
+        map.insert("plot_stride".into(), json!(run.plot_stride));
     }
     report::write_json(&dir.join("summary.json"), &summary).map_err(WriteError::file("summary.json"))?;
+    if run.plot.is_empty() {
+        return Ok((summary, verdict));
+    }
     plots::write_run_figures(
         dir,
-        &RunSeries { label: scenario.controller.name(), records: &run.records },
+        &RunSeries { label: scenario.controller.name(), records: &run.plot },
         scenario.observer.name(),
         Some(scenario.observer.other().name()),
         &laws::ArmView::of(scenario),
@@ -156,32 +143,8 @@ pub fn write_stack_outputs(
     Ok((summary, verdict))
 }
 
-/// The run folder's list of missed cycles.
-pub const MISSES_FILE_NAME: &str = "misses.csv";
-
-/// One line per missed cycle: when, what it is put down to, where the vCPU was away and the evidence.
-fn write_misses(path: &Path, run: &StackRun) -> std::io::Result<()> {
-    let mut out = std::io::BufWriter::new(std::fs::File::create(path)?);
-    writeln!(out, "seq,t,cause,site,evidence_us,tick_lateness_us")?;
-    for miss in &run.misses {
-        let record = &run.records[miss.cycle_idx];
-        writeln!(
-            out,
-            "{},{:.3},{},{},{:.1},{:.1}",
-            record.seq,
-            record.time,
-            miss.cause.as_str(),
-            miss.site.map_or("", |s| s.as_str()),
-            miss.evidence_ns as f64 / 1e3,
-            run.timings[miss.cycle_idx].lateness_ns as f64 / 1e3,
-        )?;
-    }
-    out.flush()
-}
-
 /// "vCPU away 11: state_to_observer 3, gate_step 1, ...": the stalls by site, the most frequent first.
-fn stall_sites_line(misses: &[Miss]) -> String {
-    let counts = MissCounts::of(misses);
+fn stall_sites_line(counts: &MissCounts) -> String {
     let mut sites: Vec<(u64, StallSite)> =
         StallSite::ALL.iter().map(|s| (counts.by_site[*s as usize], *s)).filter(|(n, _)| *n > 0).collect();
     sites.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
@@ -202,12 +165,13 @@ pub fn print_report(
     dir: &Path,
 ) {
     let scenario = &options.scenario;
-    let figures = control_core::metrics::scenario_figures(&run.records, scenario);
+    let figures = &run.figures;
     println!(
-        "stack run: {} mode, {} cycles recorded of {}, {:.2} s wall time",
+        "stack run: {} mode, {} cycles recorded of {}{}, {:.2} s wall time",
         options.mode.name(),
-        run.records.len(),
-        scenario.cycles,
+        run.records,
+        run.cycles_expected,
+        if run.stopped { " (stopped)" } else { "" },
         run.wall_time_s
     );
     for warning in &run.rt_warnings {
@@ -215,7 +179,7 @@ pub fn print_report(
     }
     print!(
         "{}",
-        report::control_report(scenario.controller, scenario.preset_name(), &figures, scenario.is_paper_setup())
+        report::control_report(scenario.controller, scenario.preset_name(), figures, scenario.is_paper_setup())
     );
     println!(
         "latency (us)          {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>8}",
@@ -233,7 +197,7 @@ pub fn print_report(
     let c = &run.counters;
     println!(
         "cycles: lost {} | deadline misses {} (late plant wake-up {}, {}, injected {}, stack {}) | repeated last command {} | holds {} (deadline {}, invalid {}, latched {}, plant watchdog {}) | degraded {}",
-        c.lost_cycles, c.deadline_misses, c.deadline_misses_plant_wakeup, stall_sites_line(&run.misses), c.deadline_misses_injected, c.deadline_misses_stack, c.repeat_last, c.hold_cycles, c.hold_deadline, c.hold_invalid, c.hold_latched, c.hold_plant_watchdog, c.degraded_cycles
+        c.lost_cycles, c.deadline_misses, c.deadline_misses_plant_wakeup, stall_sites_line(&run.miss_counts), c.deadline_misses_injected, c.deadline_misses_stack, c.repeat_last, c.hold_cycles, c.hold_deadline, c.hold_invalid, c.hold_latched, c.hold_plant_watchdog, c.degraded_cycles
     );
     println!(
         "dropped samples: other run {} | stale {} | duplicate {} | invalid commands {} | late commands {} | restarts plant {} observer {} controller {}",
