@@ -32,7 +32,7 @@
 //! let options = StackOptions::new(scenario, Mode::Lockstep, out_dir, stack::default_bin_dir()?);
 //! let stop = stack_rt::install_stop_handler()?;
 //! let run = stack::run_stack(&options, &stop)?;
-//! println!("{} cycles, {} deadline misses", run.records.len(), run.counters.deadline_misses);
+//! println!("{} cycles, {} deadline misses", run.records, run.counters.deadline_misses);
 //! # Ok(())
 //! # }
 //! ```

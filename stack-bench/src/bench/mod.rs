@@ -98,6 +98,10 @@ pub struct BenchArgs {
     /// Where plant-proc, observer-proc and controller-proc are (default: beside this executable).
     #[arg(long, value_name = "DIR")]
     pub bin_dir: Option<PathBuf>,
+    /// Instead: one realtime run this long (30m, 1h) of a periodic trajectory (--scenario, default panda), with
+    /// the resident memory of every process sampled every 5 s: its RSS over time and its growth from minute 1.
+    #[arg(long, value_name = "DURATION")]
+    pub soak: Option<String>,
 }
 
 /// Why `supervisor bench` stopped without its report.
@@ -121,6 +125,10 @@ pub enum BenchError {
     Variant(#[source] ScenarioLoadError),
     #[error(transparent)]
     BinDir(#[from] BinDirError),
+    #[error(transparent)]
+    Soak(#[from] crate::soak::SoakError),
+    #[error("soak: a process's memory grew by the target or more (see the table above)")]
+    SoakFailed,
     #[error("plant-proc not found in {} (build the workspace first: cargo build --release --workspace)", dir.display())]
     NoChildren { dir: PathBuf },
     #[error(transparent)]
@@ -357,6 +365,15 @@ impl Meter {
 
 /// `supervisor bench`.
 pub fn bench_command(args: &BenchArgs) -> Result<(), BenchError> {
+    if let Some(soak) = &args.soak {
+        let options = crate::soak::SoakOptions {
+            duration_s: crate::soak::parse_soak_duration(soak)?,
+            scenario: args.scenario.as_ref().map_or("panda".into(), |p| p.display().to_string()),
+            out_dir: output_dir(args.out.as_deref(), "soak")?,
+            every_s: 5.0,
+        };
+        return if crate::soak::soak(&options)? { Ok(()) } else { Err(BenchError::SoakFailed) };
+    }
     if !(args.duration.is_finite() && (1.0..=3600.0).contains(&args.duration)) {
         return Err(BenchError::Duration(args.duration));
     }

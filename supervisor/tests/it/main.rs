@@ -13,3 +13,4 @@ mod model;
 mod shutdown;
 mod soak;
 mod support;
+mod until_stopped;

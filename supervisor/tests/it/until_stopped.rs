@@ -1,0 +1,157 @@
+//! Runs without an end: stopped by a signal, the record is complete and the summary exact; a reference that ends
+//! holds its last point; the streamed files rotate; and the verdict covers control as well as latency.
+
+use std::time::{Duration, Instant};
+
+use crate::support::{
+    assert_no_residue, run_children, run_supervisor, spawn_supervisor, stack_lock, GroupGuard, RunOutput, TempDir,
+};
+
+/// A joint-space waypoint reference on the paper's arm that ends at 1.5 s, run until stopped.
+const ENDS_TOML: &str = "preset = \"tuned\"\n[run]\nduration = inf\n[trajectory]\nkind = \"waypoints\"\n\
+                         space = \"joint\"\ntimes = [0.0, 1.5]\npoints = [[0.2, 0.9, -1.7], [0.4, 1.0, -1.6]]\n";
+
+fn number(value: &serde_json::Value) -> f64 {
+    value.as_f64().unwrap_or_else(|| panic!("{value} is not a number"))
+}
+
+#[test]
+fn a_run_until_stopped_ends_on_sigint_with_every_cycle_recorded_and_its_summary_exact() {
+    let _stack = stack_lock();
+    let tmp = TempDir::new("until-stopped");
+    let scenario = tmp.join("ends.toml");
+    std::fs::write(&scenario, ENDS_TOML).expect("scenario");
+    let out = tmp.join("run");
+    let args = ["run", "--scenario", &scenario.display().to_string(), "--out", &out.display().to_string()];
+    let running = spawn_supervisor(&tmp, "run", args, Duration::from_secs(60));
+    let pid = running.pid();
+    let _group = GroupGuard(pid);
+    // Past the reference's end: the last second holds its last point.
+    let telemetry = out.join("telemetry.csv");
+    let until = Instant::now() + Duration::from_secs(30);
+    while std::fs::read_to_string(&telemetry).map_or(0, |t| t.lines().count()) < 3200 {
+        assert!(Instant::now() < until, "the run recorded too little within 30 s");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    running.signal(libc::SIGINT);
+    let stopped_at = Instant::now();
+    let finished = running.finish();
+    let shutdown = stopped_at.elapsed();
+    finished.assert_success();
+    // Generous for this VM; the figure itself is measured by the benchmark.
+    assert!(shutdown < Duration::from_secs(5), "SIGINT to exit took {shutdown:?}");
+    assert!(finished.stdout.contains("(stopped)"), "{}", finished.stdout);
+
+    let run = RunOutput::read(&out);
+    let rows = run.telemetry.len();
+    let records = run.count("records");
+    assert!(records >= 3199, "{records} records");
+    assert_eq!(rows as u64, records, "one telemetry row per recorded cycle");
+    assert_eq!(run.count("cycles_expected"), records, "every cycle ticked before the stop is recorded");
+    assert_eq!(run.count("lost_cycles"), 0);
+    assert_eq!(run.value("stopped"), &serde_json::Value::Bool(true));
+    assert!(run.value("duration_s").is_null(), "a run until stopped has no duration");
+    run.telemetry.assert_seq_continuous("until stopped");
+    run.telemetry.assert_applied_torque_finite("until stopped");
+
+    // The summary's figures are those of the rows (the CSV holds every value exactly).
+    let rmse_from: f64 = run.scenario_value("metrics", "rmse_from").parse().expect("metrics.rmse_from");
+    let mut sum = [0.0f64; 3];
+    let mut max = [0.0f64; 3];
+    let mut samples = 0u64;
+    let mut holds = 0u64;
+    for row in 0..rows {
+        holds += u64::from(run.telemetry.is_hold(row));
+        if run.telemetry.number(row, "t") < rmse_from - 1e-12 {
+            continue;
+        }
+        samples += 1;
+        for j in 0..3 {
+            let e = run.telemetry.number(row, &format!("e{}", j + 1));
+            sum[j] += e * e;
+            max[j] = max[j].max(e.abs());
+        }
+    }
+    assert_eq!(run.count("cycles"), records);
+    assert_eq!(run.count("hold_cycles"), holds);
+    for j in 0..3 {
+        let rmse = (sum[j] / samples as f64).sqrt();
+        assert_eq!(number(&run.summary["rmse"]["joint"][j]), rmse, "E_{} is the rows' RMSE", j + 1);
+        assert_eq!(number(&run.summary["max_error_after"][j]), max[j], "largest error of joint {}", j + 1);
+    }
+
+    // After its end the reference holds its last point, and the arm is regulated onto it.
+    for row in (0..rows).filter(|&r| run.telemetry.number(r, "t") >= 1.5) {
+        for (j, last) in [0.4, 1.0, -1.6].iter().enumerate() {
+            assert_eq!(run.telemetry.number(row, &format!("pd{}", j + 1)), *last, "row {row}");
+        }
+    }
+    let last = rows - 1;
+    for j in 1..=3 {
+        let e = run.telemetry.number(last, &format!("e{j}")).abs();
+        assert!(e < 1e-3, "joint {j} is {e} rad off the held point at the end");
+    }
+    assert_no_residue("until stopped", finished.pid);
+    assert!(run_children(finished.pid).is_empty(), "children outlived the supervisor");
+}
+
+#[test]
+fn rotated_telemetry_starts_a_part_each_second_and_loses_no_row() {
+    let _stack = stack_lock();
+    let tmp = TempDir::new("rotate");
+    let out = tmp.join("run");
+    let args =
+        ["run", "--mode", "lockstep", "--duration", "3.5", "--rotate", "1s", "--out", &out.display().to_string()];
+    run_supervisor(&tmp, "run", args, Duration::from_secs(60)).assert_success();
+    assert!(!out.join("telemetry.csv").exists(), "a rotated run writes numbered parts only");
+    let mut seqs = Vec::new();
+    for part in 0..4 {
+        let text = std::fs::read_to_string(out.join(format!("telemetry-{part:04}.csv"))).expect("part");
+        let mut lines = text.lines();
+        assert!(lines.next().is_some_and(|h| h.starts_with("seq,t,p1")), "part {part} starts with the header");
+        let first = seqs.len();
+        seqs.extend(lines.map(|l| l.split(',').next().and_then(|s| s.parse::<u64>().ok()).expect("seq")));
+        assert_eq!(seqs.get(first), Some(&(part * 1000)), "part {part} starts at its second");
+    }
+    assert!(!out.join("telemetry-0004.csv").exists());
+    assert_eq!(seqs, (0..3500).collect::<Vec<u64>>(), "every cycle in exactly one part, in order");
+
+    let bad = run_supervisor(&tmp, "bad", ["run", "--rotate", "10 parsecs"], Duration::from_secs(30));
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(bad.stderr.contains("--rotate \"10 parsecs\""), "{}", bad.stderr);
+}
+
+/// A budget of the control figures only: the verdict then depends on control, not on this machine's latency.
+const CONTROL_BUDGET: &str = "[[control]]\nmetric = \"latched_hold_fraction\"\nmax = 0.01\n\n[[control]]\n\
+                              metric = \"band_violation_fraction\"\nmax = 0.01\n\n[[control]]\n\
+                              metric = \"max_tracking_error_rad\"\nmax = 0.05\n";
+
+#[test]
+fn the_verdict_fails_a_run_that_lost_control() {
+    let _stack = stack_lock();
+    let tmp = TempDir::new("verdict");
+    let budget = tmp.join("control.toml");
+    std::fs::write(&budget, CONTROL_BUDGET).expect("budget");
+    // The safety envelope so tight that the gate latches the hold at once and keeps it for the whole run.
+    let held = tmp.join("held.toml");
+    std::fs::write(&held, "[run]\nduration = 3.0\n[policy]\nsafety_envelope = 2e-6\n").expect("scenario");
+    let cases = [("healthy", None, true), ("held", Some(&held), false)];
+    for (label, scenario, pass) in cases {
+        let out = tmp.join(label);
+        let mut args = vec!["run".to_string(), "--mode".into(), "lockstep".into(), "--duration".into(), "3".into()];
+        args.extend(["--out".into(), out.display().to_string(), "--fail-on-budget".into()]);
+        args.extend(["--budget".into(), budget.display().to_string()]);
+        if let Some(scenario) = scenario {
+            args.extend(["--scenario".into(), scenario.display().to_string()]);
+        }
+        let finished = run_supervisor(&tmp, label, &args, Duration::from_secs(60));
+        assert_eq!(finished.status.code(), Some(if pass { 0 } else { 1 }), "{label}: {}", finished.stdout);
+        let run = RunOutput::read(&out);
+        assert_eq!(run.value("budget.pass"), &serde_json::Value::Bool(pass), "{label}");
+        if !pass {
+            assert!(run.count("hold_latched") > 2900, "{label}: held {} cycles", run.count("hold_latched"));
+            assert!(finished.stdout.contains("FAIL latched_hold_fraction"), "{}", finished.stdout);
+            assert!(finished.stdout.contains("FAIL band_violation_fraction"), "{}", finished.stdout);
+        }
+    }
+}
