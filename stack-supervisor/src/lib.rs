@@ -12,6 +12,7 @@
 //! - [`latency`]: the histogram set, its interval log and the latency budget.
 //! - [`live`]: the status of a running stack and the registry through which monitors find it.
 //! - [`plots`]: the paper's figures and the latency plots (SVG).
+//! - [`stream`]: the run's telemetry streamed to disk as it runs (an MCAP file).
 //! - [`report`]: `telemetry.csv`, `summary.json` and the printed tables.
 //! - [`clean`]: removing what runs whose supervisor was killed left behind.
 //! - [`setup`]: loading a scenario with overrides and naming the output folder.
@@ -47,3 +48,4 @@ pub mod plots;
 pub mod report;
 pub mod setup;
 pub mod stack;
+pub mod stream;
