@@ -546,6 +546,7 @@ mod schemas {
 #[cfg(test)]
 mod tests {
     use std::collections::{BTreeSet, HashMap};
+    use std::time::{Duration, Instant};
 
     use control_core::safety::CommandSource;
     use control_core::state::{JointReference, JointState};
@@ -839,5 +840,53 @@ mod tests {
             assert!(error.is_some_and(|e| e.contains(&format!("{n_joints} joint names"))), "{n_joints} joints");
             assert!(!file.0.exists());
         }
+    }
+
+    /// This thread's CPU time (us): the cost of a call apart from the time other work on the core took.
+    fn thread_cpu_us() -> f64 {
+        let mut now = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+        // SAFETY: `now` is a valid, writable timespec; CLOCK_THREAD_CPUTIME_ID always exists on Linux.
+        unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut now) };
+        now.tv_sec as f64 * 1e6 + now.tv_nsec as f64 / 1e3
+    }
+
+    /// The cost of `cycle` on a 7-joint arm, printed (run with `--release --nocapture`), and the chunks that
+    /// bound the writer's memory.
+    #[test]
+    fn cost_per_cycle_and_chunks_of_bounded_size() -> TestResult {
+        let cycles: u64 = if cfg!(debug_assertions) { 10_000 } else { 100_000 };
+        let file = TestFile::new("cost");
+        let mut sink = McapSink::create(&file.0, &joint_names(7))?;
+        let inputs: Vec<_> = (0..1000).map(|seq| cycle(seq, 7)).collect();
+        let mut slowest = Duration::ZERO;
+        let (start, start_cpu_us) = (Instant::now(), thread_cpu_us());
+        for seq in 0..cycles {
+            let (mut record, timing) = inputs[(seq % 1000) as usize];
+            record.seq = seq;
+            let call = Instant::now();
+            sink.cycle(START_NS + seq * DT_NS, &record, &timing)?;
+            slowest = slowest.max(call.elapsed());
+        }
+        sink.finish()?;
+        let (wall_us, cpu_us) = (start.elapsed().as_secs_f64() * 1e6, thread_cpu_us() - start_cpu_us);
+        let bytes = std::fs::read(&file.0)?;
+        println!(
+            "{cycles} cycles of 7 joints, finish included: {:.2} us/cycle CPU, {:.2} us/cycle wall (slowest call \
+             {:.0} us), {:.1} MB written, {:.0} bytes/cycle",
+            cpu_us / cycles as f64,
+            wall_us / cycles as f64,
+            slowest.as_secs_f64() * 1e6,
+            bytes.len() as f64 / 1e6,
+            bytes.len() as f64 / cycles as f64,
+        );
+        let summary = ::mcap::Summary::read(&bytes)?.ok_or("no summary")?;
+        assert_eq!(summary.stats.as_ref().map(|s| s.message_count), Some(5 * cycles));
+        assert!(summary.chunk_indexes.len() > 1, "{} chunks", summary.chunk_indexes.len());
+        for chunk in &summary.chunk_indexes {
+            // A chunk closes at the first message that finds it over CHUNK_SIZE.
+            assert!(chunk.uncompressed_size <= CHUNK_SIZE + 4096, "a chunk of {} bytes", chunk.uncompressed_size);
+            assert_eq!(chunk.compression, "zstd");
+        }
+        Ok(())
     }
 }
