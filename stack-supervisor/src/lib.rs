@@ -12,10 +12,10 @@
 //! - [`latency`]: the histogram set, its interval log and the latency budget.
 //! - [`live`]: the status of a running stack and the registry through which monitors find it.
 //! - [`plots`]: the paper's figures and the latency plots (SVG).
+//! - [`stream`]: the run's telemetry streamed to disk as it runs (CSV and MCAP, rotated when asked).
 //! - [`report`]: `telemetry.csv`, `summary.json` and the printed tables.
 //! - [`clean`]: removing what runs whose supervisor was killed left behind.
 //! - [`setup`]: loading a scenario with overrides and naming the output folder.
-//! - [`stream`]: the files a run streams while it runs (rotated when asked).
 //!
 //! # Example
 //!

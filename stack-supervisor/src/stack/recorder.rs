@@ -28,7 +28,8 @@ use super::record::{CycleTiming, FaultEpisode, Pending, RunEvent, StackCounters}
 use crate::latency::rolling::RollingLatency;
 use crate::latency::{self, Budget, HistId, LatencySet, LatencySetCreateError};
 use crate::live::{HoldsByCause, JointStatus, LiveBoard, LiveVerdict, MissesByCause};
-use crate::stream::rotate::{RotatingText, Rotation, StreamWriteError};
+use crate::stream::mcap::McapSink;
+use crate::stream::rotate::{PartNames, RotatingText, Rotation, StreamWriteError};
 
 /// Completed cycles the ring between the gate loop and the recorder holds (several seconds at 1 kHz).
 pub(super) const RECORDER_RING: usize = 8192;
@@ -70,6 +71,7 @@ pub(super) struct RecorderSetup {
     pub(super) out_dir: PathBuf,
     pub(super) helper_core: Option<usize>,
     pub(super) n_joints: usize,
+    pub(super) joint_names: Vec<String>,
     pub(super) dt: f64,
     pub(super) rotation: Option<Rotation>,
     pub(super) injections: Vec<Injection>,
@@ -90,6 +92,8 @@ pub(super) struct Recorded {
     pub(super) counters: StackCounters,
     pub(super) faults: Vec<FaultEpisode>,
     pub(super) misses: MissCounts,
+    /// What went wrong with a streamed file that did not stop the run (the MCAP file stops at its first error).
+    pub(super) warnings: Vec<String>,
 }
 
 /// A copy of the record that keeps at most a fixed number of cycles, evenly spaced: every `stride`-th.
@@ -141,7 +145,8 @@ pub(super) fn record_cycles<const N: usize>(
         let _ = stack_rt::pin_current_thread(core);
     }
     let _ = stack_rt::set_normal_scheduling();
-    let mut recorder = Recorder::<N>::new(setup, figures)?;
+    let joint_names = setup.joint_names.clone();
+    let mut recorder = Recorder::<N>::new(setup, figures, joint_names)?;
     let mut lookahead: VecDeque<Pending> = VecDeque::with_capacity(LOOKAHEAD + 1);
     let mut outcome = Ok(());
     loop {
@@ -285,10 +290,22 @@ struct Recorder<const N: usize> {
     seen_gave_up: bool,
     seen_overflow: u64,
     newest: Option<CycleRecord>,
+    mcap: Option<McapSink>,
+    mcap_names: PartNames,
+    joint_names: Vec<String>,
+    /// CLOCK_REALTIME - CLOCK_MONOTONIC at the start (ns): a tick on the wall clock, for MCAP's log times.
+    wall_offset_ns: i128,
+    /// The wall clock at the start (ns since the Unix epoch), for cycles without a tick.
+    wall_start_ns: u64,
+    warnings: Vec<String>,
 }
 
 impl<const N: usize> Recorder<N> {
-    fn new(setup: RecorderSetup, figures: FiguresAccumulator<N>) -> Result<Self, RecorderError> {
+    fn new(
+        setup: RecorderSetup,
+        figures: FiguresAccumulator<N>,
+        joint_names: Vec<String>,
+    ) -> Result<Self, RecorderError> {
         let hlog_path = setup.out_dir.join(latency::HLOG_FILE_NAME);
         let hlog = std::fs::File::create(&hlog_path)
             .map_err(|source| RecorderError::CreateLog { path: hlog_path.clone(), source })?;
@@ -303,7 +320,29 @@ impl<const N: usize> Recorder<N> {
         writeln!(misses_file, "seq,t,cause,site,evidence_us,tick_lateness_us")
             .map_err(|source| RecorderError::WriteLog { path: misses_path.clone(), source })?;
         let cycles_per_second = (1.0 / setup.dt).round().max(1.0) as u64;
+        let mcap_names = PartNames {
+            dir: setup.out_dir.clone(),
+            stem: TELEMETRY_STEM,
+            ext: "mcap",
+            numbered: setup.rotation.is_some(),
+        };
+        let mut warnings = Vec::new();
+        let mcap = match McapSink::create(&mcap_names.path(0), &joint_names) {
+            Ok(sink) => Some(sink),
+            Err(e) => {
+                warnings.push(format!("telemetry.mcap not written: {e}"));
+                None
+            }
+        };
+        let wall_start_ns = SystemTime::now().duration_since(SystemTime::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
+        let wall_offset_ns = i128::from(wall_start_ns) - i128::from(monotonic_ns());
         Ok(Self {
+            mcap,
+            mcap_names,
+            joint_names,
+            wall_offset_ns,
+            wall_start_ns,
+            warnings,
             episodes: EpisodeTracker::new(&setup.injections),
             plot: DecimatedRecords::new(setup.plot_capacity),
             hlog,
@@ -331,7 +370,31 @@ impl<const N: usize> Recorder<N> {
         })
     }
 
-    fn event(&mut self, _log_time_ns: u64, _event: RunEvent) {}
+    /// A cycle's log time in the MCAP file: its tick on the wall clock.
+    fn log_time_ns(&self, tick_ns: u64, time_s: f64) -> u64 {
+        if tick_ns == 0 {
+            self.wall_start_ns + (time_s * 1e9) as u64
+        } else {
+            u64::try_from(i128::from(tick_ns) + self.wall_offset_ns).unwrap_or(0)
+        }
+    }
+
+    /// Stops writing the MCAP file after its first error (the CSV goes on).
+    fn mcap_failed(&mut self, error: crate::stream::mcap::McapError) {
+        self.warnings.push(format!("telemetry.mcap stopped after {} cycles: {error}", self.records));
+        self.mcap = None;
+    }
+
+    /// An event on the MCAP file's /events.
+    fn event(&mut self, tick_ns: u64, event: RunEvent) {
+        let time_s = self.newest.map_or(0.0, |r| r.time);
+        let log_time = self.log_time_ns(tick_ns, time_s);
+        if let Some(mcap) = self.mcap.as_mut() {
+            if let Err(e) = mcap.event(log_time, &event) {
+                self.mcap_failed(e);
+            }
+        }
+    }
 
     /// Takes one cycle; `next` is the one after it, if already here.
     fn take(&mut self, done: Pending, next: Option<&Pending>) -> Result<(), RecorderError> {
@@ -395,7 +458,20 @@ impl<const N: usize> Recorder<N> {
         self.process_events(record.seq, tick_ns);
 
         if self.telemetry.due(record.time) {
-            self.telemetry.rotate(record.time)?;
+            let part = self.telemetry.rotate(record.time)?;
+            if let Some(old) = self.mcap.take() {
+                let next = old.finish().and_then(|()| McapSink::create(&self.mcap_names.path(part), &self.joint_names));
+                match next {
+                    Ok(sink) => self.mcap = Some(sink),
+                    Err(e) => self.mcap_failed(e),
+                }
+            }
+        }
+        let log_time = self.log_time_ns(tick_ns, record.time);
+        if let Some(mcap) = self.mcap.as_mut() {
+            if let Err(e) = mcap.cycle(log_time, &record, &timing) {
+                self.mcap_failed(e);
+            }
         }
         self.row.clear();
         let written = crate::report::write_record_row(&mut self.row, &record, self.setup.n_joints)
@@ -614,7 +690,13 @@ impl<const N: usize> Recorder<N> {
         let hlog_path = self.hlog_path.clone();
         self.latency.drain_log(&mut self.hlog).map_err(|source| RecorderError::WriteLog { path: hlog_path, source })?;
         let faults = self.episodes.finish(self.records as usize, &self.setup.shared, self.setup.dt);
+        if let Some(mcap) = self.mcap.take() {
+            if let Err(e) = mcap.finish() {
+                self.warnings.push(format!("telemetry.mcap not closed: {e}"));
+            }
+        }
         Ok(Recorded {
+            warnings: self.warnings,
             records: self.records,
             figures: self.figures.finish(),
             plot: self.plot,

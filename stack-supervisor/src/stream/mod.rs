@@ -1,3 +1,7 @@
-//! What a stack run streams to disk while it runs: the telemetry files, rotated when asked ([`rotate`]).
+//! What a stack run streams to disk while it runs.
+//!
+//! - [`mcap`]: the run as an MCAP file (JSON messages with JSON Schemas) for Foxglove and PlotJuggler.
+//! - [`rotate`]: new parts of the streamed files every so much plant time or so many bytes.
 
+pub mod mcap;
 pub mod rotate;

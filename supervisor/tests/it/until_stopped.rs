@@ -54,6 +54,28 @@ fn a_run_until_stopped_ends_on_sigint_with_every_cycle_recorded_and_its_summary_
     run.telemetry.assert_seq_continuous("until stopped");
     run.telemetry.assert_applied_torque_finite("until stopped");
 
+    // The MCAP file has the same cycles: one /joint_states message each, in order, with the telemetry's values.
+    let bytes = std::fs::read(out.join("telemetry.mcap")).expect("telemetry.mcap");
+    let mut joint_states = Vec::new();
+    let mut log_times = Vec::new();
+    for message in mcap::MessageStream::new(&bytes).expect("a valid MCAP file") {
+        let message = message.expect("a readable message");
+        if message.channel.topic == "/joint_states" {
+            let value: serde_json::Value = serde_json::from_slice(&message.data).expect("JSON");
+            joint_states.push(value);
+            log_times.push(message.log_time);
+        }
+    }
+    assert_eq!(joint_states.len(), rows, "one /joint_states message per cycle");
+    for (row, message) in joint_states.iter().enumerate() {
+        assert_eq!(message["seq"].as_u64(), Some(run.telemetry.seq(row)), "message {row} in order");
+    }
+    assert!(log_times.windows(2).all(|w| w[0] < w[1]), "log times follow the ticks");
+    let last = &joint_states[rows - 1];
+    // serde_json's parser may read a number back one bit off.
+    let (mcap_p2, csv_p2) = (number(&last["position"][1]), run.telemetry.number(rows - 1, "p2"));
+    assert!((mcap_p2 - csv_p2).abs() <= 1e-12 * csv_p2.abs().max(1.0), "{mcap_p2} against {csv_p2}");
+
     // The summary's figures are those of the rows (the CSV holds every value exactly).
     let rmse_from: f64 = run.scenario_value("metrics", "rmse_from").parse().expect("metrics.rmse_from");
     let mut sum = [0.0f64; 3];
@@ -114,6 +136,9 @@ fn rotated_telemetry_starts_a_part_each_second_and_loses_no_row() {
         assert_eq!(seqs.get(first), Some(&(part * 1000)), "part {part} starts at its second");
     }
     assert!(!out.join("telemetry-0004.csv").exists());
+    for part in 0..4 {
+        assert!(out.join(format!("telemetry-{part:04}.mcap")).is_file(), "MCAP part {part} beside the CSV's");
+    }
     assert_eq!(seqs, (0..3500).collect::<Vec<u64>>(), "every cycle in exactly one part, in order");
 
     let bad = run_supervisor(&tmp, "bad", ["run", "--rotate", "10 parsecs"], Duration::from_secs(30));
