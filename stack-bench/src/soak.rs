@@ -9,8 +9,8 @@ use std::time::{Duration, Instant};
 
 use serde_json::json;
 
-/// The processes of a stack run, by their role.
-const ROLES: [&str; 4] = ["supervisor", "plant-proc", "observer-proc", "controller-proc"];
+/// The processes of a stack run, by their role (the bridge only with `--zenoh`).
+const ROLES: [&str; 5] = ["supervisor", "plant-proc", "observer-proc", "controller-proc", "stack-bridge"];
 
 /// Growth of the resident set between minute 1 and the end that the soak accepts (KiB).
 pub const GROWTH_TARGET_KIB: u64 = 8 * 1024;
@@ -24,6 +24,8 @@ pub struct SoakOptions {
     pub out_dir: PathBuf,
     /// Seconds between samples.
     pub every_s: f64,
+    /// Extra arguments of `supervisor run` (e.g. `--zenoh ENDPOINT`).
+    pub run_args: Vec<String>,
 }
 
 /// Why the soak could not run or report.
@@ -89,7 +91,7 @@ fn children_of(pid: u32) -> Vec<(u32, String)> {
 /// One sample: seconds since the run's start, and per role (pid, RSS in KiB) if the process was there.
 struct Sample {
     t_s: f64,
-    rss: [Option<(u32, u64)>; 4],
+    rss: [Option<(u32, u64)>; 5],
 }
 
 /// Runs the soak and prints its table; returns whether every process stayed under the growth target.
@@ -102,6 +104,7 @@ pub fn soak(options: &SoakOptions) -> Result<bool, SoakError> {
     let mut child = Command::new(exe)
         .args(["run", "--scenario", &options.scenario, "--duration", &options.duration_s.to_string(), "--out"])
         .arg(&run_dir)
+        .args(&options.run_args)
         .stdin(Stdio::null())
         .stdout(log_file)
         .stderr(err_file)
@@ -114,7 +117,7 @@ pub fn soak(options: &SoakOptions) -> Result<bool, SoakError> {
         if let Ok(Some(status)) = child.try_wait() {
             break status;
         }
-        let mut rss = [None; 4];
+        let mut rss = [None; 5];
         rss[0] = rss_kib(pid).map(|kib| (pid, kib));
         for (child_pid, name) in children_of(pid) {
             if let Some(role) = ROLES.iter().position(|r| *r == name) {
@@ -183,6 +186,10 @@ fn table(samples: &[Sample], duration_s: f64) -> (Vec<String>, bool, serde_json:
         let last = samples.iter().rev().find_map(|s| s.rss[role]);
         let restarted = first.zip(last).is_some_and(|(a, b)| a.0 != b.0);
         let growth = first.zip(last).map(|(a, b)| b.1 as i64 - a.1 as i64);
+        let optional = *name == "stack-bridge" && first.is_none() && last.is_none();
+        if optional {
+            continue;
+        }
         let ok = growth.is_some_and(|g| g < GROWTH_TARGET_KIB as i64);
         pass &= ok;
         let cells: String = values
@@ -232,7 +239,7 @@ mod tests {
             .map(|i| {
                 let t_s = f64::from(i) * 5.0;
                 // The supervisor grows by 100 KiB per sample; the plant stays flat.
-                Sample { t_s, rss: [Some((1, 1000 + 100 * i as u64)), Some((2, 5000)), None, None] }
+                Sample { t_s, rss: [Some((1, 1000 + 100 * i as u64)), Some((2, 5000)), None, None, None] }
             })
             .collect();
         let (lines, pass, report) = table(&samples, 200.0);

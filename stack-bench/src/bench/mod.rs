@@ -102,6 +102,9 @@ pub struct BenchArgs {
     /// the resident memory of every process sampled every 5 s: its RSS over time and its growth from minute 1.
     #[arg(long, value_name = "DURATION")]
     pub soak: Option<String>,
+    /// With --soak: more arguments of the soak's `supervisor run`, after `--` (e.g. `-- --zenoh tcp/127.0.0.1:7447`).
+    #[arg(last = true, value_name = "RUN ARGS")]
+    pub soak_run_args: Vec<String>,
 }
 
 /// Why `supervisor bench` stopped without its report.
@@ -371,6 +374,7 @@ pub fn bench_command(args: &BenchArgs) -> Result<(), BenchError> {
             scenario: args.scenario.as_ref().map_or("panda".into(), |p| p.display().to_string()),
             out_dir: output_dir(args.out.as_deref(), "soak")?,
             every_s: 5.0,
+            run_args: args.soak_run_args.clone(),
         };
         return if crate::soak::soak(&options)? { Ok(()) } else { Err(BenchError::SoakFailed) };
     }
