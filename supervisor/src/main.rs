@@ -9,6 +9,7 @@
 mod cli;
 mod model_cmd;
 
+use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -199,6 +200,7 @@ fn run(command: Command) -> Result<ExitCode, CommandError> {
                 realtime_setup: true,
                 restart: true,
                 pin: true,
+                live_line: false,
             };
             faultbench::faultbench(options, kills, target.into(), spacing, &out_dir)?;
         }
@@ -278,6 +280,8 @@ fn run_command(command: Command) -> Result<ExitCode, CommandError> {
         realtime_setup: !no_rt,
         restart: !no_restart,
         pin: !no_pin,
+        // Redrawn on stderr; only for a person watching (stdout a terminal), never into a log or a pipe.
+        live_line: std::io::stdout().is_terminal(),
     };
     let stop = stack_rt::install_stop_handler()?;
     let run = stack::run_stack(&options, &stop)?;

@@ -278,6 +278,7 @@ fn stack_options(
         realtime_setup,
         restart: true,
         pin,
+        live_line: false,
     })
 }
 

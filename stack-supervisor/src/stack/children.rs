@@ -94,6 +94,10 @@ pub struct Shared {
     pub respawn_ns: [AtomicU64; 3],
     /// Restarts so far.
     pub restarts: [AtomicU32; 3],
+    /// The pid of the running instance; 0 while none runs (not yet spawned, dead, or exited at the end).
+    pub pid: [AtomicU32; 3],
+    /// When the running instance was spawned (ns).
+    pub spawned_ns: [AtomicU64; 3],
     /// A restart is pending: the gate loop hands the child its checkpoint.
     pub restore_pending: [AtomicBool; 3],
     /// The monitor gave up restarting (cap reached or lockstep): the run must end.
@@ -106,6 +110,17 @@ impl Shared {
     pub fn new(n_injections: usize) -> Self {
         let zeros = || (0..n_injections).map(|_| AtomicU64::new(0)).collect();
         Self { injected_ns: zeros(), injection_respawn_ns: zeros(), ..Self::default() }
+    }
+
+    /// Child `child_idx` was spawned as process `pid` (at its first launch or a restart).
+    pub fn note_spawn(&self, child_idx: usize, pid: u32) {
+        self.spawned_ns[child_idx].store(monotonic_ns(), Ordering::Release);
+        self.pid[child_idx].store(pid, Ordering::Release);
+    }
+
+    /// Child `child_idx` has no running instance any more (it died or exited).
+    pub fn note_exit(&self, child_idx: usize) {
+        self.pid[child_idx].store(0, Ordering::Release);
     }
 }
 
@@ -252,10 +267,12 @@ pub fn monitor(
             if exited && clean {
                 // A child that ends cleanly has seen the plant's final state: the run is ending.
                 children.slots[child_idx] = None;
+                shared.note_exit(child_idx);
                 continue;
             }
             if exited && !shared.shutting_down.load(Ordering::Acquire) {
                 children.slots[child_idx] = None;
+                shared.note_exit(child_idx);
                 shared.death_ns[child_idx].store(monotonic_ns(), Ordering::Release);
                 shared.dead[child_idx].store(true, Ordering::Release);
                 let window_start = Instant::now().checked_sub(plan.window);
@@ -283,6 +300,7 @@ pub fn monitor(
             let _ = cleanup_dead_nodes(&config);
             match plan.spawn(kind, true, &[]) {
                 Ok(child) => {
+                    shared.note_spawn(child_idx, child.id());
                     children.slots[child_idx] = Some(child);
                     spawned_at[child_idx] = Instant::now();
                     let now = monotonic_ns();

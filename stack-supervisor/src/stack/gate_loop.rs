@@ -2,6 +2,7 @@
 //! command, then (off the critical part of the cycle) complete cycle k-1's record for the recorder.
 
 use std::sync::atomic::Ordering;
+use std::sync::Arc;
 use std::time::Duration;
 
 use rtrb::RingBuffer;
@@ -34,6 +35,7 @@ use super::record::{CycleTiming, Pending, StackCounters, StackRun};
 use super::recorder::{record_cycles, RecorderError, RECORDER_RING};
 use super::StackOptions;
 use crate::latency;
+use crate::live::LiveBoard;
 use crate::setup::StackSection;
 
 /// Completes cycle k-1's record with what the plant reports in x_k it applied over k-1, and, if u_(k-1) missed the
@@ -198,6 +200,9 @@ impl Prepared {
 }
 
 /// The per-cycle loop. Every allocation happens before it (records and timings are preallocated).
+///
+/// `board` is the run's live status, for the recorder to fill in; the loop itself never takes its lock.
+#[allow(clippy::too_many_arguments)]
 pub(super) fn gate_loop(
     prepared: Prepared,
     options: &StackOptions,
@@ -206,7 +211,9 @@ pub(super) fn gate_loop(
     shared: &Shared,
     run_id: u64,
     helper_core: Option<usize>,
+    board: &Arc<LiveBoard>,
 ) -> Result<StackRun, GateLoopError> {
+    let _ = board;
     with_joints!(options.scenario.n_joints, N => {
         let trajectory = *prepared.0.downcast::<Reference<N>>().expect("prepared for the scenario's joint count");
         gate_loop_joints::<N>(trajectory, options, ports, store, shared, run_id, helper_core)

@@ -18,7 +18,9 @@ use super::children::{self, child_index, Children, LaunchPlan, Shared, SpawnErro
 use super::gate_loop::{gate_loop, GateLoopError, Prepared};
 use super::ports::{CheckpointStore, Ports, PortsError};
 use super::record::StackRun;
+use super::status::{unix_ms, StatusPlan, StatusThread};
 use super::StackOptions;
+use crate::live::{LiveBoard, LiveEntry, LiveStatus, LIVE_STATUS_VERSION};
 use crate::setup::StackSection;
 
 /// Why a stack run could not be set up, launched, or run to its end.
@@ -86,6 +88,7 @@ pub fn run_stack(options: &StackOptions, stop: &StopSignal) -> Result<StackRun, 
     let period_us = (scenario.dt * 1e6).round() as u64;
     stack_rt::StackSettings::from_section(scenario.deployment.get(stack_rt::settings::SECTION), Some(period_us))?;
     let started = std::time::Instant::now();
+    let started_unix_ms = unix_ms();
     let run_id = new_run_id();
     let isolation = Isolation::unique("ax")?;
     let root = std::path::PathBuf::from(format!("/tmp/iox2-{}", isolation.run_tag()));
@@ -127,7 +130,8 @@ pub fn run_stack(options: &StackOptions, stop: &StopSignal) -> Result<StackRun, 
     let result = (|| {
         let node = create_node(&config, "supervisor")?;
         let mut ports = Ports::create(&node, &names, run_id, stop)?;
-        let outcome = drive(options, stop, &config, &isolation, run_id, &scenario_path, &log_dir, &mut ports);
+        let run = RunIdentity { run_id, started_unix_ms, out_dir: &out_dir };
+        let outcome = drive(options, stop, &config, &isolation, &run, &scenario_path, &log_dir, &mut ports);
         drop(ports);
         drop(node);
         outcome
@@ -149,19 +153,52 @@ pub fn run_stack(options: &StackOptions, stop: &StopSignal) -> Result<StackRun, 
     Ok(run)
 }
 
+/// What identifies a run beside its isolation.
+struct RunIdentity<'a> {
+    run_id: u64,
+    started_unix_ms: u64,
+    /// The run folder, canonical.
+    out_dir: &'a std::path::Path,
+}
+
+/// The live status of a run before its first cycle: what the run is (the recorder adds its figures, the status
+/// thread the children and the state).
+fn initial_status(options: &StackOptions, isolation: &Isolation, out_dir: &std::path::Path) -> LiveStatus {
+    let scenario = &options.scenario;
+    let joint_names = match &scenario.arm {
+        control_core::scenario::ArmChoice::Urdf(description) => description.joint_names().to_vec(),
+        control_core::scenario::ArmChoice::Paper => (1..=scenario.n_joints).map(|j| format!("q{j}")).collect(),
+    };
+    LiveStatus {
+        version: LIVE_STATUS_VERSION,
+        run_tag: isolation.run_tag().to_string(),
+        pid: std::process::id(),
+        out_dir: out_dir.display().to_string(),
+        state: "starting".into(),
+        mode: options.mode.name().into(),
+        arm: scenario.arm_name().to_string(),
+        controller: scenario.controller.name().into(),
+        observer: scenario.observer.name().into(),
+        joint_names,
+        duration_s: Some(scenario.duration),
+        ..LiveStatus::default()
+    }
+}
+
 #[allow(clippy::too_many_arguments)]
 fn drive(
     options: &StackOptions,
     stop: &StopSignal,
     config: &iceoryx2::config::Config,
     isolation: &Isolation,
-    run_id: u64,
+    run: &RunIdentity,
     scenario_path: &std::path::Path,
     log_dir: &std::path::Path,
     ports: &mut Ports,
 ) -> Result<StackRun, StackError> {
     let scenario = &options.scenario;
     let stack = scenario.stack();
+    let run_id = run.run_id;
     let mut common_args = vec![
         "--run-tag".to_string(),
         isolation.run_tag().to_string(),
@@ -178,7 +215,7 @@ fn drive(
         common_args.push("--lock-memory".into());
     }
     let pin = options.pin;
-    // The supervisor's helper threads (monitor, recorder) run at normal priority on a core the loop does not use.
+    // The supervisor's helper threads (monitor, recorder, status) run at normal priority on a core the loop does not use.
     let helper_core = pin.then(|| {
         let cores = stack_rt::available_cores();
         cores.iter().copied().find(|c| *c != stack.cpu_supervisor).unwrap_or(stack.cpu_supervisor)
@@ -202,8 +239,8 @@ fn drive(
     let mut slots: [Option<std::process::Child>; 3] = [None, None, None];
     // Built before the chain starts: the first tick must not wait for it.
     let prepared = Prepared::new(options).map_err(StackError::GateLoop)?;
-    let launched = launch(&plan, ports, &mut store, &mut slots, stop);
     let shared = Arc::new(Shared::new(options.injections.len()));
+    let launched = launch(&plan, ports, &mut store, &mut slots, &shared, stop);
     if let Err(error) = launched {
         let mut children = Children { slots };
         children::stop_all(&mut children, Duration::from_millis(500));
@@ -220,8 +257,36 @@ fn drive(
             .spawn(move || children::monitor(children, plan, shared, injections, config))
             .map_err(StackError::MonitorThread)?
     };
-    // The gate loop runs on this thread: pinned and at SCHED_FIFO where permitted.
+    let board = Arc::new(LiveBoard::new(initial_status(options, isolation, run.out_dir)));
     let mut rt_warnings = Vec::new();
+    let status = StatusThread::start(
+        StatusPlan {
+            config: config.clone(),
+            topic: isolation.service_names().status(),
+            entry: LiveEntry {
+                run_tag: isolation.run_tag().to_string(),
+                root: isolation.root_path().display().to_string(),
+                run_id,
+                pid: std::process::id(),
+                out_dir: run.out_dir.display().to_string(),
+                started_unix_ms: run.started_unix_ms,
+            },
+            out_dir: run.out_dir.to_path_buf(),
+            helper_core,
+            live_line: options.live_line,
+            dt: scenario.dt,
+            // The supervisor's node (the ports); the status thread has one of its own.
+            own_nodes: 1,
+        },
+        Arc::clone(&board),
+        Arc::clone(&shared),
+        stop.clone(),
+    );
+    // Without the status thread the run goes on; only its live view is missing.
+    let status = status
+        .map_err(|e| rt_warnings.push(format!("supervisor: live status: starting its thread: {e}; no live status")))
+        .ok();
+    // The gate loop runs on this thread: pinned and at SCHED_FIFO where permitted.
     if options.realtime_setup {
         let report = apply_rt(&RtRequest {
             core: pin.then_some(stack.cpu_supervisor),
@@ -230,11 +295,16 @@ fn drive(
         });
         rt_warnings.extend(report.denials().map(|d| format!("supervisor: {d}; running without it")));
     }
-    let looped = gate_loop(prepared, options, ports, &mut store, &shared, run_id, helper_core);
+    let looped = gate_loop(prepared, options, ports, &mut store, &shared, run_id, helper_core, &board);
     shared.shutting_down.store(true, Ordering::Release);
     let mut children = monitor.join().map_err(|_| StackError::MonitorPanicked)?;
     let _ = stack_rt::set_normal_scheduling();
     let exits = children::stop_all(&mut children, Duration::from_secs(2));
+    for child_idx in 0..CHILDREN.len() {
+        shared.note_exit(child_idx);
+    }
+    // Its last status says `finished`, with the children stopped.
+    rt_warnings.extend(status.map(StatusThread::finish).unwrap_or_default());
     let mut run = looped?;
     run.child_exits.extend(exits);
     run.rt_warnings.extend(rt_warnings);
@@ -256,6 +326,7 @@ fn launch(
     ports: &mut Ports,
     store: &mut CheckpointStore,
     slots: &mut [Option<std::process::Child>; 3],
+    shared: &Shared,
     stop: &StopSignal,
 ) -> Result<(), StackError> {
     let wait_ready = |ports: &mut Ports,
@@ -286,7 +357,9 @@ fn launch(
         }
     };
     for kind in [ProcessKind::Observer, ProcessKind::Controller] {
-        slots[child_index(kind)] = Some(plan.spawn(kind, false, &[])?);
+        let child = plan.spawn(kind, false, &[])?;
+        shared.note_spawn(child_index(kind), child.id());
+        slots[child_index(kind)] = Some(child);
     }
     wait_ready(ports, store, slots, &[ProcessKind::Observer, ProcessKind::Controller])?;
     // Tick 0 ahead by more than the plant's start-up and the gate loop's set-up take on this VM (with 30 ms the
@@ -296,8 +369,9 @@ fn launch(
     // bench's floor thread on whole milliseconds met it every fourth wake-up). The cycle's busy part, t_k - 150 us
     // to t_k + 50 us, stays 300 us clear of it.
     let start_ns = (monotonic_ns() / NS_PER_MS + START_LEAD_MS) * NS_PER_MS + NS_PER_MS / 2;
-    slots[PLANT_IDX] =
-        Some(plan.spawn(ProcessKind::Plant, false, &["--start-ns".to_string(), start_ns.to_string()])?);
+    let plant = plan.spawn(ProcessKind::Plant, false, &["--start-ns".to_string(), start_ns.to_string()])?;
+    shared.note_spawn(PLANT_IDX, plant.id());
+    slots[PLANT_IDX] = Some(plant);
     wait_ready(ports, store, slots, &[ProcessKind::Plant])
 }
 

@@ -1,8 +1,9 @@
 //! The multi-process stack. The supervisor launches the children ([`launch`]), starts the clock once they are
 //! ready, runs the per-cycle gate (safety layer 1) with the graded policy (layer 3) in [`gate_loop`], restarts
-//! dead children ([`children`]), records every cycle ([`recorder`]), and shuts everything down cleanly, leaving
-//! nothing under /dev/shm or iceoryx2's root. After the run, [`misses`] puts each missed deadline down to a
-//! cause, [`episodes`] measures each injected fault, and [`report`] writes and prints the outcome.
+//! dead children ([`children`]), records every cycle ([`recorder`]), publishes the live status ([`status`]), and
+//! shuts everything down cleanly, leaving nothing under /dev/shm or iceoryx2's root. After the run, [`misses`]
+//! puts each missed deadline down to a cause, [`episodes`] measures each injected fault, and [`report`] writes
+//! and prints the outcome.
 
 pub mod children;
 pub mod episodes;
@@ -14,6 +15,7 @@ mod ports;
 pub mod record;
 pub mod recorder;
 pub mod report;
+pub mod status;
 
 use std::path::PathBuf;
 
@@ -43,12 +45,15 @@ pub struct StackOptions {
     pub restart: bool,
     /// Pin the processes as the scenario's [stack] says (otherwise let the kernel place them).
     pub pin: bool,
+    /// Redraw a one-line live status (progress, end-to-end p99, misses, holds) on stderr while the run lasts;
+    /// `supervisor run` sets it when its stdout is a terminal.
+    pub live_line: bool,
 }
 
 impl StackOptions {
     /// A run of `scenario` in `mode` into `out_dir` (which must exist), with the children's binaries from
     /// `bin_dir`, the default latency budget, no injections, and the real-time set-up, pinning and restarts that
-    /// `supervisor run` asks for by default.
+    /// `supervisor run` asks for by default, and no live line.
     pub fn new(scenario: Scenario, mode: Mode, out_dir: PathBuf, bin_dir: PathBuf) -> Self {
         Self {
             scenario,
@@ -60,6 +65,7 @@ impl StackOptions {
             realtime_setup: true,
             restart: true,
             pin: true,
+            live_line: false,
         }
     }
 }
