@@ -5,9 +5,11 @@
 //! - `compare`: the four controllers on both presets beside Table 5, and the observer comparison.
 //! - `run`: the multi-process stack (plant, observer, controller as child processes, the gate here).
 //! - `model`: an arm's dynamics and tip kinematics at one state, from a shipped arm or a URDF file.
+//! - `monitor`: the live status of a running stack, as a terminal UI or printed once.
 
 mod cli;
 mod model_cmd;
+mod monitor;
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -82,6 +84,12 @@ enum Command {
         /// Exit with status 1 when the budget fails.
         #[arg(long)]
         fail_on_budget: bool,
+    },
+    /// Watches a running stack: a terminal UI of its live status (children, latency, misses, holds, joints),
+    /// or with --once one status printed as text or JSON. Attaching changes nothing in the stack's timing.
+    Monitor {
+        #[command(flatten)]
+        args: monitor::MonitorArgs,
     },
     /// Measures the machine's latency floor (a 1 kHz SCHED_FIFO thread, cyclictest), raw iceoryx2 round trips
     /// and the stack side by side, and prints one percentile table with the stack / floor ratios.
@@ -168,6 +176,8 @@ enum CommandError {
     Faultbench(#[from] FaultbenchError),
     #[error(transparent)]
     Model(#[from] model_cmd::ModelCommandError),
+    #[error(transparent)]
+    Monitor(#[from] monitor::MonitorError),
 }
 
 fn main() -> ExitCode {
@@ -226,6 +236,7 @@ fn run(command: Command) -> Result<ExitCode, CommandError> {
         }
         Command::Bench { args } => bench::bench_command(&args)?,
         Command::Model { args } => model_cmd::model_command(&args)?,
+        Command::Monitor { args } => monitor::monitor_command(&args)?,
         Command::BenchPeer { args } => bench::peer_command(&args)?,
         Command::Compare { scenario, out } => {
             let args = cli::ScenarioArgs { scenario, preset: None, controller: None, observer: None, duration: None };

@@ -1,0 +1,139 @@
+//! `supervisor monitor`: watches a running stack through its live status.
+//!
+//! The monitor finds the stack in the registry of running stacks, subscribes to its status topic (never to the
+//! cycle's topics), and shows the status as a terminal UI, or prints one status as JSON or plain text. It runs at
+//! normal priority, unpinned, and reads nothing the gate loop writes: attaching or quitting it does not change
+//! the stack's timing.
+//!
+//! - [`source`]: where statuses come from ([`source::StatusSource`]; the local one is iceoryx2).
+//! - [`text`]: the plain-text tables of `--once`, and the value formats the terminal UI shares.
+//! - [`history`]: the small ring buffers behind the sparklines.
+//! - [`tui`]: the terminal UI.
+
+pub mod history;
+pub mod source;
+pub mod text;
+pub mod tui;
+
+use std::io::IsTerminal;
+use std::time::{Duration, Instant};
+
+use clap::Args;
+use stack_rt::StopSignal;
+use stack_supervisor::live::{self, LiveStatus, LiveStatusParseError, ResolveError};
+
+use source::{LocalSource, StatusSource};
+
+/// `supervisor monitor`'s arguments.
+#[derive(Debug, Clone, Args)]
+pub struct MonitorArgs {
+    /// The run: its run tag, or its output folder (--out of `supervisor run`). Default: the newest running stack.
+    #[arg(value_name = "RUN")]
+    pub run: Option<String>,
+    /// Print one status and exit, instead of the terminal UI.
+    #[arg(long)]
+    pub once: bool,
+    /// With --once: print the status as JSON (the `status.json` document).
+    #[arg(long, requires = "once")]
+    pub json: bool,
+    /// With --once: how long to wait for a status (s).
+    #[arg(long, value_name = "S", default_value_t = 5.0)]
+    pub timeout: f64,
+}
+
+/// Why the monitor could not attach or show a status; printed as `supervisor: <message>` with exit status 2.
+#[derive(Debug, thiserror::Error)]
+pub enum MonitorError {
+    #[error(transparent)]
+    Resolve(#[from] ResolveError),
+    #[error("{run_tag}: the run has ended ({root} is gone)")]
+    Ended { run_tag: String, root: String },
+    #[error("{run_tag}: iceoryx2 isolation: {source}")]
+    Isolation {
+        run_tag: String,
+        #[source]
+        source: stack_rt::IsolationCreateError,
+    },
+    #[error("{run_tag}: iceoryx2 node: {source}")]
+    Node {
+        run_tag: String,
+        #[source]
+        source: stack_rt::NodeCreateError,
+    },
+    #[error("{run_tag}: status topic: {source}")]
+    Port {
+        run_tag: String,
+        #[source]
+        source: stack_rt::PortCreateError,
+    },
+    #[error("{run_tag}: receiving a status: {source}")]
+    Receive {
+        run_tag: String,
+        #[source]
+        source: iceoryx2::port::ReceiveError,
+    },
+    #[error("{run_tag}: {source}")]
+    Parse {
+        run_tag: String,
+        #[source]
+        source: LiveStatusParseError,
+    },
+    #[error("{run_tag}: no status within {timeout_s} s (is the stack still starting?)")]
+    NoStatus { run_tag: String, timeout_s: f64 },
+    #[error("--timeout {0}: must be a positive number of seconds")]
+    BadTimeout(f64),
+    #[error("the terminal UI needs a terminal on stdout; use --once (and --json) to print a status")]
+    NotATerminal,
+    #[error("terminal: {0}")]
+    Terminal(#[source] std::io::Error),
+    #[error("stop handler: {0}")]
+    StopHandler(#[source] stack_rt::StopSignalCreateError),
+    #[error("interrupted before a status came")]
+    Interrupted,
+}
+
+/// Runs `supervisor monitor`.
+pub fn monitor_command(args: &MonitorArgs) -> Result<(), MonitorError> {
+    if !(args.timeout.is_finite() && args.timeout > 0.0) {
+        return Err(MonitorError::BadTimeout(args.timeout));
+    }
+    let entry = live::resolve(args.run.as_deref())?;
+    if !args.once && !std::io::stdout().is_terminal() {
+        return Err(MonitorError::NotATerminal);
+    }
+    // SIGINT and SIGTERM end the monitor through its own way out, which leaves the run's iceoryx2 files.
+    let stop = stack_rt::install_stop_handler().map_err(MonitorError::StopHandler)?;
+    let mut source = LocalSource::attach(entry)?;
+    if args.once {
+        let status = first_status(&mut source, Duration::from_secs_f64(args.timeout), &stop)?;
+        if args.json {
+            // Serialising a parsed document cannot fail.
+            println!("{}", serde_json::to_string_pretty(&status).unwrap_or_default());
+        } else {
+            print!("{}", text::status_text(&status));
+        }
+        return Ok(());
+    }
+    let run_tag = source.run_tag().to_string();
+    tui::run(&mut source, &run_tag, &stop)
+}
+
+/// The first status `source` delivers within `timeout`.
+fn first_status(source: &mut LocalSource, timeout: Duration, stop: &StopSignal) -> Result<LiveStatus, MonitorError> {
+    let until = Instant::now() + timeout;
+    loop {
+        if let Some(status) = source.poll()?.into_iter().next() {
+            return Ok(status);
+        }
+        if stop.is_stop_requested() {
+            return Err(MonitorError::Interrupted);
+        }
+        if Instant::now() >= until {
+            return Err(MonitorError::NoStatus {
+                run_tag: source.run_tag().to_string(),
+                timeout_s: timeout.as_secs_f64(),
+            });
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
