@@ -5,10 +5,13 @@
 //! - `compare`: the four controllers on both presets beside Table 5, and the observer comparison.
 //! - `run`: the multi-process stack (plant, observer, controller as child processes, the gate here).
 //! - `model`: an arm's dynamics and tip kinematics at one state, from a shipped arm or a URDF file.
+//! - `monitor`: the live status of a running stack, as a terminal UI or printed once.
 
 mod cli;
 mod model_cmd;
+mod monitor;
 
+use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -85,6 +88,12 @@ enum Command {
         /// 1h, 30m, 512MiB, 1GiB (parts are numbered telemetry-0000.csv, ...).
         #[arg(long, value_name = "SPEC")]
         rotate: Option<String>,
+    },
+    /// Watches a running stack: a terminal UI of its live status (children, latency, misses, holds, joints),
+    /// or with --once one status printed as text or JSON. Attaching changes nothing in the stack's timing.
+    Monitor {
+        #[command(flatten)]
+        args: monitor::MonitorArgs,
     },
     /// Measures the machine's latency floor (a 1 kHz SCHED_FIFO thread, cyclictest), raw iceoryx2 round trips
     /// and the stack side by side, and prints one percentile table with the stack / floor ratios.
@@ -173,6 +182,8 @@ enum CommandError {
     Faultbench(#[from] FaultbenchError),
     #[error(transparent)]
     Model(#[from] model_cmd::ModelCommandError),
+    #[error(transparent)]
+    Monitor(#[from] monitor::MonitorError),
 }
 
 fn main() -> ExitCode {
@@ -206,6 +217,7 @@ fn run(command: Command) -> Result<ExitCode, CommandError> {
                 restart: true,
                 pin: true,
                 rotation: None,
+                live_line: false,
             };
             faultbench::faultbench(options, kills, target.into(), spacing, &out_dir)?;
         }
@@ -231,6 +243,7 @@ fn run(command: Command) -> Result<ExitCode, CommandError> {
         }
         Command::Bench { args } => bench::bench_command(&args)?,
         Command::Model { args } => model_cmd::model_command(&args)?,
+        Command::Monitor { args } => monitor::monitor_command(&args)?,
         Command::BenchPeer { args } => bench::peer_command(&args)?,
         Command::Compare { scenario, out } => {
             let args = cli::ScenarioArgs { scenario, preset: None, controller: None, observer: None, duration: None };
@@ -298,6 +311,8 @@ fn run_command(command: Command) -> Result<ExitCode, CommandError> {
         restart: !no_restart,
         pin: !no_pin,
         rotation,
+        // Redrawn on stderr; only for a person watching (stdout a terminal), never into a log or a pipe.
+        live_line: std::io::stdout().is_terminal(),
     };
     let stop = stack_rt::install_stop_handler()?;
     let run = stack::run_stack(&options, &stop)?;

@@ -290,6 +290,7 @@ fn stack_options(
         restart: true,
         pin,
         rotation: None,
+        live_line: false,
     })
 }
 

@@ -457,7 +457,7 @@ mod tests {
         );
         assert_eq!(budget.latency[0].percentile, PercentileRank::At(99.0));
         assert_eq!(budget.latency[1].percentile, PercentileRank::Max);
-        assert_eq!(parse(""), Budget { latency: Vec::new(), count: Vec::new() });
+        assert_eq!(parse(""), Budget { latency: Vec::new(), count: Vec::new(), control: Vec::new() });
     }
 
     #[test]
@@ -573,6 +573,7 @@ mod tests {
         let passing = Budget {
             latency: budget.latency.iter().filter(|b| b.max_us != 500.0 && b.metric != "end_to_edn").cloned().collect(),
             count: budget.count.iter().filter(|b| b.metric == DEADLINE_MISSES_STACK).cloned().collect(),
+            control: Vec::new(),
         };
         let verdict = passing.evaluate(&histograms, &counters, &BTreeMap::new());
         assert_eq!(verdict.lines.len(), 4, "{verdict}");

@@ -198,6 +198,9 @@ impl Prepared {
 }
 
 /// The per-cycle loop. Every allocation happens before it.
+///
+/// `board` is the run's live status, for the recorder to fill in; the loop itself never takes its lock.
+#[allow(clippy::too_many_arguments)]
 pub(super) fn gate_loop(
     prepared: Prepared,
     options: &StackOptions,

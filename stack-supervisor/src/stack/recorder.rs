@@ -711,6 +711,7 @@ impl<const N: usize> Recorder<N> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use control_core::state::{JointReference, JointState};
 
     #[test]
     fn the_decimated_record_stays_bounded_and_evenly_spaced() {
@@ -718,8 +719,12 @@ mod tests {
         let mut record = CycleRecord {
             seq: 0,
             time: 0.0,
-            state: Default::default(),
-            reference: Default::default(),
+            state: JointState::zeros(),
+            reference: JointReference {
+                position: Default::default(),
+                velocity: Default::default(),
+                acceleration: Default::default(),
+            },
             band_high: Default::default(),
             band_low: Default::default(),
             uncertainty: Default::default(),

@@ -72,9 +72,8 @@ fn a_run_until_stopped_ends_on_sigint_with_every_cycle_recorded_and_its_summary_
     }
     assert!(log_times.windows(2).all(|w| w[0] < w[1]), "log times follow the ticks");
     let last = &joint_states[rows - 1];
-    // serde_json's parser may read a number back one bit off.
-    let (mcap_p2, csv_p2) = (number(&last["position"][1]), run.telemetry.number(rows - 1, "p2"));
-    assert!((mcap_p2 - csv_p2).abs() <= 1e-12 * csv_p2.abs().max(1.0), "{mcap_p2} against {csv_p2}");
+    // Both files hold every value exactly (serde_json reads numbers back bit for bit with `float_roundtrip`).
+    assert_eq!(number(&last["position"][1]), run.telemetry.number(rows - 1, "p2"), "the last position of joint 2");
 
     // The summary's figures are those of the rows (the CSV holds every value exactly).
     let rmse_from: f64 = run.scenario_value("metrics", "rmse_from").parse().expect("metrics.rmse_from");
