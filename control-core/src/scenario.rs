@@ -36,8 +36,9 @@ pub fn shipped_scenario(name: &str) -> Option<&'static str> {
 }
 
 /// Sections of a scenario file that belong to the deployment, not to the control math: kept as they are
-/// ([`Scenario::deployment`]) for the crate that reads them (`[stack]`: `stack-rt`'s settings).
-pub const DEPLOYMENT_SECTIONS: &[&str] = &["stack"];
+/// ([`Scenario::deployment`]) for the crate that reads them (`[stack]`: `stack-rt`'s settings; `[remote]`: the
+/// Zenoh bridge, read by `stack-supervisor`).
+pub const DEPLOYMENT_SECTIONS: &[&str] = &["stack", "remote"];
 
 /// A scenario could not be loaded.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

@@ -11,6 +11,7 @@
 //! - [`offline`]: the reference run and the controller and observer comparison.
 //! - [`latency`]: the histogram set, its interval log and the latency budget.
 //! - [`live`]: the status of a running stack and the registry through which monitors find it.
+//! - [`remote`]: the `[remote]` section: where the Zenoh bridge takes the live status off the machine.
 //! - [`plots`]: the paper's figures and the latency plots (SVG).
 //! - [`report`]: `telemetry.csv`, `summary.json` and the printed tables.
 //! - [`clean`]: removing what runs whose supervisor was killed left behind.
@@ -44,6 +45,7 @@ pub mod latency;
 pub mod live;
 pub mod offline;
 pub mod plots;
+pub mod remote;
 pub mod report;
 pub mod setup;
 pub mod stack;

@@ -9,6 +9,8 @@ use time::format_description::BorrowedFormatItem;
 use time::macros::format_description;
 use time::OffsetDateTime;
 
+use crate::remote::RemoteSettings;
+
 /// Which scenario and laws a run uses: a file or a preset, and the overrides of the command line.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct ScenarioChoice {
@@ -25,8 +27,9 @@ pub struct ScenarioChoice {
 }
 
 impl ScenarioChoice {
-    /// Loads and validates the scenario with the overrides, and checks that its reference can be tracked over the
-    /// whole run ([`control_core::feasibility`]). A bad duration is reported as `--duration`.
+    /// Loads and validates the scenario with the overrides (the deployment sections `[stack]` and `[remote]`
+    /// too), and checks that its reference can be tracked over the whole run ([`control_core::feasibility`]). A bad
+    /// duration is reported as `--duration`.
     pub fn load(&self) -> Result<Scenario, ScenarioLoadError> {
         let mut scenario = match &self.scenario {
             Some(path) => Scenario::from_file_or_name(path, self.preset)?,
@@ -44,16 +47,20 @@ impl ScenarioChoice {
         let observer = self.observer.unwrap_or(scenario.observer);
         let mut scenario = scenario.with_laws(controller, observer);
         let period_us = (scenario.dt * 1e6).round() as u64;
-        let stack =
-            StackSettings::from_section(scenario.deployment.get(settings::SECTION), Some(period_us)).map_err(|e| {
-                match e {
-                    SettingsError::Key { key, message } => ScenarioLoadError::Key { key, message },
-                    SettingsError::Invalid { key, value, reason } => ScenarioLoadError::Invalid { key, value, reason },
-                }
-            })?;
+        let stack = StackSettings::from_section(scenario.deployment.get(settings::SECTION), Some(period_us))
+            .map_err(deployment_error)?;
         scenario.set_stack(&stack);
+        RemoteSettings::of(&scenario).map_err(deployment_error)?;
         control_core::feasibility::check(&scenario)?;
         Ok(scenario)
+    }
+}
+
+/// A deployment section's error in the words of the scenario loader.
+fn deployment_error(error: SettingsError) -> ScenarioLoadError {
+    match error {
+        SettingsError::Key { key, message } => ScenarioLoadError::Key { key, message },
+        SettingsError::Invalid { key, value, reason } => ScenarioLoadError::Invalid { key, value, reason },
     }
 }
 
