@@ -8,6 +8,7 @@
 
 mod cli;
 mod model_cmd;
+mod monitor_zenoh;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -20,6 +21,7 @@ use stack_bench::{bench, faultbench};
 use stack_rt::StopSignalCreateError;
 use stack_supervisor::latency::BudgetLoadError;
 use stack_supervisor::offline::OfflineError;
+use stack_supervisor::remote::{RemoteSettings, ZenohEndpoint};
 use stack_supervisor::report::WriteError;
 use stack_supervisor::setup::OutputDirError;
 use stack_supervisor::stack::children::BinDirError;
@@ -81,6 +83,10 @@ enum Command {
         /// Exit with status 1 when the budget fails.
         #[arg(long)]
         fail_on_budget: bool,
+        /// Publish the live status over Zenoh: stack-bridge listens on this endpoint, tcp/HOST:PORT (or connects
+        /// to it if the scenario's [remote] section says listen = false). Overrides remote.zenoh.
+        #[arg(long, value_name = "ENDPOINT")]
+        zenoh: Option<ZenohEndpoint>,
     },
     /// Measures the machine's latency floor (a 1 kHz SCHED_FIFO thread, cyclictest), raw iceoryx2 round trips
     /// and the stack side by side, and prints one percentile table with the stack / floor ratios.
@@ -237,12 +243,15 @@ fn run(command: Command) -> Result<ExitCode, CommandError> {
 
 /// `supervisor run`.
 fn run_command(command: Command) -> Result<ExitCode, CommandError> {
-    let Command::Run { scenario, mode, out, budget, inject, bin_dir, no_rt, no_pin, no_restart, fail_on_budget } =
+    let Command::Run { scenario, mode, out, budget, inject, bin_dir, no_rt, no_pin, no_restart, fail_on_budget, zenoh } =
         command
     else {
         unreachable!("run_command is called with `supervisor run` only");
     };
-    let scenario = scenario.load()?;
+    let mut scenario = scenario.load()?;
+    if let Some(endpoint) = zenoh {
+        RemoteSettings::override_endpoint(&mut scenario, endpoint);
+    }
     let budget = match &budget {
         Some(path) => latency::Budget::from_path(path)?,
         None => latency::Budget::default_budget(),

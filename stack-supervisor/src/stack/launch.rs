@@ -14,6 +14,7 @@ use stack_rt::{
     NodeCreateError, RtRequest, StopSignal, NS_PER_MS, NS_PER_S,
 };
 
+use super::bridge::{BridgeError, BridgePlan};
 use super::children::{self, child_index, Children, LaunchPlan, Shared, SpawnError, CHILDREN, PLANT_IDX};
 use super::gate_loop::{gate_loop, GateLoopError, Prepared};
 use super::ports::{CheckpointStore, Ports, PortsError};
@@ -60,6 +61,8 @@ pub enum StackError {
     MonitorPanicked,
     #[error(transparent)]
     GateLoop(#[from] GateLoopError),
+    #[error(transparent)]
+    Bridge(#[from] BridgeError),
 }
 
 /// How long a child may take from its spawn to its ready announcement.
@@ -198,6 +201,8 @@ fn drive(
         max_restarts: scenario.file.policy.max_restarts,
         window: Duration::from_secs_f64(scenario.file.policy.restart_window_s),
     };
+    // The Zenoh bridge, if the run asks for one: checked before anything starts, run beside the stack (bridge.rs).
+    let bridge = BridgePlan::new(options, isolation, run_id, log_dir, helper_core)?;
     let mut store = CheckpointStore { latest: [None; 3], ready: [false; 3], restoring: [false; 3] };
     let mut slots: [Option<std::process::Child>; 3] = [None, None, None];
     // Built before the chain starts: the first tick must not wait for it.
@@ -220,6 +225,7 @@ fn drive(
             .spawn(move || children::monitor(children, plan, shared, injections, config))
             .map_err(StackError::MonitorThread)?
     };
+    let bridge = bridge.map(BridgePlan::start);
     // The gate loop runs on this thread: pinned and at SCHED_FIFO where permitted.
     let mut rt_warnings = Vec::new();
     if options.realtime_setup {
@@ -247,6 +253,7 @@ fn drive(
     run.rt_warnings.sort();
     run.rt_warnings.dedup();
     run.restarts = [0, 1, 2].map(|i| shared.restarts[i].load(Ordering::Acquire));
+    run.child_exits.extend(bridge.into_iter().flat_map(|bridge| bridge.stop()));
     Ok(run)
 }
 

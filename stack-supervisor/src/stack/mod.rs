@@ -4,6 +4,7 @@
 //! nothing under /dev/shm or iceoryx2's root. After the run, [`misses`] puts each missed deadline down to a
 //! cause, [`episodes`] measures each injected fault, and [`report`] writes and prints the outcome.
 
+pub mod bridge;
 pub mod children;
 pub mod episodes;
 pub mod gate_loop;
