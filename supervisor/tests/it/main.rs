@@ -10,6 +10,7 @@ mod command_line;
 mod determinism;
 mod faults;
 mod model;
+mod remote;
 mod shutdown;
 mod soak;
 mod support;
