@@ -103,7 +103,6 @@ pub fn publish(args: &PublishArgs, stop: &StopSignal) -> Result<Ended, PublishEr
             }
         }
         if finished {
-            std::thread::sleep(LINGER);
             break Ended::Finished;
         }
         if supervisor_pid.is_some_and(|pid| !process_exists(pid)) {
@@ -112,9 +111,13 @@ pub fn publish(args: &PublishArgs, stop: &StopSignal) -> Result<Ended, PublishEr
         link.maintain();
         std::thread::sleep(POLL);
     };
-    drop(link);
+    // The run's iceoryx2 side goes first: the supervisor waits for its monitors' nodes to go before it cleans up.
     drop(inlet);
     drop(node);
+    if ended == Ended::Finished {
+        std::thread::sleep(LINGER);
+    }
+    drop(link);
     Ok(ended)
 }
 

@@ -116,3 +116,31 @@ fn bad_endpoints_are_refused_naming_the_flag() {
         assert!(proc.stderr().contains("--endpoint <ENDPOINT>"), "{args:?}: {}", proc.stderr());
     }
 }
+
+#[test]
+fn a_subscriber_hears_the_statuses_again_after_its_bridge_comes_back() {
+    let run = FakeRun::start(0);
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let mut bridge = run.bridge(&endpoint, &[]);
+    let mut stream = subscriber(&endpoint, &["--timeout", "60"]);
+    let line = stream.line().unwrap_or_else(|| panic!("no status\n--- subscriber\n{}", stream.stderr()));
+    let before = json(&line)["seq"].as_u64().expect("seq");
+    // The bridge's end of the network goes away at once, and a new one listens on the same port later.
+    bridge.signal(libc::SIGKILL);
+    bridge.finish(WITHIN);
+    std::thread::sleep(Duration::from_secs(2));
+    let mut bridge = run.bridge(&endpoint, &[]);
+    // What the subscriber had queued comes first; then the new bridge's statuses, later seqs.
+    let newest = before + 2000 / 50;
+    let again = (0..200).find_map(|_| {
+        let line = stream.line()?;
+        json(&line)["seq"].as_u64().filter(|seq| *seq > newest)
+    });
+    assert!(
+        again.is_some(),
+        "no status from the new bridge\n--- bridge\n{}\n--- subscriber\n{}",
+        bridge.stderr(),
+        stream.stderr()
+    );
+    assert_eq!(bridge.exit_within(Duration::ZERO), None, "the new bridge stopped");
+}
