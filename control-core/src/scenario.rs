@@ -36,8 +36,9 @@ pub fn shipped_scenario(name: &str) -> Option<&'static str> {
 }
 
 /// Sections of a scenario file that belong to the deployment, not to the control math: kept as they are
-/// ([`Scenario::deployment`]) for the crate that reads them (`[stack]`: `stack-rt`'s settings).
-pub const DEPLOYMENT_SECTIONS: &[&str] = &["stack"];
+/// ([`Scenario::deployment`]) for the crate that reads them (`[stack]`: `stack-rt`'s settings; `[remote]`: the
+/// Zenoh bridge, read by `stack-supervisor`).
+pub const DEPLOYMENT_SECTIONS: &[&str] = &["stack", "remote"];
 
 /// The cycle count of a run until stopped (`run.duration = inf`): no run reaches it.
 pub const UNTIL_STOPPED_CYCLES: u64 = u64::MAX;

@@ -23,6 +23,7 @@ use stack_bench::{bench, faultbench};
 use stack_rt::StopSignalCreateError;
 use stack_supervisor::latency::BudgetLoadError;
 use stack_supervisor::offline::OfflineError;
+use stack_supervisor::remote::{RemoteSettings, ZenohEndpoint};
 use stack_supervisor::report::WriteError;
 use stack_supervisor::setup::OutputDirError;
 use stack_supervisor::stack::children::BinDirError;
@@ -88,6 +89,10 @@ enum Command {
         /// 1h, 30m, 512MiB, 1GiB (parts are numbered telemetry-0000.csv, ...).
         #[arg(long, value_name = "SPEC")]
         rotate: Option<String>,
+        /// Publish the live status over Zenoh: stack-bridge listens on this endpoint, tcp/HOST:PORT (or connects
+        /// to it if the scenario's [remote] section says listen = false). Overrides remote.zenoh.
+        #[arg(long, value_name = "ENDPOINT")]
+        zenoh: Option<ZenohEndpoint>,
     },
     /// Watches a running stack: a terminal UI of its live status (children, latency, misses, holds, joints),
     /// or with --once one status printed as text or JSON. Attaching changes nothing in the stack's timing.
@@ -269,12 +274,16 @@ fn run_command(command: Command) -> Result<ExitCode, CommandError> {
         no_restart,
         fail_on_budget,
         rotate,
+        zenoh,
     } = command
     else {
         unreachable!("run_command is called with `supervisor run` only");
     };
     let rotation = rotate.as_deref().map(stack_supervisor::stream::rotate::Rotation::parse).transpose()?;
-    let scenario = scenario.load()?;
+    let mut scenario = scenario.load()?;
+    if let Some(endpoint) = zenoh {
+        RemoteSettings::override_endpoint(&mut scenario, endpoint);
+    }
     let budget = match &budget {
         Some(path) => latency::Budget::from_path(path)?,
         None => latency::Budget::default_budget(),

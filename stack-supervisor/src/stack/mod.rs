@@ -5,6 +5,7 @@
 //! puts each missed deadline down to a cause, [`episodes`] measures each injected fault, and [`report`] writes
 //! and prints the outcome.
 
+pub mod bridge;
 pub mod children;
 pub mod episodes;
 pub mod gate_loop;

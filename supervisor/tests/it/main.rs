@@ -11,6 +11,7 @@ mod determinism;
 mod faults;
 mod model;
 mod monitor;
+mod remote;
 mod shutdown;
 mod soak;
 mod support;

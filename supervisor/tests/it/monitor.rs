@@ -3,7 +3,6 @@
 //! behind.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
@@ -12,7 +11,7 @@ use stack_supervisor::live::{registry_dir, LiveStatus};
 
 use crate::support::{
     run_args, run_supervisor, spawn_supervisor, stack_lock, supervisor_bin, timeout_for, GroupGuard, RunOutput,
-    StackRun, TempDir,
+    StackRun, TempDir, Tmux,
 };
 
 /// `supervisor monitor DIR --once --json`, once; the parsed status if it answered with exit status 0.
@@ -104,45 +103,6 @@ fn monitor_once_prints_the_running_stacks_status_as_json() {
     assert_clean_run_end(&run, &run_tag, duration_s);
 }
 
-/// A tmux server of its own (`-L`), killed when dropped, so that a failing test leaves no session behind.
-struct Tmux {
-    socket: String,
-}
-
-impl Tmux {
-    fn start() -> Self {
-        let installed = Command::new("tmux").arg("-V").output().is_ok_and(|o| o.status.success());
-        assert!(
-            installed,
-            "tmux is not installed: this test drives the monitor's terminal UI in tmux; .ci/run installs it \
-             (apt-get install -y tmux)"
-        );
-        Self { socket: format!("monitor-it-{}", std::process::id()) }
-    }
-
-    fn command(&self, args: &[&str]) -> std::process::Output {
-        Command::new("tmux")
-            .args(["-L", &self.socket, "-f", "/dev/null"])
-            .args(args)
-            .output()
-            .unwrap_or_else(|e| panic!("tmux {args:?}: {e}"))
-    }
-
-    fn has_session(&self, name: &str) -> bool {
-        self.command(&["has-session", "-t", name]).status.success()
-    }
-
-    fn capture(&self, name: &str) -> String {
-        String::from_utf8_lossy(&self.command(&["capture-pane", "-p", "-t", name]).stdout).into_owned()
-    }
-}
-
-impl Drop for Tmux {
-    fn drop(&mut self) {
-        let _ = self.command(&["kill-server"]);
-    }
-}
-
 #[test]
 fn the_terminal_ui_shows_the_stack_and_quits_on_q_leaving_the_run_unaffected() {
     let tmux = Tmux::start();
@@ -178,13 +138,7 @@ fn the_terminal_ui_shows_the_stack_and_quits_on_q_leaving_the_run_unaffected() {
     };
     assert!(screen.contains("controller apptmc") && screen.contains("mode realtime"), "{screen}");
 
-    let sent = tmux.command(&["send-keys", "-t", session, "q"]);
-    assert!(sent.status.success(), "tmux send-keys: {}", String::from_utf8_lossy(&sent.stderr));
-    let until = Instant::now() + Duration::from_secs(5);
-    while tmux.has_session(session) {
-        assert!(Instant::now() < until, "the monitor did not quit on q:\n{}", tmux.capture(session));
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    tmux.quit_with_q(session);
     let monitor_errors = std::fs::read_to_string(&stderr).unwrap_or_default();
     assert!(monitor_errors.trim().is_empty(), "the monitor said:\n{monitor_errors}");
 
