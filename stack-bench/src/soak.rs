@@ -1,6 +1,8 @@
-//! `supervisor bench --soak 30m`: one long realtime run of a periodic trajectory, with the resident memory of the
-//! supervisor and of each child sampled from /proc every few seconds. Reports each process's RSS over time and
-//! its growth from the end of the first minute (once the record's buffers have filled) to the end.
+//! `supervisor bench --soak 30m`: one long realtime run of a periodic trajectory, until stopped (`--duration inf`)
+//! and stopped with SIGINT after the soak's length, with the resident memory of the supervisor and of each child
+//! sampled from /proc every few seconds. Reports each process's RSS over time and its growth from the end of the
+//! first minute (once the record's buffers have filled) to the end, how long the run took to exit after SIGINT,
+//! and whether it recorded every cycle it ticked.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -43,8 +45,12 @@ pub enum SoakError {
         #[source]
         source: std::io::Error,
     },
-    #[error("the run exited with {status} before its end; see {}", log.display())]
+    #[error("the run exited with {status}; see {}", log.display())]
     RunFailed { status: std::process::ExitStatus, log: PathBuf },
+    #[error("the run ended by itself after {after_s:.0} s, before the soak stopped it; see {}", log.display())]
+    EndedEarly { after_s: f64, log: PathBuf },
+    #[error("reading the run's summary {}: {reason}", path.display())]
+    Summary { path: PathBuf, reason: String },
 }
 
 /// Parses `30m`, `1h`, `600s`.
@@ -102,7 +108,7 @@ pub fn soak(options: &SoakOptions) -> Result<bool, SoakError> {
     let log_file = std::fs::File::create(&log).map_err(|source| SoakError::Write { path: log.clone(), source })?;
     let err_file = log_file.try_clone().map_err(|source| SoakError::Write { path: log.clone(), source })?;
     let mut child = Command::new(exe)
-        .args(["run", "--scenario", &options.scenario, "--duration", &options.duration_s.to_string(), "--out"])
+        .args(["run", "--scenario", &options.scenario, "--duration", "inf", "--out"])
         .arg(&run_dir)
         .args(&options.run_args)
         .stdin(Stdio::null())
@@ -113,10 +119,25 @@ pub fn soak(options: &SoakOptions) -> Result<bool, SoakError> {
     let started = Instant::now();
     let pid = child.id();
     let mut samples = Vec::new();
+    let mut stopped_at: Option<Instant> = None;
+    let mut next_sample = started;
     let status = loop {
         if let Ok(Some(status)) = child.try_wait() {
             break status;
         }
+        if stopped_at.is_none() && started.elapsed().as_secs_f64() >= options.duration_s {
+            // SAFETY: kill with the pid of the child this function spawned and has not reaped.
+            unsafe {
+                libc::kill(pid as libc::pid_t, libc::SIGINT);
+            }
+            stopped_at = Some(Instant::now());
+        }
+        // After SIGINT the exit is polled closely, to time the shutdown.
+        if stopped_at.is_some() || Instant::now() < next_sample {
+            std::thread::sleep(Duration::from_millis(5));
+            continue;
+        }
+        next_sample += Duration::from_secs_f64(options.every_s);
         let mut rss = [None; 5];
         rss[0] = rss_kib(pid).map(|kib| (pid, kib));
         for (child_pid, name) in children_of(pid) {
@@ -125,22 +146,43 @@ pub fn soak(options: &SoakOptions) -> Result<bool, SoakError> {
             }
         }
         samples.push(Sample { t_s: started.elapsed().as_secs_f64(), rss });
-        std::thread::sleep(Duration::from_secs_f64(options.every_s));
     };
+    let Some(stopped_at) = stopped_at else {
+        return Err(SoakError::EndedEarly { after_s: started.elapsed().as_secs_f64(), log });
+    };
+    let shutdown_s = stopped_at.elapsed().as_secs_f64();
     if !status.success() {
         return Err(SoakError::RunFailed { status, log });
     }
+    let record = RecordCheck::read(&run_dir.join("summary.json"))?;
     write_samples(&options.out_dir.join("rss.csv"), &samples)?;
     let (lines, pass, report) = table(&samples, options.duration_s);
     for line in &lines {
         println!("{line}");
     }
+    println!("shutdown: {:.3} s from SIGINT to the supervisor's exit", shutdown_s);
+    println!(
+        "record: {} of {} cycles ticked recorded ({} lost, {} telemetry overflow), {} deadline misses: {}",
+        record.records,
+        record.cycles_expected,
+        record.lost_cycles,
+        record.telemetry_overflow,
+        record.deadline_misses,
+        if record.complete() { "every cycle" } else { "INCOMPLETE" }
+    );
+    let pass = pass && record.complete();
     let summary = json!({
         "duration_s": options.duration_s,
         "scenario": options.scenario,
         "growth_target_kib": GROWTH_TARGET_KIB,
         "pass": pass,
         "processes": report,
+        "shutdown_s": shutdown_s,
+        "records": record.records,
+        "cycles_expected": record.cycles_expected,
+        "lost_cycles": record.lost_cycles,
+        "telemetry_overflow": record.telemetry_overflow,
+        "deadline_misses": record.deadline_misses,
         "run_dir": run_dir.display().to_string(),
     });
     let path = options.out_dir.join("soak.json");
@@ -148,6 +190,36 @@ pub fn soak(options: &SoakOptions) -> Result<bool, SoakError> {
     std::fs::write(&path, text + "\n").map_err(|source| SoakError::Write { path: path.clone(), source })?;
     println!("wrote {} (rss.csv, soak.json, run/, run.log)", options.out_dir.display());
     Ok(pass)
+}
+
+/// What the run's summary says of its record.
+struct RecordCheck {
+    records: u64,
+    cycles_expected: u64,
+    lost_cycles: u64,
+    telemetry_overflow: u64,
+    deadline_misses: u64,
+}
+
+impl RecordCheck {
+    fn read(path: &Path) -> Result<Self, SoakError> {
+        let error = |reason: String| SoakError::Summary { path: path.to_path_buf(), reason };
+        let text = std::fs::read_to_string(path).map_err(|e| error(e.to_string()))?;
+        let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| error(e.to_string()))?;
+        let count = |key: &str| value[key].as_u64().ok_or_else(|| error(format!("no count `{key}`")));
+        Ok(Self {
+            records: count("records")?,
+            cycles_expected: count("cycles_expected")?,
+            lost_cycles: count("lost_cycles")?,
+            telemetry_overflow: count("telemetry_overflow")?,
+            deadline_misses: count("deadline_misses")?,
+        })
+    }
+
+    /// Every cycle ticked is in the record: a deadline miss is a recorded (held) cycle, not a lost one.
+    fn complete(&self) -> bool {
+        self.records == self.cycles_expected && self.lost_cycles == 0 && self.telemetry_overflow == 0
+    }
 }
 
 fn write_samples(path: &Path, samples: &[Sample]) -> Result<(), SoakError> {
@@ -247,5 +319,26 @@ mod tests {
         assert_eq!(report["supervisor"]["growth_kib"], json!(2800), "{lines:?}");
         assert_eq!(report["plant-proc"]["growth_kib"], json!(0));
         assert_eq!(report["plant-proc"]["pass"], json!(true));
+    }
+
+    #[test]
+    fn the_record_is_complete_only_with_every_cycle_ticked_and_none_lost() {
+        let dir = std::env::temp_dir().join(format!("soak-record-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("summary.json");
+        let write = |records: u64, lost: u64, overflow: u64| {
+            let summary = json!({"records": records, "cycles_expected": 1000, "lost_cycles": lost,
+                "telemetry_overflow": overflow, "deadline_misses": 7});
+            std::fs::write(&path, summary.to_string()).unwrap();
+            RecordCheck::read(&path).expect("a summary with every count")
+        };
+        assert!(write(1000, 0, 0).complete(), "misses are recorded cycles");
+        assert!(!write(999, 0, 0).complete());
+        assert!(!write(1000, 1, 0).complete());
+        assert!(!write(1000, 0, 1).complete());
+        std::fs::write(&path, "{}").unwrap();
+        let error = RecordCheck::read(&path).err().expect("no counts").to_string();
+        assert!(error.contains("no count `records`"), "{error}");
+        let _ = std::fs::remove_dir_all(dir);
     }
 }

@@ -325,8 +325,8 @@ fn run_command(command: Command) -> Result<ExitCode, CommandError> {
     };
     let stop = stack_rt::install_stop_handler()?;
     let run = stack::run_stack(&options, &stop)?;
-    let (summary, verdict) = stack::report::write_stack_outputs(&options, &run)?;
-    stack::report::print_report(&options, &run, &summary, &verdict, &out_dir);
+    let (_summary, verdict) = stack::report::write_stack_outputs(&options, &run)?;
+    stack::report::print_report(&options, &run, &verdict, &out_dir);
     Ok(if fail_on_budget && !verdict.pass { ExitCode::FAILURE } else { ExitCode::SUCCESS })
 }
 

@@ -130,7 +130,7 @@ pub enum BenchError {
     BinDir(#[from] BinDirError),
     #[error(transparent)]
     Soak(#[from] crate::soak::SoakError),
-    #[error("soak: a process's memory grew by the target or more (see the table above)")]
+    #[error("soak: a process's memory grew by the target or more, or the run did not record every cycle (see above)")]
     SoakFailed,
     #[error("plant-proc not found in {} (build the workspace first: cargo build --release --workspace)", dir.display())]
     NoChildren { dir: PathBuf },

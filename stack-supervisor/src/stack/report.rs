@@ -157,13 +157,7 @@ fn stall_sites_line(counts: &MissCounts) -> String {
 }
 
 /// The printed report of a stack run.
-pub fn print_report(
-    options: &StackOptions,
-    run: &StackRun,
-    summary: &serde_json::Value,
-    verdict: &BudgetVerdict,
-    dir: &Path,
-) {
+pub fn print_report(options: &StackOptions, run: &StackRun, verdict: &BudgetVerdict, dir: &Path) {
     let scenario = &options.scenario;
     let figures = &run.figures;
     println!(
@@ -225,6 +219,8 @@ pub fn print_report(
     for exit in &run.child_exits {
         println!("  note: {exit}");
     }
-    let _ = summary;
-    println!("wrote {} (telemetry.csv, summary.json, {MISSES_FILE_NAME}, latency.hlog, figures, logs/)", dir.display());
+    println!(
+        "wrote {} (telemetry.csv, telemetry.mcap, summary.json, status.json, {MISSES_FILE_NAME}, latency.hlog, figures, logs/)",
+        dir.display()
+    );
 }
