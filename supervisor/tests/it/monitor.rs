@@ -1,5 +1,5 @@
 //! `supervisor monitor` against real stacks: the status it prints once, the terminal UI driven in tmux, and bad
-//! input. Attaching a monitor must leave the run as it would be without one: every cycle recorded, nothing left
+//! input; and the live line of `supervisor run` on a terminal (tmux too). Attaching a monitor must leave the run as it would be without one: every cycle recorded, nothing left
 //! behind.
 
 use std::path::{Path, PathBuf};
@@ -147,6 +147,48 @@ fn the_terminal_ui_shows_the_stack_and_quits_on_q_leaving_the_run_unaffected() {
     finished.assert_success();
     let run = StackRun { out: RunOutput::read(&out), finished };
     assert_clean_run_end(&run, &run_tag, duration_s);
+}
+
+#[test]
+fn a_run_on_a_terminal_shows_its_live_line() {
+    let tmux = Tmux::start();
+    let _stack = stack_lock();
+    let tmp = TempDir::new("live-line");
+    let out = tmp.join("run");
+    let duration_s = 5.0;
+    let args = run_args(&out, "realtime", duration_s, &[]).iter().map(|a| format!("'{a}'")).collect::<Vec<_>>();
+    let exit = tmp.join("exit");
+    // The run's stdout and stderr are the pane; the shell keeps the pane open after the run for the last look.
+    let shell = format!("'{}' {}; echo $? >'{}'; sleep 60", supervisor_bin().display(), args.join(" "), exit.display());
+    let session = "live-line";
+    let started = tmux.command(&["new-session", "-d", "-s", session, "-x", "160", "-y", "50", &shell]);
+    assert!(started.status.success(), "tmux new-session: {}", String::from_utf8_lossy(&started.stderr));
+    let until = Instant::now() + timeout_for(duration_s);
+    let mut lines_seen = Vec::new();
+    while !exit.exists() {
+        let screen = tmux.capture(session);
+        let live: Vec<&str> = screen.lines().filter(|l| l.contains(" / 5.0 s | e2e p99 (1 s) ")).collect();
+        // Redrawn in place: never more than one on screen.
+        assert!(live.len() <= 1, "the live line was not redrawn in place:\n{screen}");
+        lines_seen.extend(live.iter().map(|l| l.trim().to_string()));
+        assert!(Instant::now() < until, "the run did not end:\n{screen}");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let code = std::fs::read_to_string(&exit).unwrap_or_default();
+    assert_eq!(code.trim(), "0", "the run's exit status\n{}", tmux.capture(session));
+    assert!(!lines_seen.is_empty(), "no live line while the run went on:\n{}", tmux.capture(session));
+    assert!(
+        lines_seen.iter().all(|l| l.contains("| misses ") && l.contains("| holds ")),
+        "a live line without misses or holds: {lines_seen:?}"
+    );
+    let elapsed = |l: &str| l.split(" / ").next().and_then(|e| e.trim().parse::<f64>().ok());
+    let first = lines_seen.first().and_then(|l| elapsed(l));
+    let last = lines_seen.last().and_then(|l| elapsed(l));
+    assert!(first < last, "the elapsed time did not advance: {lines_seen:?}");
+    let screen = tmux.capture(session);
+    // Cleared before the report, which takes its place.
+    assert!(!screen.contains(" | e2e p99 (1 s) "), "the live line was left on screen:\n{screen}");
+    assert!(screen.contains("stack run: realtime mode"), "no report after the run:\n{screen}");
 }
 
 #[test]
