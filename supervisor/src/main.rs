@@ -67,7 +67,8 @@ enum Command {
         #[arg(long, value_name = "FILE")]
         budget: Option<PathBuf>,
         /// Fault injection, repeatable: kill:controller@5s, stall:observer@8s+50ms, nan:controller@12s,
-        /// late:controller@14s+700us (targets: plant, observer, controller).
+        /// late:controller@14s+700us (targets: plant, observer, controller), and stall:recorder@5s+10s (the
+        /// supervisor's recorder stops for that long, as behind a disk that cannot keep up).
         #[arg(long, value_name = "SPEC")]
         inject: Vec<String>,
         /// Where plant-proc, observer-proc and controller-proc are (default: beside this executable).
@@ -217,6 +218,7 @@ fn run(command: Command) -> Result<ExitCode, CommandError> {
                 out_dir: out_dir.clone(),
                 budget: latency::Budget::default_budget(),
                 injections: Vec::new(),
+                recorder_stalls: Vec::new(),
                 bin_dir,
                 realtime_setup: true,
                 restart: true,
@@ -288,11 +290,18 @@ fn run_command(command: Command) -> Result<ExitCode, CommandError> {
         Some(path) => latency::Budget::from_path(path)?,
         None => latency::Budget::default_budget(),
     };
-    let injections = inject
+    let faults = inject
         .iter()
-        .map(|spec| stack::Injection::parse(spec, scenario.dt, scenario.cycles))
+        .map(|spec| stack::inject::parse_fault(spec, scenario.dt, scenario.cycles))
         .collect::<Result<Vec<_>, _>>()?;
-    if injections.len() > stack::MAX_INJECTIONS {
+    let (mut injections, mut recorder_stalls) = (Vec::new(), Vec::new());
+    for fault in faults {
+        match fault {
+            stack::inject::Fault::Child(injection) => injections.push(injection),
+            stack::inject::Fault::Recorder(stall) => recorder_stalls.push(stall),
+        }
+    }
+    if injections.len() + recorder_stalls.len() > stack::MAX_INJECTIONS {
         return Err(CommandError::TooManyInjections);
     }
     if let Some(process_fault) = injections.iter().find(|i| i.action.needs_processes()) {
@@ -315,6 +324,7 @@ fn run_command(command: Command) -> Result<ExitCode, CommandError> {
         out_dir: out_dir.clone(),
         budget,
         injections,
+        recorder_stalls,
         bin_dir,
         realtime_setup: !no_rt,
         restart: !no_restart,

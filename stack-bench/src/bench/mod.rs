@@ -285,6 +285,7 @@ fn stack_options(
         out_dir: out_dir.to_path_buf(),
         budget,
         injections: Vec::new(),
+        recorder_stalls: Vec::new(),
         bin_dir: bin_dir.to_path_buf(),
         realtime_setup,
         restart: true,

@@ -248,6 +248,7 @@ fn gate_loop_joints<const N: usize>(
             dt,
             rotation: options.rotation,
             injections: options.injections.clone(),
+            recorder_stalls: options.recorder_stalls.clone(),
             windows: CycleWindows::of(scenario),
             budget: options.budget.clone(),
             board: Arc::clone(board),

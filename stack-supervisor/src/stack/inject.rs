@@ -99,6 +99,40 @@ pub enum InjectionProblem {
     TakesNoDuration,
     #[error("late is for the observer or the controller: the plant is the clock (stall it to make its ticks late)")]
     LatePlant,
+    #[error("the recorder takes stall only (stall:recorder@TIME+DURATION)")]
+    RecorderStallOnly,
+}
+
+/// A stall of the supervisor's recorder thread, `stall:recorder@TIME+DURATION`: the disk that cannot keep up.
+/// The recorder stops taking cycles for the duration; the gate loop goes on, and once the ring between them is
+/// full (8 192 cycles) the cycles it cannot hand over are counted as `telemetry_overflow` and lost.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RecorderStall {
+    /// The first cycle the recorder takes after it wakes.
+    pub at_seq: u64,
+    pub duration_ns: u64,
+}
+
+/// One `--inject` spec of `supervisor run`: a fault of a child, or a stall of the recorder.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Fault {
+    Child(Injection),
+    Recorder(RecorderStall),
+}
+
+/// Parses one `--inject` spec of `supervisor run` (the children's faults and `stall:recorder@TIME+DURATION`).
+pub fn parse_fault(spec: &str, dt: f64, cycles: u64) -> Result<Fault, InjectionError> {
+    let Some((action_text, rest)) = spec.split_once(':') else {
+        return parse_injection(spec, dt, cycles).map(Fault::Child);
+    };
+    let Some(when) = rest.strip_prefix("recorder@") else { return parse_injection(spec, dt, cycles).map(Fault::Child) };
+    if action_text != "stall" {
+        return Err(InjectionError { spec: spec.to_owned(), problem: InjectionProblem::RecorderStallOnly });
+    }
+    // The time and the duration are checked as a child's stall's are.
+    let as_child = parse_injection(&format!("stall:plant@{when}"), dt, cycles)
+        .map_err(|e| InjectionError { spec: spec.to_owned(), problem: e.problem })?;
+    Ok(Fault::Recorder(RecorderStall { at_seq: as_child.at_seq, duration_ns: as_child.duration_ns }))
 }
 
 impl Injection {
@@ -156,6 +190,25 @@ pub fn parse_injection(spec: &str, dt: f64, cycles: u64) -> Result<Injection, In
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_recorder_takes_a_stall_checked_like_a_childs() {
+        let fault = parse_fault("stall:recorder@2s+12s", 0.001, 20_000).expect("a recorder stall");
+        assert_eq!(fault, Fault::Recorder(RecorderStall { at_seq: 2000, duration_ns: 12_000_000_000 }));
+        let child = parse_fault("kill:controller@5s", 0.001, 20_000).expect("a child's fault");
+        assert!(matches!(child, Fault::Child(Injection { action: FaultAction::Kill, .. })));
+        for (spec, problem) in [
+            ("kill:recorder@2s", InjectionProblem::RecorderStallOnly),
+            ("stall:recorder@2s", InjectionProblem::NeedsDuration),
+            ("stall:recorder@30s+1s", InjectionProblem::OutsideRun { at: "30s".into(), run_s: 20.0 }),
+        ] {
+            let error = parse_fault(spec, 0.001, 20_000).expect_err(spec);
+            assert_eq!(error, InjectionError { spec: spec.into(), problem }, "{spec}");
+        }
+        // Elsewhere (offline, value faults) the recorder is no target.
+        let error = parse_injection("stall:recorder@2s+1s", 0.001, 20_000).expect_err("offline");
+        assert_eq!(error.problem, InjectionProblem::UnknownTarget("recorder".into()));
+    }
 
     #[test]
     fn parses_the_four_kinds() {

@@ -39,6 +39,8 @@ pub struct StackOptions {
     pub out_dir: PathBuf,
     pub budget: Budget,
     pub injections: Vec<Injection>,
+    /// Stalls of the recorder thread (`--inject stall:recorder@TIME+DURATION`), in no particular order.
+    pub recorder_stalls: Vec<inject::RecorderStall>,
     pub bin_dir: PathBuf,
     /// Ask for pinning, SCHED_FIFO and mlockall (a clear warning where denied).
     pub realtime_setup: bool,
@@ -64,6 +66,7 @@ impl StackOptions {
             out_dir,
             budget: Budget::default_budget(),
             injections: Vec::new(),
+            recorder_stalls: Vec::new(),
             bin_dir,
             realtime_setup: true,
             restart: true,

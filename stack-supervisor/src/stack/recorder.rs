@@ -22,7 +22,7 @@ use stack_rt::{monotonic_ns, NS_PER_S};
 
 use super::children::{Shared, CHILDREN};
 use super::episodes::EpisodeTracker;
-use super::inject::Injection;
+use super::inject::{Injection, RecorderStall};
 use super::misses::{self, CycleWindows, Miss, MissCounts};
 use super::record::{CycleTiming, FaultEpisode, Pending, RunEvent, StackCounters};
 use crate::latency::rolling::RollingLatency;
@@ -75,6 +75,8 @@ pub(super) struct RecorderSetup {
     pub(super) dt: f64,
     pub(super) rotation: Option<Rotation>,
     pub(super) injections: Vec<Injection>,
+    /// Injected stalls of this thread.
+    pub(super) recorder_stalls: Vec<RecorderStall>,
     pub(super) windows: CycleWindows,
     pub(super) budget: Budget,
     pub(super) board: Arc<LiveBoard>,
@@ -146,12 +148,19 @@ pub(super) fn record_cycles<const N: usize>(
     }
     let _ = stack_rt::set_normal_scheduling();
     let joint_names = setup.joint_names.clone();
+    let mut stalls = setup.recorder_stalls.clone();
+    stalls.sort_by_key(|s| std::cmp::Reverse(s.at_seq));
     let mut recorder = Recorder::<N>::new(setup, figures, joint_names)?;
     let mut lookahead: VecDeque<Pending> = VecDeque::with_capacity(LOOKAHEAD + 1);
     let mut outcome = Ok(());
     loop {
         match from_gate.pop() {
             Ok(done) => {
+                if stalls.last().is_some_and(|s| s.at_seq <= done.record.seq) {
+                    if let Some(stall) = stalls.pop() {
+                        std::thread::sleep(Duration::from_nanos(stall.duration_ns));
+                    }
+                }
                 lookahead.push_back(done);
                 if lookahead.len() > LOOKAHEAD {
                     if let Some(oldest) = lookahead.pop_front() {
@@ -644,7 +653,8 @@ impl<const N: usize> Recorder<N> {
             status.elapsed_s = newest.time;
             status.seq = newest.seq;
             status.cycles_recorded = records;
-            status.lost_cycles = c.lost_cycles + c.telemetry_overflow;
+            // A cycle the ring could not take is a gap in the seqs, counted in lost_cycles already.
+            status.lost_cycles = c.lost_cycles;
             status.telemetry_overflow = c.telemetry_overflow;
             status.degraded_cycles = c.degraded_cycles;
             status.band_violations = so_far.ppf_violations;

@@ -190,8 +190,8 @@ pub fn print_report(options: &StackOptions, run: &StackRun, verdict: &BudgetVerd
     }
     let c = &run.counters;
     println!(
-        "cycles: lost {} | deadline misses {} (late plant wake-up {}, {}, injected {}, stack {}) | repeated last command {} | holds {} (deadline {}, invalid {}, latched {}, plant watchdog {}) | degraded {}",
-        c.lost_cycles, c.deadline_misses, c.deadline_misses_plant_wakeup, stall_sites_line(&run.miss_counts), c.deadline_misses_injected, c.deadline_misses_stack, c.repeat_last, c.hold_cycles, c.hold_deadline, c.hold_invalid, c.hold_latched, c.hold_plant_watchdog, c.degraded_cycles
+        "cycles: lost {} (telemetry overflow {}) | deadline misses {} (late plant wake-up {}, {}, injected {}, stack {}) | repeated last command {} | holds {} (deadline {}, invalid {}, latched {}, plant watchdog {}) | degraded {}",
+        c.lost_cycles, c.telemetry_overflow, c.deadline_misses, c.deadline_misses_plant_wakeup, stall_sites_line(&run.miss_counts), c.deadline_misses_injected, c.deadline_misses_stack, c.repeat_last, c.hold_cycles, c.hold_deadline, c.hold_invalid, c.hold_latched, c.hold_plant_watchdog, c.degraded_cycles
     );
     println!(
         "dropped samples: other run {} | stale {} | duplicate {} | invalid commands {} | late commands {} | restarts plant {} observer {} controller {}",

@@ -1,10 +1,12 @@
 //! Runs without an end: stopped by a signal, the record is complete and the summary exact; a reference that ends
-//! holds its last point; the streamed files rotate; and the verdict covers control as well as latency.
+//! holds its last point; the streamed files rotate; a recorder that cannot keep up costs counted cycles, never
+//! the gate's; and the verdict covers control as well as latency.
 
 use std::time::{Duration, Instant};
 
 use crate::support::{
-    assert_no_residue, run_children, run_supervisor, spawn_supervisor, stack_lock, GroupGuard, RunOutput, TempDir,
+    assert_no_residue, run_args, run_children, run_supervisor, spawn_supervisor, stack_lock, timeout_for, GroupGuard,
+    RunOutput, TempDir,
 };
 
 /// A joint-space waypoint reference on the paper's arm that ends at 1.5 s, run until stopped.
@@ -178,4 +180,33 @@ fn the_verdict_fails_a_run_that_lost_control() {
             assert!(finished.stdout.contains("FAIL band_violation_fraction"), "{}", finished.stdout);
         }
     }
+}
+
+#[test]
+fn a_recorder_that_cannot_keep_up_costs_counted_cycles_never_the_gate() {
+    let _stack = stack_lock();
+    let tmp = TempDir::new("recorder-stall");
+    let out = tmp.join("run");
+    // The recorder stops for 10 s at 2 s: the ring (8 192 cycles) fills, and the cycles after it are dropped.
+    let duration_s = 14.0;
+    let args = run_args(&out, "realtime", duration_s, &["--inject".into(), "stall:recorder@2s+10s".into()]);
+    let finished = run_supervisor(&tmp, "run", args, timeout_for(duration_s));
+    finished.assert_success();
+    let run = RunOutput::read(&out);
+    let overflow = run.count("telemetry_overflow");
+    let (records, expected) = (run.count("records"), run.count("cycles_expected"));
+    assert!(overflow > 0, "a recorder stalled for longer than its ring holds dropped no cycle");
+    assert_eq!(expected, 14_000, "the run ran its length: the gate went on while the recorder slept");
+    assert_eq!(records + overflow, expected, "every cycle is recorded or counted as overflow");
+    assert_eq!(run.count("lost_cycles"), overflow, "the cycles lost are the overflow");
+    // The rows are the recorded cycles; the dropped ones are missing from them, all in the stall's later part.
+    assert_eq!(run.telemetry.len() as u64, records);
+    let missing: Vec<u64> =
+        (1..run.telemetry.len()).flat_map(|row| run.telemetry.seq(row - 1) + 1..run.telemetry.seq(row)).collect();
+    assert_eq!(missing.len() as u64, overflow, "missing rows against the overflow count");
+    let (first, last) = (missing[0], missing[missing.len() - 1]);
+    assert!(first >= 2000 + 8000 && last <= 12_500, "cycles {first}..={last} dropped: not while the ring was full");
+    assert!(finished.stdout.contains(&format!("(telemetry overflow {overflow})")), "{}", finished.stdout);
+    assert!(finished.stdout.contains("budget: FAIL"), "lost cycles must fail the budget:\n{}", finished.stdout);
+    assert_no_residue("recorder stall", finished.pid);
 }
