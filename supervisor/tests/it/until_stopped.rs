@@ -13,6 +13,23 @@ use crate::support::{
 const ENDS_TOML: &str = "preset = \"tuned\"\n[run]\nduration = inf\n[trajectory]\nkind = \"waypoints\"\n\
                          space = \"joint\"\ntimes = [0.0, 1.5]\npoints = [[0.2, 0.9, -1.7], [0.4, 1.0, -1.6]]\n";
 
+/// What `tools/mcap_check.py` (the PyPI `mcap` reader) finds in an MCAP file.
+fn mcap_check(path: &std::path::Path) -> serde_json::Value {
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../tools/mcap_check.py");
+    let output = std::process::Command::new("python3")
+        .arg(&script)
+        .arg(path)
+        .output()
+        .unwrap_or_else(|e| panic!("python3 {}: {e}", script.display()));
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        !stderr.contains("No module named 'mcap'"),
+        "the Python `mcap` reader is not installed; .ci/run installs it (pip install mcap)"
+    );
+    assert!(output.status.success(), "the Python reader refused {}: {stderr}", path.display());
+    serde_json::from_slice(&output.stdout).unwrap_or_else(|e| panic!("mcap_check printed no JSON: {e}"))
+}
+
 fn number(value: &serde_json::Value) -> f64 {
     value.as_f64().unwrap_or_else(|| panic!("{value} is not a number"))
 }
@@ -76,6 +93,18 @@ fn a_run_until_stopped_ends_on_sigint_with_every_cycle_recorded_and_its_summary_
     let last = &joint_states[rows - 1];
     // Both files hold every value exactly (serde_json reads numbers back bit for bit with `float_roundtrip`).
     assert_eq!(number(&last["position"][1]), run.telemetry.number(rows - 1, "p2"), "the last position of joint 2");
+
+    // The reference Python reader (what Foxglove's tools use) reads it to its end, CRCs checked, with the same
+    // messages: one per cycle on each per-cycle topic, JSON on JSON-schema channels, log times rising.
+    let checked = mcap_check(&out.join("telemetry.mcap"));
+    for topic in ["/joint_states", "/reference", "/estimate", "/command", "/timing"] {
+        let t = &checked["topics"][topic];
+        assert_eq!(t["count"].as_u64(), Some(rows as u64), "{topic}: {t}");
+        assert_eq!((t["schema_encoding"].as_str(), t["message_encoding"].as_str()), (Some("jsonschema"), Some("json")));
+        assert_eq!(t["log_time_rises"], true, "{topic}");
+        assert_eq!(t["last"]["seq"].as_u64(), Some(run.telemetry.seq(rows - 1)), "{topic}: the last cycle");
+    }
+    assert_eq!(checked["topics"]["/joint_states"]["last"]["name"], serde_json::json!(["joint1", "joint2", "joint3"]));
 
     // The summary's figures are those of the rows (the CSV holds every value exactly).
     let rmse_from: f64 = run.scenario_value("metrics", "rmse_from").parse().expect("metrics.rmse_from");
