@@ -79,11 +79,15 @@ fn rss_kib(pid: u32) -> Option<u64> {
     line.split_whitespace().nth(1)?.parse().ok()
 }
 
-/// The direct children of `pid` with their executable's file name.
+/// The direct children of `pid` with their executable's file name: those of every thread (the supervisor
+/// spawns the children from its main thread, restarts them from its monitor thread and runs the bridge from a
+/// thread of its own, and /proc lists a child under the thread that forked it).
 fn children_of(pid: u32) -> Vec<(u32, String)> {
-    let Ok(text) = std::fs::read_to_string(format!("/proc/{pid}/task/{pid}/children")) else { return Vec::new() };
-    text.split_whitespace()
-        .filter_map(|c| c.parse::<u32>().ok())
+    let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) else { return Vec::new() };
+    tasks
+        .flatten()
+        .filter_map(|task| std::fs::read_to_string(task.path().join("children")).ok())
+        .flat_map(|text| text.split_whitespace().filter_map(|c| c.parse::<u32>().ok()).collect::<Vec<_>>())
         .map(|child| {
             let name = std::fs::read_link(format!("/proc/{child}/exe"))
                 .ok()
@@ -319,6 +323,17 @@ mod tests {
         assert_eq!(report["supervisor"]["growth_kib"], json!(2800), "{lines:?}");
         assert_eq!(report["plant-proc"]["growth_kib"], json!(0));
         assert_eq!(report["plant-proc"]["pass"], json!(true));
+    }
+
+    #[test]
+    fn children_are_found_under_every_thread_of_their_parent() {
+        // A child forked by a second thread of this process is listed under that thread only.
+        let child = std::thread::spawn(|| Command::new("sleep").arg("5").spawn().expect("sleep")).join().unwrap();
+        let mut child = child;
+        let found = children_of(std::process::id()).into_iter().any(|(pid, name)| pid == child.id() && name == "sleep");
+        let _ = child.kill();
+        let _ = child.wait();
+        assert!(found, "the child of a second thread was not found");
     }
 
     #[test]
