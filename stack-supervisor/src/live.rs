@@ -146,6 +146,11 @@ pub struct LiveStatus {
 }
 
 impl LiveStatus {
+    /// The end-to-end p99 over the last second (us); None while that window saw no cycle.
+    pub fn e2e_p99_last_1s(&self) -> Option<f64> {
+        self.latency.iter().find(|l| l.name == "end_to_end").filter(|l| l.last_1s.count > 0).map(|l| l.last_1s.p99)
+    }
+
     /// Parses a status document, refusing another version.
     pub fn from_json(bytes: &[u8]) -> Result<Self, LiveStatusParseError> {
         let value: serde_json::Value = serde_json::from_slice(bytes).map_err(LiveStatusParseError::Json)?;

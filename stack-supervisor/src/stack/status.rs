@@ -332,12 +332,7 @@ fn line_text(status: &LiveStatus) -> String {
         Some(duration) => format!("{:6.1} / {duration:.1} s", status.elapsed_s),
         None => format!("{:6.1} s, until stopped", status.elapsed_s),
     };
-    let e2e = status
-        .latency
-        .iter()
-        .find(|l| l.name == "end_to_end")
-        .filter(|l| l.last_1s.count > 0)
-        .map_or_else(|| "-".to_string(), |l| format!("{:.0} us", l.last_1s.p99));
+    let e2e = status.e2e_p99_last_1s().map_or_else(|| "-".to_string(), |p99| format!("{p99:.0} us"));
     format!("{length} | e2e p99 (1 s) {e2e} | misses {} | holds {}", status.misses.total, status.holds.total)
 }
 

@@ -52,8 +52,7 @@ impl History {
             return;
         }
         self.last_updated_unix_ms = Some(status.updated_unix_ms);
-        let e2e = status.latency.iter().find(|l| l.name == "end_to_end").filter(|l| l.last_1s.count > 0);
-        self.e2e_p99_us.push(e2e.map_or(0, |l| l.last_1s.p99.round() as u64));
+        self.e2e_p99_us.push(status.e2e_p99_last_1s().map_or(0, |p99| p99.round() as u64));
         let max_error = status.joints.iter().map(|j| j.error.abs()).filter(|e| e.is_finite()).fold(0.0, f64::max);
         self.max_error_urad.push((max_error * 1e6).round() as u64);
         let second = status.elapsed_s.max(0.0).floor() as u64;

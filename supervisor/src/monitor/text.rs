@@ -26,12 +26,7 @@ pub fn verdict_text(status: &LiveStatus) -> (&'static str, &[String]) {
 
 /// End-to-end p99 over the last second, e.g. `84 us`; `-` when the window saw no cycle.
 pub fn e2e_p99_text(status: &LiveStatus) -> String {
-    status
-        .latency
-        .iter()
-        .find(|l| l.name == "end_to_end")
-        .filter(|l| l.last_1s.count > 0)
-        .map_or_else(|| "-".to_string(), |l| format!("{:.0} us", l.last_1s.p99))
+    status.e2e_p99_last_1s().map_or_else(|| "-".to_string(), |p99| format!("{p99:.0} us"))
 }
 
 /// p50, p99, p99.9 and max of a window (us), `-` each when it saw no sample.
