@@ -384,22 +384,25 @@ impl<const N: usize> SnapshotLayout for ControllerSnapshot<N> {
     }
 }
 
-/// The plant's checkpoint: x_(k+1), and what was applied over k (torque, true uncertainty, source).
+/// The plant's checkpoint: x_(k+1), and what was applied over k (torque, true uncertainty, source, and whether
+/// command k came in time).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PlantSnapshot<const N: usize> {
     pub state: JointState<N>,
     pub applied: SVector<f64, N>,
     pub uncertainty: SVector<f64, N>,
     pub source: CommandSource,
+    /// Actuator command k came by the watchdog deadline.
+    pub command_in_time: bool,
 }
 
-/// Values in a plant snapshot: x (2 N), applied torque (N), uncertainty (N), source code (1).
+/// Values in a plant snapshot: x (2 N), applied torque (N), uncertainty (N), source code (1), command in time (1).
 const fn plant_len(n_joints: usize) -> usize {
-    4 * n_joints + 1
+    4 * n_joints + 2
 }
 
 impl<const N: usize> SnapshotLayout for PlantSnapshot<N> {
-    const VERSION: u32 = 2;
+    const VERSION: u32 = 3;
 
     fn encode(&self, out: &mut [f64]) -> usize {
         out[..N].copy_from_slice(self.state.position.as_slice());
@@ -407,6 +410,7 @@ impl<const N: usize> SnapshotLayout for PlantSnapshot<N> {
         out[2 * N..3 * N].copy_from_slice(self.applied.as_slice());
         out[3 * N..4 * N].copy_from_slice(self.uncertainty.as_slice());
         out[4 * N] = f64::from(self.source.code());
+        out[4 * N + 1] = f64::from(u8::from(self.command_in_time));
         plant_len(N)
     }
 
@@ -420,11 +424,17 @@ impl<const N: usize> SnapshotLayout for PlantSnapshot<N> {
             .then(|| CommandSource::try_from(code as u32).ok())
             .flatten()
             .ok_or(SnapshotError::BadValue { index: 4 * N, value: code, what: "command source code" })?;
+        let command_in_time = match values[4 * N + 1] {
+            0.0 => false,
+            1.0 => true,
+            value => return Err(SnapshotError::BadValue { index: 4 * N + 1, value, what: "flag (0 or 1)" }),
+        };
         Ok(Self {
             state: joint_state(values, 0),
             applied: vector(values, 2 * N),
             uncertainty: vector(values, 3 * N),
             source,
+            command_in_time,
         })
     }
 }
@@ -461,6 +471,7 @@ mod tests {
             applied: SVector::<f64, 3>::new(1.0, -2.0, 3.0),
             uncertainty: SVector::<f64, 3>::zeros(),
             source: CommandSource::RepeatLast,
+            command_in_time: true,
         };
         let plant_values = round_trip(&plant);
 
@@ -476,6 +487,9 @@ mod tests {
         let mut source = plant_values.clone();
         source[12] = 7.0;
         assert!(matches!(PlantSnapshot::<3>::decode(&source), Err(SnapshotError::BadValue { index: 12, .. })));
+        let mut applied_flag = plant_values.clone();
+        applied_flag[13] = 2.0;
+        assert!(matches!(PlantSnapshot::<3>::decode(&applied_flag), Err(SnapshotError::BadValue { index: 13, .. })));
         assert_eq!(
             PlantSnapshot::<3>::decode(&plant_values[..12]),
             Err(SnapshotError::Length { expected: plant_len(3), found: 12 })

@@ -21,6 +21,7 @@ pub mod observer;
 pub mod plant;
 pub mod ppf;
 pub mod reference;
+pub mod replay;
 pub mod safety;
 pub mod scenario;
 pub mod signal;

@@ -167,6 +167,9 @@ pub mod state_flags {
     /// The plant woke more than a period late and moved its grid forward instead of bursting through the missed
     /// ticks; `tick_lateness_ns` holds the lateness it woke with, the header the realigned tick.
     pub const GRID_SLIPPED: u32 = 1 << 4;
+    /// Actuator command k-1 came by the watchdog deadline (the drive applied it, or held if its torque failed
+    /// the drive's check); unset when none came and the drive fell back on its own.
+    pub const COMMAND_IN_TIME: u32 = 1 << 5;
 }
 
 /// Bits of [`Estimate::flags`].
@@ -448,6 +451,17 @@ impl Checkpoint {
             Self { header, process: process.code(), kind, n_values: values.len() as u32, ..Self::default() };
         checkpoint.values[..values.len()].copy_from_slice(values);
         Ok(checkpoint)
+    }
+
+    /// A 64-bit FNV-1a digest of `values` (the bits of each f64, little-endian): a restarted process reports the
+    /// digest of the checkpoint it resumed from, so that a replay can check it recomputed the same state.
+    pub fn digest(values: &[f64]) -> u64 {
+        let mut hash = 0xcbf2_9ce4_8422_2325u64;
+        for byte in values.iter().flat_map(|v| v.to_bits().to_le_bytes()) {
+            hash ^= u64::from(byte);
+            hash = hash.wrapping_mul(0x0000_0100_0000_01b3);
+        }
+        hash
     }
 
     /// The meaningful values (at most [`CHECKPOINT_CAPACITY`], whatever `n_values` claims).

@@ -68,6 +68,8 @@ struct SimulatedArm<const N: usize> {
     /// The receive stamp and seq of the last command that came.
     command_recv_ns: u64,
     command_seq: u64,
+    /// The last cycle's actuator command came by the watchdog deadline.
+    command_in_time: bool,
     dt: f64,
 }
 
@@ -80,6 +82,7 @@ impl<const N: usize> SimulatedArm<N> {
             uncertainty: SVector::repeat(f64::NAN),
             command_recv_ns: 0,
             command_seq: 0,
+            command_in_time: false,
             dt: scenario.dt,
         })
     }
@@ -112,6 +115,7 @@ impl<const N: usize> Task for SimulatedArm<N> {
             applied: self.watchdog.applied,
             uncertainty: self.uncertainty,
             source: self.watchdog.applied_source,
+            command_in_time: self.command_in_time,
         };
         snapshot.encode(out)
     }
@@ -122,6 +126,7 @@ impl<const N: usize> Task for SimulatedArm<N> {
         self.watchdog.applied = snapshot.applied;
         self.watchdog.applied_source = snapshot.source;
         self.uncertainty = snapshot.uncertainty;
+        self.command_in_time = snapshot.command_in_time;
         Ok(())
     }
 }
@@ -131,6 +136,9 @@ impl<const N: usize> ClockTask for SimulatedArm<N> {
         let mut flags = state_flags::SIMULATED;
         if self.watchdog.applied_source == CommandSource::PlantWatchdog {
             flags |= state_flags::WATCHDOG_HOLD;
+        }
+        if self.command_in_time {
+            flags |= state_flags::COMMAND_IN_TIME;
         }
         PlantState {
             header: Header::default(),
@@ -160,6 +168,7 @@ impl<const N: usize> ClockTask for SimulatedArm<N> {
             let torque = joints_of::<N>(&value.torque, value.n_joints).map_or(SVector::repeat(f64::NAN), SVector::from);
             (torque, source)
         });
+        self.command_in_time = command.is_some();
         let (torque, _) = self.watchdog.apply(&self.plant.state, command);
         let time = laws::cycle_time(tick.seq, self.dt);
         let step = self

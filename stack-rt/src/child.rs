@@ -393,10 +393,46 @@ pub fn run_child<C>(
     }
 }
 
-/// Publishes the ready checkpoint: the supervisor starts the clock once every child has sent it.
-pub fn announce_ready(outlet: &Outlet<Checkpoint>, process: ProcessKind, run_id: u64) -> Result<(), ChildError> {
-    let checkpoint = Checkpoint::new(Header::new(run_id, 0, monotonic_ns()), process, CHECKPOINT_READY, &[])
-        .expect("an empty checkpoint fits");
+/// Where a restarted process resumed: the seq of the checkpoint it took back and that checkpoint's
+/// [`Checkpoint::digest`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Resumed {
+    pub seq: u64,
+    pub digest: u64,
+}
+
+impl Resumed {
+    /// The ready announcement's values: the seq, then the digest's low and high 32 bits (each exact in an f64).
+    pub fn encode(&self) -> [f64; 3] {
+        [self.seq as f64, f64::from(self.digest as u32), f64::from((self.digest >> 32) as u32)]
+    }
+
+    /// Reads the values of a ready announcement: `None` for a first start (no values) or values that are not
+    /// three exact integers in range.
+    pub fn decode(values: &[f64]) -> Option<Self> {
+        let [seq, low, high] = values else { return None };
+        let exact = |v: f64, max: f64| (v >= 0.0 && v.fract() == 0.0 && v <= max).then_some(v as u64);
+        let half = f64::from(u32::MAX);
+        Some(Self { seq: exact(*seq, 2f64.powi(53))?, digest: exact(*low, half)? | exact(*high, half)? << 32 })
+    }
+}
+
+/// Publishes the ready announcement: the supervisor starts the clock once every child has sent it. A restarted
+/// child says where it resumed (`resumed`).
+pub fn announce_ready(
+    outlet: &Outlet<Checkpoint>,
+    process: ProcessKind,
+    run_id: u64,
+    resumed: Option<Resumed>,
+) -> Result<(), ChildError> {
+    let values = resumed.map(|r| r.encode());
+    let checkpoint = Checkpoint::new(
+        Header::new(run_id, 0, monotonic_ns()),
+        process,
+        CHECKPOINT_READY,
+        values.as_ref().map_or(&[][..], |v| &v[..]),
+    )
+    .expect("three values fit");
     outlet.publish(&checkpoint).map(|_| ()).map_err(|source| ChildError::Publish { what: "ready", source })
 }
 
@@ -511,6 +547,17 @@ mod tests {
         let message = check_checkpoint(ready, ProcessKind::Observer, 0).unwrap_err().to_string();
         assert!(message.contains("kind 1, not a state checkpoint"), "{message}");
         assert!(is_state_checkpoint(state_checkpoint_kind(7)) && !is_state_checkpoint(CHECKPOINT_READY));
+    }
+
+    #[test]
+    fn the_resume_point_reads_back_and_bad_values_are_none() {
+        let resumed = Resumed { seq: 123_456_789, digest: 0xdead_beef_0123_4567 };
+        assert_eq!(Resumed::decode(&resumed.encode()), Some(resumed));
+        assert_eq!(Resumed::decode(&[]), None);
+        assert_eq!(Resumed::decode(&[1.0, 2.0]), None);
+        assert_eq!(Resumed::decode(&[1.5, 2.0, 3.0]), None);
+        assert_eq!(Resumed::decode(&[1.0, f64::from(u32::MAX) + 1.0, 3.0]), None);
+        assert_eq!(Resumed::decode(&[-1.0, 2.0, 3.0]), None);
     }
 
     #[test]

@@ -15,7 +15,7 @@ use ipc_types::{
 };
 
 use crate::child::{
-    self, state_checkpoint_kind, ChildContext, ChildError, CommonPorts, FaultSchedule, Mode, RestoreError,
+    self, state_checkpoint_kind, ChildContext, ChildError, CommonPorts, FaultSchedule, Mode, RestoreError, Resumed,
 };
 use crate::{monotonic_ns, spin_until_ns, Inlet, Outlet, Received, Waiter, Woken, NS_PER_MS};
 
@@ -133,21 +133,21 @@ impl<T: Task> Life<T> {
         Ok(Self { output, common, faults: FaultSchedule::default(), values: [0.0; CHECKPOINT_CAPACITY] })
     }
 
-    /// Takes the checkpoint the supervisor hands back; returns its seq.
-    fn restore(&self, ctx: &ChildContext, task: &mut T) -> Result<u64, ChildError> {
+    /// Takes the checkpoint the supervisor hands back; returns its seq and digest.
+    fn restore(&self, ctx: &ChildContext, task: &mut T) -> Result<Resumed, ChildError> {
         let checkpoint = child::wait_for_restore(ctx, T::PROCESS, T::CHECKPOINT_VERSION)?;
         task.restore(checkpoint.values()).map_err(|source| RestoreError::Corrupt {
             process: T::PROCESS,
             version: T::CHECKPOINT_VERSION,
             source,
         })?;
-        Ok(checkpoint.header.seq)
+        Ok(Resumed { seq: checkpoint.header.seq, digest: Checkpoint::digest(checkpoint.values()) })
     }
 
-    fn announce_ready(&self, ctx: &ChildContext) -> Result<(), ChildError> {
+    fn announce_ready(&self, ctx: &ChildContext, resumed: Option<Resumed>) -> Result<(), ChildError> {
         let _ = self.output.update_connections();
         let _ = self.common.checkpoint.update_connections();
-        child::announce_ready(&self.common.checkpoint, T::PROCESS, ctx.args.run_id)
+        child::announce_ready(&self.common.checkpoint, T::PROCESS, ctx.args.run_id, resumed)
     }
 
     /// Acts out the fault scheduled for `seq`, if any, on `output` (a `late` one sleeps here).
@@ -190,16 +190,18 @@ pub fn run_state_task<T: StateTask>(ctx: &ChildContext, mut task: T) -> Result<(
     events.extend(T::extra_events(&ctx.names));
     let mut life = Life::<T>::create(ctx, &events)?;
     let mut first_seq = 0;
-    let mut restored = false;
+    let mut resumed = None;
     if ctx.args.resume {
-        first_seq = life.restore(ctx, &mut task)? + 1;
+        let from = life.restore(ctx, &mut task)?;
+        first_seq = from.seq + 1;
         task.resume_at(first_seq);
-        restored = true;
+        resumed = Some(from);
     }
+    let mut restored = resumed.is_some();
     let mut state_in = ctx.inlet("state topic", &ctx.names.state(), first_seq)?;
     // Warm-up off the clock, so that cycle 0 costs what any cycle costs.
     let _ = task.warm_up();
-    life.announce_ready(ctx)?;
+    life.announce_ready(ctx, resumed)?;
     loop {
         let received = state_in.receive_latest().map_err(receive_error("the state"))?;
         if state_in.take_warmup() {
@@ -241,16 +243,18 @@ pub fn run_state_task<T: StateTask>(ctx: &ChildContext, mut task: T) -> Result<(
 pub fn run_clock_task<T: ClockTask>(ctx: &ChildContext, mut task: T, plan: ClockPlan) -> Result<(), ChildError> {
     let mut life = Life::<T>::create(ctx, &[ctx.names.actuator().event])?;
     let mut seq = 0;
-    let mut restored = false;
+    let mut resumed = None;
     if ctx.args.resume {
-        seq = life.restore(ctx, &mut task)?;
-        restored = true;
+        let from = life.restore(ctx, &mut task)?;
+        seq = from.seq;
+        resumed = Some(from);
     }
+    let mut restored = resumed.is_some();
     let mut actuator = ctx.inlet("actuator topic", &ctx.names.actuator(), seq)?;
     let template = task.warm_up();
     // A subscriber maps a publisher's segment on its first receive: do it now, not in cycle 0.
     let _ = actuator.receive();
-    life.announce_ready(ctx)?;
+    life.announce_ready(ctx, resumed)?;
     let realtime = ctx.args.mode == Mode::Realtime;
     let ClockPlan { period_ns, watchdog_ns, pre_wake_ns, first_tick_ns, cycles } = plan;
     let mut late_commands = 0u64;

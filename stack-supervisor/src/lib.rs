@@ -14,6 +14,7 @@
 //! - [`remote`]: the `[remote]` section: where the Zenoh bridge takes the live status off the machine.
 //! - [`plots`]: the paper's figures and the latency plots (SVG).
 //! - [`stream`]: the run's telemetry streamed to disk as it runs (CSV and MCAP, rotated when asked).
+//! - [`replay`]: re-executing a recorded run in one process, checked against its record.
 //! - [`report`]: `telemetry.csv`, `summary.json` and the printed tables.
 //! - [`clean`]: removing what runs whose supervisor was killed left behind.
 //! - [`setup`]: loading a scenario with overrides and naming the output folder.
@@ -47,6 +48,7 @@ pub mod live;
 pub mod offline;
 pub mod plots;
 pub mod remote;
+pub mod replay;
 pub mod report;
 pub mod setup;
 pub mod stack;

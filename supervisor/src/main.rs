@@ -139,6 +139,20 @@ enum Command {
         #[command(flatten)]
         args: model_cmd::ModelArgs,
     },
+    /// Re-executes a recorded stack run in one process (the laws recomputed, the recorded decisions imposed) and
+    /// checks every cycle and figure against its record: prints `identical` and the trajectory hash, or the first
+    /// cycle and field where it diverges (exit status 1).
+    Replay {
+        /// The run's folder (what `supervisor run` wrote).
+        #[arg(value_name = "RUN_DIR")]
+        run_dir: PathBuf,
+        /// Stop after this cycle and write every stage's state (state-SEQ.json) for a post-mortem.
+        #[arg(long, value_name = "SEQ")]
+        until: Option<u64>,
+        /// Where the replay writes its telemetry, summary and states (default: RUN_DIR/replay).
+        #[arg(long, value_name = "DIR")]
+        out: Option<PathBuf>,
+    },
     /// Removes the shared memory and root folders of runs whose supervisor was killed (SIGKILL), through
     /// iceoryx2's own cleanup.
     Clean,
@@ -190,6 +204,8 @@ enum CommandError {
     Model(#[from] model_cmd::ModelCommandError),
     #[error(transparent)]
     Monitor(#[from] monitor::MonitorError),
+    #[error(transparent)]
+    Replay(#[from] stack_supervisor::replay::ReplayRunError),
 }
 
 fn main() -> ExitCode {
@@ -247,6 +263,10 @@ fn run(command: Command) -> Result<ExitCode, CommandError> {
             let faults = offline::value_faults(&injections)?;
             let dir = setup::output_dir(out.as_deref(), "offline")?;
             offline::offline(&scenario, &faults, &dir)?;
+        }
+        Command::Replay { run_dir, until, out } => {
+            let options = stack_supervisor::replay::ReplayOptions { run_dir, until, out_dir: out };
+            return Ok(replay_command(&options)?);
         }
         Command::Bench { args } => bench::bench_command(&args)?,
         Command::Model { args } => model_cmd::model_command(&args)?,
@@ -338,6 +358,36 @@ fn run_command(command: Command) -> Result<ExitCode, CommandError> {
     let (_summary, verdict) = stack::report::write_stack_outputs(&options, &run)?;
     stack::report::print_report(&options, &run, &verdict, &out_dir);
     Ok(if fail_on_budget && !verdict.pass { ExitCode::FAILURE } else { ExitCode::SUCCESS })
+}
+
+/// `supervisor replay`: exit status 0 when identical (or stopped at `--until` with no divergence before), 1 when
+/// the replay diverges.
+fn replay_command(options: &stack_supervisor::replay::ReplayOptions) -> Result<ExitCode, CommandError> {
+    let outcome = stack_supervisor::replay::replay(options)?;
+    println!(
+        "replay of {}: {} cycles ({} decided otherwise than nominal, {} restores), {:.0} cycles/s",
+        options.run_dir.display(),
+        outcome.cycles,
+        outcome.decided_cycles,
+        outcome.restores,
+        outcome.cycles_per_second()
+    );
+    if let Some(divergence) = &outcome.divergence {
+        println!("diverged at {divergence}");
+        println!("the replay's own record is in {}", outcome.out_dir.display());
+        return Ok(ExitCode::FAILURE);
+    }
+    if let Some(path) = &outcome.states_file {
+        println!(
+            "stopped after cycle {} with no divergence; every stage's state: {}",
+            outcome.cycles - 1,
+            path.display()
+        );
+        return Ok(ExitCode::SUCCESS);
+    }
+    let sha = outcome.replayed_sha256.as_deref().unwrap_or("");
+    println!("identical  trajectory_sha256 {sha}");
+    Ok(ExitCode::SUCCESS)
 }
 
 /// A child to kill in `faultbench`.

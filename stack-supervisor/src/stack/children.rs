@@ -106,6 +106,8 @@ pub struct Shared {
     pub shutting_down: AtomicBool,
     /// Completed cycles the gate loop could not hand to the recorder (its ring was full).
     pub telemetry_overflow: AtomicU64,
+    /// Decision facts the gate loop could not hand to the recorder (its ring of arrivals was full).
+    pub arrivals_dropped: AtomicU64,
 }
 
 impl Shared {

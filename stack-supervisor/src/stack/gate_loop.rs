@@ -13,14 +13,15 @@ use control_core::laws::{self, AnyObserver};
 use control_core::metrics::{
     pad_reference, pad_state, CycleRecord, FLAG_CONTROLLER_ERROR, FLAG_DEGRADED, FLAG_REARMED,
 };
+use control_core::replay::{decided, Decisions, Restartable, Resume};
 use control_core::safety::{Candidate, CommandSource};
 use control_core::state::JointState;
 use control_core::trajectory::Reference;
 use control_core::{pad, with_joints, Joints};
 use iceoryx2::port::ReceiveError;
 use ipc_types::{
-    command_flags, joint_array, joints_of, state_flags, ActuatorCommand, ControlCommand, Estimate, FaultCommand,
-    FaultKind, Header, PlantState,
+    command_flags, estimate_flags, joint_array, joints_of, state_flags, ActuatorCommand, ControlCommand, Estimate,
+    FaultCommand, FaultKind, Header, PlantState, ProcessKind,
 };
 use nalgebra::SVector;
 use stack_rt::child::Mode;
@@ -30,8 +31,8 @@ use super::children::{Shared, CONTROLLER_IDX, PLANT_IDX};
 use super::inject::{FaultAction, MAX_INJECTIONS};
 use super::misses::CycleWindows;
 use super::ports::{tend_restarts, CheckpointStore, Ports};
-use super::record::{CycleTiming, Pending, StackCounters, StackRun};
-use super::recorder::{record_cycles, RecorderError, RecorderSetup, PLOT_CAPACITY, RECORDER_RING};
+use super::record::{Arrival, CycleTiming, Pending, StackCounters, StackRun};
+use super::recorder::{record_cycles, RecorderError, RecorderSetup, ARRIVAL_RING, PLOT_CAPACITY, RECORDER_RING};
 use super::StackOptions;
 use crate::live::LiveBoard;
 use crate::setup::StackSection;
@@ -65,8 +66,106 @@ fn complete_cycle(
         if sample.command_seq == done.record.seq && sample.command_recv_ns != 0 {
             done.timing.plant_command_recv_ns = sample.command_recv_ns;
         }
+        if sample.flags & state_flags::COMMAND_IN_TIME != 0 {
+            done.decisions.bits |= decided::PLANT_COMMAND_IN_TIME;
+        }
     }
     done
+}
+
+/// What the gate loop learns from the samples that reach it, for the replay's decisions: every estimate and
+/// command (each one a step of its process), the nan faults that took effect, and where restarted children
+/// resumed.
+struct DecisionTracker {
+    arrivals: Option<rtrb::Producer<Arrival>>,
+    dropped: u64,
+    /// `(target, seq)` of the run's `nan` injections.
+    nan_faults: Vec<(ProcessKind, u64)>,
+    /// Where a restarted observer or controller resumed (from its ready announcement), and the seq of its first
+    /// output flagged restored: the restore is recorded at that step once both are known.
+    resumed: [Option<Resume>; 3],
+    first_restored: [Option<u64>; 3],
+}
+
+impl DecisionTracker {
+    fn new(injections: &[super::Injection], arrivals: Option<rtrb::Producer<Arrival>>) -> Self {
+        let nan_faults =
+            injections.iter().filter(|i| i.action == FaultAction::Nan).map(|i| (i.target, i.at_seq)).collect();
+        Self { arrivals, dropped: 0, nan_faults, resumed: [None; 3], first_restored: [None; 3] }
+    }
+
+    fn push(&mut self, arrival: Arrival) {
+        if let Some(ring) = self.arrivals.as_mut() {
+            if ring.push(arrival).is_err() {
+                self.dropped += 1;
+            }
+        }
+    }
+
+    /// An injected nan fault of `target` at `seq` that shows in the sample's first value.
+    fn nan_fault(&self, target: ProcessKind, seq: u64, first_value: f64) -> bool {
+        !first_value.is_finite() && self.nan_faults.contains(&(target, seq))
+    }
+
+    fn estimate(&mut self, estimate: &Estimate) {
+        let seq = estimate.header.seq;
+        let mut bits = decided::OBSERVER_STEPPED;
+        if self.nan_fault(ProcessKind::Observer, seq, estimate.delta_hat[0]) {
+            bits |= decided::NAN_OBSERVER;
+        }
+        self.push(Arrival { seq, bits, restore: None });
+        if estimate.flags & estimate_flags::RESTORED != 0 {
+            self.restored_output(Restartable::Observer, seq);
+        }
+    }
+
+    fn command(&mut self, command: &ControlCommand) {
+        let seq = command.header.seq;
+        let mut bits = decided::CONTROLLER_STEPPED;
+        if command.flags & command_flags::DEGRADED == 0 {
+            bits |= decided::CONTROLLER_FRESH;
+        }
+        if self.nan_fault(ProcessKind::Controller, seq, command.torque[0]) {
+            bits |= decided::NAN_CONTROLLER;
+        }
+        self.push(Arrival { seq, bits, restore: None });
+        if command.flags & command_flags::RESTORED != 0 {
+            self.restored_output(Restartable::Controller, seq);
+        }
+    }
+
+    fn restored_output(&mut self, process: Restartable, seq: u64) {
+        let slot = &mut self.first_restored[process as usize];
+        if slot.is_none() {
+            *slot = Some(seq);
+        }
+        self.pair(process);
+    }
+
+    /// Takes the resume points the checkpoint store has read from ready announcements. The plant resumes in the
+    /// cycle of its checkpoint; the others at their first restored output.
+    fn take_resumed(&mut self, store: &mut CheckpointStore) {
+        for process in Restartable::ALL {
+            let idx = process as usize;
+            let Some(resumed) = store.resumed[idx].take() else { continue };
+            let resume = Resume { seq: resumed.seq, digest: resumed.digest };
+            if process == Restartable::Plant {
+                self.push(Arrival { seq: resume.seq, bits: 0, restore: Some((idx as u8, resume)) });
+            } else {
+                self.resumed[idx] = Some(resume);
+                self.pair(process);
+            }
+        }
+    }
+
+    fn pair(&mut self, process: Restartable) {
+        let idx = process as usize;
+        if let (Some(resume), Some(seq)) = (self.resumed[idx], self.first_restored[idx]) {
+            self.push(Arrival { seq, bits: 0, restore: Some((idx as u8, resume)) });
+            self.resumed[idx] = None;
+            self.first_restored[idx] = None;
+        }
+    }
 }
 
 /// Moves every queued command into `ring` (by seq) unless it is for a cycle before `current_seq`: those are
@@ -76,9 +175,11 @@ fn drain_commands(
     ring: &mut [Option<(ControlCommand, u64)>; SEQ_SLOTS],
     current_seq: u64,
     counters: &mut StackCounters,
+    tracker: &mut DecisionTracker,
 ) -> Result<Option<(ControlCommand, u64)>, GateLoopError> {
     let mut late = None;
     while let Some(r) = inlet.receive().map_err(GateLoopError::receive("command topic"))? {
+        tracker.command(&r.value);
         if r.value.header.seq >= current_seq {
             ring[slot(r.value.header.seq)] = Some((r.value, r.recv_ns));
         } else {
@@ -104,7 +205,16 @@ fn guard_deadline(guard_ns: &mut u64, now_ns: u64) -> u64 {
 /// Hands a finished cycle to the recorder thread. Realtime never waits for it: a full ring drops the cycle
 /// (counted as `telemetry_overflow`). Lockstep has no deadline and must record every cycle: it waits for room,
 /// as a chain that outruns the recorder (over 30,000 cycles/s) would otherwise fill the ring.
-fn hand_to_recorder(ring: &mut rtrb::Producer<Pending>, done: Pending, realtime: bool) -> bool {
+fn hand_to_recorder(
+    ring: &mut rtrb::Producer<Pending>,
+    done: Pending,
+    tracker: &mut DecisionTracker,
+    shared: &Shared,
+    realtime: bool,
+) -> bool {
+    if tracker.dropped > 0 {
+        shared.arrivals_dropped.fetch_add(std::mem::take(&mut tracker.dropped), Ordering::AcqRel);
+    }
     let mut item = done;
     loop {
         match ring.push(item) {
@@ -239,6 +349,7 @@ fn gate_loop_joints<const N: usize>(
     // Completed cycles go to the recorder thread through a wait-free ring: no allocation, no I/O and no
     // histogram work on this thread.
     let (mut to_recorder, from_gate) = RingBuffer::<Pending>::new(RECORDER_RING);
+    let (arrivals_to_recorder, arrivals_from_gate) = RingBuffer::<Arrival>::new(ARRIVAL_RING);
     let recorder = {
         let setup = RecorderSetup {
             out_dir: options.out_dir.clone(),
@@ -258,10 +369,11 @@ fn gate_loop_joints<const N: usize>(
         let figures = control_core::metrics::scenario_accumulator::<N>(scenario);
         std::thread::Builder::new()
             .name("recorder".into())
-            .spawn(move || record_cycles::<N>(from_gate, setup, figures))
+            .spawn(move || record_cycles::<N>(from_gate, arrivals_from_gate, setup, figures))
             .map_err(GateLoopError::RecorderThread)?
     };
     let mut stopped = false;
+    let mut tracker = DecisionTracker::new(&options.injections, Some(arrivals_to_recorder));
     let mut counters = StackCounters::default();
     let mut pending: Option<Pending> = None;
     let mut fault_sent = [false; MAX_INJECTIONS];
@@ -285,6 +397,7 @@ fn gate_loop_joints<const N: usize>(
             }
             // Each cycle does this after its publish; here for as long as no state comes.
             store.drain(ports);
+            tracker.take_resumed(store);
             tend_restarts(ports, store, shared);
             if ports.state.take_warmup() {
                 // The chain's warm-up (ipc_types::WARMUP_RUN_ID): use the inlets once, answer the plant; a decision
@@ -292,7 +405,7 @@ fn gate_loop_joints<const N: usize>(
                 let mut warm = gate;
                 let _ = trajectory.joint_reference(0.0);
                 let _ = warm.decide(&initial, &SVector::zeros(), Candidate::Arrived(SVector::zeros()), false);
-                drain_commands(&mut ports.command, &mut commands, expected_seq, &mut counters)?;
+                drain_commands(&mut ports.command, &mut commands, expected_seq, &mut counters, &mut tracker)?;
                 while let Some(r) = ports.estimate.receive().map_err(GateLoopError::receive("estimate topic"))? {
                     estimates[slot(r.value.header.seq)] = Some((r.value, r.recv_ns));
                 }
@@ -331,9 +444,9 @@ fn gate_loop_joints<const N: usize>(
         expected_seq = seq + 1;
         if sample.flags & state_flags::FINAL != 0 || seq >= scenario.cycles {
             if let Some(done) = pending.take() {
-                let late = drain_commands(&mut ports.command, &mut commands, seq, &mut counters)?;
+                let late = drain_commands(&mut ports.command, &mut commands, seq, &mut counters, &mut tracker)?;
                 let done = complete_cycle(done, &sample, late, &mut counters);
-                if !hand_to_recorder(&mut to_recorder, done, realtime) {
+                if !hand_to_recorder(&mut to_recorder, done, &mut tracker, shared, realtime) {
                     shared.telemetry_overflow.fetch_add(1, Ordering::AcqRel);
                 }
             }
@@ -355,7 +468,7 @@ fn gate_loop_joints<const N: usize>(
         // A command for cycle k-1 that came after its deadline: its stamps complete k-1's record.
         let mut late = None;
         loop {
-            late = drain_commands(&mut ports.command, &mut commands, seq, &mut counters)?.or(late);
+            late = drain_commands(&mut ports.command, &mut commands, seq, &mut counters, &mut tracker)?.or(late);
             command = commands[slot(seq)].take().filter(|(c, _)| c.header.seq == seq);
             if command.is_some() {
                 break;
@@ -423,14 +536,16 @@ fn gate_loop_joints<const N: usize>(
         // 3. Off the critical part of the cycle: cycle k-1's record, checkpoints, restarts, bookkeeping.
         if let Some(done) = pending.take() {
             let done = complete_cycle(done, &sample, late, &mut counters);
-            if !hand_to_recorder(&mut to_recorder, done, realtime) {
+            if !hand_to_recorder(&mut to_recorder, done, &mut tracker, shared, realtime) {
                 shared.telemetry_overflow.fetch_add(1, Ordering::AcqRel);
             }
         }
         store.drain(ports);
+        tracker.take_resumed(store);
         tend_restarts(ports, store, shared);
         next_reference = cycle::reference(&trajectory, seq + 1, dt).ok().map(|r| (seq + 1, r));
         while let Some(r) = ports.estimate.receive().map_err(GateLoopError::receive("estimate topic"))? {
+            tracker.estimate(&r.value);
             estimates[slot(r.value.header.seq)] = Some((r.value, r.recv_ns));
         }
         let estimate = estimates[slot(seq)].filter(|(e, _)| e.header.seq == seq);
@@ -484,10 +599,27 @@ fn gate_loop_joints<const N: usize>(
             surface: nan(),
             flags,
         };
-        pending = Some(Pending { record, timing });
+        let mut bits = 0;
+        if estimate.is_some() {
+            bits |= decided::ESTIMATE_AT_GATE;
+        }
+        if command.is_some() {
+            bits |= decided::COMMAND_ON_TIME;
+        }
+        if controller_dead {
+            bits |= decided::CONTROLLER_DOWN;
+        }
+        if tracker.nan_fault(ProcessKind::Plant, seq, sample.position[0]) {
+            bits |= decided::NAN_PLANT;
+        }
+        if sample.flags & state_flags::GRID_SLIPPED != 0 {
+            bits |= decided::GRID_SLIP;
+        }
+        let decisions = Decisions { bits, restores: [None; 3] };
+        pending = Some(Pending { record, timing, decisions });
     }
     if let Some(done) = pending.take() {
-        if !hand_to_recorder(&mut to_recorder, done, realtime) {
+        if !hand_to_recorder(&mut to_recorder, done, &mut tracker, shared, realtime) {
             shared.telemetry_overflow.fetch_add(1, Ordering::AcqRel);
         }
     }
@@ -580,12 +712,17 @@ mod tests {
                 outlet.publish(&command(run_id, seq)).expect("publish");
             }
             // The gate is at cycle 5: 3 and 4 are late (4 comes back), 5 and 6 wait in the ring.
-            let late = drain_commands(&mut inlet, &mut ring, 5, &mut counters).expect("drain");
+            let (producer, mut consumer) = RingBuffer::<Arrival>::new(8);
+            let mut tracker = DecisionTracker::new(&[], Some(producer));
+            let late = drain_commands(&mut inlet, &mut ring, 5, &mut counters, &mut tracker).expect("drain");
+            // Every command is a step of the controller, late or not.
+            let seqs: Vec<u64> = std::iter::from_fn(|| consumer.pop().ok()).map(|a| a.seq).collect();
+            assert_eq!(seqs, [3, 4, 5, 6]);
             assert_eq!(late.map(|(c, _)| c.header.seq), Some(4));
             assert_eq!(counters.late_commands, 2);
             assert_eq!(ring[5].map(|(c, _)| c.header.seq), Some(5));
             assert_eq!(ring[6].map(|(c, _)| c.header.seq), Some(6));
-            assert!(drain_commands(&mut inlet, &mut ring, 6, &mut counters).expect("drain").is_none());
+            assert!(drain_commands(&mut inlet, &mut ring, 6, &mut counters, &mut tracker).expect("drain").is_none());
             assert_eq!(counters.late_commands, 2);
         }
         let _ = stack_rt::cleanup_dead_nodes(&config);

@@ -236,7 +236,7 @@ fn drive(
     };
     // The Zenoh bridge, if the run asks for one: checked before anything starts, run beside the stack (bridge.rs).
     let bridge = BridgePlan::new(options, isolation, run_id, log_dir, helper_core)?;
-    let mut store = CheckpointStore { latest: [None; 3], ready: [false; 3], restoring: [false; 3] };
+    let mut store = CheckpointStore { latest: [None; 3], ready: [false; 3], restoring: [false; 3], resumed: [None; 3] };
     let mut slots: [Option<std::process::Child>; 3] = [None, None, None];
     // Built before the chain starts: the first tick must not wait for it.
     let prepared = Prepared::new(options).map_err(StackError::GateLoop)?;

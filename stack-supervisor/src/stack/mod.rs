@@ -7,6 +7,7 @@
 
 pub mod bridge;
 pub mod children;
+pub mod decisions;
 pub mod episodes;
 pub mod gate_loop;
 pub mod inject;

@@ -3,7 +3,7 @@
 use std::sync::atomic::Ordering;
 
 use ipc_types::{ActuatorCommand, Checkpoint, ControlCommand, Estimate, FaultCommand, PlantState, ProcessKind};
-use stack_rt::child::{is_state_checkpoint, CHECKPOINT_READY};
+use stack_rt::child::{is_state_checkpoint, Resumed, CHECKPOINT_READY};
 use stack_rt::{create_listener, Inlet, Outlet, PortCreateError, SeqGate, StopSignal, Waiter, WaiterError};
 
 use super::children::Shared;
@@ -80,6 +80,8 @@ pub(super) struct CheckpointStore {
     pub(super) ready: [bool; 3],
     /// A restart of this child is being tended.
     pub(super) restoring: [bool; 3],
+    /// Where a restarted child said it resumed, until the gate loop takes it.
+    pub(super) resumed: [Option<Resumed>; 3],
 }
 
 impl CheckpointStore {
@@ -91,6 +93,9 @@ impl CheckpointStore {
                 let kind = received.value.kind;
                 if kind == CHECKPOINT_READY {
                     self.ready[child_idx] = true;
+                    if let Some(resumed) = Resumed::decode(received.value.values()) {
+                        self.resumed[child_idx] = Some(resumed);
+                    }
                 } else if is_state_checkpoint(kind) {
                     // Kept whatever its layout version: the restarted child checks it.
                     self.ready[child_idx] = true;

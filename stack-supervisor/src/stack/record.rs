@@ -1,6 +1,7 @@
 //! The record of a stack run: per-cycle timings, counters, fault episodes and the run as a whole.
 
 use control_core::metrics::{ControlFigures, CycleRecord};
+use control_core::replay::{Decisions, Resume};
 use control_core::safety::CommandSource;
 
 use crate::latency::LatencySet;
@@ -121,6 +122,25 @@ pub struct StackRun {
 }
 
 impl StackCounters {
+    /// Counts what a recorded cycle says of itself: its hold or repeat by source, and a degraded command.
+    pub fn count_record(&mut self, record: &CycleRecord) {
+        let source = record.source;
+        if source.is_hold() {
+            self.hold_cycles += 1;
+        }
+        match source {
+            CommandSource::HoldDeadline => self.hold_deadline += 1,
+            CommandSource::HoldInvalid => self.hold_invalid += 1,
+            CommandSource::HoldLatched => self.hold_latched += 1,
+            CommandSource::PlantWatchdog | CommandSource::HoldStartup => self.hold_plant_watchdog += 1,
+            CommandSource::RepeatLast => self.repeat_last += 1,
+            CommandSource::Controller => {}
+        }
+        if record.flags & control_core::metrics::FLAG_DEGRADED != 0 {
+            self.degraded_cycles += 1;
+        }
+    }
+
     /// Adds the counters of another run (a measurement taken in slices).
     pub fn add(&mut self, other: &StackCounters) {
         // Destructured so that a new counter cannot be left out here.
@@ -201,6 +221,19 @@ impl StackRun {
 pub(super) struct Pending {
     pub(super) record: CycleRecord,
     pub(super) timing: CycleTiming,
+    /// What the cycle's timing decided, as far as the gate loop knew it at the cycle's end (the rest comes as
+    /// [`Arrival`]s).
+    pub(super) decisions: Decisions,
+}
+
+/// A fact about cycle `seq` that the gate loop learned from a sample: `bits` to set, or a restore. Arrivals go to
+/// the recorder on a ring of their own, as they come.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Arrival {
+    pub seq: u64,
+    pub bits: u32,
+    /// A restarted process resumed in cycle `seq` (index by [`control_core::replay::Restartable`]).
+    pub restore: Option<(u8, Resume)>,
 }
 
 /// Something that happened in a run, as the recorder streams it (the MCAP file's `/events`).

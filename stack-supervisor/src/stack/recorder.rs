@@ -15,16 +15,16 @@ use std::time::{Duration, SystemTime};
 
 use rtrb::Consumer;
 
-use control_core::metrics::{ControlFigures, CycleRecord, FiguresAccumulator, FLAG_DEGRADED};
-use control_core::safety::CommandSource;
+use control_core::metrics::{ControlFigures, CycleRecord, FiguresAccumulator};
 use control_core::unpad;
 use stack_rt::{monotonic_ns, NS_PER_S};
 
 use super::children::{Shared, CHILDREN};
+use super::decisions::{DecisionLog, DECISIONS_FILE_NAME};
 use super::episodes::EpisodeTracker;
 use super::inject::{Injection, RecorderStall};
 use super::misses::{self, CycleWindows, Miss, MissCounts};
-use super::record::{CycleTiming, FaultEpisode, Pending, RunEvent, StackCounters};
+use super::record::{Arrival, CycleTiming, FaultEpisode, Pending, RunEvent, StackCounters};
 use crate::latency::rolling::RollingLatency;
 use crate::latency::{self, Budget, HistId, LatencySet, LatencySetCreateError};
 use crate::live::{HoldsByCause, JointStatus, LiveBoard, LiveVerdict, MissesByCause};
@@ -33,6 +33,10 @@ use crate::stream::rotate::{PartNames, RotatingText, Rotation, StreamWriteError}
 
 /// Completed cycles the ring between the gate loop and the recorder holds (several seconds at 1 kHz).
 pub(super) const RECORDER_RING: usize = 8192;
+
+/// Capacity of the ring of decision facts from the gate loop: a few per cycle, as many cycles as the ring of
+/// records holds.
+pub(super) const ARRIVAL_RING: usize = 4 * RECORDER_RING;
 
 /// Cycles the recorder stays behind the newest one it has taken.
 pub const LOOKAHEAD: usize = 128;
@@ -137,6 +141,7 @@ impl DecimatedRecords {
 /// priority, on the helper core.
 pub(super) fn record_cycles<const N: usize>(
     mut from_gate: Consumer<Pending>,
+    mut arrivals: Consumer<Arrival>,
     setup: RecorderSetup,
     figures: FiguresAccumulator<N>,
 ) -> Result<Recorded, RecorderError> {
@@ -154,6 +159,7 @@ pub(super) fn record_cycles<const N: usize>(
     let mut lookahead: VecDeque<Pending> = VecDeque::with_capacity(LOOKAHEAD + 1);
     let mut outcome = Ok(());
     loop {
+        recorder.decisions.arrive_all(&mut arrivals);
         match from_gate.pop() {
             Ok(done) => {
                 if stalls.last().is_some_and(|s| s.at_seq <= done.record.seq) {
@@ -175,6 +181,7 @@ pub(super) fn record_cycles<const N: usize>(
             }
         }
     }
+    recorder.decisions.arrive_all(&mut arrivals);
     while let Some(oldest) = lookahead.pop_front() {
         outcome = outcome.and_then(|()| recorder.take(oldest, lookahead.front()));
     }
@@ -284,6 +291,7 @@ struct Recorder<const N: usize> {
     telemetry: RotatingText,
     misses_file: std::io::BufWriter<std::fs::File>,
     misses_path: PathBuf,
+    decisions: DecisionLog,
     row: Vec<u8>,
     figures: FiguresAccumulator<N>,
     plot: DecimatedRecords,
@@ -328,6 +336,8 @@ impl<const N: usize> Recorder<N> {
             .map_err(|source| RecorderError::CreateLog { path: misses_path.clone(), source })?;
         writeln!(misses_file, "seq,t,cause,site,evidence_us,tick_lateness_us")
             .map_err(|source| RecorderError::WriteLog { path: misses_path.clone(), source })?;
+        let decisions = DecisionLog::create(&setup.out_dir)
+            .map_err(|source| RecorderError::CreateLog { path: setup.out_dir.join(DECISIONS_FILE_NAME), source })?;
         let cycles_per_second = (1.0 / setup.dt).round().max(1.0) as u64;
         let mcap_names = PartNames {
             dir: setup.out_dir.clone(),
@@ -362,6 +372,7 @@ impl<const N: usize> Recorder<N> {
             telemetry,
             misses_file,
             misses_path,
+            decisions,
             row: Vec::with_capacity(4096),
             figures,
             counters: StackCounters::default(),
@@ -407,7 +418,11 @@ impl<const N: usize> Recorder<N> {
 
     /// Takes one cycle; `next` is the one after it, if already here.
     fn take(&mut self, done: Pending, next: Option<&Pending>) -> Result<(), RecorderError> {
-        let Pending { record, timing } = done;
+        let Pending { record, timing, decisions } = done;
+        let dropped = self.setup.shared.arrivals_dropped.load(Ordering::Acquire);
+        self.decisions
+            .take(record.seq, decisions, dropped)
+            .map_err(|source| RecorderError::WriteLog { path: self.decisions.path().to_path_buf(), source })?;
         let cycle_idx = self.records as usize;
         if let Some(last) = self.last_seq {
             self.counters.lost_cycles += record.seq.saturating_sub(last + 1);
@@ -503,22 +518,7 @@ impl<const N: usize> Recorder<N> {
 
     /// Counts the cycle's holds and feeds its latencies to the histograms.
     fn count_cycle(&mut self, record: &CycleRecord, t: &CycleTiming) {
-        let c = &mut self.counters;
-        let source = record.source;
-        if source.is_hold() {
-            c.hold_cycles += 1;
-        }
-        match source {
-            CommandSource::HoldDeadline => c.hold_deadline += 1,
-            CommandSource::HoldInvalid => c.hold_invalid += 1,
-            CommandSource::HoldLatched => c.hold_latched += 1,
-            CommandSource::PlantWatchdog | CommandSource::HoldStartup => c.hold_plant_watchdog += 1,
-            CommandSource::RepeatLast => c.repeat_last += 1,
-            CommandSource::Controller => {}
-        }
-        if record.flags & FLAG_DEGRADED != 0 {
-            c.degraded_cycles += 1;
-        }
+        self.counters.count_record(record);
         let h = &self.hists;
         let hops = [
             (h.state_to_observer, t.state_sent_ns, t.observer_state_recv_ns),
@@ -700,6 +700,15 @@ impl<const N: usize> Recorder<N> {
         let hlog_path = self.hlog_path.clone();
         self.latency.drain_log(&mut self.hlog).map_err(|source| RecorderError::WriteLog { path: hlog_path, source })?;
         let faults = self.episodes.finish(self.records as usize, &self.setup.shared, self.setup.dt);
+        if self.decisions.lost > 0 {
+            self.warnings.push(format!(
+                "{DECISIONS_FILE_NAME} is incomplete: {} samples came too late or too many at once to be placed; a \
+                 replay stops at the first cycle marked lost",
+                self.decisions.lost
+            ));
+        }
+        let decisions_path = self.decisions.path().to_path_buf();
+        self.decisions.finish().map_err(|source| RecorderError::WriteLog { path: decisions_path, source })?;
         if let Some(mcap) = self.mcap.take() {
             if let Err(e) = mcap.finish() {
                 self.warnings.push(format!("telemetry.mcap not closed: {e}"));
@@ -721,6 +730,7 @@ impl<const N: usize> Recorder<N> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use control_core::safety::CommandSource;
     use control_core::state::{JointReference, JointState};
 
     #[test]

@@ -12,6 +12,7 @@ mod faults;
 mod model;
 mod monitor;
 mod remote;
+mod replay;
 mod shutdown;
 mod soak;
 mod support;
