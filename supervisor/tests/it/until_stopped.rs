@@ -145,6 +145,12 @@ fn a_run_until_stopped_ends_on_sigint_with_every_cycle_recorded_and_its_summary_
     }
     assert_no_residue("until stopped", finished.pid);
     assert!(run_children(finished.pid).is_empty(), "children outlived the supervisor");
+
+    // A run stopped by SIGINT replays too: its last cycle has no report from the drive, as the record says.
+    let replay = run_supervisor(&tmp, "replay", ["replay", &out.display().to_string()], Duration::from_secs(60));
+    replay.assert_success();
+    let sha = run.text("trajectory_sha256");
+    assert!(replay.stdout.contains(&format!("identical  trajectory_sha256 {sha}")), "{}", replay.stdout);
 }
 
 #[test]
@@ -170,6 +176,10 @@ fn rotated_telemetry_starts_a_part_each_second_and_loses_no_row() {
         assert!(out.join(format!("telemetry-{part:04}.mcap")).is_file(), "MCAP part {part} beside the CSV's");
     }
     assert_eq!(seqs, (0..3500).collect::<Vec<u64>>(), "every cycle in exactly one part, in order");
+    // The replay reads the parts in order.
+    let replay = run_supervisor(&tmp, "replay", ["replay", &out.display().to_string()], Duration::from_secs(60));
+    replay.assert_success();
+    assert!(replay.stdout.contains("3500 cycles") && replay.stdout.contains("identical"), "{}", replay.stdout);
 
     let bad = run_supervisor(&tmp, "bad", ["run", "--rotate", "10 parsecs"], Duration::from_secs(30));
     assert_eq!(bad.status.code(), Some(2));
@@ -238,4 +248,8 @@ fn a_recorder_that_cannot_keep_up_costs_counted_cycles_never_the_gate() {
     assert!(finished.stdout.contains(&format!("(telemetry overflow {overflow})")), "{}", finished.stdout);
     assert!(finished.stdout.contains("budget: FAIL"), "lost cycles must fail the budget:\n{}", finished.stdout);
     assert_no_residue("recorder stall", finished.pid);
+    // What was not recorded cannot be checked: the replay stops at the first missing cycle, naming it.
+    let replay = run_supervisor(&tmp, "replay", ["replay", &out.display().to_string()], Duration::from_secs(60));
+    assert_eq!(replay.status.code(), Some(2), "{}", replay.stdout);
+    assert!(replay.stderr.contains(&format!("cycle {first} is missing")), "{}", replay.stderr);
 }
