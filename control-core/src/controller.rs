@@ -92,14 +92,9 @@ impl ApptmcPhase {
         }
     }
 
-    fn from_code(code: f64) -> Self {
-        if code == 0.0 {
-            Self::Fresh
-        } else if code == 1.0 {
-            Self::RearmPending
-        } else {
-            Self::Running
-        }
+    /// The phase of `code`; `None` for a value that is no phase's code.
+    fn from_code(code: f64) -> Option<Self> {
+        [Self::Fresh, Self::RearmPending, Self::Running].into_iter().find(|phase| phase.code() == code)
     }
 }
 
@@ -202,7 +197,11 @@ impl<M: Dynamics<N>, const N: usize> Apptmc<M, N> {
         if let Some(index) = values.iter().position(|v| !v.is_finite()) {
             return Err(CheckpointRestoreError::NonFinite { index });
         }
-        self.phase = ApptmcPhase::from_code(values[0]);
+        self.phase = ApptmcPhase::from_code(values[0]).ok_or(CheckpointRestoreError::BadCode {
+            index: 0,
+            value: values[0],
+            what: "APPTMC phase code (0, 1 or 2)",
+        })?;
         self.envelope.anchor_time = values[1];
         let mut at = 2;
         for part in [

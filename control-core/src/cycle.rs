@@ -465,7 +465,21 @@ mod tests {
         let values = round_trip(&observe.snapshot());
         let mut control = ControlStage::<3>::new(&s).expect("reference");
         control.control(0, &initial, CommandSource::HoldStartup, Some(SVector::<f64, 3>::new(0.1, 0.2, 0.3)));
-        round_trip(&control.snapshot());
+        let control_values = round_trip(&control.snapshot());
+        // An APPTMC phase code that is none of the three is refused, not read as running.
+        for code in [3.0, 0.5, -1.0] {
+            let mut bad = control_values.clone();
+            bad[0] = code;
+            let snapshot = ControllerSnapshot::<3>::decode(&bad).expect("the stage's layout is intact");
+            let mut restored = ControlStage::<3>::new(&s).expect("reference");
+            assert!(
+                matches!(
+                    restored.restore(&snapshot),
+                    Err(SnapshotError::Law(CheckpointRestoreError::BadCode { index: 0, .. }))
+                ),
+                "phase code {code}"
+            );
+        }
         let plant = PlantSnapshot {
             state: initial,
             applied: SVector::<f64, 3>::new(1.0, -2.0, 3.0),

@@ -26,6 +26,8 @@ pub enum CheckpointRestoreError {
     WrongLength { expected: usize, got: usize },
     #[error("checkpoint value {index} is not finite")]
     NonFinite { index: usize },
+    #[error("checkpoint value {index} = {value} is not a valid {what}")]
+    BadCode { index: usize, value: f64, what: &'static str },
 }
 
 /// J u + W of Eq. (2): H0^-1 (u - C0 p' - g0), the acceleration the nominal model predicts.

@@ -131,6 +131,16 @@ impl<const N: usize> Task for SimulatedArm<N> {
     }
 }
 
+/// What an actuator command asks the drive to apply. A source code this build does not know, or a command for
+/// another number of joints, is an invalid command: its torque reads as NaN, so the watchdog holds instead of
+/// applying it.
+fn commanded<const N: usize>(value: &ActuatorCommand) -> (SVector<f64, N>, CommandSource) {
+    match (CommandSource::try_from(value.source), joints_of::<N>(&value.torque, value.n_joints)) {
+        (Ok(source), Some(torque)) => (SVector::from(torque), source),
+        (source, _) => (SVector::repeat(f64::NAN), source.unwrap_or(CommandSource::HoldInvalid)),
+    }
+}
+
 impl<const N: usize> ClockTask for SimulatedArm<N> {
     fn state(&mut self, tick: &Tick) -> PlantState {
         let mut flags = state_flags::SIMULATED;
@@ -162,11 +172,7 @@ impl<const N: usize> ClockTask for SimulatedArm<N> {
             let value = &received.value;
             self.command_recv_ns = received.recv_ns;
             self.command_seq = value.header.seq;
-            // A source code this build does not know, or a command for another number of joints, is an invalid
-            // command: the torque is NaN, so the watchdog holds on it.
-            let source = CommandSource::try_from(value.source).unwrap_or(CommandSource::HoldInvalid);
-            let torque = joints_of::<N>(&value.torque, value.n_joints).map_or(SVector::repeat(f64::NAN), SVector::from);
-            (torque, source)
+            commanded::<N>(value)
         });
         self.command_in_time = command.is_some();
         let (torque, _) = self.watchdog.apply(&self.plant.state, command);
@@ -177,5 +183,39 @@ impl<const N: usize> ClockTask for SimulatedArm<N> {
             .map_err(|e| ChildError::role(format!("plant step {}", tick.seq), e))?;
         self.uncertainty = step.uncertainty;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A command of an unknown source or of another arm is never applied: the drive's watchdog holds on it.
+    #[test]
+    fn an_invalid_actuator_command_is_held_on_not_applied() {
+        let scenario = Scenario::preset("paper").expect("paper");
+        let initial = laws::initial_state::<3>(&scenario).expect("initial state");
+        let good = ActuatorCommand {
+            header: Header::new(1, 0, 0),
+            n_joints: 3,
+            reserved: 0,
+            torque: joint_array(&SVector::<f64, 3>::new(1.0, 2.0, 3.0).into()),
+            source: CommandSource::Controller.code(),
+        };
+        let cases = [
+            ("unknown source", ActuatorCommand { source: 99, ..good }, CommandSource::PlantWatchdog),
+            ("zero source", ActuatorCommand { source: 0, ..good }, CommandSource::PlantWatchdog),
+            ("another arm", ActuatorCommand { n_joints: 6, ..good }, CommandSource::PlantWatchdog),
+            ("valid", good, CommandSource::Controller),
+        ];
+        for (label, command, expected) in cases {
+            let mut watchdog = laws::drive_watchdog::<3>(&scenario);
+            let (torque, source) = watchdog.apply(&initial, Some(commanded::<3>(&command)));
+            assert_eq!(source, expected, "{label}");
+            assert!(torque.iter().all(|v| v.is_finite()), "{label}: {torque:?}");
+            if expected == CommandSource::PlantWatchdog {
+                assert_ne!(torque, SVector::<f64, 3>::new(1.0, 2.0, 3.0), "{label}: the command's torque was applied");
+            }
+        }
     }
 }
