@@ -549,6 +549,17 @@ mod tests {
         assert!(is_state_checkpoint(state_checkpoint_kind(7)) && !is_state_checkpoint(CHECKPOINT_READY));
     }
 
+    proptest::proptest! {
+        /// A ready announcement of any values is a resume point or none, never a panic, and one that reads back
+        /// encodes to the same values.
+        #[test]
+        fn any_ready_values_decode_or_are_none(values in proptest::collection::vec(proptest::num::f64::ANY, 0..5)) {
+            if let Some(resumed) = Resumed::decode(&values) {
+                proptest::prop_assert_eq!(&resumed.encode()[..], &values[..]);
+            }
+        }
+    }
+
     #[test]
     fn the_resume_point_reads_back_and_bad_values_are_none() {
         let resumed = Resumed { seq: 123_456_789, digest: 0xdead_beef_0123_4567 };

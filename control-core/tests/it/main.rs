@@ -4,6 +4,7 @@
 mod alloc_free;
 mod arms;
 mod hold;
+mod hostile_input;
 mod paper;
 mod pin_fixtures;
 mod urdf_errors;

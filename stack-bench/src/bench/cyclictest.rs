@@ -334,6 +334,21 @@ pub fn run(path: &Path, spec: &CyclictestSpec, stop: &StopSignal) -> Result<Cycl
 #[cfg(test)]
 mod tests {
     use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        /// Whatever cyclictest (or something else) printed, the parser returns histograms or an error.
+        #[test]
+        fn any_output_parses_or_is_refused(text in "[ -~\n]{0,300}") {
+            let _ = parse_histogram(&text);
+        }
+
+        #[test]
+        fn a_cut_or_mangled_histogram_is_parsed_or_refused(cut in 0usize..2000, junk in "[ -~]{0,12}") {
+            let cut = cut.min(ONE_THREAD.len());
+            let _ = parse_histogram(&format!("{}{junk}", &ONE_THREAD[..cut]));
+        }
+    }
 
     /// Real output of `cyclictest -m -p80 -i1000 -h30 -q -D3 -a 1 -t1` on this kind of VM, cut to a 30 us range
     /// (the form is cyclictest 2.40's; the counts are made up to sum up).

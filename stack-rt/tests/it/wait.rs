@@ -152,8 +152,11 @@ fn stop_wakes_an_infinite_wait_and_stays() {
     support::assert_clean(&isolation);
 }
 
-/// After warm-up, `wait_until` (event and deadline paths) and `Inlet::receive` allocate
-/// nothing on the calling thread. `Outlet::publish` is counted and reported.
+/// After warm-up, `wait_until` (event and deadline paths) and `Inlet::receive` allocate nothing on the calling
+/// thread, and `Outlet::publish` allocates exactly what iceoryx2's loan does and nothing of its own.
+/// Heap allocations iceoryx2 0.10 makes in `Publisher::loan_uninit`.
+const ICEORYX2_ALLOCATIONS_PER_LOAN: u64 = 1;
+
 #[test]
 fn wait_and_receive_do_not_allocate() {
     let isolation = support::isolation("alloc");
@@ -196,6 +199,9 @@ fn wait_and_receive_do_not_allocate() {
         counts[1] as f64 / N as f64,
         counts[2] as f64 / N as f64
     );
+    // iceoryx2 0.10 allocates the shared state of every loaned sample (one small Arc, freed when the sample is
+    // sent); its loan API offers no way around it. The stack's own publish path adds nothing to that.
+    assert_eq!(counts[0], N * ICEORYX2_ALLOCATIONS_PER_LOAN, "Outlet::publish allocated beyond iceoryx2's loan");
     assert_eq!(counts[1], 0, "Waiter::wait_until allocated");
     assert_eq!(counts[2], 0, "Inlet::receive allocated");
 

@@ -338,6 +338,47 @@ pub fn read_decisions(dir: &Path) -> Result<RunDecisions, DecisionsReadError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use proptest::prelude::*;
+
+    fn any_decisions() -> impl Strategy<Value = Decisions> {
+        let resume = prop::option::of(
+            (any::<u64>().prop_map(|s| s >> 12), any::<u64>()).prop_map(|(seq, digest)| Resume { seq, digest }),
+        );
+        (any::<u32>(), resume.clone(), resume.clone(), resume).prop_map(|(bits, a, b, c)| {
+            // The bits a line can say: the nominal ones (a stage that did not run clears what depends on it), the
+            // facts, and lost.
+            let mut bits = bits
+                & (decided::NOMINAL
+                    | decided::CONTROLLER_DOWN
+                    | decided::NAN_PLANT
+                    | decided::NAN_OBSERVER
+                    | decided::NAN_CONTROLLER
+                    | decided::GRID_SLIP
+                    | LOST);
+            if bits & decided::OBSERVER_STEPPED == 0 {
+                bits &= !decided::ESTIMATE_AT_GATE;
+            }
+            if bits & decided::CONTROLLER_STEPPED == 0 {
+                bits &= !(decided::CONTROLLER_FRESH | decided::COMMAND_ON_TIME);
+            }
+            Decisions { bits, restores: [a, b, c] }
+        })
+    }
+
+    proptest! {
+        #[test]
+        fn every_decisions_line_reads_back(decisions in any_decisions()) {
+            let text = format_decisions(&decisions);
+            prop_assert_eq!(parse_decisions(&text), Ok(decisions), "{}", text);
+        }
+
+        #[test]
+        fn any_text_reads_as_decisions_or_names_what_is_wrong(text in "[ -~]{0,80}") {
+            if let Err(error) = parse_decisions(&text) {
+                prop_assert!(!error.to_string().is_empty());
+            }
+        }
+    }
 
     #[test]
     fn decisions_read_back_as_written() {

@@ -190,6 +190,18 @@ pub fn parse_injection(spec: &str, dt: f64, cycles: u64) -> Result<Injection, In
 #[cfg(test)]
 mod tests {
     use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        /// Any `--inject` text is a fault or an error that quotes it.
+        #[test]
+        fn any_spec_parses_or_names_itself(spec in "[a-z:@+.0-9]{0,30}") {
+            match parse_fault(&spec, 0.001, 20_000) {
+                Ok(_) => {}
+                Err(error) => prop_assert!(error.to_string().contains(&format!("{spec:?}")), "{}", error),
+            }
+        }
+    }
 
     #[test]
     fn the_recorder_takes_a_stall_checked_like_a_childs() {

@@ -48,6 +48,61 @@ fn decisions(run: &RunOutput) -> String {
     std::fs::read_to_string(run.dir.join("decisions.csv")).expect("decisions.csv")
 }
 
+/// The decision lines of a run: (seq, tokens).
+fn decision_lines(run: &RunOutput) -> Vec<(usize, Vec<String>)> {
+    decisions(run)
+        .lines()
+        .filter(|l| !l.starts_with('#') && *l != "seq,decisions")
+        .map(|l| {
+            let (seq, tokens) = l.split_once(',').expect("SEQ,DECISIONS");
+            (seq.parse().expect("seq"), tokens.split_whitespace().map(str::to_owned).collect())
+        })
+        .collect()
+}
+
+/// What the record must show in every cycle the run's timing decided: a command that did not reach the gate in
+/// time is covered in that same cycle (repeated or held, never applied), a drive without its command falls back
+/// itself, an injected NaN torque is never applied, and a restarted observer's first estimates are fresh again.
+/// The plant's position follows its Euler step p_k = p_(k-1) + dt p'_(k-1) in every cycle, across a plant
+/// restart too: a restarted plant resumed exactly where the old one stopped.
+fn assert_decided_cycles_are_covered(label: &str, run: &RunOutput) {
+    let t = &run.telemetry;
+    let fallback = |source: &str| source == "repeat_last" || source.starts_with("hold") || source == "plant_watchdog";
+    for (seq, tokens) in decision_lines(run) {
+        let has = |name: &str| tokens.iter().any(|t| t == name);
+        if has("no_command") || has("command_late") {
+            assert!(fallback(t.gate_source(seq)), "{label}: cycle {seq} ({tokens:?}): the gate's {}", t.gate_source(seq));
+            assert_ne!(t.source(seq), "controller", "{label}: cycle {seq} ({tokens:?}) applied a command it lacked");
+        }
+        if has("plant_fallback") {
+            assert!(
+                ["repeat_last", "plant_watchdog"].contains(&t.source(seq)),
+                "{label}: cycle {seq}: the drive had no command but applied {}",
+                t.source(seq)
+            );
+        }
+        if has("nan:controller") && !has("command_late") && !has("no_command") {
+            assert_eq!(t.gate_source(seq), "hold_invalid", "{label}: cycle {seq}: a NaN torque must be held on");
+        }
+        if let Some(restore) = tokens.iter().find(|t| t.starts_with("restore:observer@")) {
+            let fresh = (seq..t.len().min(seq + 100)).find(|&row| {
+                t.gate_source(row) == "controller" && t.flags(row) & crate::support::FLAG_DEGRADED == 0
+            });
+            assert!(fresh.is_some(), "{label}: no fresh estimate within 100 cycles of {restore} at cycle {seq}");
+        }
+    }
+    let dt: f64 = run.scenario_value("run", "dt").parse().expect("run.dt");
+    let (p, dp) = (t.joint_columns("p"), t.joint_columns("dp"));
+    for row in 1..t.len() {
+        for (p_name, dp_name) in p.iter().zip(&dp) {
+            let (before, rate, now) = (t.number(row - 1, p_name), t.number(row - 1, dp_name), t.number(row, p_name));
+            if before.is_finite() && now.is_finite() {
+                assert_eq!(now, before + rate * dt, "{label}: cycle {row}: {p_name} is not the Euler step from {}", row - 1);
+            }
+        }
+    }
+}
+
 #[test]
 fn realtime_runs_with_faults_of_every_kind_replay_bit_for_bit() {
     let _stack = stack_lock();
@@ -89,6 +144,7 @@ fn realtime_runs_with_faults_of_every_kind_replay_bit_for_bit() {
             text.contains(&format!("restore:{target}@")),
             "{target}: the kill should have restarted the {target} from its checkpoint:\n{text}"
         );
+        assert_decided_cycles_are_covered(target, &run);
         assert_replays_identically(&tmp, target, &run);
     }
     // Lockstep decides nothing but the faults' values: its replay is the offline computation.
