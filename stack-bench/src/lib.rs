@@ -11,4 +11,5 @@
 
 pub mod bench;
 pub mod faultbench;
+pub mod rates;
 pub mod soak;

@@ -357,7 +357,9 @@ fn run_command(command: Command) -> Result<ExitCode, CommandError> {
     let run = stack::run_stack(&options, &stop)?;
     let (_summary, verdict) = stack::report::write_stack_outputs(&options, &run)?;
     stack::report::print_report(&options, &run, &verdict, &out_dir);
-    Ok(if fail_on_budget && !verdict.pass { ExitCode::FAILURE } else { ExitCode::SUCCESS })
+    // A run ended because the machine did not hold its rate did not run as asked, whatever the budget says.
+    let failed = run.rate_not_held.is_some() || (fail_on_budget && !verdict.pass);
+    Ok(if failed { ExitCode::FAILURE } else { ExitCode::SUCCESS })
 }
 
 /// `supervisor replay`: exit status 0 when identical (or stopped at `--until` with no divergence before), 1 when

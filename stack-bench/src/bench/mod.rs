@@ -105,6 +105,11 @@ pub struct BenchArgs {
     /// With --soak: more arguments of the soak's `supervisor run`, after `--` (e.g. `-- --zenoh tcp/127.0.0.1:7447`).
     #[arg(last = true, value_name = "RUN ARGS")]
     pub soak_run_args: Vec<String>,
+    /// Instead: the highest control rate this machine holds. One realtime run of --duration at each rate (Hz;
+    /// default 1000,2000,4000,8000), the [stack] deadlines scaled with the period; the ceiling is the highest rate
+    /// held (the grid kept, no lost cycle, no miss put down to the stack) with every rate below it.
+    #[arg(long, value_name = "HZ", value_delimiter = ',', num_args = 0..)]
+    pub rates: Option<Vec<u32>>,
 }
 
 /// Why `supervisor bench` stopped without its report.
@@ -130,6 +135,8 @@ pub enum BenchError {
     BinDir(#[from] BinDirError),
     #[error(transparent)]
     Soak(#[from] crate::soak::SoakError),
+    #[error(transparent)]
+    Rates(#[from] crate::rates::RatesError),
     #[error("soak: a process's memory grew by the target or more, or the run did not record every cycle (see above)")]
     SoakFailed,
     #[error("plant-proc not found in {} (build the workspace first: cargo build --release --workspace)", dir.display())]
@@ -382,6 +389,18 @@ pub fn bench_command(args: &BenchArgs) -> Result<(), BenchError> {
     }
     if !(args.duration.is_finite() && (1.0..=3600.0).contains(&args.duration)) {
         return Err(BenchError::Duration(args.duration));
+    }
+    if let Some(rates) = &args.rates {
+        let scenario = ScenarioChoice { scenario: args.scenario.clone(), ..Default::default() }.load()?;
+        let options = crate::rates::RatesOptions {
+            scenario_toml: scenario.to_toml(),
+            rates_hz: if rates.is_empty() { crate::rates::DEFAULT_RATES.to_vec() } else { rates.clone() },
+            duration_s: args.duration,
+            out_dir: output_dir(args.out.as_deref(), "rates")?,
+        };
+        println!("{}", crate::rates::header());
+        crate::rates::rates(&options)?;
+        return Ok(());
     }
     if args.duration / f64::from(args.rounds) < 1.0 {
         return Err(BenchError::SliceTooShort { rounds: args.rounds, duration: args.duration });

@@ -75,6 +75,45 @@ pub enum BinDirError {
 /// An instance that dies sooner than this after its start counts towards the crash-loop backoff.
 const CRASH_LOOP_UPTIME: Duration = Duration::from_millis(250);
 
+/// Why the monitor left a child dead.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LeftDeadWhy {
+    /// It died `policy.max_restarts` times within `policy.restart_window_s`.
+    RestartCap = 1,
+    /// Restarts are off (`--no-restart`).
+    RestartsOff = 2,
+    /// Its restart could not be spawned.
+    SpawnFailed = 3,
+}
+
+impl LeftDeadWhy {
+    pub fn from_code(code: u32) -> Option<Self> {
+        [Self::RestartCap, Self::RestartsOff, Self::SpawnFailed].into_iter().find(|w| *w as u32 == code)
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::RestartCap => "restart cap",
+            Self::RestartsOff => "restarts off",
+            Self::SpawnFailed => "restart failed",
+        }
+    }
+}
+
+impl Shared {
+    /// Why `child_idx` was left dead at or after cycle `since`, if it was.
+    pub fn left_dead_since(&self, child_idx: usize, since: u64) -> Option<LeftDeadWhy> {
+        let seq = self.left_dead_seq[child_idx].load(Ordering::Acquire).checked_sub(1)?;
+        (seq >= since).then(|| LeftDeadWhy::from_code(self.left_dead_why[child_idx].load(Ordering::Acquire))).flatten()
+    }
+}
+
+/// The share of the plant's ticks that may slip in one second before that second counts against the rate.
+pub const RATE_SLIP_SHARE: f64 = 0.01;
+
+/// Seconds in a row over [`RATE_SLIP_SHARE`] after which a run is ended: the machine cannot hold its rate.
+pub const RATE_SLIP_SECONDS: u32 = 3;
+
 /// What the monitor and the gate loop share.
 #[derive(Debug, Default)]
 pub struct Shared {
@@ -108,6 +147,15 @@ pub struct Shared {
     pub telemetry_overflow: AtomicU64,
     /// Decision facts the gate loop could not hand to the recorder (its ring of arrivals was full).
     pub arrivals_dropped: AtomicU64,
+    /// Nonzero once the plant's grid slipped on more than [`RATE_SLIP_SHARE`] of its ticks in each of
+    /// [`RATE_SLIP_SECONDS`] seconds in a row: the machine does not hold the run's rate, and the gate loop ends the
+    /// run. It holds the slipped share of the last of those seconds in parts per million.
+    pub rate_not_held_ppm: AtomicU64,
+    /// The seq at which the recorder found the rate not held.
+    pub rate_not_held_seq: AtomicU64,
+    /// A child left dead: 1 + the seq at its last death (0: never), and why ([`LeftDeadWhy`] as a code).
+    pub left_dead_seq: [AtomicU64; 3],
+    pub left_dead_why: [AtomicU32; 3],
 }
 
 impl Shared {
@@ -117,6 +165,13 @@ impl Shared {
     }
 
     /// Child `child_idx` was spawned as process `pid` (at its first launch or a restart).
+    /// Gives up on a dead child: it stays dead (the arm held, or the controller degraded) for the rest of the run.
+    pub fn leave_dead(&self, child_idx: usize, why: LeftDeadWhy) {
+        self.left_dead_seq[child_idx].store(self.seq.load(Ordering::Acquire) + 1, Ordering::Release);
+        self.left_dead_why[child_idx].store(why as u32, Ordering::Release);
+        self.gave_up.store(true, Ordering::Release);
+    }
+
     pub fn note_spawn(&self, child_idx: usize, pid: u32) {
         self.spawned_ns[child_idx].store(monotonic_ns(), Ordering::Release);
         self.pid[child_idx].store(pid, Ordering::Release);
@@ -282,7 +337,8 @@ pub fn monitor(
                 let window_start = Instant::now().checked_sub(plan.window);
                 restart_log[child_idx].retain(|t| window_start.is_none_or(|w| *t >= w));
                 if !plan.restart || restart_log[child_idx].len() as u32 >= plan.max_restarts {
-                    shared.gave_up.store(true, Ordering::Release);
+                    let why = if plan.restart { LeftDeadWhy::RestartCap } else { LeftDeadWhy::RestartsOff };
+                    shared.leave_dead(child_idx, why);
                     continue;
                 }
                 if spawned_at[child_idx].elapsed() < CRASH_LOOP_UPTIME {
@@ -315,7 +371,7 @@ pub fn monitor(
                     shared.restarts[child_idx].fetch_add(1, Ordering::AcqRel);
                     restart_log[child_idx].push(Instant::now());
                 }
-                Err(_) => shared.gave_up.store(true, Ordering::Release),
+                Err(_) => shared.leave_dead(child_idx, LeftDeadWhy::SpawnFailed),
             }
             resume_at[child_idx] = None;
         }

@@ -13,7 +13,7 @@ use control_core::safety::CommandSource;
 use ipc_types::ProcessKind;
 use stack_rt::NS_PER_MS;
 
-use super::children::Shared;
+use super::children::{child_index, Shared};
 use super::inject::{FaultAction, Injection};
 use super::record::{CycleTiming, FaultEpisode};
 
@@ -163,6 +163,12 @@ impl EpisodeTracker {
                     resume_ms: e.resume_ns.and_then(since).map(|v| v / 1e6),
                     hold_cycles: e.hold_cycles,
                     max_error_rad: e.max_error,
+                    not_resumed: e
+                        .resume_ns
+                        .is_none()
+                        .then(|| shared.left_dead_since(child_index(injection.target), injection.at_seq))
+                        .flatten()
+                        .map(|why| format!("left dead: {}", why.name())),
                     cycles: start..end,
                 }
             })

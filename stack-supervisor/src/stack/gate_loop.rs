@@ -27,11 +27,11 @@ use nalgebra::SVector;
 use stack_rt::child::Mode;
 use stack_rt::{monotonic_ns, Inlet, PublishError, WaiterError, Woken, NS_PER_MS, NS_PER_US};
 
-use super::children::{Shared, CONTROLLER_IDX, PLANT_IDX};
+use super::children::{LeftDeadWhy, Shared, CHILDREN, CONTROLLER_IDX, PLANT_IDX, RATE_SLIP_SECONDS, RATE_SLIP_SHARE};
 use super::inject::{FaultAction, MAX_INJECTIONS};
 use super::misses::CycleWindows;
 use super::ports::{tend_restarts, CheckpointStore, Ports};
-use super::record::{Arrival, CycleTiming, Pending, StackCounters, StackRun};
+use super::record::{Arrival, CycleTiming, LeftDead, Pending, RateNotHeld, StackCounters, StackRun};
 use super::recorder::{record_cycles, RecorderError, RecorderSetup, ARRIVAL_RING, PLOT_CAPACITY, RECORDER_RING};
 use super::StackOptions;
 use crate::live::LiveBoard;
@@ -279,8 +279,6 @@ pub enum GateLoopError {
     },
     #[error("wait: {0}")]
     Wait(#[from] WaiterError),
-    #[error("a child died more often than policy.max_restarts allows; the run ends with the arm held")]
-    GaveUp,
     #[error("a child died in lockstep mode (no restarts there); see the logs folder")]
     DiedInLockstep,
     #[error("no plant state for {ms} ms")]
@@ -419,7 +417,15 @@ fn gate_loop_joints<const N: usize>(
                 ports.actuator.publish_warmup(&template).map_err(GateLoopError::WarmupActuator)?;
             }
             if shared.gave_up.load(Ordering::Acquire) {
-                return Err(if realtime { GateLoopError::GaveUp } else { GateLoopError::DiedInLockstep });
+                if !realtime {
+                    return Err(GateLoopError::DiedInLockstep);
+                }
+                if shared.left_dead_seq[PLANT_IDX].load(Ordering::Acquire) != 0 {
+                    // No plant, no cycle: the run ends here, with the cycles it did not run counted as lost (a run
+                    // until stopped ends as stopped), and its report says why.
+                    stopped = scenario.until_stopped();
+                    break None;
+                }
             }
             let now = monotonic_ns();
             if now.saturating_sub(last_state_ns) > silence_limit_ns && !shared.dead[PLANT_IDX].load(Ordering::Acquire) {
@@ -438,9 +444,8 @@ fn gate_loop_joints<const N: usize>(
         last_state_ns = received.recv_ns;
         let seq = sample.header.seq;
         shared.seq.store(seq, Ordering::Release);
-        if seq > expected_seq {
-            counters.state_gaps += seq - expected_seq;
-        }
+        let states_missed = seq.saturating_sub(expected_seq);
+        counters.state_gaps += states_missed;
         expected_seq = seq + 1;
         if sample.flags & state_flags::FINAL != 0 || seq >= scenario.cycles {
             if let Some(done) = pending.take() {
@@ -543,6 +548,11 @@ fn gate_loop_joints<const N: usize>(
         store.drain(ports);
         tracker.take_resumed(store);
         tend_restarts(ports, store, shared);
+        if shared.rate_not_held_ppm.load(Ordering::Relaxed) != 0 {
+            // The recorder found the plant's grid slipping second after second: end the run, which says why.
+            stopped = true;
+            finished = true;
+        }
         next_reference = cycle::reference(&trajectory, seq + 1, dt).ok().map(|r| (seq + 1, r));
         while let Some(r) = ports.estimate.receive().map_err(GateLoopError::receive("estimate topic"))? {
             tracker.estimate(&r.value);
@@ -583,6 +593,7 @@ fn gate_loop_joints<const N: usize>(
             gate_source: Some(decision.source),
             command_flags: command_bits,
             estimate_flags: estimate.map_or(0, |(e, _)| e.flags),
+            states_missed,
         };
         let record = CycleRecord {
             seq,
@@ -664,7 +675,44 @@ fn gate_loop_joints<const N: usize>(
         wall_time_s: 0.0,
         prefix: String::new(),
         stopped,
+        rate_not_held: rate_not_held(shared, dt),
+        left_dead: left_dead(shared, scenario),
     })
+}
+
+/// The recorder's finding that the machine did not hold the run's rate, if it made one.
+fn rate_not_held(shared: &Shared, dt: f64) -> Option<RateNotHeld> {
+    let ppm = shared.rate_not_held_ppm.load(Ordering::Acquire);
+    (ppm != 0).then(|| RateNotHeld {
+        rate_hz: 1.0 / dt,
+        slipped_share: ppm as f64 / 1e6,
+        share_bound: RATE_SLIP_SHARE,
+        seconds: RATE_SLIP_SECONDS,
+        at_s: laws::cycle_time(shared.rate_not_held_seq.load(Ordering::Acquire), dt),
+    })
+}
+
+/// The children the monitor gave up on, with the policy that made it.
+fn left_dead(shared: &Shared, scenario: &control_core::scenario::Scenario) -> Vec<LeftDead> {
+    let policy = &scenario.file.policy;
+    CHILDREN
+        .iter()
+        .enumerate()
+        .filter_map(|(idx, kind)| {
+            let why = shared.left_dead_since(idx, 0)?;
+            let seq = shared.left_dead_seq[idx].load(Ordering::Acquire).saturating_sub(1);
+            let reason = match why {
+                LeftDeadWhy::RestartCap => format!(
+                    "the restart cap: restarted {} times within {} s (policy.max_restarts per policy.restart_window_s), \
+                     then it died again",
+                    policy.max_restarts, policy.restart_window_s
+                ),
+                LeftDeadWhy::RestartsOff => "restarts are off (--no-restart)".to_owned(),
+                LeftDeadWhy::SpawnFailed => "its restart could not be started (see logs/)".to_owned(),
+            };
+            Some(LeftDead { process: kind.as_str().to_owned(), at_s: laws::cycle_time(seq, scenario.dt), reason })
+        })
+        .collect()
 }
 
 /// How many cycles ahead of its cycle an in-band fault is sent.

@@ -250,6 +250,7 @@ mod tests {
             gate_source: Some(CommandSource::Controller),
             command_flags: 0,
             estimate_flags: 0,
+            states_missed: 0,
         }
     }
 

@@ -27,6 +27,8 @@ pub struct CycleTiming {
     pub gate_source: Option<CommandSource>,
     pub command_flags: u32,
     pub estimate_flags: u32,
+    /// Plant states that never reached the gate just before this one (their cycles are lost).
+    pub states_missed: u64,
 }
 
 /// Counters of a stack run.
@@ -88,6 +90,10 @@ pub struct FaultEpisode {
     pub hold_cycles: u64,
     /// Largest |z_e| on any joint from the injection to resume (rad).
     pub max_error_rad: f64,
+    /// Why control never resumed, when a policy stopped it: the target was left dead (`restart cap`,
+    /// `restarts off`, `restart failed`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub not_resumed: Option<String>,
     /// The cycles (indices in the record) in which the fault was in effect: injection to resume.
     #[serde(skip)]
     pub cycles: std::ops::Range<usize>,
@@ -117,8 +123,52 @@ pub struct StackRun {
     pub child_exits: Vec<String>,
     pub wall_time_s: f64,
     pub prefix: String,
-    /// Stopped by a signal before its end (or, for a run until stopped, at all).
+    /// Stopped by a signal before its end (or, for a run until stopped, at all), or because the machine did not
+    /// hold the run's rate ([`StackRun::rate_not_held`]).
     pub stopped: bool,
+    /// The run was ended because the plant's grid slipped second after second.
+    pub rate_not_held: Option<RateNotHeld>,
+    /// Children the monitor gave up on, and why.
+    pub left_dead: Vec<LeftDead>,
+}
+
+/// A child left dead for the rest of the run.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct LeftDead {
+    pub process: String,
+    /// Plant time of its last death.
+    pub at_s: f64,
+    pub reason: String,
+}
+
+/// Why a run was ended for its rate: the plant skipped more than a share of its ticks in each of some seconds in a
+/// row.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct RateNotHeld {
+    pub rate_hz: f64,
+    /// The share of the ticks skipped in the last of those seconds.
+    pub slipped_share: f64,
+    /// The bound on the share, and the seconds in a row over it.
+    pub share_bound: f64,
+    pub seconds: u32,
+    /// Plant time when the recorder found it.
+    pub at_s: f64,
+}
+
+impl std::fmt::Display for RateNotHeld {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "this machine cannot hold {:.0} Hz here: {:.1} % of the ticks were not kept (skipped by the plant's grid, \
+             woken a period late or more, or lost before the gate) in each of {} seconds in a row, over the {:.0} % \
+             allowed; the run was ended at t = {:.3} s",
+            self.rate_hz,
+            self.slipped_share * 100.0,
+            self.seconds,
+            self.share_bound * 100.0,
+            self.at_s
+        )
+    }
 }
 
 impl StackCounters {
@@ -213,6 +263,8 @@ impl StackRun {
             }
         }
         self.wall_time_s += later.wall_time_s;
+        self.rate_not_held = self.rate_not_held.or(later.rate_not_held);
+        self.left_dead.extend(later.left_dead);
         self.stopped |= later.stopped;
     }
 }

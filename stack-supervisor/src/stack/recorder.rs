@@ -19,7 +19,7 @@ use control_core::metrics::{ControlFigures, CycleRecord, FiguresAccumulator};
 use control_core::unpad;
 use stack_rt::{monotonic_ns, NS_PER_S};
 
-use super::children::{Shared, CHILDREN};
+use super::children::{Shared, CHILDREN, RATE_SLIP_SECONDS, RATE_SLIP_SHARE};
 use super::decisions::{DecisionLog, DECISIONS_FILE_NAME};
 use super::episodes::EpisodeTracker;
 use super::inject::{Injection, RecorderStall};
@@ -189,6 +189,36 @@ pub(super) fn record_cycles<const N: usize>(
     recorder.finish()
 }
 
+/// Whether the chain keeps its ticks, second by second of plant time: the ticks the plant's grid skipped (woken a
+/// period late or more) and the states that never reached the gate (a gate too slow for the rate).
+#[derive(Debug, Default)]
+struct RateWatch {
+    period_ns: u64,
+    cycles: u64,
+    slipped: u64,
+    seconds_over: u32,
+}
+
+impl RateWatch {
+    /// Takes one cycle's tick lateness and the states missed before it; at the end of a second over
+    /// [`RATE_SLIP_SHARE`] for the [`RATE_SLIP_SECONDS`]th time in a row, returns that second's share of ticks not
+    /// kept.
+    fn push(&mut self, lateness_ns: u64, states_missed: u64, cycles_per_second: u64) -> Option<f64> {
+        self.cycles += 1 + states_missed;
+        self.slipped += states_missed;
+        if self.period_ns > 0 && lateness_ns >= self.period_ns {
+            self.slipped += lateness_ns / self.period_ns;
+        }
+        if self.cycles < cycles_per_second {
+            return None;
+        }
+        let share = self.slipped as f64 / (self.cycles + self.slipped) as f64;
+        (self.cycles, self.slipped) = (0, 0);
+        self.seconds_over = if share > RATE_SLIP_SHARE { self.seconds_over + 1 } else { 0 };
+        (self.seconds_over >= RATE_SLIP_SECONDS).then_some(share)
+    }
+}
+
 /// Histogram ids of the stack's measures.
 struct Hists {
     lateness: HistId,
@@ -302,6 +332,7 @@ struct Recorder<const N: usize> {
     last_seq: Option<u64>,
     interval_start_ns: u64,
     cycles_per_second: u64,
+    rate: RateWatch,
     hold_run: u64,
     seen_restarts: [u32; 3],
     seen_gave_up: bool,
@@ -381,6 +412,7 @@ impl<const N: usize> Recorder<N> {
             last_seq: None,
             interval_start_ns: 0,
             cycles_per_second,
+            rate: RateWatch { period_ns: (setup.dt * 1e9).round() as u64, ..RateWatch::default() },
             hold_run: 0,
             seen_restarts: [0; 3],
             seen_gave_up: false,
@@ -441,6 +473,13 @@ impl<const N: usize> Recorder<N> {
             }
         }
         self.count_cycle(&record, &timing);
+        if let Some(share) = self.rate.push(timing.lateness_ns, timing.states_missed, self.cycles_per_second) {
+            let shared = &self.setup.shared;
+            if shared.rate_not_held_ppm.load(Ordering::Acquire) == 0 {
+                shared.rate_not_held_seq.store(record.seq, Ordering::Release);
+                shared.rate_not_held_ppm.store(((share * 1e6) as u64).max(1), Ordering::Release);
+            }
+        }
 
         let started: Vec<RunEvent> = self
             .episodes
@@ -732,6 +771,39 @@ mod tests {
     use super::*;
     use control_core::safety::CommandSource;
     use control_core::state::{JointReference, JointState};
+
+    /// A second with a long stall counts against the rate, and only seconds over the share in a row end it.
+    #[test]
+    fn the_rate_is_not_held_after_seconds_of_slipped_ticks_in_a_row() {
+        let mut watch = RateWatch { period_ns: 1_000_000, ..RateWatch::default() };
+        let second = |watch: &mut RateWatch, slipped_every: u64| {
+            (0..1000u64)
+                .map(|k| {
+                    watch.push(if slipped_every > 0 && k % slipped_every == 0 { 2_500_000 } else { 40_000 }, 0, 1000)
+                })
+                .last()
+                .flatten()
+        };
+        // 1 tick in 100 woken 2.5 periods late slips 2 ticks each: 20 of 1020, over 1 %.
+        assert_eq!(second(&mut watch, 100), None);
+        assert_eq!(second(&mut watch, 100), None);
+        // A clean second starts the count again.
+        assert_eq!(second(&mut watch, 0), None);
+        assert_eq!(second(&mut watch, 100), None);
+        assert_eq!(second(&mut watch, 100), None);
+        let share = second(&mut watch, 100).expect("the third second over the share in a row");
+        assert!((share - 20.0 / 1020.0).abs() < 1e-12, "{share}");
+        // Under the share (1 tick in 500 slips 2: 4 of 1004) never counts.
+        let mut watch = RateWatch { period_ns: 1_000_000, ..RateWatch::default() };
+        assert!((0..10).all(|_| second(&mut watch, 500).is_none()));
+        // States lost before the gate count as ticks not kept: 30 lost in each second of 1000 recorded.
+        let mut watch = RateWatch { period_ns: 1_000_000, ..RateWatch::default() };
+        let lossy = |watch: &mut RateWatch| {
+            (0..1000u64).map(|k| watch.push(40_000, u64::from(k % 33 == 0), 1000)).flatten().last()
+        };
+        let shares: Vec<Option<f64>> = (0..3).map(|_| lossy(&mut watch)).collect();
+        assert!(shares[0].is_none() && shares[2].is_some_and(|s| s > 0.01), "{shares:?}");
+    }
 
     #[test]
     fn the_decimated_record_stays_bounded_and_evenly_spaced() {

@@ -12,6 +12,7 @@ use super::misses::{MissCounts, StallSite};
 use super::record::{StackCounters, StackRun};
 use super::recorder::MISSES_FILE_NAME;
 use super::StackOptions;
+use crate::latency::budget::{BudgetLine, BudgetUnit};
 use crate::latency::{self, BudgetVerdict, HistogramSource};
 use crate::plots::{self, RunSeries};
 use crate::report::{self, figures_json, WriteError};
@@ -57,11 +58,25 @@ pub fn control_values(
 pub fn run_verdict(budget: &crate::latency::Budget, run: &StackRun) -> BudgetVerdict {
     let max_error = run.figures.max_error_after.iter().copied().fold(0.0f64, f64::max);
     let max_error = if run.figures.max_error_after.iter().any(|v| v.is_nan()) { f64::NAN } else { max_error };
-    budget.evaluate(
+    let mut verdict = budget.evaluate(
         &run.latency,
         &budget_counters(&run.counters),
         &control_values(run.records, run.counters.hold_latched, run.figures.ppf_violations, max_error),
-    )
+    );
+    if let Some(rate) = &run.rate_not_held {
+        // Not a bound a budget can loosen: the run did not run at its rate.
+        verdict.lines.push(BudgetLine {
+            description: format!("plant ticks skipped ({} s in a row)", rate.seconds),
+            measured: rate.slipped_share,
+            bound: rate.share_bound,
+            pass: false,
+            unit: BudgetUnit::Fraction,
+            informational: false,
+            note: None,
+        });
+        verdict.pass = false;
+    }
+    verdict
 }
 
 /// Writes telemetry.csv, summary.json and the figures; returns the summary and the verdict.
@@ -107,6 +122,8 @@ pub fn write_stack_outputs(
         map.insert("records".into(), json!(run.records));
         map.insert("cycles_expected".into(), json!(run.cycles_expected));
         map.insert("stopped".into(), json!(run.stopped));
+        map.insert("rate_not_held".into(), serde_json::to_value(run.rate_not_held).unwrap_or_default());
+        map.insert("left_dead".into(), serde_json::to_value(&run.left_dead).unwrap_or_default());
         map.insert("duration_s".into(), json!((!scenario.until_stopped()).then_some(scenario.duration)));
         map.insert("plot_stride".into(), json!(run.plot_stride));
     }
@@ -207,10 +224,16 @@ pub fn print_report(options: &StackOptions, run: &StackRun, verdict: &BudgetVerd
             ms(f.detect_us, "us"),
             ms(f.hold_us, "us"),
             ms(f.restart_ms, "ms"),
-            ms(f.resume_ms, "ms"),
+            f.not_resumed.as_ref().map_or_else(|| ms(f.resume_ms, "ms"), |why| format!("never ({why})")),
             f.hold_cycles,
             f.max_error_rad
         );
+    }
+    for dead in &run.left_dead {
+        println!("left dead: the {} from t = {:.3} s: {}", dead.process, dead.at_s, dead.reason);
+    }
+    if let Some(rate) = &run.rate_not_held {
+        println!("rate: FAIL {rate}");
     }
     println!("budget: {}", if verdict.pass { "PASS" } else { "FAIL" });
     for line in verdict.to_string().lines() {

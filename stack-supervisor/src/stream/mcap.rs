@@ -646,6 +646,7 @@ mod tests {
             gate_source: controller_known.then_some(CommandSource::Controller),
             command_flags: (seq % 3) as u32,
             estimate_flags: (seq % 2) as u32,
+            states_missed: 0,
         };
         (record, timing)
     }

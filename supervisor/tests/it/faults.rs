@@ -299,3 +299,29 @@ fn a_stall_past_the_latch_threshold_latches_the_hold_then_releases_it() {
     let fault = &run.faults()[0];
     assert!(fault["resume_ms"].as_f64().is_some_and(|v| v > 30.0), "{spec}: fault resume_ms = {}", fault["resume_ms"]);
 }
+
+/// An observer killed more often than the restart cap allows (10 restarts within 10 s) is left dead: the run goes
+/// on with the controller degraded, and the report, the summary and the last episodes say that the cap did it.
+#[test]
+fn the_restart_cap_leaves_a_crash_looping_child_dead_and_says_so() {
+    let _stack = stack_lock();
+    let tmp = TempDir::new("restart-cap");
+    let kills: Vec<String> = (0..12)
+        .flat_map(|i| ["--inject".to_string(), format!("kill:observer@{:.1}s", 0.5 + 0.3 * f64::from(i))])
+        .collect();
+    let run = run_stack(&tmp, "run", "realtime", 6.0, &kills);
+    assert_eq!(run.value("restarts")["observer"], 10, "restarted up to the cap, not beyond");
+    let left = run.value("left_dead").as_array().expect("left_dead");
+    assert_eq!(left.len(), 1, "{left:?}");
+    assert_eq!(left[0]["process"], "observer");
+    assert!(left[0]["reason"].as_str().is_some_and(|r| r.contains("restart cap")), "{left:?}");
+    // The 11th kill is the one the cap refused; the 12th found the observer already dead.
+    let faults = run.faults();
+    assert_eq!(faults[10]["not_resumed"], "left dead: restart cap", "{:?}", faults[10]);
+    assert!(faults[9]["resume_ms"].is_number(), "the 10th kill was still restarted: {:?}", faults[9]);
+    assert!(run.finished.stdout.contains("left dead: the observer from t = "), "{}", run.finished.stdout);
+    assert!(run.finished.stdout.contains("resume never (left dead: restart cap)"), "{}", run.finished.stdout);
+    // Without the observer the controller runs degraded to the end, on the last estimate it had.
+    let last = run.telemetry.len() - 1;
+    assert_ne!(run.telemetry.flags(last) & FLAG_DEGRADED, 0, "the last cycle is degraded");
+}

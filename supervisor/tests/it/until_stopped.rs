@@ -1,6 +1,6 @@
 //! Runs without an end: stopped by a signal, the record is complete and the summary exact; a reference that ends
 //! holds its last point; the streamed files rotate; a recorder that cannot keep up costs counted cycles, never
-//! the gate's; and the verdict covers control as well as latency.
+//! the gate's; the verdict covers control as well as latency; and a run whose rate is not held is ended.
 
 use std::time::{Duration, Instant};
 
@@ -252,4 +252,26 @@ fn a_recorder_that_cannot_keep_up_costs_counted_cycles_never_the_gate() {
     let replay = run_supervisor(&tmp, "replay", ["replay", &out.display().to_string()], Duration::from_secs(60));
     assert_eq!(replay.status.code(), Some(2), "{}", replay.stdout);
     assert!(replay.stderr.contains(&format!("cycle {first} is missing")), "{}", replay.stderr);
+}
+
+/// A plant that keeps waking late (stalled 30 ms in each of three seconds in a row: 3 % of its ticks skipped each
+/// time) runs at less than its rate: the run is ended with a verdict that says so, and exits 1.
+#[test]
+fn a_run_whose_rate_is_not_held_ends_with_a_verdict() {
+    let _stack = stack_lock();
+    let tmp = TempDir::new("rate");
+    let out = tmp.join("run");
+    let stalls: Vec<String> =
+        (1..=4).flat_map(|s| ["--inject".to_string(), format!("stall:plant@{s}.2s+30ms")]).collect();
+    let finished = run_supervisor(&tmp, "run", run_args(&out, "realtime", 8.0, &stalls), timeout_for(8.0));
+    assert_eq!(finished.status.code(), Some(1), "{}\n{}", finished.stdout, finished.stderr);
+    assert!(finished.stdout.contains("rate: FAIL this machine cannot hold 1000 Hz here"), "{}", finished.stdout);
+    let run = RunOutput::read(&out);
+    let at_s = number(&run.summary["rate_not_held"]["at_s"]);
+    // The third second over the share ends at plant time 4 s (5 s if one stall did not make the plant late).
+    assert!((3.999..5.5).contains(&at_s), "ended at {at_s} s");
+    assert!(run.count("records") < 6000, "the run went on after the verdict: {} records", run.count("records"));
+    assert_eq!(run.value("stopped"), &serde_json::Value::Bool(true));
+    assert_eq!(run.count("lost_cycles"), 0, "ending early loses no cycle");
+    assert!(finished.stdout.contains("FAIL plant ticks skipped (3 s in a row)"), "{}", finished.stdout);
 }
