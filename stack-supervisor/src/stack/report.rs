@@ -220,7 +220,8 @@ pub fn print_report(options: &StackOptions, run: &StackRun, verdict: &BudgetVerd
             "fault {}:{}@{}s: detect {} | hold {} | restart {} | resume {} | {} hold cycles | max error {:.2e} rad",
             f.kind,
             f.target,
-            f.at_s,
+            // k dt, printed as the spec gave it (1.4, not 1.4000000000000001).
+            (f.at_s * 1e6).round() / 1e6,
             ms(f.detect_us, "us"),
             ms(f.hold_us, "us"),
             ms(f.restart_ms, "ms"),

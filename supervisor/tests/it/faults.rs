@@ -165,8 +165,14 @@ fn check_kill(child: &str, at_seq: u64) {
     assert_eq!(faults.len(), 1, "{spec}: fault entries");
     let fault = &faults[0];
     assert_eq!((fault["kind"].as_str(), fault["target"].as_str()), (Some("kill"), Some(child)), "{spec}");
-    for key in ["restart_ms", "resume_ms"] {
-        assert!(fault[key].as_f64().is_some_and(|v| v > 0.0), "{spec}: fault {key} = {}", fault[key]);
+    // Bounds ten times what this VM takes (restart about 40 ms, resume about 110 ms): generous for its stalls,
+    // and a restart path that hangs still fails them.
+    for (key, bound_ms) in [("restart_ms", 1000.0), ("resume_ms", 2000.0)] {
+        assert!(
+            fault[key].as_f64().is_some_and(|v| v > 0.0 && v < bound_ms),
+            "{spec}: fault {key} = {} (bound {bound_ms} ms)",
+            fault[key]
+        );
     }
     let at = t.row_of(at_seq);
     match child {
@@ -324,4 +330,25 @@ fn the_restart_cap_leaves_a_crash_looping_child_dead_and_says_so() {
     // Without the observer the controller runs degraded to the end, on the last estimate it had.
     let last = run.telemetry.len() - 1;
     assert_ne!(run.telemetry.flags(last) & FLAG_DEGRADED, 0, "the last cycle is degraded");
+}
+
+/// A child that dies again soon after its restart is restarted later each time: the crash-loop backoff doubles
+/// its wait (20, 40, 80, 160 ms) for each instance that died within 250 ms of its start.
+#[test]
+fn a_crash_looping_child_is_restarted_with_a_growing_backoff() {
+    let _stack = stack_lock();
+    let tmp = TempDir::new("backoff");
+    // 200 ms apart: each restarted instance is killed within 250 ms of its start.
+    let kills: Vec<String> = (0..4)
+        .flat_map(|i| ["--inject".to_string(), format!("kill:controller@{:.1}s", 1.0 + 0.2 * f64::from(i))])
+        .collect();
+    let run = run_stack(&tmp, "run", "realtime", 3.5, &kills);
+    let restart: Vec<f64> =
+        run.faults().iter().map(|f| f["restart_ms"].as_f64().unwrap_or_else(|| panic!("no restart: {f:?}"))).collect();
+    assert_eq!(restart.len(), 4, "{restart:?}");
+    assert_eq!(run.value("restarts")["controller"], 4);
+    // The first death waits the base backoff; the fourth, after three quick deaths, 8 times it.
+    assert!(restart[3] >= 160.0, "the fourth restart came {} ms after its kill: {restart:?}", restart[3]);
+    assert!(restart[3] >= restart[0] + 100.0, "the backoff did not grow: {restart:?}");
+    assert!(restart[0] < 160.0, "the first restart waited {} ms: {restart:?}", restart[0]);
 }

@@ -71,7 +71,11 @@ fn assert_decided_cycles_are_covered(label: &str, run: &RunOutput) {
     for (seq, tokens) in decision_lines(run) {
         let has = |name: &str| tokens.iter().any(|t| t == name);
         if has("no_command") || has("command_late") {
-            assert!(fallback(t.gate_source(seq)), "{label}: cycle {seq} ({tokens:?}): the gate's {}", t.gate_source(seq));
+            assert!(
+                fallback(t.gate_source(seq)),
+                "{label}: cycle {seq} ({tokens:?}): the gate's {}",
+                t.gate_source(seq)
+            );
             assert_ne!(t.source(seq), "controller", "{label}: cycle {seq} ({tokens:?}) applied a command it lacked");
         }
         if has("plant_fallback") {
@@ -85,9 +89,8 @@ fn assert_decided_cycles_are_covered(label: &str, run: &RunOutput) {
             assert_eq!(t.gate_source(seq), "hold_invalid", "{label}: cycle {seq}: a NaN torque must be held on");
         }
         if let Some(restore) = tokens.iter().find(|t| t.starts_with("restore:observer@")) {
-            let fresh = (seq..t.len().min(seq + 100)).find(|&row| {
-                t.gate_source(row) == "controller" && t.flags(row) & crate::support::FLAG_DEGRADED == 0
-            });
+            let fresh = (seq..t.len().min(seq + 100))
+                .find(|&row| t.gate_source(row) == "controller" && t.flags(row) & crate::support::FLAG_DEGRADED == 0);
             assert!(fresh.is_some(), "{label}: no fresh estimate within 100 cycles of {restore} at cycle {seq}");
         }
     }
@@ -97,7 +100,12 @@ fn assert_decided_cycles_are_covered(label: &str, run: &RunOutput) {
         for (p_name, dp_name) in p.iter().zip(&dp) {
             let (before, rate, now) = (t.number(row - 1, p_name), t.number(row - 1, dp_name), t.number(row, p_name));
             if before.is_finite() && now.is_finite() {
-                assert_eq!(now, before + rate * dt, "{label}: cycle {row}: {p_name} is not the Euler step from {}", row - 1);
+                assert_eq!(
+                    now,
+                    before + rate * dt,
+                    "{label}: cycle {row}: {p_name} is not the Euler step from {}",
+                    row - 1
+                );
             }
         }
     }
