@@ -11,9 +11,6 @@ use serde_json::{json, Value};
 /// The rates tried when none are given (Hz).
 pub const DEFAULT_RATES: [u32; 4] = [1000, 2000, 4000, 8000];
 
-/// The `[stack]` deadlines that scale with the period.
-const SCALED_KEYS: [&str; 4] = ["gate_budget_us", "controller_wait_us", "watchdog_us", "plant_pre_wake_us"];
-
 /// What `--rates` is asked for.
 #[derive(Debug, Clone)]
 pub struct RatesOptions {
@@ -60,16 +57,14 @@ pub fn scenario_at(scenario_toml: &str, rate_hz: u32) -> Result<String, RatesErr
     let stack = table.entry("stack").or_insert_with(|| toml::Value::Table(toml::Table::new()));
     let stack = stack.as_table_mut().ok_or_else(|| RatesError::Scenario("[stack] is not a table".into()))?;
     let defaults = stack_rt::settings::StackSettings::default();
-    for key in SCALED_KEYS {
-        let base = stack.get(key).and_then(toml::Value::as_integer).map_or_else(
-            || match key {
-                "gate_budget_us" => defaults.gate_budget_us,
-                "controller_wait_us" => defaults.controller_wait_us,
-                "watchdog_us" => defaults.watchdog_us,
-                _ => defaults.plant_pre_wake_us,
-            },
-            |v| v.max(0) as u64,
-        );
+    let scaled = [
+        ("gate_budget_us", defaults.gate_budget_us),
+        ("controller_wait_us", defaults.controller_wait_us),
+        ("watchdog_us", defaults.watchdog_us),
+        ("plant_pre_wake_us", defaults.plant_pre_wake_us),
+    ];
+    for (key, default) in scaled {
+        let base = stack.get(key).and_then(toml::Value::as_integer).map_or(default, |v| v.max(0) as u64);
         stack.insert(key.into(), toml::Value::Integer((base as f64 * scale).floor() as i64));
     }
     Ok(toml::to_string(&table).unwrap_or_default())

@@ -214,6 +214,7 @@ fn replay_joints<const N: usize>(
         seconds: 0.0,
     };
     let mut row = String::new();
+    let mut bytes = Vec::with_capacity(4096);
     let mut next = rows.next_row()?;
     let mut expected_seq = 0u64;
     while let Some((line, path, line_number)) = next.take() {
@@ -238,9 +239,10 @@ fn replay_joints<const N: usize>(
         expected_seq += 1;
         let completed = !(stopped && next.is_none());
         let cycle = replayer.step(seq, &decisions.of(seq), completed)?;
-        row.clear();
-        let mut bytes = Vec::with_capacity(2048);
+        bytes.clear();
+        // Writing into a Vec cannot fail.
         let _ = write_record_row(&mut bytes, &cycle.record, n);
+        row.clear();
         row.push_str(std::str::from_utf8(&bytes).unwrap_or(""));
         row.push(',');
         row.push_str(cycle.gate_source.name());

@@ -77,8 +77,9 @@ fn complete_cycle(
 /// command (each one a step of its process), the nan faults that took effect, and where restarted children
 /// resumed.
 struct DecisionTracker {
-    arrivals: Option<rtrb::Producer<Arrival>>,
-    dropped: u64,
+    arrivals: rtrb::Producer<Arrival>,
+    /// Where a fact that did not fit the ring is counted (the recorder then marks its file incomplete).
+    shared: Arc<Shared>,
     /// `(target, seq)` of the run's `nan` injections.
     nan_faults: Vec<(ProcessKind, u64)>,
     /// Where a restarted observer or controller resumed (from its ready announcement), and the seq of its first
@@ -88,17 +89,15 @@ struct DecisionTracker {
 }
 
 impl DecisionTracker {
-    fn new(injections: &[super::Injection], arrivals: Option<rtrb::Producer<Arrival>>) -> Self {
+    fn new(injections: &[super::Injection], arrivals: rtrb::Producer<Arrival>, shared: Arc<Shared>) -> Self {
         let nan_faults =
             injections.iter().filter(|i| i.action == FaultAction::Nan).map(|i| (i.target, i.at_seq)).collect();
-        Self { arrivals, dropped: 0, nan_faults, resumed: [None; 3], first_restored: [None; 3] }
+        Self { arrivals, shared, nan_faults, resumed: [None; 3], first_restored: [None; 3] }
     }
 
     fn push(&mut self, arrival: Arrival) {
-        if let Some(ring) = self.arrivals.as_mut() {
-            if ring.push(arrival).is_err() {
-                self.dropped += 1;
-            }
+        if self.arrivals.push(arrival).is_err() {
+            self.shared.arrivals_dropped.fetch_add(1, Ordering::AcqRel);
         }
     }
 
@@ -205,16 +204,7 @@ fn guard_deadline(guard_ns: &mut u64, now_ns: u64) -> u64 {
 /// Hands a finished cycle to the recorder thread. Realtime never waits for it: a full ring drops the cycle
 /// (counted as `telemetry_overflow`). Lockstep has no deadline and must record every cycle: it waits for room,
 /// as a chain that outruns the recorder (over 30,000 cycles/s) would otherwise fill the ring.
-fn hand_to_recorder(
-    ring: &mut rtrb::Producer<Pending>,
-    done: Pending,
-    tracker: &mut DecisionTracker,
-    shared: &Shared,
-    realtime: bool,
-) -> bool {
-    if tracker.dropped > 0 {
-        shared.arrivals_dropped.fetch_add(std::mem::take(&mut tracker.dropped), Ordering::AcqRel);
-    }
+fn hand_to_recorder(ring: &mut rtrb::Producer<Pending>, done: Pending, realtime: bool) -> bool {
     let mut item = done;
     loop {
         match ring.push(item) {
@@ -371,7 +361,7 @@ fn gate_loop_joints<const N: usize>(
             .map_err(GateLoopError::RecorderThread)?
     };
     let mut stopped = false;
-    let mut tracker = DecisionTracker::new(&options.injections, Some(arrivals_to_recorder));
+    let mut tracker = DecisionTracker::new(&options.injections, arrivals_to_recorder, Arc::clone(shared));
     let mut counters = StackCounters::default();
     let mut pending: Option<Pending> = None;
     let mut fault_sent = [false; MAX_INJECTIONS];
@@ -451,7 +441,7 @@ fn gate_loop_joints<const N: usize>(
             if let Some(done) = pending.take() {
                 let late = drain_commands(&mut ports.command, &mut commands, seq, &mut counters, &mut tracker)?;
                 let done = complete_cycle(done, &sample, late, &mut counters);
-                if !hand_to_recorder(&mut to_recorder, done, &mut tracker, shared, realtime) {
+                if !hand_to_recorder(&mut to_recorder, done, realtime) {
                     shared.telemetry_overflow.fetch_add(1, Ordering::AcqRel);
                 }
             }
@@ -541,7 +531,7 @@ fn gate_loop_joints<const N: usize>(
         // 3. Off the critical part of the cycle: cycle k-1's record, checkpoints, restarts, bookkeeping.
         if let Some(done) = pending.take() {
             let done = complete_cycle(done, &sample, late, &mut counters);
-            if !hand_to_recorder(&mut to_recorder, done, &mut tracker, shared, realtime) {
+            if !hand_to_recorder(&mut to_recorder, done, realtime) {
                 shared.telemetry_overflow.fetch_add(1, Ordering::AcqRel);
             }
         }
@@ -630,7 +620,7 @@ fn gate_loop_joints<const N: usize>(
         pending = Some(Pending { record, timing, decisions });
     }
     if let Some(done) = pending.take() {
-        if !hand_to_recorder(&mut to_recorder, done, &mut tracker, shared, realtime) {
+        if !hand_to_recorder(&mut to_recorder, done, realtime) {
             shared.telemetry_overflow.fetch_add(1, Ordering::AcqRel);
         }
     }
@@ -761,7 +751,7 @@ mod tests {
             }
             // The gate is at cycle 5: 3 and 4 are late (4 comes back), 5 and 6 wait in the ring.
             let (producer, mut consumer) = RingBuffer::<Arrival>::new(8);
-            let mut tracker = DecisionTracker::new(&[], Some(producer));
+            let mut tracker = DecisionTracker::new(&[], producer, Arc::new(Shared::new(0)));
             let late = drain_commands(&mut inlet, &mut ring, 5, &mut counters, &mut tracker).expect("drain");
             // Every command is a step of the controller, late or not.
             let seqs: Vec<u64> = std::iter::from_fn(|| consumer.pop().ok()).map(|a| a.seq).collect();

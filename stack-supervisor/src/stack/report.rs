@@ -8,6 +8,7 @@ use control_core::laws;
 use serde_json::json;
 
 use super::children::{CONTROLLER_IDX, OBSERVER_IDX, PLANT_IDX};
+use super::decisions::DECISIONS_FILE_NAME;
 use super::misses::{MissCounts, StallSite};
 use super::record::{StackCounters, StackRun};
 use super::recorder::MISSES_FILE_NAME;
@@ -244,7 +245,7 @@ pub fn print_report(options: &StackOptions, run: &StackRun, verdict: &BudgetVerd
         println!("  note: {exit}");
     }
     println!(
-        "wrote {} (telemetry.csv, telemetry.mcap, summary.json, status.json, {MISSES_FILE_NAME}, latency.hlog, figures, logs/)",
+        "wrote {} (telemetry.csv, telemetry.mcap, summary.json, status.json, {MISSES_FILE_NAME}, {DECISIONS_FILE_NAME}, latency.hlog, figures, logs/)",
         dir.display()
     );
 }
