@@ -17,7 +17,7 @@ pub const CHILD_PRIORITY_STEPS: i32 = 3;
 const FIFO_PRIORITY_MAX: i32 = 99;
 
 /// The `[stack]` section, validated.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StackSettings {
     /// The supervisor publishes u_k or a fallback by t_k + this (us).
@@ -33,6 +33,11 @@ pub struct StackSettings {
     pub lock_memory: bool,
     /// Hold /dev/cpu_dma_latency at 0 during a run.
     pub zero_dma_latency: bool,
+    /// A second of plant time in which more than this share of the ticks was not kept (skipped by the plant's
+    /// grid, woken a period late or more, or lost before the gate) counts against the rate (percent).
+    pub rate_slip_percent: f64,
+    /// This many such seconds in a row end the run: the machine does not hold its rate (0: never).
+    pub rate_slip_seconds: u32,
     /// Keep the stack's cores out of idle between cycles (a SCHED_IDLE spinner on each; see [`crate::CoreKeeper`]).
     pub keep_core_awake: bool,
     pub cpu_plant: usize,
@@ -115,6 +120,9 @@ impl StackSettings {
                 ));
             }
         }
+        if !(self.rate_slip_percent > 0.0 && self.rate_slip_percent <= 100.0) {
+            return Err(invalid("rate_slip_percent", self.rate_slip_percent, "must be in (0, 100]"));
+        }
         let top = FIFO_PRIORITY_MAX - CHILD_PRIORITY_STEPS;
         if !(1..=top).contains(&self.realtime_priority) {
             return Err(invalid(
@@ -164,13 +172,15 @@ mod tests {
 
     #[test]
     fn bad_sections_name_the_key_the_value_and_the_reason() {
-        let cases: [(&str, &[&str]); 6] = [
+        let cases: [(&str, &[&str]); 8] = [
             ("[stack]\nwatchdog_us = 1500", &["stack.watchdog_us", "1500", "period"]),
             ("[stack]\nplant_pre_wake_us = 600", &["stack.plant_pre_wake_us", "600", "half the period"]),
             ("[stack]\nrealtime_priority = 97", &["stack.realtime_priority", "97", "1..=96"]),
             ("[stack]\ncontroller_wait_us = 700", &["stack.controller_wait_us", "700", "gate_budget_us"]),
             ("[stack]\nwatchdog_typo = 1", &["key `stack.watchdog_typo`: unknown field `watchdog_typo`"]),
             ("[stack]\ncpu_plant = -1", &["stack.cpu_plant"]),
+            ("[stack]\nrate_slip_percent = 0.0", &["stack.rate_slip_percent", "(0, 100]"]),
+            ("[stack]\nrate_slip_percent = 150.0", &["stack.rate_slip_percent", "150", "(0, 100]"]),
         ];
         for (text, needles) in cases {
             let message = with(text).expect_err(text).to_string();

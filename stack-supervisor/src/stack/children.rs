@@ -108,12 +108,6 @@ impl Shared {
     }
 }
 
-/// The share of the plant's ticks that may slip in one second before that second counts against the rate.
-pub const RATE_SLIP_SHARE: f64 = 0.01;
-
-/// Seconds in a row over [`RATE_SLIP_SHARE`] after which a run is ended: the machine cannot hold its rate.
-pub const RATE_SLIP_SECONDS: u32 = 3;
-
 /// What the monitor and the gate loop share.
 #[derive(Debug, Default)]
 pub struct Shared {
@@ -147,8 +141,8 @@ pub struct Shared {
     pub telemetry_overflow: AtomicU64,
     /// Decision facts the gate loop could not hand to the recorder (its ring of arrivals was full).
     pub arrivals_dropped: AtomicU64,
-    /// Nonzero once the plant's grid slipped on more than [`RATE_SLIP_SHARE`] of its ticks in each of
-    /// [`RATE_SLIP_SECONDS`] seconds in a row: the machine does not hold the run's rate, and the gate loop ends the
+    /// Nonzero once more than `stack.rate_slip_percent` of the plant's ticks were not kept in each of
+    /// `stack.rate_slip_seconds` seconds in a row: the machine does not hold the run's rate, and the gate loop ends the
     /// run. It holds the slipped share of the last of those seconds in parts per million.
     pub rate_not_held_ppm: AtomicU64,
     /// The seq at which the recorder found the rate not held.

@@ -27,12 +27,12 @@ use nalgebra::SVector;
 use stack_rt::child::Mode;
 use stack_rt::{monotonic_ns, Inlet, PublishError, WaiterError, Woken, NS_PER_MS, NS_PER_US};
 
-use super::children::{LeftDeadWhy, Shared, CHILDREN, CONTROLLER_IDX, PLANT_IDX, RATE_SLIP_SECONDS, RATE_SLIP_SHARE};
+use super::children::{LeftDeadWhy, Shared, CHILDREN, CONTROLLER_IDX, PLANT_IDX};
 use super::inject::{FaultAction, MAX_INJECTIONS};
 use super::misses::CycleWindows;
 use super::ports::{tend_restarts, CheckpointStore, Ports};
 use super::record::{Arrival, CycleTiming, LeftDead, Pending, RateNotHeld, StackCounters, StackRun};
-use super::recorder::{record_cycles, RecorderError, RecorderSetup, ARRIVAL_RING, PLOT_CAPACITY, RECORDER_RING};
+use super::recorder::{record_cycles, RecorderError, RateSlip, RecorderSetup, ARRIVAL_RING, PLOT_CAPACITY, RECORDER_RING};
 use super::StackOptions;
 use crate::live::LiveBoard;
 use crate::setup::StackSection;
@@ -353,6 +353,7 @@ fn gate_loop_joints<const N: usize>(
             board: Arc::clone(board),
             shared: Arc::clone(shared),
             plot_capacity: usize::try_from(scenario.cycles).unwrap_or(usize::MAX).min(PLOT_CAPACITY),
+            rate_slip: RateSlip::of(&scenario.stack()),
         };
         let figures = control_core::metrics::scenario_accumulator::<N>(scenario);
         std::thread::Builder::new()
@@ -665,20 +666,21 @@ fn gate_loop_joints<const N: usize>(
         wall_time_s: 0.0,
         prefix: String::new(),
         stopped,
-        rate_not_held: rate_not_held(shared, dt),
+        rate_not_held: rate_not_held(shared, scenario),
         left_dead: left_dead(shared, scenario),
     })
 }
 
 /// The recorder's finding that the machine did not hold the run's rate, if it made one.
-fn rate_not_held(shared: &Shared, dt: f64) -> Option<RateNotHeld> {
+fn rate_not_held(shared: &Shared, scenario: &control_core::scenario::Scenario) -> Option<RateNotHeld> {
     let ppm = shared.rate_not_held_ppm.load(Ordering::Acquire);
+    let stack = scenario.stack();
     (ppm != 0).then(|| RateNotHeld {
-        rate_hz: 1.0 / dt,
+        rate_hz: 1.0 / scenario.dt,
         slipped_share: ppm as f64 / 1e6,
-        share_bound: RATE_SLIP_SHARE,
-        seconds: RATE_SLIP_SECONDS,
-        at_s: laws::cycle_time(shared.rate_not_held_seq.load(Ordering::Acquire), dt),
+        share_bound: stack.rate_slip_percent / 100.0,
+        seconds: stack.rate_slip_seconds,
+        at_s: laws::cycle_time(shared.rate_not_held_seq.load(Ordering::Acquire), scenario.dt),
     })
 }
 

@@ -19,7 +19,7 @@ use control_core::metrics::{ControlFigures, CycleRecord, FiguresAccumulator};
 use control_core::unpad;
 use stack_rt::{monotonic_ns, NS_PER_S};
 
-use super::children::{Shared, CHILDREN, RATE_SLIP_SECONDS, RATE_SLIP_SHARE};
+use super::children::{Shared, CHILDREN};
 use super::decisions::{DecisionLog, DECISIONS_FILE_NAME};
 use super::episodes::EpisodeTracker;
 use super::inject::{Injection, RecorderStall};
@@ -87,6 +87,7 @@ pub(super) struct RecorderSetup {
     pub(super) shared: Arc<Shared>,
     /// Records kept for the figures at most (the run's length if shorter than [`PLOT_CAPACITY`]).
     pub(super) plot_capacity: usize,
+    pub(super) rate_slip: RateSlip,
 }
 
 /// What the recorder thread built.
@@ -189,20 +190,39 @@ pub(super) fn record_cycles<const N: usize>(
     recorder.finish()
 }
 
+/// When a run's rate counts as not held: `stack.rate_slip_percent` and `stack.rate_slip_seconds`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(super) struct RateSlip {
+    /// The share of a second's ticks that may go unkept before that second counts against the rate.
+    pub(super) share: f64,
+    /// Seconds in a row over `share` that end the run (0: never).
+    pub(super) seconds: u32,
+}
+
+impl RateSlip {
+    pub(super) fn of(stack: &stack_rt::StackSettings) -> Self {
+        Self { share: stack.rate_slip_percent / 100.0, seconds: stack.rate_slip_seconds }
+    }
+}
+
 /// Whether the chain keeps its ticks, second by second of plant time: the ticks the plant's grid skipped (woken a
 /// period late or more) and the states that never reached the gate (a gate too slow for the rate).
-#[derive(Debug, Default)]
+#[derive(Debug)]
 struct RateWatch {
     period_ns: u64,
+    rule: RateSlip,
     cycles: u64,
     slipped: u64,
     seconds_over: u32,
 }
 
 impl RateWatch {
-    /// Takes one cycle's tick lateness and the states missed before it; at the end of a second over
-    /// [`RATE_SLIP_SHARE`] for the [`RATE_SLIP_SECONDS`]th time in a row, returns that second's share of ticks not
-    /// kept.
+    fn new(period_ns: u64, rule: RateSlip) -> Self {
+        Self { period_ns, rule, cycles: 0, slipped: 0, seconds_over: 0 }
+    }
+
+    /// Takes one cycle's tick lateness and the states missed before it; at the end of a second over the rule's
+    /// share for the rule's `seconds`th time in a row, returns that second's share of ticks not kept.
     fn push(&mut self, lateness_ns: u64, states_missed: u64, cycles_per_second: u64) -> Option<f64> {
         self.cycles += 1 + states_missed;
         self.slipped += states_missed;
@@ -214,8 +234,8 @@ impl RateWatch {
         }
         let share = self.slipped as f64 / (self.cycles + self.slipped) as f64;
         (self.cycles, self.slipped) = (0, 0);
-        self.seconds_over = if share > RATE_SLIP_SHARE { self.seconds_over + 1 } else { 0 };
-        (self.seconds_over >= RATE_SLIP_SECONDS).then_some(share)
+        self.seconds_over = if share > self.rule.share { self.seconds_over + 1 } else { 0 };
+        (self.rule.seconds > 0 && self.seconds_over >= self.rule.seconds).then_some(share)
     }
 }
 
@@ -412,7 +432,7 @@ impl<const N: usize> Recorder<N> {
             last_seq: None,
             interval_start_ns: 0,
             cycles_per_second,
-            rate: RateWatch { period_ns: (setup.dt * 1e9).round() as u64, ..RateWatch::default() },
+            rate: RateWatch::new((setup.dt * 1e9).round() as u64, setup.rate_slip),
             hold_run: 0,
             seen_restarts: [0; 3],
             seen_gave_up: false,
@@ -775,7 +795,7 @@ mod tests {
     /// A second with a long stall counts against the rate, and only seconds over the share in a row end it.
     #[test]
     fn the_rate_is_not_held_after_seconds_of_slipped_ticks_in_a_row() {
-        let mut watch = RateWatch { period_ns: 1_000_000, ..RateWatch::default() };
+        let rule = RateSlip { share: 0.05, seconds: 3 };
         let second = |watch: &mut RateWatch, slipped_every: u64| {
             (0..1000u64)
                 .map(|k| {
@@ -784,25 +804,32 @@ mod tests {
                 .last()
                 .flatten()
         };
-        // 1 tick in 100 woken 2.5 periods late slips 2 ticks each: 20 of 1020, over 1 %.
-        assert_eq!(second(&mut watch, 100), None);
-        assert_eq!(second(&mut watch, 100), None);
+        // 1 tick in 20 woken 2.5 periods late slips 2 ticks each: 100 of 1100, over 5 %.
+        let mut watch = RateWatch::new(1_000_000, rule);
+        assert_eq!(second(&mut watch, 20), None);
+        assert_eq!(second(&mut watch, 20), None);
         // A clean second starts the count again.
         assert_eq!(second(&mut watch, 0), None);
-        assert_eq!(second(&mut watch, 100), None);
-        assert_eq!(second(&mut watch, 100), None);
-        let share = second(&mut watch, 100).expect("the third second over the share in a row");
-        assert!((share - 20.0 / 1020.0).abs() < 1e-12, "{share}");
-        // Under the share (1 tick in 500 slips 2: 4 of 1004) never counts.
-        let mut watch = RateWatch { period_ns: 1_000_000, ..RateWatch::default() };
-        assert!((0..10).all(|_| second(&mut watch, 500).is_none()));
-        // States lost before the gate count as ticks not kept: 30 lost in each second of 1000 recorded.
-        let mut watch = RateWatch { period_ns: 1_000_000, ..RateWatch::default() };
+        assert_eq!(second(&mut watch, 20), None);
+        assert_eq!(second(&mut watch, 20), None);
+        let share = second(&mut watch, 20).expect("the third second over the share in a row");
+        assert!((share - 100.0 / 1100.0).abs() < 1e-12, "{share}");
+        // Under the share (1 tick in 50 slips 2: 40 of 1040) never counts.
+        let mut watch = RateWatch::new(1_000_000, rule);
+        assert!((0..10).all(|_| second(&mut watch, 50).is_none()));
+        // The same ticks against a stricter share do.
+        let mut watch = RateWatch::new(1_000_000, RateSlip { share: 0.01, seconds: 3 });
+        assert!((0..3).filter_map(|_| second(&mut watch, 50)).next().is_some());
+        // Seconds 0: the rule never ends a run.
+        let mut watch = RateWatch::new(1_000_000, RateSlip { share: 0.05, seconds: 0 });
+        assert!((0..10).all(|_| second(&mut watch, 2).is_none()));
+        // States lost before the gate count as ticks not kept: 1 lost after every 10th state recorded.
+        let mut watch = RateWatch::new(1_000_000, rule);
         let lossy = |watch: &mut RateWatch| {
-            (0..1000u64).map(|k| watch.push(40_000, u64::from(k % 33 == 0), 1000)).flatten().last()
+            (0..1000u64).map(|k| watch.push(40_000, u64::from(k % 10 == 0), 1000)).flatten().last()
         };
         let shares: Vec<Option<f64>> = (0..3).map(|_| lossy(&mut watch)).collect();
-        assert!(shares[0].is_none() && shares[2].is_some_and(|s| s > 0.01), "{shares:?}");
+        assert!(shares[0].is_none() && shares[2].is_some_and(|s| s > 0.05), "{shares:?}");
     }
 
     #[test]

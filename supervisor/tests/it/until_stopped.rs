@@ -254,15 +254,15 @@ fn a_recorder_that_cannot_keep_up_costs_counted_cycles_never_the_gate() {
     assert!(replay.stderr.contains(&format!("cycle {first} is missing")), "{}", replay.stderr);
 }
 
-/// A plant that keeps waking late (stalled 30 ms in each of three seconds in a row: 3 % of its ticks skipped each
-/// time) runs at less than its rate: the run is ended with a verdict that says so, and exits 1.
+/// A plant that keeps waking late (stalled 100 ms in each of four seconds in a row: 10 % of its ticks skipped each
+/// time, twice the 5 % the rule allows) runs at less than its rate: the run is ended with a verdict that says so, and exits 1.
 #[test]
 fn a_run_whose_rate_is_not_held_ends_with_a_verdict() {
     let _stack = stack_lock();
     let tmp = TempDir::new("rate");
     let out = tmp.join("run");
     let stalls: Vec<String> =
-        (1..=4).flat_map(|s| ["--inject".to_string(), format!("stall:plant@{s}.2s+30ms")]).collect();
+        (1..=4).flat_map(|s| ["--inject".to_string(), format!("stall:plant@{s}.2s+100ms")]).collect();
     let finished = run_supervisor(&tmp, "run", run_args(&out, "realtime", 8.0, &stalls), timeout_for(8.0));
     assert_eq!(finished.status.code(), Some(1), "{}\n{}", finished.stdout, finished.stderr);
     assert!(finished.stdout.contains("rate: FAIL this machine cannot hold 1000 Hz here"), "{}", finished.stdout);
