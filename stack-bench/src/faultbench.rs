@@ -12,10 +12,20 @@ use stack_supervisor::report::WriteError;
 use stack_supervisor::stack::inject::{FaultAction, Injection};
 use stack_supervisor::stack::{self, StackError, StackOptions};
 
-/// A small deterministic generator for the kill cycles (xorshift64*).
-struct XorShift(u64);
+/// A small deterministic generator for the fault cycles (xorshift64*).
+pub(crate) struct XorShift(u64);
 
 impl XorShift {
+    /// A generator for `seed` (any value: zero, which xorshift cannot leave, is mapped to another).
+    pub(crate) fn new(seed: u64) -> Self {
+        Self(if seed == 0 { 0x9e37_79b9_7f4a_7c15 } else { seed })
+    }
+
+    /// A value in 0..bound (bound > 0); the small bias of the modulo does not matter for a fault schedule.
+    pub(crate) fn below(&mut self, bound: u64) -> u64 {
+        self.next() % bound.max(1)
+    }
+
     fn next(&mut self) -> u64 {
         self.0 ^= self.0 >> 12;
         self.0 ^= self.0 << 25;

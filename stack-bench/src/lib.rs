@@ -5,11 +5,14 @@
 //!   table, the target ratios, an HdrHistogram interval log and percentile plots.
 //! - [`faultbench`]: one child killed many times in one realtime run; restart and resume times and the largest
 //!   tracking error per episode.
+//! - [`chaos`]: random faults of every kind on every child in one realtime run, each episode checked against
+//!   the safety invariants.
 //! - [`soak`]: one long realtime run with every process's resident memory sampled: its growth over the run.
 //!
 //! The stack runs come from [`stack_supervisor`].
 
 pub mod bench;
+pub mod chaos;
 pub mod faultbench;
 pub mod rates;
 pub mod soak;

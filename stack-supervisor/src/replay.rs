@@ -117,21 +117,23 @@ fn telemetry_parts(dir: &Path) -> Result<Vec<PathBuf>, ReplayRunError> {
 }
 
 /// The rows of a run's telemetry, across its parts.
-struct Rows {
+/// The rows of a run's telemetry, across its rotated parts, each part's header checked.
+pub struct TelemetryRows {
     parts: std::vec::IntoIter<PathBuf>,
     current: Option<(PathBuf, std::io::Lines<BufReader<std::fs::File>>)>,
     header: String,
     line_number: usize,
 }
 
-impl Rows {
-    fn open(dir: &Path, header: String) -> Result<Self, ReplayRunError> {
+impl TelemetryRows {
+    /// Opens the telemetry of the run in `dir`, whose record header (see [`telemetry_header`]) is `header`.
+    pub fn open(dir: &Path, header: String) -> Result<Self, ReplayRunError> {
         let parts = telemetry_parts(dir)?;
         Ok(Self { parts: parts.into_iter(), current: None, header, line_number: 0 })
     }
 
     /// The next row, its file and line number.
-    fn next_row(&mut self) -> Result<Option<(String, PathBuf, usize)>, ReplayRunError> {
+    pub fn next_row(&mut self) -> Result<Option<(String, PathBuf, usize)>, ReplayRunError> {
         loop {
             if let Some((path, lines)) = self.current.as_mut() {
                 match lines.next() {
@@ -189,7 +191,7 @@ fn replay_joints<const N: usize>(
     let record_header = telemetry_header(n);
     let columns: Vec<String> = format!("{record_header}{TIMING_HEADER}").split(',').map(str::to_owned).collect();
     let record_columns = record_header.split(',').count();
-    let mut rows = Rows::open(&options.run_dir, record_header.clone())?;
+    let mut rows = TelemetryRows::open(&options.run_dir, record_header.clone())?;
     let stopped = summary.get("stopped").and_then(Value::as_bool).unwrap_or(false);
     let recorded_sha256 = summary.get("trajectory_sha256").and_then(Value::as_str).unwrap_or("").to_owned();
 

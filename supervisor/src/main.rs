@@ -134,6 +134,41 @@ enum Command {
         #[arg(long, value_name = "DIR")]
         bin_dir: Option<PathBuf>,
     },
+    /// Random faults of every kind on every child during one realtime run (seeded: the same seed, the same
+    /// faults), every episode checked against the safety invariants; writes chaos.json and chaos-episodes.csv,
+    /// and exits with status 1 on any violation.
+    Chaos {
+        /// A scenario TOML file or a shipped one (default: panda, whose circle is periodic: a run of any length).
+        #[arg(long, value_name = "FILE")]
+        scenario: Option<PathBuf>,
+        /// Run length (s).
+        #[arg(long, default_value_t = 600.0)]
+        duration: f64,
+        /// Faults per minute: 17, 17/min, 1/s.
+        #[arg(long, default_value = "17")]
+        rate: String,
+        /// The seed of the schedule.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// The children faults hit: plant, observer, controller.
+        #[arg(long, default_value = "plant,observer,controller")]
+        targets: String,
+        /// The kinds of fault: kill, stall, nan, late.
+        #[arg(long, default_value = "kill,stall,nan,late")]
+        kinds: String,
+        /// The bound on an episode's largest position error (rad).
+        #[arg(long, default_value_t = 0.05)]
+        max_error: f64,
+        /// The bound on the time from a fault to control resumed (ms).
+        #[arg(long, default_value_t = 2000.0)]
+        resume_bound: f64,
+        /// Output folder (default: runs/chaos-<time>).
+        #[arg(long, value_name = "DIR")]
+        out: Option<PathBuf>,
+        /// Where the children's binaries are (default: beside this executable).
+        #[arg(long, value_name = "DIR")]
+        bin_dir: Option<PathBuf>,
+    },
     /// Prints an arm's mass matrix, gravity and Coriolis torques, tip pose and Jacobian at one state.
     Model {
         #[command(flatten)]
@@ -201,6 +236,8 @@ enum CommandError {
     #[error(transparent)]
     Faultbench(#[from] FaultbenchError),
     #[error(transparent)]
+    Chaos(#[from] stack_bench::chaos::ChaosError),
+    #[error(transparent)]
     Model(#[from] model_cmd::ModelCommandError),
     #[error(transparent)]
     Monitor(#[from] monitor::MonitorError),
@@ -222,27 +259,35 @@ fn main() -> ExitCode {
 fn run(command: Command) -> Result<ExitCode, CommandError> {
     match command {
         Command::Faultbench { scenario, kills, target, spacing, out, bin_dir } => {
-            let scenario = scenario.load()?;
             let out_dir = setup::output_dir(out.as_deref(), "faultbench")?;
-            let bin_dir = match bin_dir {
-                Some(dir) => dir,
-                None => stack::default_bin_dir()?,
-            };
-            let options = stack::StackOptions {
-                scenario,
-                mode: stack_rt::child::Mode::Realtime,
-                out_dir: out_dir.clone(),
-                budget: latency::Budget::default_budget(),
-                injections: Vec::new(),
-                recorder_stalls: Vec::new(),
-                bin_dir,
-                realtime_setup: true,
-                restart: true,
-                pin: true,
-                rotation: None,
-                live_line: false,
-            };
+            let options = fault_run_options(scenario.load()?, &out_dir, bin_dir, false)?;
             faultbench::faultbench(options, kills, target.into(), spacing, &out_dir)?;
+        }
+        Command::Chaos { scenario, duration, rate, seed, targets, kinds, max_error, resume_bound, out, bin_dir } => {
+            use stack_bench::chaos;
+            let plan = chaos::ChaosPlan {
+                duration_s: duration,
+                rate_per_min: chaos::parse_rate(&rate)?,
+                seed,
+                targets: chaos::parse_targets(&targets)?,
+                kinds: chaos::parse_kinds(&kinds)?,
+                max_error_rad: max_error,
+                resume_bound_ms: resume_bound,
+            };
+            let choice = stack_supervisor::setup::ScenarioChoice {
+                scenario: Some(scenario.unwrap_or_else(|| PathBuf::from("panda"))),
+                preset: None,
+                controller: None,
+                observer: None,
+                duration: Some(duration),
+            };
+            let scenario = choice.load()?;
+            // The schedule is checked before anything is launched.
+            plan.schedule(scenario.dt)?;
+            let out_dir = setup::output_dir(out.as_deref(), "chaos")?;
+            let options = fault_run_options(scenario, &out_dir, bin_dir, std::io::stdout().is_terminal())?;
+            let report = chaos::chaos(options, &plan, &out_dir)?;
+            return Ok(if report.passed() { ExitCode::SUCCESS } else { ExitCode::FAILURE });
         }
         Command::Clean => {
             let lines = clean::clean();
@@ -280,6 +325,22 @@ fn run(command: Command) -> Result<ExitCode, CommandError> {
         }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// The options of a realtime run with restarts, real-time set-up and pinning, for the fault benchmarks (which
+/// add their own injections).
+fn fault_run_options(
+    scenario: control_core::scenario::Scenario,
+    out_dir: &std::path::Path,
+    bin_dir: Option<PathBuf>,
+    live_line: bool,
+) -> Result<stack::StackOptions, CommandError> {
+    let bin_dir = match bin_dir {
+        Some(dir) => dir,
+        None => stack::default_bin_dir()?,
+    };
+    let options = stack::StackOptions::new(scenario, stack_rt::child::Mode::Realtime, out_dir.to_path_buf(), bin_dir);
+    Ok(stack::StackOptions { live_line, ..options })
 }
 
 /// `supervisor run`.

@@ -4,7 +4,8 @@
 //! A cycle is affected by a fault on the controller or the plant when it was held; by a fault on the observer when
 //! the controller ran degraded (the design keeps control going on the last estimate) or it was held. An episode
 //! runs from the first cycle at its injection's seq until control resumed, or until the next injection's seq
-//! (an in-band fault, nan or late, shows in its own cycle or the next, or not at all).
+//! (an in-band fault, nan or late, shows in its own cycle or the next, or not at all: then its episode ends
+//! there).
 
 use std::sync::atomic::Ordering;
 
@@ -42,6 +43,11 @@ pub(super) struct EpisodeTracker {
     episodes: Vec<Episode>,
     /// For each injection, the seq of the next one (its episode stops there).
     next_at: Vec<u64>,
+    /// The injections' indices by their seq; those before `first_open` have ended.
+    order: Vec<usize>,
+    first_open: usize,
+    /// The injections whose episode began with the cycle last pushed.
+    started: Vec<usize>,
 }
 
 impl EpisodeTracker {
@@ -49,7 +55,16 @@ impl EpisodeTracker {
         let next_at = (0..injections.len())
             .map(|idx| injections.iter().skip(idx + 1).map(|i| i.at_seq).min().unwrap_or(u64::MAX))
             .collect();
-        Self { injections: injections.to_vec(), episodes: vec![Episode::default(); injections.len()], next_at }
+        let mut order: Vec<usize> = (0..injections.len()).collect();
+        order.sort_by_key(|&idx| injections[idx].at_seq);
+        Self {
+            injections: injections.to_vec(),
+            episodes: vec![Episode::default(); injections.len()],
+            next_at,
+            order,
+            first_open: 0,
+            started: Vec::with_capacity(injections.len()),
+        }
     }
 
     /// When injection `idx` was acted out (ns; 0 while unknown).
@@ -68,25 +83,31 @@ impl EpisodeTracker {
         timing: &CycleTiming,
         shared: &Shared,
     ) -> impl Iterator<Item = &Injection> + '_ {
-        let mut started = [false; super::inject::MAX_INJECTIONS];
-        for idx in 0..self.injections.len() {
+        self.started.clear();
+        while self.order.get(self.first_open).is_some_and(|&idx| self.episodes[idx].end.is_some()) {
+            self.first_open += 1;
+        }
+        for position in self.first_open..self.order.len() {
+            let idx = self.order[position];
             let injection = self.injections[idx];
             if self.episodes[idx].end.is_some() {
                 continue;
             }
             if self.episodes[idx].start.is_none() {
+                // The rest are later still.
                 if record.seq < injection.at_seq {
-                    continue;
+                    break;
                 }
                 self.episodes[idx].start = Some(cycle_idx);
                 self.episodes[idx].start_tick_ns = timing.tick_ns;
-                if let Some(flag) = started.get_mut(idx) {
-                    *flag = true;
-                }
+                self.started.push(idx);
             }
             let start = self.episodes[idx].start.unwrap_or(cycle_idx);
             let in_band = matches!(injection.action, FaultAction::Nan | FaultAction::Late);
-            if record.seq >= self.next_at[idx] || (in_band && cycle_idx >= start + 2) {
+            // An in-band fault that changed neither its own cycle nor the next had no effect; one that did runs
+            // until control resumes.
+            let no_effect = in_band && cycle_idx >= start + 2 && self.episodes[idx].detect_ns.is_none();
+            if record.seq >= self.next_at[idx] || no_effect {
                 self.episodes[idx].end = Some(cycle_idx);
                 continue;
             }
@@ -130,12 +151,16 @@ impl EpisodeTracker {
             episode.hold_cycles += u64::from(record.source.is_hold());
             episode.max_error = episode.max_error.max(record.position_error().amax());
         }
-        self.injections.iter().zip(started).filter(|(_, s)| *s).map(|(i, _)| i)
+        self.started.iter().map(|&idx| &self.injections[idx])
     }
 
     /// Whether an injected fault was in effect in cycle `cycle_idx`, the newest pushed.
     pub(super) fn in_fault(&self, cycle_idx: usize) -> bool {
-        self.episodes.iter().any(|e| e.start.is_some_and(|s| s <= cycle_idx) && e.end.is_none_or(|end| cycle_idx < end))
+        self.order[self.first_open.min(self.order.len())..]
+            .iter()
+            .map(|&idx| &self.episodes[idx])
+            .take_while(|e| e.start.is_some())
+            .any(|e| e.start.is_some_and(|s| s <= cycle_idx) && e.end.is_none_or(|end| cycle_idx < end))
     }
 
     /// The measures of every episode; those still open end with the record (`records` cycles).

@@ -28,11 +28,13 @@ use stack_rt::child::Mode;
 use stack_rt::{monotonic_ns, Inlet, PublishError, WaiterError, Woken, NS_PER_MS, NS_PER_US};
 
 use super::children::{LeftDeadWhy, Shared, CHILDREN, CONTROLLER_IDX, PLANT_IDX};
-use super::inject::{FaultAction, MAX_INJECTIONS};
+use super::inject::FaultAction;
 use super::misses::CycleWindows;
 use super::ports::{tend_restarts, CheckpointStore, Ports};
 use super::record::{Arrival, CycleTiming, LeftDead, Pending, RateNotHeld, StackCounters, StackRun};
-use super::recorder::{record_cycles, RecorderError, RateSlip, RecorderSetup, ARRIVAL_RING, PLOT_CAPACITY, RECORDER_RING};
+use super::recorder::{
+    record_cycles, RateSlip, RecorderError, RecorderSetup, ARRIVAL_RING, PLOT_CAPACITY, RECORDER_RING,
+};
 use super::StackOptions;
 use crate::live::LiveBoard;
 use crate::setup::StackSection;
@@ -365,7 +367,19 @@ fn gate_loop_joints<const N: usize>(
     let mut tracker = DecisionTracker::new(&options.injections, arrivals_to_recorder, Arc::clone(shared));
     let mut counters = StackCounters::default();
     let mut pending: Option<Pending> = None;
-    let mut fault_sent = [false; MAX_INJECTIONS];
+    // The in-band faults by their cycle, with their index; `next_fault` is the first not yet sent.
+    let mut in_band: Vec<(usize, FaultKind, &super::Injection)> = options
+        .injections
+        .iter()
+        .enumerate()
+        .filter_map(|(idx, injection)| match injection.action {
+            FaultAction::Nan => Some((idx, FaultKind::Nan, injection)),
+            FaultAction::Late => Some((idx, FaultKind::Late, injection)),
+            FaultAction::Kill | FaultAction::Stall => None,
+        })
+        .collect();
+    in_band.sort_by_key(|(_, _, injection)| injection.at_seq);
+    let mut next_fault = 0usize;
     let mut estimates: [Option<(Estimate, u64)>; SEQ_SLOTS] = [None; SEQ_SLOTS];
     // Commands by seq: one can come before the gate reaches its cycle (the gate runs last, and after a slow
     // cycle it is one state behind the controller).
@@ -489,16 +503,10 @@ fn gate_loop_joints<const N: usize>(
             }
         }
         // In-band faults go out shortly before their cycle, so that a child restarted in the meantime gets them.
-        for (idx, injection) in options.injections.iter().enumerate() {
-            let kind = match injection.action {
-                FaultAction::Nan => FaultKind::Nan,
-                FaultAction::Late => FaultKind::Late,
-                FaultAction::Kill | FaultAction::Stall => continue,
-            };
-            if fault_sent[idx] || seq + FAULT_LEAD_CYCLES < injection.at_seq {
-                continue;
-            }
-            fault_sent[idx] = true;
+        while let Some(&(idx, kind, injection)) =
+            in_band.get(next_fault).filter(|(_, _, injection)| seq + FAULT_LEAD_CYCLES >= injection.at_seq)
+        {
+            next_fault += 1;
             let command = FaultCommand {
                 header: Header::new(run_id, idx as u64, tick_ns),
                 target: injection.target.code(),

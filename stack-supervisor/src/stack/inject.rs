@@ -34,7 +34,7 @@ impl FaultAction {
 }
 
 /// The most injections one run takes.
-pub const MAX_INJECTIONS: usize = 256;
+pub const MAX_INJECTIONS: usize = 10_000;
 
 /// One scheduled fault.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -63,6 +63,16 @@ fn bad_command_lines_and_scenarios_fail_naming_the_problem() {
         (vec![Text("offline"), Text("--duration"), Text("-1")], "`--duration` = -1: must be positive"),
         (vec![Text("run"), Text("--scenario"), Fixture("pre_wake_too_long.toml")], "`stack.plant_pre_wake_us` = 600"),
         (vec![Text("bench"), Text("--rounds"), Text("0")], "0 is not in 1..=100"),
+        (vec![Text("chaos"), Text("--rate"), Text("fast")], "--rate fast: give faults per minute"),
+        (vec![Text("chaos"), Text("--rate"), Text("1000/min")], "--rate 1000/min"),
+        (vec![Text("chaos"), Text("--duration"), Text("3")], "--duration 3: a chaos run needs at least"),
+        (vec![Text("chaos"), Text("--targets"), Text("plant,arm")], "--targets \"plant,arm\""),
+        (vec![Text("chaos"), Text("--kinds"), Text("kill,boom")], "--kinds \"kill,boom\""),
+        (
+            vec![Text("chaos"), Text("--kinds"), Text("late"), Text("--targets"), Text("plant")],
+            "the plant is the clock and takes no late",
+        ),
+        (vec![Text("chaos"), Text("--max-error"), Text("0")], "--max-error 0"),
         (vec![Text("bench"), Text("--duration"), Text("2"), Text("--rounds"), Text("4")], "slice would be under 1 s"),
     ];
     let tmp = TempDir::new("command-line");

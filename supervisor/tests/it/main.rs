@@ -6,6 +6,7 @@
 //! The realtime tests assert behaviour (which cycles were held, that control resumed), never a latency figure.
 //! The soak runs only with APPTMC_SLOW_TESTS=1.
 
+mod chaos;
 mod command_line;
 mod determinism;
 mod faults;
