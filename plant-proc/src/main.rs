@@ -184,6 +184,10 @@ impl<const N: usize> ClockTask for SimulatedArm<N> {
         self.uncertainty = step.uncertainty;
         Ok(())
     }
+
+    fn applied_source_name(&self) -> &'static str {
+        self.watchdog.applied_source.name()
+    }
 }
 
 #[cfg(test)]

@@ -116,6 +116,9 @@ pub trait ClockTask: Task<Output = PlantState> {
 
     /// Applies what came for cycle k by the watchdog deadline (`None`: nothing did) and advances to x_(k+1).
     fn apply(&mut self, tick: &Tick, command: Option<&Received<ActuatorCommand>>) -> Result<(), ChildError>;
+
+    /// The name of the source of the torque applied last (`controller`, `repeat_last`, `plant_watchdog`, ...).
+    fn applied_source_name(&self) -> &'static str;
 }
 
 /// The ports and bookkeeping both drivers share.
@@ -292,7 +295,7 @@ pub fn run_clock_task<T: ClockTask>(ctx: &ChildContext, mut task: T, plan: Clock
             let woken =
                 life.common.waiter.sleep_until(tick_ns.saturating_sub(pre_wake), Some(tick_ns + watchdog_ns))?;
             if woken == Woken::Stop {
-                return Ok(());
+                return hold_before_exit(ctx, &mut task, seq, grid_origin, period_ns);
             }
             spin_until_ns(tick_ns);
         }
@@ -309,7 +312,7 @@ pub fn run_clock_task<T: ClockTask>(ctx: &ChildContext, mut task: T, plan: Clock
             flags |= state_flags::GRID_SLIPPED;
         }
         if ctx.stop.is_stop_requested() {
-            return Ok(());
+            return if realtime { hold_before_exit(ctx, &mut task, seq, grid_origin, period_ns) } else { Ok(()) };
         }
         if std::mem::take(&mut restored) {
             flags |= state_flags::RESTORED;
@@ -341,7 +344,7 @@ pub fn run_clock_task<T: ClockTask>(ctx: &ChildContext, mut task: T, plan: Clock
         let Some(command) = receive_command(&mut actuator, &mut life.common.waiter, seq, deadline, &mut late_commands)?
         else {
             ctx.stop.request_stop();
-            return Ok(());
+            return if realtime { hold_before_exit(ctx, &mut task, seq, grid_origin, period_ns) } else { Ok(()) };
         };
         watchdog_closed_last = command.is_none();
         task.apply(&tick, command.as_ref())?;
@@ -349,6 +352,56 @@ pub fn run_clock_task<T: ClockTask>(ctx: &ChildContext, mut task: T, plan: Clock
         // The checkpoint holds x_(k+1): a restarted task publishes it as its first state.
         life.after_publish(&task, Header::new(ctx.args.run_id, seq, grid_origin + seq * period_ns));
     }
+}
+
+/// How long a clock task stopped by SIGTERM goes on ticking before it exits, with no command: its drive's fallback
+/// (the last command repeated while the policy allows, then the hold) is applied on the grid meanwhile. SIGTERM
+/// is what a child gets when its supervisor dies (PR_SET_PDEATHSIG); the supervisor itself stops its children
+/// with SIGINT, after the last cycle.
+pub const STOP_HOLD_NS: u64 = 200 * NS_PER_MS;
+
+/// The drive's fallback for [`STOP_HOLD_NS`] after a SIGTERM (nothing for another stop), from cycle `seq` on the
+/// grid of `grid_origin`, then a line on stderr with the cycles held and by which source.
+fn hold_before_exit<T: ClockTask>(
+    ctx: &ChildContext,
+    task: &mut T,
+    mut seq: u64,
+    mut grid_origin: u64,
+    period_ns: u64,
+) -> Result<(), ChildError> {
+    if ctx.stop.stop_signal_number() != Some(libc::SIGTERM) {
+        return Ok(());
+    }
+    let first = seq;
+    let until = monotonic_ns() + STOP_HOLD_NS;
+    // Cycles by the source the drive applied, in the order they came.
+    let mut by_source: Vec<(&'static str, u64)> = Vec::new();
+    while monotonic_ns() < until {
+        let mut tick_ns = grid_origin + seq * period_ns;
+        let now = monotonic_ns();
+        if now >= tick_ns + period_ns {
+            let skip = (now - tick_ns) / period_ns * period_ns;
+            grid_origin += skip;
+            tick_ns += skip;
+        }
+        crate::clock::sleep_until_ns(tick_ns);
+        let tick = Tick { seq, tick_ns, lateness_ns: monotonic_ns().saturating_sub(tick_ns), flags: 0 };
+        task.apply(&tick, None)?;
+        seq += 1;
+        let source = task.applied_source_name();
+        match by_source.last_mut() {
+            Some((name, n)) if *name == source => *n += 1,
+            _ => by_source.push((source, 1)),
+        }
+    }
+    let sources: Vec<String> = by_source.iter().map(|(name, n)| format!("{n} {name}")).collect();
+    eprintln!(
+        "{}-proc: stopped by SIGTERM at cycle {first}: the drive held the arm for {} cycles ({}) before exiting",
+        T::PROCESS,
+        seq - first,
+        sources.join(", ")
+    );
+    Ok(())
 }
 
 /// Waits until `until_ns` for the gate's answer to the warm-up state. `Ok(None)` on stop.

@@ -106,4 +106,22 @@ fn killing_the_supervisor_stops_every_child_and_leaves_nothing_behind() {
         plant_log.contains("supervisor is gone"),
         "the plant's log does not say the supervisor is gone:\n{plant_log}"
     );
+    // Before it exits, the plant's drive holds the arm on its own: the last command repeated while the policy
+    // allows, then the hold, never nothing.
+    let held = plant_log
+        .lines()
+        .find(|line| line.contains("stopped by SIGTERM"))
+        .unwrap_or_else(|| panic!("the plant's log does not say how it held the arm:\n{plant_log}"));
+    let sources = held.split_once(" cycles (").map(|(_, rest)| rest).unwrap_or("");
+    let cycles: u64 = held
+        .split_once("held the arm for ")
+        .and_then(|(_, rest)| rest.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no cycle count in {held:?}"));
+    assert!(cycles >= 20, "the drive held for {cycles} cycles only: {held}");
+    assert!(
+        sources.trim_end_matches(") before exiting").ends_with("plant_watchdog"),
+        "the drive did not end on its hold: {held}"
+    );
+    assert!(!sources.contains("controller"), "the drive applied a controller's torque with no supervisor: {held}");
 }
