@@ -15,7 +15,8 @@
 //! - **resume**: control resumes (the controller in charge, on a fresh estimate) within `--resume-bound` of a
 //!   fault that disturbed it, unless a stated policy forbids it (the restart cap left the process dead, which
 //!   the episode names);
-//! - and for the run: no lost record, no non-finite torque reported by the plant, the rate held.
+//! - and for the run: no lost record, no non-finite torque reported by the plant, none non-finite or over the
+//!   limit published by the gate (its own count, independent of the plant's report), the rate held.
 
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -472,6 +473,14 @@ pub fn check_run(
             seq: None,
             invariant: "torque",
             what: format!("the plant reports {non_finite} non-finite torques applied"),
+        });
+    }
+    let published = summary["bad_torque_published"].as_u64().unwrap_or(0);
+    if published > 0 {
+        run_violations.push(Violation {
+            seq: None,
+            invariant: "torque",
+            what: format!("the gate published {published} torques non-finite or over the limit"),
         });
     }
     if let Some(verdict) = summary.get("rate_not_held").filter(|v| !v.is_null()) {

@@ -335,6 +335,7 @@ fn gate_loop_joints<const N: usize>(
     let initial =
         laws::initial_state_on(scenario, &trajectory).map_err(|source| GateLoopError::InitialState(source.into()))?;
     let mut gate = laws::gate::<N>(scenario);
+    let torque_limit = laws::torque_limit::<N>(scenario);
     let mut shadow = ObserveStage::new(AnyObserver::new(scenario, scenario.observer.other(), &initial));
     // Completed cycles go to the recorder thread through a wait-free ring: no allocation, no I/O and no
     // histogram work on this thread.
@@ -526,6 +527,9 @@ fn gate_loop_joints<const N: usize>(
         let decision = gate.decide(&state, &position_error, candidate, controller_dead);
         if decision.rejection.is_some() {
             counters.invalid_commands += 1;
+        }
+        if !decision.torque.iter().zip(torque_limit.iter()).all(|(tau, limit)| tau.is_finite() && tau.abs() <= *limit) {
+            counters.bad_torque_published += 1;
         }
         let actuator = ActuatorCommand {
             header: Header::new(run_id, seq, tick_ns),

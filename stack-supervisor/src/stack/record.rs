@@ -65,8 +65,11 @@ pub struct StackCounters {
     pub dropped_duplicate: u64,
     /// Commands rejected as non-finite or over the limits.
     pub invalid_commands: u64,
-    /// Non-finite torques the plant applied (must be 0).
+    /// Non-finite torques the plant applied (must be 0), as the plant reports them.
     pub non_finite_applied: u64,
+    /// Actuator commands the gate published with a torque non-finite or over the limit on some joint (must be 0):
+    /// the gate's output checked as it goes out, independently of what the plant reports it applied.
+    pub bad_torque_published: u64,
     /// States the supervisor never received (seq gaps in its state stream).
     pub state_gaps: u64,
     /// Completed cycles the recorder could not take (its ring was full); they count as lost.
@@ -214,6 +217,7 @@ impl StackCounters {
             dropped_duplicate: _,
             invalid_commands: _,
             non_finite_applied: _,
+            bad_torque_published: _,
             state_gaps: _,
             telemetry_overflow: _,
         } = other;
@@ -236,6 +240,7 @@ impl StackCounters {
         self.dropped_duplicate += other.dropped_duplicate;
         self.invalid_commands += other.invalid_commands;
         self.non_finite_applied += other.non_finite_applied;
+        self.bad_torque_published += other.bad_torque_published;
         self.state_gaps += other.state_gaps;
         self.telemetry_overflow += other.telemetry_overflow;
     }

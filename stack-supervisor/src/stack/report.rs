@@ -29,6 +29,7 @@ pub fn budget_counters(c: &StackCounters) -> BTreeMap<String, u64> {
         ("deadline_misses_injected", c.deadline_misses_injected),
         ("hold_cycles", c.hold_cycles),
         ("non_finite_applied", c.non_finite_applied),
+        ("bad_torque_published", c.bad_torque_published),
     ]
     .into_iter()
     .map(|(k, v)| (k.to_string(), v))

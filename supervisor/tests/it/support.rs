@@ -517,6 +517,7 @@ impl StackRun {
         assert_eq!(self.count("cycles"), expected, "{label}: cycles");
         assert_eq!(self.count("lost_cycles"), 0, "{label}: lost_cycles");
         assert_eq!(self.count("non_finite_applied"), 0, "{label}: non_finite_applied");
+        assert_eq!(self.count("bad_torque_published"), 0, "{label}: bad_torque_published");
         assert_eq!(self.telemetry.len() as u64, expected, "{label}: telemetry.csv rows");
         self.telemetry.assert_seq_continuous(label);
         self.telemetry.assert_applied_torque_finite(label);
