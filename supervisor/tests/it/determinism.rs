@@ -1,5 +1,6 @@
 //! The stack computes what the single-process run computes: lockstep bit for bit, realtime bit for bit up to
-//! its first cycle that was not nominal, and two stacks side by side do not hear each other.
+//! its first cycle that was not nominal and, with the run's own decisions imposed, every cycle of it (the
+//! replay); two stacks side by side do not hear each other.
 
 use crate::support::{
     offline, run_args, run_stack, spawn_supervisor, stack_lock, timeout_for, RunOutput, StackRun, TempDir, CONTROLLER,
@@ -138,6 +139,9 @@ fn check_realtime(label: &str, extra: &[&str]) {
     let first_other_torque = (0..=last).find(|&row| !same_torque(row));
     eprintln!("{label}: first torque other than offline's at {first_other_torque:?}");
     assert_same_trajectory(&run, &reference, first_other_torque.unwrap_or(last), label);
+    // However early the first cycle that was not nominal came (on this VM it can be the first), every cycle is
+    // compared: re-executed with the run's recorded decisions, the laws give the same record bit for bit.
+    crate::replay::assert_replays_identically(&tmp, label, &run);
     assert_every_miss_is_put_down_to_one_cause(&run);
     // The stack's cores were kept awake (stack.keep_core_awake, pinning and SCHED_IDLE need no privilege).
     let mut cores: Vec<u64> = ["cpu_plant", "cpu_observer", "cpu_controller", "cpu_supervisor"]

@@ -19,7 +19,7 @@ fn replay(tmp: &TempDir, label: &str, run_dir: &Path, extra: &[&str]) -> Finishe
 
 /// The replay says `identical` with the run's own trajectory hash, and its record applies the same torques with
 /// the same sources, cycle by cycle (read here from the replay's telemetry, not from its verdict).
-fn assert_replays_identically(tmp: &TempDir, label: &str, run: &RunOutput) {
+pub fn assert_replays_identically(tmp: &TempDir, label: &str, run: &RunOutput) {
     let replayed = replay(tmp, &format!("{label}-replay"), &run.dir, &[]);
     replayed.assert_success();
     let sha = run.text("trajectory_sha256");
