@@ -5,7 +5,7 @@
 //! the controller ran degraded (the design keeps control going on the last estimate) or it was held. An episode
 //! runs from the first cycle at its injection's seq until control resumed, or until the next injection's seq
 //! (an in-band fault, nan or late, shows in its own cycle or the next, or not at all: then its episode ends
-//! there).
+//! there; a stall shows while it lasts or within [`STALL_EFFECT_WINDOW_NS`] of its end, or not at all).
 
 use std::sync::atomic::Ordering;
 
@@ -17,6 +17,10 @@ use stack_rt::NS_PER_MS;
 use super::children::{child_index, Shared};
 use super::inject::{FaultAction, Injection};
 use super::record::{CycleTiming, FaultEpisode};
+
+/// How long after a stall ends its effect may first show (ns): the chain's next cycles, with the stalled process
+/// catching up. A stall that changed no cycle by then had no effect.
+pub const STALL_EFFECT_WINDOW_NS: u64 = 20 * NS_PER_MS;
 
 /// One injection's episode as far as the cycles seen so far tell.
 #[derive(Debug, Clone, Copy, Default)]
@@ -104,14 +108,24 @@ impl EpisodeTracker {
             }
             let start = self.episodes[idx].start.unwrap_or(cycle_idx);
             let in_band = matches!(injection.action, FaultAction::Nan | FaultAction::Late);
-            // An in-band fault that changed neither its own cycle nor the next had no effect; one that did runs
-            // until control resumes.
-            let no_effect = in_band && cycle_idx >= start + 2 && self.episodes[idx].detect_ns.is_none();
+            // An in-band fault that changed neither its own cycle nor the next had no effect, nor had a stall that
+            // changed no cycle by STALL_EFFECT_WINDOW_NS after it ended: what comes later is not its doing. A fault
+            // that did change a cycle runs until control resumes.
+            let injected_ns = self.injected_ns(idx, shared);
+            let undetected = self.episodes[idx].detect_ns.is_none();
+            let no_effect = undetected
+                && match injection.action {
+                    FaultAction::Nan | FaultAction::Late => cycle_idx >= start + 2,
+                    FaultAction::Stall => {
+                        injected_ns != 0
+                            && timing.tick_ns > injected_ns + injection.duration_ns + STALL_EFFECT_WINDOW_NS
+                    }
+                    FaultAction::Kill => false,
+                };
             if record.seq >= self.next_at[idx] || no_effect {
                 self.episodes[idx].end = Some(cycle_idx);
                 continue;
             }
-            let injected_ns = self.injected_ns(idx, shared);
             let affected = record.source.is_fallback()
                 || (injection.target == ProcessKind::Observer && record.flags & FLAG_DEGRADED != 0);
             let healthy = record.source == CommandSource::Controller && record.flags & FLAG_DEGRADED == 0;
@@ -198,5 +212,69 @@ impl EpisodeTracker {
                 }
             })
             .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use control_core::state::{JointReference, JointState};
+
+    fn record(seq: u64, source: CommandSource) -> CycleRecord {
+        CycleRecord {
+            seq,
+            time: seq as f64 * 1e-3,
+            state: JointState::zeros(),
+            reference: JointReference {
+                position: Default::default(),
+                velocity: Default::default(),
+                acceleration: Default::default(),
+            },
+            band_high: Default::default(),
+            band_low: Default::default(),
+            uncertainty: Default::default(),
+            estimate: Default::default(),
+            shadow_estimate: Default::default(),
+            torque: Default::default(),
+            source,
+            surface: Default::default(),
+            flags: 0,
+        }
+    }
+
+    /// Runs cycles 0..len at 1 ms (tick k at k ms), with the gate's fallback in the cycles of `held`, through a
+    /// tracker of one stall of the plant injected at cycle 100 for 30 ms.
+    fn stall_episode(held: &[u64], len: u64) -> FaultEpisode {
+        let injection = Injection {
+            action: FaultAction::Stall,
+            target: ProcessKind::Plant,
+            at_seq: 100,
+            duration_ns: 30 * NS_PER_MS,
+        };
+        let shared = Shared::new(1);
+        shared.injected_ns[0].store(100 * NS_PER_MS, Ordering::Release);
+        let mut tracker = EpisodeTracker::new(&[injection]);
+        for seq in 0..len {
+            let source = if held.contains(&seq) { CommandSource::RepeatLast } else { CommandSource::Controller };
+            let timing = CycleTiming {
+                tick_ns: seq * NS_PER_MS,
+                actuator_sent_ns: seq * NS_PER_MS + 50_000,
+                ..Default::default()
+            };
+            let _ = tracker.push(seq as usize, &record(seq, source), &timing, &shared).count();
+        }
+        tracker.finish(len as usize, &shared, 1e-3).remove(0)
+    }
+
+    /// A stall that changed a cycle while it lasted runs until control resumes; one that changed none by the end
+    /// of its window had no effect, and a fallback long after it (the VM's) is not put down to it.
+    #[test]
+    fn a_stall_is_measured_only_within_its_window() {
+        let seen = stall_episode(&[131, 132], 3000);
+        assert!(seen.detect_us.is_some_and(|us| (31_000.0..31_100.0).contains(&us)), "{seen:?}");
+        assert!(seen.resume_ms.is_some_and(|ms| (33.0..33.1).contains(&ms)), "{seen:?}");
+        let unrelated = stall_episode(&[2500], 3000);
+        assert_eq!((unrelated.detect_us, unrelated.resume_ms), (None, None), "{unrelated:?}");
+        assert_eq!(unrelated.cycles.end, 151, "the episode ends after the stall's 30 ms and its 20 ms window");
     }
 }
