@@ -107,7 +107,6 @@ impl EpisodeTracker {
                 self.started.push(idx);
             }
             let start = self.episodes[idx].start.unwrap_or(cycle_idx);
-            let in_band = matches!(injection.action, FaultAction::Nan | FaultAction::Late);
             // An in-band fault that changed neither its own cycle nor the next had no effect, nor had a stall that
             // changed no cycle by STALL_EFFECT_WINDOW_NS after it ended: what comes later is not its doing. A fault
             // that did change a cycle runs until control resumes.
