@@ -232,8 +232,8 @@ pub struct EpisodeCheck {
     pub resume_ms: Option<f64>,
     pub hold_cycles: u64,
     pub max_error_rad: f64,
-    /// `resumed`, `no effect` (the fault changed no cycle: nothing to cover or resume), or why it was not
-    /// resumed by policy (`left dead: restart cap`).
+    /// `resumed`, `no effect` (the fault changed no cycle: nothing to cover or resume), `not reached` (the run
+    /// was stopped before its cycle), or why it was not resumed by policy (`left dead: restart cap`).
     pub outcome: String,
     pub violations: Vec<Violation>,
 }
@@ -316,7 +316,8 @@ fn number(text: &str) -> f64 {
     text.parse().unwrap_or(f64::NAN)
 }
 
-/// The per-cycle invariants of one row against its decisions; each broken one is pushed to `out`.
+/// The per-cycle invariants of one row against its decisions; each broken one is pushed to `out`. A cycle not
+/// `completed` (the last of a stopped run) has no report of what the drive applied in it.
 #[allow(clippy::too_many_arguments)]
 fn check_cycle(
     seq: u64,
@@ -326,6 +327,7 @@ fn check_cycle(
     limit: &[f64],
     previous: Option<&(u64, Vec<f64>, Vec<f64>)>,
     dt: f64,
+    completed: bool,
     out: &mut Vec<Violation>,
 ) {
     let mut broken = |invariant: &'static str, what: String| out.push(Violation { seq: Some(seq), invariant, what });
@@ -346,7 +348,7 @@ fn check_cycle(
             format!("u_k did not reach the gate in time, yet the gate's {gate_source} and the drive's {source}"),
         );
     }
-    if !has(decided::PLANT_COMMAND_IN_TIME) && !["repeat_last", "plant_watchdog"].contains(&source) {
+    if completed && !has(decided::PLANT_COMMAND_IN_TIME) && !["repeat_last", "plant_watchdog"].contains(&source) {
         broken("cover", format!("the drive had no command in time but applied {source}"));
     }
     if has(decided::NAN_CONTROLLER) && !command_missing && gate_source != "hold_invalid" {
@@ -414,7 +416,12 @@ pub fn check_run(
     let mut expected = 0u64;
     let mut fresh_due: Option<(u64, u64)> = None;
     let mut found = Vec::new();
-    while let Some((line, path, line_number)) = rows.next_row()? {
+    // The last cycle of a stopped run has no next state: what the drive applied in it is not known.
+    let stopped = summary["stopped"].as_bool().unwrap_or(false);
+    let mut next = rows.next_row()?;
+    while let Some((line, path, line_number)) = next.take() {
+        next = rows.next_row()?;
+        let completed = !(stopped && next.is_none());
         let fields: Vec<&str> = line.split(',').collect();
         if fields.len() < columns.gate_source + 1 {
             return Err(ChaosError::Summary(format!("{}: line {line_number} is short", path.display())));
@@ -433,7 +440,7 @@ pub fn check_run(
         let episode = cursor.checked_sub(1);
         let cycle_decisions = decisions.of(seq);
         found.clear();
-        check_cycle(seq, &fields, &columns, &cycle_decisions, &limit, previous.as_ref(), dt, &mut found);
+        check_cycle(seq, &fields, &columns, &cycle_decisions, &limit, previous.as_ref(), dt, completed, &mut found);
         // The observer's estimates fresh again after its restore.
         if cycle_decisions.restores[1].is_some() {
             fresh_due = Some((seq, seq + FRESH_WITHIN_CYCLES));
@@ -499,7 +506,7 @@ pub fn check_run(
             let detect_us = get("detect_us");
             let max_error_rad = get("max_error_rad").unwrap_or(f64::NAN);
             let not_resumed = fault.get("not_resumed").and_then(Value::as_str).map(str::to_owned);
-            if !(max_error_rad <= plan.max_error_rad) {
+            if injection.at_seq < expected && !(max_error_rad <= plan.max_error_rad) {
                 violations.push(Violation {
                     seq: None,
                     invariant: "error",
@@ -507,7 +514,10 @@ pub fn check_run(
                 });
             }
             let is_kill = injection.action == FaultAction::Kill;
+            // A run stopped early (SIGINT) never reached its last faults: nothing to check.
+            let reached = injection.at_seq < expected;
             let outcome = match (resume_ms, not_resumed) {
+                _ if !reached => "not reached".to_owned(),
                 (Some(ms), _) => {
                     if ms > plan.resume_bound_ms {
                         violations.push(Violation {
@@ -818,7 +828,7 @@ mod tests {
     fn cycle(fields: &[&str], decisions: Decisions, previous: Option<&(u64, Vec<f64>, Vec<f64>)>) -> Vec<Violation> {
         let (columns, _) = columns();
         let mut out = Vec::new();
-        check_cycle(fields[0].parse().unwrap(), fields, &columns, &decisions, &[10.0], previous, 0.001, &mut out);
+        check_cycle(fields[0].parse().unwrap(), fields, &columns, &decisions, &[10.0], previous, 0.001, true, &mut out);
         out
     }
 
