@@ -217,29 +217,6 @@ impl EpisodeTracker {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use control_core::state::{JointReference, JointState};
-
-    fn record(seq: u64, source: CommandSource) -> CycleRecord {
-        CycleRecord {
-            seq,
-            time: seq as f64 * 1e-3,
-            state: JointState::zeros(),
-            reference: JointReference {
-                position: Default::default(),
-                velocity: Default::default(),
-                acceleration: Default::default(),
-            },
-            band_high: Default::default(),
-            band_low: Default::default(),
-            uncertainty: Default::default(),
-            estimate: Default::default(),
-            shadow_estimate: Default::default(),
-            torque: Default::default(),
-            source,
-            surface: Default::default(),
-            flags: 0,
-        }
-    }
 
     /// Runs cycles 0..len at 1 ms (tick k at k ms), with the gate's fallback in the cycles of `held`, through a
     /// tracker of one stall of the plant injected at cycle 100 for 30 ms.
@@ -260,7 +237,8 @@ mod tests {
                 actuator_sent_ns: seq * NS_PER_MS + 50_000,
                 ..Default::default()
             };
-            let _ = tracker.push(seq as usize, &record(seq, source), &timing, &shared).count();
+            let _ =
+                tracker.push(seq as usize, &super::super::record::test_record(seq, source), &timing, &shared).count();
         }
         tracker.finish(len as usize, &shared, 1e-3).remove(0)
     }

@@ -790,7 +790,6 @@ impl<const N: usize> Recorder<N> {
 mod tests {
     use super::*;
     use control_core::safety::CommandSource;
-    use control_core::state::{JointReference, JointState};
 
     /// A second with a long stall counts against the rate, and only seconds over the share in a row end it.
     #[test]
@@ -835,25 +834,7 @@ mod tests {
     #[test]
     fn the_decimated_record_stays_bounded_and_evenly_spaced() {
         let mut plot = DecimatedRecords::new(8);
-        let mut record = CycleRecord {
-            seq: 0,
-            time: 0.0,
-            state: JointState::zeros(),
-            reference: JointReference {
-                position: Default::default(),
-                velocity: Default::default(),
-                acceleration: Default::default(),
-            },
-            band_high: Default::default(),
-            band_low: Default::default(),
-            uncertainty: Default::default(),
-            estimate: Default::default(),
-            shadow_estimate: Default::default(),
-            torque: Default::default(),
-            source: CommandSource::Controller,
-            surface: Default::default(),
-            flags: 0,
-        };
+        let mut record = super::super::record::test_record(0, CommandSource::Controller);
         for seq in 0..100 {
             record.seq = seq;
             plot.push(&record);
