@@ -23,7 +23,7 @@ use ipc_types::{joint_array, joints_of};
 use nalgebra::SVector;
 use stack_rt::child::{self, ChildArgs, ChildContext, ChildError, Mode};
 use stack_rt::task::{self, CycleContext, StateTask, Task};
-use stack_rt::{monotonic_ns, Inlet, Received, SeqGate, Woken, NS_PER_US};
+use stack_rt::{monotonic_ns, Inlet, Received, Woken, NS_PER_US};
 
 #[derive(Debug, Parser)]
 #[command(name = "controller-proc", about = "The tracking controller as a process (launched by `supervisor run`)")]
@@ -153,7 +153,7 @@ impl<const N: usize> StateTask for Controller<N> {
     }
 
     fn resume_at(&mut self, first_seq: u64) {
-        self.estimate_in.gate_mut().clone_from(&SeqGate::starting_at(self.run_id, first_seq));
+        self.estimate_in.gate_mut().restart_at(first_seq);
     }
 
     fn idle(&mut self) -> Result<(), ChildError> {

@@ -128,7 +128,7 @@ fn publish(isolation: &Isolation, samples: u64, period_ns: u64) -> Result<(), St
     for seq in 0..samples {
         let tick_ns = start_ns + seq * period_ns;
         sleep_until_ns(tick_ns);
-        let state = PlantState { header: Header::new(RUN_ID, seq, tick_ns), ..PlantState::default() };
+        let state = PlantState { header: Header::new(RUN_ID, seq, tick_ns), n_joints: 1, ..PlantState::default() };
         outlet.publish(&state).map_err(|e| format!("publishing {seq}: {e}"))?;
     }
     Ok(())

@@ -170,6 +170,8 @@ pub mod state_flags {
     /// Actuator command k-1 came by the watchdog deadline (the drive applied it, or held if its torque failed
     /// the drive's check); unset when none came and the drive fell back on its own.
     pub const COMMAND_IN_TIME: u32 = 1 << 5;
+    /// Every bit above.
+    pub const ALL: u32 = SIMULATED | RESTORED | WATCHDOG_HOLD | FINAL | GRID_SLIPPED | COMMAND_IN_TIME;
 }
 
 /// Bits of [`Estimate::flags`].
@@ -180,6 +182,8 @@ pub mod estimate_flags {
     pub const RESTORED: u32 = 1 << 1;
     /// x_(k-1) was missing (seq gap); the update used the last state it had.
     pub const STATE_GAP: u32 = 1 << 2;
+    /// Every bit above.
+    pub const ALL: u32 = INITIAL | RESTORED | STATE_GAP;
 }
 
 /// Bits of [`ControlCommand::flags`].
@@ -196,6 +200,8 @@ pub mod command_flags {
     /// The control step failed (a non-finite input, or the law's transform undefined): `torque` is NaN, and the
     /// gate holds in this cycle.
     pub const STEP_FAILED: u32 = 1 << 4;
+    /// Every bit above.
+    pub const ALL: u32 = DEGRADED | ENVELOPE_REARMED | RESTORED | SATURATED | STEP_FAILED;
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -239,11 +245,86 @@ impl Header {
     }
 }
 
-/// A payload that starts with a [`Header`]. Lets generic transport code stamp `sent_ns` and
-/// filter by run and seq without knowing the payload.
+/// A payload that starts with a [`Header`]. Lets generic transport code stamp `sent_ns`, filter by run and seq, and
+/// refuse a malformed sample without knowing the payload.
 pub trait WirePayload: Copy + fmt::Debug + ZeroCopySend + 'static {
     fn header(&self) -> &Header;
     fn header_mut(&mut self) -> &mut Header;
+    /// Checks the fields whose every valid value is known here: joint counts, reserved words, enum codes, flag
+    /// bits and lengths. Float values are the receiver's to judge (a NaN torque is a fault to cover, not a
+    /// malformed sample).
+    fn check(&self) -> Result<(), Malformed>;
+}
+
+/// Why a sample is malformed: a field holds a value that no sender of this build writes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Malformed {
+    /// `n_joints` is not 1..=[`MAX_JOINTS`].
+    JointCount(u32),
+    /// A joint array has a non-zero value after the arm's joints.
+    UnusedJoint { field: &'static str },
+    /// A reserved word is not zero.
+    Reserved,
+    /// An enum field holds a code of no variant.
+    Code { field: &'static str, code: u32 },
+    /// A flag word has bits no flag uses.
+    Flags { field: &'static str, bits: u32 },
+    /// A length exceeds its array.
+    Length { field: &'static str, len: u32 },
+}
+
+impl fmt::Display for Malformed {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::JointCount(n) => write!(f, "n_joints {n} is not 1 to {MAX_JOINTS}"),
+            Self::UnusedJoint { field } => write!(f, "{field} has a value after the arm's joints"),
+            Self::Reserved => write!(f, "a reserved word is not zero"),
+            Self::Code { field, code } => write!(f, "{field} code {code} names no variant"),
+            Self::Flags { field, bits } => write!(f, "{field} has unknown bits {bits:#x}"),
+            Self::Length { field, len } => write!(f, "{field} length {len} exceeds its capacity"),
+        }
+    }
+}
+
+impl std::error::Error for Malformed {}
+
+/// Wire codes of the command sources (`control_core::safety::CommandSource` owns them: 1-6 and 8).
+pub const SOURCE_CODES: [u32; 7] = [1, 2, 3, 4, 5, 6, 8];
+
+fn check_code(field: &'static str, code: u32, valid: bool) -> Result<(), Malformed> {
+    if valid {
+        Ok(())
+    } else {
+        Err(Malformed::Code { field, code })
+    }
+}
+
+fn check_source(field: &'static str, code: u32) -> Result<(), Malformed> {
+    check_code(field, code, SOURCE_CODES.contains(&code))
+}
+
+fn check_flags(field: &'static str, bits: u32, known: u32) -> Result<(), Malformed> {
+    match bits & !known {
+        0 => Ok(()),
+        unknown => Err(Malformed::Flags { field, bits: unknown }),
+    }
+}
+
+/// `n_joints` in range, the reserved word zero, and every array of `arrays` zero after the arm's joints.
+fn check_joints(n_joints: u32, reserved: u32, arrays: &[(&'static str, &[f64; MAX_JOINTS])]) -> Result<(), Malformed> {
+    if n_joints == 0 || n_joints as usize > MAX_JOINTS {
+        return Err(Malformed::JointCount(n_joints));
+    }
+    if reserved != 0 {
+        return Err(Malformed::Reserved);
+    }
+    for (field, values) in arrays {
+        // Bit patterns, not values: -0.0 and NaN after the joints are malformed too.
+        if values[n_joints as usize..].iter().any(|v| v.to_bits() != 0) {
+            return Err(Malformed::UnusedJoint { field });
+        }
+    }
+    Ok(())
 }
 
 macro_rules! impl_wire_payload {
@@ -255,6 +336,9 @@ macro_rules! impl_wire_payload {
                 }
                 fn header_mut(&mut self) -> &mut Header {
                     &mut self.header
+                }
+                fn check(&self) -> Result<(), Malformed> {
+                    self.check_fields()
                 }
             }
         )+
@@ -559,6 +643,76 @@ impl StatusSample {
     }
 }
 
+impl PlantState {
+    fn check_fields(&self) -> Result<(), Malformed> {
+        check_joints(
+            self.n_joints,
+            self.reserved,
+            &[("position", &self.position), ("velocity", &self.velocity), ("applied_torque", &self.applied_torque)],
+        )?;
+        // true_uncertainty is NaN after the joints too when the plant has no truth.
+        check_source("applied_source", self.applied_source)?;
+        check_flags("flags", self.flags, state_flags::ALL)
+    }
+}
+
+impl Estimate {
+    fn check_fields(&self) -> Result<(), Malformed> {
+        check_joints(self.n_joints, self.reserved, &[("delta_hat", &self.delta_hat)])?;
+        check_flags("flags", self.flags, estimate_flags::ALL)
+    }
+}
+
+impl ControlCommand {
+    fn check_fields(&self) -> Result<(), Malformed> {
+        check_joints(
+            self.n_joints,
+            self.reserved,
+            &[("torque", &self.torque), ("upper_bound", &self.upper_bound), ("lower_bound", &self.lower_bound)],
+        )?;
+        check_flags("flags", self.flags, command_flags::ALL)
+    }
+}
+
+impl ActuatorCommand {
+    fn check_fields(&self) -> Result<(), Malformed> {
+        check_joints(self.n_joints, self.reserved, &[("torque", &self.torque)])?;
+        check_source("source", self.source)
+    }
+}
+
+impl Checkpoint {
+    fn check_fields(&self) -> Result<(), Malformed> {
+        check_code("process", self.process, ProcessKind::try_from(self.process).is_ok())?;
+        if self.n_values as usize > CHECKPOINT_CAPACITY {
+            return Err(Malformed::Length { field: "n_values", len: self.n_values });
+        }
+        if self.values[self.n_values as usize..].iter().any(|v| v.to_bits() != 0) {
+            return Err(Malformed::UnusedJoint { field: "values" });
+        }
+        Ok(())
+    }
+}
+
+impl FaultCommand {
+    fn check_fields(&self) -> Result<(), Malformed> {
+        check_code("target", self.target, ProcessKind::try_from(self.target).is_ok())?;
+        check_code("kind", self.kind, FaultKind::try_from(self.kind).is_ok())
+    }
+}
+
+impl StatusSample {
+    fn check_fields(&self) -> Result<(), Malformed> {
+        if self.reserved != 0 {
+            return Err(Malformed::Reserved);
+        }
+        if self.len as usize > STATUS_JSON_CAPACITY {
+            return Err(Malformed::Length { field: "len", len: self.len });
+        }
+        Ok(())
+    }
+}
+
 // ---------------------------------------------------------------------------------------------
 // QoS
 // ---------------------------------------------------------------------------------------------
@@ -567,8 +721,9 @@ impl StatusSample {
 /// whoever opens it requests them as minimums, except `safe_overflow`, which must be equal.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct PubSubQos {
-    /// Publishers at the same time: one live publisher plus headroom for a restarted one whose
-    /// dead predecessor has not been cleaned up yet.
+    /// Publishers at the same time: one live publisher, headroom for a restarted one whose dead
+    /// predecessor has not been cleaned up yet, and one more, so that a stray process that opens the
+    /// topic (its samples are dropped by origin) can not take a restarted process's place.
     pub max_publishers: usize,
     /// Subscribers at the same time: consumers, supervisor, telemetry, plus restart headroom.
     pub max_subscribers: usize,
@@ -592,7 +747,7 @@ pub struct PubSubQos {
 /// holds 256 ms of cycles: the supervisor records every state, runs last, and after a stall of
 /// the VM it catches up from the queue (16 lost 7 cycles once, behind a ~90 ms stall).
 pub const STREAM_QOS: PubSubQos = PubSubQos {
-    max_publishers: 2,
+    max_publishers: 3,
     max_subscribers: 8,
     max_nodes: 16,
     history_size: 1,
@@ -604,7 +759,7 @@ pub const STREAM_QOS: PubSubQos = PubSubQos {
 
 /// Checkpoints: a subscriber only ever wants the newest one.
 pub const CHECKPOINT_QOS: PubSubQos = PubSubQos {
-    max_publishers: 2,
+    max_publishers: 3,
     max_subscribers: 4,
     max_nodes: 16,
     history_size: 1,
@@ -616,7 +771,7 @@ pub const CHECKPOINT_QOS: PubSubQos = PubSubQos {
 
 /// Fault commands: rare, none may be lost.
 pub const FAULT_QOS: PubSubQos = PubSubQos {
-    max_publishers: 2,
+    max_publishers: 3,
     max_subscribers: 8,
     max_nodes: 16,
     history_size: 0,
@@ -896,6 +1051,39 @@ mod tests {
         assert_eq!(command.source, 0, "0 is no command source's code");
         assert_eq!(ActuatorCommand::default().source, SOURCE_CODE_HOLD_STARTUP);
         assert!(PlantState::default().true_uncertainty.iter().all(|u| u.is_nan()));
+    }
+
+    #[test]
+    fn check_refuses_each_field_no_sender_writes() {
+        let state = PlantState { n_joints: 3, applied_source: 1, ..PlantState::default() };
+        assert_eq!(state.check(), Ok(()));
+        let mut after_joints = state;
+        after_joints.velocity[3] = -0.0;
+        let cases = [
+            (PlantState { n_joints: 0, ..state }, Malformed::JointCount(0)),
+            (PlantState { n_joints: 8, ..state }, Malformed::JointCount(8)),
+            (PlantState { reserved: 2, ..state }, Malformed::Reserved),
+            (after_joints, Malformed::UnusedJoint { field: "velocity" }),
+            (PlantState { applied_source: 7, ..state }, Malformed::Code { field: "applied_source", code: 7 }),
+            (PlantState { flags: 1 << 6 | 1, ..state }, Malformed::Flags { field: "flags", bits: 1 << 6 }),
+        ];
+        for (sample, expected) in cases {
+            assert_eq!(sample.check(), Err(expected));
+        }
+        let actuator = ActuatorCommand { n_joints: 7, source: 8, ..ActuatorCommand::default() };
+        assert_eq!(actuator.check(), Ok(()));
+        assert!(ActuatorCommand { source: 0, ..actuator }.check().is_err());
+        assert!(Estimate { n_joints: 1, flags: 1 << 3, ..Estimate::default() }.check().is_err());
+        assert!(ControlCommand { n_joints: 1, flags: 1 << 5, ..ControlCommand::default() }.check().is_err());
+        let checkpoint = Checkpoint::new(Header::new(1, 2, 3), ProcessKind::Observer, 2, &[1.0, 2.0]).unwrap();
+        assert_eq!(checkpoint.check(), Ok(()));
+        assert!(Checkpoint { process: 0, ..checkpoint }.check().is_err());
+        assert!(Checkpoint { n_values: CHECKPOINT_CAPACITY as u32 + 1, ..checkpoint }.check().is_err());
+        assert!(Checkpoint { n_values: 1, ..checkpoint }.check().is_err(), "a value after n_values");
+        let fault = FaultCommand { target: 3, kind: 2, ..FaultCommand::default() };
+        assert_eq!(fault.check(), Ok(()));
+        assert!(FaultCommand { kind: 3, ..fault }.check().is_err());
+        assert!(StatusSample { len: STATUS_JSON_CAPACITY as u32 + 1, ..StatusSample::default() }.check().is_err());
     }
 
     #[test]

@@ -12,7 +12,9 @@ use std::time::{Duration, Instant};
 use ipc_types::StatusSample;
 use stack_rt::child::{die_with_parent, ChildError};
 use stack_rt::StopSignal;
-use stack_rt::{create_node, Inlet, Isolation, IsolationCreateError, NodeCreateError, PortCreateError, SeqGate};
+use stack_rt::{
+    create_node, Inlet, Isolation, IsolationCreateError, NodeCreateError, PortCreateError, PublisherFilter, SeqGate,
+};
 use stack_supervisor::live::LiveStatus;
 use stack_supervisor::remote::ZenohEndpoint;
 use zenoh::qos::CongestionControl::Drop;
@@ -78,7 +80,8 @@ pub fn publish(args: &PublishArgs, stop: &StopSignal) -> Result<Ended, PublishEr
     let node = create_node(&config, "bridge")?;
     let topic = isolation.service_names().status();
     let mut inlet = Inlet::<StatusSample>::create(&node, &topic, SeqGate::new(args.run_id))
-        .map_err(|source| PublishError::StatusTopic { name: topic.name.clone(), source })?;
+        .map_err(|source| PublishError::StatusTopic { name: topic.name.clone(), source })?
+        .with_filter(args.parent_pid.map_or_else(PublisherFilter::parent_tree, PublisherFilter::tree_of));
     let mut link = Link::new(args);
     let mut supervisor_pid = args.parent_pid;
     let ended = loop {

@@ -11,8 +11,8 @@ use ipc_types::{Checkpoint, EventSpec, FaultCommand, FaultKind, Header, ProcessK
 use crate::settings::{SettingsError, StackSettings};
 use crate::{
     apply_rt, create_listener, create_node, install_stop_handler, monotonic_ns, set_ipc_log_level, Inlet, IpcNode,
-    Isolation, LogLevel, Outlet, PortCreateError, PublishError, RtReport, RtRequest, SeqGate, StopSignal, Waiter,
-    WaiterError,
+    Isolation, LogLevel, Outlet, PortCreateError, PublishError, PublisherFilter, RtReport, RtRequest, SeqGate,
+    StopSignal, Waiter, WaiterError,
 };
 
 /// How the stack is clocked.
@@ -106,6 +106,8 @@ pub struct ChildContext {
     pub node: IpcNode,
     pub stop: StopSignal,
     pub rt: RtReport,
+    /// The run's period (`run.dt`) in a realtime run: the receivers drop seqs ahead of its clock.
+    pub grid_period_ns: Option<u64>,
 }
 
 /// Checkpoint kind: the process has created its ports and is ready (no state).
@@ -246,7 +248,25 @@ pub fn start_child(process: ProcessKind, args: ChildArgs) -> Result<ChildContext
             .map_err(|source| ChildError::Root { root: root.display().to_string(), source })?;
     }
     let node = create_node(&isolation.config(), process.as_str())?;
-    Ok(ChildContext { names: isolation.service_names(), config: isolation.config(), args, settings, node, stop, rt })
+    let grid_period_ns = match args.mode {
+        Mode::Realtime => document
+            .get("run")
+            .and_then(|run| run.get("dt"))
+            .and_then(toml::Value::as_float)
+            .filter(|dt| dt.is_finite() && *dt > 0.0)
+            .map(|dt| (dt * 1e9).round() as u64),
+        Mode::Lockstep => None,
+    };
+    Ok(ChildContext {
+        names: isolation.service_names(),
+        config: isolation.config(),
+        args,
+        settings,
+        node,
+        stop,
+        rt,
+        grid_period_ns,
+    })
 }
 
 /// The ports every child has beside its own topics.
@@ -266,7 +286,9 @@ impl ChildContext {
         let checkpoint =
             Outlet::create(node, &names.checkpoint(process)).map_err(ChildError::port("checkpoint topic"))?;
         let fault = Inlet::create(node, &names.fault(), SeqGate::new(self.args.run_id))
-            .map_err(ChildError::port("fault topic"))?;
+            .map_err(ChildError::port("fault topic"))?
+            .with_filter(self.publisher_filter())
+            .reporting_drops(format!("{}: fault topic", self_name(&self.args)));
         let mut waiter = Waiter::new(&self.stop)?;
         for event in events {
             let listener = create_listener(node, event).map_err(ChildError::port(format!("event {}", event.name)))?;
@@ -284,15 +306,28 @@ impl ChildContext {
         Outlet::create(&self.node, spec).map_err(ChildError::port(what))
     }
 
-    /// Creates an inlet of the role's own that takes this run's samples from `first_seq` on.
+    /// Creates an inlet of the role's own that takes this run's samples from `first_seq` on, from the stack's
+    /// processes only, and in a realtime run none ahead of its clock.
     pub fn inlet<T: ipc_types::WirePayload>(
         &self,
         what: &str,
         spec: &ipc_types::TopicSpec<T>,
         first_seq: u64,
     ) -> Result<Inlet<T>, ChildError> {
-        Inlet::create(&self.node, spec, SeqGate::starting_at(self.args.run_id, first_seq))
-            .map_err(ChildError::port(what))
+        let mut gate = SeqGate::starting_at(self.args.run_id, first_seq);
+        if let Some(period_ns) = self.grid_period_ns {
+            gate = gate.on_grid(period_ns);
+        }
+        Ok(Inlet::create(&self.node, spec, gate)
+            .map_err(ChildError::port(what))?
+            .with_filter(self.publisher_filter())
+            .reporting_drops(format!("{}: {what}", self_name(&self.args))))
+    }
+
+    /// The publishers a child takes samples from: the supervisor's tree (the supervisor and the processes it
+    /// launched). A child started by hand, without `--parent-pid`, trusts its parent's tree.
+    pub fn publisher_filter(&self) -> PublisherFilter {
+        self.args.parent_pid.map_or_else(PublisherFilter::parent_tree, PublisherFilter::tree_of)
     }
 
     /// Whether the supervisor that launched this child is gone (it was killed: this child is an orphan).
@@ -440,7 +475,9 @@ pub fn announce_ready(
 /// checks that it is `process`'s and in layout `version`. Polls, because history reaches a new subscriber
 /// without an event.
 pub fn wait_for_restore(ctx: &ChildContext, process: ProcessKind, version: u32) -> Result<Checkpoint, RestoreError> {
-    let mut inlet = Inlet::<Checkpoint>::create(&ctx.node, &ctx.names.restore(process), SeqGate::new(ctx.args.run_id))?;
+    let mut inlet = Inlet::<Checkpoint>::create(&ctx.node, &ctx.names.restore(process), SeqGate::new(ctx.args.run_id))?
+        .with_filter(ctx.publisher_filter())
+        .reporting_drops(format!("{}: restore topic", self_name(&ctx.args)));
     let until = monotonic_ns() + RESTORE_TIMEOUT.as_nanos() as u64;
     while monotonic_ns() < until && !ctx.stop.is_stop_requested() {
         if let Some(received) = inlet.receive_latest()? {

@@ -24,6 +24,7 @@ use iceoryx2::service::port_factory::{event, publish_subscribe};
 use ipc_types::{EventSpec, ServiceNames, TopicSpec, WirePayload, EVENT_ID_SAMPLE};
 
 use crate::clock::monotonic_ns;
+use crate::origin::PublisherFilter;
 use crate::seq::{SeqGate, SeqVerdict};
 
 /// The iceoryx2 node type of the stack.
@@ -441,20 +442,57 @@ pub struct Received<T> {
     pub missed: u64,
 }
 
-/// The receiving end of a topic: a subscriber whose samples pass a [`SeqGate`] (samples of
-/// another run, stale and duplicate samples are dropped and counted). Its listener is created
-/// separately ([`create_listener`] on `spec.event`) and attached to a [`crate::Waiter`].
+/// The receiving end of a topic. A sample is taken if, in this order: its publisher's process is trusted
+/// ([`PublisherFilter`], by default this process's tree), it is not a warm-up, no field is malformed
+/// ([`WirePayload::check`]), and its header passes the [`SeqGate`] (run, seq). Every sample dropped is counted by
+/// why. Its listener is created separately ([`create_listener`] on `spec.event`) and attached to a
+/// [`crate::Waiter`].
 #[derive(Debug)]
 pub struct Inlet<T: WirePayload> {
     subscriber: IpcSubscriber<T>,
+    filter: PublisherFilter,
     gate: SeqGate,
     /// A warm-up sample was dropped since the last [`Inlet::take_warmup`].
     warmup_pending: bool,
+    /// Whom a line on stderr names when the inlet is dropped, if it dropped samples ([`Inlet::reporting_drops`]).
+    drop_report: Option<String>,
+}
+
+impl<T: WirePayload> Drop for Inlet<T> {
+    fn drop(&mut self) {
+        let Some(label) = &self.drop_report else { return };
+        let c = self.gate.counts();
+        if c.dropped() > 0 {
+            eprintln!(
+                "{label}: dropped samples: foreign {} | malformed {} | other run {} | stale {} | duplicate {} | future {}",
+                c.foreign, c.malformed, c.other_run, c.stale, c.duplicate, c.future
+            );
+        }
+    }
 }
 
 impl<T: WirePayload> Inlet<T> {
     pub fn create(node: &IpcNode, spec: &TopicSpec<T>, gate: SeqGate) -> Result<Self, PortCreateError> {
-        Ok(Self { subscriber: create_subscriber(node, spec)?, gate, warmup_pending: false })
+        Ok(Self {
+            subscriber: create_subscriber(node, spec)?,
+            filter: PublisherFilter::this_process(),
+            gate,
+            warmup_pending: false,
+            drop_report: None,
+        })
+    }
+
+    /// When dropped, writes a line on stderr naming `label` with the samples it dropped by why (none if it
+    /// dropped nothing).
+    pub fn reporting_drops(mut self, label: impl Into<String>) -> Self {
+        self.drop_report = Some(label.into());
+        self
+    }
+
+    /// Takes samples of the publishers `filter` trusts instead.
+    pub fn with_filter(mut self, filter: PublisherFilter) -> Self {
+        self.filter = filter;
+        self
     }
 
     /// Whether a warm-up sample ([`ipc_types::WARMUP_RUN_ID`]) was received (and dropped) since the last call.
@@ -464,14 +502,30 @@ impl<T: WirePayload> Inlet<T> {
 
     /// The oldest queued sample that passes the gate, or `None` when none is queued.
     pub fn receive(&mut self) -> Result<Option<Received<T>>, ReceiveError> {
+        use iceoryx2::service::header::payload_header::PayloadHeader;
         while let Some(sample) = self.subscriber.receive()? {
             let recv_ns = monotonic_ns();
+            let node_id = sample.header().node_id();
+            let pid = node_id.pid::<ipc::Service>().map_or(0, |pid| pid.value() as u32);
+            if !self.filter.trusts(node_id.value(), pid) {
+                self.gate.count_foreign();
+                continue;
+            }
             let value = *sample.payload();
             drop(sample);
+            if value.header().is_warmup() {
+                self.gate.check(value.header());
+                self.warmup_pending = true;
+                continue;
+            }
+            if value.check().is_err() {
+                self.gate.count_malformed();
+                continue;
+            }
             match self.gate.check(value.header()) {
                 SeqVerdict::Accept { missed } => return Ok(Some(Received { value, recv_ns, missed })),
                 SeqVerdict::WarmUp => self.warmup_pending = true,
-                SeqVerdict::OtherRun | SeqVerdict::Stale | SeqVerdict::Duplicate => {}
+                SeqVerdict::OtherRun | SeqVerdict::Stale | SeqVerdict::Duplicate | SeqVerdict::Future => {}
             }
         }
         Ok(None)
@@ -496,6 +550,10 @@ impl<T: WirePayload> Inlet<T> {
 
     pub fn gate_mut(&mut self) -> &mut SeqGate {
         &mut self.gate
+    }
+
+    pub fn filter(&self) -> &PublisherFilter {
+        &self.filter
     }
 
     pub fn subscriber(&self) -> &IpcSubscriber<T> {

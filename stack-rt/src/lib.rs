@@ -8,7 +8,8 @@
 //! - [`signal`]: [`StopSignal`] and the SIGINT/SIGTERM handler.
 //! - [`clock`]: [`monotonic_ns`], [`sleep_until_ns`].
 //! - [`rt`]: core pinning, SCHED_FIFO, mlockall, each reporting what was denied.
-//! - [`seq`]: [`SeqGate`], dropping samples of another run and stale or duplicate seqs.
+//! - [`origin`]: [`PublisherFilter`], dropping samples of processes outside the stack.
+//! - [`seq`]: [`SeqGate`], dropping samples of another run and stale, duplicate or future seqs.
 //! - [`settings`]: [`StackSettings`], the scenario file's `[stack]` section (deadlines, priorities, cores).
 //! - [`child`] and [`task`]: the life of a child process: start-up, the [`task::Task`] a role implements and
 //!   the drivers that own its ports, waits, warm-up, resume, FINAL, faults and checkpoints.
@@ -22,6 +23,7 @@
 pub mod child;
 pub mod clock;
 pub mod ipc;
+pub mod origin;
 pub mod rt;
 pub mod seq;
 pub mod settings;
@@ -36,11 +38,12 @@ pub use ipc::{
     IpcListener, IpcNode, IpcNotifier, IpcPublisher, IpcSubscriber, Isolation, IsolationCreateError, NodeCensus,
     NodeCreateError, Outlet, PortCreateError, PubSubService, PublishError, Received, RunResidueRemoveError,
 };
+pub use origin::PublisherFilter;
 pub use rt::{
     apply_rt, available_cores, lock_memory, pin_current_thread, set_fifo_priority, set_normal_scheduling, CoreKeeper,
     RtReport, RtRequest, RtSetupError,
 };
-pub use seq::{SeqCounts, SeqGate, SeqVerdict};
+pub use seq::{SeqCounts, SeqGate, SeqVerdict, GRID_SLACK_CYCLES};
 pub use settings::{SettingsError, StackSettings};
 pub use signal::{install_stop_handler, StopSignal, StopSignalCreateError};
 pub use wait::{ListenerId, ReadySet, Waiter, WaiterError, Woken, MAX_LISTENERS};

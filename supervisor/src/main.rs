@@ -191,6 +191,21 @@ enum Command {
     /// Removes the shared memory and root folders of runs whose supervisor was killed (SIGKILL), through
     /// iceoryx2's own cleanup.
     Clean,
+    /// The hostile-sample injector that `--inject hostile@TIME+DURATION` starts: publishes forged samples into a
+    /// running stack's services and writes what it sent to a JSON file.
+    #[command(hide = true)]
+    Hostile {
+        #[arg(long)]
+        run_tag: String,
+        #[arg(long)]
+        root: PathBuf,
+        #[arg(long)]
+        run_id: u64,
+        #[arg(long)]
+        duration_ms: u64,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Compares APPTMC, SMC, TSMC and FTSMC on both presets (Table 5) and USOSMO against TOSMO.
     Compare {
         /// A scenario whose non-gain settings (initial error, uncertainty, ...) the comparison uses.
@@ -243,6 +258,8 @@ enum CommandError {
     Monitor(#[from] monitor::MonitorError),
     #[error(transparent)]
     Replay(#[from] stack_supervisor::replay::ReplayRunError),
+    #[error("hostile injector: {0}")]
+    Hostile(String),
 }
 
 fn main() -> ExitCode {
@@ -288,6 +305,14 @@ fn run(command: Command) -> Result<ExitCode, CommandError> {
             let options = fault_run_options(scenario, &out_dir, bin_dir, std::io::stdout().is_terminal())?;
             let report = chaos::chaos(options, &plan, &out_dir)?;
             return Ok(if report.passed() { ExitCode::SUCCESS } else { ExitCode::FAILURE });
+        }
+        Command::Hostile { run_tag, root, run_id, duration_ms, out } => {
+            use stack_supervisor::hostile;
+            let stop = stack_rt::install_stop_handler().map_err(|e| CommandError::Hostile(e.to_string()))?;
+            let args =
+                hostile::HostileArgs { run_tag, root, run_id, duration_ns: duration_ms * stack_rt::NS_PER_MS, out };
+            let report = hostile::run_hostile(&args, &stop).map_err(|e| CommandError::Hostile(e.to_string()))?;
+            println!("hostile: {} forged samples sent, flood at {:.0}/s", report.total, report.flood_rate);
         }
         Command::Clean => {
             let lines = clean::clean();
@@ -375,14 +400,18 @@ fn run_command(command: Command) -> Result<ExitCode, CommandError> {
         .iter()
         .map(|spec| stack::inject::parse_fault(spec, scenario.dt, scenario.cycles))
         .collect::<Result<Vec<_>, _>>()?;
-    let (mut injections, mut recorder_stalls) = (Vec::new(), Vec::new());
+    let (mut injections, mut recorder_stalls, mut hostile) = (Vec::new(), Vec::new(), Vec::new());
     for fault in faults {
         match fault {
             stack::inject::Fault::Child(injection) => injections.push(injection),
             stack::inject::Fault::Recorder(stall) => recorder_stalls.push(stall),
+            stack::inject::Fault::Hostile(window) => hostile.push(window),
         }
     }
-    if injections.len() + recorder_stalls.len() > stack::MAX_INJECTIONS {
+    if !hostile.is_empty() && mode == stack_rt::child::Mode::Lockstep {
+        return Err(CommandError::InjectionInLockstep("hostile".into()));
+    }
+    if injections.len() + recorder_stalls.len() + hostile.len() > stack::MAX_INJECTIONS {
         return Err(CommandError::TooManyInjections);
     }
     if let Some(process_fault) = injections.iter().find(|i| i.action.needs_processes()) {
@@ -406,6 +435,7 @@ fn run_command(command: Command) -> Result<ExitCode, CommandError> {
         budget,
         injections,
         recorder_stalls,
+        hostile,
         bin_dir,
         realtime_setup: !no_rt,
         restart: !no_restart,

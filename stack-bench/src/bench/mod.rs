@@ -293,6 +293,7 @@ fn stack_options(
         budget,
         injections: Vec::new(),
         recorder_stalls: Vec::new(),
+        hostile: Vec::new(),
         bin_dir: bin_dir.to_path_buf(),
         realtime_setup,
         restart: true,

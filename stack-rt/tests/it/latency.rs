@@ -98,7 +98,9 @@ fn publish_to_wake(isolation: &Isolation, placement: Placement) -> Measured {
             for k in 0..N_SAMPLES {
                 let tick = start + k * NS_PER_MS;
                 sleep_until_ns(tick);
-                outlet.publish(&PlantState { header: Header::new(1, k, tick), ..PlantState::default() }).unwrap();
+                outlet
+                    .publish(&PlantState { header: Header::new(1, k, tick), n_joints: 1, ..PlantState::default() })
+                    .unwrap();
             }
             // Let the last wake-up land before stopping.
             sleep_until_ns(monotonic_ns() + 20 * NS_PER_MS);

@@ -59,6 +59,7 @@ fn child_publisher(isolation: &Isolation) {
         let state = PlantState {
             header: Header::new(RUN_ID, first_seq + k, tick),
             tick_lateness_ns: monotonic_ns() - tick,
+            n_joints: 1,
             ..PlantState::default()
         };
         outlet.publish(&state).unwrap();

@@ -55,6 +55,7 @@ fn two_threads_ping_pong_through_outlet_inlet_and_waiter() {
                                 header: Header::new(RUN_ID, state.header.seq, state.header.cycle_start_ns),
                                 delta_hat: state.position,
                                 state_recv_ns: received.recv_ns,
+                                n_joints: 3,
                                 ..Estimate::default()
                             };
                             estimates.publish(&estimate).unwrap();
@@ -107,7 +108,7 @@ fn two_threads_ping_pong_through_outlet_inlet_and_waiter() {
             other_run: N_CYCLES - 1,
             stale: 0,
             duplicate: N_CYCLES - 1,
-            warmup: 0
+            ..SeqCounts::default()
         }
     );
     drop((waiter, estimates, states, node));
@@ -292,5 +293,73 @@ fn warm_up_samples_are_dropped_uncounted_and_reported_once() {
     assert_eq!((counts.warmup, counts.other_run, counts.accepted), (1, 0, 1));
 
     drop((waiter, inlet, outlet, node));
+    support::assert_clean(&isolation);
+}
+
+/// Every layer of an inlet, in its order: a process outside the tree it trusts is dropped before anything else;
+/// then a malformed sample, another run's, a stale, a duplicate and (on a grid) a future seq, each counted by
+/// why, none of them moving the gate: the next real sample is taken.
+#[test]
+fn an_inlet_drops_each_kind_of_bad_sample_and_counts_it() {
+    const PERIOD: u64 = 1_000_000;
+    let isolation = support::isolation("layers");
+    let names = isolation.service_names();
+    let node = create_node(&isolation.config(), "layers").unwrap();
+    let outlet = Outlet::<PlantState>::create(&node, &names.state()).unwrap();
+    let mut inlet = Inlet::<PlantState>::create(&node, &names.state(), SeqGate::new(RUN_ID).on_grid(PERIOD)).unwrap();
+    // A real run whose tick 100 is now.
+    let origin = monotonic_ns() - 100 * PERIOD;
+    let at = |seq: u64| PlantState { header: Header::new(RUN_ID, seq, origin + seq * PERIOD), ..state(RUN_ID, seq) };
+    let bad = [
+        PlantState { n_joints: 0, ..at(101) },
+        PlantState { n_joints: 8, ..at(101) },
+        PlantState { reserved: 1, ..at(101) },
+        PlantState { applied_source: 99, ..at(101) },
+        PlantState { flags: 1 << 31, ..at(101) },
+        PlantState { position: [1.0; ipc_types::MAX_JOINTS], ..at(101) },
+    ];
+    outlet.publish(&at(100)).unwrap();
+    for sample in &bad {
+        outlet.publish(sample).unwrap();
+    }
+    outlet.publish(&PlantState { header: Header::new(RUN_ID + 1, 101, origin + 101 * PERIOD), ..at(101) }).unwrap();
+    outlet.publish(&at(100)).unwrap();
+    outlet.publish(&at(50)).unwrap();
+    outlet.publish(&at(100_000)).unwrap();
+    outlet.publish(&PlantState { header: Header::new(RUN_ID, u64::MAX, origin), ..at(101) }).unwrap();
+    outlet.publish(&at(101)).unwrap();
+    let mut seqs = Vec::new();
+    while let Some(received) = inlet.receive().unwrap() {
+        seqs.push(received.value.header.seq);
+    }
+    assert_eq!(seqs, [100, 101], "only the real samples are taken");
+    let counts = inlet.gate().counts();
+    assert_eq!(
+        counts,
+        SeqCounts {
+            accepted: 2,
+            malformed: bad.len() as u64,
+            other_run: 1,
+            duplicate: 1,
+            stale: 1,
+            future: 2,
+            ..SeqCounts::default()
+        }
+    );
+
+    // Trusting another process tree, the same samples are foreign: dropped before they are looked at.
+    let mut foreign = Inlet::<PlantState>::create(&node, &names.state(), SeqGate::new(RUN_ID))
+        .unwrap()
+        .with_filter(stack_rt::PublisherFilter::tree_of(u32::MAX - 1));
+    outlet.publish(&at(102)).unwrap();
+    outlet.publish(&PlantState { n_joints: 0, ..at(103) }).unwrap();
+    assert!(foreign.receive().unwrap().is_none());
+    // Two samples, and the publisher's history sample if it came.
+    let counts = foreign.gate().counts();
+    assert!((2..=3).contains(&counts.foreign), "{counts:?}");
+    assert_eq!(counts, SeqCounts { foreign: counts.foreign, ..SeqCounts::default() });
+    assert_eq!(inlet.receive().unwrap().map(|r| r.value.header.seq), Some(102));
+
+    drop((inlet, foreign, outlet, node));
     support::assert_clean(&isolation);
 }

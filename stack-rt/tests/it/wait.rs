@@ -168,7 +168,7 @@ fn wait_and_receive_do_not_allocate() {
     waiter.attach(create_listener(&node, &names.state().event).unwrap()).unwrap();
 
     let mut cycle = |seq: u64, counts: &mut [u64; 3]| {
-        let state = PlantState { header: Header::new(1, seq, monotonic_ns()), ..PlantState::default() };
+        let state = PlantState { header: Header::new(1, seq, monotonic_ns()), n_joints: 1, ..PlantState::default() };
         let before = alloc_count::allocations();
         outlet.publish(&state).unwrap();
         let after_publish = alloc_count::allocations();

@@ -655,6 +655,10 @@ fn gate_loop_joints<const N: usize>(
     counters.dropped_other_run = counts.iter().map(|c| c.other_run).sum();
     counters.dropped_stale = counts.iter().map(|c| c.stale).sum();
     counters.dropped_duplicate = counts.iter().map(|c| c.duplicate).sum();
+    counters.dropped_future = counts.iter().map(|c| c.future).sum();
+    let all = counts.iter().copied().chain(ports.checkpoints.iter().map(|inlet| inlet.gate().counts()));
+    counters.dropped_foreign = all.clone().map(|c| c.foreign).sum();
+    counters.dropped_malformed = all.map(|c| c.malformed).sum();
     let by_cause = recorded.misses;
     counters.deadline_misses = by_cause.total();
     counters.deadline_misses_plant_wakeup = by_cause.plant_wakeup;

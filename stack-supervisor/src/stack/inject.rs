@@ -81,7 +81,7 @@ pub enum InjectionProblem {
     MissingColon,
     #[error("missing '@'")]
     MissingAt,
-    #[error("unknown kind {0:?}: one of kill, stall, nan, late")]
+    #[error("unknown kind {0:?}: one of kill, stall, nan, late (or hostile@TIME+DURATION)")]
     UnknownKind(String),
     #[error("unknown target {0:?}: one of plant, observer, controller")]
     UnknownTarget(String),
@@ -101,6 +101,8 @@ pub enum InjectionProblem {
     LatePlant,
     #[error("the recorder takes stall only (stall:recorder@TIME+DURATION)")]
     RecorderStallOnly,
+    #[error("hostile needs +DURATION, and its window must end before the run does")]
+    HostileWindow,
 }
 
 /// A stall of the supervisor's recorder thread, `stall:recorder@TIME+DURATION`: the disk that cannot keep up.
@@ -113,15 +115,39 @@ pub struct RecorderStall {
     pub duration_ns: u64,
 }
 
-/// One `--inject` spec of `supervisor run`: a fault of a child, or a stall of the recorder.
+/// `hostile@TIME+DURATION`: forged samples from a process outside the stack into every service of the run
+/// (see [`crate::hostile`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct HostileWindow {
+    /// The cycle the injector starts at.
+    pub at_seq: u64,
+    pub duration_ns: u64,
+}
+
+/// One `--inject` spec of `supervisor run`: a fault of a child, a stall of the recorder, or hostile samples.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Fault {
     Child(Injection),
     Recorder(RecorderStall),
+    Hostile(HostileWindow),
 }
 
 /// Parses one `--inject` spec of `supervisor run` (the children's faults and `stall:recorder@TIME+DURATION`).
 pub fn parse_fault(spec: &str, dt: f64, cycles: u64) -> Result<Fault, InjectionError> {
+    if let Some(when) = spec.strip_prefix("hostile@") {
+        let as_stall = parse_injection(&format!("stall:plant@{when}"), dt, cycles).map_err(|e| InjectionError {
+            spec: spec.to_owned(),
+            problem: match e.problem {
+                InjectionProblem::NeedsDuration => InjectionProblem::HostileWindow,
+                other => other,
+            },
+        })?;
+        let end_seq = as_stall.at_seq + (as_stall.duration_ns as f64 / (dt * NS_PER_S as f64)).ceil() as u64;
+        if end_seq >= cycles {
+            return Err(InjectionError { spec: spec.to_owned(), problem: InjectionProblem::HostileWindow });
+        }
+        return Ok(Fault::Hostile(HostileWindow { at_seq: as_stall.at_seq, duration_ns: as_stall.duration_ns }));
+    }
     let Some((action_text, rest)) = spec.split_once(':') else {
         return parse_injection(spec, dt, cycles).map(Fault::Child);
     };
@@ -220,6 +246,22 @@ mod tests {
         // Elsewhere (offline, value faults) the recorder is no target.
         let error = parse_injection("stall:recorder@2s+1s", 0.001, 20_000).expect_err("offline");
         assert_eq!(error.problem, InjectionProblem::UnknownTarget("recorder".into()));
+    }
+
+    #[test]
+    fn a_hostile_window_lies_inside_the_run() {
+        let fault = parse_fault("hostile@2s+3s", 0.001, 20_000).expect("a hostile window");
+        assert_eq!(fault, Fault::Hostile(HostileWindow { at_seq: 2000, duration_ns: 3_000_000_000 }));
+        for (spec, problem) in [
+            ("hostile@2s", InjectionProblem::HostileWindow),
+            ("hostile@19s+2s", InjectionProblem::HostileWindow),
+            ("hostile@30s+1s", InjectionProblem::OutsideRun { at: "30s".into(), run_s: 20.0 }),
+            ("hostile@2s+0s", InjectionProblem::ZeroDuration),
+            ("hostile@x+1s", InjectionProblem::BadTime("x".into())),
+        ] {
+            let error = parse_fault(spec, 0.001, 20_000).expect_err(spec);
+            assert_eq!(error, InjectionError { spec: spec.into(), problem }, "{spec}");
+        }
     }
 
     #[test]

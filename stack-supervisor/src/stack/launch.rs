@@ -132,7 +132,8 @@ pub fn run_stack(options: &StackOptions, stop: &StopSignal) -> Result<StackRun, 
     };
     let result = (|| {
         let node = create_node(&config, "supervisor")?;
-        let mut ports = Ports::create(&node, &names, run_id, stop)?;
+        let grid_period_ns = (options.mode == Mode::Realtime).then(|| (scenario.dt * 1e9).round() as u64);
+        let mut ports = Ports::create(&node, &names, run_id, grid_period_ns, stop)?;
         let run = RunIdentity { run_id, started_unix_ms, out_dir: &out_dir };
         let outcome = drive(options, stop, &config, &isolation, &run, &scenario_path, &log_dir, &mut ports);
         drop(ports);
@@ -258,6 +259,7 @@ fn drive(
             .spawn(move || children::monitor(children, plan, shared, injections, config))
             .map_err(StackError::MonitorThread)?
     };
+    let hostile = start_hostile(options, isolation, run_id, run.out_dir, log_dir, &shared)?;
     let board = Arc::new(LiveBoard::new(initial_status(options, isolation, run.out_dir)));
     let mut rt_warnings = Vec::new();
     let status = StatusThread::start(
@@ -306,10 +308,12 @@ fn drive(
     for child_idx in 0..CHILDREN.len() {
         shared.note_exit(child_idx);
     }
+    let hostile_lines = hostile.map(|thread| thread.join().unwrap_or_default()).unwrap_or_default();
     // Its last status says `finished`, with the children stopped.
     rt_warnings.extend(status.map(StatusThread::finish).unwrap_or_default());
     let mut run = looped?;
     run.child_exits.extend(exits);
+    run.child_exits.extend(hostile_lines);
     run.rt_warnings.extend(rt_warnings);
     for kind in CHILDREN {
         let log = log_dir.join(format!("{}.log", kind.as_str()));
@@ -323,6 +327,93 @@ fn drive(
     run.child_exits.extend(bridge.into_iter().flat_map(|bridge| bridge.stop()));
     Ok(run)
 }
+
+/// Starts the thread that launches the run's hostile injectors at their cycles and, once the run is over, waits
+/// for their reports (`hostile-K.json` in the run folder); it returns a line about each. `None` without windows.
+fn start_hostile(
+    options: &StackOptions,
+    isolation: &Isolation,
+    run_id: u64,
+    out_dir: &std::path::Path,
+    log_dir: &std::path::Path,
+    shared: &Arc<Shared>,
+) -> Result<Option<std::thread::JoinHandle<Vec<String>>>, StackError> {
+    if options.hostile.is_empty() {
+        return Ok(None);
+    }
+    let mut windows = options.hostile.clone();
+    windows.sort_by_key(|w| w.at_seq);
+    let in_bin_dir = options.bin_dir.join("supervisor");
+    let exe = if in_bin_dir.exists() { Ok(in_bin_dir) } else { std::env::current_exe() };
+    let (tag, root) = (isolation.run_tag().to_string(), isolation.root_path());
+    let (out_dir, log_dir, shared) = (out_dir.to_path_buf(), log_dir.to_path_buf(), Arc::clone(shared));
+    let thread = std::thread::Builder::new().name("hostile".into()).spawn(move || {
+        let mut lines = Vec::new();
+        let mut launched = Vec::new();
+        for (k, window) in windows.iter().enumerate() {
+            while shared.seq.load(Ordering::Acquire) < window.at_seq {
+                if shared.shutting_down.load(Ordering::Acquire) {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            if shared.shutting_down.load(Ordering::Acquire) {
+                lines.push(format!("hostile window {} not reached: the run ended first", k + 1));
+                continue;
+            }
+            let args = crate::hostile::HostileArgs {
+                run_tag: tag.clone(),
+                root: root.clone(),
+                run_id,
+                duration_ns: window.duration_ns,
+                out: out_dir.join(format!("hostile-{}.json", k + 1)),
+            };
+            let log = std::fs::OpenOptions::new().create(true).append(true).open(log_dir.join("hostile.log"));
+            let spawned = match (&exe, log) {
+                (Ok(exe), Ok(log)) => crate::hostile::spawn_detached(exe, &args, log),
+                (Err(e), _) => Err(std::io::Error::new(e.kind(), e.to_string())),
+                (_, Err(e)) => Err(e),
+            };
+            match spawned {
+                Ok(()) => launched.push((args.out, monotonic_ns() + window.duration_ns + HOSTILE_REPORT_GRACE_NS)),
+                Err(e) => lines.push(format!("hostile window {}: the injector did not start: {e}", k + 1)),
+            }
+        }
+        let mut ended_at = None;
+        for (path, until) in launched {
+            let report = loop {
+                if let Some(report) = crate::hostile::read_report(&path) {
+                    break Some(report);
+                }
+                // A run that ended before the window did: the injector notices within 2 s.
+                if shared.shutting_down.load(Ordering::Acquire) {
+                    ended_at.get_or_insert(monotonic_ns());
+                }
+                let ended_long_ago = ended_at.is_some_and(|at| monotonic_ns() > at + HOSTILE_REPORT_GRACE_NS);
+                if monotonic_ns() > until || ended_long_ago {
+                    break None;
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            };
+            lines.push(match report {
+                Some(r) => format!(
+                    "hostile injector (pid {}): {} forged samples sent, flood at {:.0}/s, {} send errors; {}",
+                    r.pid,
+                    r.total,
+                    r.flood_rate,
+                    r.send_errors,
+                    path.display()
+                ),
+                None => format!("hostile injector: no report at {}", path.display()),
+            });
+        }
+        lines
+    });
+    thread.map(Some).map_err(StackError::MonitorThread)
+}
+
+/// How long after its window ends an injector's report is awaited.
+const HOSTILE_REPORT_GRACE_NS: u64 = 3 * NS_PER_S;
 
 /// Spawns observer and controller, waits until they are ready, then the plant (which starts the clock).
 fn launch(

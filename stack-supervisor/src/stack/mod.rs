@@ -42,6 +42,8 @@ pub struct StackOptions {
     pub injections: Vec<Injection>,
     /// Stalls of the recorder thread (`--inject stall:recorder@TIME+DURATION`), in no particular order.
     pub recorder_stalls: Vec<inject::RecorderStall>,
+    /// Windows of forged samples from a process outside the stack (`--inject hostile@TIME+DURATION`).
+    pub hostile: Vec<inject::HostileWindow>,
     pub bin_dir: PathBuf,
     /// Ask for pinning, SCHED_FIFO and mlockall (a clear warning where denied).
     pub realtime_setup: bool,
@@ -68,6 +70,7 @@ impl StackOptions {
             budget: Budget::default_budget(),
             injections: Vec::new(),
             recorder_stalls: Vec::new(),
+            hostile: Vec::new(),
             bin_dir,
             realtime_setup: true,
             restart: true,

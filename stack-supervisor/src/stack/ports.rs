@@ -42,11 +42,14 @@ impl Ports {
         node: &stack_rt::IpcNode,
         names: &ipc_types::ServiceNames,
         run_id: u64,
+        grid_period_ns: Option<u64>,
         stop: &StopSignal,
     ) -> Result<Self, PortsError> {
-        let gate = || SeqGate::new(run_id);
-        let checkpoint =
-            |kind| Inlet::create(node, &names.checkpoint(kind), gate()).map_err(port_err("checkpoint topic"));
+        // The per-cycle topics' seqs follow the plant's grid; a checkpoint's seq 0 is a ready announcement.
+        let gate = || grid_period_ns.map_or(SeqGate::new(run_id), |period| SeqGate::new(run_id).on_grid(period));
+        let checkpoint = |kind| {
+            Inlet::create(node, &names.checkpoint(kind), SeqGate::new(run_id)).map_err(port_err("checkpoint topic"))
+        };
         let restore = |kind| Outlet::create(node, &names.restore(kind)).map_err(port_err("restore topic"));
         let mut waiter = Waiter::new(stop)?;
         for event in [names.state().event, names.command().event] {
@@ -118,8 +121,7 @@ pub(super) fn tend_restarts(ports: &mut Ports, store: &mut CheckpointStore, shar
             // samples start again from its ready announcement (seq 0), so the checkpoint gate starts afresh.
             store.restoring[child_idx] = true;
             store.ready[child_idx] = false;
-            let run_id = ports.checkpoints[child_idx].gate().run_id();
-            *ports.checkpoints[child_idx].gate_mut() = SeqGate::new(run_id);
+            ports.checkpoints[child_idx].gate_mut().restart_at(0);
         }
         if let Some(checkpoint) = store.latest[child_idx] {
             let _ = ports.restores[child_idx].publish(&checkpoint);

@@ -63,6 +63,13 @@ pub struct StackCounters {
     pub dropped_other_run: u64,
     pub dropped_stale: u64,
     pub dropped_duplicate: u64,
+    /// State, estimate and command samples with a seq ahead of the run's clock.
+    pub dropped_future: u64,
+    /// Samples of a process outside the stack, on every topic the supervisor reads (its checkpoints too).
+    pub dropped_foreign: u64,
+    /// Samples with a field no sender writes (a code of no variant, a joint count out of range...), on every
+    /// topic the supervisor reads.
+    pub dropped_malformed: u64,
     /// Commands rejected as non-finite or over the limits.
     pub invalid_commands: u64,
     /// Non-finite torques the plant applied (must be 0), as the plant reports them.
@@ -215,6 +222,9 @@ impl StackCounters {
             dropped_other_run: _,
             dropped_stale: _,
             dropped_duplicate: _,
+            dropped_future: _,
+            dropped_foreign: _,
+            dropped_malformed: _,
             invalid_commands: _,
             non_finite_applied: _,
             bad_torque_published: _,
@@ -238,6 +248,9 @@ impl StackCounters {
         self.dropped_other_run += other.dropped_other_run;
         self.dropped_stale += other.dropped_stale;
         self.dropped_duplicate += other.dropped_duplicate;
+        self.dropped_future += other.dropped_future;
+        self.dropped_foreign += other.dropped_foreign;
+        self.dropped_malformed += other.dropped_malformed;
         self.invalid_commands += other.invalid_commands;
         self.non_finite_applied += other.non_finite_applied;
         self.bad_torque_published += other.bad_torque_published;

@@ -213,8 +213,8 @@ pub fn print_report(options: &StackOptions, run: &StackRun, verdict: &BudgetVerd
         c.lost_cycles, c.telemetry_overflow, c.deadline_misses, c.deadline_misses_plant_wakeup, stall_sites_line(&run.miss_counts), c.deadline_misses_injected, c.deadline_misses_stack, c.repeat_last, c.hold_cycles, c.hold_deadline, c.hold_invalid, c.hold_latched, c.hold_plant_watchdog, c.degraded_cycles
     );
     println!(
-        "dropped samples: other run {} | stale {} | duplicate {} | invalid commands {} | late commands {} | restarts plant {} observer {} controller {}",
-        c.dropped_other_run, c.dropped_stale, c.dropped_duplicate, c.invalid_commands, c.late_commands, run.restarts[PLANT_IDX], run.restarts[OBSERVER_IDX], run.restarts[CONTROLLER_IDX]
+        "dropped samples: other run {} | stale {} | duplicate {} | future {} | foreign {} | malformed {} | invalid commands {} | late commands {} | restarts plant {} observer {} controller {}",
+        c.dropped_other_run, c.dropped_stale, c.dropped_duplicate, c.dropped_future, c.dropped_foreign, c.dropped_malformed, c.invalid_commands, c.late_commands, run.restarts[PLANT_IDX], run.restarts[OBSERVER_IDX], run.restarts[CONTROLLER_IDX]
     );
     for f in &run.faults {
         let ms = |v: Option<f64>, unit: &str| v.map_or("-".to_string(), |v| format!("{v:.1} {unit}"));

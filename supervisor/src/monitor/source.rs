@@ -7,7 +7,7 @@
 use std::path::{Path, PathBuf};
 
 use ipc_types::StatusSample;
-use stack_rt::{create_node, Inlet, IpcNode, Isolation, SeqGate};
+use stack_rt::{create_node, Inlet, IpcNode, Isolation, PublisherFilter, SeqGate};
 use stack_supervisor::live::{LiveEntry, LiveStatus};
 use stack_supervisor::stack::status::STATUS_FILE_NAME;
 
@@ -54,8 +54,10 @@ impl LocalSource {
         let config = isolation.config();
         let node = create_node(&config, "monitor")
             .map_err(|source| MonitorError::Node { run_tag: run_tag.clone(), source })?;
+        // Only the run's own supervisor publishes its status.
         let inlet = Inlet::create(&node, &isolation.service_names().status(), SeqGate::new(entry.run_id))
-            .map_err(|source| MonitorError::Port { run_tag, source })?;
+            .map_err(|source| MonitorError::Port { run_tag, source })?
+            .with_filter(PublisherFilter::tree_of(entry.pid));
         Ok(Self { entry, attached: Some(Attached { inlet, _node: node, config }), last: None })
     }
 

@@ -10,6 +10,7 @@ mod chaos;
 mod command_line;
 mod determinism;
 mod faults;
+mod hostile;
 mod model;
 mod monitor;
 mod remote;

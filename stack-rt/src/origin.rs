@@ -1,0 +1,168 @@
+//! Which processes a receiver takes samples from.
+//!
+//! Every iceoryx2 sample names the node that sent it, and a node id carries the pid of the process that created
+//! it. A [`PublisherFilter`] trusts one process tree: its root (the supervisor) and the root's children (the
+//! processes it launched). A sample of any other process (a stray tool, a second stack started by hand with the
+//! same run tag, a forger) is dropped before its contents are looked at, so it can neither poison a receiver's
+//! seq gate nor be applied.
+//!
+//! This guards against processes that use iceoryx2's API. It is not authentication: a process of the same user
+//! can write the shared memory directly, or ptrace the stack.
+
+/// Node ids a filter remembers its verdict for; a stack has a handful of publishers per topic.
+const CACHE_LEN: usize = 8;
+
+/// Decides, once per publishing node, whether its samples are taken.
+#[derive(Debug, Clone)]
+pub struct PublisherFilter {
+    /// The trusted tree's root pid; `None` trusts every publisher.
+    root: Option<u32>,
+    cache: [Option<(u128, bool)>; CACHE_LEN],
+    /// Next cache slot to overwrite.
+    next: usize,
+}
+
+impl PublisherFilter {
+    /// Takes samples of every publisher.
+    pub const fn any() -> Self {
+        Self { root: None, cache: [None; CACHE_LEN], next: 0 }
+    }
+
+    /// Takes samples of process `root` and of the processes whose parent is `root`.
+    pub const fn tree_of(root: u32) -> Self {
+        Self { root: Some(root), cache: [None; CACHE_LEN], next: 0 }
+    }
+
+    /// The tree of this process: itself and its children (the supervisor's view).
+    pub fn this_process() -> Self {
+        proc_ids(None).map_or_else(Self::any, |(pid, _)| Self::tree_of(pid))
+    }
+
+    /// The tree of this process's parent: the parent, its siblings and itself (a child's view).
+    pub fn parent_tree() -> Self {
+        proc_ids(None).map_or_else(Self::any, |(_, ppid)| Self::tree_of(ppid))
+    }
+
+    /// The root pid, if the filter has one.
+    pub fn root(&self) -> Option<u32> {
+        self.root
+    }
+
+    /// Whether samples of node `node_id`, created by process `pid`, are taken. The first sample of a node costs
+    /// one read of `/proc/PID/stat`; later ones a lookup. A node whose process is gone and was never seen alive
+    /// is not trusted.
+    pub fn trusts(&mut self, node_id: u128, pid: u32) -> bool {
+        let Some(root) = self.root else { return true };
+        if let Some((_, trusted)) = self.cache.iter().flatten().find(|(id, _)| *id == node_id) {
+            return *trusted;
+        }
+        let trusted = pid == root || proc_ids(Some(pid)).is_some_and(|(_, ppid)| ppid == root);
+        self.cache[self.next] = Some((node_id, trusted));
+        self.next = (self.next + 1) % CACHE_LEN;
+        trusted
+    }
+}
+
+/// (pid, parent pid) of process `pid` (`None`: this process), as `/proc` numbers them. Reads `/proc/PID/stat`
+/// into a stack buffer: no allocation, so a receiver may call it in its cycle.
+fn proc_ids(pid: Option<u32>) -> Option<(u32, u32)> {
+    let mut path = [0u8; 32];
+    let mut len = 0;
+    let mut push = |bytes: &[u8]| {
+        path[len..len + bytes.len()].copy_from_slice(bytes);
+        len += bytes.len();
+    };
+    push(b"/proc/");
+    match pid {
+        Some(pid) => {
+            let mut digits = [0u8; 10];
+            let mut n = pid;
+            let mut i = digits.len();
+            loop {
+                i -= 1;
+                digits[i] = b'0' + (n % 10) as u8;
+                n /= 10;
+                if n == 0 {
+                    break;
+                }
+            }
+            push(&digits[i..]);
+        }
+        None => push(b"self"),
+    }
+    push(b"/stat\0");
+    let mut buffer = [0u8; 512];
+    // SAFETY: `path` is NUL-terminated; `buffer` is valid for writes of its length; the fd is closed once.
+    let n = unsafe {
+        let fd = libc::open(path.as_ptr().cast(), libc::O_RDONLY | libc::O_CLOEXEC);
+        if fd < 0 {
+            return None;
+        }
+        let n = libc::read(fd, buffer.as_mut_ptr().cast(), buffer.len());
+        libc::close(fd);
+        n
+    };
+    parse_stat(buffer.get(..usize::try_from(n).ok()?)?)
+}
+
+/// (pid, ppid) of a `/proc/PID/stat` line: `pid (comm) state ppid ...`. The command name may hold spaces and
+/// parentheses, so the fields after it are found from its last `)`.
+fn parse_stat(stat: &[u8]) -> Option<(u32, u32)> {
+    let text = std::str::from_utf8(stat).ok()?;
+    let (head, rest) = text.rsplit_once(')')?;
+    let pid = head.split(' ').next()?.parse().ok()?;
+    let mut fields = rest.split_ascii_whitespace();
+    let _state = fields.next()?;
+    let ppid = fields.next()?.parse().ok()?;
+    Some((pid, ppid))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stat_lines_parse_whatever_the_command_name() {
+        assert_eq!(parse_stat(b"123 (plant-proc) S 45 123 45 0 -1"), Some((123, 45)));
+        assert_eq!(parse_stat(b"7 (a) b (c)) R 1 7 7"), Some((7, 1)));
+        assert_eq!(parse_stat(b"garbage"), None);
+        assert_eq!(parse_stat(b""), None);
+    }
+
+    #[test]
+    fn this_process_and_its_parent_are_found() {
+        let (pid, ppid) = proc_ids(None).expect("/proc/self/stat");
+        assert_eq!(pid, std::process::id());
+        assert_eq!(proc_ids(Some(pid)), Some((pid, ppid)));
+        assert_eq!(proc_ids(Some(u32::MAX)), None);
+    }
+
+    #[test]
+    fn a_tree_takes_its_root_and_children_only() {
+        let me = std::process::id();
+        let (_, parent) = proc_ids(None).unwrap();
+        let mut mine = PublisherFilter::tree_of(me);
+        assert!(mine.trusts(1, me), "the root");
+        let mut child = std::process::Command::new("sleep").arg("5").spawn().unwrap();
+        assert!(mine.trusts(2, child.id()), "a child");
+        assert!(!mine.trusts(3, parent), "the root's parent");
+        assert!(!mine.trusts(4, u32::MAX), "a process that does not exist");
+        child.kill().unwrap();
+        child.wait().unwrap();
+        assert!(mine.trusts(2, child.id()), "a verdict is kept for the node");
+        let mut parents = PublisherFilter::tree_of(parent);
+        assert!(parents.trusts(5, me), "a child of the root");
+        assert!(PublisherFilter::any().trusts(6, u32::MAX));
+    }
+
+    #[test]
+    fn the_cache_forgets_the_oldest_node_first() {
+        let me = std::process::id();
+        let mut filter = PublisherFilter::tree_of(me);
+        for id in 0..CACHE_LEN as u128 + 1 {
+            assert!(filter.trusts(id, me));
+        }
+        assert_eq!(filter.cache.iter().flatten().count(), CACHE_LEN);
+        assert!(!filter.cache.iter().flatten().any(|(id, _)| *id == 0), "the oldest entry went first");
+    }
+}
