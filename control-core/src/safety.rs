@@ -74,6 +74,18 @@ impl<M: Dynamics<N>, const N: usize> HoldLaw<M, N> {
             - self.gains.damping.component_mul(&velocity)
     }
 
+    /// [`HoldLaw::torque`], bounded: finite and within `limit` on every joint, whatever the state. A state that
+    /// is finite but absurd (a glitching sensor: 1e300 rad) would give a feedback term beyond any actuator; that
+    /// torque is the gravity of the held position alone, and every joint is clipped to its limit.
+    pub fn bounded_torque(&mut self, state: &JointState<N>, limit: &SVector<f64, N>) -> SVector<f64, N> {
+        let mut torque = self.torque(state);
+        if !torque.iter().all(|t| t.is_finite()) {
+            let target = self.latched.or(self.last_finite).unwrap_or_else(SVector::zeros);
+            torque = self.model.gravity_vector(&target);
+        }
+        torque.zip_map(limit, |t, l| if t.is_finite() { t.clamp(-l, l) } else { 0.0 })
+    }
+
     /// Ends the hold; the next `torque` latches anew.
     pub fn release(&mut self) {
         self.latched = None;
@@ -328,7 +340,8 @@ impl<M: Dynamics<N>, const N: usize> Gate<M, N> {
             }
             _ => {
                 let source = if self.latched { CommandSource::HoldLatched } else { cause };
-                GateDecision { torque: self.hold.torque(state), source, rejection, latched_now, released_now }
+                let torque = self.hold.bounded_torque(state, &self.limit);
+                GateDecision { torque, source, rejection, latched_now, released_now }
             }
         };
         // Only a command applied in the previous cycle may be repeated: a hold in between ends the chain.
@@ -380,12 +393,12 @@ impl<M: Dynamics<N>, const N: usize> DriveWatchdog<M, N> {
                 }
                 (torque, source)
             }
-            Some(_) => (self.hold.torque(state), CommandSource::PlantWatchdog),
+            Some(_) => (self.hold.bounded_torque(state, &self.limit), CommandSource::PlantWatchdog),
             None => {
                 let previous = self.applied_source.is_repeatable().then_some(self.applied);
                 match self.policy.repeat_on_miss(self.misses_in_a_row + 1, previous) {
                     Some(torque) => (torque, CommandSource::RepeatLast),
-                    None => (self.hold.torque(state), CommandSource::PlantWatchdog),
+                    None => (self.hold.bounded_torque(state, &self.limit), CommandSource::PlantWatchdog),
                 }
             }
         };
@@ -400,6 +413,23 @@ impl<M: Dynamics<N>, const N: usize> DriveWatchdog<M, N> {
 mod tests {
     use super::*;
     use nalgebra::Vector2;
+
+    #[test]
+    fn the_hold_is_finite_and_within_the_limit_whatever_the_state() {
+        for (position, velocity) in [(1e300, 0.0), (0.0, 1e300), (f64::INFINITY, 0.0), (1e308, -1e308), (0.1, 0.0)] {
+            // A hold that began at a plausible state, then a measurement that is not.
+            let plausible = JointState { position: Vector2::new(0.1, 0.2), velocity: Vector2::zeros() };
+            let state = JointState { position: Vector2::new(position, 0.2), velocity: Vector2::new(velocity, 0.0) };
+            let mut gate = gate();
+            gate.decide(&plausible, &Vector2::zeros(), Candidate::Missing, false);
+            let decision = gate.decide(&state, &Vector2::zeros(), Candidate::Missing, false);
+            assert!(check_torque(&decision.torque, &gate.limit).is_ok(), "{state:?}: {:?}", decision.torque);
+            let mut drive = DriveWatchdog::new(gate.hold, gate.limit, gate.policy);
+            drive.apply(&plausible, None);
+            let (torque, _) = drive.apply(&state, None);
+            assert!(check_torque(&torque, &gate.limit).is_ok(), "drive at {state:?}: {torque:?}");
+        }
+    }
 
     #[test]
     fn a_state_beyond_a_joint_limit_latches_the_hold() {

@@ -152,6 +152,37 @@ fn bad_values_are_rejected_and_counted() {
     }
 }
 
+/// Every cycle whose command was missing or late (decisions.csv) was covered in that same cycle: the gate did
+/// not pass the controller's torque, and the arm did not get it. Every cycle in which the drive had no command
+/// fell back on its own (the last torque repeated, or its hold). Returns the cycles without their command.
+fn assert_each_miss_covered_in_its_cycle(run: &StackRun, spec: &str) -> usize {
+    let t = &run.telemetry;
+    let decisions = std::fs::read_to_string(run.dir.join("decisions.csv")).expect("decisions.csv");
+    let mut missing = 0;
+    for line in decisions.lines().filter(|l| !l.starts_with('#') && !l.starts_with("seq,")) {
+        let Some((seq, facts)) = line.split_once(',') else { continue };
+        let row = t.row_of(seq.parse().expect("a seq"));
+        let facts: Vec<&str> = facts.split(' ').collect();
+        if facts.iter().any(|f| *f == "no_command" || *f == "command_late") {
+            missing += 1;
+            assert!(
+                t.gate_source(row) != CONTROLLER && t.source(row) != CONTROLLER,
+                "{spec}: cycle {seq} had no command in time ({line}) but applied gate {} / drive {}",
+                t.gate_source(row),
+                t.source(row)
+            );
+        }
+        if facts.contains(&"plant_fallback") {
+            assert!(
+                ["repeat_last", "plant_watchdog"].contains(&t.source(row)),
+                "{spec}: cycle {seq}: the drive had no command ({line}) but applied {}",
+                t.source(row)
+            );
+        }
+    }
+    missing
+}
+
 /// Kill `child` at `at_seq` of a 5 s realtime run: it is restarted, the arm is held while it matters, control
 /// resumes, and nothing is lost.
 fn check_kill(child: &str, at_seq: u64) {
@@ -175,6 +206,10 @@ fn check_kill(child: &str, at_seq: u64) {
         );
     }
     let at = t.row_of(at_seq);
+    let covered = assert_each_miss_covered_in_its_cycle(&run, &spec);
+    if child == "controller" {
+        assert!(covered > 0, "{spec}: no cycle lost its command after the controller was killed");
+    }
     match child {
         "controller" => {
             // The kill lands in cycle at_seq (or just after its command went out): that cycle gets the miss
