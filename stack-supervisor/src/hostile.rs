@@ -18,8 +18,7 @@ use ipc_types::{
 };
 use serde::{Deserialize, Serialize};
 use stack_rt::{
-    create_node, monotonic_ns, sleep_until_ns, Inlet, Isolation, Outlet, PublisherFilter, SeqGate, StopSignal,
-    NS_PER_MS, NS_PER_S,
+    create_node, monotonic_ns, sleep_until_ns, IpcSubscriber, Isolation, Outlet, StopSignal, NS_PER_MS, NS_PER_S,
 };
 
 /// Samples a second in the flood, over all topics.
@@ -122,6 +121,8 @@ pub struct HostileReport {
     pub last_real_seq: Option<u64>,
     /// Publishing failures (a full loan pool, a topic that went away), counted, not fatal.
     pub send_errors: u64,
+    /// It stopped before its window ended: the run had stopped sending states.
+    pub stopped_early: bool,
 }
 
 /// Where and for how long to attack.
@@ -189,10 +190,8 @@ pub fn run_hostile(args: &HostileArgs, stop: &StopSignal) -> Result<HostileRepor
         checkpoints,
         fault: Outlet::create(&node, &names.fault()).map_err(port("fault"))?,
     };
-    // It reads the real states to forge around the current seq; it trusts every publisher, as a forger would.
-    let mut real = Inlet::create(&node, &names.state(), SeqGate::new(args.run_id))
-        .map_err(port("state (reading)"))?
-        .with_filter(PublisherFilter::any());
+    // It reads the real states to forge around the current seq: every state but its own forgeries.
+    let mut real = stack_rt::create_subscriber(&node, &names.state()).map_err(port("state (reading)"))?;
     let mut report = HostileReport { format: 1, pid: std::process::id(), ..HostileReport::default() };
     let mut seen = Seen { run_id: args.run_id, seq: 0, cycle_start_ns: monotonic_ns(), n_joints: 3 };
     let start = monotonic_ns();
@@ -223,6 +222,7 @@ pub fn run_hostile(args: &HostileArgs, stop: &StopSignal) -> Result<HostileRepor
         }
         sleep_until_ns(monotonic_ns() + 100_000);
     }
+    report.stopped_early = !alive;
     let flood_s = (monotonic_ns() - flood_start) as f64 / NS_PER_S as f64;
     report.flood_rate = if flood_s > 0.0 { flood_sent as f64 / flood_s } else { 0.0 };
     report.total = report.sent.values().flat_map(|by_topic| by_topic.values()).sum();
@@ -279,12 +279,25 @@ fn write_report(path: &Path, report: &HostileReport) -> Result<(), HostileError>
         .map_err(|source| HostileError::Write { path: path.display().to_string(), source })
 }
 
-/// Takes the newest real state; `false` once the run has ended (no new state for [`RUN_GONE_NS`]).
-fn learn(real: &mut Inlet<PlantState>, seen: &mut Seen, report: &mut HostileReport, last_new_ns: &mut u64) -> bool {
-    if let Ok(Some(state)) = real.receive_latest() {
-        seen.seq = state.value.header.seq;
-        seen.cycle_start_ns = state.value.header.cycle_start_ns;
-        seen.n_joints = state.value.n_joints;
+/// Takes the newest real state (the newest seq of this run from another process); `false` once the run has
+/// ended (no new state for [`RUN_GONE_NS`]).
+fn learn(
+    real: &mut IpcSubscriber<PlantState>,
+    seen: &mut Seen,
+    report: &mut HostileReport,
+    last_new_ns: &mut u64,
+) -> bool {
+    use iceoryx2::service::header::payload_header::PayloadHeader;
+    let me = std::process::id();
+    while let Ok(Some(sample)) = real.receive() {
+        let pid = sample.header().node_id().pid::<iceoryx2::prelude::ipc::Service>().map_or(0, |p| p.value() as u32);
+        let state = *sample.payload();
+        if pid == me || state.header.run_id != seen.run_id || state.header.seq <= report.last_real_seq.unwrap_or(0) {
+            continue;
+        }
+        seen.seq = state.header.seq;
+        seen.cycle_start_ns = state.header.cycle_start_ns;
+        seen.n_joints = state.n_joints;
         report.last_real_seq = Some(seen.seq);
         *last_new_ns = monotonic_ns();
     }

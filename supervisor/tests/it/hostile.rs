@@ -55,6 +55,8 @@ fn forged_samples_from_outside_are_dropped_and_change_nothing() {
         assert!(report["sent"]["next_seq"][topic].as_u64().is_some_and(|n| n > 0), "no forgery on {topic}");
     }
     assert!(report["total"].as_u64().is_some_and(|n| n > 5_000), "{report}");
+    assert_eq!(report["stopped_early"], serde_json::Value::Bool(false), "the injector lost the run: {report}");
+    assert!(report["last_real_seq"].as_u64().is_some_and(|seq| seq >= 3_900), "{report}");
 
     // The supervisor's receivers dropped them for their origin, before looking at them: nothing reached the
     // gate's checks, and no receiver was blinded by a forged seq.
