@@ -58,7 +58,13 @@ pub struct ChaosPlan {
     pub max_error_rad: f64,
     /// The bound on the time from a fault to control resumed (ms).
     pub resume_bound_ms: f64,
+    /// Windows of forged samples from a process outside the stack (`--inject hostile`), spread evenly over the
+    /// run, [`HOSTILE_WINDOW_S`] each.
+    pub hostile_windows: u32,
 }
+
+/// The length of each hostile window of a chaos run.
+pub const HOSTILE_WINDOW_S: f64 = 3.0;
 
 /// Why `supervisor chaos` could not run (a violation is not an error: it is in the report).
 #[derive(Debug, thiserror::Error)]
@@ -81,6 +87,8 @@ pub enum ChaosError {
     MaxError(f64),
     #[error("--resume-bound {0}: a bound in ms above 0")]
     ResumeBound(f64),
+    #[error("--hostile {windows}: {windows} windows of {HOSTILE_WINDOW_S} s do not fit a run of {duration_s} s between its warm-up and cool-down")]
+    Hostile { windows: u32, duration_s: f64 },
     #[error(transparent)]
     Scenario(#[from] ScenarioLoadError),
     #[error("stop handler: {0}")]
@@ -174,6 +182,25 @@ impl ChaosPlan {
     /// The faults of the run, by their cycle: one per slot of 60 / rate seconds, at a random cycle of the slot's
     /// first half (so that each episode has the second half to resume in), its kind and target drawn evenly
     /// from [`Self::pairs`], its duration drawn for its kind. The same seed gives the same schedule.
+    /// The hostile windows, evenly spread between the warm-up and the cool-down.
+    pub fn hostile(&self, dt: f64) -> Result<Vec<stack::inject::HostileWindow>, ChaosError> {
+        let n = self.hostile_windows;
+        let span = self.duration_s - WARM_UP_S - COOL_DOWN_S;
+        if n == 0 {
+            return Ok(Vec::new());
+        }
+        let spacing = span / f64::from(n);
+        if !(spacing >= HOSTILE_WINDOW_S) {
+            return Err(ChaosError::Hostile { windows: n, duration_s: self.duration_s });
+        }
+        Ok((0..n)
+            .map(|i| stack::inject::HostileWindow {
+                at_seq: ((WARM_UP_S + f64::from(i) * spacing) / dt).round() as u64,
+                duration_ns: (HOSTILE_WINDOW_S * 1e9) as u64,
+            })
+            .collect())
+    }
+
     pub fn schedule(&self, dt: f64) -> Result<Vec<Injection>, ChaosError> {
         self.check()?;
         let pairs = self.pairs();
@@ -490,6 +517,15 @@ pub fn check_run(
             what: format!("the gate published {published} torques non-finite or over the limit"),
         });
     }
+    // Nothing the stack's own processes send is ever malformed or ahead of the clock: such a drop is a forgery
+    // that got past the origin check, or a sender that broke the wire's rules.
+    for key in ["dropped_malformed", "dropped_future"] {
+        let dropped = summary[key].as_u64().unwrap_or(0);
+        if dropped > 0 {
+            run_violations.push(Violation { seq: None, invariant: "wire", what: format!("{key} = {dropped}") });
+        }
+    }
+    run_violations.extend(check_hostile(dir, plan.hostile_windows, &summary));
     if let Some(verdict) = summary.get("rate_not_held").filter(|v| !v.is_null()) {
         run_violations.push(Violation { seq: None, invariant: "rate", what: format!("the run was ended: {verdict}") });
     }
@@ -717,6 +753,7 @@ pub fn chaos(mut options: StackOptions, plan: &ChaosPlan, dir: &Path) -> Result<
     let injections = plan.schedule(scenario.dt)?;
     options.scenario = scenario;
     options.injections = injections.clone();
+    options.hostile = plan.hostile(options.scenario.dt)?;
     options.out_dir = dir.join("run");
     std::fs::create_dir_all(&options.out_dir)
         .map_err(|e| ChaosError::Summary(format!("{}: {e}", options.out_dir.display())))?;
@@ -744,12 +781,34 @@ pub fn chaos(mut options: StackOptions, plan: &ChaosPlan, dir: &Path) -> Result<
     Ok(report)
 }
 
+/// Each hostile window ran its whole length (an injector that lost the run proves nothing), and its samples
+/// were dropped as foreign.
+fn check_hostile(dir: &Path, windows: u32, summary: &serde_json::Value) -> Vec<Violation> {
+    let mut violations = Vec::new();
+    let violation = |what: String| Violation { seq: None, invariant: "hostile", what };
+    for k in 1..=windows {
+        let path = dir.join(format!("hostile-{k}.json"));
+        match stack_supervisor::hostile::read_report(&path) {
+            Some(report) if report.stopped_early => {
+                violations.push(violation(format!("{}: the injector stopped before its window ended", path.display())))
+            }
+            Some(_) => {}
+            None => violations.push(violation(format!("{}: no injector report", path.display()))),
+        }
+    }
+    if windows > 0 && summary["dropped_foreign"].as_u64().unwrap_or(0) == 0 {
+        violations.push(violation("no forged sample was dropped as foreign".into()));
+    }
+    violations
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     fn plan() -> ChaosPlan {
         ChaosPlan {
+            hostile_windows: 0,
             duration_s: 60.0,
             rate_per_min: 17.0,
             seed: 7,
@@ -758,6 +817,16 @@ mod tests {
             max_error_rad: 0.05,
             resume_bound_ms: 2000.0,
         }
+    }
+
+    #[test]
+    fn hostile_windows_are_spread_between_warm_up_and_cool_down() {
+        let windows = ChaosPlan { hostile_windows: 2, ..plan() }.hostile(0.001).expect("fits");
+        assert_eq!(windows.iter().map(|w| w.at_seq).collect::<Vec<_>>(), [2_000, 30_000]);
+        assert!(windows.iter().all(|w| w.duration_ns == 3_000_000_000));
+        assert!(plan().hostile(0.001).unwrap().is_empty());
+        let crowded = ChaosPlan { hostile_windows: 19, ..plan() };
+        assert!(matches!(crowded.hostile(0.001), Err(ChaosError::Hostile { windows: 19, .. })));
     }
 
     #[test]

@@ -162,6 +162,9 @@ enum Command {
         /// The bound on the time from a fault to control resumed (ms).
         #[arg(long, default_value_t = 2000.0)]
         resume_bound: f64,
+        /// Windows of 3 s of forged samples from a process outside the stack, spread over the run.
+        #[arg(long, default_value_t = 0)]
+        hostile: u32,
         /// Output folder (default: runs/chaos-<time>).
         #[arg(long, value_name = "DIR")]
         out: Option<PathBuf>,
@@ -236,6 +239,8 @@ enum CommandError {
     TooManyInjections,
     #[error("--inject {0}: kill and stall need --mode realtime (lockstep has no deadlines and no restarts; it takes nan and late)")]
     InjectionInLockstep(String),
+    #[error("--inject hostile: needs --mode realtime (the injector forges samples against a running stack's clock)")]
+    HostileInLockstep,
     #[error("stop handler: {0}")]
     StopHandler(#[from] StopSignalCreateError),
     #[error(transparent)]
@@ -280,7 +285,19 @@ fn run(command: Command) -> Result<ExitCode, CommandError> {
             let options = fault_run_options(scenario.load()?, &out_dir, bin_dir, false)?;
             faultbench::faultbench(options, kills, target.into(), spacing, &out_dir)?;
         }
-        Command::Chaos { scenario, duration, rate, seed, targets, kinds, max_error, resume_bound, out, bin_dir } => {
+        Command::Chaos {
+            scenario,
+            duration,
+            rate,
+            seed,
+            targets,
+            kinds,
+            max_error,
+            resume_bound,
+            hostile,
+            out,
+            bin_dir,
+        } => {
             use stack_bench::chaos;
             let plan = chaos::ChaosPlan {
                 duration_s: duration,
@@ -290,6 +307,7 @@ fn run(command: Command) -> Result<ExitCode, CommandError> {
                 kinds: chaos::parse_kinds(&kinds)?,
                 max_error_rad: max_error,
                 resume_bound_ms: resume_bound,
+                hostile_windows: hostile,
             };
             let choice = stack_supervisor::setup::ScenarioChoice {
                 scenario: Some(scenario.unwrap_or_else(|| PathBuf::from("panda"))),
@@ -301,6 +319,7 @@ fn run(command: Command) -> Result<ExitCode, CommandError> {
             let scenario = choice.load()?;
             // The schedule is checked before anything is launched.
             plan.schedule(scenario.dt)?;
+            plan.hostile(scenario.dt)?;
             let out_dir = setup::output_dir(out.as_deref(), "chaos")?;
             let options = fault_run_options(scenario, &out_dir, bin_dir, std::io::stdout().is_terminal())?;
             let report = chaos::chaos(options, &plan, &out_dir)?;
@@ -409,7 +428,7 @@ fn run_command(command: Command) -> Result<ExitCode, CommandError> {
         }
     }
     if !hostile.is_empty() && mode == stack_rt::child::Mode::Lockstep {
-        return Err(CommandError::InjectionInLockstep("hostile".into()));
+        return Err(CommandError::HostileInLockstep);
     }
     if injections.len() + recorder_stalls.len() + hostile.len() > stack::MAX_INJECTIONS {
         return Err(CommandError::TooManyInjections);

@@ -15,7 +15,8 @@ fn a_chaos_run_keeps_every_invariant_and_replays() {
     let tmp = TempDir::new("chaos");
     let out = tmp.join("chaos");
     let seed = test_seed("chaos").to_string();
-    let args = ["chaos", "--duration", "20", "--rate", "60", "--seed", &seed, "--out", &out.display().to_string()];
+    let out_text = out.display().to_string();
+    let args = ["chaos", "--duration", "20", "--rate", "60", "--seed", &seed, "--hostile", "1", "--out", &out_text];
     let finished = run_supervisor(&tmp, "chaos", args, std::time::Duration::from_secs(180));
     assert_eq!(finished.status.code(), Some(0), "{}\n{}", finished.stdout, finished.stderr);
     assert!(finished.stdout.contains("chaos: PASS (0 violations"), "{}", finished.stdout);

@@ -73,6 +73,15 @@ fn bad_command_lines_and_scenarios_fail_naming_the_problem() {
             "the plant is the clock and takes no late",
         ),
         (vec![Text("chaos"), Text("--max-error"), Text("0")], "--max-error 0"),
+        (
+            vec![Text("chaos"), Text("--duration"), Text("10"), Text("--hostile"), Text("3")],
+            "--hostile 3: 3 windows of 3 s do not fit a run of 10 s",
+        ),
+        (vec![Text("run"), Text("--inject"), Text("hostile@2s")], "hostile needs +DURATION"),
+        (
+            vec![Text("run"), Text("--mode"), Text("lockstep"), Text("--inject"), Text("hostile@2s+1s")],
+            "--inject hostile: needs --mode realtime",
+        ),
         (vec![Text("bench"), Text("--duration"), Text("2"), Text("--rounds"), Text("4")], "slice would be under 1 s"),
     ];
     let tmp = TempDir::new("command-line");
