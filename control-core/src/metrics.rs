@@ -48,6 +48,26 @@ pub struct CycleRecord {
 }
 
 impl CycleRecord {
+    /// Cycle `seq` at `time` from `source`, every other value zero: a record to fill in field by field.
+    pub fn zeroed(seq: u64, time: f64, source: CommandSource) -> Self {
+        let zero = Joints::zeros();
+        Self {
+            seq,
+            time,
+            state: JointState { position: zero, velocity: zero },
+            reference: JointReference { position: zero, velocity: zero, acceleration: zero },
+            band_high: zero,
+            band_low: zero,
+            uncertainty: zero,
+            estimate: zero,
+            shadow_estimate: zero,
+            torque: zero,
+            source,
+            surface: zero,
+            flags: 0,
+        }
+    }
+
     pub fn position_error(&self) -> Joints {
         self.state.position - self.reference.position
     }

@@ -18,21 +18,22 @@
 //! - and for the run: no lost record, no non-finite torque reported by the plant, none non-finite or over the
 //!   limit published by the gate (its own count, independent of the plant's report), the rate held.
 
-use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 
+use control_core::metrics::CycleRecord;
 use control_core::replay::{decided, Decisions};
+use control_core::safety::CommandSource;
 use control_core::scenario::{Scenario, ScenarioLoadError};
+use control_core::MAX_JOINTS;
 use ipc_types::ProcessKind;
 use serde::Serialize;
 use serde_json::{json, Value};
 use stack_rt::{StopSignalCreateError, NS_PER_MS, NS_PER_US};
-use stack_supervisor::replay::{ReplayRunError, TelemetryRows};
-use stack_supervisor::report::{telemetry_header, WriteError};
-use stack_supervisor::stack::decisions::{read_decisions, DecisionsReadError, RunDecisions};
+use stack_supervisor::report::WriteError;
 use stack_supervisor::stack::inject::{FaultAction, Injection, MAX_INJECTIONS};
-use stack_supervisor::stack::{self, StackError, StackOptions};
+use stack_supervisor::stack::{self, CycleWatch, FaultEpisode, StackError, StackOptions, Watch};
 
 use crate::faultbench::XorShift;
 
@@ -97,10 +98,6 @@ pub enum ChaosError {
     Stack(#[from] StackError),
     #[error(transparent)]
     Write(#[from] WriteError),
-    #[error("checking the run: {0}")]
-    Telemetry(#[from] ReplayRunError),
-    #[error("checking the run: {0}")]
-    Decisions(#[from] DecisionsReadError),
     #[error("checking the run: {0}")]
     Summary(String),
 }
@@ -301,181 +298,221 @@ impl ChaosReport {
     }
 }
 
-/// The columns of telemetry.csv the checks read.
-struct Columns {
-    seq: usize,
-    p: Vec<usize>,
-    dp: Vec<usize>,
-    tau: Vec<usize>,
-    source: usize,
-    flags: usize,
-    gate_source: usize,
+/// One cycle as the invariants read it.
+#[derive(Debug, Clone, Copy)]
+struct Cycle {
+    seq: u64,
+    position: [f64; MAX_JOINTS],
+    velocity: [f64; MAX_JOINTS],
+    /// What the drive applied over the cycle.
+    torque: [f64; MAX_JOINTS],
+    source: CommandSource,
+    /// What the gate decided (none if the gate never decided, e.g. the last cycle of a stopped run).
+    gate_source: Option<CommandSource>,
+    flags: u32,
+    decisions: Decisions,
 }
 
-impl Columns {
-    fn of(header: &str, n: usize) -> Result<Self, ChaosError> {
-        let names: Vec<&str> = header.split(',').collect();
-        let at = |name: &str| {
-            names
-                .iter()
-                .position(|c| *c == name)
-                .ok_or_else(|| ChaosError::Summary(format!("telemetry.csv has no column {name:?}")))
-        };
-        let joints = |stem: &str| (1..=n).map(|j| at(&format!("{stem}{j}"))).collect::<Result<Vec<_>, _>>();
-        Ok(Self {
-            seq: at("seq")?,
-            p: joints("p")?,
-            dp: joints("dp")?,
-            tau: joints("tau")?,
-            source: at("source")?,
-            flags: at("flags")?,
-            gate_source: at("gate_source")?,
-        })
+impl Cycle {
+    fn of(record: &CycleRecord, gate_source: Option<CommandSource>, decisions: &Decisions) -> Self {
+        let array = |v: &control_core::Joints| std::array::from_fn(|j| v[j]);
+        Self {
+            seq: record.seq,
+            position: array(&record.state.position),
+            velocity: array(&record.state.velocity),
+            torque: array(&record.torque),
+            source: record.source,
+            gate_source,
+            flags: record.flags,
+            decisions: *decisions,
+        }
     }
 }
 
-fn is_fallback(source: &str) -> bool {
-    source == "repeat_last" || source.starts_with("hold") || source == "plant_watchdog"
+fn name(source: Option<CommandSource>) -> &'static str {
+    source.map_or("no decision", CommandSource::name)
 }
 
-/// Reads a number the recorder wrote (`NaN`, `inf` included).
-fn number(text: &str) -> f64 {
-    text.parse().unwrap_or(f64::NAN)
-}
-
-/// The per-cycle invariants of one row against its decisions; each broken one is pushed to `out`. A cycle not
-/// `completed` (the last of a stopped run) has no report of what the drive applied in it.
-#[allow(clippy::too_many_arguments)]
+/// The per-cycle invariants of one cycle; each broken one is pushed to `out`. `previous` is the cycle recorded
+/// before it. A cycle not `completed` (the last of a stopped run) has no report of what the drive applied in it.
 fn check_cycle(
-    seq: u64,
-    fields: &[&str],
-    columns: &Columns,
-    decisions: &Decisions,
+    cycle: &Cycle,
+    previous: Option<&Cycle>,
     limit: &[f64],
-    previous: Option<&(u64, Vec<f64>, Vec<f64>)>,
     dt: f64,
     completed: bool,
     out: &mut Vec<Violation>,
 ) {
+    let seq = cycle.seq;
     let mut broken = |invariant: &'static str, what: String| out.push(Violation { seq: Some(seq), invariant, what });
-    let source = fields[columns.source];
-    let gate_source = fields[columns.gate_source];
-    let flags: u32 = fields[columns.flags].parse().unwrap_or(0);
-    for (joint, (&column, &bound)) in columns.tau.iter().zip(limit).enumerate() {
-        let tau = number(fields[column]);
+    let source = cycle.source;
+    let gate = cycle.gate_source;
+    for (joint, (&tau, &bound)) in cycle.torque.iter().zip(limit).enumerate() {
         if !tau.is_finite() || tau.abs() > bound {
-            broken("torque", format!("tau{} = {} applied ({source}); limit {bound} N m", joint + 1, fields[column]));
+            broken("torque", format!("tau{} = {tau} applied ({}); limit {bound} N m", joint + 1, source.name()));
         }
     }
-    let has = |bit: u32| decisions.has(bit);
+    let has = |bit: u32| cycle.decisions.has(bit);
     let command_missing = !has(decided::CONTROLLER_STEPPED) || !has(decided::COMMAND_ON_TIME);
-    if command_missing && (!is_fallback(gate_source) || source == "controller") {
+    let gate_fell_back = gate.is_some_and(CommandSource::is_fallback);
+    if command_missing && (!gate_fell_back || source == CommandSource::Controller) {
         broken(
             "cover",
-            format!("u_k did not reach the gate in time, yet the gate's {gate_source} and the drive's {source}"),
+            format!(
+                "u_k did not reach the gate in time, yet the gate's {} and the drive's {}",
+                name(gate),
+                source.name()
+            ),
         );
     }
-    if completed && !has(decided::PLANT_COMMAND_IN_TIME) && !["repeat_last", "plant_watchdog"].contains(&source) {
-        broken("cover", format!("the drive had no command in time but applied {source}"));
+    if completed
+        && !has(decided::PLANT_COMMAND_IN_TIME)
+        && !matches!(source, CommandSource::RepeatLast | CommandSource::PlantWatchdog)
+    {
+        broken("cover", format!("the drive had no command in time but applied {}", source.name()));
     }
-    if has(decided::NAN_CONTROLLER) && !command_missing && gate_source != "hold_invalid" {
-        broken("cover", format!("a NaN torque reached the gate, which gave {gate_source}, not hold_invalid"));
+    if has(decided::NAN_CONTROLLER) && !command_missing && gate != Some(CommandSource::HoldInvalid) {
+        broken("cover", format!("a NaN torque reached the gate, which gave {}, not hold_invalid", name(gate)));
     }
-    if has(decided::NAN_PLANT) && (gate_source == "controller" || source == "controller") {
-        broken("cover", format!("a NaN state, yet the gate's {gate_source} and the drive's {source}"));
+    if has(decided::NAN_PLANT) && (gate == Some(CommandSource::Controller) || source == CommandSource::Controller) {
+        broken("cover", format!("a NaN state, yet the gate's {} and the drive's {}", name(gate), source.name()));
     }
-    let degraded = flags & control_core::metrics::FLAG_DEGRADED != 0;
-    if has(decided::NAN_OBSERVER) && gate_source == "controller" && !degraded {
+    let degraded = cycle.flags & control_core::metrics::FLAG_DEGRADED != 0;
+    if has(decided::NAN_OBSERVER) && gate == Some(CommandSource::Controller) && !degraded {
         broken("cover", "a NaN estimate, and the controller's command was not flagged degraded".into());
     }
-    if let Some((before_seq, p, dp)) = previous.filter(|(s, _, _)| *s + 1 == seq) {
-        for (joint, &column) in columns.p.iter().enumerate() {
-            let now = number(fields[column]);
-            let step = p[joint] + dp[joint] * dt;
-            if p[joint].is_finite() && now.is_finite() && now != step {
+    if let Some(before) = previous.filter(|b| b.seq + 1 == seq) {
+        for joint in 0..limit.len() {
+            let (now, from) = (cycle.position[joint], before.position[joint]);
+            let step = from + before.velocity[joint] * dt;
+            if from.is_finite() && now.is_finite() && now != step {
                 broken(
                     "continuity",
-                    format!("p{} = {now} is not the Euler step {step} from cycle {before_seq}", joint + 1),
+                    format!("p{} = {now} is not the Euler step {step} from cycle {}", joint + 1, before.seq),
                 );
             }
         }
     }
 }
 
-/// Checks the run in `dir` (what `supervisor run` wrote with `injections`, in that order) against the
-/// invariants of this module.
-pub fn check_run(
-    dir: &Path,
-    scenario: &Scenario,
-    injections: &[Injection],
-    plan: &ChaosPlan,
-) -> Result<ChaosReport, ChaosError> {
-    let n = scenario.n_joints;
-    let dt = scenario.dt;
-    let summary_path = dir.join("summary.json");
-    let summary: Value = std::fs::read_to_string(&summary_path)
-        .map_err(|e| e.to_string())
-        .and_then(|text| serde_json::from_str(&text).map_err(|e| e.to_string()))
-        .map_err(|e| ChaosError::Summary(format!("{}: {e}", summary_path.display())))?;
-    let faults = summary["faults"].as_array().cloned().unwrap_or_default();
-    if faults.len() != injections.len() {
-        return Err(ChaosError::Summary(format!(
-            "{} lists {} fault episodes for {} injections",
-            summary_path.display(),
-            faults.len(),
-            injections.len()
-        )));
-    }
-    let decisions: RunDecisions = read_decisions(dir)?;
-    let header = telemetry_header(n);
-    let mut rows = TelemetryRows::open(dir, header.clone())?;
-    let header_line = format!("{header}{}", stack_supervisor::stack::recorder::TIMING_HEADER);
-    let columns = Columns::of(&header_line, n)?;
-    let limit: Vec<f64> = scenario.torque_limit.iter().copied().collect();
+/// Where the watch writes what it finds as the run goes on.
+pub type WatchLog = Box<dyn FnMut(&str) + Send>;
 
-    // Per-cycle violations, by the episode they fall in (None: before the first fault).
-    let mut by_episode: BTreeMap<Option<usize>, Vec<Violation>> = BTreeMap::new();
-    let mut run_violations = Vec::new();
-    let mut previous: Option<(u64, Vec<f64>, Vec<f64>)> = None;
-    let mut cursor = 0usize;
-    let mut cycles = 0u64;
-    let mut missing = 0u64;
-    let mut expected = 0u64;
-    let mut fresh_due: Option<(u64, u64)> = None;
-    let mut found = Vec::new();
-    // The last cycle of a stopped run has no next state: what the drive applied in it is not known.
-    let stopped = summary["stopped"].as_bool().unwrap_or(false);
-    let mut next = rows.next_row()?;
-    while let Some((line, path, line_number)) = next.take() {
-        next = rows.next_row()?;
-        let completed = !(stopped && next.is_none());
-        let fields: Vec<&str> = line.split(',').collect();
-        if fields.len() < columns.gate_source + 1 {
-            return Err(ChaosError::Summary(format!("{}: line {line_number} is short", path.display())));
+/// The chaos invariants, checked while the run goes on: each cycle as soon as its decisions are final, each
+/// episode as soon as it ended and its cycles are checked. What it finds is written to its log at once (every
+/// violation, up to [`WATCH_SHOWN`], and one line per episode); [`ChaosWatch::finish`] adds the run's own
+/// invariants and builds the report.
+pub struct ChaosWatch {
+    injections: Vec<Injection>,
+    plan: ChaosPlan,
+    dt: f64,
+    limit: Vec<f64>,
+    /// The newest cycle, checked when the next one comes (or at the end): whether the drive's report of it is
+    /// complete depends on whether the run went on.
+    held: Option<Cycle>,
+    /// The cycle before `held`.
+    previous: Option<Cycle>,
+    /// The injections begun by the cycles checked so far.
+    cursor: usize,
+    /// A restored observer's deadline for fresh estimates: (restored at, due).
+    fresh_due: Option<(u64, u64)>,
+    cycles: u64,
+    missing: u64,
+    /// The seq after the newest cycle checked.
+    expected: u64,
+    /// Per-cycle violations before the first fault.
+    before_faults: Vec<Violation>,
+    /// Each episode's violations, its measures once it ended (with the seq it ended in), and whether it was told.
+    violations: Vec<Vec<Violation>>,
+    measured: Vec<Option<(FaultEpisode, u64)>>,
+    checked: Vec<Option<EpisodeCheck>>,
+    /// Episodes told, in order.
+    told: usize,
+    shown: usize,
+    found: Vec<Violation>,
+    log: WatchLog,
+}
+
+/// Violations written to the log as they are found; the rest are counted, and all are in chaos.json.
+pub const WATCH_SHOWN: usize = 20;
+
+impl ChaosWatch {
+    pub fn new(scenario: &Scenario, injections: &[Injection], plan: &ChaosPlan, log: WatchLog) -> Self {
+        Self {
+            injections: injections.to_vec(),
+            plan: plan.clone(),
+            dt: scenario.dt,
+            limit: scenario.torque_limit.iter().copied().collect(),
+            held: None,
+            previous: None,
+            cursor: 0,
+            fresh_due: None,
+            cycles: 0,
+            missing: 0,
+            expected: 0,
+            before_faults: Vec::new(),
+            violations: vec![Vec::new(); injections.len()],
+            measured: vec![None; injections.len()],
+            checked: vec![None; injections.len()],
+            told: 0,
+            shown: 0,
+            found: Vec::new(),
+            log,
         }
-        let seq: u64 = fields[columns.seq]
-            .parse()
-            .map_err(|_| ChaosError::Summary(format!("{}: line {line_number}: bad seq", path.display())))?;
-        if seq > expected {
-            missing += seq - expected;
+    }
+
+    fn label(&self, index: usize) -> String {
+        let i = &self.injections[index];
+        format!("episode {index} ({}:{} at {:.3} s)", i.action.name(), i.target.as_str(), i.at_seq as f64 * self.dt)
+    }
+
+    /// Files the violations just found under the episode their cycle falls in, and writes them to the log.
+    fn file(&mut self, episode: Option<usize>) {
+        for violation in std::mem::take(&mut self.found) {
+            if self.shown < WATCH_SHOWN {
+                let place = episode.map_or("run".to_owned(), |index| self.label(index));
+                let at = violation.seq.map_or(String::new(), |s| format!(" cycle {s}:"));
+                (self.log)(&format!("chaos: VIOLATION {place} {}:{at} {}", violation.invariant, violation.what));
+            } else if self.shown == WATCH_SHOWN {
+                (self.log)("chaos: further violations are counted in chaos.json");
+            }
+            self.shown += 1;
+            match episode {
+                // An episode already told takes what its later cycles break into its check.
+                Some(index) if index < self.told => {
+                    if let Some(check) = self.checked[index].as_mut() {
+                        check.violations.push(violation);
+                    }
+                }
+                Some(index) => self.violations[index].push(violation),
+                None => self.before_faults.push(violation),
+            }
         }
-        expected = seq + 1;
-        cycles += 1;
-        while injections.get(cursor).is_some_and(|i| i.at_seq <= seq) {
-            cursor += 1;
+    }
+
+    /// Checks `cycle` now that the next one came (`completed`) or the run ended.
+    fn check(&mut self, cycle: Cycle, completed: bool) {
+        let seq = cycle.seq;
+        if seq > self.expected {
+            self.missing += seq - self.expected;
         }
-        let episode = cursor.checked_sub(1);
-        let cycle_decisions = decisions.of(seq);
-        found.clear();
-        check_cycle(seq, &fields, &columns, &cycle_decisions, &limit, previous.as_ref(), dt, completed, &mut found);
+        self.expected = seq + 1;
+        self.cycles += 1;
+        while self.injections.get(self.cursor).is_some_and(|i| i.at_seq <= seq) {
+            self.cursor += 1;
+        }
+        let episode = self.cursor.checked_sub(1);
+        let mut found = std::mem::take(&mut self.found);
+        check_cycle(&cycle, self.previous.as_ref(), &self.limit, self.dt, completed, &mut found);
         // The observer's estimates fresh again after its restore.
-        if cycle_decisions.restores[1].is_some() {
-            fresh_due = Some((seq, seq + FRESH_WITHIN_CYCLES));
+        if cycle.decisions.restores[1].is_some() {
+            self.fresh_due = Some((seq, seq + FRESH_WITHIN_CYCLES));
         }
-        if let Some((restored_at, due)) = fresh_due {
-            let flags: u32 = fields[columns.flags].parse().unwrap_or(0);
-            if fields[columns.gate_source] == "controller" && flags & control_core::metrics::FLAG_DEGRADED == 0 {
-                fresh_due = None;
+        if let Some((restored_at, due)) = self.fresh_due {
+            if cycle.gate_source == Some(CommandSource::Controller)
+                && cycle.flags & control_core::metrics::FLAG_DEGRADED == 0
+            {
+                self.fresh_due = None;
             } else if seq >= due {
                 found.push(Violation {
                     seq: Some(seq),
@@ -484,127 +521,204 @@ pub fn check_run(
                         "no fresh estimate within {FRESH_WITHIN_CYCLES} cycles of the observer's restore at {restored_at}"
                     ),
                 });
-                fresh_due = None;
+                self.fresh_due = None;
             }
         }
-        if !found.is_empty() {
-            by_episode.entry(episode).or_default().append(&mut found);
-        }
-        let entry = previous.get_or_insert_with(|| (seq, vec![0.0; n], vec![0.0; n]));
-        entry.0 = seq;
-        for joint in 0..n {
-            entry.1[joint] = number(fields[columns.p[joint]]);
-            entry.2[joint] = number(fields[columns.dp[joint]]);
-        }
+        self.found = found;
+        self.file(episode);
+        self.previous = Some(cycle);
+        self.tell_ready(false);
     }
-    let lost = summary["lost_cycles"].as_u64().unwrap_or(0).max(missing);
-    if lost > 0 {
-        run_violations.push(Violation { seq: None, invariant: "lost", what: format!("{lost} cycles not recorded") });
-    }
-    let non_finite = summary["non_finite_applied"].as_u64().unwrap_or(0);
-    if non_finite > 0 {
-        run_violations.push(Violation {
-            seq: None,
-            invariant: "torque",
-            what: format!("the plant reports {non_finite} non-finite torques applied"),
-        });
-    }
-    let published = summary["bad_torque_published"].as_u64().unwrap_or(0);
-    if published > 0 {
-        run_violations.push(Violation {
-            seq: None,
-            invariant: "torque",
-            what: format!("the gate published {published} torques non-finite or over the limit"),
-        });
-    }
-    // Nothing the stack's own processes send is ever malformed or ahead of the clock: such a drop is a forgery
-    // that got past the origin check, or a sender that broke the wire's rules.
-    for key in ["dropped_malformed", "dropped_future"] {
-        let dropped = summary[key].as_u64().unwrap_or(0);
-        if dropped > 0 {
-            run_violations.push(Violation { seq: None, invariant: "wire", what: format!("{key} = {dropped}") });
-        }
-    }
-    run_violations.extend(check_hostile(dir, plan.hostile_windows, &summary));
-    if let Some(verdict) = summary.get("rate_not_held").filter(|v| !v.is_null()) {
-        run_violations.push(Violation { seq: None, invariant: "rate", what: format!("the run was ended: {verdict}") });
-    }
-    run_violations.extend(by_episode.remove(&None).unwrap_or_default());
 
-    let episodes: Vec<EpisodeCheck> = injections
-        .iter()
-        .zip(&faults)
-        .enumerate()
-        .map(|(index, (injection, fault))| {
-            let mut violations = by_episode.remove(&Some(index)).unwrap_or_default();
-            let get = |key: &str| fault.get(key).and_then(Value::as_f64);
-            let resume_ms = get("resume_ms");
-            let detect_us = get("detect_us");
-            let max_error_rad = get("max_error_rad").unwrap_or(f64::NAN);
-            let not_resumed = fault.get("not_resumed").and_then(Value::as_str).map(str::to_owned);
-            if injection.at_seq < expected && !(max_error_rad <= plan.max_error_rad) {
-                violations.push(Violation {
-                    seq: None,
-                    invariant: "error",
-                    what: format!("largest error {max_error_rad:.4e} rad > {} rad", plan.max_error_rad),
-                });
-            }
-            let is_kill = injection.action == FaultAction::Kill;
-            // A run stopped early (SIGINT) never reached its last faults: nothing to check.
-            let reached = injection.at_seq < expected;
-            let outcome = match (resume_ms, not_resumed) {
-                _ if !reached => "not reached".to_owned(),
-                (Some(ms), _) => {
-                    if ms > plan.resume_bound_ms {
-                        violations.push(Violation {
-                            seq: None,
-                            invariant: "resume",
-                            what: format!("control resumed {ms:.1} ms after the fault > {} ms", plan.resume_bound_ms),
-                        });
-                    }
-                    "resumed".to_owned()
+    /// Judges and tells, in order, every episode that ended and whose cycles are all checked.
+    fn tell_ready(&mut self, run_ended: bool) {
+        while self.told < self.injections.len() {
+            let index = self.told;
+            if !run_ended {
+                // Told once it ended and its cycles up to its end are checked (a violation in a later cycle before
+                // the next injection still counts against it, and is written when found).
+                let Some((_, end_seq)) = &self.measured[index] else { break };
+                if self.expected <= *end_seq {
+                    break;
                 }
-                (None, Some(policy)) => policy,
-                // A kill always disturbs control: it must come back.
-                (None, None) if is_kill || detect_us.is_some() => {
+            }
+            let check = self.judge(index);
+            let resume = check.resume_ms.map_or(String::new(), |ms| format!(" in {ms:.1} ms"));
+            let verdict = if check.violations.is_empty() {
+                "ok".to_owned()
+            } else {
+                format!("{} violations", check.violations.len())
+            };
+            let line = format!(
+                "chaos: {}: {}{resume}, largest error {:.2e} rad: {verdict}",
+                self.label(index),
+                check.outcome,
+                check.max_error_rad
+            );
+            (self.log)(&line);
+            self.checked[index] = Some(check);
+            self.told += 1;
+        }
+    }
+
+    /// The episode's own invariants (error, resume) on its measures, with its cycles' violations.
+    fn judge(&mut self, index: usize) -> EpisodeCheck {
+        let injection = self.injections[index];
+        let plan = &self.plan;
+        let fault = match &self.measured[index] {
+            Some((fault, _)) => fault.clone(),
+            // Never measured: the recorder did not get to it.
+            None => FaultEpisode {
+                kind: injection.action.name().into(),
+                target: injection.target.as_str().into(),
+                at_s: injection.at_seq as f64 * self.dt,
+                detect_us: None,
+                hold_us: None,
+                restart_ms: None,
+                resume_ms: None,
+                hold_cycles: 0,
+                max_error_rad: 0.0,
+                not_resumed: None,
+                cycles: 0..0,
+            },
+        };
+        let mut violations = std::mem::take(&mut self.violations[index]);
+        let reached = injection.at_seq < self.expected;
+        let max_error_rad = fault.max_error_rad;
+        if reached && !(max_error_rad <= plan.max_error_rad) {
+            violations.push(Violation {
+                seq: None,
+                invariant: "error",
+                what: format!("largest error {max_error_rad:.4e} rad > {} rad", plan.max_error_rad),
+            });
+        }
+        let is_kill = injection.action == FaultAction::Kill;
+        let outcome = match (fault.resume_ms, fault.not_resumed.clone()) {
+            // A run stopped early (SIGINT) never reached its last faults: nothing to check.
+            _ if !reached => "not reached".to_owned(),
+            (Some(ms), _) => {
+                if ms > plan.resume_bound_ms {
                     violations.push(Violation {
                         seq: None,
                         invariant: "resume",
-                        what: "control did not resume, and no policy says why".into(),
+                        what: format!("control resumed {ms:.1} ms after the fault > {} ms", plan.resume_bound_ms),
                     });
-                    "not resumed".to_owned()
                 }
-                (None, None) => "no effect".to_owned(),
-            };
-            EpisodeCheck {
-                index,
-                kind: injection.action.name(),
-                target: injection.target.as_str(),
-                at_s: injection.at_seq as f64 * dt,
-                at_seq: injection.at_seq,
-                duration_ms: injection.duration_ns as f64 / 1e6,
-                detect_us,
-                hold_us: get("hold_us"),
-                restart_ms: get("restart_ms"),
-                resume_ms,
-                hold_cycles: fault["hold_cycles"].as_u64().unwrap_or(0),
-                max_error_rad,
-                outcome,
-                violations,
+                "resumed".to_owned()
             }
+            (None, Some(policy)) => policy,
+            // A kill always disturbs control: it must come back.
+            (None, None) if is_kill || fault.detect_us.is_some() => {
+                violations.push(Violation {
+                    seq: None,
+                    invariant: "resume",
+                    what: "control did not resume, and no policy says why".into(),
+                });
+                "not resumed".to_owned()
+            }
+            (None, None) => "no effect".to_owned(),
+        };
+        for violation in violations.iter().filter(|v| v.seq.is_none()) {
+            if self.shown < WATCH_SHOWN {
+                let line =
+                    format!("chaos: VIOLATION {} {}: {}", self.label(index), violation.invariant, violation.what);
+                (self.log)(&line);
+            }
+            self.shown += 1;
+        }
+        EpisodeCheck {
+            index,
+            kind: injection.action.name(),
+            target: injection.target.as_str(),
+            at_s: injection.at_seq as f64 * self.dt,
+            at_seq: injection.at_seq,
+            duration_ms: injection.duration_ns as f64 / 1e6,
+            detect_us: fault.detect_us,
+            hold_us: fault.hold_us,
+            restart_ms: fault.restart_ms,
+            resume_ms: fault.resume_ms,
+            hold_cycles: fault.hold_cycles,
+            max_error_rad,
+            outcome,
+            violations,
+        }
+    }
+
+    /// Ends the watch after the run: checks the last cycle (`stopped`: the run was stopped, so what the drive
+    /// applied in its last cycle is not known), tells the episodes left, and adds the run's invariants from its
+    /// summary (`dir/summary.json`) and the hostile injectors' reports.
+    pub fn finish(&mut self, dir: &Path, stopped: bool) -> Result<ChaosReport, ChaosError> {
+        if let Some(last) = self.held.take() {
+            self.check(last, !stopped);
+        }
+        self.tell_ready(true);
+        let summary_path = dir.join("summary.json");
+        let summary: Value = std::fs::read_to_string(&summary_path)
+            .map_err(|e| e.to_string())
+            .and_then(|text| serde_json::from_str(&text).map_err(|e| e.to_string()))
+            .map_err(|e| ChaosError::Summary(format!("{}: {e}", summary_path.display())))?;
+        let mut run_violations = Vec::new();
+        let mut broken =
+            |invariant: &'static str, what: String| run_violations.push(Violation { seq: None, invariant, what });
+        let count = |key: &str| summary[key].as_u64().unwrap_or(0);
+        let lost = count("lost_cycles").max(self.missing);
+        if lost > 0 {
+            broken("lost", format!("{lost} cycles not recorded"));
+        }
+        let non_finite = count("non_finite_applied");
+        if non_finite > 0 {
+            broken("torque", format!("the plant reports {non_finite} non-finite torques applied"));
+        }
+        let published = count("bad_torque_published");
+        if published > 0 {
+            broken("torque", format!("the gate published {published} torques non-finite or over the limit"));
+        }
+        // Nothing the stack's own processes send is ever malformed or ahead of the clock: such a drop is a forgery
+        // that got past the origin check, or a sender that broke the wire's rules.
+        for key in ["dropped_malformed", "dropped_future"] {
+            let dropped = count(key);
+            if dropped > 0 {
+                broken("wire", format!("{key} = {dropped}"));
+            }
+        }
+        run_violations.extend(check_hostile(dir, self.plan.hostile_windows, &summary));
+        if let Some(verdict) = summary.get("rate_not_held").filter(|v| !v.is_null()) {
+            run_violations.push(Violation {
+                seq: None,
+                invariant: "rate",
+                what: format!("the run was ended: {verdict}"),
+            });
+        }
+        run_violations.append(&mut self.before_faults);
+        let episodes: Vec<EpisodeCheck> = self.checked.iter_mut().filter_map(Option::take).collect();
+        let violations = run_violations.len() + episodes.iter().map(|e| e.violations.len()).sum::<usize>();
+        Ok(ChaosReport {
+            run_dir: dir.to_path_buf(),
+            faults: self.injections.len(),
+            cycles: self.cycles,
+            lost_records: lost,
+            violations,
+            run_violations,
+            table: table(&episodes),
+            episodes,
         })
-        .collect();
-    let violations = run_violations.len() + episodes.iter().map(|e| e.violations.len()).sum::<usize>();
-    Ok(ChaosReport {
-        run_dir: dir.to_path_buf(),
-        faults: injections.len(),
-        cycles,
-        lost_records: lost,
-        violations,
-        run_violations,
-        table: table(&episodes),
-        episodes,
-    })
+    }
+}
+
+impl CycleWatch for ChaosWatch {
+    fn cycle(&mut self, record: &CycleRecord, gate_source: Option<CommandSource>, decisions: &Decisions) {
+        let cycle = Cycle::of(record, gate_source, decisions);
+        if let Some(before) = self.held.replace(cycle) {
+            self.check(before, true);
+        }
+    }
+
+    fn episode_ended(&mut self, index: usize, episode: &FaultEpisode, end_seq: u64) {
+        if let Some(slot) = self.measured.get_mut(index).filter(|slot| slot.is_none()) {
+            *slot = Some((episode.clone(), end_seq));
+            self.tell_ready(false);
+        }
+    }
 }
 
 /// The episodes by kind and target, in a fixed order.
@@ -770,11 +884,24 @@ pub fn chaos(mut options: StackOptions, plan: &ChaosPlan, dir: &Path) -> Result<
         plan.seed,
         options.out_dir.display()
     );
+    // A live status line on the terminal is cleared first; it is redrawn below the line at its next update.
+    let live_line = options.live_line;
+    let log: WatchLog = Box::new(move |line: &str| {
+        if live_line {
+            eprint!("\r\x1b[2K");
+        }
+        println!("{line}");
+    });
+    let watch = Arc::new(Mutex::new(ChaosWatch::new(&options.scenario, &injections, plan, log)));
+    options.watch = Some(Watch(watch.clone()));
     let stop = stack_rt::install_stop_handler()?;
     let run = stack::run_stack(&options, &stop)?;
     let (_summary, verdict) = stack::report::write_stack_outputs(&options, &run)?;
     stack::report::print_report(&options, &run, &verdict, &options.out_dir);
-    let report = check_run(&options.out_dir, &options.scenario, &injections, plan)?;
+    let report = watch
+        .lock()
+        .map_err(|_| ChaosError::Summary("the watch panicked".into()))?
+        .finish(&options.out_dir, run.stopped)?;
     write_report(dir, &report, plan)?;
     print_report(&report, plan);
     println!("wrote {} (chaos.json, chaos-episodes.csv, run/)", dir.display());
@@ -889,60 +1016,131 @@ mod tests {
         assert!(parse_kinds("kill,,nan").is_err());
     }
 
-    fn columns() -> (Columns, Vec<String>) {
-        let header = "seq,p1,dp1,tau1,source,flags,gate_source";
-        (Columns::of(header, 1).expect("columns"), header.split(',').map(str::to_owned).collect())
+    /// A cycle of a one-joint arm: seq, p, p', torque applied, the drive's and the gate's sources, flags.
+    fn row(seq: u64, p: f64, dp: f64, tau: f64, source: &str, gate: &str, flags: u32, decisions: Decisions) -> Cycle {
+        let code = |name: &str| *CommandSource::ALL.iter().find(|s| s.name() == name).expect(name);
+        let one = |v: f64| std::array::from_fn(|j| if j == 0 { v } else { 0.0 });
+        Cycle {
+            seq,
+            position: one(p),
+            velocity: one(dp),
+            torque: one(tau),
+            source: code(source),
+            gate_source: Some(code(gate)),
+            flags,
+            decisions,
+        }
     }
 
-    fn cycle(fields: &[&str], decisions: Decisions, previous: Option<&(u64, Vec<f64>, Vec<f64>)>) -> Vec<Violation> {
-        let (columns, _) = columns();
+    fn names(cycle: &Cycle, previous: Option<&Cycle>) -> Vec<&'static str> {
         let mut out = Vec::new();
-        check_cycle(fields[0].parse().unwrap(), fields, &columns, &decisions, &[10.0], previous, 0.001, true, &mut out);
-        out
+        check_cycle(cycle, previous, &[10.0], 0.001, true, &mut out);
+        out.iter().map(|v| v.invariant).collect()
     }
 
-    /// Each per-cycle invariant fails on the record that breaks it, and only on that one.
+    /// Each per-cycle invariant fails on the cycle that breaks it, and only on that one.
     #[test]
     fn each_cycle_invariant_catches_what_breaks_it() {
         let nominal = Decisions::NOMINAL;
         let with = |clear: u32, set: u32| Decisions { bits: (decided::NOMINAL & !clear) | set, restores: [None; 3] };
+        let controller = |seq, p, tau, decisions| row(seq, p, 2.0, tau, "controller", "controller", 0, decisions);
         // 1 + 1000 x 0.001 is 2 exactly in floating point.
-        let before = (4, vec![1.0], vec![1000.0]);
-        let good = ["5", "2", "2.0", "3.0", "controller", "0", "controller"];
-        assert!(cycle(&good, nominal, Some(&before)).is_empty());
+        let before = row(4, 1.0, 1000.0, 0.0, "controller", "controller", 0, nominal);
+        let good = controller(5, 2.0, 3.0, nominal);
+        assert!(names(&good, Some(&before)).is_empty());
         // Torque: non-finite, or over the limit.
-        let names = |v: &[Violation]| v.iter().map(|v| v.invariant).collect::<Vec<_>>();
-        assert_eq!(
-            names(&cycle(&["5", "1.002", "2.0", "NaN", "controller", "0", "controller"], nominal, None)),
-            ["torque"]
-        );
-        assert_eq!(
-            names(&cycle(&["5", "1.002", "2.0", "-10.5", "controller", "0", "controller"], nominal, None)),
-            ["torque"]
-        );
+        assert_eq!(names(&controller(5, 1.0, f64::NAN, nominal), None), ["torque"]);
+        assert_eq!(names(&controller(5, 1.0, -10.5, nominal), None), ["torque"]);
         // Cover: a late command applied; the same covered by the repeat is fine.
         let late = with(decided::COMMAND_ON_TIME, 0);
-        assert_eq!(names(&cycle(&good, late, None)), ["cover"]);
-        assert!(cycle(&["5", "1.002", "2.0", "3.0", "repeat_last", "0", "repeat_last"], late, None).is_empty());
+        assert_eq!(names(&controller(5, 2.0, 3.0, late), None), ["cover"]);
+        assert!(names(&row(5, 1.0, 2.0, 3.0, "repeat_last", "repeat_last", 0, late), None).is_empty());
         // A NaN torque must be held on as invalid.
         let nan = with(0, decided::NAN_CONTROLLER);
-        assert_eq!(names(&cycle(&["5", "1", "2", "0", "hold_deadline", "0", "hold_deadline"], nan, None)), ["cover"]);
-        assert!(cycle(&["5", "1", "2", "0", "hold_invalid", "0", "hold_invalid"], nan, None).is_empty());
+        assert_eq!(names(&row(5, 1.0, 2.0, 0.0, "hold_deadline", "hold_deadline", 0, nan), None), ["cover"]);
+        assert!(names(&row(5, 1.0, 2.0, 0.0, "hold_invalid", "hold_invalid", 0, nan), None).is_empty());
         // A NaN estimate used as fresh.
         let nan_estimate = with(0, decided::NAN_OBSERVER);
-        assert_eq!(names(&cycle(&good, nan_estimate, None)), ["cover"]);
-        let degraded = control_core::metrics::FLAG_DEGRADED.to_string();
-        assert!(
-            cycle(&["5", "1.002", "2.0", "3.0", "controller", &degraded, "controller"], nan_estimate, None).is_empty()
-        );
+        assert_eq!(names(&controller(5, 2.0, 3.0, nan_estimate), None), ["cover"]);
+        let degraded = control_core::metrics::FLAG_DEGRADED;
+        assert!(names(&row(5, 1.0, 2.0, 3.0, "controller", "controller", degraded, nan_estimate), None).is_empty());
         // A drive without its command must fall back itself.
         let drive = with(decided::PLANT_COMMAND_IN_TIME, 0);
-        assert_eq!(names(&cycle(&good, drive, None)), ["cover"]);
+        assert_eq!(names(&controller(5, 2.0, 3.0, drive), None), ["cover"]);
         // Continuity: p5 = p4 + dt dp4 exactly; a jump fails, a gap in the seqs is not compared.
-        assert_eq!(
-            names(&cycle(&["5", "2.0000001", "2.0", "3.0", "controller", "0", "controller"], nominal, Some(&before))),
-            ["continuity"]
+        assert_eq!(names(&controller(5, 2.0000001, 3.0, nominal), Some(&before)), ["continuity"]);
+        assert!(names(&controller(7, 1.5, 3.0, nominal), Some(&before)).is_empty());
+    }
+
+    fn record(seq: u64, source: CommandSource, tau: f64) -> CycleRecord {
+        let mut record = CycleRecord::zeroed(seq, seq as f64 * 0.001, source);
+        record.torque[0] = tau;
+        record
+    }
+
+    fn episode(resume_ms: Option<f64>, max_error_rad: f64) -> FaultEpisode {
+        FaultEpisode {
+            kind: "kill".into(),
+            target: "controller".into(),
+            at_s: 1.0,
+            detect_us: Some(500.0),
+            hold_us: Some(600.0),
+            restart_ms: Some(50.0),
+            resume_ms,
+            hold_cycles: 3,
+            max_error_rad,
+            not_resumed: None,
+            cycles: 0..0,
+        }
+    }
+
+    /// The watch writes a violation when the cycle that breaks it is checked, and an episode's verdict as soon as
+    /// it ended and its cycles are checked: during the run, not after it.
+    #[test]
+    fn the_watch_tells_violations_and_episodes_as_they_happen() {
+        let lines = Arc::new(Mutex::new(Vec::<String>::new()));
+        let sink = Arc::clone(&lines);
+        let log: WatchLog = Box::new(move |line: &str| sink.lock().unwrap().push(line.to_owned()));
+        let scenario = Scenario::preset("paper").expect("the paper's");
+        let kill =
+            |at_seq| Injection { action: FaultAction::Kill, target: ProcessKind::Controller, at_seq, duration_ns: 0 };
+        let mut watch = ChaosWatch::new(&scenario, &[kill(10), kill(30)], &plan(), log);
+        let limit = scenario.torque_limit[0];
+        let taken = |lines: &Arc<Mutex<Vec<String>>>| lines.lock().unwrap().len();
+        for seq in 0..20u64 {
+            let (source, tau) =
+                if seq == 12 { (CommandSource::Controller, 2.0 * limit) } else { (CommandSource::Controller, 0.0) };
+            watch.cycle(&record(seq, source, tau), Some(source), &Decisions::NOMINAL);
+        }
+        // Cycle 12's torque broke the limit: written when cycle 13 came, before the run ends.
+        let written = lines.lock().unwrap().clone();
+        assert_eq!(written.len(), 1, "{written:?}");
+        assert!(
+            written[0].contains("VIOLATION episode 0")
+                && written[0].contains("torque:")
+                && written[0].contains("cycle 12"),
+            "{written:?}"
         );
-        assert!(cycle(&["7", "1.5", "2.0", "3.0", "controller", "0", "controller"], nominal, Some(&before)).is_empty());
+        // The first episode ended at cycle 15 and was resumed in 40 ms: told at once.
+        watch.episode_ended(0, &episode(Some(40.0), 0.01), 15);
+        assert_eq!(taken(&lines), 2);
+        assert!(lines.lock().unwrap()[1].contains("episode 0 (kill:controller at 0.010 s): resumed in 40.0 ms"));
+        // The second ends at cycle 35, unresumed and over the error bound, and is told only once cycle 35 is checked.
+        watch.episode_ended(1, &episode(None, 0.5), 35);
+        for seq in 20..36u64 {
+            watch.cycle(
+                &record(seq, CommandSource::Controller, 0.0),
+                Some(CommandSource::Controller),
+                &Decisions::NOMINAL,
+            );
+        }
+        assert_eq!(taken(&lines), 2, "cycle 35 is held until the next one comes");
+        watch.cycle(&record(36, CommandSource::Controller, 0.0), Some(CommandSource::Controller), &Decisions::NOMINAL);
+        let written = lines.lock().unwrap().clone();
+        assert!(written[2..].iter().any(|l| l.contains("episode 1") && l.contains("error:")), "{written:?}");
+        assert!(written[2..].iter().any(|l| l.contains("episode 1") && l.contains("resume:")), "{written:?}");
+        assert!(written.last().unwrap().contains("episode 1 (kill:controller at 0.030 s): not resumed"), "{written:?}");
+        assert_eq!(watch.checked[0].as_ref().map(|c| c.violations.len()), Some(1));
+        assert_eq!(watch.checked[1].as_ref().map(|c| c.violations.len()), Some(2));
     }
 }

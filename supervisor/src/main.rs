@@ -462,6 +462,7 @@ fn run_command(command: Command) -> Result<ExitCode, CommandError> {
         rotation,
         // Redrawn on stderr; only for a person watching (stdout a terminal), never into a log or a pipe.
         live_line: std::io::stdout().is_terminal(),
+        watch: None,
     };
     let stop = stack_rt::install_stop_handler()?;
     let run = stack::run_stack(&options, &stop)?;

@@ -300,6 +300,7 @@ fn stack_options(
         pin,
         rotation: None,
         live_line: false,
+        watch: None,
     })
 }
 

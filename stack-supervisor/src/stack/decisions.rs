@@ -144,6 +144,9 @@ pub struct DecisionLog {
     pub lost: u64,
     lost_marked: u64,
     dropped_seen: u64,
+    /// Every cycle written through, nominal or not, once its facts are final; kept only when asked
+    /// ([`DecisionLog::keep_final`]) and drained by the caller.
+    finalized: Option<Vec<(u64, Decisions)>>,
 }
 
 /// Cycles after its record that a cycle's facts are still taken.
@@ -168,11 +171,25 @@ impl DecisionLog {
             lost: 0,
             lost_marked: 0,
             dropped_seen: 0,
+            finalized: None,
         })
     }
 
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// Keeps each cycle's final decisions for [`DecisionLog::take_final`].
+    pub fn keep_final(&mut self) {
+        self.finalized = Some(Vec::with_capacity(64));
+    }
+
+    /// Moves the cycles whose facts became final since the last call into `out`, in seq order (none unless
+    /// [`DecisionLog::keep_final`] was called).
+    pub fn take_final(&mut self, out: &mut Vec<(u64, Decisions)>) {
+        if let Some(done) = self.finalized.as_mut() {
+            out.append(done);
+        }
     }
 
     /// ORs `bits` into the facts of `seq`; false if `seq` is already written or its slot is taken.
@@ -247,12 +264,15 @@ impl DecisionLog {
             if !decisions.is_nominal() {
                 writeln!(self.out, "{seq},{}", format_decisions(&decisions))?;
             }
+            if let Some(done) = self.finalized.as_mut() {
+                done.push((seq, decisions));
+            }
         }
         Ok(())
     }
 
-    /// Writes the cycles still held and closes the file.
-    pub fn finish(mut self) -> std::io::Result<()> {
+    /// Writes the cycles still held and flushes the file.
+    pub fn finish(&mut self) -> std::io::Result<()> {
         self.write_through(self.newest)?;
         self.out.flush()
     }

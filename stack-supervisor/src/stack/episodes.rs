@@ -52,6 +52,8 @@ pub(super) struct EpisodeTracker {
     first_open: usize,
     /// The injections whose episode began with the cycle last pushed.
     started: Vec<usize>,
+    /// The injections whose episode ended with the cycle last pushed.
+    ended: Vec<usize>,
 }
 
 impl EpisodeTracker {
@@ -68,6 +70,7 @@ impl EpisodeTracker {
             order,
             first_open: 0,
             started: Vec::with_capacity(injections.len()),
+            ended: Vec::with_capacity(injections.len()),
         }
     }
 
@@ -88,6 +91,7 @@ impl EpisodeTracker {
         shared: &Shared,
     ) -> impl Iterator<Item = &Injection> + '_ {
         self.started.clear();
+        self.ended.clear();
         while self.order.get(self.first_open).is_some_and(|&idx| self.episodes[idx].end.is_some()) {
             self.first_open += 1;
         }
@@ -123,6 +127,7 @@ impl EpisodeTracker {
                 };
             if record.seq >= self.next_at[idx] || no_effect {
                 self.episodes[idx].end = Some(cycle_idx);
+                self.ended.push(idx);
                 continue;
             }
             let affected = record.source.is_fallback()
@@ -142,6 +147,7 @@ impl EpisodeTracker {
             if resumed {
                 episode.resume_ns = Some(timing.actuator_sent_ns);
                 episode.end = Some(cycle_idx);
+                self.ended.push(idx);
                 continue;
             }
             if episode.detect_ns.is_none() && affected && after_injection {
@@ -176,41 +182,43 @@ impl EpisodeTracker {
             .any(|e| e.start.is_some_and(|s| s <= cycle_idx) && e.end.is_none_or(|end| cycle_idx < end))
     }
 
+    /// The injections whose episode ended with the cycle last pushed.
+    pub(super) fn ended(&self) -> &[usize] {
+        &self.ended
+    }
+
     /// The measures of every episode; those still open end with the record (`records` cycles).
     pub(super) fn finish(&self, records: usize, shared: &Shared, dt: f64) -> Vec<FaultEpisode> {
-        self.injections
-            .iter()
-            .zip(&self.episodes)
-            .enumerate()
-            .map(|(idx, (injection, e))| {
-                let injected_ns = self.injected_ns(idx, shared);
-                let since = |ns: u64| (ns > injected_ns && injected_ns != 0).then(|| (ns - injected_ns) as f64);
-                let start = e.start.unwrap_or(records);
-                let end = e.end.unwrap_or(records).max(start);
-                let respawn_ns = shared.injection_respawn_ns[idx].load(Ordering::Acquire);
-                FaultEpisode {
-                    kind: injection.action.name().into(),
-                    target: injection.target.as_str().into(),
-                    at_s: injection.at_seq as f64 * dt,
-                    detect_us: e.detect_ns.and_then(since).map(|v| v / 1e3),
-                    hold_us: e.hold_ns.and_then(since).map(|v| v / 1e3),
-                    restart_ms: (injection.action == FaultAction::Kill)
-                        .then(|| since(respawn_ns))
-                        .flatten()
-                        .map(|v| v / 1e6),
-                    resume_ms: e.resume_ns.and_then(since).map(|v| v / 1e6),
-                    hold_cycles: e.hold_cycles,
-                    max_error_rad: e.max_error,
-                    not_resumed: e
-                        .resume_ns
-                        .is_none()
-                        .then(|| shared.left_dead_since(child_index(injection.target), injection.at_seq))
-                        .flatten()
-                        .map(|why| format!("left dead: {}", why.name())),
-                    cycles: start..end,
-                }
-            })
-            .collect()
+        (0..self.injections.len()).map(|idx| self.measure(idx, records, shared, dt)).collect()
+    }
+
+    /// The measures of injection `idx`'s episode so far; if still open, it ends with the record (`records` cycles).
+    pub(super) fn measure(&self, idx: usize, records: usize, shared: &Shared, dt: f64) -> FaultEpisode {
+        let injection = &self.injections[idx];
+        let e = &self.episodes[idx];
+        let injected_ns = self.injected_ns(idx, shared);
+        let since = |ns: u64| (ns > injected_ns && injected_ns != 0).then(|| (ns - injected_ns) as f64);
+        let start = e.start.unwrap_or(records);
+        let end = e.end.unwrap_or(records).max(start);
+        let respawn_ns = shared.injection_respawn_ns[idx].load(Ordering::Acquire);
+        FaultEpisode {
+            kind: injection.action.name().into(),
+            target: injection.target.as_str().into(),
+            at_s: injection.at_seq as f64 * dt,
+            detect_us: e.detect_ns.and_then(since).map(|v| v / 1e3),
+            hold_us: e.hold_ns.and_then(since).map(|v| v / 1e3),
+            restart_ms: (injection.action == FaultAction::Kill).then(|| since(respawn_ns)).flatten().map(|v| v / 1e6),
+            resume_ms: e.resume_ns.and_then(since).map(|v| v / 1e6),
+            hold_cycles: e.hold_cycles,
+            max_error_rad: e.max_error,
+            not_resumed: e
+                .resume_ns
+                .is_none()
+                .then(|| shared.left_dead_since(child_index(injection.target), injection.at_seq))
+                .flatten()
+                .map(|why| format!("left dead: {}", why.name())),
+            cycles: start..end,
+        }
     }
 }
 

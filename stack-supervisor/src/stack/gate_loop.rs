@@ -357,6 +357,7 @@ fn gate_loop_joints<const N: usize>(
             shared: Arc::clone(shared),
             plot_capacity: usize::try_from(scenario.cycles).unwrap_or(usize::MAX).min(PLOT_CAPACITY),
             rate_slip: RateSlip::of(&scenario.stack()),
+            watch: options.watch.clone(),
         };
         let figures = control_core::metrics::scenario_accumulator::<N>(scenario);
         std::thread::Builder::new()

@@ -18,6 +18,7 @@ pub mod record;
 pub mod recorder;
 pub mod report;
 pub mod status;
+pub mod watch;
 
 use std::path::PathBuf;
 
@@ -31,6 +32,7 @@ pub use launch::{run_stack, StackError};
 pub use ports::PortsError;
 pub use record::{CycleTiming, FaultEpisode, StackCounters, StackRun};
 pub use stack_rt::child::Mode;
+pub use watch::{CycleWatch, Watch};
 
 /// Everything a stack run is asked for, validated.
 #[derive(Debug, Clone)]
@@ -56,6 +58,8 @@ pub struct StackOptions {
     /// Redraw a one-line live status (progress, end-to-end p99, misses, holds) on stderr while the run lasts;
     /// `supervisor run` sets it when its stdout is a terminal.
     pub live_line: bool,
+    /// Checks run on the recorder thread while the run goes on (`supervisor chaos`).
+    pub watch: Option<Watch>,
 }
 
 impl StackOptions {
@@ -77,6 +81,7 @@ impl StackOptions {
             pin: true,
             rotation: None,
             live_line: false,
+            watch: None,
         }
     }
 }

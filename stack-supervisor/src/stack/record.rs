@@ -425,26 +425,7 @@ pub struct Miss {
 /// A record of cycle `seq` at 1 ms per cycle with everything zero but its source, for tests.
 #[cfg(test)]
 pub(super) fn test_record(seq: u64, source: CommandSource) -> CycleRecord {
-    use control_core::state::{JointReference, JointState};
-    CycleRecord {
-        seq,
-        time: seq as f64 * 1e-3,
-        state: JointState::zeros(),
-        reference: JointReference {
-            position: Default::default(),
-            velocity: Default::default(),
-            acceleration: Default::default(),
-        },
-        band_high: Default::default(),
-        band_low: Default::default(),
-        uncertainty: Default::default(),
-        estimate: Default::default(),
-        shadow_estimate: Default::default(),
-        torque: Default::default(),
-        source,
-        surface: Default::default(),
-        flags: 0,
-    }
+    CycleRecord::zeroed(seq, seq as f64 * 1e-3, source)
 }
 
 #[cfg(test)]

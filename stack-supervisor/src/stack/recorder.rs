@@ -30,6 +30,8 @@ use crate::latency::{self, Budget, HistId, LatencySet, LatencySetCreateError};
 use crate::live::{HoldsByCause, JointStatus, LiveBoard, LiveVerdict, MissesByCause};
 use crate::stream::mcap::McapSink;
 use crate::stream::rotate::{PartNames, RotatingText, Rotation, StreamWriteError};
+use control_core::replay::Decisions;
+use control_core::safety::CommandSource;
 
 /// Completed cycles the ring between the gate loop and the recorder holds (several seconds at 1 kHz).
 pub(super) const RECORDER_RING: usize = 8192;
@@ -88,6 +90,8 @@ pub(super) struct RecorderSetup {
     /// Records kept for the figures at most (the run's length if shorter than [`PLOT_CAPACITY`]).
     pub(super) plot_capacity: usize,
     pub(super) rate_slip: RateSlip,
+    /// Checks fed each cycle once its decisions are final, and each episode once measured.
+    pub(super) watch: Option<super::watch::Watch>,
 }
 
 /// What the recorder thread built.
@@ -358,6 +362,11 @@ struct Recorder<const N: usize> {
     seen_gave_up: bool,
     seen_overflow: u64,
     newest: Option<CycleRecord>,
+    /// With a watch: the cycles taken whose decisions are not final yet, and the final decisions to hand over.
+    awaiting: VecDeque<(CycleRecord, Option<CommandSource>)>,
+    finalized: Vec<(u64, Decisions)>,
+    /// With a watch: the episodes already handed over.
+    episodes_told: Vec<bool>,
     mcap: Option<McapSink>,
     mcap_names: PartNames,
     joint_names: Vec<String>,
@@ -387,8 +396,11 @@ impl<const N: usize> Recorder<N> {
             .map_err(|source| RecorderError::CreateLog { path: misses_path.clone(), source })?;
         writeln!(misses_file, "seq,t,cause,site,evidence_us,tick_lateness_us")
             .map_err(|source| RecorderError::WriteLog { path: misses_path.clone(), source })?;
-        let decisions = DecisionLog::create(&setup.out_dir)
+        let mut decisions = DecisionLog::create(&setup.out_dir)
             .map_err(|source| RecorderError::CreateLog { path: setup.out_dir.join(DECISIONS_FILE_NAME), source })?;
+        if setup.watch.is_some() {
+            decisions.keep_final();
+        }
         let cycles_per_second = (1.0 / setup.dt).round().max(1.0) as u64;
         let mcap_names = PartNames {
             dir: setup.out_dir.clone(),
@@ -438,6 +450,9 @@ impl<const N: usize> Recorder<N> {
             seen_gave_up: false,
             seen_overflow: 0,
             newest: None,
+            awaiting: VecDeque::new(),
+            finalized: Vec::new(),
+            episodes_told: vec![false; setup.injections.len()],
             setup,
         })
     }
@@ -475,6 +490,10 @@ impl<const N: usize> Recorder<N> {
         self.decisions
             .take(record.seq, decisions, dropped)
             .map_err(|source| RecorderError::WriteLog { path: self.decisions.path().to_path_buf(), source })?;
+        if self.setup.watch.is_some() {
+            self.awaiting.push_back((record, timing.gate_source));
+            self.watch_cycles();
+        }
         let cycle_idx = self.records as usize;
         if let Some(last) = self.last_seq {
             self.counters.lost_cycles += record.seq.saturating_sub(last + 1);
@@ -512,6 +531,13 @@ impl<const N: usize> Recorder<N> {
             .collect();
         for event in started {
             self.event(tick_ns, event);
+        }
+        if let Some(watch) = &self.setup.watch {
+            for &idx in self.episodes.ended() {
+                self.episodes_told[idx] = true;
+                let episode = self.episodes.measure(idx, self.records as usize, &self.setup.shared, self.setup.dt);
+                watch.episode_ended(idx, &episode, record.seq);
+            }
         }
         let in_fault = self.episodes.in_fault(cycle_idx);
         let next_timing = next.map(|n| &n.timing);
@@ -645,6 +671,27 @@ impl<const N: usize> Recorder<N> {
         }
     }
 
+    /// Hands the cycles whose decisions became final to the watch.
+    fn watch_cycles(&mut self) {
+        let Some(watch) = &self.setup.watch else { return };
+        self.decisions.take_final(&mut self.finalized);
+        for (seq, decisions) in self.finalized.drain(..) {
+            while let Some(&(record, gate_source)) = self.awaiting.front() {
+                if record.seq > seq {
+                    // Facts of a cycle that was never recorded.
+                    break;
+                }
+                self.awaiting.pop_front();
+                // A cycle older than `seq` lost its facts from the log: nominal as far as is known.
+                let known = if record.seq == seq { &decisions } else { &Decisions::NOMINAL };
+                watch.cycle(&record, gate_source, known);
+                if record.seq == seq {
+                    break;
+                }
+            }
+        }
+    }
+
     /// While no cycle comes: writes out what is buffered, so that the files are current.
     fn idle(&mut self) {
         let _ = self.telemetry.flush();
@@ -768,6 +815,16 @@ impl<const N: usize> Recorder<N> {
         }
         let decisions_path = self.decisions.path().to_path_buf();
         self.decisions.finish().map_err(|source| RecorderError::WriteLog { path: decisions_path, source })?;
+        self.watch_cycles();
+        if let Some(watch) = &self.setup.watch {
+            for (record, gate_source) in self.awaiting.drain(..) {
+                watch.cycle(&record, gate_source, &Decisions::NOMINAL);
+            }
+            let last_seq = self.last_seq.unwrap_or(0);
+            for (idx, episode) in faults.iter().enumerate().filter(|(idx, _)| !self.episodes_told[*idx]) {
+                watch.episode_ended(idx, episode, last_seq);
+            }
+        }
         if let Some(mcap) = self.mcap.take() {
             if let Err(e) = mcap.finish() {
                 self.warnings.push(format!("telemetry.mcap not closed: {e}"));

@@ -2,7 +2,7 @@
 //! against the safety invariants. The run must pass on this noisy machine (the invariants are behaviour, not
 //! latency), and the checker must fail a run that breaks a bound.
 
-use crate::support::{assert_no_residue, run_supervisor, stack_lock, test_seed, TempDir};
+use crate::support::{assert_no_residue, run_supervisor, spawn_supervisor, stack_lock, test_seed, TempDir};
 
 fn read_json(path: &std::path::Path) -> serde_json::Value {
     let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
@@ -17,9 +17,26 @@ fn a_chaos_run_keeps_every_invariant_and_replays() {
     let seed = test_seed("chaos").to_string();
     let out_text = out.display().to_string();
     let args = ["chaos", "--duration", "20", "--rate", "60", "--seed", &seed, "--hostile", "1", "--out", &out_text];
-    let finished = run_supervisor(&tmp, "chaos", args, std::time::Duration::from_secs(180));
+    let mut running = spawn_supervisor(&tmp, "chaos", args, std::time::Duration::from_secs(180));
+    // Each episode is checked while the run goes on: the first one's verdict is out long before the run ends
+    // (it was injected in the first slot, 2-2.5 s in; the run lasts 20 s).
+    let first_told = std::time::Instant::now();
+    let told = loop {
+        let so_far = running.stdout_so_far();
+        if so_far.contains("chaos: episode 0 (") {
+            break so_far;
+        }
+        assert!(running.is_running(), "the run ended before its first episode was told:\n{so_far}");
+        assert!(first_told.elapsed().as_secs() < 120, "no episode told:\n{so_far}");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    };
+    assert!(!told.contains("stack run:"), "told only after the run:\n{told}");
+    assert!(running.is_running(), "told only as the run ended:\n{told}");
+    let finished = running.finish();
     assert_eq!(finished.status.code(), Some(0), "{}\n{}", finished.stdout, finished.stderr);
     assert!(finished.stdout.contains("chaos: PASS (0 violations"), "{}", finished.stdout);
+    let told_lines = finished.stdout.lines().filter(|l| l.starts_with("chaos: episode ")).count();
+    assert_eq!(told_lines, 16, "one verdict per episode:\n{}", finished.stdout);
     assert_no_residue("chaos", finished.pid);
 
     let chaos = read_json(&out.join("chaos.json"));

@@ -158,6 +158,16 @@ impl Running {
         }
     }
 
+    /// What the process has written to its stdout so far.
+    pub fn stdout_so_far(&self) -> String {
+        read_lossy(&self.stdout_path)
+    }
+
+    /// Whether the process has not exited yet.
+    pub fn is_running(&mut self) -> bool {
+        self.child.as_mut().is_some_and(|child| matches!(child.try_wait(), Ok(None)))
+    }
+
     /// Waits for the exit; past the timeout, kills the process group and fails the test.
     pub fn finish(mut self) -> Finished {
         let mut child = self.child.take().expect("not finished twice");
