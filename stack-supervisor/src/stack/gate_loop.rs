@@ -369,18 +369,18 @@ fn gate_loop_joints<const N: usize>(
     let mut tracker = DecisionTracker::new(&options.injections, arrivals_to_recorder, Arc::clone(shared));
     let mut counters = StackCounters::default();
     let mut pending: Option<Pending> = None;
-    // The in-band faults by their cycle, with their index; `next_fault` is the first not yet sent.
-    let mut in_band: Vec<(usize, FaultKind, &super::Injection)> = options
+    // The in-band faults by their cycle; `next_fault` is the first not yet sent, and the seq it is sent with (the
+    // children take fault commands in increasing seqs, so the seqs follow the order of sending).
+    let mut in_band: Vec<(FaultKind, &super::Injection)> = options
         .injections
         .iter()
-        .enumerate()
-        .filter_map(|(idx, injection)| match injection.action {
-            FaultAction::Nan => Some((idx, FaultKind::Nan, injection)),
-            FaultAction::Late => Some((idx, FaultKind::Late, injection)),
+        .filter_map(|injection| match injection.action {
+            FaultAction::Nan => Some((FaultKind::Nan, injection)),
+            FaultAction::Late => Some((FaultKind::Late, injection)),
             FaultAction::Kill | FaultAction::Stall => None,
         })
         .collect();
-    in_band.sort_by_key(|(_, _, injection)| injection.at_seq);
+    in_band.sort_by_key(|(_, injection)| injection.at_seq);
     let mut next_fault = 0usize;
     let mut estimates: [Option<(Estimate, u64)>; SEQ_SLOTS] = [None; SEQ_SLOTS];
     // Commands by seq: one can come before the gate reaches its cycle (the gate runs last, and after a slow
@@ -505,18 +505,18 @@ fn gate_loop_joints<const N: usize>(
             }
         }
         // In-band faults go out shortly before their cycle, so that a child restarted in the meantime gets them.
-        while let Some(&(idx, kind, injection)) =
-            in_band.get(next_fault).filter(|(_, _, injection)| seq + FAULT_LEAD_CYCLES >= injection.at_seq)
+        while let Some(&(kind, injection)) =
+            in_band.get(next_fault).filter(|(_, injection)| seq + FAULT_LEAD_CYCLES >= injection.at_seq)
         {
-            next_fault += 1;
             let command = FaultCommand {
-                header: Header::new(run_id, idx as u64, tick_ns),
+                header: Header::new(run_id, next_fault as u64, tick_ns),
                 target: injection.target.code(),
                 kind: kind.code(),
                 at_seq: injection.at_seq,
                 late_us: injection.duration_ns / NS_PER_US,
             };
             let _ = ports.fault.publish(&command);
+            next_fault += 1;
         }
         let controller_dead = shared.dead[CONTROLLER_IDX].load(Ordering::Acquire)
             || shared.stalled[CONTROLLER_IDX].load(Ordering::Acquire);

@@ -95,6 +95,9 @@ impl CheckpointStore {
                 // state checkpoint when the supervisor drains late.
                 let kind = received.value.kind;
                 if kind == CHECKPOINT_READY {
+                    // The announcement takes seq 0, and so does the state checkpoint of the instance's first cycle:
+                    // the gate takes seqs afresh from the announcement's, so that checkpoint is kept too.
+                    ports.checkpoints[child_idx].gate_mut().restart_at(received.value.header.seq);
                     self.ready[child_idx] = true;
                     if let Some(resumed) = Resumed::decode(received.value.values()) {
                         self.resumed[child_idx] = Some(resumed);
@@ -134,5 +137,50 @@ pub(super) fn tend_restarts(ports: &mut Ports, store: &mut CheckpointStore, shar
             shared.dead[child_idx].store(false, Ordering::Release);
             store.restoring[child_idx] = false;
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ipc_types::Header;
+    use stack_rt::child::{announce_ready, state_checkpoint_kind};
+
+    /// A child announces itself with seq 0 and checkpoints its first cycle with seq 0 too: both are taken, so a
+    /// child that dies in its second cycle has a checkpoint to restart from.
+    #[test]
+    fn the_first_cycles_checkpoint_is_kept_after_the_ready_announcement() {
+        const RUN_ID: u64 = 7;
+        let isolation = stack_rt::Isolation::unique("ckpt").expect("tag");
+        let root = std::path::PathBuf::from(format!("/tmp/sst-{}", isolation.run_tag()));
+        let isolation = isolation.with_root_path(&root).expect("root");
+        let config = isolation.config();
+        let names = isolation.service_names();
+        /// Removes the run's files also when the test fails.
+        struct Residue(iceoryx2::config::Config, std::path::PathBuf);
+        impl Drop for Residue {
+            fn drop(&mut self) {
+                let _ = stack_rt::remove_run_residue(&self.0);
+                let _ = std::fs::remove_dir_all(&self.1);
+            }
+        }
+        let _residue = Residue(config.clone(), root.clone());
+        let node = stack_rt::create_node(&config, "supervisor").expect("node");
+        let stop = StopSignal::new().expect("stop");
+        let mut ports = Ports::create(&node, &names, RUN_ID, None, &stop).expect("ports");
+        let child = stack_rt::create_node(&config, "observer").expect("child node");
+        let outlet: Outlet<Checkpoint> =
+            Outlet::create(&child, &names.checkpoint(ProcessKind::Observer)).expect("outlet");
+        announce_ready(&outlet, ProcessKind::Observer, RUN_ID, None).expect("ready");
+        let first = Checkpoint::new(Header::new(RUN_ID, 0, 1), ProcessKind::Observer, state_checkpoint_kind(1), &[4.0])
+            .expect("checkpoint");
+        outlet.publish(&first).expect("publish");
+        let mut store =
+            CheckpointStore { latest: [None; 3], ready: [false; 3], restoring: [false; 3], resumed: [None; 3] };
+        store.drain(&mut ports);
+        assert!(store.ready[1]);
+        let kept = store.latest[1].expect("the first cycle's checkpoint is kept");
+        assert_eq!((kept.header.seq, kept.values()), (0, &[4.0][..]));
+        drop((outlet, child, ports, node));
     }
 }

@@ -152,6 +152,28 @@ fn bad_values_are_rejected_and_counted() {
     }
 }
 
+/// In-band faults given on the command line in any order each act in their own cycle: the later one listed
+/// first is not lost because the earlier one is sent before it.
+#[test]
+fn in_band_faults_listed_out_of_order_all_act() {
+    let _stack = stack_lock();
+    let tmp = TempDir::new("faults-order");
+    let extra: Vec<String> =
+        ["--inject", "nan:controller@1.5s", "--inject", "nan:observer@1.2s", "--inject", "nan:controller@1s"]
+            .map(String::from)
+            .to_vec();
+    let run = run_stack(&tmp, "order", "lockstep", 2.0, &extra);
+    let decisions = std::fs::read_to_string(run.dir.join("decisions.csv")).expect("decisions.csv");
+    for (seq, token) in [(1000, "nan:controller"), (1200, "nan:observer"), (1500, "nan:controller")] {
+        let line = decisions.lines().find(|l| l.split(',').next() == Some(&seq.to_string()));
+        assert!(
+            line.is_some_and(|l| l.contains(token)),
+            "cycle {seq}: no {token} in decisions.csv ({line:?}):\n{decisions}"
+        );
+    }
+    assert_eq!(run.faults().len(), 3);
+}
+
 /// Every cycle whose command was missing or late (decisions.csv) was covered in that same cycle: the gate did
 /// not pass the controller's torque, and the arm did not get it. Every cycle in which the drive had no command
 /// fell back on its own (the last torque repeated, or its hold). Returns the cycles without their command.
