@@ -78,6 +78,11 @@ pub struct ChildArgs {
     /// The supervisor's pid: the child asks to be stopped when it dies, and refuses to start without it.
     #[arg(long)]
     pub parent_pid: Option<u32>,
+    /// For a process started by hand for `supervisor run --external`: the supervisor's pid. The process trusts
+    /// the samples of the supervisor and its children, and ends when the supervisor is gone (it is not the
+    /// supervisor's child, so it takes no death signal from it).
+    #[arg(long, conflicts_with = "parent_pid")]
+    pub supervisor_pid: Option<u32>,
 }
 
 impl ChildArgs {
@@ -327,13 +332,22 @@ impl ChildContext {
     /// The publishers a child takes samples from: the supervisor's tree (the supervisor and the processes it
     /// launched). A child started by hand, without `--parent-pid`, trusts its parent's tree.
     pub fn publisher_filter(&self) -> PublisherFilter {
-        self.args.parent_pid.map_or_else(PublisherFilter::parent_tree, PublisherFilter::tree_of)
+        self.args
+            .parent_pid
+            .or(self.args.supervisor_pid)
+            .map_or_else(PublisherFilter::parent_tree, PublisherFilter::tree_of)
     }
 
     /// Whether the supervisor that launched this child is gone (it was killed: this child is an orphan).
     pub fn parent_gone(&self) -> bool {
         // SAFETY: getppid has no preconditions.
-        self.args.parent_pid.is_some_and(|parent| unsafe { libc::getppid() } as u32 != parent)
+        let orphan = self.args.parent_pid.is_some_and(|parent| unsafe { libc::getppid() } as u32 != parent);
+        // SAFETY: kill with signal 0 only checks that the process exists.
+        let supervisor_gone = self.args.supervisor_pid.is_some_and(|pid| {
+            let refused = unsafe { libc::kill(pid as libc::pid_t, 0) } != 0;
+            refused && std::io::Error::last_os_error().raw_os_error() == Some(libc::ESRCH)
+        });
+        orphan || supervisor_gone
     }
 
     /// Ends the child: drops its node; if the supervisor is gone, the last child out removes what the supervisor

@@ -440,6 +440,8 @@ pub struct Received<T> {
     pub recv_ns: u64,
     /// Number of seqs skipped between the previously accepted sample and this one.
     pub missed: u64,
+    /// The pid of the process whose node published the sample (0 if iceoryx2 could not tell).
+    pub publisher_pid: u32,
 }
 
 /// The receiving end of a topic. A sample is taken if, in this order: its publisher's process is trusted
@@ -523,7 +525,9 @@ impl<T: WirePayload> Inlet<T> {
                 continue;
             }
             match self.gate.check(value.header()) {
-                SeqVerdict::Accept { missed } => return Ok(Some(Received { value, recv_ns, missed })),
+                SeqVerdict::Accept { missed } => {
+                    return Ok(Some(Received { value, recv_ns, missed, publisher_pid: pid }))
+                }
                 SeqVerdict::WarmUp => self.warmup_pending = true,
                 SeqVerdict::OtherRun | SeqVerdict::Stale | SeqVerdict::Duplicate | SeqVerdict::Future => {}
             }
@@ -550,6 +554,11 @@ impl<T: WirePayload> Inlet<T> {
 
     pub fn gate_mut(&mut self) -> &mut SeqGate {
         &mut self.gate
+    }
+
+    /// The filter, to trust a process it does not (see [`PublisherFilter::adopt`]).
+    pub fn filter_mut(&mut self) -> &mut PublisherFilter {
+        &mut self.filter
     }
 
     pub fn filter(&self) -> &PublisherFilter {

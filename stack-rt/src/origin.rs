@@ -20,17 +20,22 @@ pub struct PublisherFilter {
     cache: [Option<(u128, bool)>; CACHE_LEN],
     /// Next cache slot to overwrite.
     next: usize,
+    /// Processes trusted outside the tree: external processes the supervisor adopted (0: none).
+    adopted: [u32; ADOPTED_LEN],
 }
+
+/// Processes outside the tree a filter can trust: one per role, and room for a replaced instance.
+const ADOPTED_LEN: usize = 4;
 
 impl PublisherFilter {
     /// Takes samples of every publisher.
     pub const fn any() -> Self {
-        Self { root: None, cache: [None; CACHE_LEN], next: 0 }
+        Self { root: None, cache: [None; CACHE_LEN], next: 0, adopted: [0; ADOPTED_LEN] }
     }
 
     /// Takes samples of process `root` and of the processes whose parent is `root`.
     pub const fn tree_of(root: u32) -> Self {
-        Self { root: Some(root), cache: [None; CACHE_LEN], next: 0 }
+        Self { root: Some(root), cache: [None; CACHE_LEN], next: 0, adopted: [0; ADOPTED_LEN] }
     }
 
     /// The tree of this process: itself and its children (the supervisor's view).
@@ -48,6 +53,22 @@ impl PublisherFilter {
         self.root
     }
 
+    /// Trusts process `pid` as well, outside the tree (an external process the supervisor adopted), in place of
+    /// the oldest process adopted before it if all slots are taken. Verdicts already given against it are
+    /// forgotten.
+    pub fn adopt(&mut self, pid: u32) {
+        if pid == 0 || self.adopted.contains(&pid) {
+            return;
+        }
+        self.adopted.rotate_right(1);
+        self.adopted[0] = pid;
+        for slot in &mut self.cache {
+            if slot.is_some_and(|(_, trusted)| !trusted) {
+                *slot = None;
+            }
+        }
+    }
+
     /// Whether samples of node `node_id`, created by process `pid`, are taken. The first sample of a node costs
     /// one read of `/proc/PID/stat`; later ones a lookup. A node whose process is gone and was never seen alive
     /// is not trusted.
@@ -56,7 +77,9 @@ impl PublisherFilter {
         if let Some((_, trusted)) = self.cache.iter().flatten().find(|(id, _)| *id == node_id) {
             return *trusted;
         }
-        let trusted = pid == root || proc_ids(Some(pid)).is_some_and(|(_, ppid)| ppid == root);
+        let trusted = pid == root
+            || (pid != 0 && self.adopted.contains(&pid))
+            || proc_ids(Some(pid)).is_some_and(|(_, ppid)| ppid == root);
         self.cache[self.next] = Some((node_id, trusted));
         self.next = (self.next + 1) % CACHE_LEN;
         trusted
@@ -153,6 +176,23 @@ mod tests {
         let mut parents = PublisherFilter::tree_of(parent);
         assert!(parents.trusts(5, me), "a child of the root");
         assert!(PublisherFilter::any().trusts(6, u32::MAX));
+    }
+
+    /// A process outside the tree is trusted once adopted, also after a sample of it was dropped; adopting more
+    /// processes than there are slots forgets the oldest.
+    #[test]
+    fn an_adopted_process_is_trusted_outside_the_tree() {
+        let (_, parent) = proc_ids(None).unwrap();
+        let mut filter = PublisherFilter::tree_of(std::process::id());
+        assert!(!filter.trusts(9, parent), "outside the tree");
+        filter.adopt(parent);
+        assert!(filter.trusts(9, parent), "adopted: the earlier verdict is forgotten");
+        assert!(!filter.trusts(10, 0), "pid 0 is never adopted");
+        for pid in [1_000_001, 1_000_002, 1_000_003, 1_000_004] {
+            filter.adopt(pid);
+        }
+        assert!(!filter.trusts(11, parent), "the oldest adoption made room");
+        assert!(filter.trusts(12, 1_000_004));
     }
 
     #[test]

@@ -94,6 +94,15 @@ enum Command {
         /// to it if the scenario's [remote] section says listen = false). Overrides remote.zenoh.
         #[arg(long, value_name = "ENDPOINT")]
         zenoh: Option<ZenohEndpoint>,
+        /// Do not launch this role's process: print how to connect and wait for a process started by hand (in
+        /// any language; docs/protocol.md), then gate it like the supervisor's own. It is not restarted: its
+        /// death is detected and held, and control resumes when a new instance announces itself. Roles:
+        /// controller.
+        #[arg(long, value_enum, value_name = "ROLE")]
+        external: Vec<FaultTarget>,
+        /// How long to wait for each external process to announce itself before the run starts (s).
+        #[arg(long, value_name = "SECONDS", default_value_t = 30.0, value_parser = positive_seconds)]
+        external_timeout: f64,
     },
     /// Watches a running stack: a terminal UI of its live status (children, latency, misses, holds, joints),
     /// or with --once one status printed as text or JSON. Attaching changes nothing in the stack's timing.
@@ -265,6 +274,19 @@ enum CommandError {
     Replay(#[from] stack_supervisor::replay::ReplayRunError),
     #[error("hostile injector: {0}")]
     Hostile(String),
+    #[error(
+        "--external {0}: only the controller can be external so far (the other processes read the plant and the \
+         observer, and would not trust a process the supervisor did not launch)"
+    )]
+    ExternalRole(&'static str),
+}
+
+/// A number of seconds above 0 (a command-line value).
+fn positive_seconds(text: &str) -> Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(value) if value.is_finite() && value > 0.0 => Ok(value),
+        _ => Err(format!("{text:?} is not a number of seconds above 0")),
+    }
 }
 
 fn main() -> ExitCode {
@@ -402,6 +424,8 @@ fn run_command(command: Command) -> Result<ExitCode, CommandError> {
         fail_on_budget,
         rotate,
         zenoh,
+        external,
+        external_timeout,
     } = command
     else {
         unreachable!("run_command is called with `supervisor run` only");
@@ -442,6 +466,14 @@ fn run_command(command: Command) -> Result<ExitCode, CommandError> {
             )));
         }
     }
+    let mut external_roles = [false; 3];
+    for role in external {
+        let kind = ipc_types::ProcessKind::from(role);
+        if kind != ipc_types::ProcessKind::Controller {
+            return Err(CommandError::ExternalRole(kind.as_str()));
+        }
+        external_roles[stack::children::child_index(kind)] = true;
+    }
     let bin_dir = match bin_dir {
         Some(dir) => dir,
         None => stack::default_bin_dir()?,
@@ -463,6 +495,8 @@ fn run_command(command: Command) -> Result<ExitCode, CommandError> {
         // Redrawn on stderr; only for a person watching (stdout a terminal), never into a log or a pipe.
         live_line: std::io::stdout().is_terminal(),
         watch: None,
+        external: external_roles,
+        external_timeout: std::time::Duration::from_secs_f64(external_timeout),
     };
     let stop = stack_rt::install_stop_handler()?;
     let run = stack::run_stack(&options, &stop)?;
@@ -503,7 +537,7 @@ fn replay_command(options: &stack_supervisor::replay::ReplayOptions) -> Result<E
     Ok(ExitCode::SUCCESS)
 }
 
-/// A child to kill in `faultbench`.
+/// A child process: one to kill in `faultbench`, or one of `run --external`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 enum FaultTarget {
     Plant,

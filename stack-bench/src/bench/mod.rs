@@ -301,6 +301,8 @@ fn stack_options(
         rotation: None,
         live_line: false,
         watch: None,
+        external: [false; 3],
+        external_timeout: std::time::Duration::from_secs(30),
     })
 }
 

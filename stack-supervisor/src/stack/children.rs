@@ -137,6 +137,11 @@ pub struct Shared {
     pub gave_up: AtomicBool,
     /// The run is ending: exits are expected.
     pub shutting_down: AtomicBool,
+    /// The gate loop has taken the plant's final state.
+    pub final_seen: AtomicBool,
+    /// Deaths of each external role's process, and the instances adopted after one.
+    pub external_deaths: [AtomicU64; 3],
+    pub external_comebacks: [AtomicU64; 3],
     /// Completed cycles the gate loop could not hand to the recorder (its ring was full).
     pub telemetry_overflow: AtomicU64,
     /// Decision facts the gate loop could not hand to the recorder (its ring of arrivals was full).
@@ -193,6 +198,8 @@ pub struct LaunchPlan {
     pub backoff_ms: u64,
     pub max_restarts: u32,
     pub window: Duration,
+    /// The roles whose process is started by hand: never spawned, watched by pid (`--external`).
+    pub external: [bool; 3],
 }
 
 impl LaunchPlan {
@@ -237,15 +244,45 @@ impl LaunchPlan {
     }
 }
 
+/// An external process is not the supervisor's child: its death is seen by its pid being gone. It is held like a
+/// child's and not restarted; the role is vacant until a new instance announces itself.
+fn watch_external(child_idx: usize, shared: &Shared) {
+    let pid = shared.pid[child_idx].load(Ordering::Acquire);
+    let ending = shared.shutting_down.load(Ordering::Acquire) || shared.final_seen.load(Ordering::Acquire);
+    if pid == 0 || ending || super::ports::process_exists(pid) {
+        return;
+    }
+    shared.note_exit(child_idx);
+    shared.death_ns[child_idx].store(monotonic_ns(), Ordering::Release);
+    shared.dead[child_idx].store(true, Ordering::Release);
+    shared.restore_pending[child_idx].store(true, Ordering::Release);
+    shared.external_deaths[child_idx].fetch_add(1, Ordering::AcqRel);
+}
+
 /// The children the monitor owns.
 pub struct Children {
     pub slots: [Option<Child>; 3],
 }
 
+impl Children {
+    /// The pid of role `child_idx`'s running instance: the supervisor's child, or the external process adopted.
+    fn pid_of(&self, child_idx: usize, plan: &LaunchPlan, shared: &Shared) -> Option<u32> {
+        if plan.external[child_idx] {
+            Some(shared.pid[child_idx].load(Ordering::Acquire)).filter(|pid| *pid != 0)
+        } else {
+            self.slots[child_idx].as_ref().map(Child::id)
+        }
+    }
+}
+
 fn signal(child: &Child, signal: i32) {
-    // SAFETY: kill with a pid we own and a valid signal number.
+    signal_pid(child.id(), signal);
+}
+
+fn signal_pid(pid: u32, signal: i32) {
+    // SAFETY: kill with the pid of a child or of the external process adopted, and a valid signal number.
     unsafe {
-        libc::kill(child.id() as libc::pid_t, signal);
+        libc::kill(pid as libc::pid_t, signal);
     }
 }
 
@@ -281,18 +318,18 @@ pub fn monitor(
                     if shared.dead[child_idx].load(Ordering::Acquire) {
                         continue;
                     }
-                    if let Some(child) = &children.slots[child_idx] {
+                    if let Some(pid) = children.pid_of(child_idx, &plan, &shared) {
                         shared.injected_ns[idx].store(monotonic_ns(), Ordering::Release);
-                        signal(child, libc::SIGKILL);
+                        signal_pid(pid, libc::SIGKILL);
                         last_kill[child_idx] = Some(idx);
                         done[idx] = true;
                     }
                 }
                 FaultAction::Stall => {
-                    if let Some(child) = &children.slots[child_idx] {
+                    if let Some(pid) = children.pid_of(child_idx, &plan, &shared) {
                         shared.injected_ns[idx].store(monotonic_ns(), Ordering::Release);
                         shared.stalled[child_idx].store(true, Ordering::Release);
-                        signal(child, libc::SIGSTOP);
+                        signal_pid(pid, libc::SIGSTOP);
                         continue_at.push((monotonic_ns() + injection.duration_ns, child_idx));
                     }
                     done[idx] = true;
@@ -305,13 +342,17 @@ pub fn monitor(
             if now < at {
                 return true;
             }
-            if let Some(child) = &children.slots[child_idx] {
-                signal(child, libc::SIGCONT);
+            if let Some(pid) = children.pid_of(child_idx, &plan, &shared) {
+                signal_pid(pid, libc::SIGCONT);
             }
             shared.stalled[child_idx].store(false, Ordering::Release);
             false
         });
         for (child_idx, kind) in CHILDREN.iter().enumerate() {
+            if plan.external[child_idx] {
+                watch_external(child_idx, &shared);
+                continue;
+            }
             let (exited, clean) = match children.slots[child_idx].as_mut().map(Child::try_wait) {
                 Some(Ok(Some(status))) => (true, status.success()),
                 Some(Err(_)) => (true, false),

@@ -31,7 +31,7 @@ use super::children::{LeftDeadWhy, Shared, CHILDREN, CONTROLLER_IDX, PLANT_IDX};
 use super::inject::FaultAction;
 use super::misses::CycleWindows;
 use super::ports::{tend_restarts, CheckpointStore, Ports};
-use super::record::{Arrival, CycleTiming, LeftDead, Pending, RateNotHeld, StackCounters, StackRun};
+use super::record::{Arrival, CycleTiming, ExternalRole, LeftDead, Pending, RateNotHeld, StackCounters, StackRun};
 use super::recorder::{
     record_cycles, RateSlip, RecorderError, RecorderSetup, ARRIVAL_RING, PLOT_CAPACITY, RECORDER_RING,
 };
@@ -455,6 +455,8 @@ fn gate_loop_joints<const N: usize>(
         counters.state_gaps += states_missed;
         expected_seq = seq + 1;
         if sample.flags & state_flags::FINAL != 0 || seq >= scenario.cycles {
+            // From here on an external process may end on its own, having seen the final state too.
+            shared.final_seen.store(true, Ordering::Release);
             if let Some(done) = pending.take() {
                 let late = drain_commands(&mut ports.command, &mut commands, seq, &mut counters, &mut tracker)?;
                 let done = complete_cycle(done, &sample, late, &mut counters);
@@ -685,6 +687,18 @@ fn gate_loop_joints<const N: usize>(
         stopped,
         rate_not_held: rate_not_held(shared, scenario),
         left_dead: left_dead(shared, scenario),
+        external: options
+            .external
+            .iter()
+            .enumerate()
+            .filter(|(_, external)| **external)
+            .map(|(idx, _)| ExternalRole {
+                process: CHILDREN[idx].as_str().into(),
+                deaths: shared.external_deaths[idx].load(Ordering::Acquire),
+                comebacks: shared.external_comebacks[idx].load(Ordering::Acquire),
+                last_pid: store.adopted[idx],
+            })
+            .collect(),
     })
 }
 

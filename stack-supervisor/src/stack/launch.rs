@@ -57,6 +57,12 @@ pub enum StackError {
     StoppedDuringStartup,
     #[error("{:?} not ready within {READY_TIMEOUT_S} s", which.iter().map(|k| k.as_str()).collect::<Vec<_>>())]
     NotReady { which: Vec<ProcessKind> },
+    #[error(
+        "external {}: no process announced itself within {timeout_s} s (start it with the arguments printed above; \
+         --external-timeout waits longer)",
+        kind.as_str()
+    )]
+    ExternalNotReady { kind: ProcessKind, timeout_s: f64 },
     #[error("starting the monitor thread: {0}")]
     MonitorThread(#[source] std::io::Error),
     #[error("the monitor thread panicked")]
@@ -133,7 +139,7 @@ pub fn run_stack(options: &StackOptions, stop: &StopSignal) -> Result<StackRun, 
     let result = (|| {
         let node = create_node(&config, "supervisor")?;
         let grid_period_ns = (options.mode == Mode::Realtime).then(|| (scenario.dt * 1e9).round() as u64);
-        let mut ports = Ports::create(&node, &names, run_id, grid_period_ns, stop)?;
+        let mut ports = Ports::create(&node, &names, run_id, grid_period_ns, options.external, stop)?;
         let run = RunIdentity { run_id, started_unix_ms, out_dir: &out_dir };
         let outcome = drive(options, stop, &config, &isolation, &run, &scenario_path, &log_dir, &mut ports);
         drop(ports);
@@ -234,15 +240,16 @@ fn drive(
         backoff_ms: scenario.file.policy.restart_backoff_ms,
         max_restarts: scenario.file.policy.max_restarts,
         window: Duration::from_secs_f64(scenario.file.policy.restart_window_s),
+        external: options.external,
     };
     // The Zenoh bridge, if the run asks for one: checked before anything starts, run beside the stack (bridge.rs).
     let bridge = BridgePlan::new(options, isolation, run_id, log_dir, helper_core)?;
-    let mut store = CheckpointStore { latest: [None; 3], ready: [false; 3], restoring: [false; 3], resumed: [None; 3] };
+    let mut store = CheckpointStore::new(options.external);
     let mut slots: [Option<std::process::Child>; 3] = [None, None, None];
     // Built before the chain starts: the first tick must not wait for it.
     let prepared = Prepared::new(options).map_err(StackError::GateLoop)?;
     let shared = Arc::new(Shared::new(options.injections.len()));
-    let launched = launch(&plan, ports, &mut store, &mut slots, &shared, stop);
+    let launched = launch(&plan, options.external_timeout, ports, &mut store, &mut slots, &shared, stop);
     if let Err(error) = launched {
         let mut children = Children { slots };
         children::stop_all(&mut children, Duration::from_millis(500));
@@ -415,9 +422,11 @@ fn start_hostile(
 /// How long after its window ends an injector's report is awaited.
 const HOSTILE_REPORT_GRACE_NS: u64 = 3 * NS_PER_S;
 
-/// Spawns observer and controller, waits until they are ready, then the plant (which starts the clock).
+/// Spawns observer and controller (or waits for the external ones), waits until they are ready, then the plant
+/// (which starts the clock).
 fn launch(
     plan: &LaunchPlan,
+    external_timeout: Duration,
     ports: &mut Ports,
     store: &mut CheckpointStore,
     slots: &mut [Option<std::process::Child>; 3],
@@ -452,9 +461,17 @@ fn launch(
         }
     };
     for kind in [ProcessKind::Observer, ProcessKind::Controller] {
+        if plan.external[child_index(kind)] {
+            continue;
+        }
         let child = plan.spawn(kind, false, &[])?;
         shared.note_spawn(child_index(kind), child.id());
         slots[child_index(kind)] = Some(child);
+    }
+    for kind in [ProcessKind::Observer, ProcessKind::Controller] {
+        if plan.external[child_index(kind)] {
+            wait_external(kind, plan, external_timeout, ports, store, stop)?;
+        }
     }
     wait_ready(ports, store, slots, &[ProcessKind::Observer, ProcessKind::Controller])?;
     // Tick 0 ahead by more than the plant's start-up and the gate loop's set-up take on this VM (with 30 ms the
@@ -472,3 +489,37 @@ fn launch(
 
 /// How far ahead of the plant's spawn its tick 0 lies.
 const START_LEAD_MS: u64 = 150;
+
+/// Prints how to start the external process of role `kind`, and waits until one announces itself.
+fn wait_external(
+    kind: ProcessKind,
+    plan: &LaunchPlan,
+    timeout: Duration,
+    ports: &mut Ports,
+    store: &mut CheckpointStore,
+    stop: &StopSignal,
+) -> Result<(), StackError> {
+    use std::io::Write;
+    println!(
+        "external {}: connect with {} --supervisor-pid {}",
+        kind.as_str(),
+        plan.common_args.join(" "),
+        std::process::id()
+    );
+    let _ = std::io::stdout().flush();
+    let until = std::time::Instant::now() + timeout;
+    loop {
+        store.drain(ports);
+        if store.ready[child_index(kind)] {
+            println!("external {}: pid {} announced itself", kind.as_str(), store.adopted[child_index(kind)]);
+            return Ok(());
+        }
+        if stop.is_stop_requested() {
+            return Err(StackError::StoppedDuringStartup);
+        }
+        if std::time::Instant::now() > until {
+            return Err(StackError::ExternalNotReady { kind, timeout_s: timeout.as_secs_f64() });
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+}

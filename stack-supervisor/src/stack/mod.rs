@@ -60,6 +60,10 @@ pub struct StackOptions {
     pub live_line: bool,
     /// Checks run on the recorder thread while the run goes on (`supervisor chaos`).
     pub watch: Option<Watch>,
+    /// The roles (by child index) whose process is started by hand, not by the supervisor (`--external`).
+    pub external: [bool; 3],
+    /// How long to wait for an external process to announce itself.
+    pub external_timeout: std::time::Duration,
 }
 
 impl StackOptions {
@@ -82,6 +86,8 @@ impl StackOptions {
             rotation: None,
             live_line: false,
             watch: None,
+            external: [false; 3],
+            external_timeout: std::time::Duration::from_secs(30),
         }
     }
 }

@@ -4,9 +4,11 @@ use std::sync::atomic::Ordering;
 
 use ipc_types::{ActuatorCommand, Checkpoint, ControlCommand, Estimate, FaultCommand, PlantState, ProcessKind};
 use stack_rt::child::{is_state_checkpoint, Resumed, CHECKPOINT_READY};
-use stack_rt::{create_listener, Inlet, Outlet, PortCreateError, SeqGate, StopSignal, Waiter, WaiterError};
+use stack_rt::{
+    create_listener, Inlet, Outlet, PortCreateError, PublisherFilter, SeqGate, StopSignal, Waiter, WaiterError,
+};
 
-use super::children::Shared;
+use super::children::{child_index, Shared, CHILDREN};
 
 /// The supervisor's ports.
 pub(super) struct Ports {
@@ -43,12 +45,21 @@ impl Ports {
         names: &ipc_types::ServiceNames,
         run_id: u64,
         grid_period_ns: Option<u64>,
+        external: [bool; 3],
         stop: &StopSignal,
     ) -> Result<Self, PortsError> {
         // The per-cycle topics' seqs follow the plant's grid; a checkpoint's seq 0 is a ready announcement.
         let gate = || grid_period_ns.map_or(SeqGate::new(run_id), |period| SeqGate::new(run_id).on_grid(period));
+        // An external role's checkpoint topic takes every publisher: its ready announcement is how the process is
+        // adopted (`CheckpointStore::drain` then takes only the adopted process's samples).
         let checkpoint = |kind| {
-            Inlet::create(node, &names.checkpoint(kind), SeqGate::new(run_id)).map_err(port_err("checkpoint topic"))
+            let inlet = Inlet::create(node, &names.checkpoint(kind), SeqGate::new(run_id))
+                .map_err(port_err("checkpoint topic"))?;
+            Ok::<_, PortsError>(if external[child_index(kind)] {
+                inlet.with_filter(PublisherFilter::any())
+            } else {
+                inlet
+            })
         };
         let restore = |kind| Outlet::create(node, &names.restore(kind)).map_err(port_err("restore topic"));
         let mut waiter = Waiter::new(stop)?;
@@ -77,6 +88,18 @@ impl Ports {
     }
 }
 
+impl Ports {
+    /// Takes the samples of process `pid` as those of role `child_idx` (an external process, adopted).
+    fn adopt(&mut self, child_idx: usize, pid: u32) {
+        match CHILDREN[child_idx] {
+            ProcessKind::Plant => self.state.filter_mut().adopt(pid),
+            ProcessKind::Observer => self.estimate.filter_mut().adopt(pid),
+            ProcessKind::Controller => self.command.filter_mut().adopt(pid),
+            ProcessKind::Supervisor => {}
+        }
+    }
+}
+
 /// The newest checkpoint of each child and whether it announced itself ready.
 pub(super) struct CheckpointStore {
     pub(super) latest: [Option<Checkpoint>; 3],
@@ -85,15 +108,43 @@ pub(super) struct CheckpointStore {
     pub(super) restoring: [bool; 3],
     /// Where a restarted child said it resumed, until the gate loop takes it.
     pub(super) resumed: [Option<Resumed>; 3],
+    /// The roles whose process is started by hand, and the pid of the instance adopted for each (0: none yet).
+    pub(super) external: [bool; 3],
+    pub(super) adopted: [u32; 3],
+    /// An instance adopted since `tend_restarts` last looked.
+    pub(super) newly_adopted: [bool; 3],
 }
 
 impl CheckpointStore {
+    pub(super) fn new(external: [bool; 3]) -> Self {
+        Self {
+            latest: [None; 3],
+            ready: [false; 3],
+            restoring: [false; 3],
+            resumed: [None; 3],
+            external,
+            adopted: [0; 3],
+            newly_adopted: [false; 3],
+        }
+    }
+
     pub(super) fn drain(&mut self, ports: &mut Ports) {
         for child_idx in 0..3 {
             while let Ok(Some(received)) = ports.checkpoints[child_idx].receive() {
+                let kind = received.value.kind;
+                if self.external[child_idx] && received.publisher_pid != self.adopted[child_idx] {
+                    // Another process on an external role's topic: adopted if it announces itself while the role
+                    // is vacant (never filled, or its instance is gone); otherwise ignored.
+                    let vacant = self.adopted[child_idx] == 0 || !process_exists(self.adopted[child_idx]);
+                    if kind != CHECKPOINT_READY || !vacant || received.publisher_pid == 0 {
+                        continue;
+                    }
+                    self.adopted[child_idx] = received.publisher_pid;
+                    self.newly_adopted[child_idx] = true;
+                    ports.adopt(child_idx, received.publisher_pid);
+                }
                 // Any sample of an instance says it is up: its ready announcement can be overtaken by its first
                 // state checkpoint when the supervisor drains late.
-                let kind = received.value.kind;
                 if kind == CHECKPOINT_READY {
                     // The announcement takes seq 0, and so does the state checkpoint of the instance's first cycle:
                     // the gate takes seqs afresh from the announcement's, so that checkpoint is kept too.
@@ -112,9 +163,24 @@ impl CheckpointStore {
     }
 }
 
-/// Hands a restarting child its checkpoint, and marks it alive again once its new instance is ready.
+/// Whether process `pid` exists (it may be another user's).
+pub(super) fn process_exists(pid: u32) -> bool {
+    // SAFETY: kill with signal 0 sends nothing; it only checks that the process exists.
+    let answered = unsafe { libc::kill(pid as libc::pid_t, 0) } == 0;
+    answered || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM)
+}
+
+/// Hands a restarting child its checkpoint, and marks it alive again once its new instance is ready. An external
+/// process adopted anew counts as its role's instance from then on (the monitor watches it).
 pub(super) fn tend_restarts(ports: &mut Ports, store: &mut CheckpointStore, shared: &Shared) {
     for child_idx in 0..3 {
+        if std::mem::take(&mut store.newly_adopted[child_idx]) {
+            shared.note_spawn(child_idx, store.adopted[child_idx]);
+            if shared.restore_pending[child_idx].load(Ordering::Acquire) {
+                shared.respawn_ns[child_idx].store(stack_rt::monotonic_ns(), Ordering::Release);
+                shared.external_comebacks[child_idx].fetch_add(1, Ordering::AcqRel);
+            }
+        }
         if !shared.restore_pending[child_idx].load(Ordering::Acquire) {
             store.restoring[child_idx] = false;
             continue;
@@ -167,7 +233,7 @@ mod tests {
         let _residue = Residue(config.clone(), root.clone());
         let node = stack_rt::create_node(&config, "supervisor").expect("node");
         let stop = StopSignal::new().expect("stop");
-        let mut ports = Ports::create(&node, &names, RUN_ID, None, &stop).expect("ports");
+        let mut ports = Ports::create(&node, &names, RUN_ID, None, [false; 3], &stop).expect("ports");
         let child = stack_rt::create_node(&config, "observer").expect("child node");
         let outlet: Outlet<Checkpoint> =
             Outlet::create(&child, &names.checkpoint(ProcessKind::Observer)).expect("outlet");
@@ -175,8 +241,7 @@ mod tests {
         let first = Checkpoint::new(Header::new(RUN_ID, 0, 1), ProcessKind::Observer, state_checkpoint_kind(1), &[4.0])
             .expect("checkpoint");
         outlet.publish(&first).expect("publish");
-        let mut store =
-            CheckpointStore { latest: [None; 3], ready: [false; 3], restoring: [false; 3], resumed: [None; 3] };
+        let mut store = CheckpointStore::new([false; 3]);
         store.drain(&mut ports);
         assert!(store.ready[1]);
         let kept = store.latest[1].expect("the first cycle's checkpoint is kept");

@@ -140,6 +140,20 @@ pub struct StackRun {
     pub rate_not_held: Option<RateNotHeld>,
     /// Children the monitor gave up on, and why.
     pub left_dead: Vec<LeftDead>,
+    /// The roles run by an external process (`--external`), and what became of it.
+    pub external: Vec<ExternalRole>,
+}
+
+/// A role whose process was started by hand.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct ExternalRole {
+    pub process: String,
+    /// Times its process was seen gone during the run (it is held, not restarted).
+    pub deaths: u64,
+    /// New instances adopted after a death.
+    pub comebacks: u64,
+    /// The pid of the last instance adopted.
+    pub last_pid: u32,
 }
 
 /// A child left dead for the rest of the run.
@@ -283,6 +297,7 @@ impl StackRun {
         self.wall_time_s += later.wall_time_s;
         self.rate_not_held = self.rate_not_held.or(later.rate_not_held);
         self.left_dead.extend(later.left_dead);
+        self.external.extend(later.external);
         self.stopped |= later.stopped;
     }
 }

@@ -126,6 +126,7 @@ pub fn write_stack_outputs(
         map.insert("stopped".into(), json!(run.stopped));
         map.insert("rate_not_held".into(), serde_json::to_value(run.rate_not_held).unwrap_or_default());
         map.insert("left_dead".into(), serde_json::to_value(&run.left_dead).unwrap_or_default());
+        map.insert("external".into(), serde_json::to_value(&run.external).unwrap_or_default());
         map.insert("duration_s".into(), json!((!scenario.until_stopped()).then_some(scenario.duration)));
         map.insert("plot_stride".into(), json!(run.plot_stride));
     }
@@ -216,6 +217,12 @@ pub fn print_report(options: &StackOptions, run: &StackRun, verdict: &BudgetVerd
         "dropped samples: other run {} | stale {} | duplicate {} | future {} | foreign {} | malformed {} | invalid commands {} | late commands {} | restarts plant {} observer {} controller {}",
         c.dropped_other_run, c.dropped_stale, c.dropped_duplicate, c.dropped_future, c.dropped_foreign, c.dropped_malformed, c.invalid_commands, c.late_commands, run.restarts[PLANT_IDX], run.restarts[OBSERVER_IDX], run.restarts[CONTROLLER_IDX]
     );
+    for e in &run.external {
+        println!(
+            "external {} (pid {}, started by hand): {} deaths, {} new instances adopted after one",
+            e.process, e.last_pid, e.deaths, e.comebacks
+        );
+    }
     for f in &run.faults {
         let ms = |v: Option<f64>, unit: &str| v.map_or("-".to_string(), |v| format!("{v:.1} {unit}"));
         println!(

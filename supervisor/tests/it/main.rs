@@ -9,6 +9,7 @@
 mod chaos;
 mod command_line;
 mod determinism;
+mod external;
 mod faults;
 mod hostile;
 mod model;
