@@ -8,11 +8,14 @@
 //! - [`chaos`]: random faults of every kind on every child in one realtime run, each episode checked against
 //!   the safety invariants.
 //! - [`soak`]: one long realtime run with every process's resident memory sampled: its growth over the run.
+//! - [`doctor`]: whether the machine is ready for the stack's real-time cycle: kernel, limits, cores, clock,
+//!   virtualisation, and a timer-latency probe on the stack's core, each item PASS, WARN or FAIL with a fix.
 //!
 //! The stack runs come from [`stack_supervisor`].
 
 pub mod bench;
 pub mod chaos;
+pub mod doctor;
 pub mod faultbench;
 pub mod rates;
 pub mod soak;

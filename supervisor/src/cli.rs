@@ -6,6 +6,18 @@ use clap::{Args, ValueEnum};
 use control_core::scenario::{ControllerKind, ObserverKind, Scenario, ScenarioLoadError};
 use stack_supervisor::setup::ScenarioChoice;
 
+/// The longest timer-latency probe `supervisor doctor` takes (s).
+pub const MAX_PROBE_SECONDS: f64 = 3600.0;
+
+/// `--probe-seconds`: a number of seconds in 0..=3600 (0 skips the probe).
+pub fn probe_seconds(text: &str) -> Result<f64, String> {
+    let seconds: f64 = text.trim().parse().map_err(|_| format!("`{text}` is not a number of seconds"))?;
+    if !(seconds.is_finite() && (0.0..=MAX_PROBE_SECONDS).contains(&seconds)) {
+        return Err(format!("must be between 0 and {MAX_PROBE_SECONDS} s (0 skips the probe)"));
+    }
+    Ok(seconds)
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum PresetArg {
     Paper,
@@ -92,5 +104,27 @@ impl ScenarioArgs {
     /// Loads and validates the scenario with the command line's overrides.
     pub fn load(&self) -> Result<Scenario, ScenarioLoadError> {
         self.choice().load()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn probe_seconds_are_checked() {
+        for (text, expected) in [("5", 5.0), ("0", 0.0), ("0.5", 0.5), ("3600", 3600.0)] {
+            assert_eq!(probe_seconds(text), Ok(expected), "{text}");
+        }
+        for (text, reason) in [
+            ("-1", "between 0 and 3600"),
+            ("3601", "between 0 and 3600"),
+            ("nan", "between 0 and 3600"),
+            ("inf", "between 0 and 3600"),
+            ("abc", "`abc` is not a number of seconds"),
+        ] {
+            let error = probe_seconds(text).expect_err(text);
+            assert!(error.contains(reason), "{text}: {error}");
+        }
     }
 }

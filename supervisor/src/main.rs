@@ -6,6 +6,7 @@
 //! - `run`: the multi-process stack (plant, observer, controller as child processes, the gate here).
 //! - `model`: an arm's dynamics and tip kinematics at one state, from a shipped arm or a URDF file.
 //! - `monitor`: the live status of a running stack, as a terminal UI or printed once.
+//! - `doctor`: whether this machine is ready for the real-time cycle, item by item.
 
 mod cli;
 mod model_cmd;
@@ -180,6 +181,29 @@ enum Command {
         /// Where the children's binaries are (default: beside this executable).
         #[arg(long, value_name = "DIR")]
         bin_dir: Option<PathBuf>,
+    },
+    /// Checks whether this machine is ready for the stack's real-time cycle: PASS, WARN or FAIL per item, with a fix.
+    ///
+    /// The items: the kernel's preemption model, RT throttling, RLIMIT_RTPRIO and RLIMIT_MEMLOCK, SCHED_FIFO,
+    /// mlockall and pinning as actually granted, the cores' frequency governor, SMT and isolation, the clock
+    /// source, virtualisation and steal time, irqbalance, transparent huge pages, and a timer-latency probe on the
+    /// stack's core at its priority. Each gets PASS, WARN or FAIL, what was found, and a fix when it is not PASS
+    /// (docs/deploy.md).
+    #[command(
+        after_help = "Exit status: 0 unless an item is FAIL, 1 if one is; 2 if the doctor could not run (a bad scenario file)."
+    )]
+    Doctor {
+        /// A scenario TOML file or a shipped one (default: the paper's); its [stack] section gives the cores,
+        /// priorities and deadlines the checks hold the machine to.
+        #[arg(long, value_name = "FILE")]
+        scenario: Option<PathBuf>,
+        /// Print one JSON document (items with name, verdict, found and fix; the probe's figures; the counts).
+        #[arg(long)]
+        json: bool,
+        /// Seconds of the timer-latency probe, 0 to 3600 (0 skips it).
+        // A negative value is taken as the value (and rejected with its reason), not as an unknown flag.
+        #[arg(long, value_name = "S", default_value = "5", allow_negative_numbers = true, value_parser = cli::probe_seconds)]
+        probe_seconds: f64,
     },
     /// Prints an arm's mass matrix, gravity and Coriolis torques, tip pose and Jacobian at one state.
     Model {
@@ -381,6 +405,7 @@ fn run(command: Command) -> Result<ExitCode, CommandError> {
         }
         Command::Bench { args } => bench::bench_command(&args)?,
         Command::Model { args } => model_cmd::model_command(&args)?,
+        Command::Doctor { scenario, json, probe_seconds } => return doctor_command(scenario, json, probe_seconds),
         Command::Monitor { args } => monitor::monitor_command(&args)?,
         Command::BenchPeer { args } => bench::peer_command(&args)?,
         Command::Compare { scenario, out } => {
@@ -498,6 +523,7 @@ fn run_command(command: Command) -> Result<ExitCode, CommandError> {
         external: external_roles,
         external_timeout: std::time::Duration::from_secs_f64(external_timeout),
     };
+    stack_bench::doctor::print_startup_fails(&options);
     let stop = stack_rt::install_stop_handler()?;
     let run = stack::run_stack(&options, &stop)?;
     let (_summary, verdict) = stack::report::write_stack_outputs(&options, &run)?;
@@ -505,6 +531,20 @@ fn run_command(command: Command) -> Result<ExitCode, CommandError> {
     // A run ended because the machine did not hold its rate did not run as asked, whatever the budget says.
     let failed = run.rate_not_held.is_some() || (fail_on_budget && !verdict.pass);
     Ok(if failed { ExitCode::FAILURE } else { ExitCode::SUCCESS })
+}
+
+/// `supervisor doctor`: the table (or JSON) on stdout; exit status 1 when an item is FAIL.
+fn doctor_command(scenario: Option<PathBuf>, json: bool, probe_seconds: f64) -> Result<ExitCode, CommandError> {
+    use stack_bench::doctor;
+    let scenario = setup::ScenarioChoice { scenario, ..Default::default() }.load()?;
+    let stop = stack_rt::install_stop_handler()?;
+    let report = doctor::doctor(&doctor::Root::system(), &scenario, probe_seconds, &stop);
+    if json {
+        println!("{}", report.to_json());
+    } else {
+        print!("{}", report.to_text());
+    }
+    Ok(if report.has_fail() { ExitCode::FAILURE } else { ExitCode::SUCCESS })
 }
 
 /// `supervisor replay`: exit status 0 when identical (or stopped at `--until` with no divergence before), 1 when

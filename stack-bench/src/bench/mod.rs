@@ -18,7 +18,7 @@
 //! --duration 60`.
 
 mod cyclictest;
-mod floor;
+pub(crate) mod floor;
 mod machine;
 mod pingpong;
 mod report;

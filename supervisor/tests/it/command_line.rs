@@ -3,7 +3,9 @@
 
 use std::time::Duration;
 
-use crate::support::{assert_no_residue, fixture, run_supervisor, TempDir};
+use serde_json::Value;
+
+use crate::support::{assert_no_residue, fixture, run_supervisor, stack_lock, TempDir};
 
 /// What a case passes: plain arguments, or a fixture scenario file.
 enum Arg {
@@ -106,4 +108,97 @@ fn bad_command_lines_and_scenarios_fail_naming_the_problem() {
         assert!(!out.join("telemetry.csv").exists(), "supervisor {shown}: a run was written");
         assert_no_residue(&shown, finished.pid);
     }
+}
+
+/// The items `supervisor doctor` checks, in the order it reports them.
+const DOCTOR_ITEMS: [&str; 16] = [
+    "preemption",
+    "rt_throttling",
+    "rlimit_rtprio",
+    "rlimit_memlock",
+    "sched_fifo",
+    "mlockall",
+    "pinning",
+    "cpu_governor",
+    "smt",
+    "isolated_cores",
+    "clocksource",
+    "virtualisation",
+    "steal_time",
+    "irqbalance",
+    "transparent_hugepages",
+    "timer_latency",
+];
+
+#[test]
+fn doctor_reports_every_item_and_exits_1_exactly_when_one_fails() {
+    // The probe runs at SCHED_FIFO on the stack's core: not beside a stack.
+    let _stack = stack_lock();
+    let tmp = TempDir::new("doctor");
+    let finished =
+        run_supervisor(&tmp, "doctor-json", ["doctor", "--json", "--probe-seconds", "1"], Duration::from_secs(60));
+    let report: Value = serde_json::from_str(&finished.stdout).unwrap_or_else(|e| {
+        panic!("doctor --json: not one JSON document ({e}):\n{}\n{}", finished.stdout, finished.stderr)
+    });
+    let items = report["items"].as_array().expect("items");
+    let names: Vec<&str> = items.iter().map(|item| item["name"].as_str().expect("an item's name")).collect();
+    assert_eq!(names, DOCTOR_ITEMS, "the items, in order");
+    let mut counts = [0u64; 3];
+    for item in items {
+        let verdict = item["verdict"].as_str().unwrap_or("");
+        let index = ["PASS", "WARN", "FAIL"].iter().position(|v| *v == verdict);
+        let index = index.unwrap_or_else(|| panic!("{}: verdict {verdict:?}", item["name"]));
+        counts[index] += 1;
+        assert!(item["found"].as_str().is_some_and(|f| !f.is_empty()), "{item}: no `found`");
+        assert_eq!(item["fix"].is_null(), verdict == "PASS", "{item}: a fix exactly when not PASS");
+    }
+    let reported = ["pass", "warn", "fail"].map(|key| report["counts"][key].as_u64().expect("a count"));
+    assert_eq!(reported, counts, "the counts");
+    assert_eq!(reported.iter().sum::<u64>(), items.len() as u64);
+    let probe = &report["probe"];
+    let wakeups = probe["wakeups"].as_u64().expect("the probe's wake-ups");
+    assert!(wakeups > 0, "{probe}");
+    let [p50, p99, max] = ["p50_us", "p99_us", "max_us"].map(|key| probe[key].as_f64().expect("a percentile"));
+    assert!(p50 <= p99 && p99 <= max, "{probe}");
+    let expected = if counts[2] > 0 { 1 } else { 0 };
+    assert_eq!(finished.status.code(), Some(expected), "{} FAIL items\n{}", counts[2], finished.stderr);
+
+    // The table, without the probe: the same items but the probe's, and the counts as the last line.
+    let finished = run_supervisor(&tmp, "doctor-text", ["doctor", "--probe-seconds", "0"], Duration::from_secs(30));
+    let lines: Vec<&str> = finished.stdout.lines().collect();
+    let rows: Vec<&str> =
+        lines.iter().filter_map(|l| l.split_whitespace().next()).filter(|w| DOCTOR_ITEMS.contains(w)).collect();
+    assert_eq!(rows, DOCTOR_ITEMS[..15], "the table's items\n{}", finished.stdout);
+    let last = lines.last().copied().unwrap_or("");
+    let numbers: Vec<u64> = last
+        .strip_prefix("doctor: ")
+        .unwrap_or_else(|| panic!("last line {last:?}"))
+        .split(", ")
+        .map(|part| part.split(' ').next().and_then(|n| n.parse().ok()).unwrap_or_else(|| panic!("{last:?}")))
+        .collect();
+    assert!(last.ends_with(" FAIL") && last.contains(" PASS, ") && last.contains(" WARN, "), "{last:?}");
+    assert_eq!(numbers.iter().sum::<u64>(), 15, "{last:?}");
+    assert_eq!(finished.status.code(), Some(if numbers[2] > 0 { 1 } else { 0 }), "{}", finished.stdout);
+}
+
+#[test]
+fn doctor_refuses_a_bad_probe_duration_and_documents_its_exit_status() {
+    let tmp = TempDir::new("doctor-flags");
+    let cases: [(&[&str], &str); 3] = [
+        (
+            &["doctor", "--probe-seconds", "-1"],
+            "invalid value '-1' for '--probe-seconds <S>': must be between 0 and 3600",
+        ),
+        (&["doctor", "--probe-seconds", "abc"], "invalid value 'abc' for '--probe-seconds <S>': `abc` is not a number"),
+        (&["doctor", "--probe-seconds", "7200"], "must be between 0 and 3600 s"),
+    ];
+    for (idx, (args, expected)) in cases.into_iter().enumerate() {
+        let finished = run_supervisor(&tmp, &format!("doctor-bad-{idx}"), args, Duration::from_secs(30));
+        assert_eq!(finished.status.code(), Some(2), "{args:?}: exit status\n{}", finished.stderr);
+        assert!(finished.stderr.contains(expected), "{args:?}: stderr does not say {expected:?}:\n{}", finished.stderr);
+        assert!(finished.stdout.is_empty(), "{args:?}: printed a report:\n{}", finished.stdout);
+    }
+    let help = run_supervisor(&tmp, "doctor-help", ["doctor", "--help"], Duration::from_secs(30));
+    help.assert_success();
+    assert!(help.stdout.contains("Exit status: 0 unless an item is FAIL, 1 if one is"), "{}", help.stdout);
 }
