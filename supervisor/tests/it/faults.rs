@@ -372,7 +372,11 @@ fn the_restart_cap_leaves_a_crash_looping_child_dead_and_says_so() {
     let kills: Vec<String> = (0..12)
         .flat_map(|i| ["--inject".to_string(), format!("kill:observer@{:.1}s", 0.5 + 0.3 * f64::from(i))])
         .collect();
-    let run = run_stack(&tmp, "run", "realtime", 6.0, &kills);
+    // A kill waits until the observer is back, and a restart waits out the crash-loop backoff, which doubles for
+    // an instance killed within 250 ms of its start (on a loaded machine the restarts take longer and more of
+    // them do): the ten restarts take up to about 7.5 s. 10 s leaves room for that, and they still fall within
+    // the cap's 10 s window.
+    let run = run_stack(&tmp, "run", "realtime", 10.0, &kills);
     assert_eq!(run.value("restarts")["observer"], 10, "restarted up to the cap, not beyond");
     let left = run.value("left_dead").as_array().expect("left_dead");
     assert_eq!(left.len(), 1, "{left:?}");
