@@ -262,6 +262,23 @@ pub struct EpisodeCheck {
     pub violations: Vec<Violation>,
 }
 
+/// One hostile window, checked: its cycles against the per-cycle invariants (their violations also count against
+/// the fault episode they fall in), and its injector against its own report.
+#[derive(Debug, Clone, Serialize)]
+pub struct HostileCheck {
+    /// 1-based, as the injector's report `hostile-K.json` is numbered.
+    pub window: usize,
+    pub at_s: f64,
+    pub duration_s: f64,
+    /// Cycles of the window checked, and the per-cycle invariants broken in them.
+    pub cycles: u64,
+    pub cycle_violations: usize,
+    /// Forged samples its injector sent, from its report.
+    pub sent: Option<u64>,
+    /// The window's own violations: no report, or an injector that stopped before its window ended.
+    pub violations: Vec<Violation>,
+}
+
 /// One row of the table by kind and target.
 #[derive(Debug, Clone, Serialize)]
 pub struct KindRow {
@@ -290,6 +307,7 @@ pub struct ChaosReport {
     pub run_violations: Vec<Violation>,
     pub table: Vec<KindRow>,
     pub episodes: Vec<EpisodeCheck>,
+    pub hostile: Vec<HostileCheck>,
 }
 
 impl ChaosReport {
@@ -426,6 +444,10 @@ pub struct ChaosWatch {
     violations: Vec<Vec<Violation>>,
     measured: Vec<Option<(FaultEpisode, u64)>>,
     checked: Vec<Option<EpisodeCheck>>,
+    /// The hostile windows as cycle ranges, their checks so far, and how many were told.
+    hostile_windows: Vec<std::ops::Range<u64>>,
+    hostile: Vec<HostileCheck>,
+    hostile_told: usize,
     /// Episodes told, in order.
     told: usize,
     shown: usize,
@@ -437,8 +459,34 @@ pub struct ChaosWatch {
 pub const WATCH_SHOWN: usize = 20;
 
 impl ChaosWatch {
-    pub fn new(scenario: &Scenario, injections: &[Injection], plan: &ChaosPlan, log: WatchLog) -> Self {
+    pub fn new(
+        scenario: &Scenario,
+        injections: &[Injection],
+        hostile: &[stack::inject::HostileWindow],
+        plan: &ChaosPlan,
+        log: WatchLog,
+    ) -> Self {
+        let dt = scenario.dt;
+        let cycles_of = |ns: u64| (ns as f64 / 1e9 / dt).round() as u64;
+        let hostile_windows: Vec<std::ops::Range<u64>> =
+            hostile.iter().map(|w| w.at_seq..w.at_seq + cycles_of(w.duration_ns)).collect();
+        let hostile = hostile
+            .iter()
+            .enumerate()
+            .map(|(k, w)| HostileCheck {
+                window: k + 1,
+                at_s: w.at_seq as f64 * dt,
+                duration_s: w.duration_ns as f64 / 1e9,
+                cycles: 0,
+                cycle_violations: 0,
+                sent: None,
+                violations: Vec::new(),
+            })
+            .collect();
         Self {
+            hostile_windows,
+            hostile,
+            hostile_told: 0,
             injections: injections.to_vec(),
             plan: plan.clone(),
             dt: scenario.dt,
@@ -524,14 +572,37 @@ impl ChaosWatch {
                 self.fresh_due = None;
             }
         }
+        for (window, range) in self.hostile.iter_mut().zip(&self.hostile_windows) {
+            if range.contains(&seq) {
+                window.cycles += 1;
+                window.cycle_violations += found.len();
+            }
+        }
         self.found = found;
         self.file(episode);
         self.previous = Some(cycle);
         self.tell_ready(false);
     }
 
-    /// Judges and tells, in order, every episode that ended and whose cycles are all checked.
+    /// Judges and tells, in order, every episode that ended and whose cycles are all checked, and every hostile
+    /// window whose cycles are.
     fn tell_ready(&mut self, run_ended: bool) {
+        while self.hostile_told < self.hostile.len()
+            && (run_ended || self.expected >= self.hostile_windows[self.hostile_told].end)
+        {
+            let w = &self.hostile[self.hostile_told];
+            let line = format!(
+                "chaos: hostile window {} ({:.3} s + {:.3} s): {} cycles, {} per-cycle violations in them: {}",
+                w.window,
+                w.at_s,
+                w.duration_s,
+                w.cycles,
+                w.cycle_violations,
+                if w.cycle_violations == 0 { "ok" } else { "broken" }
+            );
+            (self.log)(&line);
+            self.hostile_told += 1;
+        }
         while self.told < self.injections.len() {
             let index = self.told;
             if !run_ended {
@@ -681,7 +752,16 @@ impl ChaosWatch {
                 broken("wire", format!("{key} = {dropped}"));
             }
         }
-        run_violations.extend(check_hostile(dir, self.plan.hostile_windows, &summary));
+        for window in &mut self.hostile {
+            check_hostile_window(dir, window);
+        }
+        if !self.hostile.is_empty() && count("dropped_foreign") == 0 {
+            run_violations.push(Violation {
+                seq: None,
+                invariant: "hostile",
+                what: "no forged sample was dropped as foreign".into(),
+            });
+        }
         if let Some(verdict) = summary.get("rate_not_held").filter(|v| !v.is_null()) {
             run_violations.push(Violation {
                 seq: None,
@@ -691,7 +771,10 @@ impl ChaosWatch {
         }
         run_violations.append(&mut self.before_faults);
         let episodes: Vec<EpisodeCheck> = self.checked.iter_mut().filter_map(Option::take).collect();
-        let violations = run_violations.len() + episodes.iter().map(|e| e.violations.len()).sum::<usize>();
+        let hostile = std::mem::take(&mut self.hostile);
+        let violations = run_violations.len()
+            + episodes.iter().map(|e| e.violations.len()).sum::<usize>()
+            + hostile.iter().map(|h| h.violations.len()).sum::<usize>();
         Ok(ChaosReport {
             run_dir: dir.to_path_buf(),
             faults: self.injections.len(),
@@ -701,6 +784,7 @@ impl ChaosWatch {
             run_violations,
             table: table(&episodes),
             episodes,
+            hostile,
         })
     }
 }
@@ -778,6 +862,14 @@ pub fn print_report(report: &ChaosReport, plan: &ChaosPlan) {
             row.violations
         );
     }
+    if !report.hostile.is_empty() {
+        let sent: u64 = report.hostile.iter().filter_map(|h| h.sent).sum();
+        let broken: usize = report.hostile.iter().map(|h| h.cycle_violations).sum();
+        println!(
+            "  hostile: {} windows, {sent} forged samples sent, {broken} per-cycle violations in their cycles",
+            report.hostile.len()
+        );
+    }
     let policies: Vec<&EpisodeCheck> = report.episodes.iter().filter(|e| e.outcome.starts_with("left dead")).collect();
     for e in &policies {
         println!("  episode {} ({}:{} at {:.3} s): not resumed, {}", e.index, e.kind, e.target, e.at_s, e.outcome);
@@ -787,6 +879,9 @@ pub fn print_report(report: &ChaosReport, plan: &ChaosPlan) {
         .run_violations
         .iter()
         .map(|v| ("run".to_owned(), v))
+        .chain(report.hostile.iter().flat_map(|h| {
+            h.violations.iter().map(move |v| (format!("hostile window {} (at {:.3} s)", h.window, h.at_s), v))
+        }))
         .chain(report.episodes.iter().flat_map(|e| {
             e.violations
                 .iter()
@@ -892,7 +987,7 @@ pub fn chaos(mut options: StackOptions, plan: &ChaosPlan, dir: &Path) -> Result<
         }
         println!("{line}");
     });
-    let watch = Arc::new(Mutex::new(ChaosWatch::new(&options.scenario, &injections, plan, log)));
+    let watch = Arc::new(Mutex::new(ChaosWatch::new(&options.scenario, &injections, &options.hostile, plan, log)));
     options.watch = Some(Watch(watch.clone()));
     let stop = stack_rt::install_stop_handler()?;
     let run = stack::run_stack(&options, &stop)?;
@@ -908,25 +1003,21 @@ pub fn chaos(mut options: StackOptions, plan: &ChaosPlan, dir: &Path) -> Result<
     Ok(report)
 }
 
-/// Each hostile window ran its whole length (an injector that lost the run proves nothing), and its samples
-/// were dropped as foreign.
-fn check_hostile(dir: &Path, windows: u32, summary: &serde_json::Value) -> Vec<Violation> {
-    let mut violations = Vec::new();
+/// A hostile window's injector ran its whole window (one that lost the run proves nothing), as its report says.
+fn check_hostile_window(dir: &Path, window: &mut HostileCheck) {
+    let path = dir.join(format!("hostile-{}.json", window.window));
     let violation = |what: String| Violation { seq: None, invariant: "hostile", what };
-    for k in 1..=windows {
-        let path = dir.join(format!("hostile-{k}.json"));
-        match stack_supervisor::hostile::read_report(&path) {
-            Some(report) if report.stopped_early => {
-                violations.push(violation(format!("{}: the injector stopped before its window ended", path.display())))
+    match stack_supervisor::hostile::read_report(&path) {
+        Some(report) => {
+            window.sent = Some(report.total);
+            if report.stopped_early {
+                window
+                    .violations
+                    .push(violation(format!("{}: the injector stopped before its window ended", path.display())));
             }
-            Some(_) => {}
-            None => violations.push(violation(format!("{}: no injector report", path.display()))),
         }
+        None => window.violations.push(violation(format!("{}: no injector report", path.display()))),
     }
-    if windows > 0 && summary["dropped_foreign"].as_u64().unwrap_or(0) == 0 {
-        violations.push(violation("no forged sample was dropped as foreign".into()));
-    }
-    violations
 }
 
 #[cfg(test)]
@@ -1104,7 +1195,8 @@ mod tests {
         let scenario = Scenario::preset("paper").expect("the paper's");
         let kill =
             |at_seq| Injection { action: FaultAction::Kill, target: ProcessKind::Controller, at_seq, duration_ns: 0 };
-        let mut watch = ChaosWatch::new(&scenario, &[kill(10), kill(30)], &plan(), log);
+        let hostile = [stack::inject::HostileWindow { at_seq: 5, duration_ns: 10_000_000 }];
+        let mut watch = ChaosWatch::new(&scenario, &[kill(10), kill(30)], &hostile, &plan(), log);
         let limit = scenario.torque_limit[0];
         let taken = |lines: &Arc<Mutex<Vec<String>>>| lines.lock().unwrap().len();
         for seq in 0..20u64 {
@@ -1112,19 +1204,24 @@ mod tests {
                 if seq == 12 { (CommandSource::Controller, 2.0 * limit) } else { (CommandSource::Controller, 0.0) };
             watch.cycle(&record(seq, source, tau), Some(source), &Decisions::NOMINAL);
         }
-        // Cycle 12's torque broke the limit: written when cycle 13 came, before the run ends.
+        // Cycle 12's torque broke the limit: written when cycle 13 came, before the run ends. The hostile window
+        // over cycles 5-14 is told once they are checked, with that violation in it.
         let written = lines.lock().unwrap().clone();
-        assert_eq!(written.len(), 1, "{written:?}");
+        assert_eq!(written.len(), 2, "{written:?}");
         assert!(
             written[0].contains("VIOLATION episode 0")
                 && written[0].contains("torque:")
                 && written[0].contains("cycle 12"),
             "{written:?}"
         );
+        assert_eq!(
+            written[1],
+            "chaos: hostile window 1 (0.005 s + 0.010 s): 10 cycles, 1 per-cycle violations in them: broken"
+        );
         // The first episode ended at cycle 15 and was resumed in 40 ms: told at once.
         watch.episode_ended(0, &episode(Some(40.0), 0.01), 15);
-        assert_eq!(taken(&lines), 2);
-        assert!(lines.lock().unwrap()[1].contains("episode 0 (kill:controller at 0.010 s): resumed in 40.0 ms"));
+        assert_eq!(taken(&lines), 3);
+        assert!(lines.lock().unwrap()[2].contains("episode 0 (kill:controller at 0.010 s): resumed in 40.0 ms"));
         // The second ends at cycle 35, unresumed and over the error bound, and is told only once cycle 35 is checked.
         watch.episode_ended(1, &episode(None, 0.5), 35);
         for seq in 20..36u64 {
@@ -1134,11 +1231,11 @@ mod tests {
                 &Decisions::NOMINAL,
             );
         }
-        assert_eq!(taken(&lines), 2, "cycle 35 is held until the next one comes");
+        assert_eq!(taken(&lines), 3, "cycle 35 is held until the next one comes");
         watch.cycle(&record(36, CommandSource::Controller, 0.0), Some(CommandSource::Controller), &Decisions::NOMINAL);
         let written = lines.lock().unwrap().clone();
-        assert!(written[2..].iter().any(|l| l.contains("episode 1") && l.contains("error:")), "{written:?}");
-        assert!(written[2..].iter().any(|l| l.contains("episode 1") && l.contains("resume:")), "{written:?}");
+        assert!(written[3..].iter().any(|l| l.contains("episode 1") && l.contains("error:")), "{written:?}");
+        assert!(written[3..].iter().any(|l| l.contains("episode 1") && l.contains("resume:")), "{written:?}");
         assert!(written.last().unwrap().contains("episode 1 (kill:controller at 0.030 s): not resumed"), "{written:?}");
         assert_eq!(watch.checked[0].as_ref().map(|c| c.violations.len()), Some(1));
         assert_eq!(watch.checked[1].as_ref().map(|c| c.violations.len()), Some(2));

@@ -62,6 +62,14 @@ fn a_chaos_run_keeps_every_invariant_and_replays() {
         }
         assert!(episode["max_error_rad"].as_f64().is_some_and(|e| e <= 0.05), "{episode}");
     }
+    // The hostile window is checked as an episode of its own: its cycles, and its injector's report.
+    let hostile = report["hostile"].as_array().expect("hostile windows");
+    assert_eq!(hostile.len(), 1, "{report}");
+    assert!(hostile[0]["sent"].as_u64().is_some_and(|n| n > 1000), "{}", hostile[0]);
+    assert!(hostile[0]["cycles"].as_u64().is_some_and(|n| n >= 2900), "{}", hostile[0]);
+    assert_eq!(hostile[0]["cycle_violations"].as_u64(), Some(0), "{}", hostile[0]);
+    assert!(hostile[0]["violations"].as_array().is_some_and(Vec::is_empty), "{}", hostile[0]);
+    assert!(finished.stdout.contains("chaos: hostile window 1 ("), "{}", finished.stdout);
     let csv = std::fs::read_to_string(out.join("chaos-episodes.csv")).expect("chaos-episodes.csv");
     assert_eq!(csv.lines().count(), 17, "a header and one line per episode");
 
