@@ -7,10 +7,12 @@
 //! - `model`: an arm's dynamics and tip kinematics at one state, from a shipped arm or a URDF file.
 //! - `monitor`: the live status of a running stack, as a terminal UI or printed once.
 //! - `doctor`: whether this machine is ready for the real-time cycle, item by item.
+//! - `unit`: a systemd service unit that runs the stack until stopped.
 
 mod cli;
 mod model_cmd;
 mod monitor;
+mod unit_cmd;
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -210,6 +212,13 @@ enum Command {
         #[command(flatten)]
         args: model_cmd::ModelArgs,
     },
+    /// Prints a systemd service unit that runs the stack on a scenario until it is stopped (ExecStart, the
+    /// cores, RLIMIT_RTPRIO and RLIMIT_MEMLOCK, restart on failure, SIGINT for a clean stop, the runs' folder),
+    /// for /etc/systemd/system/ (docs/deploy.md).
+    Unit {
+        #[command(flatten)]
+        args: unit_cmd::UnitArgs,
+    },
     /// Re-executes a recorded stack run in one process (the laws recomputed, the recorded decisions imposed) and
     /// checks every cycle and figure against its record: prints `identical` and the trajectory hash, or the first
     /// cycle and field where it diverges (exit status 1).
@@ -292,6 +301,8 @@ enum CommandError {
     Chaos(#[from] stack_bench::chaos::ChaosError),
     #[error(transparent)]
     Model(#[from] model_cmd::ModelCommandError),
+    #[error(transparent)]
+    Unit(#[from] unit_cmd::UnitCommandError),
     #[error(transparent)]
     Monitor(#[from] monitor::MonitorError),
     #[error(transparent)]
@@ -405,6 +416,7 @@ fn run(command: Command) -> Result<ExitCode, CommandError> {
         }
         Command::Bench { args } => bench::bench_command(&args)?,
         Command::Model { args } => model_cmd::model_command(&args)?,
+        Command::Unit { args } => unit_cmd::unit_command(&args)?,
         Command::Doctor { scenario, json, probe_seconds } => return doctor_command(scenario, json, probe_seconds),
         Command::Monitor { args } => monitor::monitor_command(&args)?,
         Command::BenchPeer { args } => bench::peer_command(&args)?,

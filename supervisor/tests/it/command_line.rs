@@ -202,3 +202,47 @@ fn doctor_refuses_a_bad_probe_duration_and_documents_its_exit_status() {
     help.assert_success();
     assert!(help.stdout.contains("Exit status: 0 unless an item is FAIL, 1 if one is"), "{}", help.stdout);
 }
+
+/// `supervisor unit` prints a service unit that runs the stack until stopped, stops it with SIGINT and lets it
+/// use SCHED_FIFO and mlockall; systemd accepts it where systemd-analyze exists. A user that does not exist, or
+/// a relative folder, is refused by name.
+#[test]
+fn the_service_unit_names_the_stack_and_verifies() {
+    let tmp = TempDir::new("unit");
+    let args = ["unit", "--scenario", "panda", "--user", "root", "--dir", "/var/lib/robot-stack-test"];
+    let finished = run_supervisor(&tmp, "unit", args, Duration::from_secs(20));
+    finished.assert_success();
+    let unit = &finished.stdout;
+    let supervisor = crate::support::supervisor_bin();
+    let supervisor = std::fs::canonicalize(&supervisor).unwrap_or(supervisor);
+    for expected in [
+        format!("ExecStart={} run --scenario panda --duration inf\n", supervisor.display()),
+        "KillSignal=SIGINT\n".into(),
+        "LimitRTPRIO=83\n".into(),
+        "LimitMEMLOCK=infinity\n".into(),
+        "User=root\n".into(),
+        "WorkingDirectory=/var/lib/robot-stack-test\n".into(),
+        "StateDirectory=robot-stack-test\n".into(),
+        "CPUAffinity=".into(),
+        "Restart=on-failure\n".into(),
+    ] {
+        assert!(unit.contains(&expected), "{expected:?} missing from the unit:\n{unit}");
+    }
+    let path = tmp.join("robot-stack.service");
+    std::fs::write(&path, unit).expect("writing the unit");
+    if std::process::Command::new("systemd-analyze").arg("--version").output().is_ok_and(|o| o.status.success()) {
+        let verify = std::process::Command::new("systemd-analyze").arg("verify").arg(&path).output().expect("verify");
+        let said = String::from_utf8_lossy(&verify.stderr);
+        assert!(verify.status.success(), "systemd-analyze verify refused the unit: {said}\n{unit}");
+        assert!(!said.contains("robot-stack.service:"), "systemd-analyze verify found fault with the unit: {said}");
+    }
+    for (args, expected) in [
+        (vec!["unit", "--user", "no-such-user-here"], "--user \"no-such-user-here\": no such user"),
+        (vec!["unit", "--dir", "runs"], "--dir runs: an absolute path"),
+        (vec!["unit", "--scenario", "no-such-scenario"], "no-such-scenario"),
+    ] {
+        let finished = run_supervisor(&tmp, "unit-bad", &args, Duration::from_secs(20));
+        assert!(!finished.status.success(), "{args:?}");
+        assert!(finished.stderr.contains(expected), "{args:?}: {}", finished.stderr);
+    }
+}
