@@ -275,7 +275,12 @@ impl Waiter {
             }
             // SAFETY: `events` is a valid buffer of the given length.
             let n_ready = unsafe {
-                libc::epoll_wait(self.epoll.as_raw_fd(), self.events.as_mut_ptr(), self.events.len() as i32, -1)
+                libc::epoll_wait(
+                    self.epoll.as_raw_fd(),
+                    self.events.as_mut_ptr(),
+                    self.events.len() as i32,
+                    LOST_WAKE_UP_POLL_MS,
+                )
             };
             if n_ready < 0 {
                 let errno = last_errno();
@@ -298,6 +303,15 @@ impl Waiter {
                 } else if let Some(listener) = self.listeners.get(token as usize) {
                     if drain(listener)? > 0 {
                         ready.insert(token as usize);
+                    }
+                }
+            }
+            // A deadline that passed, or a long quiet wait, looks at every listener: a notification whose
+            // wake-up datagram was lost (the socket was full) stays pending without the fd becoming readable.
+            if ready.is_empty() && (deadline_passed || n_ready == 0) {
+                for (token, listener) in self.listeners.iter().enumerate() {
+                    if drain(listener)? > 0 {
+                        ready.insert(token);
                     }
                 }
             }
@@ -341,6 +355,9 @@ fn read_expirations(timer: &OwnedFd) {
         libc::read(timer.as_raw_fd(), (&mut expirations as *mut u64).cast(), core::mem::size_of::<u64>());
     }
 }
+
+/// How long a wait blocks before it looks at its listeners without a wake-up (ms): the time a lost wake-up costs.
+const LOST_WAKE_UP_POLL_MS: i32 = 5;
 
 /// Collects all pending notifications of `listener`; returns how many there were.
 fn drain(listener: &IpcListener) -> Result<u64, WaiterError> {

@@ -286,3 +286,40 @@ fn sleep_until_ignores_events_and_keeps_them() {
     drop((waiter, notifier, node));
     support::assert_clean(&isolation);
 }
+
+/// A notification whose wake-up never reaches the listener's socket (a flood filled it, and the notifier's
+/// datagram was lost while the event stayed pending) still ends a wait: the waiter looks at its listeners when
+/// a deadline passes and every few milliseconds of an open-ended wait, so a lost wake-up costs that much, once,
+/// instead of blocking forever.
+#[test]
+fn a_notification_whose_wake_up_was_lost_still_ends_the_wait() {
+    use iceoryx2::prelude::FileDescriptorBased;
+    let isolation = support::isolation("lostwake");
+    let node = create_node(&isolation.config(), "waiter").unwrap();
+    let event = isolation.service_names().state().event;
+    let listener = create_listener(&node, &event).unwrap();
+    // SAFETY: the listener's own socket, read below only to take its datagrams away.
+    let fd = unsafe { listener.file_descriptor().native_handle() };
+    let mut waiter = Waiter::new(&StopSignal::new().unwrap()).unwrap();
+    waiter.attach(listener).unwrap();
+    let notifier = create_notifier(&node, &event).unwrap();
+    let steal_datagrams = || {
+        let mut buffer = [0u8; 256];
+        let mut stolen = 0;
+        // SAFETY: non-blocking reads into a valid buffer from the listener's socket.
+        while unsafe { libc::recv(fd, buffer.as_mut_ptr().cast(), buffer.len(), libc::MSG_DONTWAIT) } >= 0 {
+            stolen += 1;
+        }
+        stolen
+    };
+    for open_ended in [false, true] {
+        notifier.notify().unwrap();
+        assert!(steal_datagrams() > 0, "the notification sent a datagram");
+        let started = monotonic_ns();
+        let woken = if open_ended { waiter.wait().unwrap() } else { waiter.wait_until(started + NS_PER_MS).unwrap() };
+        assert!(matches!(woken, Woken::Event(_)), "open-ended {open_ended}: {woken:?}");
+        assert!(monotonic_ns() - started < NS_PER_S, "open-ended {open_ended}: it took a second");
+    }
+    drop((waiter, notifier, node));
+    support::assert_clean(&isolation);
+}
