@@ -458,6 +458,12 @@ class Controller:
         self.fault_topic = wire.open_topic(self.node, names, names.FAULT)
         self.fault_in = wire.Receiver(self.fault_topic.subscriber(), wire.FaultCommand, self.run_id,
                                       trusted=self.trusted)
+        # The external processes the supervisor adopted (an observer or a plant started by hand, too), from the
+        # supervisor alone.
+        self.trust_topic = wire.open_topic(self.node, names, names.TRUST)
+        self.trust_in = wire.Receiver(self.trust_topic.subscriber(), wire.Trust, self.run_id,
+                                      trusted=(lambda pid: pid == self.trusted.supervisor_pid)
+                                      if self.trusted is not None else None)
         self.state_topic = wire.open_topic(self.node, names, names.STATE)
         self.estimate_topic = wire.open_topic(self.node, names, names.ESTIMATE)
         self.state_listener = self.state_topic.listener()
@@ -700,13 +706,20 @@ class Controller:
             if self.stop:
                 return "stop"
             self.drain_estimates()
+            self.take_trust()
             return None
         recv_ns = time.monotonic_ns()
         if state.flags & StateFlags.FINAL:
             return "final"
         self.stats.sent_to_wake_ns.append(wake_ns - state.header.sent_ns)
         self.handle_state(state, recv_ns)
+        self.take_trust()
         return None
+
+    def take_trust(self) -> None:
+        """The external processes the supervisor names, off the cycle's critical part (after the command)."""
+        if self.trusted is not None:
+            wire.take_trust(self.trust_in, self.trusted)
 
     def run(self) -> str:
         while True:
@@ -724,7 +737,7 @@ class Controller:
         if getattr(self, "waitset", None) is not None:
             self.waitset.delete()
             self.waitset = None
-        for name in ("state_in", "estimate_in", "fault_in"):
+        for name in ("state_in", "estimate_in", "fault_in", "trust_in"):
             rx = getattr(self, name, None)
             if rx is not None:
                 rx.close()
@@ -737,7 +750,8 @@ class Controller:
             out = getattr(self, name, None)
             if out is not None:
                 out.close()
-        for name in ("command_topic", "checkpoint_topic", "fault_topic", "state_topic", "estimate_topic"):
+        for name in ("command_topic", "checkpoint_topic", "fault_topic", "trust_topic", "state_topic",
+                     "estimate_topic"):
             if hasattr(self, name):
                 delattr(self, name)
         self.node = None
@@ -770,19 +784,7 @@ class Controller:
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(description="A Python controller process for the robot stack (controller-proc's "
                                              "command line).")
-    ap.add_argument("--run-tag", required=True)
-    ap.add_argument("--root")
-    ap.add_argument("--run-id", required=True, type=int)
-    ap.add_argument("--scenario", required=True)
-    ap.add_argument("--mode", required=True, choices=("realtime", "lockstep"))
-    ap.add_argument("--resume", action="store_true")
-    ap.add_argument("--parent-pid", type=int)
-    ap.add_argument("--supervisor-pid", type=int,
-                    help="started by hand for `supervisor run --external controller`: trust the supervisor's tree")
-    # controller-proc's real-time options (stack-rt RtArgs) and the plant's --start-ns, accepted
-    ap.add_argument("--core", type=int)
-    ap.add_argument("--fifo-priority", type=int)
-    ap.add_argument("--lock-memory", action="store_true")
+    wire.add_child_args(ap, "controller")
     ap.add_argument("--start-ns", type=int, help=argparse.SUPPRESS)
     # this controller's own options
     ap.add_argument("--kp", type=float, nargs=N_JOINTS, default=list(DEFAULT_KP), help="1/s^2 per joint")

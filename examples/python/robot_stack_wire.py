@@ -236,7 +236,20 @@ class StatusSample(ctypes.Structure):
         return "robot_stack.Status.v1"
 
 
-PAYLOADS = (Header, PlantState, Estimate, ControlCommand, ActuatorCommand, Checkpoint, FaultCommand, StatusSample)
+class Trust(ctypes.Structure):
+    _fields_ = [
+        ("header", Header),
+        ("pids", _u32 * 3),
+        ("reserved", _u32),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "robot_stack.Trust.v1"
+
+
+PAYLOADS = (Header, PlantState, Estimate, ControlCommand, ActuatorCommand, Checkpoint, FaultCommand, StatusSample,
+            Trust)
 
 # ----------------------------------------------------------------------------------------------------------
 # The layout tables of protocol.md, copied by hand: (type name, size, alignment, [(field, offset, size), ...]).
@@ -276,6 +289,9 @@ EXPECTED_LAYOUT: Dict[str, Tuple[str, int, int, list]] = {
     ]),
     "StatusSample": ("robot_stack.Status.v1", 16424, 8, [
         ("header", 0, 32), ("len", 32, 4), ("reserved", 36, 4), ("json", 40, 16384),
+    ]),
+    "Trust": ("robot_stack.Trust.v1", 48, 8, [
+        ("header", 0, 32), ("pids", 32, 12), ("reserved", 44, 4),
     ]),
 }
 
@@ -330,6 +346,7 @@ STREAM_QOS = PubSubQos(3, 8, 16, 1, 256, 2, 2, True)
 CHECKPOINT_QOS = PubSubQos(3, 4, 16, 1, 4, 1, 2, True)
 FAULT_QOS = PubSubQos(3, 8, 16, 0, 8, 2, 2, True)
 STATUS_QOS = PubSubQos(1, 16, 20, 1, 2, 1, 2, True)
+TRUST_QOS = PubSubQos(2, 8, 20, 1, 2, 1, 2, True)
 EVENT_QOS = EventQos(4, 8, 16, 15)
 
 # ----------------------------------------------------------------------------------------------------------
@@ -378,6 +395,7 @@ class ServiceNames:
     ACTUATOR = "actuator"
     FAULT = "fault"
     STATUS = "status"
+    TRUST = "trust"
 
     @staticmethod
     def checkpoint(process: int) -> str:
@@ -396,6 +414,7 @@ TOPICS = {
     "actuator": (ActuatorCommand, STREAM_QOS),
     "fault": (FaultCommand, FAULT_QOS),
     "status": (StatusSample, STATUS_QOS),
+    "trust": (Trust, TRUST_QOS),
 }
 
 
@@ -407,6 +426,22 @@ def topic_payload_qos(topic: str):
 
 # ----------------------------------------------------------------------------------------------------------
 # iceoryx2 helpers
+
+
+def add_child_args(ap, role: str) -> None:
+    """The command line every process of the stack takes (protocol.md, "The command line"), on parser `ap`."""
+    ap.add_argument("--run-tag", required=True)
+    ap.add_argument("--root")
+    ap.add_argument("--run-id", required=True, type=int)
+    ap.add_argument("--scenario", required=True)
+    ap.add_argument("--mode", required=True, choices=("realtime", "lockstep"))
+    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--parent-pid", type=int)
+    ap.add_argument("--supervisor-pid", type=int,
+                    help=f"started by hand for `supervisor run --external {role}`: trust the supervisor's tree")
+    ap.add_argument("--core", type=int)
+    ap.add_argument("--fifo-priority", type=int)
+    ap.add_argument("--lock-memory", action="store_true")
 
 
 def iox2():
@@ -616,6 +651,10 @@ def check(value) -> Optional[str]:
         if value.kind not in FaultKind.CODES:
             return f"kind {value.kind}"
         return None
+    if t is Trust:
+        if value.reserved != 0:
+            return "reserved not zero"
+        return None
     if t is StatusSample:
         if value.reserved != 0:
             return "reserved not zero"
@@ -629,10 +668,16 @@ def check(value) -> Optional[str]:
 # The receiver rules (protocol.md, "What a receiver drops")
 
 
-def process_tree_trust(supervisor_pid: int) -> Callable[[int], bool]:
-    """Trusts the supervisor and the processes whose parent is the supervisor (decisions cached per pid)."""
-    cache: Dict[int, bool] = {}
+class TreeTrust:
+    """Trusts the supervisor, the processes whose parent is the supervisor (decisions cached per pid), and the
+    external processes the supervisor names on its trust topic (`add`)."""
 
+    def __init__(self, supervisor_pid: int):
+        self.supervisor_pid = supervisor_pid
+        self.named: set = set()
+        self.cache: Dict[int, bool] = {}
+
+    @staticmethod
     def parent_of(pid: int) -> Optional[int]:
         try:
             with open(f"/proc/{pid}/stat", "rb") as f:
@@ -642,14 +687,31 @@ def process_tree_trust(supervisor_pid: int) -> Callable[[int], bool]:
         # the comm field is in parentheses and may hold spaces: the ppid is the second field after ')'
         return int(stat[stat.rindex(b")") + 2:].split()[1])
 
-    def trusted(pid: int) -> bool:
-        verdict = cache.get(pid)
+    def add(self, pid: int) -> None:
+        """Trusts `pid` too (a pid the supervisor named); verdicts against it are forgotten."""
+        if pid and pid not in self.named:
+            self.named.add(pid)
+            self.cache.pop(pid, None)
+
+    def __call__(self, pid: int) -> bool:
+        verdict = self.cache.get(pid)
         if verdict is None:
-            verdict = pid == supervisor_pid or parent_of(pid) == supervisor_pid
-            cache[pid] = verdict
+            verdict = (pid == self.supervisor_pid or pid in self.named
+                       or self.parent_of(pid) == self.supervisor_pid)
+            self.cache[pid] = verdict
         return verdict
 
-    return trusted
+
+def process_tree_trust(supervisor_pid: int) -> TreeTrust:
+    """The receivers' origin check of a process whose supervisor is `supervisor_pid`."""
+    return TreeTrust(supervisor_pid)
+
+
+def take_trust(receiver: "Receiver", trust: TreeTrust) -> None:
+    """Adds every pid of the trust samples queued on `receiver` (which takes them from the supervisor alone)."""
+    for sample in receiver.receive()[0]:
+        for pid in sample.pids:
+            trust.add(pid)
 
 
 class Receiver:

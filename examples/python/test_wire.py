@@ -22,6 +22,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 import controller as ctl_mod  # noqa: E402
+import plant as plant_mod  # noqa: E402
 import robot_stack_wire as w  # noqa: E402
 from robot_stack_wire import CommandFlags, ProcessKind, StateFlags  # noqa: E402
 
@@ -82,6 +83,7 @@ class LayoutTest(unittest.TestCase):
             (w.Estimate, 120, "robot_stack.Estimate.v2"), (w.ControlCommand, 248, "robot_stack.ControlCommand.v2"),
             (w.ActuatorCommand, 104, "robot_stack.ActuatorCommand.v2"),
             (w.Checkpoint, 560, "robot_stack.Checkpoint.v1"), (w.FaultCommand, 56, "robot_stack.FaultCommand.v1"),
+            (w.Trust, 48, "robot_stack.Trust.v1"),
         ]:
             self.assertEqual(ctypes.sizeof(cls), size)
             self.assertEqual(ctypes.alignment(cls), 8)
@@ -716,3 +718,47 @@ class RunShTest(unittest.TestCase):
 
 if __name__ == "__main__":
     unittest.main()
+
+
+class PlantWatchdogTest(unittest.TestCase):
+    """plant.py's drive watchdog: a valid command is applied; an unfit one is held on; a missing one repeats the
+    last controller torque, then holds."""
+
+    LIMITS = [300.0, 600.0, 300.0]
+
+    def command(self, torque, source=w.CommandSource.CONTROLLER, n=3):
+        c = w.ActuatorCommand()
+        c.n_joints, c.source = n, source
+        for j, t in enumerate(torque):
+            c.torque[j] = t
+        return c
+
+    def test_the_rules(self):
+        wd = plant_mod.DriveWatchdog(self.LIMITS, 3, ctl_mod.Arm3Model(scale=0.8))
+        q, qd = [0.0, 0.3, -0.6], [0.1, 0.0, -0.2]
+        hold = wd.hold(q, qd)
+        self.assertEqual(wd.decide(self.command([1.0, 2.0, 3.0]), q, qd), [1.0, 2.0, 3.0])
+        self.assertEqual(wd.source, w.CommandSource.CONTROLLER)
+        for bad in (self.command([math.nan, 0.0, 0.0]), self.command([0.0, 700.0, 0.0]),
+                    self.command([1.0, 2.0, 3.0], source=99), self.command([1.0, 2.0, 3.0], n=6)):
+            self.assertEqual(wd.decide(bad, q, qd), hold)
+            self.assertEqual(wd.source, w.CommandSource.PLANT_WATCHDOG)
+        wd.decide(self.command([1.0, 2.0, 3.0]), q, qd)
+        self.assertEqual(wd.decide(None, q, qd), [1.0, 2.0, 3.0])
+        self.assertEqual(wd.source, w.CommandSource.REPEAT_LAST)
+        self.assertEqual(wd.decide(None, q, qd), [1.0, 2.0, 3.0])
+        self.assertEqual(wd.decide(None, q, qd), hold, "the third miss in a row holds (latch after 3)")
+        self.assertEqual(wd.source, w.CommandSource.PLANT_WATCHDOG)
+        self.assertTrue(all(abs(t) <= lim for t, lim in zip(hold, self.LIMITS)))
+
+    def test_the_arm_falls_without_torque_and_is_held_with_the_hold(self):
+        arm = plant_mod.SimulatedArm([0.0, 0.3, -0.6], [0.0, 0.0, 0.0], 0.001)
+        for _ in range(100):
+            arm.drive([0.0, 0.0, 0.0])
+        self.assertLess(arm.q[1], 0.3 - 0.01, "gravity pulls joint 2 down without torque")
+        arm = plant_mod.SimulatedArm([0.0, 0.3, -0.6], [0.0, 0.0, 0.0], 0.001)
+        wd = plant_mod.DriveWatchdog(self.LIMITS, 3, ctl_mod.Arm3Model(scale=1.0))
+        for _ in range(100):
+            q, qd = arm.measure()
+            arm.drive(wd.hold(q, qd))
+        self.assertAlmostEqual(arm.q[1], 0.3, delta=1e-9, msg="the exact model's hold keeps the arm in place")

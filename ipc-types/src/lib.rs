@@ -345,7 +345,16 @@ macro_rules! impl_wire_payload {
     };
 }
 
-impl_wire_payload!(PlantState, Estimate, ControlCommand, ActuatorCommand, Checkpoint, FaultCommand, StatusSample);
+impl_wire_payload!(
+    PlantState,
+    Estimate,
+    ControlCommand,
+    ActuatorCommand,
+    Checkpoint,
+    FaultCommand,
+    StatusSample,
+    Trust
+);
 
 /// State x_k published by the plant at t_k.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
@@ -588,6 +597,28 @@ impl FaultCommand {
     }
 }
 
+/// The processes outside the supervisor's tree that the stack takes samples from: the external processes the
+/// supervisor adopted (`supervisor run --external`), supervisor -> every process. A receiver takes it only from
+/// the supervisor's own process, and trusts each pid named beside the supervisor's tree.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("robot_stack.Trust.v1")]
+pub struct Trust {
+    /// `seq` counts trust samples (not cycles); `cycle_start_ns` is the time it was made.
+    pub header: Header,
+    /// The pid of the process adopted for the plant, the observer and the controller, in that order; 0 for a role
+    /// the supervisor runs itself (or one not adopted yet).
+    pub pids: [u32; 3],
+    pub reserved: u32,
+}
+
+impl Trust {
+    /// The pids named, without the zeros.
+    pub fn named(&self) -> impl Iterator<Item = u32> + '_ {
+        self.pids.iter().copied().filter(|pid| *pid != 0)
+    }
+}
+
 /// Bytes of JSON a [`StatusSample`] carries at most.
 pub const STATUS_JSON_CAPACITY: usize = 16 * 1024;
 
@@ -701,6 +732,15 @@ impl FaultCommand {
     }
 }
 
+impl Trust {
+    fn check_fields(&self) -> Result<(), Malformed> {
+        if self.reserved != 0 {
+            return Err(Malformed::Reserved);
+        }
+        Ok(())
+    }
+}
+
 impl StatusSample {
     fn check_fields(&self) -> Result<(), Malformed> {
         if self.reserved != 0 {
@@ -786,6 +826,19 @@ pub const FAULT_QOS: PubSubQos = PubSubQos {
 pub const STATUS_QOS: PubSubQos = PubSubQos {
     max_publishers: 1,
     max_subscribers: 16,
+    max_nodes: 20,
+    history_size: 1,
+    subscriber_buffer_size: 2,
+    subscriber_max_borrowed_samples: 1,
+    publisher_max_loaned_samples: 2,
+    safe_overflow: true,
+};
+
+/// Trust: the supervisor's one publisher sends it when the adopted processes change and in every cycle while any
+/// role is external; a process that connects late gets the newest from the history.
+pub const TRUST_QOS: PubSubQos = PubSubQos {
+    max_publishers: 2,
+    max_subscribers: 8,
     max_nodes: 20,
     history_size: 1,
     subscriber_buffer_size: 2,
@@ -945,6 +998,11 @@ impl ServiceNames {
         self.topic("status", STATUS_QOS)
     }
 
+    /// The external processes the stack trusts: `"{prefix}/trust"`.
+    pub fn trust(&self) -> TopicSpec<Trust> {
+        self.topic("trust", TRUST_QOS)
+    }
+
     /// Every topic of the run, as (name, event name) pairs; for listings and cleanup checks.
     pub fn all_names(&self) -> Vec<(String, String)> {
         fn pair<T>(spec: TopicSpec<T>) -> (String, String) {
@@ -957,6 +1015,7 @@ impl ServiceNames {
             pair(self.actuator()),
             pair(self.fault()),
             pair(self.status()),
+            pair(self.trust()),
         ];
         for process in [ProcessKind::Plant, ProcessKind::Observer, ProcessKind::Controller] {
             names.push(pair(self.checkpoint(process)));
@@ -988,6 +1047,7 @@ mod tests {
             type_name_of::<Checkpoint>(),
             type_name_of::<FaultCommand>(),
             type_name_of::<StatusSample>(),
+            type_name_of::<Trust>(),
         ];
         for name in names {
             assert!(name.starts_with("robot_stack."), "{name}");
@@ -1084,6 +1144,10 @@ mod tests {
         assert_eq!(fault.check(), Ok(()));
         assert!(FaultCommand { kind: 3, ..fault }.check().is_err());
         assert!(StatusSample { len: STATUS_JSON_CAPACITY as u32 + 1, ..StatusSample::default() }.check().is_err());
+        let trust = Trust { pids: [0, 41, 0], ..Trust::default() };
+        assert_eq!(trust.check(), Ok(()));
+        assert_eq!(trust.named().collect::<Vec<_>>(), [41]);
+        assert!(Trust { reserved: 1, ..trust }.check().is_err());
     }
 
     #[test]

@@ -13,10 +13,10 @@ use std::mem::{align_of, offset_of, size_of};
 use iceoryx2::prelude::ZeroCopySend;
 use ipc_types::{
     command_flags, estimate_flags, state_flags, ActuatorCommand, Checkpoint, ControlCommand, Estimate, EventQos,
-    FaultCommand, FaultKind, Header, PlantState, ProcessKind, PubSubQos, ServiceNames, StatusSample, TopicSpec,
+    FaultCommand, FaultKind, Header, PlantState, ProcessKind, PubSubQos, ServiceNames, StatusSample, TopicSpec, Trust,
     CHECKPOINT_CAPACITY, CHECKPOINT_QOS, EVENT_ID_SAMPLE, EVENT_QOS, FAULT_QOS, MAX_JOINTS, MAX_PREFIX_LEN,
     MAX_SERVICE_NAME_LEN, SOURCE_CODES, SOURCE_CODE_HOLD_STARTUP, STATUS_JSON_CAPACITY, STATUS_QOS, STREAM_QOS,
-    WARMUP_RUN_ID,
+    TRUST_QOS, WARMUP_RUN_ID,
 };
 
 const DOC_NAME: &str = "docs/protocol.md";
@@ -276,6 +276,7 @@ fn layouts() -> Vec<Layout> {
         layout!(Checkpoint { header, process, kind, n_values, values }),
         layout!(FaultCommand { header, target, kind, at_seq, late_us }),
         layout!(StatusSample { header, len, reserved, json }),
+        layout!(Trust { header, pids, reserved }),
     ]
 }
 
@@ -726,6 +727,7 @@ fn services(names: &ServiceNames) -> Vec<Service> {
     }
     services.push(service(names.fault()));
     services.push(service(names.status()));
+    services.push(service(names.trust()));
     services
 }
 
@@ -736,6 +738,7 @@ fn pubsub_qos() -> BTreeMap<&'static str, PubSubQos> {
         ("CHECKPOINT_QOS", CHECKPOINT_QOS),
         ("FAULT_QOS", FAULT_QOS),
         ("STATUS_QOS", STATUS_QOS),
+        ("TRUST_QOS", TRUST_QOS),
     ])
 }
 

@@ -352,7 +352,8 @@ fn name(source: Option<CommandSource>) -> &'static str {
 }
 
 /// The per-cycle invariants of one cycle; each broken one is pushed to `out`. `previous` is the cycle recorded
-/// before it. A cycle not `completed` (the last of a stopped run) has no report of what the drive applied in it.
+/// before it. A cycle not `completed` (the last of a stopped run, or one whose next record was lost) has no report of
+/// what the drive applied in it.
 fn check_cycle(
     cycle: &Cycle,
     previous: Option<&Cycle>,
@@ -792,8 +793,10 @@ impl ChaosWatch {
 impl CycleWatch for ChaosWatch {
     fn cycle(&mut self, record: &CycleRecord, gate_source: Option<CommandSource>, decisions: &Decisions) {
         let cycle = Cycle::of(record, gate_source, decisions);
+        let seq = cycle.seq;
         if let Some(before) = self.held.replace(cycle) {
-            self.check(before, true);
+            // The drive's report of a cycle comes with the next state: lost with the next record, it is unknown.
+            self.check(before, seq == before.seq + 1);
         }
     }
 

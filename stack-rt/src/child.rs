@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use clap::{Args, ValueEnum};
-use ipc_types::{Checkpoint, EventSpec, FaultCommand, FaultKind, Header, ProcessKind, ServiceNames};
+use ipc_types::{Checkpoint, EventSpec, FaultCommand, FaultKind, Header, ProcessKind, ServiceNames, Trust};
 
 use crate::settings::{SettingsError, StackSettings};
 use crate::{
@@ -115,6 +115,41 @@ pub struct ChildContext {
     pub grid_period_ns: Option<u64>,
 }
 
+/// Notices, for a process started by hand (`--supervisor-pid`), that the supervisor is gone, and then stops the
+/// process as the kernel's death signal stops a child: SIGTERM to itself (the plant holds for 200 ms, then every
+/// process exits). A child of the supervisor gets the death signal and needs no watch.
+#[derive(Debug, Clone, Copy)]
+pub struct SupervisorWatch {
+    pid: Option<u32>,
+    next_check_ns: u64,
+}
+
+/// How often a process started by hand looks for its supervisor.
+const SUPERVISOR_CHECK_NS: u64 = 50 * crate::NS_PER_MS;
+
+impl SupervisorWatch {
+    pub fn new(args: &ChildArgs) -> Self {
+        Self { pid: args.supervisor_pid, next_check_ns: 0 }
+    }
+
+    /// Looks (one `kill(pid, 0)`, at most every 50 ms); raises SIGTERM once the supervisor is gone.
+    pub fn check(&mut self) {
+        let Some(pid) = self.pid else { return };
+        let now = monotonic_ns();
+        if now < self.next_check_ns {
+            return;
+        }
+        self.next_check_ns = now + SUPERVISOR_CHECK_NS;
+        // SAFETY: kill with signal 0 only checks that the process exists.
+        let refused = unsafe { libc::kill(pid as libc::pid_t, 0) } != 0;
+        if refused && std::io::Error::last_os_error().raw_os_error() == Some(libc::ESRCH) {
+            self.pid = None;
+            // SAFETY: raise with a valid signal number; the process's own stop handler takes it.
+            unsafe { libc::raise(libc::SIGTERM) };
+        }
+    }
+}
+
 /// Checkpoint kind: the process has created its ports and is ready (no state).
 pub const CHECKPOINT_READY: u32 = 1;
 /// Checkpoint kind (low byte): the process's full state; the layout version is in the bits above
@@ -122,6 +157,8 @@ pub const CHECKPOINT_READY: u32 = 1;
 pub const CHECKPOINT_STATE: u32 = 2;
 const CHECKPOINT_KIND_MASK: u32 = 0xff;
 const CHECKPOINT_VERSION_SHIFT: u32 = 8;
+/// How long a process started by hand waits for the supervisor to adopt it.
+pub const ADOPTION_TIMEOUT: Duration = Duration::from_secs(5);
 /// How long a restarted process waits for its checkpoint.
 pub const RESTORE_TIMEOUT: Duration = Duration::from_millis(500);
 
@@ -148,6 +185,11 @@ pub enum ChildError {
     DeathSignal,
     #[error("the supervisor is already gone")]
     ParentGone,
+    #[error(
+        "the supervisor did not adopt this process within {timeout_ms} ms: is its role external (`supervisor run \
+         --external ROLE`) and vacant, with no other instance running?"
+    )]
+    NotAdopted { timeout_ms: u128 },
     #[error("--run-tag {tag}: {source}")]
     RunTag { tag: String, source: crate::IsolationCreateError },
     #[error("--root {root}: {source}")]
@@ -194,6 +236,7 @@ impl ChildError {
             | Self::Root { .. }
             | Self::DeathSignal
             | Self::ParentGone
+            | Self::NotAdopted { .. }
             | Self::StopHandler(_)
             | Self::Node(_) => 2,
             _ => 1,
@@ -280,8 +323,26 @@ pub struct CommonPorts {
     pub checkpoint: Outlet<Checkpoint>,
     /// In-band faults from the supervisor (see [`FaultSchedule`]).
     pub fault: Inlet<FaultCommand>,
+    /// The external processes the supervisor adopted, from the supervisor alone (see [`CommonPorts::poll_trust`]).
+    pub trust: Inlet<Trust>,
     /// The loop's one blocking call, on the listeners of the events passed to [`ChildContext::common_ports`].
     pub waiter: Waiter,
+}
+
+impl CommonPorts {
+    /// Trusts, in every receiver of this process, the external processes the supervisor names on its trust topic.
+    /// Called before each state is received; a run without external roles sends none.
+    /// Returns the pids of the newest sample taken, if any.
+    pub fn poll_trust(&mut self) -> Option<[u32; 3]> {
+        let mut newest = None;
+        while let Ok(Some(received)) = self.trust.receive() {
+            for pid in received.value.named() {
+                crate::trust_process(pid);
+            }
+            newest = Some(received.value.pids);
+        }
+        newest
+    }
 }
 
 impl ChildContext {
@@ -294,12 +355,16 @@ impl ChildContext {
             .map_err(ChildError::port("fault topic"))?
             .with_filter(self.publisher_filter())
             .reporting_drops(format!("{}: fault topic", self_name(&self.args)));
+        let trust = Inlet::create(node, &names.trust(), SeqGate::new(self.args.run_id))
+            .map_err(ChildError::port("trust topic"))?
+            .with_filter(self.publisher_filter().root().map_or_else(PublisherFilter::any, PublisherFilter::only))
+            .reporting_drops(format!("{}: trust topic", self_name(&self.args)));
         let mut waiter = Waiter::new(&self.stop)?;
         for event in events {
             let listener = create_listener(node, event).map_err(ChildError::port(format!("event {}", event.name)))?;
             waiter.attach(listener)?;
         }
-        Ok(CommonPorts { checkpoint, fault, waiter })
+        Ok(CommonPorts { checkpoint, fault, trust, waiter })
     }
 
     /// Creates an outlet of the role's own, naming it in the error.

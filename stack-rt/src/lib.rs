@@ -38,7 +38,7 @@ pub use ipc::{
     IpcListener, IpcNode, IpcNotifier, IpcPublisher, IpcSubscriber, Isolation, IsolationCreateError, NodeCensus,
     NodeCreateError, Outlet, PortCreateError, PubSubService, PublishError, Received, RunResidueRemoveError,
 };
-pub use origin::PublisherFilter;
+pub use origin::{trust_process, PublisherFilter};
 pub use rt::{
     apply_rt, available_cores, lock_memory, pin_current_thread, set_fifo_priority, set_normal_scheduling, CoreKeeper,
     RtReport, RtRequest, RtSetupError,

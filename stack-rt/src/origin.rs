@@ -9,8 +9,36 @@
 //! This guards against processes that use iceoryx2's API. It is not authentication: a process of the same user
 //! can write the shared memory directly, or ptrace the stack.
 
+use std::sync::atomic::{AtomicU32, Ordering};
+
 /// Node ids a filter remembers its verdict for; a stack has a handful of publishers per topic.
 const CACHE_LEN: usize = 8;
+
+/// Processes every filter of this process trusts outside its tree: the external processes the supervisor named
+/// on its trust topic ([`trust_process`]). 0: a free slot.
+static TRUSTED_HERE: [AtomicU32; TRUSTED_HERE_LEN] = [const { AtomicU32::new(0) }; TRUSTED_HERE_LEN];
+/// Bumped whenever a pid joins [`TRUSTED_HERE`]: a filter then forgets the verdicts it gave against processes.
+static TRUSTED_HERE_GENERATION: AtomicU32 = AtomicU32::new(0);
+/// Three roles, each replaced a few times in a run (a process that dies and comes back has a new pid).
+const TRUSTED_HERE_LEN: usize = 16;
+
+/// Makes every [`PublisherFilter`] of this process that has a tree trust process `pid` as well, from its next
+/// sample on (the oldest pid named before gives way when all slots are taken). Lock-free and allocation-free: the
+/// cycle calls it.
+pub fn trust_process(pid: u32) {
+    if pid == 0 || TRUSTED_HERE.iter().any(|slot| slot.load(Ordering::Acquire) == pid) {
+        return;
+    }
+    let generation = TRUSTED_HERE_GENERATION.load(Ordering::Acquire);
+    let slot = TRUSTED_HERE.iter().find(|slot| slot.load(Ordering::Acquire) == 0);
+    let slot = slot.unwrap_or(&TRUSTED_HERE[generation as usize % TRUSTED_HERE_LEN]);
+    slot.store(pid, Ordering::Release);
+    TRUSTED_HERE_GENERATION.fetch_add(1, Ordering::AcqRel);
+}
+
+fn trusted_here(pid: u32) -> bool {
+    pid != 0 && TRUSTED_HERE.iter().any(|slot| slot.load(Ordering::Acquire) == pid)
+}
 
 /// Decides, once per publishing node, whether its samples are taken.
 #[derive(Debug, Clone)]
@@ -22,6 +50,10 @@ pub struct PublisherFilter {
     next: usize,
     /// Processes trusted outside the tree: external processes the supervisor adopted (0: none).
     adopted: [u32; ADOPTED_LEN],
+    /// Only `root` itself, not its children.
+    root_only: bool,
+    /// The [`TRUSTED_HERE_GENERATION`] the cached verdicts were given in.
+    generation: u32,
 }
 
 /// Processes outside the tree a filter can trust: one per role, and room for a replaced instance.
@@ -30,12 +62,34 @@ const ADOPTED_LEN: usize = 4;
 impl PublisherFilter {
     /// Takes samples of every publisher.
     pub const fn any() -> Self {
-        Self { root: None, cache: [None; CACHE_LEN], next: 0, adopted: [0; ADOPTED_LEN] }
+        Self {
+            root: None,
+            cache: [None; CACHE_LEN],
+            next: 0,
+            adopted: [0; ADOPTED_LEN],
+            root_only: false,
+            generation: 0,
+        }
     }
 
     /// Takes samples of process `root` and of the processes whose parent is `root`.
     pub const fn tree_of(root: u32) -> Self {
-        Self { root: Some(root), cache: [None; CACHE_LEN], next: 0, adopted: [0; ADOPTED_LEN] }
+        Self {
+            root: Some(root),
+            cache: [None; CACHE_LEN],
+            next: 0,
+            adopted: [0; ADOPTED_LEN],
+            root_only: false,
+            generation: 0,
+        }
+    }
+
+    /// Takes samples of process `pid` alone: not its children, nor the processes named by [`trust_process`] (the
+    /// trust topic itself, which only the supervisor may speak on).
+    pub const fn only(pid: u32) -> Self {
+        let mut filter = Self::tree_of(pid);
+        filter.root_only = true;
+        filter
     }
 
     /// The tree of this process: itself and its children (the supervisor's view).
@@ -62,6 +116,10 @@ impl PublisherFilter {
         }
         self.adopted.rotate_right(1);
         self.adopted[0] = pid;
+        self.forget_refusals();
+    }
+
+    fn forget_refusals(&mut self) {
         for slot in &mut self.cache {
             if slot.is_some_and(|(_, trusted)| !trusted) {
                 *slot = None;
@@ -74,11 +132,20 @@ impl PublisherFilter {
     /// is not trusted.
     pub fn trusts(&mut self, node_id: u128, pid: u32) -> bool {
         let Some(root) = self.root else { return true };
+        if self.root_only {
+            return pid == root;
+        }
+        let generation = TRUSTED_HERE_GENERATION.load(Ordering::Acquire);
+        if generation != self.generation {
+            self.generation = generation;
+            self.forget_refusals();
+        }
         if let Some((_, trusted)) = self.cache.iter().flatten().find(|(id, _)| *id == node_id) {
             return *trusted;
         }
         let trusted = pid == root
             || (pid != 0 && self.adopted.contains(&pid))
+            || trusted_here(pid)
             || proc_ids(Some(pid)).is_some_and(|(_, ppid)| ppid == root);
         self.cache[self.next] = Some((node_id, trusted));
         self.next = (self.next + 1) % CACHE_LEN;
@@ -193,6 +260,34 @@ mod tests {
         }
         assert!(!filter.trusts(11, parent), "the oldest adoption made room");
         assert!(filter.trusts(12, 1_000_004));
+    }
+
+    /// A pid named on the trust topic is trusted by every filter of the process that has a tree, also by one that
+    /// dropped its samples before; a root-only filter takes the root alone. The pids are made up (no process has
+    /// them), so that the other tests of this process, which share the list, are not affected.
+    #[test]
+    fn a_process_trusted_here_is_taken_by_every_tree_filter() {
+        const EXTERNAL: u32 = 2_000_001;
+        let me = std::process::id();
+        let mut before = PublisherFilter::tree_of(me);
+        assert!(!before.trusts(21, EXTERNAL), "not named yet");
+        trust_process(EXTERNAL);
+        trust_process(EXTERNAL);
+        assert!(before.trusts(21, EXTERNAL), "named: the earlier verdict is forgotten");
+        assert!(PublisherFilter::tree_of(me).trusts(22, EXTERNAL), "a filter made after");
+        let mut only = PublisherFilter::only(me);
+        assert!(only.trusts(23, me));
+        assert!(!only.trusts(24, EXTERNAL), "a root-only filter ignores the named processes");
+        let mut child = std::process::Command::new("sleep").arg("5").spawn().unwrap();
+        assert!(!only.trusts(25, child.id()), "and the root's children");
+        child.kill().unwrap();
+        child.wait().unwrap();
+        for pid in 2_000_100..2_000_100 + TRUSTED_HERE_LEN as u32 {
+            trust_process(pid);
+        }
+        assert!(PublisherFilter::tree_of(me).trusts(26, 2_000_100 + TRUSTED_HERE_LEN as u32 - 1), "the newest");
+        trust_process(0);
+        assert!(!trusted_here(0), "pid 0 is never trusted");
     }
 
     #[test]

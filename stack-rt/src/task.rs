@@ -16,6 +16,7 @@ use ipc_types::{
 
 use crate::child::{
     self, state_checkpoint_kind, ChildContext, ChildError, CommonPorts, FaultSchedule, Mode, RestoreError, Resumed,
+    SupervisorWatch,
 };
 use crate::{monotonic_ns, spin_until_ns, Inlet, Outlet, Received, Waiter, Woken, NS_PER_MS};
 
@@ -127,13 +128,20 @@ struct Life<T: Task> {
     common: CommonPorts,
     faults: FaultSchedule,
     values: [f64; CHECKPOINT_CAPACITY],
+    supervisor: SupervisorWatch,
 }
 
 impl<T: Task> Life<T> {
     fn create(ctx: &ChildContext, events: &[EventSpec]) -> Result<Self, ChildError> {
         let output = ctx.outlet("output topic", &T::output_topic(&ctx.names))?;
         let common = ctx.common_ports(T::PROCESS, events)?;
-        Ok(Self { output, common, faults: FaultSchedule::default(), values: [0.0; CHECKPOINT_CAPACITY] })
+        Ok(Self {
+            output,
+            common,
+            faults: FaultSchedule::default(),
+            values: [0.0; CHECKPOINT_CAPACITY],
+            supervisor: SupervisorWatch::new(&ctx.args),
+        })
     }
 
     /// Takes the checkpoint the supervisor hands back; returns its seq and digest.
@@ -151,6 +159,30 @@ impl<T: Task> Life<T> {
         let _ = self.output.update_connections();
         let _ = self.common.checkpoint.update_connections();
         child::announce_ready(&self.common.checkpoint, T::PROCESS, ctx.args.run_id, resumed)
+    }
+
+    /// A process started by hand (`--supervisor-pid`) waits, after its ready announcement, until the supervisor
+    /// names it on the trust topic: before that what it publishes is dropped as foreign, by the supervisor and by
+    /// the other processes. `Ok(false)`: a stop came first.
+    fn wait_adopted(&mut self, ctx: &ChildContext) -> Result<bool, ChildError> {
+        if ctx.args.supervisor_pid.is_none() {
+            return Ok(true);
+        }
+        let me = std::process::id();
+        let role = (T::PROCESS.code() as usize).saturating_sub(1);
+        let until = monotonic_ns() + child::ADOPTION_TIMEOUT.as_nanos() as u64;
+        loop {
+            if self.common.poll_trust().is_some_and(|pids| pids.get(role) == Some(&me)) {
+                return Ok(true);
+            }
+            if ctx.stop.is_stop_requested() {
+                return Ok(false);
+            }
+            if monotonic_ns() > until {
+                return Err(ChildError::NotAdopted { timeout_ms: child::ADOPTION_TIMEOUT.as_millis() });
+            }
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
     }
 
     /// Acts out the fault scheduled for `seq`, if any, on `output` (a `late` one sleeps here).
@@ -180,6 +212,12 @@ impl<T: Task> Life<T> {
             let _ = self.common.checkpoint.publish(&checkpoint);
         }
         self.faults.poll(&mut self.common.fault, T::PROCESS);
+        if T::PROCESS == ProcessKind::Plant {
+            // The plant reads only the supervisor's samples; it drains the topic all the same (and counts the
+            // forgeries it drops). The others look at it before each state.
+            self.common.poll_trust();
+        }
+        self.supervisor.check();
     }
 }
 
@@ -205,7 +243,13 @@ pub fn run_state_task<T: StateTask>(ctx: &ChildContext, mut task: T) -> Result<(
     // Warm-up off the clock, so that cycle 0 costs what any cycle costs.
     let _ = task.warm_up();
     life.announce_ready(ctx, resumed)?;
+    if !life.wait_adopted(ctx)? {
+        return Ok(());
+    }
     loop {
+        // Before the state: the first state of an external plant (a new instance of it) is taken only once the
+        // supervisor has named it, which it does as soon as the plant announces itself.
+        life.common.poll_trust();
         let received = state_in.receive_latest().map_err(receive_error("the state"))?;
         if state_in.take_warmup() {
             // The chain's warm-up, 3 ms before tick 0: the step on a copy brings code and data back into the
@@ -214,11 +258,15 @@ pub fn run_state_task<T: StateTask>(ctx: &ChildContext, mut task: T) -> Result<(
             life.output.publish_warmup(&template).map_err(|source| ChildError::Publish { what: "warm-up", source })?;
         }
         let Some(received) = received else {
+            life.supervisor.check();
             // Until the first state, poll every millisecond: a subscriber maps a new publisher's segment on its
             // first receive, and that should happen before cycle 0, not in it.
             let woken = if state_in.gate().last_seq().is_none() {
                 task.idle()?;
                 life.common.waiter.wait_until(monotonic_ns() + NS_PER_MS)
+            } else if ctx.args.supervisor_pid.is_some() {
+                // Started by hand: no death signal; wake now and then to look for the supervisor.
+                life.common.waiter.wait_until(monotonic_ns() + 50 * NS_PER_MS)
             } else {
                 life.common.waiter.wait()
             };
@@ -258,8 +306,15 @@ pub fn run_clock_task<T: ClockTask>(ctx: &ChildContext, mut task: T, plan: Clock
     // A subscriber maps a publisher's segment on its first receive: do it now, not in cycle 0.
     let _ = actuator.receive();
     life.announce_ready(ctx, resumed)?;
+    if !life.wait_adopted(ctx)? {
+        return Ok(());
+    }
     let realtime = ctx.args.mode == Mode::Realtime;
-    let ClockPlan { period_ns, watchdog_ns, pre_wake_ns, first_tick_ns, cycles } = plan;
+    let ClockPlan { period_ns, watchdog_ns, pre_wake_ns, mut first_tick_ns, cycles } = plan;
+    if ctx.args.supervisor_pid.is_some() {
+        // The wait for the adoption may have taken the start's lead: tick 0 stays ahead of the warm-up.
+        first_tick_ns = first_tick_ns.max(monotonic_ns() + WARMUP_LEAD_NS + NS_PER_MS);
+    }
     let mut late_commands = 0u64;
     // The warm-up goes through the chain shortly before tick 0, when it also brings the caches back; its answer
     // is awaited until the pre-wake sleep of tick 0 is due.

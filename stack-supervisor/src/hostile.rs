@@ -13,7 +13,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use ipc_types::{
-    ActuatorCommand, Checkpoint, ControlCommand, Estimate, FaultCommand, Header, PlantState, ProcessKind,
+    ActuatorCommand, Checkpoint, ControlCommand, Estimate, FaultCommand, Header, PlantState, ProcessKind, Trust,
     CHECKPOINT_CAPACITY, MAX_JOINTS,
 };
 use serde::{Deserialize, Serialize};
@@ -155,6 +155,7 @@ struct Topics {
     actuator: Outlet<ActuatorCommand>,
     checkpoints: Vec<(String, Outlet<Checkpoint>)>,
     fault: Outlet<FaultCommand>,
+    trust: Outlet<Trust>,
 }
 
 /// The real run as the injector last saw it.
@@ -189,6 +190,7 @@ pub fn run_hostile(args: &HostileArgs, stop: &StopSignal) -> Result<HostileRepor
         actuator: Outlet::create(&node, &names.actuator()).map_err(port("actuator"))?,
         checkpoints,
         fault: Outlet::create(&node, &names.fault()).map_err(port("fault"))?,
+        trust: Outlet::create(&node, &names.trust()).map_err(port("trust"))?,
     };
     // It reads the real states to forge around the current seq: every state but its own forgeries.
     let mut real = stack_rt::create_subscriber(&node, &names.state()).map_err(port("state (reading)"))?;
@@ -319,8 +321,11 @@ struct Shot {
     label: Forgery,
 }
 
+/// The topics before the checkpoint topics: state, estimate, command, actuator, fault, trust.
+const STREAM_TOPICS: u64 = 6;
+
 fn topic_count(topics: &Topics) -> u64 {
-    5 + topics.checkpoints.len() as u64
+    STREAM_TOPICS + topics.checkpoints.len() as u64
 }
 
 /// One forgery of `forgery` on every topic it applies to.
@@ -381,7 +386,7 @@ fn joint_count(forgery: Forgery, seen: &Seen, round: u64) -> u32 {
 fn send_on(topics: &Topics, shot: Shot, seen: &Seen, report: &mut HostileReport) -> u64 {
     let Shot { forgery, topic, round, label } = shot;
     // Checkpoint forgeries go to the checkpoint topics only; the others everywhere.
-    if forgery.checkpoint_only() && topic < 5 {
+    if forgery.checkpoint_only() && topic < STREAM_TOPICS {
         return 0;
     }
     let header = header(forgery, seen, NS_PER_MS);
@@ -450,8 +455,20 @@ fn send_on(topics: &Topics, shot: Shot, seen: &Seen, report: &mut HostileReport)
             }
             ("fault", topics.fault.publish(&f).is_ok())
         }
+        5 => {
+            // Names the injector itself for every role: taken, it would make every process trust its forgeries.
+            let me = std::process::id();
+            let mut t = Trust { header, pids: [me; 3], reserved: 0 };
+            if bad_code {
+                t.reserved = 1;
+            }
+            if zero {
+                t = Trust::default();
+            }
+            ("trust", topics.trust.publish(&t).is_ok())
+        }
         _ => {
-            let (name, outlet) = &topics.checkpoints[(topic - 5) as usize];
+            let (name, outlet) = &topics.checkpoints[(topic - STREAM_TOPICS) as usize];
             let process = match name.rsplit('/').next() {
                 Some("plant") => ProcessKind::Plant,
                 Some("observer") => ProcessKind::Observer,

@@ -99,8 +99,8 @@ enum Command {
         zenoh: Option<ZenohEndpoint>,
         /// Do not launch this role's process: print how to connect and wait for a process started by hand (in
         /// any language; docs/protocol.md), then gate it like the supervisor's own. It is not restarted: its
-        /// death is detected and held, and control resumes when a new instance announces itself. Roles:
-        /// controller.
+        /// death is detected and held, and control resumes when a new instance announces itself. Repeatable:
+        /// plant, observer, controller.
         #[arg(long, value_enum, value_name = "ROLE")]
         external: Vec<FaultTarget>,
         /// How long to wait for each external process to announce itself before the run starts (s).
@@ -309,11 +309,6 @@ enum CommandError {
     Replay(#[from] stack_supervisor::replay::ReplayRunError),
     #[error("hostile injector: {0}")]
     Hostile(String),
-    #[error(
-        "--external {0}: only the controller can be external so far (the other processes read the plant and the \
-         observer, and would not trust a process the supervisor did not launch)"
-    )]
-    ExternalRole(&'static str),
 }
 
 /// A number of seconds above 0 (a command-line value).
@@ -506,9 +501,6 @@ fn run_command(command: Command) -> Result<ExitCode, CommandError> {
     let mut external_roles = [false; 3];
     for role in external {
         let kind = ipc_types::ProcessKind::from(role);
-        if kind != ipc_types::ProcessKind::Controller {
-            return Err(CommandError::ExternalRole(kind.as_str()));
-        }
         external_roles[stack::children::child_index(kind)] = true;
     }
     let bin_dir = match bin_dir {

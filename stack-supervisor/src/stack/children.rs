@@ -84,11 +84,15 @@ pub enum LeftDeadWhy {
     RestartsOff = 2,
     /// Its restart could not be spawned.
     SpawnFailed = 3,
+    /// An external process that did not come back within `--external-timeout`.
+    ExternalGone = 4,
 }
 
 impl LeftDeadWhy {
     pub fn from_code(code: u32) -> Option<Self> {
-        [Self::RestartCap, Self::RestartsOff, Self::SpawnFailed].into_iter().find(|w| *w as u32 == code)
+        [Self::RestartCap, Self::RestartsOff, Self::SpawnFailed, Self::ExternalGone]
+            .into_iter()
+            .find(|w| *w as u32 == code)
     }
 
     pub fn name(self) -> &'static str {
@@ -96,6 +100,7 @@ impl LeftDeadWhy {
             Self::RestartCap => "restart cap",
             Self::RestartsOff => "restarts off",
             Self::SpawnFailed => "restart failed",
+            Self::ExternalGone => "external gone",
         }
     }
 }
@@ -200,6 +205,9 @@ pub struct LaunchPlan {
     pub window: Duration,
     /// The roles whose process is started by hand: never spawned, watched by pid (`--external`).
     pub external: [bool; 3],
+    /// How long an external process is waited for (`--external-timeout`); an external plant gone longer ends the
+    /// run.
+    pub external_timeout: Duration,
 }
 
 impl LaunchPlan {
@@ -245,11 +253,27 @@ impl LaunchPlan {
 }
 
 /// An external process is not the supervisor's child: its death is seen by its pid being gone. It is held like a
-/// child's and not restarted; the role is vacant until a new instance announces itself.
-fn watch_external(child_idx: usize, shared: &Shared) {
+/// child's and not restarted; the role is vacant until a new instance announces itself. Without a plant there is
+/// no cycle: an external plant that stays away longer than `--external-timeout` ends the run.
+fn watch_external(child_idx: usize, plan: &LaunchPlan, shared: &Shared) {
     let pid = shared.pid[child_idx].load(Ordering::Acquire);
     let ending = shared.shutting_down.load(Ordering::Acquire) || shared.final_seen.load(Ordering::Acquire);
-    if pid == 0 || ending || super::ports::process_exists(pid) {
+    if ending {
+        return;
+    }
+    if pid == 0 {
+        let vacant_ns = monotonic_ns().saturating_sub(shared.death_ns[child_idx].load(Ordering::Acquire));
+        let gone = shared.dead[child_idx].load(Ordering::Acquire) && shared.left_dead_since(child_idx, 0).is_none();
+        if child_idx == PLANT_IDX && gone && vacant_ns > plan.external_timeout.as_nanos() as u64 {
+            eprintln!(
+                "external plant: no new instance within {:.1} s (--external-timeout); the run ends",
+                plan.external_timeout.as_secs_f64()
+            );
+            shared.leave_dead(child_idx, LeftDeadWhy::ExternalGone);
+        }
+        return;
+    }
+    if super::ports::process_exists(pid) {
         return;
     }
     shared.note_exit(child_idx);
@@ -257,6 +281,12 @@ fn watch_external(child_idx: usize, shared: &Shared) {
     shared.dead[child_idx].store(true, Ordering::Release);
     shared.restore_pending[child_idx].store(true, Ordering::Release);
     shared.external_deaths[child_idx].fetch_add(1, Ordering::AcqRel);
+    let kind = CHILDREN[child_idx].as_str();
+    eprintln!(
+        "external {kind}: pid {pid} is gone; the cycles are held until a new instance, started with the same \
+         arguments{}, announces itself",
+        if child_idx == PLANT_IDX { " and --resume (it takes its state back from restore/plant)" } else { "" }
+    );
 }
 
 /// The children the monitor owns.
@@ -350,7 +380,7 @@ pub fn monitor(
         });
         for (child_idx, kind) in CHILDREN.iter().enumerate() {
             if plan.external[child_idx] {
-                watch_external(child_idx, &shared);
+                watch_external(child_idx, &plan, &shared);
                 continue;
             }
             let (exited, clean) = match children.slots[child_idx].as_mut().map(Child::try_wait) {

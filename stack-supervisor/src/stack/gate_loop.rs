@@ -732,6 +732,9 @@ fn left_dead(shared: &Shared, scenario: &control_core::scenario::Scenario) -> Ve
                 ),
                 LeftDeadWhy::RestartsOff => "restarts are off (--no-restart)".to_owned(),
                 LeftDeadWhy::SpawnFailed => "its restart could not be started (see logs/)".to_owned(),
+                LeftDeadWhy::ExternalGone => {
+                    "the external process did not come back within --external-timeout".to_owned()
+                }
             };
             Some(LeftDead { process: kind.as_str().to_owned(), at_s: laws::cycle_time(seq, scenario.dt), reason })
         })

@@ -241,6 +241,7 @@ fn drive(
         max_restarts: scenario.file.policy.max_restarts,
         window: Duration::from_secs_f64(scenario.file.policy.restart_window_s),
         external: options.external,
+        external_timeout: options.external_timeout,
     };
     // The Zenoh bridge, if the run asks for one: checked before anything starts, run beside the stack (bridge.rs).
     let bridge = BridgePlan::new(options, isolation, run_id, log_dir, helper_core)?;
@@ -480,6 +481,11 @@ fn launch(
     // runs on a core kept awake, and a tick that lands in the plant's pre-wake or in the chain costs it ~20 us (the
     // bench's floor thread on whole milliseconds met it every fourth wake-up). The cycle's busy part, t_k - 150 us
     // to t_k + 50 us, stays 300 us clear of it.
+    if plan.external[PLANT_IDX] {
+        // An external plant starts its own clock: tick 0 comes 20 ms after its start-up began.
+        wait_external(ProcessKind::Plant, plan, external_timeout, ports, store, stop)?;
+        return wait_ready(ports, store, slots, &[ProcessKind::Plant]);
+    }
     let start_ns = (monotonic_ns() / NS_PER_MS + START_LEAD_MS) * NS_PER_MS + NS_PER_MS / 2;
     let plant = plan.spawn(ProcessKind::Plant, false, &["--start-ns".to_string(), start_ns.to_string()])?;
     shared.note_spawn(PLANT_IDX, plant.id());

@@ -2,7 +2,9 @@
 
 use std::sync::atomic::Ordering;
 
-use ipc_types::{ActuatorCommand, Checkpoint, ControlCommand, Estimate, FaultCommand, PlantState, ProcessKind};
+use ipc_types::{
+    ActuatorCommand, Checkpoint, ControlCommand, Estimate, FaultCommand, Header, PlantState, ProcessKind, Trust,
+};
 use stack_rt::child::{is_state_checkpoint, Resumed, CHECKPOINT_READY};
 use stack_rt::{
     create_listener, Inlet, Outlet, PortCreateError, PublisherFilter, SeqGate, StopSignal, Waiter, WaiterError,
@@ -19,7 +21,10 @@ pub(super) struct Ports {
     pub(super) fault: Outlet<FaultCommand>,
     pub(super) checkpoints: [Inlet<Checkpoint>; 3],
     pub(super) restores: [Outlet<Checkpoint>; 3],
+    /// The external processes adopted, to every process (sent only when a role is external).
+    pub(super) trust: Outlet<Trust>,
     pub(super) waiter: Waiter,
+    run_id: u64,
 }
 
 /// Why the supervisor's ports could not be made.
@@ -83,7 +88,9 @@ impl Ports {
                 restore(ProcessKind::Observer)?,
                 restore(ProcessKind::Controller)?,
             ],
+            trust: Outlet::create(node, &names.trust()).map_err(port_err("trust topic"))?,
             waiter,
+            run_id,
         })
     }
 }
@@ -113,6 +120,8 @@ pub(super) struct CheckpointStore {
     pub(super) adopted: [u32; 3],
     /// An instance adopted since `tend_restarts` last looked.
     pub(super) newly_adopted: [bool; 3],
+    /// Trust samples sent.
+    trust_seq: u64,
 }
 
 impl CheckpointStore {
@@ -125,6 +134,7 @@ impl CheckpointStore {
             external,
             adopted: [0; 3],
             newly_adopted: [false; 3],
+            trust_seq: 0,
         }
     }
 
@@ -160,14 +170,38 @@ impl CheckpointStore {
                 }
             }
         }
+        self.publish_trust(ports);
+    }
+
+    /// Names the adopted processes on the trust topic, so that the other processes take their samples. Sent at
+    /// every drain while a role is external (in every cycle, and every millisecond of the start-up), so that a
+    /// process that connects late has it from the history at once; never in a run without external roles.
+    fn publish_trust(&mut self, ports: &mut Ports) {
+        if !self.external.contains(&true) {
+            return;
+        }
+        let header = Header::new(ports.run_id, self.trust_seq, stack_rt::monotonic_ns());
+        if ports.trust.publish(&Trust { header, pids: self.adopted, reserved: 0 }).is_ok() {
+            self.trust_seq += 1;
+        }
     }
 }
 
-/// Whether process `pid` exists (it may be another user's).
+/// Whether process `pid` is alive (it may be another user's). A zombie is not: a process killed outside the
+/// supervisor's tree stays one until its own parent reaps it, and signal 0 still reaches it.
 pub(super) fn process_exists(pid: u32) -> bool {
     // SAFETY: kill with signal 0 sends nothing; it only checks that the process exists.
     let answered = unsafe { libc::kill(pid as libc::pid_t, 0) } == 0;
-    answered || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM)
+    let exists = answered || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM);
+    exists && !is_zombie(pid)
+}
+
+/// Whether `/proc/PID/stat` gives the process's state as zombie (`Z`) or dead (`X`).
+fn is_zombie(pid: u32) -> bool {
+    let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else { return false };
+    // The command name is in parentheses and may hold anything: the state is the field after the last ')'.
+    let state = stat.rsplit_once(')').and_then(|(_, rest)| rest.split_whitespace().next());
+    matches!(state, Some("Z" | "X"))
 }
 
 /// Hands a restarting child its checkpoint, and marks it alive again once its new instance is ready. An external
@@ -211,6 +245,22 @@ mod tests {
     use super::*;
     use ipc_types::Header;
     use stack_rt::child::{announce_ready, state_checkpoint_kind};
+
+    /// A killed process is not alive while it waits, a zombie, for its parent to reap it.
+    #[test]
+    fn a_zombie_is_not_alive() {
+        let mut child = std::process::Command::new("sleep").arg("30").spawn().expect("sleep");
+        assert!(process_exists(child.id()));
+        // SAFETY: SIGKILL to the child just spawned.
+        unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGKILL) };
+        let until = std::time::Instant::now() + std::time::Duration::from_secs(5);
+        while !is_zombie(child.id()) && std::time::Instant::now() < until {
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+        assert!(!process_exists(child.id()), "a killed, unreaped process counts as alive");
+        child.wait().expect("reaped");
+        assert!(!process_exists(child.id()));
+    }
 
     /// A child announces itself with seq 0 and checkpoints its first cycle with seq 0 too: both are taken, so a
     /// child that dies in its second cycle has a checkpoint to restart from.

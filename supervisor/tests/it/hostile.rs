@@ -51,7 +51,9 @@ fn forged_samples_from_outside_are_dropped_and_change_nothing() {
         let sent: u64 = report["sent"][forgery].as_object().map_or(0, |t| t.values().filter_map(|v| v.as_u64()).sum());
         assert!(sent > 0, "the injector sent no {forgery} sample: {report}");
     }
-    for topic in ["state", "estimate", "command", "actuator", "fault", "checkpoint/observer", "restore/observer"] {
+    for topic in
+        ["state", "estimate", "command", "actuator", "fault", "trust", "checkpoint/observer", "restore/observer"]
+    {
         assert!(report["sent"]["next_seq"][topic].as_u64().is_some_and(|n| n > 0), "no forgery on {topic}");
     }
     assert!(report["total"].as_u64().is_some_and(|n| n > 5_000), "{report}");
@@ -64,11 +66,12 @@ fn forged_samples_from_outside_are_dropped_and_change_nothing() {
     for key in ["dropped_malformed", "dropped_future", "dropped_other_run", "invalid_commands", "hold_invalid"] {
         assert_eq!(run.count(key), 0, "{key}");
     }
-    // So did every child, on each of its topics; the restarted observer on its restore topic too.
+    // So did every child, on each of its topics; the restarted observer on its restore topic too. The trust topic
+    // is the supervisor's alone: a forged trust sample, naming the injector, would have every forgery taken.
     for (child, topics) in [
-        ("plant", &["actuator topic", "fault topic"][..]),
-        ("observer", &["state topic", "fault topic", "restore topic"][..]),
-        ("controller", &["state topic", "estimate topic", "fault topic"][..]),
+        ("plant", &["actuator topic", "fault topic", "trust topic"][..]),
+        ("observer", &["state topic", "fault topic", "restore topic", "trust topic"][..]),
+        ("controller", &["state topic", "estimate topic", "fault topic", "trust topic"][..]),
     ] {
         let log = std::fs::read_to_string(run.dir.join(format!("logs/{child}.log"))).expect("child log");
         let drops = foreign_drops(&log);
