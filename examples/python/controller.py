@@ -439,6 +439,8 @@ class Controller:
         self.faults = {}  # at_seq -> FaultCommand
         self.stats = CycleStats()
         self.step_failures = 0
+        self.watch_pid: Optional[int] = None
+        self.next_watch_ns = 0
         self.node = None
 
     # -- set-up -------------------------------------------------------------------------------------------
@@ -692,8 +694,22 @@ class Controller:
         st.law_ns.append(cmd.compute_ns)
         return cmd
 
+    def watch_supervisor(self) -> None:
+        """Started by hand (`watch_pid`, from --supervisor-pid), the controller gets no death signal: it looks every
+        50 ms, and a gone supervisor is taken as SIGTERM."""
+        if self.watch_pid is None or time.monotonic_ns() < self.next_watch_ns:
+            return
+        self.next_watch_ns = time.monotonic_ns() + 50_000_000
+        try:
+            os.kill(self.watch_pid, 0)
+        except ProcessLookupError:
+            self.stop.signal = signal.SIGTERM
+        except PermissionError:
+            pass
+
     def cycle(self, timeout_ns: int = 1_000_000) -> Optional[str]:
         """One wake of the loop. Returns None, 'final' on the FINAL state, or 'stop' on a signal."""
+        self.watch_supervisor()
         if self.stop:
             return "stop"
         self.wait_event(timeout_ns)
@@ -811,6 +827,7 @@ def main(argv=None) -> int:
                          parent_pid=args.parent_pid if args.parent_pid is not None else args.supervisor_pid,
                          kp=args.kp, kd=args.kd,
                          use_estimate=args.use_estimate, checkpoints=not args.no_checkpoints, stop=stop)
+        ctl.watch_pid = args.supervisor_pid
         try:
             ctl.open()
         except StartupError:

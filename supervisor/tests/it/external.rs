@@ -6,8 +6,8 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use crate::support::{
-    assert_no_residue, run_args, run_supervisor, spawn_supervisor, stack_lock, supervisor_bin, timeout_for, RunOutput,
-    Running, StackRun, TempDir, CONTROLLER, FLAG_DEGRADED,
+    assert_no_residue, run_args, run_children, run_supervisor, spawn_supervisor, stack_lock, supervisor_bin,
+    timeout_for, RunOutput, Running, StackRun, TempDir, CONTROLLER, FLAG_DEGRADED,
 };
 
 /// Waits for the supervisor's line saying how to connect the external `role`, and returns its arguments.
@@ -243,4 +243,45 @@ fn an_external_controller_that_never_comes_is_named_after_the_timeout() {
         assert!(!finished.status.success());
         assert!(finished.stderr.contains(expected), "{flag} {value}: {}", finished.stderr);
     }
+}
+
+/// The supervisor killed: an external process gets no death signal, so it watches the supervisor's pid, stops
+/// within a fraction of a second as a child does on SIGTERM, and the last process out leaves nothing behind.
+#[test]
+fn an_external_process_stops_when_the_supervisor_is_killed() {
+    let _stack = stack_lock();
+    let tmp = TempDir::new("external-orphan");
+    let out = tmp.join("orphan");
+    let extra = ["--external", "controller"].map(String::from);
+    let mut running = spawn_supervisor(&tmp, "orphan", run_args(&out, "realtime", 30.0, &extra), timeout_for(30.0));
+    let connect = connect_args(&mut running, "controller");
+    let mut controller = start_external("controller", &connect, &tmp.join("orphan-controller.log"));
+    let started = Instant::now();
+    while !running.stdout_so_far().contains("announced itself") {
+        assert!(started.elapsed() < Duration::from_secs(30), "not adopted:\n{}", running.stdout_so_far());
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    std::thread::sleep(Duration::from_secs(1));
+    running.signal(libc::SIGKILL);
+    let supervisor_pid = running.pid();
+    let _ = running.finish();
+    let killed = Instant::now();
+    let status = loop {
+        if let Some(status) = controller.try_wait().expect("the external controller") {
+            break status;
+        }
+        if killed.elapsed() > Duration::from_secs(5) {
+            let _ = controller.kill();
+            panic!("the external controller still runs 5 s after the supervisor was killed");
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    assert!(status.success(), "the external controller exited with {status}");
+    let log = std::fs::read_to_string(tmp.join("orphan-controller.log")).unwrap_or_default();
+    assert!(log.contains("the supervisor is gone"), "{log}");
+    // The supervisor's own children go on their death signal (the plant after holding 200 ms).
+    while !run_children(supervisor_pid).is_empty() && killed.elapsed() < Duration::from_secs(10) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert_no_residue("external-orphan", supervisor_pid);
 }
