@@ -145,8 +145,11 @@ impl CheckpointStore {
                 if self.external[child_idx] && received.publisher_pid != self.adopted[child_idx] {
                     // Another process on an external role's topic: adopted if it announces itself while the role
                     // is vacant (never filled, or its instance is gone); otherwise ignored.
-                    let vacant = self.adopted[child_idx] == 0 || !process_exists(self.adopted[child_idx]);
-                    if kind != CHECKPOINT_READY || !vacant || received.publisher_pid == 0 {
+                    // Only a ready announcement costs the look at /proc (a flood of forgeries costs none).
+                    if kind != CHECKPOINT_READY || received.publisher_pid == 0 {
+                        continue;
+                    }
+                    if self.adopted[child_idx] != 0 && process_exists(self.adopted[child_idx]) {
                         continue;
                     }
                     self.adopted[child_idx] = received.publisher_pid;
