@@ -342,7 +342,7 @@ class EventQos:
     event_id_max_value: int
 
 
-STREAM_QOS = PubSubQos(3, 8, 16, 1, 256, 2, 2, True)
+STREAM_QOS = PubSubQos(3, 8, 16, 1, 1024, 2, 2, True)
 CHECKPOINT_QOS = PubSubQos(3, 4, 16, 1, 4, 1, 2, True)
 FAULT_QOS = PubSubQos(3, 8, 16, 0, 8, 2, 2, True)
 STATUS_QOS = PubSubQos(1, 16, 20, 1, 2, 1, 2, True)

@@ -784,14 +784,15 @@ pub struct PubSubQos {
 /// Per-cycle data (state, estimate, command, actuator). History 1 lets a subscriber that
 /// connects late (startup race, restart) get the newest sample on the publisher's next
 /// `send()` or `update_connections()`; receivers drop it by seq if it is stale. The buffer
-/// holds 256 ms of cycles: the supervisor records every state, runs last, and after a stall of
-/// the VM it catches up from the queue (16 lost 7 cycles once, behind a ~90 ms stall).
+/// holds 1024 cycles (1.024 s at 1 kHz): the supervisor records every state, runs last, and
+/// after a stall of the VM (300 ms happen under load) it catches up from the queue. Each
+/// publisher's segment grows with it: 8 subscribers x 1024 samples, a few MiB per topic.
 pub const STREAM_QOS: PubSubQos = PubSubQos {
     max_publishers: 3,
     max_subscribers: 8,
     max_nodes: 16,
     history_size: 1,
-    subscriber_buffer_size: 256,
+    subscriber_buffer_size: 1024,
     subscriber_max_borrowed_samples: 2,
     publisher_max_loaned_samples: 2,
     safe_overflow: true,
