@@ -714,6 +714,7 @@ class Controller:
             return "stop"
         self.wait_event(timeout_ns)
         wake_ns = time.monotonic_ns()
+        self.take_trust()
         state, warmups = self.state_in.newest()
         if warmups:
             self.drain_estimates()  # drains (and maps) the warm-up estimate if it is there; keeps real ones
@@ -722,18 +723,17 @@ class Controller:
             if self.stop:
                 return "stop"
             self.drain_estimates()
-            self.take_trust()
             return None
         recv_ns = time.monotonic_ns()
         if state.flags & StateFlags.FINAL:
             return "final"
         self.stats.sent_to_wake_ns.append(wake_ns - state.header.sent_ns)
         self.handle_state(state, recv_ns)
-        self.take_trust()
         return None
 
     def take_trust(self) -> None:
-        """The external processes the supervisor names, off the cycle's critical part (after the command)."""
+        """The external processes the supervisor names, read before each state: a plant adopted anew is trusted
+        from its first state on."""
         if self.trusted is not None:
             wire.take_trust(self.trust_in, self.trusted)
 
