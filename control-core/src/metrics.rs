@@ -120,6 +120,9 @@ pub struct Rmse {
     pub z: f64,
     /// rad, per joint.
     pub joint: Vec<f64>,
+    /// Records in the window left out because their position or reference was not finite (a corrupt state: an
+    /// injected `nan` fault of the plant, or a broken sensor), so that one bad sample does not make every figure NaN.
+    pub non_finite: u64,
 }
 
 /// Chattering: |tau_k - tau_(k-1)| after `chattering_from`, per joint (N m).
@@ -193,6 +196,7 @@ pub struct FiguresAccumulator<const N: usize> {
     sum_cart: Vector3<f64>,
     sum_joint: SVector<f64, N>,
     samples: u64,
+    non_finite: u64,
     violations: u64,
     per_joint: [u64; N],
     max_error: SVector<f64, N>,
@@ -232,6 +236,7 @@ impl<const N: usize> FiguresAccumulator<N> {
             sum_cart: Vector3::zeros(),
             sum_joint: SVector::zeros(),
             samples: 0,
+            non_finite: 0,
             violations: 0,
             per_joint: [0; N],
             max_error: SVector::zeros(),
@@ -270,9 +275,13 @@ impl<const N: usize> FiguresAccumulator<N> {
         if r.time >= self.window.rmse_from - 1e-12 {
             let arm = &self.arm;
             let cart = arm.tip_position(&unpad(&r.state.position)) - arm.tip_position(&unpad(&r.reference.position));
-            self.sum_cart += cart.component_mul(&cart);
-            self.sum_joint += error.component_mul(&error);
-            self.samples += 1;
+            if error.iter().chain(cart.iter()).all(|v| v.is_finite()) {
+                self.sum_cart += cart.component_mul(&cart);
+                self.sum_joint += error.component_mul(&error);
+                self.samples += 1;
+            } else {
+                self.non_finite += 1;
+            }
             self.max_error = self.max_error.zip_map(&error, |m, e| m.max(e.abs()));
             let obs: SVector<f64, N> = unpad(&(r.estimate - r.uncertainty));
             if obs.iter().all(|v| v.is_finite()) {
@@ -315,6 +324,7 @@ impl<const N: usize> FiguresAccumulator<N> {
                 y: rms(self.sum_cart[1], samples),
                 z: rms(self.sum_cart[2], samples),
                 joint: self.sum_joint.iter().map(|s| rms(*s, samples)).collect(),
+                non_finite: self.non_finite,
             },
             ppf_violations: self.violations,
             ppf_violations_per_joint: self.per_joint.to_vec(),

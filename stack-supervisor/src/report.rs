@@ -149,6 +149,12 @@ pub fn control_report(controller: ControllerKind, preset: &str, figures: &Contro
             s.push_str(&format!("  {:<10} {:>12}\n", name, sci(*a)));
         }
     }
+    if figures.rmse.non_finite > 0 {
+        s.push_str(&format!(
+            "  RMSE without {} records whose position was not finite (a corrupt state)\n",
+            figures.rmse.non_finite
+        ));
+    }
     s.push_str(&format!(
         "  band (14) violations: {} cycles {:?} per joint; re-armed {} cycles; held {} cycles\n",
         figures.ppf_violations, figures.ppf_violations_per_joint, figures.rearm_cycles, figures.hold_cycles

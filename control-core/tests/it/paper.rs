@@ -75,3 +75,32 @@ fn apptmc_torque_is_smoother_than_every_baseline() {
         }
     }
 }
+
+#[test]
+fn a_non_finite_state_is_left_out_of_the_rmse_and_counted() {
+    let scenario = Scenario::preset("tuned").expect("preset loads");
+    let r = run("tuned", ControllerKind::Apptmc);
+    assert_eq!(r.figures.rmse.non_finite, 0, "a clean run has no non-finite record");
+    let bad_idx = 10_000;
+    assert!(r.records[bad_idx].time > scenario.metrics.rmse_from, "the record is inside the RMSE window");
+    let mut corrupt = r.records.clone();
+    corrupt[bad_idx].state.position[0] = f64::NAN;
+    let mut without = r.records.clone();
+    without.remove(bad_idx);
+
+    let figures = control_core::metrics::scenario_figures(&corrupt, &scenario);
+    let reference = control_core::metrics::scenario_figures(&without, &scenario);
+    assert_eq!(figures.rmse.non_finite, 1);
+    assert!(figures
+        .rmse
+        .joint
+        .iter()
+        .chain([figures.rmse.x, figures.rmse.y, figures.rmse.z].iter())
+        .all(|v| v.is_finite()));
+    assert_eq!(figures.rmse.joint, reference.rmse.joint, "the RMSE is that of the other records");
+    assert_eq!(
+        [figures.rmse.x, figures.rmse.y, figures.rmse.z],
+        [reference.rmse.x, reference.rmse.y, reference.rmse.z]
+    );
+    assert!(figures.max_error_after.iter().all(|v| v.is_finite()), "the largest error ignores the NaN");
+}
