@@ -48,10 +48,22 @@ fn bridge_pid(out: &Path, not: Option<u32>, within: Duration) -> Option<u32> {
     }
 }
 
-/// The command line of process `pid`, its arguments joined by spaces.
+/// The command line of process `pid`, its arguments joined by spaces. The supervisor writes the pid when
+/// `spawn` returns, which can be before the kernel has set up the new program's arguments (the close-on-exec pipe
+/// that `spawn` waits on closes earlier in `execve`): an empty command line is read again, for up to 2 s.
 fn cmdline(pid: u32) -> String {
-    let raw = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
-    raw.split(|b| *b == 0).map(|a| String::from_utf8_lossy(a).into_owned()).collect::<Vec<_>>().join(" ")
+    let until = Instant::now() + Duration::from_secs(2);
+    loop {
+        let raw = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+        if !raw.is_empty() || Instant::now() >= until {
+            return raw
+                .split(|b| *b == 0)
+                .map(|a| String::from_utf8_lossy(a).into_owned())
+                .collect::<Vec<_>>()
+                .join(" ");
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
 }
 
 #[test]
