@@ -124,7 +124,9 @@ impl DecisionTracker {
         let seq = command.header.seq;
         let mut bits = decided::CONTROLLER_STEPPED;
         if command.flags & command_flags::DEGRADED == 0 {
-            bits |= decided::CONTROLLER_FRESH;
+            // u_k on Delta_hat_k proves that the observer computed Delta_hat_k, even when that estimate never
+            // reached the supervisor (one can be missed as the run starts): the replay must compute it too.
+            bits |= decided::CONTROLLER_FRESH | decided::OBSERVER_STEPPED;
         }
         if self.nan_fault(ProcessKind::Controller, seq, command.torque[0]) {
             bits |= decided::NAN_CONTROLLER;
@@ -763,6 +765,20 @@ mod tests {
             upper_bound: [0.0; ipc_types::MAX_JOINTS],
             lower_bound: [0.0; ipc_types::MAX_JOINTS],
         }
+    }
+
+    /// A fresh command proves the observer stepped on its cycle, a degraded one does not: the replay recomputes
+    /// Delta_hat_k whenever the controller ran on it, even if the estimate never reached the supervisor.
+    #[test]
+    fn a_fresh_command_records_that_the_observer_stepped() {
+        let (producer, mut consumer) = RingBuffer::<Arrival>::new(8);
+        let mut tracker = DecisionTracker::new(&[], producer, Arc::new(Shared::new(0)));
+        tracker.command(&command(7, 0));
+        tracker.command(&ControlCommand { flags: command_flags::DEGRADED, ..command(7, 1) });
+        let fresh = consumer.pop().expect("the fresh command's arrival");
+        let degraded = consumer.pop().expect("the degraded command's arrival");
+        assert_eq!(fresh.bits, decided::CONTROLLER_STEPPED | decided::CONTROLLER_FRESH | decided::OBSERVER_STEPPED);
+        assert_eq!(degraded.bits, decided::CONTROLLER_STEPPED);
     }
 
     /// A command that comes before the gate reaches its cycle waits for it; one for a closed cycle is late,
