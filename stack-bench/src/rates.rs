@@ -2,11 +2,20 @@
 //! rate in turn (1, 2, 4 and 8 kHz by default), its `[stack]` deadlines scaled with the period, and the ceiling is
 //! the highest rate at which it, and every rate below it, kept the plant's grid (no verdict that the rate is not
 //! held), lost no cycle and had no deadline miss put down to the stack.
+//!
+//! Before the stack at each rate runs the chain's floor there: a relay of the stack's shape with no work in it
+//! (this process and three peers on the stack's cores at its priorities, one iceoryx2 hand-over each, paced at the
+//! rate). The relay's first three hops are the stack's plant-to-gate hand-overs; how often they alone overrun the
+//! gate's budget tells what the machine allows at that rate before any of the stack's code runs.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
 use serde_json::{json, Value};
+use stack_rt::settings::StackSettings;
+use stack_rt::{CoreKeeper, RtRequest, StopSignal, NS_PER_S, NS_PER_US};
+
+use crate::bench::{run_pingpong, PeerLauncher, PingPongMode, PingPongSpec, RoundTrip, Until};
 
 /// The rates tried when none are given (Hz).
 pub const DEFAULT_RATES: [u32; 4] = [1000, 2000, 4000, 8000];
@@ -19,6 +28,8 @@ pub struct RatesOptions {
     pub rates_hz: Vec<u32>,
     pub duration_s: f64,
     pub out_dir: PathBuf,
+    /// Run the chain's floor (the relay) before the stack at each rate.
+    pub floor: bool,
 }
 
 /// Why the rate benchmark could not run.
@@ -38,6 +49,8 @@ pub enum RatesError {
     },
     #[error("the run at {rate_hz} Hz could not start or write its summary: {message}; see {}", log.display())]
     Run { rate_hz: u32, message: String, log: PathBuf },
+    #[error("the chain's floor: {0}")]
+    Floor(#[from] crate::bench::PingPongError),
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> RatesError + '_ {
@@ -83,6 +96,76 @@ pub struct RateOutcome {
     pub not_held: Option<String>,
     pub end_to_end_p99_us: Option<f64>,
     pub tick_lateness_p99_us: Option<f64>,
+    /// The chain's floor at this rate, when it ran.
+    pub floor: Option<Floor>,
+}
+
+/// The chain's floor at one rate: the relay's round trips, timed from the initiator's send (a plant on time).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Floor {
+    pub round_trips: u64,
+    pub lost: u64,
+    /// Round trips whose first three hops (the stack's plant to gate) took longer than the gate's budget.
+    pub over_budget: u64,
+    /// Round trips whose whole ring (the stack's plant back to the plant) took longer than the plant's watchdog.
+    pub over_watchdog: u64,
+    /// The first three hops: p50, p99, p99.99 and the largest (us).
+    pub three_hops_us: [f64; 4],
+}
+
+impl Floor {
+    /// The floor of round trips `trips` against the gate's budget and the plant's watchdog (ns).
+    pub fn of(trips: &[RoundTrip], lost: u64, gate_budget_ns: u64, watchdog_ns: u64) -> Floor {
+        let mut three_hops: Vec<u64> = trips.iter().map(|t| t.last_sent_ns.saturating_sub(t.sent_ns)).collect();
+        three_hops.sort_unstable();
+        let at = |q: f64| {
+            let idx = ((three_hops.len() as f64 * q).ceil() as usize).clamp(1, three_hops.len().max(1)) - 1;
+            three_hops.get(idx).map_or(f64::NAN, |ns| *ns as f64 / NS_PER_US as f64)
+        };
+        Floor {
+            round_trips: trips.len() as u64,
+            lost,
+            over_budget: three_hops.iter().filter(|&&ns| ns > gate_budget_ns).count() as u64,
+            over_watchdog: trips.iter().filter(|t| t.round_trip_ns > watchdog_ns).count() as u64,
+            three_hops_us: [at(0.5), at(0.99), at(0.9999), at(1.0)],
+        }
+    }
+}
+
+/// Runs the chain's floor for `duration_s` at the rate of `scenario_toml` (already scaled): this thread as the
+/// plant, three peers as observer, controller and gate, each on its core at its priority as `[stack]` sets them.
+fn chain_floor(scenario_toml: &str, duration_s: f64, launcher: &PeerLauncher) -> Result<Floor, RatesError> {
+    let table: toml::Table = scenario_toml.parse().map_err(|e: toml::de::Error| RatesError::Scenario(e.to_string()))?;
+    let dt = table.get("run").and_then(|run| run.get("dt")).and_then(toml::Value::as_float).unwrap_or(0.001);
+    let stack = StackSettings::from_section(table.get(stack_rt::settings::SECTION), None)
+        .map_err(|e| RatesError::Scenario(e.to_string()))?;
+    let end = |core: usize, above: i32| RtRequest {
+        core: Some(core),
+        fifo_priority: Some(stack.realtime_priority + above),
+        lock_memory: stack.lock_memory,
+    };
+    let spec = PingPongSpec {
+        mode: PingPongMode::Event,
+        until: Until::Duration((duration_s * NS_PER_S as f64).round() as u64),
+        period_ns: (dt * NS_PER_S as f64).round() as u64,
+        initiator: end(stack.cpu_plant, 3),
+        peers: vec![end(stack.cpu_observer, 2), end(stack.cpu_controller, 1), end(stack.cpu_supervisor, 0)],
+        warmup: crate::bench::WARMUP_ROUND_TRIPS,
+    };
+    let cores = [stack.cpu_plant, stack.cpu_observer, stack.cpu_controller, stack.cpu_supervisor];
+    // As the stack runs: its cores kept out of idle, if it keeps them.
+    let (keeper, _) = CoreKeeper::start(if stack.keep_core_awake { &cores } else { &[] });
+    let stop = StopSignal::new().map_err(crate::bench::PingPongError::StopHandler)?;
+    let mut trips = Vec::with_capacity((duration_s / dt) as usize + 16);
+    let mut sink = |trip: RoundTrip| {
+        if trips.len() < trips.capacity() {
+            trips.push(trip);
+        }
+    };
+    let run = run_pingpong(&spec, launcher, &stop, &mut sink);
+    drop(keeper);
+    let run = run?;
+    Ok(Floor::of(&trips, run.lost, stack.gate_budget_us * NS_PER_US, stack.watchdog_us * NS_PER_US))
 }
 
 impl RateOutcome {
@@ -114,6 +197,7 @@ impl RateOutcome {
             not_held,
             end_to_end_p99_us: p99("end_to_end"),
             tick_lateness_p99_us: p99("plant_tick_lateness"),
+            floor: None,
         }
     }
 }
@@ -134,12 +218,21 @@ pub fn rates(options: &RatesOptions) -> Result<Vec<RateOutcome>, RatesError> {
     if let Some(bad) = rates.iter().find(|r| !(100..=20_000).contains(*r)) {
         return Err(RatesError::Rate(*bad));
     }
+    let launcher = PeerLauncher::this_executable()?;
     let mut outcomes = Vec::new();
     for rate_hz in rates {
         let dir = options.out_dir.join(format!("rate-{rate_hz}"));
         std::fs::create_dir_all(&dir).map_err(io(&dir))?;
         let scenario_path = options.out_dir.join(format!("scenario-{rate_hz}.toml"));
-        std::fs::write(&scenario_path, scenario_at(&options.scenario_toml, rate_hz)?).map_err(io(&scenario_path))?;
+        let scaled = scenario_at(&options.scenario_toml, rate_hz)?;
+        std::fs::write(&scenario_path, &scaled).map_err(io(&scenario_path))?;
+        let floor = if options.floor {
+            let floor = chain_floor(&scaled, options.duration_s, &launcher)?;
+            std::thread::sleep(std::time::Duration::from_millis(500));
+            Some(floor)
+        } else {
+            None
+        };
         let log = options.out_dir.join(format!("rate-{rate_hz}.log"));
         let log_file = std::fs::File::create(&log).map_err(io(&log))?;
         let err_file = log_file.try_clone().map_err(io(&log))?;
@@ -157,7 +250,7 @@ pub fn rates(options: &RatesOptions) -> Result<Vec<RateOutcome>, RatesError> {
             .ok()
             .and_then(|text| serde_json::from_str(&text).ok())
             .ok_or_else(|| RatesError::Run { rate_hz, message: format!("exit {status}"), log: log.clone() })?;
-        let outcome = RateOutcome::of(rate_hz, &summary);
+        let outcome = RateOutcome { floor, ..RateOutcome::of(rate_hz, &summary) };
         println!("{}", row(&outcome));
         outcomes.push(outcome);
     }
@@ -181,6 +274,18 @@ pub fn rates(options: &RatesOptions) -> Result<Vec<RateOutcome>, RatesError> {
             "rate_not_held": o.not_held,
             "end_to_end_p99_us": o.end_to_end_p99_us,
             "plant_tick_lateness_p99_us": o.tick_lateness_p99_us,
+            "chain_floor": o.floor.as_ref().map(|f| json!({
+                "round_trips": f.round_trips,
+                "lost": f.lost,
+                "three_hops_over_gate_budget": f.over_budget,
+                "ring_over_watchdog": f.over_watchdog,
+                "three_hops_us": {
+                    "p50": f.three_hops_us[0],
+                    "p99": f.three_hops_us[1],
+                    "p99.99": f.three_hops_us[2],
+                    "max": f.three_hops_us[3],
+                },
+            })),
         })).collect::<Vec<_>>(),
     });
     std::fs::write(&path, serde_json::to_string_pretty(&value).unwrap_or_default() + "\n").map_err(io(&path))?;
@@ -191,8 +296,16 @@ pub fn rates(options: &RatesOptions) -> Result<Vec<RateOutcome>, RatesError> {
 /// The header of [`row`].
 pub fn header() -> String {
     format!(
-        "{:>7} {:>6} {:>16} {:>6} {:>14} {:>10} {:>12}  {}",
-        "rate Hz", "held", "recorded", "lost", "misses (stack)", "e2e p99", "tick p99", "why not held"
+        "{:>7} {:>6} {:>16} {:>6} {:>14} {:>10} {:>12} {:>18}  {}",
+        "rate Hz",
+        "held",
+        "recorded",
+        "lost",
+        "misses (stack)",
+        "e2e p99",
+        "tick p99",
+        "floor over budget",
+        "why not held"
     )
 }
 
@@ -203,15 +316,17 @@ fn row(o: &RateOutcome) -> String {
         (None, 0, 0) => String::new(),
         (None, lost, stack) => format!("{lost} cycles lost, {stack} misses put down to the stack"),
     };
+    let floor = o.floor.as_ref().map_or("-".into(), |f| format!("{}/{}", f.over_budget, f.round_trips));
     format!(
-        "{:>7} {:>6} {:>16} {:>6} {:>14} {:>10} {:>12}  {why}",
+        "{:>7} {:>6} {:>16} {:>6} {:>14} {:>10} {:>12} {:>18}  {why}",
         o.rate_hz,
         if o.held() { "yes" } else { "no" },
         format!("{}/{}", o.records, o.cycles_expected),
         o.lost_cycles,
         format!("{} ({})", o.misses, o.misses_stack),
         us(o.end_to_end_p99_us),
-        us(o.tick_lateness_p99_us)
+        us(o.tick_lateness_p99_us),
+        floor
     )
 }
 
@@ -237,11 +352,36 @@ mod tests {
             not_held: None,
             end_to_end_p99_us: None,
             tick_lateness_p99_us: None,
+            floor: None,
         };
         assert_eq!(ceiling(&[held(1000, 0), held(2000, 0), held(4000, 3), held(8000, 0)]), Some(2000));
         assert_eq!(ceiling(&[held(1000, 1), held(2000, 0)]), None);
         let mut slipped = held(4000, 0);
         slipped.not_held = Some("65 %".into());
         assert_eq!(ceiling(&[held(2000, 0), slipped]), Some(2000));
+    }
+
+    #[test]
+    fn the_floor_counts_the_hops_over_the_budget_and_the_rings_over_the_watchdog() {
+        // Three hops of 40, 149, 151 and 300 us; rings 10 us longer.
+        let trips: Vec<RoundTrip> = [40u64, 149, 151, 300]
+            .iter()
+            .enumerate()
+            .map(|(idx, &hops_us)| {
+                let sent_ns = 1_000_000 * (idx as u64 + 1);
+                RoundTrip {
+                    tick_ns: sent_ns,
+                    sent_ns,
+                    round_trip_ns: (hops_us + 10) * NS_PER_US,
+                    last_sent_ns: sent_ns + hops_us * NS_PER_US,
+                }
+            })
+            .collect();
+        let floor = Floor::of(&trips, 2, 150 * NS_PER_US, 225 * NS_PER_US);
+        assert_eq!((floor.round_trips, floor.lost, floor.over_budget, floor.over_watchdog), (4, 2, 2, 1));
+        assert_eq!(floor.three_hops_us, [149.0, 300.0, 300.0, 300.0]);
+        let none = Floor::of(&[], 0, 150 * NS_PER_US, 225 * NS_PER_US);
+        assert_eq!((none.round_trips, none.over_budget), (0, 0));
+        assert!(none.three_hops_us.iter().all(|us| us.is_nan()));
     }
 }

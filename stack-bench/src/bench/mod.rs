@@ -37,7 +37,9 @@ use stack_rt::{monotonic_ns, CoreKeeper, RtRequest, StopSignal, NS_PER_MS, NS_PE
 use control_core::scenario::ScenarioLoadError;
 use machine::{cpu_times, load_average, load_average_text, utc_now_text, Contention, CpuTimes, Machine};
 pub use pingpong::{run_peer, PeerArgs, PingPongError};
-use pingpong::{PeerLauncher, PingPongMode, PingPongRun, PingPongSpec, Until};
+pub(crate) use pingpong::{
+    run_pingpong, PeerLauncher, PingPongMode, PingPongRun, PingPongSpec, RoundTrip, Until, WARMUP_ROUND_TRIPS,
+};
 use stack_rt::StopSignalCreateError;
 use stack_supervisor::latency::{self, HistId, LatencySet, LatencySetCreateError};
 use stack_supervisor::report::WriteError;
@@ -401,6 +403,7 @@ pub fn bench_command(args: &BenchArgs) -> Result<(), BenchError> {
             rates_hz: if rates.is_empty() { crate::rates::DEFAULT_RATES.to_vec() } else { rates.clone() },
             duration_s: args.duration,
             out_dir: output_dir(args.out.as_deref(), "rates")?,
+            floor: true,
         };
         println!("{}", crate::rates::header());
         crate::rates::rates(&options)?;
@@ -680,7 +683,7 @@ fn measure(
         until: Until::Duration(plan.duration_ns),
         period_ns: PERIOD_NS,
         initiator: rt_end(home_core),
-        peer: rt_end(peer_core),
+        peers: vec![rt_end(peer_core)],
         warmup: pingpong::WARMUP_ROUND_TRIPS,
     };
     eprintln!(
@@ -693,12 +696,12 @@ fn measure(
     let (keeper, keeper_errors) = keep(&[home_core]);
     notes.extend(keeper_errors.iter().map(|e| format!("event ping-pong: {e}")));
     let event_run = {
-        let mut sink = |sent_ns: u64, round_trip_ns: u64| {
+        let mut sink = |trip: RoundTrip| {
             if event_samples.len() < event_samples.capacity() {
-                event_samples.push((sent_ns, round_trip_ns));
+                event_samples.push((trip.sent_ns, trip.round_trip_ns));
             }
         };
-        pingpong::run_pingpong(&event_spec, launcher, stop, &mut sink)
+        run_pingpong(&event_spec, launcher, stop, &mut sink)
     };
     drop(keeper);
     contention.push(("iceoryx2 event ping-pong", meter.stop()));
@@ -713,7 +716,7 @@ fn measure(
         until: Until::Duration(plan.duration_ns),
         period_ns: PERIOD_NS,
         initiator: other_end(home_core),
-        peer: other_end(peer_core),
+        peers: vec![other_end(peer_core)],
         warmup: pingpong::WARMUP_ROUND_TRIPS,
     };
     eprintln!(
@@ -725,8 +728,8 @@ fn measure(
     let busy_run = {
         let busy_id = id(&log, BUSY_POLL_ROUND_TRIP)?;
         let log = &mut log;
-        let mut sink = |sent_ns: u64, round_trip_ns: u64| log.record(busy_id, sent_ns, round_trip_ns);
-        pingpong::run_pingpong(&busy_spec, launcher, stop, &mut sink)
+        let mut sink = |trip: RoundTrip| log.record(busy_id, trip.sent_ns, trip.round_trip_ns);
+        run_pingpong(&busy_spec, launcher, stop, &mut sink)
     };
     contention.push(("iceoryx2 busy-poll ping-pong", meter.stop()));
     log.close_at(monotonic_ns());

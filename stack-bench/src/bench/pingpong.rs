@@ -1,5 +1,5 @@
-//! Raw iceoryx2 between two processes: this one (the initiator) and a peer, the supervisor binary re-executed as
-//! `supervisor bench-peer` (hidden), each pinned to its own core where permitted.
+//! Raw iceoryx2 between processes: this one (the initiator) and one or more peers, the supervisor binary
+//! re-executed as `supervisor bench-peer` (hidden), each pinned as its [`RtRequest`] says.
 //!
 //! - Event ping-pong: at each tick of an absolute 1 kHz grid the initiator stamps t0, sends a ping (an
 //!   `ipc_types::Header` carrying the seq) and notifies; the peer wakes on its listener in `stack_rt::Waiter`
@@ -8,6 +8,10 @@
 //!   of every hop of the stack. Both ends at the stack's SCHED_FIFO priority.
 //! - Busy-poll ping-pong: the same without events, back to back, both ends spinning on `receive()`: the
 //!   transport's own cost. At SCHED_OTHER: RT throttling stalls a spinning SCHED_FIFO thread for ~50 ms a second.
+//! - Relay: the event ping-pong through several peers in a ring, hop `i` forwarding on topic `hop<i>` what it
+//!   took from `hop<i-1>`. With three peers on one core at descending priorities it is the stack's chain
+//!   (plant, observer, controller, gate, plant) with no work in it: the floor of the chain at a rate. Each peer
+//!   stamps `sent_ns` as it forwards, so the initiator also learns when the last hop left.
 //!
 //! The services live under a fresh `Isolation::unique` tag and root path; the initiator creates them before it
 //! starts the peer, stops the peer with a ping of seq [`STOP_SEQ`] (SIGKILL after a grace period), and then
@@ -75,15 +79,29 @@ pub enum Until {
 }
 
 /// One ping-pong run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct PingPongSpec {
     pub mode: PingPongMode,
     pub until: Until,
     /// Event mode: the grid period (1 ms at 1 kHz).
     pub period_ns: u64,
     pub initiator: RtRequest,
-    pub peer: RtRequest,
+    /// The peers in the order a ping passes them; one for a ping-pong, more for a relay.
+    pub peers: Vec<RtRequest>,
     pub warmup: u64,
+}
+
+/// One measured round trip (CLOCK_MONOTONIC ns).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RoundTrip {
+    /// The grid tick the ping was sent for (event mode; 0 back to back).
+    pub tick_ns: u64,
+    /// When the initiator sent the ping (t0).
+    pub sent_ns: u64,
+    /// t1 - t0: the ping back in the initiator's hand.
+    pub round_trip_ns: u64,
+    /// When the last peer sent it on, after t0: the ring's hops but the last.
+    pub last_sent_ns: u64,
 }
 
 /// What a ping-pong measured (the round trips themselves went to the caller's sink).
@@ -124,6 +142,12 @@ pub struct PeerArgs {
     /// The initiator's pid: the peer stops when it is gone.
     #[arg(long)]
     pub parent_pid: Option<u32>,
+    /// This peer's place in the ring, from 1: it takes `hop<N-1>` and sends on `hop<N>`.
+    #[arg(long, default_value_t = 1)]
+    pub hop: usize,
+    /// The number of peers in the ring; the last sends back to the initiator.
+    #[arg(long, default_value_t = 1)]
+    pub hops: usize,
 }
 
 /// How the peer process is started.
@@ -164,6 +188,10 @@ pub enum PingPongError {
     PeerBusyPollAtFifo,
     #[error("a busy-poll ping-pong must not run at SCHED_FIFO (RT throttling)")]
     BusyPollAtFifo,
+    #[error("a ping-pong needs at least one peer")]
+    NoPeer,
+    #[error("--hop {hop} --hops {hops}: the hop must be from 1 to the number of hops")]
+    Hop { hop: usize, hops: usize },
     #[error("stop handler: {0}")]
     StopHandler(#[from] StopSignalCreateError),
     /// The peer could not arrange to die with the initiator (prctl).
@@ -227,9 +255,12 @@ impl PingPongError {
     }
 }
 
-/// The peer's side of `supervisor bench-peer`: echoes every ping as a pong until the stop ping, a stop signal,
-/// or the initiator's exit.
+/// The peer's side of `supervisor bench-peer`: sends every ping on to the next hop (the last peer back to the
+/// initiator) until the stop ping, a stop signal, or the initiator's exit.
 pub fn run_peer(args: &PeerArgs) -> Result<(), PingPongError> {
+    if args.hop == 0 || args.hop > args.hops {
+        return Err(PingPongError::Hop { hop: args.hop, hops: args.hops });
+    }
     if args.mode == PingPongMode::BusyPoll && args.rt.fifo_priority.is_some() {
         return Err(PingPongError::PeerBusyPollAtFifo);
     }
@@ -245,7 +276,8 @@ pub fn run_peer(args: &PeerArgs) -> Result<(), PingPongError> {
     })?;
     let node = create_node(&isolation.config(), "bench-peer")?;
     let result = (|| {
-        let mut ends = Ends::open(&node, isolation.run_tag(), Side::Peer, args.mode, &stop)?;
+        let (from, to) = (hop_topic(args.hop - 1), hop_topic(args.hop % (args.hops + 1)));
+        let mut ends = Ends::open(&node, isolation.run_tag(), &from, &to, args.mode, &stop)?;
         echo(&mut ends, &stop, args.parent_pid)
     })();
     drop(node);
@@ -263,10 +295,11 @@ fn echo(ends: &mut Ends, stop: &StopSignal, parent_pid: Option<u32>) -> Result<(
         while let Some(sample) = ends.subscriber.receive().map_err(PingPongError::ipc("receiving a ping"))? {
             let header = *sample.payload();
             drop(sample);
+            // The next peer of a relay stops on the same ping.
+            ends.send(Header { sent_ns: monotonic_ns(), ..header })?;
             if header.seq == STOP_SEQ {
                 return Ok(());
             }
-            ends.send(header)?;
         }
         match &mut ends.waiter {
             Some(waiter) => match waiter.wait_until(monotonic_ns() + NS_PER_S).map_err(PingPongError::Wait)? {
@@ -291,11 +324,10 @@ fn echo(ends: &mut Ends, stop: &StopSignal, parent_pid: Option<u32>) -> Result<(
     }
 }
 
-/// Which end of the ping-pong.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Side {
-    Initiator,
-    Peer,
+/// The topic of hop `index`: the initiator sends on `hop0`, peer `i` on `hop<i>`, and the last peer's topic is
+/// the one the initiator takes.
+fn hop_topic(index: usize) -> String {
+    format!("hop{index}")
 }
 
 /// One end's ports: it publishes on one topic and subscribes to the other; in event mode it notifies on its
@@ -329,14 +361,11 @@ impl Ends {
     fn open(
         node: &IpcNode,
         tag: &str,
-        side: Side,
+        in_topic: &str,
+        out_topic: &str,
         mode: PingPongMode,
         stop: &StopSignal,
     ) -> Result<Ends, PingPongError> {
-        let (out_topic, in_topic) = match side {
-            Side::Initiator => ("ping", "pong"),
-            Side::Peer => ("pong", "ping"),
-        };
         let out_service = pubsub(node, &format!("{tag}/bench/{out_topic}"))?;
         let in_service = pubsub(node, &format!("{tag}/bench/{in_topic}"))?;
         let publisher = out_service.publisher_builder().create().map_err(PingPongError::ipc("publisher"))?;
@@ -369,8 +398,8 @@ impl Ends {
 
 /// How a wait for a pong ended.
 enum Awaited {
-    /// The pong, received at this time (ns).
-    Pong(u64),
+    /// The pong, received at this time, and its last peer's send stamp (ns).
+    Pong(u64, u64),
     Timeout,
     Stop,
 }
@@ -399,7 +428,7 @@ impl Initiator<'_> {
                 let header = *sample.payload();
                 drop(sample);
                 if header.run_id == self.run_id && header.seq == seq {
-                    return Ok(Awaited::Pong(received_ns));
+                    return Ok(Awaited::Pong(received_ns, header.sent_ns));
                 }
                 self.stale += 1;
             }
@@ -424,18 +453,19 @@ impl Initiator<'_> {
         }
     }
 
-    /// Pings until the peer answers (its ports may not be connected yet); returns the next seq.
-    fn handshake(&mut self, peer: &mut Child) -> Result<u64, PingPongError> {
+    /// Pings until the ping comes back through every peer (their ports may not be connected yet); returns the
+    /// next seq.
+    fn handshake(&mut self, peers: &mut [Child]) -> Result<u64, PingPongError> {
         let give_up_ns = monotonic_ns() + HANDSHAKE_TIMEOUT_NS;
         let mut seq = 0;
         loop {
             let sent_ns = self.ping(seq, 0)?;
             match self.await_pong(seq, sent_ns + HANDSHAKE_RETRY_NS)? {
-                Awaited::Pong(_) => return Ok(seq + 1),
+                Awaited::Pong(..) => return Ok(seq + 1),
                 Awaited::Stop => return Err(PingPongError::Stopped),
                 Awaited::Timeout => {}
             }
-            if let Ok(Some(status)) = peer.try_wait() {
+            if let Some(status) = peers.iter_mut().find_map(|peer| peer.try_wait().ok().flatten()) {
                 return Err(PingPongError::PeerExited(status));
             }
             if monotonic_ns() > give_up_ns {
@@ -451,7 +481,7 @@ impl Initiator<'_> {
         &mut self,
         spec: &PingPongSpec,
         first_seq: u64,
-        on_sample: &mut dyn FnMut(u64, u64),
+        on_sample: &mut dyn FnMut(RoundTrip),
     ) -> Result<(u64, u64, u64), PingPongError> {
         let paced = spec.mode == PingPongMode::Event;
         let period_ns = spec.period_ns.max(1);
@@ -478,12 +508,13 @@ impl Initiator<'_> {
             if paced {
                 sleep_until_ns(next_tick_ns);
             }
-            let sent_ns = self.ping(seq, next_tick_ns)?;
+            let tick_ns = if paced { next_tick_ns } else { 0 };
+            let sent_ns = self.ping(seq, tick_ns)?;
             match self.await_pong(seq, sent_ns + PONG_TIMEOUT_NS)? {
-                Awaited::Pong(received_ns) => {
+                Awaited::Pong(received_ns, last_sent_ns) => {
                     consecutive_lost = 0;
                     if measuring {
-                        on_sample(sent_ns, received_ns - sent_ns);
+                        on_sample(RoundTrip { tick_ns, sent_ns, round_trip_ns: received_ns - sent_ns, last_sent_ns });
                         round_trips += 1;
                     }
                 }
@@ -511,24 +542,35 @@ impl Initiator<'_> {
     }
 }
 
-fn spawn_peer(launcher: &PeerLauncher, isolation: &Isolation, spec: &PingPongSpec) -> Result<Child, PingPongError> {
+/// Starts peer `hop` (from 1) of `hops`, run as `rt` says.
+fn spawn_peer(
+    launcher: &PeerLauncher,
+    isolation: &Isolation,
+    mode: PingPongMode,
+    (hop, hops): (usize, usize),
+    rt: &RtRequest,
+) -> Result<Child, PingPongError> {
     let mut args = vec![
         "--run-tag".to_string(),
         isolation.run_tag().to_string(),
         "--root".into(),
         isolation.root_path().display().to_string(),
         "--mode".into(),
-        spec.mode.name().into(),
+        mode.name().into(),
         "--parent-pid".into(),
         std::process::id().to_string(),
+        "--hop".into(),
+        hop.to_string(),
+        "--hops".into(),
+        hops.to_string(),
     ];
-    if let Some(core) = spec.peer.core {
+    if let Some(core) = rt.core {
         args.extend(["--core".to_string(), core.to_string()]);
     }
-    if let Some(priority) = spec.peer.fifo_priority {
+    if let Some(priority) = rt.fifo_priority {
         args.extend(["--fifo-priority".to_string(), priority.to_string()]);
     }
-    if spec.peer.lock_memory {
+    if rt.lock_memory {
         args.push("--lock-memory".into());
     }
     launcher
@@ -567,17 +609,20 @@ fn finish_peer(peer: &mut Child) -> (String, String) {
     (exit, stderr)
 }
 
-/// Runs one ping-pong on a fresh thread (pinned and prioritised as `spec.initiator` says, while the peer runs
-/// as `spec.peer` says); every measured round trip goes to `on_sample(t0, round trip)` (CLOCK_MONOTONIC ns).
-/// Leaves nothing of the run in /dev/shm or under its root path.
+/// Runs one ping-pong on a fresh thread (pinned and prioritised as `spec.initiator` says, while each peer runs
+/// as its entry of `spec.peers` says); every measured round trip goes to `on_sample`. Leaves nothing of the run
+/// in /dev/shm or under its root path.
 pub fn run_pingpong(
     spec: &PingPongSpec,
     launcher: &PeerLauncher,
     stop: &StopSignal,
-    on_sample: &mut (dyn FnMut(u64, u64) + Send),
+    on_sample: &mut (dyn FnMut(RoundTrip) + Send),
 ) -> Result<PingPongRun, PingPongError> {
+    if spec.peers.is_empty() {
+        return Err(PingPongError::NoPeer);
+    }
     if spec.mode == PingPongMode::BusyPoll
-        && (spec.initiator.fifo_priority.is_some() || spec.peer.fifo_priority.is_some())
+        && (spec.initiator.fifo_priority.is_some() || spec.peers.iter().any(|peer| peer.fifo_priority.is_some()))
     {
         return Err(PingPongError::BusyPollAtFifo);
     }
@@ -595,7 +640,7 @@ fn initiate(
     spec: &PingPongSpec,
     launcher: &PeerLauncher,
     stop: &StopSignal,
-    on_sample: &mut (dyn FnMut(u64, u64) + Send),
+    on_sample: &mut (dyn FnMut(RoundTrip) + Send),
 ) -> Result<PingPongRun, PingPongError> {
     set_ipc_log_level(LogLevel::Warn);
     let isolation = Isolation::unique("bp").map_err(PingPongError::Isolation)?;
@@ -605,16 +650,39 @@ fn initiate(
     let run_id = (monotonic_ns() ^ (u64::from(std::process::id()) << 40)).max(1);
     let outcome = (|| -> Result<PingPongRun, PingPongError> {
         let node = create_node(&config, "bench-initiator")?;
-        // Every service exists before the peer opens it.
-        let ends = Ends::open(&node, isolation.run_tag(), Side::Initiator, spec.mode, stop)?;
-        let mut peer = spawn_peer(launcher, &isolation, spec)?;
-        // After the spawn: the peer must not inherit this thread's pinning or priority.
+        let hops = spec.peers.len();
+        // Every service exists before a peer opens it (two peers creating one at once would race).
+        let tag = isolation.run_tag();
+        let mut services = Vec::new();
+        let mut events = Vec::new();
+        for index in 0..=hops {
+            services.push(pubsub(&node, &format!("{tag}/bench/{}", hop_topic(index)))?);
+            events.push(stack_rt::open_event(&node, &event_spec(tag, &hop_topic(index)))?);
+        }
+        let ends = Ends::open(&node, tag, &hop_topic(hops), &hop_topic(0), spec.mode, stop)?;
+        let mut peers = Vec::with_capacity(hops);
+        for (index, rt) in spec.peers.iter().enumerate() {
+            match spawn_peer(launcher, &isolation, spec.mode, (index + 1, hops), rt) {
+                Ok(peer) => peers.push(peer),
+                Err(error) => {
+                    for mut peer in peers {
+                        let _ = peer.kill();
+                        let _ = peer.wait();
+                    }
+                    return Err(error);
+                }
+            }
+        }
+        // After the spawns: the peers must not inherit this thread's pinning or priority.
         let initiator_rt = apply_rt(&spec.initiator);
         let mut initiator = Initiator { ends, stop, run_id, stale: 0 };
-        let measured = initiator.handshake(&mut peer).and_then(|first| initiator.measure(spec, first, on_sample));
+        let measured = initiator.handshake(&mut peers).and_then(|first| initiator.measure(spec, first, on_sample));
         let _ = set_normal_scheduling();
         let _ = initiator.ping(STOP_SEQ, 0);
-        let (peer_exit, peer_stderr) = finish_peer(&mut peer);
+        let finished: Vec<(String, String)> = peers.iter_mut().map(finish_peer).collect();
+        let join = |part: fn(&(String, String)) -> &str| finished.iter().map(part).collect::<Vec<_>>().join("; ");
+        let (peer_exit, peer_stderr) = (join(|f| &f.0), join(|f| f.1.trim()));
+        drop((services, events));
         let stale = initiator.stale;
         drop(initiator);
         drop(node);
@@ -705,11 +773,11 @@ mod tests {
                 until: Until::Count(ROUND_TRIPS),
                 period_ns: NS_PER_MS,
                 initiator: RtRequest::default(),
-                peer: RtRequest::default(),
+                peers: vec![RtRequest::default()],
                 warmup: 10,
             };
             let mut samples = Vec::new();
-            let mut on_sample = |sent_ns: u64, round_trip_ns: u64| samples.push((sent_ns, round_trip_ns));
+            let mut on_sample = |trip: RoundTrip| samples.push((trip.sent_ns, trip.round_trip_ns));
             let run = run_pingpong(&spec, &launcher, &stop, &mut on_sample).unwrap_or_else(|e| panic!("{e}"));
             assert_eq!((run.round_trips, run.lost), (ROUND_TRIPS, 0), "{run:?}");
             assert_eq!(samples.len() as u64, ROUND_TRIPS);
@@ -723,6 +791,57 @@ mod tests {
     }
 
     #[test]
+    fn a_relay_passes_every_ping_through_each_peer_in_turn() {
+        const ROUND_TRIPS: u64 = 200;
+        let stop = StopSignal::new().expect("stop signal");
+        let spec = PingPongSpec {
+            mode: PingPongMode::Event,
+            until: Until::Count(ROUND_TRIPS),
+            period_ns: NS_PER_MS,
+            initiator: RtRequest::default(),
+            peers: vec![RtRequest::default(); 3],
+            warmup: 10,
+        };
+        let mut trips = Vec::new();
+        let run = run_pingpong(&spec, &test_launcher(), &stop, &mut |trip| trips.push(trip))
+            .unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!((run.round_trips, run.lost, trips.len() as u64), (ROUND_TRIPS, 0, ROUND_TRIPS), "{run:?}");
+        // The last peer stamped each ping after the initiator sent it and before it came back.
+        for trip in &trips {
+            assert!(trip.sent_ns < trip.last_sent_ns, "{trip:?}");
+            assert!(trip.last_sent_ns < trip.sent_ns + trip.round_trip_ns, "{trip:?}");
+            assert!(trip.tick_ns != 0 && trip.tick_ns <= trip.sent_ns, "paced on the grid: {trip:?}");
+        }
+        let exits: Vec<&str> = run.peer_exit.split("; ").collect();
+        assert_eq!(exits, ["exit status: 0"; 3], "every peer stopped on the stop ping: {run:?}");
+        assert_eq!(shm_entries(&run.prefix), Vec::<String>::new(), "left in /dev/shm");
+    }
+
+    #[test]
+    fn a_peer_outside_the_ring_is_refused() {
+        let cli = PeerCli::try_parse_from(["bench-peer", "--run-tag", "t", "--root", "/tmp/x", "--mode", "event"])
+            .expect("arguments");
+        let args = PeerArgs { hop: 4, hops: 3, ..cli.args };
+        let error = run_peer(&args).expect_err("refused");
+        assert!(error.to_string().contains("--hop 4 --hops 3"), "{error}");
+        let error = run_pingpong(
+            &PingPongSpec {
+                mode: PingPongMode::Event,
+                until: Until::Count(1),
+                period_ns: NS_PER_MS,
+                initiator: RtRequest::default(),
+                peers: Vec::new(),
+                warmup: 0,
+            },
+            &test_launcher(),
+            &StopSignal::new().expect("stop signal"),
+            &mut |_| {},
+        )
+        .expect_err("refused");
+        assert!(error.to_string().contains("at least one peer"), "{error}");
+    }
+
+    #[test]
     fn busy_poll_refuses_sched_fifo() {
         let stop = StopSignal::new().expect("stop signal");
         let spec = PingPongSpec {
@@ -730,10 +849,10 @@ mod tests {
             until: Until::Count(1),
             period_ns: NS_PER_MS,
             initiator: RtRequest::default(),
-            peer: RtRequest { fifo_priority: Some(80), ..RtRequest::default() },
+            peers: vec![RtRequest { fifo_priority: Some(80), ..RtRequest::default() }],
             warmup: 0,
         };
-        let error = run_pingpong(&spec, &test_launcher(), &stop, &mut |_, _| {}).expect_err("refused");
+        let error = run_pingpong(&spec, &test_launcher(), &stop, &mut |_| {}).expect_err("refused");
         assert!(error.to_string().contains("SCHED_FIFO"), "{error}");
     }
 }

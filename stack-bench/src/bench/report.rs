@@ -250,7 +250,7 @@ fn pingpong_json(spec: &PingPongSpec, run: &Result<PingPongRun, PingPongError>) 
             "stale": run.stale,
             "measured_s": run.measured_ns as f64 / 1e9,
             "initiator_core": spec.initiator.core,
-            "peer_core": spec.peer.core,
+            "peer_core": spec.peers.first().and_then(|peer| peer.core),
             "sched_fifo_priority": spec.initiator.fifo_priority,
             "initiator_rt": rt_json(&run.initiator_rt),
             "peer_exit": run.peer_exit,

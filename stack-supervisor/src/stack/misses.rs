@@ -4,9 +4,9 @@
 //! The chain of a cycle is strictly ordered on one core: the plant (highest SCHED_FIFO priority) publishes x_k and
 //! blocks, the observer runs, then the controller, then the gate, then the plant again. At every instant of a cycle
 //! one process of the chain holds its input and is the highest-priority runnable one, and each segment between
-//! two stamps is straight-line code or one hand-over (a notify, a switch) that takes 5-40 us here. A segment of
-//! [`VM_STALL_NS`] or more therefore means the core ran none of the stack's code: the hypervisor had the vCPU (or
-//! the kernel did). The plant's next wake-up (t_(k+1) - pre-wake) ends the window in which this holds: from then
+//! two stamps is straight-line code or one hand-over (a notify, a switch) that takes 5-40 us here (p50 to p99.9).
+//! A segment of [`VM_STALL_NS`] or more therefore means the core ran none of the stack's code for most of it: the
+//! hypervisor had the vCPU (or the kernel did). The plant's next wake-up (t_(k+1) - pre-wake) ends the window in which this holds: from then
 //! the plant, at the top, may take the core on its own.
 
 use std::ops::Range;
@@ -18,8 +18,10 @@ use stack_rt::{NS_PER_S, NS_PER_US};
 use super::record::CycleTiming;
 pub use super::record::{Miss, MissCause, StallSite};
 
-/// A segment of the chain this long was not running: a healthy step or hop takes 5-40 us here (p50 to p99.9).
-pub const VM_STALL_NS: u64 = 200_000;
+/// A segment of the chain this long was not running. A healthy step or hop takes 5-40 us here (p50 to p99.9), and
+/// none of 1.5 million segments of runs at 1, 2 and 4 kHz without a miss took more than 95 us. It does not scale
+/// with the period: what a segment costs does not.
+pub const VM_STALL_NS: u64 = 100_000;
 
 /// The cycle's time windows (from the scenario's `[stack]` section).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -334,8 +336,10 @@ mod tests {
         check("the actuator command to the plant", t, next, Some((StallSite::ActuatorToPlant, 790)));
 
         let mut t = base;
-        t.observer_state_recv_ns = at(150);
-        check("150 us is slow, not a stall", t, next, None);
+        t.observer_state_recv_ns = at(95);
+        check("90 us is slow, not a stall", t, next, None);
+        t.observer_state_recv_ns = at(105);
+        check("100 us is a stall", t, next, Some((StallSite::StateToObserver, 100)));
 
         let mut t = base;
         t.lateness_ns = 250 * US;
@@ -402,7 +406,7 @@ mod tests {
         };
         let slow = {
             let mut t = missed_at_deadline(healthy());
-            t.supervisor_command_recv_ns = at(250);
+            t.supervisor_command_recv_ns = at(170);
             t
         };
         let ok = healthy();
