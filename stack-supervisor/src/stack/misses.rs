@@ -18,9 +18,9 @@ use stack_rt::{NS_PER_S, NS_PER_US};
 use super::record::CycleTiming;
 pub use super::record::{Miss, MissCause, StallSite};
 
-/// A segment of the chain this long was not running. A healthy step or hop takes 5-40 us here (p50 to p99.9), and
-/// none of 1.5 million segments of runs at 1, 2 and 4 kHz without a miss took more than 95 us. It does not scale
-/// with the period: what a segment costs does not.
+/// A segment of the chain this long was not running. The p99.9 of a healthy step or hop is 45 us at most here, its
+/// p99.99 61 us, and 1.5 in a million segments of cycles that did not miss take this long. It does not
+/// scale with the period: what a segment costs does not.
 pub const VM_STALL_NS: u64 = 100_000;
 
 /// The cycle's time windows (from the scenario's `[stack]` section).
