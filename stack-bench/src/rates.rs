@@ -259,6 +259,9 @@ pub fn rates(options: &RatesOptions) -> Result<Vec<RateOutcome>, RatesError> {
         Some(hz) => println!("ceiling: {hz} Hz (the highest rate held, with every rate below it)"),
         None => println!("ceiling: none of the rates tried was held"),
     }
+    if let Some(line) = floor_verdict(&outcomes) {
+        println!("{line}");
+    }
     let path = options.out_dir.join("rates.json");
     let value = json!({
         "duration_s": options.duration_s,
@@ -291,6 +294,26 @@ pub fn rates(options: &RatesOptions) -> Result<Vec<RateOutcome>, RatesError> {
     std::fs::write(&path, serde_json::to_string_pretty(&value).unwrap_or_default() + "\n").map_err(io(&path))?;
     println!("wrote {}", options.out_dir.display());
     Ok(outcomes)
+}
+
+/// What the chain's floor says of the lowest rate not held, if it ran there: whether the machine's own hand-overs
+/// overran the budget too.
+pub fn floor_verdict(outcomes: &[RateOutcome]) -> Option<String> {
+    let first = outcomes.iter().filter(|o| !o.held()).min_by_key(|o| o.rate_hz)?;
+    let floor = first.floor.as_ref()?;
+    Some(if floor.over_budget > 0 {
+        format!(
+            "floor: at {} Hz the chain with no work in it overran the gate's budget too ({} of {} round trips): \
+             this machine's hand-overs alone do not hold that rate every time",
+            first.rate_hz, floor.over_budget, floor.round_trips
+        )
+    } else {
+        format!(
+            "floor: at {} Hz the chain with no work in it kept the gate's budget in all {} round trips \
+             (three hops p99.99 {:.1} us): the hand-overs alone fit, the stack's work with them did not",
+            first.rate_hz, floor.round_trips, floor.three_hops_us[2]
+        )
+    })
 }
 
 /// The header of [`row`].
@@ -334,15 +357,9 @@ fn row(o: &RateOutcome) -> String {
 mod tests {
     use super::*;
 
-    #[test]
-    fn deadlines_scale_with_the_period_and_the_ceiling_needs_every_rate_below() {
-        let text = scenario_at("[run]\ndt = 0.001\n[stack]\nwatchdog_us = 800\n", 4000).expect("scaled");
-        let table: toml::Table = text.parse().expect("toml");
-        assert_eq!(table["run"]["dt"].as_float(), Some(0.00025));
-        assert_eq!(table["stack"]["watchdog_us"].as_integer(), Some(200));
-        let defaults = stack_rt::settings::StackSettings::default();
-        assert_eq!(table["stack"]["gate_budget_us"].as_integer(), Some((defaults.gate_budget_us / 4) as i64));
-        let held = |rate_hz, misses_stack| RateOutcome {
+    /// A run at `rate_hz` that recorded its one cycle, with `misses_stack` misses, all the stack's.
+    fn outcome(rate_hz: u32, misses_stack: u64, floor: Option<&Floor>) -> RateOutcome {
+        RateOutcome {
             rate_hz,
             records: 1,
             cycles_expected: 1,
@@ -352,8 +369,19 @@ mod tests {
             not_held: None,
             end_to_end_p99_us: None,
             tick_lateness_p99_us: None,
-            floor: None,
-        };
+            floor: floor.cloned(),
+        }
+    }
+
+    #[test]
+    fn deadlines_scale_with_the_period_and_the_ceiling_needs_every_rate_below() {
+        let text = scenario_at("[run]\ndt = 0.001\n[stack]\nwatchdog_us = 800\n", 4000).expect("scaled");
+        let table: toml::Table = text.parse().expect("toml");
+        assert_eq!(table["run"]["dt"].as_float(), Some(0.00025));
+        assert_eq!(table["stack"]["watchdog_us"].as_integer(), Some(200));
+        let defaults = stack_rt::settings::StackSettings::default();
+        assert_eq!(table["stack"]["gate_budget_us"].as_integer(), Some((defaults.gate_budget_us / 4) as i64));
+        let held = |rate_hz, misses_stack| outcome(rate_hz, misses_stack, None);
         assert_eq!(ceiling(&[held(1000, 0), held(2000, 0), held(4000, 3), held(8000, 0)]), Some(2000));
         assert_eq!(ceiling(&[held(1000, 1), held(2000, 0)]), None);
         let mut slipped = held(4000, 0);
@@ -380,6 +408,14 @@ mod tests {
         let floor = Floor::of(&trips, 2, 150 * NS_PER_US, 225 * NS_PER_US);
         assert_eq!((floor.round_trips, floor.lost, floor.over_budget, floor.over_watchdog), (4, 2, 2, 1));
         assert_eq!(floor.three_hops_us, [149.0, 300.0, 300.0, 300.0]);
+        let clean = Floor { over_budget: 0, ..floor.clone() };
+        let outcomes = [outcome(1000, 0, Some(&clean)), outcome(4000, 1, Some(&floor)), outcome(8000, 9, Some(&clean))];
+        let verdict = floor_verdict(&outcomes).expect("a rate not held, with its floor");
+        assert!(verdict.contains("at 4000 Hz") && verdict.contains("2 of 4") && verdict.contains("alone"), "{verdict}");
+        let outcomes = [outcome(1000, 0, Some(&clean)), outcome(4000, 1, Some(&clean))];
+        let verdict = floor_verdict(&outcomes).expect("a rate not held, with its floor");
+        assert!(verdict.contains("kept the gate's budget") && verdict.contains("stack's work"), "{verdict}");
+        assert_eq!(floor_verdict(&outcomes[..1]), None, "every rate held");
         let none = Floor::of(&[], 0, 150 * NS_PER_US, 225 * NS_PER_US);
         assert_eq!((none.round_trips, none.over_budget), (0, 0));
         assert!(none.three_hops_us.iter().all(|us| us.is_nan()));
