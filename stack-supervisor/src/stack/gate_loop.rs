@@ -353,7 +353,7 @@ fn gate_loop_joints<const N: usize>(
             rotation: options.rotation,
             injections: options.injections.clone(),
             recorder_stalls: options.recorder_stalls.clone(),
-            windows: CycleWindows::of(scenario),
+            windows: CycleWindows::of(scenario, realtime),
             budget: options.budget.clone(),
             board: Arc::clone(board),
             shared: Arc::clone(shared),

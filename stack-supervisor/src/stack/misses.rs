@@ -26,6 +26,8 @@ pub const VM_STALL_NS: u64 = 100_000;
 /// The cycle's time windows (from the scenario's `[stack]` section).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct CycleWindows {
+    /// The deadlines are in force (a realtime run); lockstep waits for every sample.
+    pub deadlines: bool,
     pub period_ns: u64,
     pub gate_budget_ns: u64,
     pub controller_wait_ns: u64,
@@ -34,10 +36,11 @@ pub struct CycleWindows {
 }
 
 impl CycleWindows {
-    pub fn of(scenario: &control_core::scenario::Scenario) -> Self {
+    pub fn of(scenario: &control_core::scenario::Scenario, realtime: bool) -> Self {
         let stack = crate::setup::StackSection::stack(scenario);
         let us = |v: u64| v * NS_PER_US;
         CycleWindows {
+            deadlines: realtime,
             period_ns: (scenario.dt * NS_PER_S as f64).round() as u64,
             gate_budget_ns: us(stack.gate_budget_us),
             controller_wait_ns: us(stack.controller_wait_us),
@@ -47,12 +50,16 @@ impl CycleWindows {
     }
 }
 
-/// Whether a cycle missed: the gate got no usable u_k by its deadline (it held or repeated), or the plant got no
-/// actuator command by its watchdog (it held or repeated on its own). `applied` is what the plant applied.
-pub fn missed(timing: &CycleTiming, applied: CommandSource) -> bool {
+/// Whether a cycle missed: the gate got no usable u_k by its deadline (it held or repeated), the gate published
+/// after its deadline (whatever it published, even if the plant still took it before its watchdog), or the plant
+/// got no actuator command by its watchdog (it held or repeated on its own). `applied` is what the plant applied.
+pub fn missed(timing: &CycleTiming, applied: CommandSource, windows: &CycleWindows) -> bool {
     let plant_missed = applied == CommandSource::PlantWatchdog
         || (applied == CommandSource::RepeatLast && timing.gate_source != Some(CommandSource::RepeatLast));
-    matches!(timing.gate_source, Some(CommandSource::HoldDeadline | CommandSource::RepeatLast)) || plant_missed
+    let gate_late = windows.deadlines && timing.actuator_sent_ns > timing.tick_ns + windows.gate_budget_ns;
+    matches!(timing.gate_source, Some(CommandSource::HoldDeadline | CommandSource::RepeatLast))
+        || gate_late
+        || plant_missed
 }
 
 /// Classifies every missed cycle. `applied[i]` is what the plant applied in cycle `i`; `injected` are the cycle
@@ -84,7 +91,7 @@ pub fn classify_one(
     in_fault: bool,
     windows: &CycleWindows,
 ) -> Option<Miss> {
-    if !missed(timing, applied) {
+    if !missed(timing, applied, windows) {
         return None;
     }
     let (cause, site, evidence_ns) = if timing.lateness_ns >= windows.gate_budget_ns / 2 {
@@ -224,6 +231,7 @@ mod tests {
     const US: u64 = 1_000;
     const TICK: u64 = 1_000_000_000;
     const WINDOWS: CycleWindows = CycleWindows {
+        deadlines: true,
         period_ns: 1_000 * US,
         gate_budget_ns: 600 * US,
         controller_wait_ns: 350 * US,
@@ -442,9 +450,26 @@ mod tests {
     #[test]
     fn the_plant_missing_the_command_is_a_miss_too() {
         let t = healthy();
-        assert!(!missed(&t, CommandSource::Controller));
-        assert!(missed(&t, CommandSource::PlantWatchdog));
-        assert!(missed(&t, CommandSource::RepeatLast), "the gate sent u_k, the plant repeated on its own");
-        assert!(missed(&missed_at_deadline(t), CommandSource::RepeatLast));
+        assert!(!missed(&t, CommandSource::Controller, &WINDOWS));
+        assert!(missed(&t, CommandSource::PlantWatchdog, &WINDOWS));
+        assert!(missed(&t, CommandSource::RepeatLast, &WINDOWS), "the gate sent u_k, the plant repeated on its own");
+        assert!(missed(&missed_at_deadline(t), CommandSource::RepeatLast, &WINDOWS));
+    }
+
+    #[test]
+    fn a_gate_that_publishes_after_its_deadline_missed_even_if_the_plant_took_it() {
+        let mut t = healthy();
+        t.supervisor_command_recv_ns = at(590);
+        t.actuator_sent_ns = at(600);
+        assert!(!missed(&t, CommandSource::Controller, &WINDOWS), "published at the deadline");
+        t.actuator_sent_ns = at(601);
+        t.plant_command_recv_ns = at(610);
+        assert!(missed(&t, CommandSource::Controller, &WINDOWS), "u_k published 1 us late, applied by the plant");
+        let lockstep = CycleWindows { deadlines: false, ..WINDOWS };
+        assert!(!missed(&t, CommandSource::Controller, &lockstep), "lockstep has no deadline");
+        // Put down to a cause like any other miss: here the controller's step stalled (62 -> 580 us).
+        t.command_sent_ns = at(580);
+        let miss = classify_one(7, &t, CommandSource::Controller, None, false, &WINDOWS).expect("a miss");
+        assert_eq!((miss.cycle_idx, miss.cause, miss.site), (7, MissCause::VcpuAway, Some(StallSite::ControllerStep)));
     }
 }

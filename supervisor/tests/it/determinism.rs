@@ -161,17 +161,28 @@ fn assert_every_miss_is_put_down_to_one_cause(run: &RunOutput) {
     let t = &run.telemetry;
     let causes: Vec<&str> = (0..t.len()).map(|row| t.get(row, "miss_cause")).filter(|c| !c.is_empty()).collect();
     assert_eq!(causes.len() as u64, run.count("deadline_misses"), "rows with a miss_cause");
-    // Independently of the classifier: the gate held or repeated at its deadline, or the plant applied something
-    // other than the gate's command (its watchdog held or repeated on its own).
+    // Independently of the classifier: the gate held or repeated at its deadline, the gate published after its
+    // deadline, or the plant applied something other than the gate's command (its watchdog held or repeated on
+    // its own). telemetry.csv has the gate's publish to 0.1 us: a row printed at the deadline itself may be
+    // either.
+    let budget_us = stack_rt::settings::StackSettings::default().gate_budget_us as f64;
+    let sent_us = |row: usize| t.get(row, "actuator_sent_us").parse::<f64>().unwrap_or(0.0);
     let missed = (0..t.len())
         .filter(|&row| {
             let (gate, applied) = (t.gate_source(row), t.source(row));
             matches!(gate, "hold_deadline" | "repeat_last")
+                || sent_us(row) > budget_us
                 || applied == "plant_watchdog"
                 || (applied == "repeat_last" && gate != "repeat_last")
         })
-        .count();
-    assert_eq!(missed as u64, run.count("deadline_misses"), "missed cycles in telemetry against deadline_misses");
+        .count() as u64;
+    let at_deadline = (0..t.len()).filter(|&row| sent_us(row) == budget_us).count() as u64;
+    let counted = run.count("deadline_misses");
+    assert!(
+        (missed..=missed + at_deadline).contains(&counted),
+        "missed cycles in telemetry ({missed}, {at_deadline} more published at the deadline) against deadline_misses \
+         ({counted})"
+    );
     for (cause, key) in [
         ("plant_wakeup", "deadline_misses_plant_wakeup"),
         ("vcpu_away", "deadline_misses_vcpu_away"),
