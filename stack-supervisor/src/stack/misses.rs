@@ -18,8 +18,8 @@ use stack_rt::{NS_PER_S, NS_PER_US};
 use super::record::CycleTiming;
 pub use super::record::{Miss, MissCause, StallSite};
 
-/// A segment of the chain this long was not running. The p99.9 of a healthy step or hop is 45 us at most here, its
-/// p99.99 61 us, and 1.5 in a million segments of cycles that did not miss take this long. It does not
+/// A segment of the chain this long was not running. The p99.9 of a healthy step or hop is 44 us at most here, its
+/// p99.99 58 us, and fewer than one in a million segments of cycles that did not miss take this long. It does not
 /// scale with the period: what a segment costs does not.
 pub const VM_STALL_NS: u64 = 100_000;
 
