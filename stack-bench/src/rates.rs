@@ -134,7 +134,12 @@ impl Floor {
 
 /// Runs the chain's floor for `duration_s` at the rate of `scenario_toml` (already scaled): this thread as the
 /// plant, three peers as observer, controller and gate, each on its core at its priority as `[stack]` sets them.
-fn chain_floor(scenario_toml: &str, duration_s: f64, launcher: &PeerLauncher) -> Result<Floor, RatesError> {
+fn chain_floor(
+    scenario_toml: &str,
+    duration_s: f64,
+    launcher: &PeerLauncher,
+    stop: &StopSignal,
+) -> Result<Floor, RatesError> {
     let table: toml::Table = scenario_toml.parse().map_err(|e: toml::de::Error| RatesError::Scenario(e.to_string()))?;
     let dt = table.get("run").and_then(|run| run.get("dt")).and_then(toml::Value::as_float).unwrap_or(0.001);
     let stack = StackSettings::from_section(table.get(stack_rt::settings::SECTION), None)
@@ -155,14 +160,13 @@ fn chain_floor(scenario_toml: &str, duration_s: f64, launcher: &PeerLauncher) ->
     let cores = [stack.cpu_plant, stack.cpu_observer, stack.cpu_controller, stack.cpu_supervisor];
     // As the stack runs: its cores kept out of idle, if it keeps them.
     let (keeper, _) = CoreKeeper::start(if stack.keep_core_awake { &cores } else { &[] });
-    let stop = StopSignal::new().map_err(crate::bench::PingPongError::StopHandler)?;
     let mut trips = Vec::with_capacity((duration_s / dt) as usize + 16);
     let mut sink = |trip: RoundTrip| {
         if trips.len() < trips.capacity() {
             trips.push(trip);
         }
     };
-    let run = run_pingpong(&spec, launcher, &stop, &mut sink);
+    let run = run_pingpong(&spec, launcher, stop, &mut sink);
     drop(keeper);
     let run = run?;
     Ok(Floor::of(&trips, run.lost, stack.gate_budget_us * NS_PER_US, stack.watchdog_us * NS_PER_US))
@@ -218,21 +222,34 @@ pub fn rates(options: &RatesOptions) -> Result<Vec<RateOutcome>, RatesError> {
     if let Some(bad) = rates.iter().find(|r| !(100..=20_000).contains(*r)) {
         return Err(RatesError::Rate(*bad));
     }
+    let total = rates.len();
     let launcher = PeerLauncher::this_executable()?;
+    // A Ctrl-C in the terminal reaches the stack's runs too (they stop on their own). Here it ends the relay with
+    // its services removed, and the benchmark with the table of the rates measured so far.
+    let stop = stack_rt::install_stop_handler().map_err(crate::bench::PingPongError::StopHandler)?;
     let mut outcomes = Vec::new();
     for rate_hz in rates {
+        if stop.is_stop_requested() {
+            break;
+        }
         let dir = options.out_dir.join(format!("rate-{rate_hz}"));
         std::fs::create_dir_all(&dir).map_err(io(&dir))?;
         let scenario_path = options.out_dir.join(format!("scenario-{rate_hz}.toml"));
         let scaled = scenario_at(&options.scenario_toml, rate_hz)?;
         std::fs::write(&scenario_path, &scaled).map_err(io(&scenario_path))?;
         let floor = if options.floor {
-            let floor = chain_floor(&scaled, options.duration_s, &launcher)?;
-            std::thread::sleep(std::time::Duration::from_millis(500));
-            Some(floor)
+            match chain_floor(&scaled, options.duration_s, &launcher, &stop) {
+                Ok(floor) => Some(floor),
+                Err(_) if stop.is_stop_requested() => break,
+                Err(error) => return Err(error),
+            }
         } else {
             None
         };
+        std::thread::sleep(std::time::Duration::from_millis(500));
+        if stop.is_stop_requested() {
+            break;
+        }
         let log = options.out_dir.join(format!("rate-{rate_hz}.log"));
         let log_file = std::fs::File::create(&log).map_err(io(&log))?;
         let err_file = log_file.try_clone().map_err(io(&log))?;
@@ -246,6 +263,10 @@ pub fn rates(options: &RatesOptions) -> Result<Vec<RateOutcome>, RatesError> {
             .stderr(err_file)
             .status()
             .map_err(io(&exe))?;
+        if stop.is_stop_requested() {
+            // The run was cut short: not a measurement of the rate.
+            break;
+        }
         let summary: Value = std::fs::read_to_string(dir.join("summary.json"))
             .ok()
             .and_then(|text| serde_json::from_str(&text).ok())
@@ -253,6 +274,10 @@ pub fn rates(options: &RatesOptions) -> Result<Vec<RateOutcome>, RatesError> {
         let outcome = RateOutcome { floor, ..RateOutcome::of(rate_hz, &summary) };
         println!("{}", row(&outcome));
         outcomes.push(outcome);
+    }
+    let stopped = stop.is_stop_requested();
+    if stopped {
+        println!("stopped: {} of {total} rates measured", outcomes.len());
     }
     let ceiling = ceiling(&outcomes);
     match ceiling {
@@ -265,6 +290,7 @@ pub fn rates(options: &RatesOptions) -> Result<Vec<RateOutcome>, RatesError> {
     let path = options.out_dir.join("rates.json");
     let value = json!({
         "duration_s": options.duration_s,
+        "stopped": stopped,
         "ceiling_hz": ceiling,
         "rates": outcomes.iter().map(|o| json!({
             "rate_hz": o.rate_hz,

@@ -4,10 +4,10 @@
 //! The chain of a cycle is strictly ordered on one core: the plant (highest SCHED_FIFO priority) publishes x_k and
 //! blocks, the observer runs, then the controller, then the gate, then the plant again. At every instant of a cycle
 //! one process of the chain holds its input and is the highest-priority runnable one, and each segment between
-//! two stamps is straight-line code or one hand-over (a notify, a switch) that takes 5-40 us here (p50 to p99.9).
+//! two stamps is straight-line code or one hand-over (a notify, a switch) that takes 1-44 us here (p50 to p99.9).
 //! A segment of [`VM_STALL_NS`] or more therefore means the core ran none of the stack's code for most of it: the
-//! hypervisor had the vCPU (or the kernel did). The plant's next wake-up (t_(k+1) - pre-wake) ends the window in which this holds: from then
-//! the plant, at the top, may take the core on its own.
+//! hypervisor had the vCPU (or the kernel did). The plant's next wake-up (t_(k+1) - pre-wake) ends the window in
+//! which this holds: from then the plant, at the top, may take the core on its own.
 
 use std::ops::Range;
 
