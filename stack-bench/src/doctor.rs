@@ -1208,7 +1208,7 @@ pub struct ProbeSummary {
 }
 
 /// The value at percentile `p` of sorted nanoseconds, in us (the nearest rank).
-fn percentile_us(sorted_ns: &[u64], p: f64) -> f64 {
+pub(crate) fn percentile_us(sorted_ns: &[u64], p: f64) -> f64 {
     if sorted_ns.is_empty() {
         return 0.0;
     }

@@ -28,8 +28,6 @@ pub struct RatesOptions {
     pub rates_hz: Vec<u32>,
     pub duration_s: f64,
     pub out_dir: PathBuf,
-    /// Run the chain's floor (the relay) before the stack at each rate.
-    pub floor: bool,
 }
 
 /// Why the rate benchmark could not run.
@@ -118,16 +116,17 @@ impl Floor {
     pub fn of(trips: &[RoundTrip], lost: u64, gate_budget_ns: u64, watchdog_ns: u64) -> Floor {
         let mut three_hops: Vec<u64> = trips.iter().map(|t| t.last_sent_ns.saturating_sub(t.sent_ns)).collect();
         three_hops.sort_unstable();
-        let at = |q: f64| {
-            let idx = ((three_hops.len() as f64 * q).ceil() as usize).clamp(1, three_hops.len().max(1)) - 1;
-            three_hops.get(idx).map_or(f64::NAN, |ns| *ns as f64 / NS_PER_US as f64)
+        let three_hops_us = if three_hops.is_empty() {
+            [f64::NAN; 4]
+        } else {
+            [50.0, 99.0, 99.99, 100.0].map(|p| crate::doctor::percentile_us(&three_hops, p))
         };
         Floor {
             round_trips: trips.len() as u64,
             lost,
             over_budget: three_hops.iter().filter(|&&ns| ns > gate_budget_ns).count() as u64,
             over_watchdog: trips.iter().filter(|t| t.round_trip_ns > watchdog_ns).count() as u64,
-            three_hops_us: [at(0.5), at(0.99), at(0.9999), at(1.0)],
+            three_hops_us,
         }
     }
 }
@@ -159,7 +158,10 @@ fn chain_floor(
     };
     let cores = [stack.cpu_plant, stack.cpu_observer, stack.cpu_controller, stack.cpu_supervisor];
     // As the stack runs: its cores kept out of idle, if it keeps them.
-    let (keeper, _) = CoreKeeper::start(if stack.keep_core_awake { &cores } else { &[] });
+    let (keeper, keeper_errors) = CoreKeeper::start(if stack.keep_core_awake { &cores } else { &[] });
+    for error in &keeper_errors {
+        eprintln!("bench: warning: the chain's floor: {error}");
+    }
     let mut trips = Vec::with_capacity((duration_s / dt) as usize + 16);
     let mut sink = |trip: RoundTrip| {
         if trips.len() < trips.capacity() {
@@ -237,14 +239,10 @@ pub fn rates(options: &RatesOptions) -> Result<Vec<RateOutcome>, RatesError> {
         let scenario_path = options.out_dir.join(format!("scenario-{rate_hz}.toml"));
         let scaled = scenario_at(&options.scenario_toml, rate_hz)?;
         std::fs::write(&scenario_path, &scaled).map_err(io(&scenario_path))?;
-        let floor = if options.floor {
-            match chain_floor(&scaled, options.duration_s, &launcher, &stop) {
-                Ok(floor) => Some(floor),
-                Err(_) if stop.is_stop_requested() => break,
-                Err(error) => return Err(error),
-            }
-        } else {
-            None
+        let floor = match chain_floor(&scaled, options.duration_s, &launcher, &stop) {
+            Ok(floor) => floor,
+            Err(_) if stop.is_stop_requested() => break,
+            Err(error) => return Err(error),
         };
         std::thread::sleep(std::time::Duration::from_millis(500));
         if stop.is_stop_requested() {
@@ -271,7 +269,7 @@ pub fn rates(options: &RatesOptions) -> Result<Vec<RateOutcome>, RatesError> {
             .ok()
             .and_then(|text| serde_json::from_str(&text).ok())
             .ok_or_else(|| RatesError::Run { rate_hz, message: format!("exit {status}"), log: log.clone() })?;
-        let outcome = RateOutcome { floor, ..RateOutcome::of(rate_hz, &summary) };
+        let outcome = RateOutcome { floor: Some(floor), ..RateOutcome::of(rate_hz, &summary) };
         println!("{}", row(&outcome));
         outcomes.push(outcome);
     }

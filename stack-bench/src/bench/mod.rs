@@ -403,7 +403,6 @@ pub fn bench_command(args: &BenchArgs) -> Result<(), BenchError> {
             rates_hz: if rates.is_empty() { crate::rates::DEFAULT_RATES.to_vec() } else { rates.clone() },
             duration_s: args.duration,
             out_dir: output_dir(args.out.as_deref(), "rates")?,
-            floor: true,
         };
         println!("{}", crate::rates::header());
         crate::rates::rates(&options)?;
