@@ -323,8 +323,14 @@ pub fn monitor(
     shared: Arc<Shared>,
     injections: Vec<Injection>,
     config: iceoryx2::config::Config,
+    helper_core: Option<usize>,
 ) -> Children {
-    // Normal priority, and unpinned: children restarted from here inherit this thread's affinity.
+    // On the helper core, at normal priority, like the other helper threads: on the chain's core its system calls
+    // would hold up the chain's wake-ups on a kernel without preemption. Children spawned from here get every
+    // core back before exec (`LaunchPlan::spawn`), so they can still pin themselves.
+    if let Some(core) = helper_core {
+        let _ = stack_rt::pin_current_thread(core);
+    }
     let _ = stack_rt::set_normal_scheduling();
     let mut done = vec![false; injections.len()];
     let mut resume_at: [Option<(u64, ProcessKind)>; 3] = [None; 3];

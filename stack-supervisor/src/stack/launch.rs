@@ -264,7 +264,7 @@ fn drive(
         let children = Children { slots };
         std::thread::Builder::new()
             .name("monitor".into())
-            .spawn(move || children::monitor(children, plan, shared, injections, config))
+            .spawn(move || children::monitor(children, plan, shared, injections, config, helper_core))
             .map_err(StackError::MonitorThread)?
     };
     let hostile = start_hostile(options, isolation, run_id, run.out_dir, log_dir, &shared)?;

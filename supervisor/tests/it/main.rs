@@ -14,6 +14,7 @@ mod faults;
 mod hostile;
 mod model;
 mod monitor;
+mod placement;
 mod python;
 mod remote;
 mod replay;
