@@ -26,6 +26,7 @@ use stack_supervisor::setup::StackSection;
 use stack_supervisor::stack::StackOptions;
 
 use crate::bench::floor::{measure_floor, FloorSpec};
+use crate::interruptions::Interruptions;
 
 // ------------------------------------------------------------------------------------------------------------
 // Items and verdicts
@@ -94,9 +95,10 @@ pub const STEAL_TIME: &str = "steal_time";
 pub const IRQBALANCE: &str = "irqbalance";
 pub const TRANSPARENT_HUGEPAGES: &str = "transparent_hugepages";
 pub const TIMER_LATENCY: &str = "timer_latency";
+pub const INTERRUPTIONS: &str = "interruptions";
 
-/// Every item, in report order (`timer_latency` only when the probe runs).
-pub const ITEM_NAMES: [&str; 16] = [
+/// Every item, in report order (`timer_latency` and `interruptions` only when the probe runs).
+pub const ITEM_NAMES: [&str; 17] = [
     PREEMPTION,
     RT_THROTTLING,
     RLIMIT_RTPRIO,
@@ -113,6 +115,7 @@ pub const ITEM_NAMES: [&str; 16] = [
     IRQBALANCE,
     TRANSPARENT_HUGEPAGES,
     TIMER_LATENCY,
+    INTERRUPTIONS,
 ];
 
 // ------------------------------------------------------------------------------------------------------------
@@ -1333,6 +1336,8 @@ pub struct Report {
     pub items: Vec<Item>,
     /// `None` when the probe did not run.
     pub probe: Option<ProbeSummary>,
+    /// The spinning probe's gaps and periodic sources; `None` when the probe did not run.
+    pub interruptions: Option<Interruptions>,
     pub counts: Counts,
 }
 
@@ -1346,7 +1351,7 @@ impl Report {
                 Verdict::Fail => counts.fail += 1,
             }
         }
-        Report { stack, items, probe, counts }
+        Report { stack, items, probe, interruptions: None, counts }
     }
 
     pub fn has_fail(&self) -> bool {
@@ -1472,7 +1477,68 @@ pub fn doctor(root: &Root, scenario: &Scenario, probe_seconds: f64, stop: &StopS
         Err(error) => (Item::warn(TIMER_LATENCY, error, "run supervisor doctor again"), None),
     };
     items.push(item);
-    Report::new(ctx.target, items, summary)
+    let seconds = INTERRUPTIONS_PROBE_S.min(probe_seconds);
+    eprintln!("doctor: interruptions probe, {seconds} s spinning on core {}", ctx.target.plant_core);
+    let spun = crate::interruptions::probe(ctx.target.plant_core, ctx.target.realtime_priority, seconds, stop);
+    let (item, interruptions) = match spun {
+        Ok(found) => (check_interruptions(&found), Some(found)),
+        Err(error) => (Item::warn(INTERRUPTIONS, error, "run supervisor doctor again"), None),
+    };
+    items.push(item);
+    let mut report = Report::new(ctx.target, items, summary);
+    report.interruptions = interruptions;
+    report
+}
+
+/// How long the interruptions probe spins (at most the probe's time): well inside the kernel's RT throttling window.
+pub const INTERRUPTIONS_PROBE_S: f64 = 0.5;
+/// A core that loses more than this share of its time (%) to gaps WARNs.
+pub const INTERRUPTIONS_LOST_WARN_PERCENT: f64 = 1.0;
+
+/// The interruptions probe's verdict: no periodic source and under [`INTERRUPTIONS_LOST_WARN_PERCENT`] of the core
+/// lost passes; anything else warns (a periodic interruption costs the cycle it lands in, at any rate).
+pub fn check_interruptions(found: &Interruptions) -> Item {
+    let mut text = format!(
+        "{} gaps over {} us in {} s spinning on core {} at SCHED_FIFO {} ({:.2}% of its time), the longest {:.1} us",
+        found.gaps,
+        crate::interruptions::GAP_NS / NS_PER_US,
+        found.seconds,
+        found.core,
+        found.priority,
+        found.lost_percent,
+        found.longest_us
+    );
+    if found.periodic.is_empty() {
+        text.push_str("; no periodic source");
+    }
+    for source in &found.periodic {
+        let _ = write!(
+            text,
+            "; every {:.0} us ({} of {} periods) at +{:.0} us, {:.1} us each (max {:.1}), its phase drifting \
+             {:+.1} +- {:.1} us/s",
+            source.period_us,
+            source.count,
+            source.periods,
+            source.phase_us,
+            source.mean_us,
+            source.max_us,
+            source.drift_us_per_s,
+            source.drift_error_us_per_s
+        );
+    }
+    if !found.denied.is_empty() {
+        let _ = write!(text, "; measured without what was denied: {}", found.denied.join("; "));
+    }
+    if found.periodic.is_empty() && found.lost_percent <= INTERRUPTIONS_LOST_WARN_PERCENT {
+        return Item::pass(INTERRUPTIONS, text);
+    }
+    Item::warn(
+        INTERRUPTIONS,
+        text,
+        "a source on the kernel's tick period (1/CONFIG_HZ) that keeps its phase is the tick: nohz_full on the stack's \
+         cores stops it; one whose phase drifts by more than its error comes from outside the kernel (on a VM the host's timer: host \
+         cores dedicated to the vCPUs; on bare metal firmware, SMIs: the BIOS's power and management settings)",
+    )
 }
 
 /// The quick checks' FAILs for `supervisor run`, one line each (`doctor: FAIL NAME: FOUND; fix: FIX`); the
@@ -2029,5 +2095,41 @@ mod tests {
         assert_eq!(wrap("aa bb cc", 5), ["aa bb", "cc"]);
         assert_eq!(wrap("a verylongword b", 4), ["a", "verylongword", "b"]);
         assert!(wrap("", 5).is_empty());
+    }
+
+    #[test]
+    fn a_periodic_interruption_warns_and_a_quiet_core_passes() {
+        use crate::interruptions::PeriodicSource;
+        let quiet = Interruptions {
+            seconds: 0.5,
+            core: 1,
+            priority: 80,
+            gaps: 3,
+            lost_percent: 0.01,
+            longest_us: 12.0,
+            periodic: vec![],
+            other_gaps: 3,
+            denied: vec![],
+        };
+        let item = check_interruptions(&quiet);
+        assert_eq!(item.verdict, Verdict::Pass, "{item:?}");
+        assert!(item.found.contains("no periodic source") && item.fix.is_none(), "{item:?}");
+        let lossy = Interruptions { lost_percent: 1.5, ..quiet.clone() };
+        assert_eq!(check_interruptions(&lossy).verdict, Verdict::Warn);
+        let host = PeriodicSource {
+            period_us: 1000.0,
+            count: 500,
+            periods: 500,
+            phase_us: 800.0,
+            drift_us_per_s: 2.0,
+            drift_error_us_per_s: 0.4,
+            mean_us: 21.0,
+            max_us: 30.0,
+        };
+        let item = check_interruptions(&Interruptions { periodic: vec![host], other_gaps: 0, gaps: 500, ..quiet });
+        assert_eq!(item.verdict, Verdict::Warn, "{item:?}");
+        assert!(item.found.contains("every 1000 us (500 of 500 periods) at +800 us, 21.0 us each"), "{}", item.found);
+        assert!(item.found.contains("drifting +2.0 +- 0.4 us/s"), "{}", item.found);
+        assert!(item.fix.is_some_and(|fix| fix.contains("nohz_full")));
     }
 }

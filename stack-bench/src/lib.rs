@@ -17,5 +17,6 @@ pub mod bench;
 pub mod chaos;
 pub mod doctor;
 pub mod faultbench;
+pub mod interruptions;
 pub mod rates;
 pub mod soak;

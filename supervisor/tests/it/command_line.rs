@@ -111,7 +111,7 @@ fn bad_command_lines_and_scenarios_fail_naming_the_problem() {
 }
 
 /// The items `supervisor doctor` checks, in the order it reports them.
-const DOCTOR_ITEMS: [&str; 16] = [
+const DOCTOR_ITEMS: [&str; 17] = [
     "preemption",
     "rt_throttling",
     "rlimit_rtprio",
@@ -128,6 +128,7 @@ const DOCTOR_ITEMS: [&str; 16] = [
     "irqbalance",
     "transparent_hugepages",
     "timer_latency",
+    "interruptions",
 ];
 
 #[test]
@@ -160,6 +161,12 @@ fn doctor_reports_every_item_and_exits_1_exactly_when_one_fails() {
     assert!(wakeups > 0, "{probe}");
     let [p50, p99, max] = ["p50_us", "p99_us", "max_us"].map(|key| probe[key].as_f64().expect("a percentile"));
     assert!(p50 <= p99 && p99 <= max, "{probe}");
+    let interruptions = &report["interruptions"];
+    let gaps = interruptions["gaps"].as_u64().expect("the interruptions probe's gaps");
+    let other = interruptions["other_gaps"].as_u64().expect("its gaps of no periodic source");
+    let periodic = interruptions["periodic"].as_array().expect("its periodic sources");
+    let in_sources: u64 = periodic.iter().map(|s| s["count"].as_u64().expect("a source's count")).sum();
+    assert_eq!(in_sources + other, gaps, "every gap in one source or among the others: {interruptions}");
     let expected = if counts[2] > 0 { 1 } else { 0 };
     assert_eq!(finished.status.code(), Some(expected), "{} FAIL items\n{}", counts[2], finished.stderr);
 
