@@ -1535,8 +1535,9 @@ pub fn check_interruptions(found: &Interruptions) -> Item {
     Item::warn(
         INTERRUPTIONS,
         text,
-        "a source on the kernel's tick period (1/CONFIG_HZ) that keeps its phase is the tick: nohz_full on the stack's \
-         cores stops it; one whose phase drifts by more than its error comes from outside the kernel (on a VM the host's timer: host \
+        "a source on the kernel's tick period (1/CONFIG_HZ) whose phase stays put from one run of the doctor to the \
+         next is the tick: nohz_full on the stack's cores stops it; one that moves between runs, or has another \
+         period, comes from outside the kernel (on a VM the host's timer: host \
          cores dedicated to the vCPUs; on bare metal firmware, SMIs: the BIOS's power and management settings)",
     )
 }
