@@ -28,7 +28,7 @@ use stack_rt::{monotonic_ns, Received, NS_PER_US};
 struct Args {
     #[command(flatten)]
     child: ChildArgs,
-    /// Realtime: CLOCK_MONOTONIC time of tick 0 (ns). Default: 20 ms from now.
+    /// Realtime: CLOCK_MONOTONIC time of tick 0 (ns). Default: 20 ms from now, placed clear of the kernel's tick.
     #[arg(long)]
     start_ns: Option<u64>,
 }
@@ -44,7 +44,9 @@ fn main() -> ExitCode {
             period_ns,
             watchdog_ns: ctx.settings.watchdog_us * NS_PER_US,
             pre_wake_ns: ctx.settings.plant_pre_wake_us * NS_PER_US,
-            first_tick_ns: start_ns.unwrap_or_else(|| monotonic_ns() + DEFAULT_START_DELAY_NS),
+            first_tick_ns: start_ns.unwrap_or_else(|| {
+                ctx.settings.grid_placement(period_ns).first_tick_ns(monotonic_ns() + DEFAULT_START_DELAY_NS)
+            }),
             cycles: scenario.cycles,
         };
         with_joints!(scenario.n_joints, N => task::run_clock_task(ctx, SimulatedArm::<N>::new(&scenario)?, plan))

@@ -92,6 +92,16 @@ impl StackSettings {
         Ok(settings)
     }
 
+    /// Where tick 0 of a realtime grid of `period_ns` goes: each cycle's busy part, from the plant's pre-wake to
+    /// the gate's budget, kept clear of the kernel's tick ([`crate::GridPlacement`]).
+    pub fn grid_placement(&self, period_ns: u64) -> crate::GridPlacement {
+        crate::GridPlacement {
+            period_ns,
+            busy_before_ns: self.plant_pre_wake_us * crate::NS_PER_US,
+            busy_after_ns: self.gate_budget_us * crate::NS_PER_US,
+        }
+    }
+
     /// Checks the deadlines' order (controller wait < gate budget < watchdog < period), the pre-wake spin and
     /// the priority range.
     pub fn validate(&self, period_us: Option<u64>) -> Result<(), SettingsError> {

@@ -312,8 +312,12 @@ pub fn run_clock_task<T: ClockTask>(ctx: &ChildContext, mut task: T, plan: Clock
     let realtime = ctx.args.mode == Mode::Realtime;
     let ClockPlan { period_ns, watchdog_ns, pre_wake_ns, mut first_tick_ns, cycles } = plan;
     if ctx.args.supervisor_pid.is_some() {
-        // The wait for the adoption may have taken the start's lead: tick 0 stays ahead of the warm-up.
-        first_tick_ns = first_tick_ns.max(monotonic_ns() + WARMUP_LEAD_NS + NS_PER_MS);
+        // The wait for the adoption may have taken the start's lead: tick 0 stays ahead of the warm-up, moved by
+        // whole milliseconds so that it keeps its place against the kernel's tick (crate::GridPlacement).
+        let earliest = monotonic_ns() + WARMUP_LEAD_NS + NS_PER_MS;
+        if first_tick_ns < earliest {
+            first_tick_ns += (earliest - first_tick_ns).div_ceil(NS_PER_MS) * NS_PER_MS;
+        }
     }
     let mut late_commands = 0u64;
     // The warm-up goes through the chain shortly before tick 0, when it also brings the caches back; its answer

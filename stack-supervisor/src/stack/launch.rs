@@ -250,7 +250,8 @@ fn drive(
     // Built before the chain starts: the first tick must not wait for it.
     let prepared = Prepared::new(options).map_err(StackError::GateLoop)?;
     let shared = Arc::new(Shared::new(options.injections.len()));
-    let launched = launch(&plan, options.external_timeout, ports, &mut store, &mut slots, &shared, stop);
+    let grid = stack.grid_placement((scenario.dt * 1e9).round() as u64);
+    let launched = launch(&plan, grid, options.external_timeout, ports, &mut store, &mut slots, &shared, stop);
     if let Err(error) = launched {
         let mut children = Children { slots };
         children::stop_all(&mut children, Duration::from_millis(500));
@@ -425,8 +426,10 @@ const HOSTILE_REPORT_GRACE_NS: u64 = 3 * NS_PER_S;
 
 /// Spawns observer and controller (or waits for the external ones), waits until they are ready, then the plant
 /// (which starts the clock).
+#[allow(clippy::too_many_arguments)]
 fn launch(
     plan: &LaunchPlan,
+    grid: stack_rt::GridPlacement,
     external_timeout: Duration,
     ports: &mut Ports,
     store: &mut CheckpointStore,
@@ -477,16 +480,15 @@ fn launch(
     wait_ready(ports, store, slots, &[ProcessKind::Observer, ProcessKind::Controller])?;
     // Tick 0 ahead by more than the plant's start-up and the gate loop's set-up take on this VM (with 30 ms the
     // gate was at times 8 ms late for tick 0 and the plant's watchdog held the first cycles).
-    // On a half millisecond: the kernel's periodic tick (250 Hz, on whole milliseconds of CLOCK_MONOTONIC here)
-    // runs on a core kept awake, and a tick that lands in the plant's pre-wake or in the chain costs it ~20 us (the
-    // bench's floor thread on whole milliseconds met it every fourth wake-up). The cycle's busy part, t_k - 150 us
-    // to t_k + 50 us, stays 300 us clear of it.
+    // Placed against the kernel's periodic tick (on whole milliseconds of CLOCK_MONOTONIC), which runs on a core
+    // kept awake: a tick that lands in the plant's pre-wake or in the chain costs it 10-20 us. The whole
+    // milliseconds fall midway between the gate's deadline and the next pre-wake (at 1 kHz: t_k + 725 us).
     if plan.external[PLANT_IDX] {
         // An external plant starts its own clock: tick 0 comes 20 ms after its start-up began.
         wait_external(ProcessKind::Plant, plan, external_timeout, ports, store, stop)?;
         return wait_ready(ports, store, slots, &[ProcessKind::Plant]);
     }
-    let start_ns = (monotonic_ns() / NS_PER_MS + START_LEAD_MS) * NS_PER_MS + NS_PER_MS / 2;
+    let start_ns = grid.first_tick_ns(monotonic_ns() + START_LEAD_MS * NS_PER_MS);
     let plant = plan.spawn(ProcessKind::Plant, false, &["--start-ns".to_string(), start_ns.to_string()])?;
     shared.note_spawn(PLANT_IDX, plant.id());
     slots[PLANT_IDX] = Some(plant);
