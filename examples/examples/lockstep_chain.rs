@@ -235,13 +235,18 @@ fn run(cycles: u64) -> Result<(), String> {
     let paper = Scenario::preset("paper").map_err(why("scenario"))?;
     let scenario = paper.with_duration(cycles as f64 * paper.dt).map_err(why("scenario"))?;
     let isolation = Isolation::unique("chain").map_err(why("isolation"))?;
+    // iceoryx2's node and service files go below a root folder of the run's own, removed at the end.
+    let root = std::path::PathBuf::from(format!("/tmp/iox2-{}", isolation.run_tag()));
+    let isolation = isolation.with_root_path(&root).map_err(why("isolation"))?;
     println!("run tag: {}", isolation.run_tag());
     let stop = StopSignal::new().map_err(why("stop signal"))?;
     let chain = Chain { isolation, scenario, stop, start: Arc::new(Barrier::new(4)) };
     let roles = (spawn(&chain, plant), spawn(&chain, observer), spawn(&chain, controller), spawn(&chain, gate));
     let (elapsed, observed, controlled, torques) = (join(roles.0), join(roles.1), join(roles.2), join(roles.3));
     // Every node is gone: remove iceoryx2's per-prefix management segment, so nothing is left in /dev/shm.
-    stack_rt::remove_run_residue(&chain.isolation.config()).map_err(why("cleanup"))?;
+    let residue = stack_rt::remove_run_residue(&chain.isolation.config());
+    let _ = std::fs::remove_dir_all(&root);
+    residue.map_err(why("cleanup"))?;
     let (elapsed, torques) = (elapsed?, torques?);
     observed?;
     controlled?;

@@ -88,11 +88,16 @@ fn entries_starting(dir: &Path, prefix: &str, recursive: bool, found: &mut Vec<P
     }
 }
 
-/// Asserts that nothing of the iceoryx2 run tagged `tag` is left in /dev/shm or under iceoryx2's default root.
+/// Asserts that nothing of the iceoryx2 run tagged `tag` is left in /dev/shm, in its root folder or under
+/// iceoryx2's default root.
 fn assert_no_residue(tag: &str) {
     let mut found = Vec::new();
     entries_starting(Path::new("/dev/shm"), &format!("{tag}_"), false, &mut found);
-    // iceoryx2 keeps its node and service files below its root, in folders named by node id.
+    // iceoryx2 keeps its node and service files below the run's root folder, in folders named by node id.
+    let root = Path::new("/tmp").join(format!("iox2-{tag}"));
+    if root.exists() {
+        found.push(root);
+    }
     entries_starting(Path::new("/tmp/iceoryx2"), &format!("{tag}_"), true, &mut found);
     assert!(found.is_empty(), "run {tag} left {found:?}");
 }
