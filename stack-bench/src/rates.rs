@@ -155,6 +155,8 @@ fn chain_floor(
         initiator: end(stack.cpu_plant, 3),
         peers: vec![end(stack.cpu_observer, 2), end(stack.cpu_controller, 1), end(stack.cpu_supervisor, 0)],
         warmup: crate::bench::WARMUP_ROUND_TRIPS,
+        // Its ticks where the stack at this rate has them against the kernel's tick.
+        placement: Some(stack.grid_placement((dt * NS_PER_S as f64).round() as u64)),
     };
     let cores = [stack.cpu_plant, stack.cpu_observer, stack.cpu_controller, stack.cpu_supervisor];
     // As the stack runs: its cores kept out of idle, if it keeps them.

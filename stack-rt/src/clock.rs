@@ -50,11 +50,12 @@ pub fn spin_until_ns(deadline_ns: u64) -> u64 {
 
 /// Where a realtime grid's ticks go against the kernel's periodic tick.
 ///
-/// Linux keeps its tick (HZ 100, 250 or 1000) on multiples of its period on CLOCK_MONOTONIC, so on whole
-/// milliseconds, and on a core kept awake each tick takes the core away for 10-20 us on a VM. A grid of period P
+/// Linux keeps its tick on multiples of its period on CLOCK_MONOTONIC, so on whole milliseconds for HZ 100, 250 or
+/// 1000 (not with `skew_tick=1`), and on a core kept awake each tick takes the core away for 10-40 us on a VM. A grid of period P
 /// meets the whole milliseconds at the same offsets from its ticks in every stretch of g = gcd(P, 1 ms). Each
 /// cycle is busy from `busy_before_ns` ahead of its tick (the plant's pre-wake) to `busy_after_ns` past it (the
-/// gate's budget); the placement puts the whole milliseconds in the middle of the rest of that stretch. A grid on
+/// gate's budget); the placement puts the whole milliseconds in the middle of the rest of that stretch. A busy part
+/// longer than the stretch cannot be cleared; the whole milliseconds then fall in the middle of the overlap. A grid on
 /// whole or half milliseconds at 2 or 4 kHz would instead meet the kernel's tick right at one of its ticks.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct GridPlacement {
@@ -89,6 +90,12 @@ impl GridPlacement {
             tick + g
         }
     }
+}
+
+/// `tick_ns` moved later by whole milliseconds until it is at `earliest_ns` or after: a tick placed by
+/// [`GridPlacement`] keeps its place.
+pub fn later_by_whole_ms(tick_ns: u64, earliest_ns: u64) -> u64 {
+    tick_ns + earliest_ns.saturating_sub(tick_ns).div_ceil(NS_PER_MS) * NS_PER_MS
 }
 
 fn gcd(mut a: u64, mut b: u64) -> u64 {
@@ -182,6 +189,18 @@ mod tests {
     }
 
     #[test]
+    fn a_placed_tick_moved_later_keeps_its_place() {
+        let placement = GridPlacement { period_ns: 250 * NS_PER_US, busy_before_ns: 37_000, busy_after_ns: 150_000 };
+        let first = placement.first_tick_ns(2 * NS_PER_S);
+        for earliest in [first, first + 1, first + 3 * NS_PER_MS + 17, first + 250_000] {
+            let moved = later_by_whole_ms(first, earliest);
+            assert!(moved >= earliest && moved < earliest + NS_PER_MS, "{earliest}: {moved}");
+            assert_eq!(moved % placement.stretch_ns(), first % placement.stretch_ns(), "{earliest}: {moved}");
+        }
+        assert_eq!(later_by_whole_ms(first, first - 5), first, "a tick already late enough stays");
+    }
+
+    #[test]
     fn a_period_with_no_common_stretch_with_the_millisecond_is_left_where_it_is() {
         let placement = GridPlacement { period_ns: 333_333, busy_before_ns: 50_000, busy_after_ns: 200_000 };
         assert_eq!(placement.stretch_ns(), 1);
@@ -190,9 +209,15 @@ mod tests {
         let slow = GridPlacement { period_ns: 2 * NS_PER_MS, busy_before_ns: 150_000, busy_after_ns: 600_000 };
         assert_eq!(slow.stretch_ns(), NS_PER_MS);
         let first = slow.first_tick_ns(3 * NS_PER_S);
-        for whole_ms in [3 * NS_PER_S + NS_PER_MS, 3 * NS_PER_S + 2 * NS_PER_MS] {
-            let offset = (whole_ms - first) % NS_PER_MS;
-            assert!(offset >= 600_000 && offset + 150_000 <= NS_PER_MS, "offset {offset}");
+        // Both whole milliseconds of a cycle, one in its first half and one in its second, are clear.
+        let mut seen = Vec::new();
+        for whole_ms in (1..=4).map(|k| 3 * NS_PER_S + k * NS_PER_MS) {
+            let offset = (whole_ms - first) % slow.period_ns;
+            assert!(clearance_ns(&slow, offset) >= 0, "a whole millisecond {offset} ns after a tick");
+            seen.push(offset);
         }
+        seen.sort_unstable();
+        seen.dedup();
+        assert_eq!(seen.len(), 2, "{seen:?}");
     }
 }

@@ -314,10 +314,7 @@ pub fn run_clock_task<T: ClockTask>(ctx: &ChildContext, mut task: T, plan: Clock
     if ctx.args.supervisor_pid.is_some() {
         // The wait for the adoption may have taken the start's lead: tick 0 stays ahead of the warm-up, moved by
         // whole milliseconds so that it keeps its place against the kernel's tick (crate::GridPlacement).
-        let earliest = monotonic_ns() + WARMUP_LEAD_NS + NS_PER_MS;
-        if first_tick_ns < earliest {
-            first_tick_ns += (earliest - first_tick_ns).div_ceil(NS_PER_MS) * NS_PER_MS;
-        }
+        first_tick_ns = crate::clock::later_by_whole_ms(first_tick_ns, monotonic_ns() + WARMUP_LEAD_NS + NS_PER_MS);
     }
     let mut late_commands = 0u64;
     // The warm-up goes through the chain shortly before tick 0, when it also brings the caches back; its answer

@@ -103,7 +103,7 @@ pub fn measure_floor(spec: &FloorSpec, stop: &StopSignal) -> Result<FloorRun, Fl
             // The grid starts a little ahead (the first wake-up is a real sleep) at whatever phase the clock has,
             // as cyclictest's does. Not on a whole millisecond: the kernel's own tick (250 Hz here, on whole
             // milliseconds, running whenever the core is kept awake) would land on every fourth wake-up and add
-            // its ~20 us to it; the plant's grid has no such phase either.
+            // its ~20 us to it; the plant's grid is placed clear of it too (stack_rt::GridPlacement).
             let start = monotonic_ns() + 10 * NS_PER_MS;
             let end = start + spec.duration_ns;
             let mut next = start;

@@ -684,6 +684,7 @@ fn measure(
         initiator: rt_end(home_core),
         peers: vec![rt_end(peer_core)],
         warmup: pingpong::WARMUP_ROUND_TRIPS,
+        placement: None,
     };
     eprintln!(
         "bench: [3/4] iceoryx2 event ping-pong: {} s at 1 kHz, SCHED_FIFO {}, cores {home_core} <-> {peer_core}",
@@ -717,6 +718,7 @@ fn measure(
         initiator: other_end(home_core),
         peers: vec![other_end(peer_core)],
         warmup: pingpong::WARMUP_ROUND_TRIPS,
+        placement: None,
     };
     eprintln!(
         "bench: [4/4] iceoryx2 busy-poll ping-pong: {} s back to back, SCHED_OTHER, cores {home_core} <-> {peer_core}",

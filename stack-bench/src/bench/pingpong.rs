@@ -89,6 +89,9 @@ pub struct PingPongSpec {
     /// The peers in the order a ping passes them; one for a ping-pong, more for a relay.
     pub peers: Vec<RtRequest>,
     pub warmup: u64,
+    /// Event mode: where tick 0 goes against the kernel's tick, as a stack of the same deadlines places its grid
+    /// (`None`: on a whole millisecond).
+    pub placement: Option<stack_rt::GridPlacement>,
 }
 
 /// One measured round trip (CLOCK_MONOTONIC ns).
@@ -488,7 +491,8 @@ impl Initiator<'_> {
         let (mut round_trips, mut lost, mut consecutive_lost) = (0u64, 0u64, 0u64);
         let mut seq = first_seq;
         let mut index = 0u64;
-        let mut next_tick_ns = (monotonic_ns() / NS_PER_MS + 2) * NS_PER_MS;
+        let not_before_ns = (monotonic_ns() / NS_PER_MS + 2) * NS_PER_MS;
+        let mut next_tick_ns = spec.placement.map_or(not_before_ns, |placement| placement.first_tick_ns(not_before_ns));
         let mut window_start_ns = None;
         loop {
             if index == spec.warmup && window_start_ns.is_none() {
@@ -775,6 +779,7 @@ mod tests {
                 initiator: RtRequest::default(),
                 peers: vec![RtRequest::default()],
                 warmup: 10,
+                placement: None,
             };
             let mut samples = Vec::new();
             let mut on_sample = |trip: RoundTrip| samples.push((trip.sent_ns, trip.round_trip_ns));
@@ -801,6 +806,12 @@ mod tests {
             initiator: RtRequest::default(),
             peers: vec![RtRequest::default(); 3],
             warmup: 10,
+            // As the chain's floor runs it: its ticks where the stack's are (whole milliseconds at t_k + 725 us).
+            placement: Some(stack_rt::GridPlacement {
+                period_ns: NS_PER_MS,
+                busy_before_ns: 150_000,
+                busy_after_ns: 600_000,
+            }),
         };
         let mut trips = Vec::new();
         let run = run_pingpong(&spec, &test_launcher(), &stop, &mut |trip| trips.push(trip))
@@ -811,6 +822,7 @@ mod tests {
             assert!(trip.sent_ns < trip.last_sent_ns, "{trip:?}");
             assert!(trip.last_sent_ns < trip.sent_ns + trip.round_trip_ns, "{trip:?}");
             assert!(trip.tick_ns != 0 && trip.tick_ns <= trip.sent_ns, "paced on the grid: {trip:?}");
+            assert_eq!(trip.tick_ns % NS_PER_MS, 275_000, "placed against the kernel's tick: {trip:?}");
         }
         let exits: Vec<&str> = run.peer_exit.split("; ").collect();
         assert_eq!(exits, ["exit status: 0"; 3], "every peer stopped on the stop ping: {run:?}");
@@ -832,6 +844,7 @@ mod tests {
                 initiator: RtRequest::default(),
                 peers: Vec::new(),
                 warmup: 0,
+                placement: None,
             },
             &test_launcher(),
             &StopSignal::new().expect("stop signal"),
@@ -851,6 +864,7 @@ mod tests {
             initiator: RtRequest::default(),
             peers: vec![RtRequest { fifo_priority: Some(80), ..RtRequest::default() }],
             warmup: 0,
+            placement: None,
         };
         let error = run_pingpong(&spec, &test_launcher(), &stop, &mut |_| {}).expect_err("refused");
         assert!(error.to_string().contains("SCHED_FIFO"), "{error}");

@@ -128,7 +128,7 @@ fn the_plants_grid_keeps_the_kernels_tick_out_of_the_busy_part_of_each_cycle() {
     // Where the next whole millisecond falls in its cycle, and how far it is from the busy parts on either side.
     let offset = (start_ns / 1_000_000 + 1) * 1_000_000 - start_ns;
     let offset = offset % period_ns;
-    let clearance = (offset as i64 - after_ns as i64).min((period_ns - before_ns - offset) as i64);
+    let clearance = (offset as i64 - after_ns as i64).min(period_ns as i64 - before_ns as i64 - offset as i64);
     let half_free = (period_ns - before_ns - after_ns) as i64 / 2;
     assert!(
         clearance >= half_free - 1_000,
