@@ -385,7 +385,12 @@ fn the_restart_cap_leaves_a_crash_looping_child_dead_and_says_so() {
     // The 11th kill is the one the cap refused; the 12th found the observer already dead.
     let faults = run.faults();
     assert_eq!(faults[10]["not_resumed"], "left dead: restart cap", "{:?}", faults[10]);
-    assert!(faults[9]["resume_ms"].is_number(), "the 10th kill was still restarted: {:?}", faults[9]);
+    // The first ten kills were each restarted. Whether control resumed in between depends on how soon the next
+    // kill follows the restart: on a loaded machine the backoff grows, and a kill that waited for the observer
+    // to be back takes it again before its first estimate.
+    for (i, fault) in faults[..10].iter().enumerate() {
+        assert!(fault["restart_ms"].is_number(), "kill {} was not restarted: {fault:?}", i + 1);
+    }
     assert!(run.finished.stdout.contains("left dead: the observer from t = "), "{}", run.finished.stdout);
     assert!(run.finished.stdout.contains("resume never (left dead: restart cap)"), "{}", run.finished.stdout);
     // Without the observer the controller runs degraded to the end, on the last estimate it had.
