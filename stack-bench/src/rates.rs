@@ -141,6 +141,7 @@ fn chain_floor(
 ) -> Result<Floor, RatesError> {
     let table: toml::Table = scenario_toml.parse().map_err(|e: toml::de::Error| RatesError::Scenario(e.to_string()))?;
     let dt = table.get("run").and_then(|run| run.get("dt")).and_then(toml::Value::as_float).unwrap_or(0.001);
+    let period_ns = (dt * NS_PER_S as f64).round() as u64;
     let stack = StackSettings::from_section(table.get(stack_rt::settings::SECTION), None)
         .map_err(|e| RatesError::Scenario(e.to_string()))?;
     let end = |core: usize, above: i32| RtRequest {
@@ -151,12 +152,12 @@ fn chain_floor(
     let spec = PingPongSpec {
         mode: PingPongMode::Event,
         until: Until::Duration((duration_s * NS_PER_S as f64).round() as u64),
-        period_ns: (dt * NS_PER_S as f64).round() as u64,
+        period_ns,
         initiator: end(stack.cpu_plant, 3),
         peers: vec![end(stack.cpu_observer, 2), end(stack.cpu_controller, 1), end(stack.cpu_supervisor, 0)],
         warmup: crate::bench::WARMUP_ROUND_TRIPS,
         // Its ticks where the stack at this rate has them against the kernel's tick.
-        placement: Some(stack.grid_placement((dt * NS_PER_S as f64).round() as u64)),
+        placement: Some(stack.grid_placement(period_ns)),
     };
     let cores = [stack.cpu_plant, stack.cpu_observer, stack.cpu_controller, stack.cpu_supervisor];
     // As the stack runs: its cores kept out of idle, if it keeps them.

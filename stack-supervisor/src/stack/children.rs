@@ -208,6 +208,8 @@ pub struct LaunchPlan {
     /// How long an external process is waited for (`--external-timeout`); an external plant gone longer ends the
     /// run.
     pub external_timeout: Duration,
+    /// Where the plant's tick 0 goes against the kernel's tick.
+    pub grid: stack_rt::GridPlacement,
 }
 
 impl LaunchPlan {

@@ -242,6 +242,7 @@ fn drive(
         window: Duration::from_secs_f64(scenario.file.policy.restart_window_s),
         external: options.external,
         external_timeout: options.external_timeout,
+        grid: stack.grid_placement((scenario.dt * 1e9).round() as u64),
     };
     // The Zenoh bridge, if the run asks for one: checked before anything starts, run beside the stack (bridge.rs).
     let bridge = BridgePlan::new(options, isolation, run_id, log_dir, helper_core)?;
@@ -250,8 +251,7 @@ fn drive(
     // Built before the chain starts: the first tick must not wait for it.
     let prepared = Prepared::new(options).map_err(StackError::GateLoop)?;
     let shared = Arc::new(Shared::new(options.injections.len()));
-    let grid = stack.grid_placement((scenario.dt * 1e9).round() as u64);
-    let launched = launch(&plan, grid, options.external_timeout, ports, &mut store, &mut slots, &shared, stop);
+    let launched = launch(&plan, options.external_timeout, ports, &mut store, &mut slots, &shared, stop);
     if let Err(error) = launched {
         let mut children = Children { slots };
         children::stop_all(&mut children, Duration::from_millis(500));
@@ -426,10 +426,8 @@ const HOSTILE_REPORT_GRACE_NS: u64 = 3 * NS_PER_S;
 
 /// Spawns observer and controller (or waits for the external ones), waits until they are ready, then the plant
 /// (which starts the clock).
-#[allow(clippy::too_many_arguments)]
 fn launch(
     plan: &LaunchPlan,
-    grid: stack_rt::GridPlacement,
     external_timeout: Duration,
     ports: &mut Ports,
     store: &mut CheckpointStore,
@@ -481,14 +479,14 @@ fn launch(
     // Tick 0 ahead by more than the plant's start-up and the gate loop's set-up take on this VM (with 30 ms the
     // gate was at times 8 ms late for tick 0 and the plant's watchdog held the first cycles).
     // Placed against the kernel's periodic tick (on whole milliseconds of CLOCK_MONOTONIC), which runs on a core
-    // kept awake: a tick that lands in the plant's pre-wake or in the chain costs it 10-20 us. The whole
+    // kept awake: a tick that lands in the plant's pre-wake or in the chain costs it 10-40 us. The whole
     // milliseconds fall midway between the gate's deadline and the next pre-wake (at 1 kHz: t_k + 725 us).
     if plan.external[PLANT_IDX] {
-        // An external plant starts its own clock: tick 0 comes 20 ms after its start-up began.
+        // An external plant starts its own clock: tick 0 comes 20 ms after its start-up began, placed the same way.
         wait_external(ProcessKind::Plant, plan, external_timeout, ports, store, stop)?;
         return wait_ready(ports, store, slots, &[ProcessKind::Plant]);
     }
-    let start_ns = grid.first_tick_ns(monotonic_ns() + START_LEAD_MS * NS_PER_MS);
+    let start_ns = plan.grid.first_tick_ns(monotonic_ns() + START_LEAD_MS * NS_PER_MS);
     let plant = plan.spawn(ProcessKind::Plant, false, &["--start-ns".to_string(), start_ns.to_string()])?;
     shared.note_spawn(PLANT_IDX, plant.id());
     slots[PLANT_IDX] = Some(plant);
