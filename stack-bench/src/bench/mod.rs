@@ -32,7 +32,7 @@ use std::time::SystemTime;
 use clap::Args;
 use control_core::scenario::Scenario;
 use hdrhistogram::Histogram;
-use stack_rt::{monotonic_ns, CoreKeeper, RtRequest, StopSignal, NS_PER_MS, NS_PER_S, NS_PER_US};
+use stack_rt::{monotonic_ns, CoreKeeper, RtRequest, StackSettings, StopSignal, NS_PER_MS, NS_PER_S, NS_PER_US};
 
 use control_core::scenario::ScenarioLoadError;
 use machine::{cpu_times, load_average, load_average_text, utc_now_text, Contention, CpuTimes, Machine};
@@ -500,6 +500,25 @@ pub fn bench_command(args: &BenchArgs) -> Result<(), BenchError> {
     Ok(report::report(&context, &measured, &mut notes)?)
 }
 
+/// The event ping-pong at the stack's priority, 1 kHz, its grid placed against the kernel's tick as the stack's
+/// at 1 kHz, so that the two meet the tick alike.
+fn event_pingpong_spec(stack: &StackSettings, duration_ns: u64, home_core: usize, peer_core: usize) -> PingPongSpec {
+    let rt_end = |core| RtRequest {
+        core: Some(core),
+        fifo_priority: Some(stack.realtime_priority),
+        lock_memory: stack.lock_memory,
+    };
+    PingPongSpec {
+        mode: PingPongMode::Event,
+        until: Until::Duration(duration_ns),
+        period_ns: PERIOD_NS,
+        initiator: rt_end(home_core),
+        peers: vec![rt_end(peer_core)],
+        warmup: pingpong::WARMUP_ROUND_TRIPS,
+        placement: Some(stack.grid_placement(PERIOD_NS)),
+    }
+}
+
 /// The measurements, one after another: floor thread, cyclictest, event ping-pong, busy-poll ping-pong, stack.
 fn measure(
     plan: &Plan,
@@ -672,20 +691,7 @@ fn measure(
     if peer_core == home_core {
         notes.push(format!("one usable core: both ends of the ping-pongs run on core {home_core}"));
     }
-    let rt_end = |core| RtRequest {
-        core: Some(core),
-        fifo_priority: Some(stack.realtime_priority),
-        lock_memory: stack.lock_memory,
-    };
-    let event_spec = PingPongSpec {
-        mode: PingPongMode::Event,
-        until: Until::Duration(plan.duration_ns),
-        period_ns: PERIOD_NS,
-        initiator: rt_end(home_core),
-        peers: vec![rt_end(peer_core)],
-        warmup: pingpong::WARMUP_ROUND_TRIPS,
-        placement: None,
-    };
+    let event_spec = event_pingpong_spec(&stack, plan.duration_ns, home_core, peer_core);
     eprintln!(
         "bench: [3/4] iceoryx2 event ping-pong: {} s at 1 kHz, SCHED_FIFO {}, cores {home_core} <-> {peer_core}",
         plan.duration_s, stack.realtime_priority
@@ -773,6 +779,16 @@ fn empty_histogram() -> Histogram<u64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_event_ping_pong_places_its_grid_as_the_stack_at_1_khz() {
+        let stack = StackSettings::default();
+        let spec = event_pingpong_spec(&stack, 5 * NS_PER_MS, 1, 0);
+        assert_eq!(spec.placement, Some(stack.grid_placement(NS_PER_MS)));
+        // The default stack's whole milliseconds fall 725 us after each tick: a tick at 275 us past one.
+        let first = spec.placement.expect("placed").first_tick_ns(7 * NS_PER_MS);
+        assert_eq!(first % NS_PER_MS, 275 * stack_rt::NS_PER_US, "first tick {first}");
+    }
 
     #[test]
     fn the_interval_log_closes_every_second_and_at_phase_boundaries() {
