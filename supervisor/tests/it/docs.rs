@@ -25,19 +25,26 @@ fn documentation_files(root: &Path) -> Vec<PathBuf> {
     files
 }
 
+/// The lines of `text` outside fenced code blocks.
+fn prose_lines(text: &str) -> impl Iterator<Item = &str> {
+    let mut in_code = false;
+    text.lines().filter(move |line| {
+        let fence = line.trim_start().starts_with("```");
+        if fence {
+            in_code = !in_code;
+        }
+        !fence && !in_code
+    })
+}
+
 /// GitHub's anchor of a heading: lower case, spaces to hyphens, every other character but letters, digits, `-`
 /// and `_` dropped; a repeated anchor gets `-1`, `-2`, ...
 fn anchors(text: &str) -> BTreeSet<String> {
     let mut seen: BTreeMap<String, usize> = BTreeMap::new();
     let mut anchors = BTreeSet::new();
-    let mut in_code = false;
-    for line in text.lines() {
-        if line.trim_start().starts_with("```") {
-            in_code = !in_code;
-            continue;
-        }
+    for line in prose_lines(text) {
         let Some(heading) = line.strip_prefix('#').map(|rest| rest.trim_start_matches('#')) else { continue };
-        if in_code || !heading.starts_with(' ') {
+        if !heading.starts_with(' ') {
             continue;
         }
         let slug: String = heading
@@ -59,15 +66,7 @@ fn anchors(text: &str) -> BTreeSet<String> {
 /// The targets of the inline links of `text` outside code: what stands between `](` and the next `)`.
 fn link_targets(text: &str) -> Vec<String> {
     let mut targets = Vec::new();
-    let mut in_code = false;
-    for line in text.lines() {
-        if line.trim_start().starts_with("```") {
-            in_code = !in_code;
-            continue;
-        }
-        if in_code {
-            continue;
-        }
+    for line in prose_lines(text) {
         // Inline code spans are not links.
         let prose: String = line.split('`').step_by(2).collect::<Vec<_>>().join(" ");
         let mut rest = prose.as_str();
