@@ -4,7 +4,8 @@
 //! Needs `cargo build --release --workspace` first (the children's binaries must be beside the supervisor's).
 //! The stack tests take a global lock: the machine has two cores and the stacks would compete for them.
 //! The realtime tests assert behaviour (which cycles were held, that control resumed), never a latency figure.
-//! The soak runs only with APPTMC_SLOW_TESTS=1. `docs` checks the links of the user documentation instead.
+//! The soak runs only with APPTMC_SLOW_TESTS=1. `docs` needs no built binaries: it checks the links of the user
+//! documentation.
 
 mod chaos;
 mod command_line;
