@@ -35,19 +35,28 @@ static uint64_t now_ns(void) {
     return (uint64_t)t.tv_sec * 1000000000ull + (uint64_t)t.tv_nsec;
 }
 
+// A set-up call that failed ends the program: a measurement on a broken descriptor would print nonsense.
+static int checked(int result, const char *what) {
+    if (result < 0) {
+        perror(what);
+        exit(1);
+    }
+    return result;
+}
+
 static void realtime(void) {
     cpu_set_t set;
     CPU_ZERO(&set);
     CPU_SET(core, &set);
-    sched_setaffinity(0, sizeof set, &set);
+    checked(sched_setaffinity(0, sizeof set, &set), "pinning to the core");
     struct sched_param param = {.sched_priority = 50};
-    sched_setscheduler(0, SCHED_FIFO, &param);
+    if (sched_setscheduler(0, SCHED_FIFO, &param) != 0) perror("SCHED_FIFO (measuring at SCHED_OTHER)");
 }
 
 static int epoll_on(int fd) {
-    int epoll = epoll_create1(0);
+    int epoll = checked(epoll_create1(0), "epoll_create1");
     struct epoll_event event = {.events = EPOLLIN};
-    epoll_ctl(epoll, EPOLL_CTL_ADD, fd, &event);
+    checked(epoll_ctl(epoll, EPOLL_CTL_ADD, fd, &event), "epoll_ctl");
     return epoll;
 }
 
@@ -89,20 +98,27 @@ static void wait_for(enum mechanism m, const struct end *e) {
 }
 
 static int dgram_socket(const char *path) {
-    int fd = socket(AF_UNIX, SOCK_DGRAM, 0);
+    int fd = checked(socket(AF_UNIX, SOCK_DGRAM, 0), "socket");
     struct sockaddr_un address = {.sun_family = AF_UNIX};
     strncpy(address.sun_path, path, sizeof address.sun_path - 1);
     unlink(path);
-    bind(fd, (struct sockaddr *)&address, sizeof address);
+    checked(bind(fd, (struct sockaddr *)&address, sizeof address), path);
     return fd;
 }
 
 static int dgram_connected_to(const char *path) {
-    int fd = socket(AF_UNIX, SOCK_DGRAM, 0);
+    int fd = checked(socket(AF_UNIX, SOCK_DGRAM, 0), "socket");
     struct sockaddr_un address = {.sun_family = AF_UNIX};
     strncpy(address.sun_path, path, sizeof address.sun_path - 1);
-    connect(fd, (struct sockaddr *)&address, sizeof address);
+    checked(connect(fd, (struct sockaddr *)&address, sizeof address), path);
     return fd;
+}
+
+// Closes what `e` owns. An eventfd end wakes the other through the other's own eventfd, which that end closes.
+static void close_end(enum mechanism m, const struct end *e) {
+    close(e->in);
+    if (m != EVENTFD) close(e->out);
+    if (e->epoll >= 0) close(e->epoll);
 }
 
 // Microseconds per round trip.
@@ -113,12 +129,12 @@ static double measure(enum mechanism m) {
     snprintf(path_b, sizeof path_b, "/tmp/handover-%d-b", getpid());
     if (m == PIPE) {
         int to_b[2], to_a[2];
-        (void)!pipe(to_b);
-        (void)!pipe(to_a);
+        checked(pipe(to_b), "pipe");
+        checked(pipe(to_a), "pipe");
         a = (struct end){to_a[0], to_b[1], -1};
         b = (struct end){to_b[0], to_a[1], -1};
     } else if (m == EVENTFD) {
-        int fa = eventfd(0, 0), fb = eventfd(0, 0);
+        int fa = checked(eventfd(0, 0), "eventfd"), fb = checked(eventfd(0, 0), "eventfd");
         a = (struct end){fa, fb, epoll_on(fa)};
         b = (struct end){fb, fa, epoll_on(fb)};
     } else {
@@ -126,7 +142,7 @@ static double measure(enum mechanism m) {
         a = (struct end){fa, dgram_connected_to(path_b), epoll_on(fa)};
         b = (struct end){fb, dgram_connected_to(path_a), epoll_on(fb)};
     }
-    pid_t peer = fork();
+    pid_t peer = checked(fork(), "fork");
     if (peer == 0) {
         realtime();
         for (long i = 0; i < round_trips; i++) {
@@ -144,6 +160,8 @@ static double measure(enum mechanism m) {
     }
     uint64_t end = now_ns();
     waitpid(peer, NULL, 0);
+    close_end(m, &a);
+    close_end(m, &b);
     unlink(path_a);
     unlink(path_b);
     return (double)(end - start) / (double)round_trips / 1e3;

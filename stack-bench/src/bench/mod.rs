@@ -500,8 +500,8 @@ pub fn bench_command(args: &BenchArgs) -> Result<(), BenchError> {
     Ok(report::report(&context, &measured, &mut notes)?)
 }
 
-/// The event ping-pong at the stack's priority, 1 kHz, its grid placed against the kernel's tick as the stack's
-/// at 1 kHz, so that the two meet the tick alike.
+/// The event ping-pong at the stack's priority, 1 kHz, its grid placed against the kernel's tick with the
+/// scenario's `[stack]` deadlines, as the stack places its own at 1 kHz: the two meet the tick alike.
 fn event_pingpong_spec(stack: &StackSettings, duration_ns: u64, home_core: usize, peer_core: usize) -> PingPongSpec {
     let rt_end = |core| RtRequest {
         core: Some(core),
