@@ -76,6 +76,31 @@ pub fn trajectory<const N: usize>(scenario: &Scenario) -> Result<Reference<N>, R
     Ok(Reference::Table(Arc::new(table)))
 }
 
+/// A scenario's reference, built once and checked against x_0 before a program picks its `N`
+/// ([`crate::with_joints!`]). A tabulated reference takes tens of ms to build: a process that checks the
+/// scenario first and runs on it afterwards builds it once with this, and starts (and restarts) that much sooner.
+pub struct PreparedReference {
+    n_joints: usize,
+    reference: Box<dyn std::any::Any + Send>,
+}
+
+impl PreparedReference {
+    /// Builds the reference of `scenario` and evaluates x_0 on it.
+    pub fn new(scenario: &Scenario) -> Result<Self, ReferenceError> {
+        crate::with_joints!(scenario.n_joints, N => {
+            let reference = trajectory::<N>(scenario)?;
+            initial_state_on(scenario, &reference)?;
+            Ok(Self { n_joints: N, reference: Box::new(reference) })
+        })
+    }
+
+    /// The reference, for the scenario's `N`. Cloning it shares the table.
+    pub fn reference<const N: usize>(&self) -> Reference<N> {
+        assert_eq!(self.n_joints, N, "the program's N is the scenario's n_joints");
+        self.reference.downcast_ref::<Reference<N>>().expect("built for this N").clone()
+    }
+}
+
 /// t_k = k dt, computed the same way in every process.
 #[inline]
 pub fn cycle_time(seq: u64, dt: f64) -> f64 {
@@ -299,5 +324,38 @@ impl ArmView {
 impl std::fmt::Debug for ArmView {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("ArmView").field("n_joints", &self.n_joints).finish_non_exhaustive()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_prepared_reference_is_the_scenarios_reference_and_gives_its_x0() {
+        for name in ["paper", "fig12", "panda"] {
+            let scenario = match crate::scenario::shipped_scenario(name) {
+                Some(text) => Scenario::from_toml_str(text, None),
+                None => Scenario::preset(name),
+            }
+            .expect("scenario loads");
+            let prepared = PreparedReference::new(&scenario).expect("prepared");
+            crate::with_joints!(scenario.n_joints, N => {
+                let reference = prepared.reference::<N>();
+                assert_eq!(reference, trajectory::<N>(&scenario).expect("built"), "{name}");
+                assert_eq!(
+                    initial_state_on(&scenario, &reference).expect("x_0"),
+                    initial_state::<N>(&scenario).expect("x_0"),
+                    "{name}"
+                );
+            });
+        }
+    }
+
+    #[test]
+    #[should_panic(expected = "the program's N is the scenario's n_joints")]
+    fn a_prepared_reference_refuses_another_joint_count() {
+        let prepared = PreparedReference::new(&Scenario::preset("paper").expect("paper loads")).expect("prepared");
+        let _ = prepared.reference::<7>();
     }
 }

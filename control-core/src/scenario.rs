@@ -546,6 +546,16 @@ fn preset_table(name: &str) -> Result<toml::Table, ScenarioLoadError> {
 }
 
 impl Scenario {
+    /// The control period `dt` in whole nanoseconds, the grid the realtime processes keep.
+    pub fn period_ns(&self) -> u64 {
+        (self.dt * 1e9).round() as u64
+    }
+
+    /// The control period `dt` in whole microseconds, the unit of the `[stack]` deadlines.
+    pub fn period_us(&self) -> u64 {
+        (self.dt * 1e6).round() as u64
+    }
+
     /// The named preset as it is.
     pub fn preset(name: &str) -> Result<Self, ScenarioLoadError> {
         Self::from_toml_str("", Some(name))
@@ -950,6 +960,17 @@ mod tests {
         assert_eq!((paper.apptmc.surface.sigma0, paper.apptmc.surface.sigma1), (50.0, 10.0));
         assert_eq!((tuned.apptmc.surface.sigma0, tuned.apptmc.surface.sigma1), (10.0, 50.0));
         assert_eq!(paper.apptmc.super_twisting, tuned.apptmc.super_twisting);
+    }
+
+    #[test]
+    fn the_period_is_dt_in_whole_nano_and_microseconds() {
+        let paper = Scenario::preset("paper").expect("paper loads");
+        assert_eq!((paper.period_ns(), paper.period_us()), (1_000_000, 1_000));
+        // 1/8000 s is not exact in binary: the period rounds to the nearest unit, it does not truncate.
+        let fast = Scenario::from_toml_str("[run]\ndt = 0.000125\n", None).expect("loads");
+        assert_eq!((fast.period_ns(), fast.period_us()), (125_000, 125));
+        let odd = Scenario::from_toml_str("[run]\ndt = 0.0003333\n", None).expect("loads");
+        assert_eq!((odd.period_ns(), odd.period_us()), (333_300, 333));
     }
 
     #[test]

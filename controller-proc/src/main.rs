@@ -10,7 +10,7 @@ use std::process::ExitCode;
 
 use clap::Parser;
 use control_core::cycle::{ControlStage, ControllerSnapshot, SnapshotLayout};
-use control_core::laws;
+use control_core::laws::{self, PreparedReference};
 use control_core::metrics::{FLAG_CONTROLLER_ERROR, FLAG_DEGRADED, FLAG_REARMED};
 use control_core::safety::CommandSource;
 use control_core::scenario::Scenario;
@@ -38,16 +38,15 @@ fn main() -> ExitCode {
         ProcessKind::Controller,
         args.child,
         load_scenario,
-        |ctx, scenario| with_joints!(scenario.n_joints, N => task::run_state_task(ctx, Controller::<N>::new(ctx, &scenario)?)),
+        |ctx, (scenario, reference)| with_joints!(scenario.n_joints, N => task::run_state_task(ctx, Controller::<N>::new(ctx, &scenario, &reference)?)),
     )
 }
 
-/// The scenario, with its x_0 checked, read before anything of the run is created.
-fn load_scenario(args: &ChildArgs) -> Result<Scenario, ChildError> {
+/// The scenario and its reference, with x_0 checked, before anything of the run is created.
+fn load_scenario(args: &ChildArgs) -> Result<(Scenario, PreparedReference), ChildError> {
     let scenario = args.load_scenario(|path| Scenario::from_file(path, None))?;
-    with_joints!(scenario.n_joints, N => laws::initial_state::<N>(&scenario).map(|_| ()))
-        .map_err(|e| ChildError::config("initial state", e))?;
-    Ok(scenario)
+    let reference = PreparedReference::new(&scenario).map_err(|e| ChildError::config("initial state", e))?;
+    Ok((scenario, reference))
 }
 
 struct Controller<const N: usize> {
@@ -61,8 +60,8 @@ struct Controller<const N: usize> {
 }
 
 impl<const N: usize> Controller<N> {
-    fn new(ctx: &ChildContext, scenario: &Scenario) -> Result<Self, ChildError> {
-        let reference = laws::trajectory::<N>(scenario).map_err(|e| ChildError::config("reference", e))?;
+    fn new(ctx: &ChildContext, scenario: &Scenario, reference: &PreparedReference) -> Result<Self, ChildError> {
+        let reference = reference.reference::<N>();
         let initial =
             laws::initial_state_on(scenario, &reference).map_err(|e| ChildError::config("initial state", e))?;
         Ok(Self {

@@ -8,7 +8,7 @@ use std::process::ExitCode;
 
 use clap::Parser;
 use control_core::cycle::{Continuity, ObserveStage, ObserverSnapshot, SnapshotLayout};
-use control_core::laws::{self, AnyObserver};
+use control_core::laws::{self, AnyObserver, PreparedReference};
 use control_core::scenario::Scenario;
 use control_core::state::JointState;
 use control_core::with_joints;
@@ -33,16 +33,15 @@ fn main() -> ExitCode {
         ProcessKind::Observer,
         args.child,
         load_scenario,
-        |ctx, scenario| with_joints!(scenario.n_joints, N => task::run_state_task(ctx, Observer::<N>::new(&scenario)?)),
+        |ctx, (scenario, reference)| with_joints!(scenario.n_joints, N => task::run_state_task(ctx, Observer::<N>::new(&scenario, &reference)?)),
     )
 }
 
-/// The scenario, with its x_0 checked, read before anything of the run is created.
-fn load_scenario(args: &ChildArgs) -> Result<Scenario, ChildError> {
+/// The scenario and its reference, with x_0 checked, before anything of the run is created.
+fn load_scenario(args: &ChildArgs) -> Result<(Scenario, PreparedReference), ChildError> {
     let scenario = args.load_scenario(|path| Scenario::from_file(path, None))?;
-    with_joints!(scenario.n_joints, N => laws::initial_state::<N>(&scenario).map(|_| ()))
-        .map_err(|e| ChildError::config("initial state", e))?;
-    Ok(scenario)
+    let reference = PreparedReference::new(&scenario).map_err(|e| ChildError::config("initial state", e))?;
+    Ok((scenario, reference))
 }
 
 struct Observer<const N: usize> {
@@ -52,8 +51,9 @@ struct Observer<const N: usize> {
 }
 
 impl<const N: usize> Observer<N> {
-    fn new(scenario: &Scenario) -> Result<Self, ChildError> {
-        let initial = laws::initial_state::<N>(scenario).map_err(|e| ChildError::config("initial state", e))?;
+    fn new(scenario: &Scenario, reference: &PreparedReference) -> Result<Self, ChildError> {
+        let initial = laws::initial_state_on(scenario, &reference.reference::<N>())
+            .map_err(|e| ChildError::config("initial state", e))?;
         let stage = ObserveStage::new(AnyObserver::new(scenario, scenario.observer, &initial));
         Ok(Self { stage, initial, dt: scenario.dt })
     }

@@ -10,7 +10,7 @@ use std::process::ExitCode;
 use clap::Parser;
 use control_core::arm::ArmModel;
 use control_core::cycle::{PlantSnapshot, SnapshotLayout};
-use control_core::laws;
+use control_core::laws::{self, PreparedReference};
 use control_core::plant::Plant;
 use control_core::safety::{CommandSource, DriveWatchdog};
 use control_core::scenario::Scenario;
@@ -36,8 +36,8 @@ struct Args {
 fn main() -> ExitCode {
     let args = Args::parse();
     let start_ns = args.start_ns;
-    child::run_child(ProcessKind::Plant, args.child, load_scenario, |ctx, scenario| {
-        let period_ns = (scenario.dt * 1e9).round() as u64;
+    child::run_child(ProcessKind::Plant, args.child, load_scenario, |ctx, (scenario, reference)| {
+        let period_ns = scenario.period_ns();
         // The deadlines must fit in the period (the supervisor checks it too; this plant may run alone).
         ctx.settings.validate(Some(period_ns / NS_PER_US)).map_err(|e| ctx.args.scenario_error(e))?;
         let plan = ClockPlan {
@@ -49,16 +49,15 @@ fn main() -> ExitCode {
             }),
             cycles: scenario.cycles,
         };
-        with_joints!(scenario.n_joints, N => task::run_clock_task(ctx, SimulatedArm::<N>::new(&scenario)?, plan))
+        with_joints!(scenario.n_joints, N => task::run_clock_task(ctx, SimulatedArm::<N>::new(&scenario, &reference)?, plan))
     })
 }
 
-/// The scenario, with its x_0 checked, read before anything of the run is created.
-fn load_scenario(args: &ChildArgs) -> Result<Scenario, ChildError> {
+/// The scenario and its reference, with x_0 checked, before anything of the run is created.
+fn load_scenario(args: &ChildArgs) -> Result<(Scenario, PreparedReference), ChildError> {
     let scenario = args.load_scenario(|path| Scenario::from_file(path, None))?;
-    with_joints!(scenario.n_joints, N => laws::initial_state::<N>(&scenario).map(|_| ()))
-        .map_err(|e| ChildError::config("initial state", e))?;
-    Ok(scenario)
+    let reference = PreparedReference::new(&scenario).map_err(|e| ChildError::config("initial state", e))?;
+    Ok((scenario, reference))
 }
 
 /// The arm of the scenario, its drive watchdog, and what the next state reports of the last cycle.
@@ -76,8 +75,9 @@ struct SimulatedArm<const N: usize> {
 }
 
 impl<const N: usize> SimulatedArm<N> {
-    fn new(scenario: &Scenario) -> Result<Self, ChildError> {
-        let initial = laws::initial_state::<N>(scenario).map_err(|e| ChildError::config("initial state", e))?;
+    fn new(scenario: &Scenario, reference: &PreparedReference) -> Result<Self, ChildError> {
+        let initial = laws::initial_state_on(scenario, &reference.reference::<N>())
+            .map_err(|e| ChildError::config("initial state", e))?;
         Ok(Self {
             plant: laws::plant(scenario, initial),
             watchdog: laws::drive_watchdog(scenario),

@@ -46,7 +46,7 @@ impl ScenarioChoice {
         let controller = self.controller.unwrap_or(scenario.controller);
         let observer = self.observer.unwrap_or(scenario.observer);
         let mut scenario = scenario.with_laws(controller, observer);
-        let period_us = (scenario.dt * 1e6).round() as u64;
+        let period_us = scenario.period_us();
         let stack = StackSettings::from_section(scenario.deployment.get(settings::SECTION), Some(period_us))
             .map_err(deployment_error)?;
         scenario.set_stack(&stack);
