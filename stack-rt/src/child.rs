@@ -113,6 +113,58 @@ pub struct ChildContext {
     pub rt: RtReport,
     /// The run's period (`run.dt`) in a realtime run: the receivers drop seqs ahead of its clock.
     pub grid_period_ns: Option<u64>,
+    /// When the phases of this process's start ended, for the line it writes once it is ready.
+    pub startup: StartupTimes,
+}
+
+/// When the phases of a process's start ended (CLOCK_MONOTONIC, ns), up to its node. A restart's start-up is
+/// most of the time control is away, so each start writes where its time went ([`StartupTimes::ready_line`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct StartupTimes {
+    /// [`run_child`] was entered, right after the arguments were parsed.
+    pub started_ns: u64,
+    /// The role's `configure` returned: the scenario read, its reference built and checked.
+    pub configured_ns: u64,
+    /// The `[stack]` settings were read, the stop handler installed and pinning, SCHED_FIFO and mlockall applied
+    /// (or denied).
+    pub rt_ns: u64,
+    /// The iceoryx2 node was created.
+    pub node_ns: u64,
+}
+
+/// When the phases of a start ended after the node, in the driver of [`crate::task`] (CLOCK_MONOTONIC, ns).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ReadyPhases {
+    /// The role's task was built: the driver was entered.
+    pub task_ns: u64,
+    /// Its output and common ports were created.
+    pub ports_ns: u64,
+    /// It took its checkpoint back (a restart).
+    pub restored_ns: Option<u64>,
+}
+
+impl StartupTimes {
+    /// `"{process}-proc: ready 66.3 ms after its start (scenario and model 31.0 ms, real-time setup 9.0 ms,
+    /// node 1.0 ms, task 0.2 ms, ports 18.0 ms, restore 3.0 ms)"`, `ready_ns` being when it announced itself. The
+    /// phases leave out the input subscribers and the warm-up step.
+    pub fn ready_line(&self, process: ProcessKind, phases: &ReadyPhases, ready_ns: u64) -> String {
+        let ms = |from: u64, to: u64| to.saturating_sub(from) as f64 / 1e6;
+        let restore = match phases.restored_ns {
+            Some(at) => format!(", restore {:.1} ms", ms(phases.ports_ns, at)),
+            None => String::new(),
+        };
+        format!(
+            "{}-proc: ready {:.1} ms after its start (scenario and model {:.1} ms, real-time setup {:.1} ms, \
+             node {:.1} ms, task {:.1} ms, ports {:.1} ms{restore})",
+            process.as_str(),
+            ms(self.started_ns, ready_ns),
+            ms(self.started_ns, self.configured_ns),
+            ms(self.configured_ns, self.rt_ns),
+            ms(self.rt_ns, self.node_ns),
+            ms(self.node_ns, phases.task_ns),
+            ms(phases.task_ns, phases.ports_ns),
+        )
+    }
 }
 
 /// Notices, for a process started by hand (`--supervisor-pid`), that the supervisor is gone, and then stops the
@@ -271,6 +323,15 @@ pub enum RestoreError {
 /// Starts a child: reads the scenario's `[stack]` settings, applies the real-time request (a warning line per
 /// denial), installs the SIGINT/SIGTERM handler and creates the node. Errors name what failed.
 pub fn start_child(process: ProcessKind, args: ChildArgs) -> Result<ChildContext, ChildError> {
+    start_child_at(process, args, StartupTimes { started_ns: monotonic_ns(), ..StartupTimes::default() })
+}
+
+fn start_child_at(
+    process: ProcessKind,
+    args: ChildArgs,
+    mut startup: StartupTimes,
+) -> Result<ChildContext, ChildError> {
+    startup.configured_ns = monotonic_ns();
     let path = args.scenario.display().to_string();
     let text = std::fs::read_to_string(&args.scenario)
         .map_err(|e| ChildError::Scenario { path: path.clone(), message: e.to_string() })?;
@@ -284,6 +345,7 @@ pub fn start_child(process: ProcessKind, args: ChildArgs) -> Result<ChildContext
         die_with_parent(args.parent_pid)?;
     }
     let rt = apply_rt(&args.rt.request());
+    startup.rt_ns = monotonic_ns();
     for denial in rt.denials() {
         eprintln!("{}: warning: {denial}; running without it", process.as_str());
     }
@@ -296,6 +358,7 @@ pub fn start_child(process: ProcessKind, args: ChildArgs) -> Result<ChildContext
             .map_err(|source| ChildError::Root { root: root.display().to_string(), source })?;
     }
     let node = create_node(&isolation.config(), process.as_str())?;
+    startup.node_ns = monotonic_ns();
     let grid_period_ns = match args.mode {
         Mode::Realtime => document
             .get("run")
@@ -314,6 +377,7 @@ pub fn start_child(process: ProcessKind, args: ChildArgs) -> Result<ChildContext
         stop,
         rt,
         grid_period_ns,
+        startup,
     })
 }
 
@@ -482,6 +546,7 @@ pub fn run_child<C>(
     run: impl FnOnce(&ChildContext, C) -> Result<(), ChildError>,
 ) -> std::process::ExitCode {
     let name = format!("{}-proc", process.as_str());
+    let started_ns = monotonic_ns();
     let config = match configure(&args) {
         Ok(config) => config,
         Err(error) => {
@@ -489,7 +554,7 @@ pub fn run_child<C>(
             return std::process::ExitCode::from(2);
         }
     };
-    let ctx = match start_child(process, args) {
+    let ctx = match start_child_at(process, args, StartupTimes { started_ns, ..StartupTimes::default() }) {
         Ok(ctx) => ctx,
         Err(error) => {
             eprintln!("{name}: {error}");
@@ -674,6 +739,24 @@ mod tests {
                 proptest::prop_assert_eq!(&resumed.encode()[..], &values[..]);
             }
         }
+    }
+
+    #[test]
+    fn the_ready_line_splits_the_start_up_into_its_phases() {
+        let ms = crate::NS_PER_MS;
+        let startup =
+            StartupTimes { started_ns: 1_000 * ms, configured_ns: 1_031 * ms, rt_ns: 1_040 * ms, node_ns: 1_041 * ms };
+        let phases = ReadyPhases { task_ns: 1_042 * ms, ports_ns: 1_060 * ms, restored_ns: Some(1_063 * ms) };
+        assert_eq!(
+            startup.ready_line(ProcessKind::Controller, &phases, 1_065 * ms + ms / 2),
+            "controller-proc: ready 65.5 ms after its start (scenario and model 31.0 ms, real-time setup 9.0 ms, \
+             node 1.0 ms, task 1.0 ms, ports 18.0 ms, restore 3.0 ms)"
+        );
+        // A first start has nothing to restore.
+        let first = ReadyPhases { restored_ns: None, ..phases };
+        let line = startup.ready_line(ProcessKind::Plant, &first, 1_061 * ms);
+        assert!(line.starts_with("plant-proc: ready 61.0 ms after its start ("), "{line}");
+        assert!(line.ends_with("ports 18.0 ms)"), "{line}");
     }
 
     #[test]

@@ -15,8 +15,8 @@ use ipc_types::{
 };
 
 use crate::child::{
-    self, state_checkpoint_kind, ChildContext, ChildError, CommonPorts, FaultSchedule, Mode, RestoreError, Resumed,
-    SupervisorWatch,
+    self, state_checkpoint_kind, ChildContext, ChildError, CommonPorts, FaultSchedule, Mode, ReadyPhases, RestoreError,
+    Resumed, SupervisorWatch,
 };
 use crate::{monotonic_ns, spin_until_ns, Inlet, Outlet, Received, Waiter, Woken, NS_PER_MS};
 
@@ -129,10 +129,16 @@ struct Life<T: Task> {
     faults: FaultSchedule,
     values: [f64; CHECKPOINT_CAPACITY],
     supervisor: SupervisorWatch,
+    /// When the role's task was built (the driver entered), the ports created and the checkpoint taken back,
+    /// for the line of [`Life::announce_ready`].
+    task_ns: u64,
+    ports_ns: u64,
+    restored_ns: Option<u64>,
 }
 
 impl<T: Task> Life<T> {
     fn create(ctx: &ChildContext, events: &[EventSpec]) -> Result<Self, ChildError> {
+        let task_ns = monotonic_ns();
         let output = ctx.outlet("output topic", &T::output_topic(&ctx.names))?;
         let common = ctx.common_ports(T::PROCESS, events)?;
         Ok(Self {
@@ -141,24 +147,34 @@ impl<T: Task> Life<T> {
             faults: FaultSchedule::default(),
             values: [0.0; CHECKPOINT_CAPACITY],
             supervisor: SupervisorWatch::new(&ctx.args),
+            task_ns,
+            ports_ns: monotonic_ns(),
+            restored_ns: None,
         })
     }
 
     /// Takes the checkpoint the supervisor hands back; returns its seq and digest.
-    fn restore(&self, ctx: &ChildContext, task: &mut T) -> Result<Resumed, ChildError> {
+    fn restore(&mut self, ctx: &ChildContext, task: &mut T) -> Result<Resumed, ChildError> {
         let checkpoint = child::wait_for_restore(ctx, T::PROCESS, T::CHECKPOINT_VERSION)?;
         task.restore(checkpoint.values()).map_err(|source| RestoreError::Corrupt {
             process: T::PROCESS,
             version: T::CHECKPOINT_VERSION,
             source,
         })?;
+        self.restored_ns = Some(monotonic_ns());
         Ok(Resumed { seq: checkpoint.header.seq, digest: Checkpoint::digest(checkpoint.values()) })
     }
 
+    /// Announces the process ready, then writes where its start-up went (after, so that a slow log file
+    /// does not hold up the announcement).
     fn announce_ready(&self, ctx: &ChildContext, resumed: Option<Resumed>) -> Result<(), ChildError> {
         let _ = self.output.update_connections();
         let _ = self.common.checkpoint.update_connections();
-        child::announce_ready(&self.common.checkpoint, T::PROCESS, ctx.args.run_id, resumed)
+        child::announce_ready(&self.common.checkpoint, T::PROCESS, ctx.args.run_id, resumed)?;
+        let ready_ns = monotonic_ns();
+        let phases = ReadyPhases { task_ns: self.task_ns, ports_ns: self.ports_ns, restored_ns: self.restored_ns };
+        eprintln!("{}", ctx.startup.ready_line(T::PROCESS, &phases, ready_ns));
+        Ok(())
     }
 
     /// A process started by hand (`--supervisor-pid`) waits, after its ready announcement, until the supervisor
