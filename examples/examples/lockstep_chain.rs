@@ -235,9 +235,9 @@ fn run(cycles: u64) -> Result<(), String> {
     let paper = Scenario::preset("paper").map_err(why("scenario"))?;
     let scenario = paper.with_duration(cycles as f64 * paper.dt).map_err(why("scenario"))?;
     let isolation = Isolation::unique("chain").map_err(why("isolation"))?;
-    // iceoryx2's node and service files go below a root folder of the run's own, removed at the end.
-    let root = std::path::PathBuf::from(format!("/tmp/iox2-{}", isolation.run_tag()));
-    let isolation = isolation.with_root_path(&root).map_err(why("isolation"))?;
+    // iceoryx2's node and service files go below a root folder of the run's own on /dev/shm, removed at the end.
+    let root = stack_rt::run_root(isolation.run_tag());
+    let isolation = isolation.in_run_root().map_err(why("isolation"))?;
     println!("run tag: {}", isolation.run_tag());
     let stop = StopSignal::new().map_err(why("stop signal"))?;
     let chain = Chain { isolation, scenario, stop, start: Arc::new(Barrier::new(4)) };

@@ -56,9 +56,9 @@ fn run(samples: u64, period_ns: u64) -> Result<(), String> {
     // A fresh isolation per run: every shared-memory file, socket and service name carries its unique tag, so
     // two runs at the same time never see each other.
     let isolation = Isolation::unique("pubsub").map_err(|e| e.to_string())?;
-    // iceoryx2's node and service files go below a root folder of the run's own, removed at the end.
-    let root = std::path::PathBuf::from(format!("/tmp/iox2-{}", isolation.run_tag()));
-    let isolation = isolation.with_root_path(&root).map_err(|e| e.to_string())?;
+    // iceoryx2's node and service files go below a root folder of the run's own on /dev/shm, removed at the end.
+    let root = stack_rt::run_root(isolation.run_tag());
+    let isolation = isolation.in_run_root().map_err(|e| e.to_string())?;
     println!("run tag: {}", isolation.run_tag());
     let stop = StopSignal::new().map_err(|e| format!("stop signal: {e:?}"))?;
     let (ready_tx, ready_rx) = mpsc::channel();

@@ -59,7 +59,7 @@ def main() -> int:
     a, _unknown = ap.parse_known_args()
 
     tag = f"fk-{os.getpid()}-0-{random.randrange(16 ** 4):04x}"
-    root = f"/tmp/iox2-{tag}"
+    root = f"/dev/shm/iox2-{tag}"
     run_id = random.randrange(1, 2 ** 63)
     out = a.out or os.path.join("/tmp", f"fake-run-{tag}")
     os.makedirs(out, exist_ok=True)

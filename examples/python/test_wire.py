@@ -1,7 +1,7 @@
 """Tests of robot_stack_wire.py and controller.py against fakes of the other processes.
 
 Run from examples/python with the venv: `.venv/bin/python -m unittest -v`. Every test that touches iceoryx2 uses
-its own run tag and root path under /tmp and removes them (and the tag's /dev/shm files) afterwards.
+its own run tag and root path under /dev/shm and removes them (and the tag's /dev/shm files) afterwards.
 """
 
 from __future__ import annotations
@@ -354,7 +354,7 @@ def scenario_file(tmpdir):
 class ControllerFakeTest(unittest.TestCase):
     def setUp(self):
         self.tag = unique_tag()
-        self.root = f"/tmp/iox2-{self.tag}"
+        self.root = f"/dev/shm/iox2-{self.tag}"
         self.tmp = tempfile.mkdtemp(prefix="pyctl-")
         self.run_id = 0x1234_5678_9ABC
         self.sc = ctl_mod.load_scenario(scenario_file(self.tmp))
@@ -597,7 +597,7 @@ class ProcessTest(unittest.TestCase):
 
     def setUp(self):
         self.tag = unique_tag()
-        self.root = f"/tmp/iox2-{self.tag}"
+        self.root = f"/dev/shm/iox2-{self.tag}"
         self.tmp = tempfile.mkdtemp(prefix="pyctl-")
         self.scenario = scenario_file(self.tmp)
         self.run_id = 987654321

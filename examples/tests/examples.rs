@@ -94,7 +94,7 @@ fn assert_no_residue(tag: &str) {
     let mut found = Vec::new();
     entries_starting(Path::new("/dev/shm"), &format!("{tag}_"), false, &mut found);
     // iceoryx2 keeps its node and service files below the run's root folder, in folders named by node id.
-    let root = Path::new("/tmp").join(format!("iox2-{tag}"));
+    let root = stack_rt::run_root(tag);
     if root.exists() {
         found.push(root);
     }
@@ -139,10 +139,10 @@ fn injected_fault_holds_the_arm_in_the_kill_cycle_and_loses_nothing() {
     assert_eq!(ran.line("lost cycles"), "0");
     assert_eq!(ran.line("restarts"), "1");
     assert!(ran.line("control resumed").ends_with("ms after the kill"), "{}", ran.stdout);
-    // The supervisor's iceoryx2 run is tagged ax-<its pid>-..., its root folder /tmp/iox2-ax-<its pid>-...
+    // The supervisor's iceoryx2 run is tagged ax-<its pid>-..., its root folder /dev/shm/iox2-ax-<its pid>-...
     let pid = ran.line("supervisor run (pid").split(')').next().expect("the pid");
     let mut found = Vec::new();
     entries_starting(Path::new("/dev/shm"), &format!("ax-{pid}-"), false, &mut found);
-    entries_starting(Path::new("/tmp"), &format!("iox2-ax-{pid}-"), false, &mut found);
+    entries_starting(Path::new(stack_rt::ipc::RUN_ROOT_PARENT), &format!("iox2-ax-{pid}-"), false, &mut found);
     assert!(found.is_empty(), "the stack run left {found:?}");
 }

@@ -49,6 +49,18 @@ pub type EventService = event::PortFactory<ipc::Service>;
 /// Longest run tag [`Isolation::new`] accepts.
 pub const MAX_RUN_TAG_LEN: usize = 40;
 
+/// Where a run's root folder lives: the tmpfs that also holds its shared memory. Creating and removing
+/// nodes, services and event sockets (every start and restart of a process) then never waits on a disk's
+/// journal, and a reboot leaves nothing behind.
+pub const RUN_ROOT_PARENT: &str = "/dev/shm";
+/// A run's root folder in [`RUN_ROOT_PARENT`] is this followed by its run tag.
+pub const RUN_ROOT_PREFIX: &str = "iox2-";
+
+/// The root folder of the run tagged `run_tag`: `/dev/shm/iox2-{run_tag}`.
+pub fn run_root(run_tag: &str) -> PathBuf {
+    Path::new(RUN_ROOT_PARENT).join(format!("{RUN_ROOT_PREFIX}{run_tag}"))
+}
+
 /// Longest unix socket path (`sun_path` holds 108 bytes including the NUL).
 const MAX_SOCKET_PATH_LEN: usize = 107;
 /// What iceoryx2 adds to `{root}{prefix}` for a listener's socket: a u128 id of up to 39
@@ -151,6 +163,12 @@ impl Isolation {
         self.root_path = Some(root_path.to_owned());
         self.check_socket_path_len()?;
         Ok(self)
+    }
+
+    /// Moves iceoryx2's root path to the run's own folder, [`run_root`]: what the supervisor does.
+    pub fn in_run_root(self) -> Result<Self, IsolationCreateError> {
+        let root = run_root(&self.run_tag);
+        self.with_root_path(&root)
     }
 
     pub fn run_tag(&self) -> &str {
@@ -725,6 +743,19 @@ mod tests {
             Err(IsolationCreateError::SocketPathTooLong { len: long_root.len() + 1 + MAX_RUN_TAG_LEN + 1 + 45 })
         );
         assert!(Isolation::new("run-1").unwrap().with_root_path(Path::new(&long_root)).is_ok());
+    }
+
+    #[test]
+    fn a_run_root_is_its_own_folder_on_dev_shm_and_fits_the_longest_supervisor_tag() {
+        let isolation = Isolation::new("ax-12-0-3f1a").unwrap().in_run_root().unwrap();
+        assert_eq!(isolation.root_path(), PathBuf::from("/dev/shm/iox2-ax-12-0-3f1a"));
+        assert_eq!(isolation.config().global.root_path().to_string(), "/dev/shm/iox2-ax-12-0-3f1a/");
+        // The supervisor's tag at the largest pid (2^22), a counter of 3 digits and 4 hex digits of time.
+        assert!(Isolation::new("ax-4194304-999-ffff").unwrap().in_run_root().is_ok());
+        assert!(matches!(
+            Isolation::new(&"a".repeat(MAX_RUN_TAG_LEN)).unwrap().in_run_root(),
+            Err(IsolationCreateError::SocketPathTooLong { .. })
+        ));
     }
 
     #[test]

@@ -34,9 +34,10 @@ pub mod wait;
 pub use clock::{monotonic_ns, sleep_until_ns, spin_until_ns, GridPlacement, NS_PER_MS, NS_PER_S, NS_PER_US};
 pub use ipc::{
     cleanup_dead_nodes, create_listener, create_node, create_notifier, create_publisher, create_subscriber,
-    node_census, open_event, open_pubsub, remove_run_residue, set_ipc_log_level, DeadNodeCleanup, EventService, Inlet,
-    IpcListener, IpcNode, IpcNotifier, IpcPublisher, IpcSubscriber, Isolation, IsolationCreateError, NodeCensus,
-    NodeCreateError, Outlet, PortCreateError, PubSubService, PublishError, Received, RunResidueRemoveError,
+    node_census, open_event, open_pubsub, remove_run_residue, run_root, set_ipc_log_level, DeadNodeCleanup,
+    EventService, Inlet, IpcListener, IpcNode, IpcNotifier, IpcPublisher, IpcSubscriber, Isolation,
+    IsolationCreateError, NodeCensus, NodeCreateError, Outlet, PortCreateError, PubSubService, PublishError, Received,
+    RunResidueRemoveError,
 };
 pub use origin::{trust_process, PublisherFilter};
 pub use rt::{

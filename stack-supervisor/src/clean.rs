@@ -1,12 +1,17 @@
 //! `supervisor clean`: removes what runs killed with SIGKILL left behind (their iceoryx2 shared memory under
-//! /dev/shm and their root folders /tmp/iox2-<tag>), through iceoryx2's own cleanup, never by deleting files.
+//! /dev/shm and their root folders /dev/shm/iox2-<tag>), through iceoryx2's own cleanup, never by deleting files.
+//! A root folder of a run's tag under /tmp (where older builds of the stack kept it) is used and removed too.
 
 use std::collections::BTreeSet;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use stack_rt::Isolation;
 
-/// Run tags (`ax-<pid>-<n>-<hex>`) found in /dev/shm and /tmp whose supervisor is no longer alive.
+/// Older builds of the stack kept a run's root folder here.
+const OLD_ROOT_PARENT: &str = "/tmp";
+
+/// Run tags (`ax-<pid>-<n>-<hex>`) found in /dev/shm (or as a root folder under /tmp) whose supervisor is no
+/// longer alive.
 fn stale_tags() -> BTreeSet<String> {
     let mut tags = BTreeSet::new();
     let mut add = |name: &str| {
@@ -18,22 +23,39 @@ fn stale_tags() -> BTreeSet<String> {
             tags.insert(format!("ax-{tag}"));
         }
     };
-    for dir in ["/dev/shm", "/tmp"] {
-        if let Ok(entries) = std::fs::read_dir(dir) {
-            for entry in entries.flatten() {
-                let name = entry.file_name().to_string_lossy().into_owned();
-                add(name.strip_prefix("iox2-").unwrap_or(&name));
+    if let Ok(entries) = std::fs::read_dir(stack_rt::ipc::RUN_ROOT_PARENT) {
+        for entry in entries.flatten() {
+            let name = entry.file_name().to_string_lossy().into_owned();
+            add(name.strip_prefix(stack_rt::ipc::RUN_ROOT_PREFIX).unwrap_or(&name));
+        }
+    }
+    if let Ok(entries) = std::fs::read_dir(OLD_ROOT_PARENT) {
+        for entry in entries.flatten() {
+            let name = entry.file_name().to_string_lossy().into_owned();
+            if let Some(tag) = name.strip_prefix(stack_rt::ipc::RUN_ROOT_PREFIX) {
+                add(tag);
             }
         }
     }
     tags
 }
 
+/// The root folder of a stale run: its own under /dev/shm, or one under /tmp if only that exists.
+fn stale_root(tag: &str) -> PathBuf {
+    let root = stack_rt::run_root(tag);
+    let old = Path::new(OLD_ROOT_PARENT).join(format!("{}{tag}", stack_rt::ipc::RUN_ROOT_PREFIX));
+    if !root.is_dir() && old.is_dir() {
+        old
+    } else {
+        root
+    }
+}
+
 /// Cleans every stale run; returns one line per run.
 pub fn clean() -> Vec<String> {
     let mut lines = Vec::new();
     for tag in stale_tags() {
-        let root = PathBuf::from(format!("/tmp/iox2-{tag}"));
+        let root = stale_root(&tag);
         let isolation = match Isolation::new(&tag).and_then(|i| i.with_root_path(&root)) {
             Ok(isolation) => isolation,
             Err(e) => {

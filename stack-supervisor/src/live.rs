@@ -404,7 +404,7 @@ mod tests {
     fn entry(tag: &str, pid: u32, out_dir: &Path, started_unix_ms: u64) -> LiveEntry {
         LiveEntry {
             run_tag: tag.into(),
-            root: format!("/tmp/iox2-{tag}"),
+            root: stack_rt::run_root(tag).display().to_string(),
             run_id: 1,
             pid,
             out_dir: out_dir.display().to_string(),

@@ -648,8 +648,8 @@ fn initiate(
 ) -> Result<PingPongRun, PingPongError> {
     set_ipc_log_level(LogLevel::Warn);
     let isolation = Isolation::unique("bp").map_err(PingPongError::Isolation)?;
-    let root = PathBuf::from(format!("/tmp/iox2-{}", isolation.run_tag()));
-    let isolation = isolation.with_root_path(&root).map_err(PingPongError::Isolation)?;
+    let root = stack_rt::run_root(isolation.run_tag());
+    let isolation = isolation.in_run_root().map_err(PingPongError::Isolation)?;
     let config = isolation.config();
     let run_id = (monotonic_ns() ^ (u64::from(std::process::id()) << 40)).max(1);
     let outcome = (|| -> Result<PingPongRun, PingPongError> {
@@ -790,7 +790,7 @@ mod tests {
             assert!(run.peer_exit.contains("exit status: 0"), "{run:?}");
             assert!(run.notes.is_empty(), "{run:?}");
             assert_eq!(shm_entries(&run.prefix), Vec::<String>::new(), "left in /dev/shm");
-            let root = PathBuf::from(format!("/tmp/iox2-{}", run.prefix.trim_end_matches('_')));
+            let root = stack_rt::run_root(run.prefix.trim_end_matches('_'));
             assert!(!root.exists(), "{} left behind", root.display());
         }
     }

@@ -44,7 +44,7 @@ pub fn status(run_tag: &str, seq: u64, state: &str, pid: u32) -> LiveStatus {
     }
 }
 
-/// A run of its own (unique iceoryx2 prefix, root under /tmp) on which a thread publishes a status every 50 ms,
+/// A run of its own (unique iceoryx2 prefix, root under /dev/shm) on which a thread publishes a status every 50 ms,
 /// naming `supervisor_pid` as its supervisor's (0: none):
 /// `running` until [`FakeRun::finish`], then `finished`. Between two of its statuses it sends one of another
 /// run id, which the bridge must drop. Dropping it stops the thread and removes everything of the run.
@@ -64,8 +64,8 @@ pub const OTHER_RUN_TAG: &str = "other-run";
 impl FakeRun {
     pub fn start(supervisor_pid: u32) -> Self {
         let isolation = Isolation::unique("br").expect("isolation");
-        let root = PathBuf::from(format!("/tmp/iox2-{}", isolation.run_tag()));
-        let isolation = isolation.with_root_path(&root).expect("root");
+        let root = stack_rt::run_root(isolation.run_tag());
+        let isolation = isolation.in_run_root().expect("root");
         let run_id = 42;
         let finish = Arc::new(AtomicBool::new(false));
         let stop = Arc::new(AtomicBool::new(false));

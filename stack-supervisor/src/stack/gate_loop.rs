@@ -786,8 +786,8 @@ mod tests {
     #[test]
     fn commands_ahead_of_the_gate_are_kept_and_late_ones_counted() {
         let isolation = Isolation::unique("gt").expect("isolation");
-        let root = std::path::PathBuf::from(format!("/tmp/iox2-{}", isolation.run_tag()));
-        let isolation = isolation.with_root_path(&root).expect("root");
+        let root = stack_rt::run_root(isolation.run_tag());
+        let isolation = isolation.in_run_root().expect("root");
         let config = isolation.config();
         let names = isolation.service_names();
         let run_id = 7;

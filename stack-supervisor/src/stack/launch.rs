@@ -94,14 +94,14 @@ fn new_run_id() -> u64 {
 pub fn run_stack(options: &StackOptions, stop: &StopSignal) -> Result<StackRun, StackError> {
     let scenario = &options.scenario;
     // A scenario that did not come through `ScenarioChoice::load` gets its [stack] section checked here.
-    let period_us = (scenario.dt * 1e6).round() as u64;
+    let period_us = scenario.period_us();
     stack_rt::StackSettings::from_section(scenario.deployment.get(stack_rt::settings::SECTION), Some(period_us))?;
     let started = std::time::Instant::now();
     let started_unix_ms = unix_ms();
     let run_id = new_run_id();
     let isolation = Isolation::unique("ax")?;
-    let root = std::path::PathBuf::from(format!("/tmp/iox2-{}", isolation.run_tag()));
-    let isolation = isolation.with_root_path(&root)?;
+    let root = stack_rt::run_root(isolation.run_tag());
+    let isolation = isolation.in_run_root()?;
     let config = isolation.config();
     let names = isolation.service_names();
     let out_dir = std::fs::canonicalize(&options.out_dir)
@@ -138,7 +138,7 @@ pub fn run_stack(options: &StackOptions, stop: &StopSignal) -> Result<StackRun, 
     };
     let result = (|| {
         let node = create_node(&config, "supervisor")?;
-        let grid_period_ns = (options.mode == Mode::Realtime).then(|| (scenario.dt * 1e9).round() as u64);
+        let grid_period_ns = (options.mode == Mode::Realtime).then(|| scenario.period_ns());
         let mut ports = Ports::create(&node, &names, run_id, grid_period_ns, options.external, stop)?;
         let run = RunIdentity { run_id, started_unix_ms, out_dir: &out_dir };
         let outcome = drive(options, stop, &config, &isolation, &run, &scenario_path, &log_dir, &mut ports);
@@ -242,7 +242,7 @@ fn drive(
         window: Duration::from_secs_f64(scenario.file.policy.restart_window_s),
         external: options.external,
         external_timeout: options.external_timeout,
-        grid: stack.grid_placement((scenario.dt * 1e9).round() as u64),
+        grid: stack.grid_placement(scenario.period_ns()),
     };
     // The Zenoh bridge, if the run asks for one: checked before anything starts, run beside the stack (bridge.rs).
     let bridge = BridgePlan::new(options, isolation, run_id, log_dir, helper_core)?;

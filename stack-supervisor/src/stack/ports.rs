@@ -271,8 +271,8 @@ mod tests {
     fn the_first_cycles_checkpoint_is_kept_after_the_ready_announcement() {
         const RUN_ID: u64 = 7;
         let isolation = stack_rt::Isolation::unique("ckpt").expect("tag");
-        let root = std::path::PathBuf::from(format!("/tmp/sst-{}", isolation.run_tag()));
-        let isolation = isolation.with_root_path(&root).expect("root");
+        let root = stack_rt::run_root(isolation.run_tag());
+        let isolation = isolation.in_run_root().expect("root");
         let config = isolation.config();
         let names = isolation.service_names();
         /// Removes the run's files also when the test fails.

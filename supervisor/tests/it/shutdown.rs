@@ -1,11 +1,12 @@
 //! Ending a run leaves nothing behind: not at its end, not on SIGINT or SIGTERM, and not when the supervisor
-//! itself is SIGKILLed (then the children stop on their own and the last one out cleans up).
+//! itself is SIGKILLed (then the children stop on their own and the last one out cleans up). A run killed as a
+//! whole leaves its shared memory and root folder to `supervisor clean`.
 
 use std::time::{Duration, Instant};
 
 use crate::support::{
-    is_alive, residue_after, run_args, run_children, run_residue, run_stack, spawn_supervisor, stack_lock, timeout_for,
-    GroupGuard, RunOutput, TempDir,
+    is_alive, residue_after, run_args, run_children, run_residue, run_stack, spawn_supervisor, stack_lock,
+    supervisor_bin, timeout_for, GroupGuard, RunOutput, Running, TempDir,
 };
 
 /// Waits until `pid` has exited (reaped or a zombie) or `within` has passed.
@@ -31,6 +32,16 @@ fn wait_for_children(supervisor_pid: u32, within: Duration) -> Vec<(u32, String)
         assert!(Instant::now() < until, "the run's three children did not start within {within:?}: {children:?}");
         std::thread::sleep(Duration::from_millis(20));
     }
+}
+
+/// A 10 s realtime run in `tmp`'s folder `run`, 1.5 s in (the children start within a few hundred ms of the
+/// supervisor): the supervisor, the guard of its process group, and its three children.
+fn a_run_under_way(tmp: &TempDir) -> (Running, GroupGuard, Vec<(u32, String)>) {
+    let running = spawn_supervisor(tmp, "run", run_args(&tmp.join("run"), "realtime", 10.0, &[]), timeout_for(10.0));
+    let group = GroupGuard(running.pid());
+    let children = wait_for_children(running.pid(), Duration::from_secs(10));
+    std::thread::sleep(Duration::from_millis(1500));
+    (running, group, children)
 }
 
 #[test]
@@ -77,13 +88,9 @@ fn a_clean_shutdown_leaves_nothing_behind() {
 fn killing_the_supervisor_stops_every_child_and_leaves_nothing_behind() {
     let _stack = stack_lock();
     let tmp = TempDir::new("kill-supervisor");
-    let out = tmp.join("run");
-    let running = spawn_supervisor(&tmp, "run", run_args(&out, "realtime", 10.0, &[]), timeout_for(10.0));
+    let (running, _group, children) = a_run_under_way(&tmp);
     let pid = running.pid();
-    let _group = GroupGuard(pid);
-    let children = wait_for_children(pid, Duration::from_secs(10));
-    // 1.5 s into the run (the children start within a few hundred ms of the supervisor).
-    std::thread::sleep(Duration::from_millis(1500));
+    let out = tmp.join("run");
     assert!(!run_residue(pid).is_empty(), "the running stack has no shared memory under /dev/shm: wrong prefix?");
     running.signal(libc::SIGKILL);
     let finished = running.finish();
@@ -124,4 +131,37 @@ fn killing_the_supervisor_stops_every_child_and_leaves_nothing_behind() {
         "the drive did not end on its hold: {held}"
     );
     assert!(!sources.contains("controller"), "the drive applied a controller's torque with no supervisor: {held}");
+}
+
+/// With the supervisor and its children SIGKILLed at once nobody is left to clean up: the run's shared memory and
+/// its root folder stay in /dev/shm until `supervisor clean`, which removes them through iceoryx2 and names the run.
+#[test]
+fn supervisor_clean_removes_what_a_run_killed_as_a_whole_left() {
+    let _stack = stack_lock();
+    let tmp = TempDir::new("clean");
+    let (running, _group, children) = a_run_under_way(&tmp);
+    let pid = running.pid();
+    // SAFETY: kill with the negated pid of the process group this test started (spawn_supervisor's group 0).
+    unsafe {
+        libc::kill(-(pid as libc::pid_t), libc::SIGKILL);
+    }
+    let finished = running.finish();
+    assert_eq!(std::os::unix::process::ExitStatusExt::signal(&finished.status), Some(libc::SIGKILL));
+    for (child, name) in &children {
+        assert!(exited_within(*child, Duration::from_secs(2)), "{name} ({child}) survived the group's SIGKILL");
+    }
+    let left = run_residue(pid);
+    let root = format!("{}/{}ax-{pid}-", stack_rt::ipc::RUN_ROOT_PARENT, stack_rt::ipc::RUN_ROOT_PREFIX);
+    assert!(left.iter().any(|entry| entry.starts_with(&root)), "no root folder {root}* left to clean: {left:?}");
+    assert!(left.iter().any(|entry| !entry.starts_with(&root)), "no shared memory left to clean: {left:?}");
+    let cleaned = std::process::Command::new(supervisor_bin()).arg("clean").output().expect("supervisor clean");
+    let stdout = String::from_utf8_lossy(&cleaned.stdout);
+    assert!(cleaned.status.success(), "supervisor clean: {}\n{stdout}", String::from_utf8_lossy(&cleaned.stderr));
+    let line = stdout
+        .lines()
+        .find(|line| line.starts_with(&format!("ax-{pid}-")))
+        .unwrap_or_else(|| panic!("supervisor clean does not name the run of {pid}:\n{stdout}"));
+    assert!(line.contains(": cleaned ("), "{line}");
+    let left = run_residue(pid);
+    assert!(left.is_empty(), "supervisor clean left {left:?}");
 }

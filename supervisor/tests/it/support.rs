@@ -412,12 +412,12 @@ impl Telemetry {
 }
 
 /// What of a run's iceoryx2 state is left: /dev/shm entries named `ax-<pid>-...` and the root folder
-/// /tmp/iox2-ax-<pid>-..., where `pid` is the supervisor's (the run tag starts with it).
+/// /dev/shm/iox2-ax-<pid>-..., where `pid` is the supervisor's (the run tag starts with it).
 pub fn run_residue(supervisor_pid: u32) -> Vec<String> {
     let tag = format!("ax-{supervisor_pid}-");
-    let root = format!("iox2-{tag}");
+    let root = format!("{}{tag}", stack_rt::ipc::RUN_ROOT_PREFIX);
     let mut left = Vec::new();
-    for (dir, prefix) in [("/dev/shm", tag.as_str()), ("/tmp", root.as_str())] {
+    for (dir, prefix) in [("/dev/shm", tag.as_str()), (stack_rt::ipc::RUN_ROOT_PARENT, root.as_str())] {
         if let Ok(entries) = std::fs::read_dir(dir) {
             for entry in entries.flatten() {
                 let name = entry.file_name().to_string_lossy().into_owned();
@@ -507,7 +507,7 @@ pub fn timeout_for(duration_s: f64) -> Duration {
 }
 
 /// Runs a stack to its end and checks what every finished run must show: exit 0, every cycle recorded with a
-/// continuous seq, no non-finite torque applied, and nothing left in /dev/shm or /tmp.
+/// continuous seq, no non-finite torque applied, and nothing left in /dev/shm.
 pub fn run_stack(tmp: &TempDir, label: &str, mode: &str, duration_s: f64, extra: &[String]) -> StackRun {
     let out = tmp.join(label);
     let finished = run_supervisor(tmp, label, run_args(&out, mode, duration_s, extra), timeout_for(duration_s));
