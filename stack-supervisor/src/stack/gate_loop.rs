@@ -392,6 +392,8 @@ fn gate_loop_joints<const N: usize>(
     let mut last_state_ns = monotonic_ns();
     let silence_limit_ns = if realtime { 3_000 * NS_PER_MS } else { 30_000 * NS_PER_MS };
     let mut finished = false;
+    // When the final state came: an external process that exits on it may be seen gone a little before.
+    let mut final_seen_ns = None;
     // The guard deadline of the waits that have no deadline of their own (the next state; u_k in lockstep).
     let mut guard_ns = 0u64;
     let mut next_reference = None;
@@ -459,6 +461,7 @@ fn gate_loop_joints<const N: usize>(
         if sample.flags & state_flags::FINAL != 0 || seq >= scenario.cycles {
             // From here on an external process may end on its own, having seen the final state too.
             shared.final_seen.store(true, Ordering::Release);
+            final_seen_ns.get_or_insert(received.recv_ns);
             if let Some(done) = pending.take() {
                 let late = drain_commands(&mut ports.command, &mut commands, seq, &mut counters, &mut tracker)?;
                 let done = complete_cycle(done, &sample, late, &mut counters);
@@ -696,7 +699,7 @@ fn gate_loop_joints<const N: usize>(
             .filter(|(_, external)| **external)
             .map(|(idx, _)| ExternalRole {
                 process: CHILDREN[idx].as_str().into(),
-                deaths: shared.external_deaths[idx].load(Ordering::Acquire),
+                deaths: external_deaths(shared, idx, final_seen_ns),
                 comebacks: shared.external_comebacks[idx].load(Ordering::Acquire),
                 last_pid: store.adopted[idx],
             })
@@ -705,6 +708,20 @@ fn gate_loop_joints<const N: usize>(
 }
 
 /// The recorder's finding that the machine did not hold the run's rate, if it made one.
+/// An external process sees the final state when the gate does and exits on it, and the monitor may find it gone
+/// before the gate has marked the state seen: a death this close before it, with no instance since, was the
+/// process's end, not a death.
+const EXTERNAL_END_GRACE_NS: u64 = 100 * NS_PER_MS;
+
+/// The deaths of external role `idx`, less an end at the final state (received at `final_seen_ns`) taken for one.
+fn external_deaths(shared: &Shared, idx: usize, final_seen_ns: Option<u64>) -> u64 {
+    let deaths = shared.external_deaths[idx].load(Ordering::Acquire);
+    let vacant = shared.dead[idx].load(Ordering::Acquire) && shared.pid[idx].load(Ordering::Acquire) == 0;
+    let death_ns = shared.death_ns[idx].load(Ordering::Acquire);
+    let ended_with_the_run = final_seen_ns.is_some_and(|at| at.saturating_sub(death_ns) < EXTERNAL_END_GRACE_NS);
+    deaths.saturating_sub(u64::from(deaths > 0 && vacant && ended_with_the_run))
+}
+
 fn rate_not_held(shared: &Shared, scenario: &control_core::scenario::Scenario) -> Option<RateNotHeld> {
     let ppm = shared.rate_not_held_ppm.load(Ordering::Acquire);
     let stack = scenario.stack();
