@@ -110,7 +110,11 @@ pub struct ChildContext {
     pub names: ServiceNames,
     pub node: IpcNode,
     pub stop: StopSignal,
+    /// What the start-up applied of the real-time request: pinning and mlockall. SCHED_FIFO waits for
+    /// [`ChildContext::enter_realtime`].
     pub rt: RtReport,
+    /// The SCHED_FIFO priority asked for, taken on by [`ChildContext::enter_realtime`].
+    pub fifo_priority: Option<i32>,
     /// The run's period (`run.dt`) in a realtime run: the receivers drop seqs ahead of its clock.
     pub grid_period_ns: Option<u64>,
     /// When the phases of this process's start ended, for the line it writes once it is ready.
@@ -344,7 +348,10 @@ fn start_child_at(
     if args.parent_pid.is_some() {
         die_with_parent(args.parent_pid)?;
     }
-    let rt = apply_rt(&args.rt.request());
+    // SCHED_FIFO only once the process is ready: a restart's start-up on the chain's core at SCHED_FIFO would
+    // hold up the running chain for as long as it takes (with preempt=none, for the whole of each system call).
+    let request = args.rt.request();
+    let rt = apply_rt(&RtRequest { fifo_priority: None, ..request });
     startup.rt_ns = monotonic_ns();
     for denial in rt.denials() {
         eprintln!("{}: warning: {denial}; running without it", process.as_str());
@@ -376,6 +383,7 @@ fn start_child_at(
         node,
         stop,
         rt,
+        fifo_priority: request.fifo_priority,
         grid_period_ns,
         startup,
     })
@@ -410,6 +418,15 @@ impl CommonPorts {
 }
 
 impl ChildContext {
+    /// Takes on the SCHED_FIFO priority asked for, if any: called once the process is ready, before its first
+    /// cycle. A denial is a warning line, and the process runs on without it.
+    pub fn enter_realtime(&self) {
+        let Some(priority) = self.fifo_priority else { return };
+        if let Err(denial) = crate::set_fifo_priority(priority) {
+            eprintln!("{}: warning: {denial}; running without it", self_name(&self.args));
+        }
+    }
+
     /// Creates `process`'s checkpoint outlet, the fault inlet and a waiter that wakes on `events`.
     pub fn common_ports(&self, process: ProcessKind, events: &[EventSpec]) -> Result<CommonPorts, ChildError> {
         let (node, names) = (&self.node, &self.names);

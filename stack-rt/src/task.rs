@@ -259,6 +259,7 @@ pub fn run_state_task<T: StateTask>(ctx: &ChildContext, mut task: T) -> Result<(
     // Warm-up off the clock, so that cycle 0 costs what any cycle costs.
     let _ = task.warm_up();
     life.announce_ready(ctx, resumed)?;
+    ctx.enter_realtime();
     if !life.wait_adopted(ctx)? {
         return Ok(());
     }
@@ -322,6 +323,7 @@ pub fn run_clock_task<T: ClockTask>(ctx: &ChildContext, mut task: T, plan: Clock
     // A subscriber maps a publisher's segment on its first receive: do it now, not in cycle 0.
     let _ = actuator.receive();
     life.announce_ready(ctx, resumed)?;
+    ctx.enter_realtime();
     if !life.wait_adopted(ctx)? {
         return Ok(());
     }
