@@ -1,13 +1,13 @@
 //! `supervisor clean`: removes what runs killed with SIGKILL left behind (their iceoryx2 shared memory under
 //! /dev/shm and their root folders /dev/shm/iox2-<tag>), through iceoryx2's own cleanup, never by deleting files.
-//! A root folder of a run's tag under /tmp (where older builds of the stack kept it) is used and removed too.
+//! A run whose root folder is /tmp/iox2-<tag> instead is found, cleaned and removed too.
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
 use stack_rt::Isolation;
 
-/// Older builds of the stack kept a run's root folder here.
+/// The other folder a run's root folder may be in.
 const OLD_ROOT_PARENT: &str = "/tmp";
 
 /// Run tags (`ax-<pid>-<n>-<hex>`) found in /dev/shm (or as a root folder under /tmp) whose supervisor is no
