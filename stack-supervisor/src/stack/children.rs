@@ -147,6 +147,8 @@ pub struct Shared {
     /// Deaths of each external role's process, and the instances adopted after one.
     pub external_deaths: [AtomicU64; 3],
     pub external_comebacks: [AtomicU64; 3],
+    /// The pid of an external process found gone and not yet told on stderr (0: none).
+    pub untold_external_death: [AtomicU32; 3],
     /// Completed cycles the gate loop could not hand to the recorder (its ring was full).
     pub telemetry_overflow: AtomicU64,
     /// Decision facts the gate loop could not hand to the recorder (its ring of arrivals was full).
@@ -254,6 +256,11 @@ impl LaunchPlan {
     }
 }
 
+/// An external process sees the final state when the gate does and exits on it, and the monitor may find it gone
+/// before the gate has marked the state seen: a death this close before it, with no instance since, was the
+/// process's end, not a death.
+pub const EXTERNAL_END_GRACE_NS: u64 = 100 * NS_PER_MS;
+
 /// An external process is not the supervisor's child: its death is seen by its pid being gone. It is held like a
 /// child's and not restarted; the role is vacant until a new instance announces itself. Without a plant there is
 /// no cycle: an external plant that stays away longer than `--external-timeout` ends the run.
@@ -263,6 +270,7 @@ fn watch_external(child_idx: usize, plan: &LaunchPlan, shared: &Shared) {
     if ending {
         return;
     }
+    tell_external_death(child_idx, pid, shared);
     if pid == 0 {
         let vacant_ns = monotonic_ns().saturating_sub(shared.death_ns[child_idx].load(Ordering::Acquire));
         let gone = shared.dead[child_idx].load(Ordering::Acquire) && shared.left_dead_since(child_idx, 0).is_none();
@@ -283,9 +291,24 @@ fn watch_external(child_idx: usize, plan: &LaunchPlan, shared: &Shared) {
     shared.dead[child_idx].store(true, Ordering::Release);
     shared.restore_pending[child_idx].store(true, Ordering::Release);
     shared.external_deaths[child_idx].fetch_add(1, Ordering::AcqRel);
+    shared.untold_external_death[child_idx].store(pid, Ordering::Release);
+}
+
+/// Tells on stderr of the external process of `child_idx` found gone, once that cannot be its end at the final
+/// state: [`EXTERNAL_END_GRACE_NS`] after, or as soon as a new instance (`pid_now`) came.
+fn tell_external_death(child_idx: usize, pid_now: u32, shared: &Shared) {
+    let gone = shared.untold_external_death[child_idx].load(Ordering::Acquire);
+    if gone == 0 {
+        return;
+    }
+    let since_ns = monotonic_ns().saturating_sub(shared.death_ns[child_idx].load(Ordering::Acquire));
+    if pid_now == 0 && since_ns < EXTERNAL_END_GRACE_NS {
+        return;
+    }
+    shared.untold_external_death[child_idx].store(0, Ordering::Release);
     let kind = CHILDREN[child_idx].as_str();
     eprintln!(
-        "external {kind}: pid {pid} is gone; the cycles are held until a new instance, started with the same \
+        "external {kind}: pid {gone} is gone; the cycles are held until a new instance, started with the same \
          arguments{}, announces itself",
         if child_idx == PLANT_IDX { " and --resume (it takes its state back from restore/plant)" } else { "" }
     );

@@ -27,7 +27,7 @@ use nalgebra::SVector;
 use stack_rt::child::Mode;
 use stack_rt::{monotonic_ns, Inlet, PublishError, WaiterError, Woken, NS_PER_MS, NS_PER_US};
 
-use super::children::{LeftDeadWhy, Shared, CHILDREN, CONTROLLER_IDX, PLANT_IDX};
+use super::children::{LeftDeadWhy, Shared, CHILDREN, CONTROLLER_IDX, EXTERNAL_END_GRACE_NS, PLANT_IDX};
 use super::inject::FaultAction;
 use super::misses::CycleWindows;
 use super::ports::{tend_restarts, CheckpointStore, Ports};
@@ -707,12 +707,6 @@ fn gate_loop_joints<const N: usize>(
     })
 }
 
-/// The recorder's finding that the machine did not hold the run's rate, if it made one.
-/// An external process sees the final state when the gate does and exits on it, and the monitor may find it gone
-/// before the gate has marked the state seen: a death this close before it, with no instance since, was the
-/// process's end, not a death.
-const EXTERNAL_END_GRACE_NS: u64 = 100 * NS_PER_MS;
-
 /// The deaths of external role `idx`, less an end at the final state (received at `final_seen_ns`) taken for one.
 fn external_deaths(shared: &Shared, idx: usize, final_seen_ns: Option<u64>) -> u64 {
     let deaths = shared.external_deaths[idx].load(Ordering::Acquire);
@@ -722,6 +716,7 @@ fn external_deaths(shared: &Shared, idx: usize, final_seen_ns: Option<u64>) -> u
     deaths.saturating_sub(u64::from(deaths > 0 && vacant && ended_with_the_run))
 }
 
+/// The recorder's finding that the machine did not hold the run's rate, if it made one.
 fn rate_not_held(shared: &Shared, scenario: &control_core::scenario::Scenario) -> Option<RateNotHeld> {
     let ppm = shared.rate_not_held_ppm.load(Ordering::Acquire);
     let stack = scenario.stack();

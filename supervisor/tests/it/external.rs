@@ -92,6 +92,13 @@ fn run_external(
             finished.stdout
         );
     }
+    // A death is told once, and the processes' exit on the run's final state is none.
+    for role in roles {
+        let gone = format!("external {role}: pid ");
+        let told = finished.stderr.lines().filter(|l| l.starts_with(&gone) && l.contains(" is gone;")).count();
+        let died = usize::from(comeback == Some(*role));
+        assert_eq!(told, died, "{label}: the external {role}'s death told {told} times:\n{}", finished.stderr);
+    }
     let run = StackRun { out: RunOutput::read(&out), finished };
     run.assert_complete(duration_s);
     run
