@@ -76,12 +76,18 @@ pub fn trajectory<const N: usize>(scenario: &Scenario) -> Result<Reference<N>, R
     Ok(Reference::Table(Arc::new(table)))
 }
 
-/// A scenario's reference, built once and checked against x_0 before a program picks its `N`
-/// ([`crate::with_joints!`]). A tabulated reference takes tens of ms to build: a process that checks the
-/// scenario first and runs on it afterwards builds it once with this, and starts (and restarts) that much sooner.
+/// A scenario's reference and its x_0, built once before a program picks its `N` ([`crate::with_joints!`]). A
+/// tabulated reference takes tens of ms to build: a process that checks the scenario first and runs on it
+/// afterwards builds it once with this, and starts (and restarts) that much sooner.
 pub struct PreparedReference {
     n_joints: usize,
-    reference: Box<dyn std::any::Any + Send>,
+    prepared: Box<dyn std::any::Any + Send>,
+}
+
+/// What [`PreparedReference`] holds for one `N`.
+struct Prepared<const N: usize> {
+    reference: Reference<N>,
+    initial: JointState<N>,
 }
 
 impl PreparedReference {
@@ -89,15 +95,24 @@ impl PreparedReference {
     pub fn new(scenario: &Scenario) -> Result<Self, ReferenceError> {
         crate::with_joints!(scenario.n_joints, N => {
             let reference = trajectory::<N>(scenario)?;
-            initial_state_on(scenario, &reference)?;
-            Ok(Self { n_joints: N, reference: Box::new(reference) })
+            let initial = initial_state_on(scenario, &reference)?;
+            Ok(Self { n_joints: N, prepared: Box::new(Prepared { reference, initial }) })
         })
     }
 
     /// The reference, for the scenario's `N`. Cloning it shares the table.
     pub fn reference<const N: usize>(&self) -> Reference<N> {
+        self.for_n::<N>().reference.clone()
+    }
+
+    /// The scenario's x_0 on that reference.
+    pub fn initial<const N: usize>(&self) -> JointState<N> {
+        self.for_n::<N>().initial
+    }
+
+    fn for_n<const N: usize>(&self) -> &Prepared<N> {
         assert_eq!(self.n_joints, N, "the program's N is the scenario's n_joints");
-        self.reference.downcast_ref::<Reference<N>>().expect("built for this N").clone()
+        self.prepared.downcast_ref::<Prepared<N>>().expect("built for this N")
     }
 }
 
@@ -341,13 +356,8 @@ mod tests {
             .expect("scenario loads");
             let prepared = PreparedReference::new(&scenario).expect("prepared");
             crate::with_joints!(scenario.n_joints, N => {
-                let reference = prepared.reference::<N>();
-                assert_eq!(reference, trajectory::<N>(&scenario).expect("built"), "{name}");
-                assert_eq!(
-                    initial_state_on(&scenario, &reference).expect("x_0"),
-                    initial_state::<N>(&scenario).expect("x_0"),
-                    "{name}"
-                );
+                assert_eq!(prepared.reference::<N>(), trajectory::<N>(&scenario).expect("built"), "{name}");
+                assert_eq!(prepared.initial::<N>(), initial_state::<N>(&scenario).expect("x_0"), "{name}");
             });
         }
     }

@@ -10,7 +10,7 @@ use std::process::ExitCode;
 
 use clap::Parser;
 use control_core::cycle::{ControlStage, ControllerSnapshot, SnapshotLayout};
-use control_core::laws::{self, PreparedReference};
+use control_core::laws::PreparedReference;
 use control_core::metrics::{FLAG_CONTROLLER_ERROR, FLAG_DEGRADED, FLAG_REARMED};
 use control_core::safety::CommandSource;
 use control_core::scenario::Scenario;
@@ -61,14 +61,11 @@ struct Controller<const N: usize> {
 
 impl<const N: usize> Controller<N> {
     fn new(ctx: &ChildContext, scenario: &Scenario, reference: &PreparedReference) -> Result<Self, ChildError> {
-        let reference = reference.reference::<N>();
-        let initial =
-            laws::initial_state_on(scenario, &reference).map_err(|e| ChildError::config("initial state", e))?;
         Ok(Self {
-            stage: ControlStage::with_reference(scenario, reference),
+            stage: ControlStage::with_reference(scenario, reference.reference::<N>()),
             estimate_in: ctx.inlet("estimate topic", &ctx.names.estimate(), 0)?,
             pending_estimate: None,
-            initial,
+            initial: reference.initial::<N>(),
             run_id: ctx.args.run_id,
             wait_ns: ctx.settings.controller_wait_us * NS_PER_US,
         })

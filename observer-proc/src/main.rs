@@ -8,7 +8,7 @@ use std::process::ExitCode;
 
 use clap::Parser;
 use control_core::cycle::{Continuity, ObserveStage, ObserverSnapshot, SnapshotLayout};
-use control_core::laws::{self, AnyObserver, PreparedReference};
+use control_core::laws::{AnyObserver, PreparedReference};
 use control_core::scenario::Scenario;
 use control_core::state::JointState;
 use control_core::with_joints;
@@ -52,8 +52,7 @@ struct Observer<const N: usize> {
 
 impl<const N: usize> Observer<N> {
     fn new(scenario: &Scenario, reference: &PreparedReference) -> Result<Self, ChildError> {
-        let initial = laws::initial_state_on(scenario, &reference.reference::<N>())
-            .map_err(|e| ChildError::config("initial state", e))?;
+        let initial = reference.initial::<N>();
         let stage = ObserveStage::new(AnyObserver::new(scenario, scenario.observer, &initial));
         Ok(Self { stage, initial, dt: scenario.dt })
     }

@@ -76,8 +76,7 @@ struct SimulatedArm<const N: usize> {
 
 impl<const N: usize> SimulatedArm<N> {
     fn new(scenario: &Scenario, reference: &PreparedReference) -> Result<Self, ChildError> {
-        let initial = laws::initial_state_on(scenario, &reference.reference::<N>())
-            .map_err(|e| ChildError::config("initial state", e))?;
+        let initial = reference.initial::<N>();
         Ok(Self {
             plant: laws::plant(scenario, initial),
             watchdog: laws::drive_watchdog(scenario),

@@ -129,8 +129,8 @@ pub struct StartupTimes {
     pub started_ns: u64,
     /// The role's `configure` returned: the scenario read, its reference built and checked.
     pub configured_ns: u64,
-    /// The `[stack]` settings were read, the stop handler installed and pinning, SCHED_FIFO and mlockall applied
-    /// (or denied).
+    /// The `[stack]` settings were read, the stop handler installed and pinning and mlockall applied (or
+    /// denied); SCHED_FIFO waits for [`ChildContext::enter_realtime`].
     pub rt_ns: u64,
     /// The iceoryx2 node was created.
     pub node_ns: u64,
@@ -324,8 +324,9 @@ pub enum RestoreError {
     Corrupt { process: ProcessKind, version: u32, source: Box<dyn std::error::Error + Send + Sync> },
 }
 
-/// Starts a child: reads the scenario's `[stack]` settings, applies the real-time request (a warning line per
-/// denial), installs the SIGINT/SIGTERM handler and creates the node. Errors name what failed.
+/// Starts a child: reads the scenario's `[stack]` settings, applies the real-time request but SCHED_FIFO (a
+/// warning line per denial; [`ChildContext::enter_realtime`] takes the priority once the process is ready),
+/// installs the SIGINT/SIGTERM handler and creates the node. Errors name what failed.
 pub fn start_child(process: ProcessKind, args: ChildArgs) -> Result<ChildContext, ChildError> {
     start_child_at(process, args, StartupTimes { started_ns: monotonic_ns(), ..StartupTimes::default() })
 }

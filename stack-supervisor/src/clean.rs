@@ -23,17 +23,15 @@ fn stale_tags() -> BTreeSet<String> {
             tags.insert(format!("ax-{tag}"));
         }
     };
-    if let Ok(entries) = std::fs::read_dir(stack_rt::ipc::RUN_ROOT_PARENT) {
+    // /dev/shm holds both the runs' shared memory and their root folders; /tmp only root folders.
+    for (dir, roots_only) in [(stack_rt::ipc::RUN_ROOT_PARENT, false), (OLD_ROOT_PARENT, true)] {
+        let Ok(entries) = std::fs::read_dir(dir) else { continue };
         for entry in entries.flatten() {
             let name = entry.file_name().to_string_lossy().into_owned();
-            add(name.strip_prefix(stack_rt::ipc::RUN_ROOT_PREFIX).unwrap_or(&name));
-        }
-    }
-    if let Ok(entries) = std::fs::read_dir(OLD_ROOT_PARENT) {
-        for entry in entries.flatten() {
-            let name = entry.file_name().to_string_lossy().into_owned();
-            if let Some(tag) = name.strip_prefix(stack_rt::ipc::RUN_ROOT_PREFIX) {
-                add(tag);
+            match name.strip_prefix(stack_rt::ipc::RUN_ROOT_PREFIX) {
+                Some(tag) => add(tag),
+                None if !roots_only => add(&name),
+                None => {}
             }
         }
     }
