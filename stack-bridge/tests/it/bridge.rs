@@ -3,7 +3,7 @@
 
 use std::time::Duration;
 
-use crate::support::{free_port, json, subscriber, FakeRun, Proc, OTHER_RUN_TAG};
+use crate::support::{free_port, json, spawn_bridge, subscriber, FakeRun, OTHER_RUN_TAG};
 
 const WITHIN: Duration = Duration::from_secs(30);
 
@@ -110,7 +110,7 @@ fn bad_endpoints_are_refused_naming_the_flag() {
     ];
     for args in cases {
         let args: Vec<String> = args.iter().map(|a| a.to_string()).collect();
-        let mut proc = Proc::spawn("bad", &args);
+        let mut proc = spawn_bridge("bad", &args);
         let exit = proc.finish(WITHIN);
         assert_eq!(exit.code(), Some(2), "{args:?}: {}", proc.stderr());
         assert!(proc.stderr().contains("--endpoint <ENDPOINT>"), "{args:?}: {}", proc.stderr());

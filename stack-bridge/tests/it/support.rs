@@ -1,17 +1,16 @@
 //! The harness: a fake run that publishes statuses on iceoryx2, the bridge's processes (killed if a test fails),
 //! free loopback ports.
 
-use std::io::{BufRead, BufReader};
 use std::path::PathBuf;
-use std::process::{Child, ChildStdout, Command, ExitStatus, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex, PoisonError};
+use std::sync::Arc;
 use std::thread::JoinHandle;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use ipc_types::{Header, StatusSample};
 use stack_rt::{create_node, Isolation, Outlet};
 use stack_supervisor::live::{JointStatus, LiveStatus, LIVE_STATUS_VERSION};
+pub use stack_test_support::process::Piped;
 
 /// The bridge under test.
 pub fn bridge_bin() -> PathBuf {
@@ -114,7 +113,7 @@ impl FakeRun {
             endpoint.into(),
         ];
         args.extend(extra.iter().map(|a| a.to_string()));
-        Proc::spawn("bridge", &args)
+        spawn_bridge("bridge", &args)
     }
 }
 
@@ -133,110 +132,19 @@ impl Drop for FakeRun {
     }
 }
 
-/// A `stack-bridge` process: its stderr collected, killed when dropped.
-pub struct Proc {
-    pub label: String,
-    child: Child,
-    stdout: Option<BufReader<ChildStdout>>,
-    stderr: Arc<Mutex<String>>,
-}
+/// A `stack-bridge` process: its stdout read line by line, its stderr collected, killed when dropped.
+pub type Proc = Piped;
 
-impl Proc {
-    pub fn spawn(label: &str, args: &[String]) -> Self {
-        let mut child = Command::new(bridge_bin())
-            .args(args)
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap_or_else(|e| panic!("{label}: starting stack-bridge: {e}"));
-        let stderr = Arc::new(Mutex::new(String::new()));
-        if let Some(pipe) = child.stderr.take() {
-            let stderr = Arc::clone(&stderr);
-            std::thread::spawn(move || {
-                for line in BufReader::new(pipe).lines().map_while(Result::ok) {
-                    let mut text = stderr.lock().unwrap_or_else(PoisonError::into_inner);
-                    text.push_str(&line);
-                    text.push('\n');
-                }
-            });
-        }
-        let stdout = child.stdout.take().map(BufReader::new);
-        Self { label: label.into(), child, stdout, stderr }
-    }
-
-    pub fn pid(&self) -> u32 {
-        self.child.id()
-    }
-
-    pub fn stderr(&self) -> String {
-        self.stderr.lock().unwrap_or_else(PoisonError::into_inner).clone()
-    }
-
-    /// The next line on stdout (blocks; the process's own timeout or its death ends it).
-    pub fn line(&mut self) -> Option<String> {
-        let mut line = String::new();
-        match self.stdout.as_mut()?.read_line(&mut line) {
-            Ok(0) | Err(_) => None,
-            Ok(_) => Some(line.trim_end().to_string()),
-        }
-    }
-
-    /// The exit within `within`, or `None` if it still runs then.
-    pub fn exit_within(&mut self, within: Duration) -> Option<ExitStatus> {
-        let until = Instant::now() + within;
-        loop {
-            if let Some(status) = self.child.try_wait().expect("waiting for stack-bridge") {
-                // Let the stderr thread catch up with the last lines.
-                std::thread::sleep(Duration::from_millis(50));
-                return Some(status);
-            }
-            if Instant::now() >= until {
-                return None;
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    }
-
-    /// Waits for the exit, failing the test with everything it said if it does not come within `within`.
-    pub fn finish(&mut self, within: Duration) -> ExitStatus {
-        self.exit_within(within)
-            .unwrap_or_else(|| panic!("{}: still running after {within:?}\n--- stderr\n{}", self.label, self.stderr()))
-    }
-
-    pub fn signal(&self, signal: i32) {
-        // SAFETY: kill with the pid of a child this test owns and has not reaped.
-        unsafe {
-            libc::kill(self.child.id() as libc::pid_t, signal);
-        }
-    }
-
-    /// CPU time the process has used so far (user + system), from /proc.
-    pub fn cpu_time(&self) -> Duration {
-        let stat = std::fs::read_to_string(format!("/proc/{}/stat", self.pid())).expect("reading /proc/PID/stat");
-        let fields: Vec<&str> = stat[stat.rfind(')').expect("comm") + 2..].split_whitespace().collect();
-        // Fields 14 and 15 of stat(5) (utime, stime), counted from the state at field 3.
-        let ticks: u64 = fields[11].parse::<u64>().expect("utime") + fields[12].parse::<u64>().expect("stime");
-        // SAFETY: sysconf has no preconditions.
-        let per_second = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as u64;
-        Duration::from_millis(ticks * 1000 / per_second)
-    }
-}
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        if let Ok(None) = self.child.try_wait() {
-            let _ = self.child.kill();
-        }
-        let _ = self.child.wait();
-    }
+/// Starts `stack-bridge ARGS`.
+pub fn spawn_bridge(label: &str, args: &[String]) -> Proc {
+    Piped::spawn(&bridge_bin(), label, args)
 }
 
 /// `stack-bridge subscribe --endpoint E ... extra`.
 pub fn subscriber(endpoint: &str, extra: &[&str]) -> Proc {
     let mut args = vec!["subscribe".to_string(), "--endpoint".into(), endpoint.into()];
     args.extend(extra.iter().map(|a| a.to_string()));
-    Proc::spawn("subscriber", &args)
+    spawn_bridge("subscriber", &args)
 }
 
 /// One line of a subscriber's stdout as JSON.

@@ -3,23 +3,16 @@
 
 use std::collections::HashMap;
 use std::ffi::OsStr;
-use std::fs::File;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Stdio};
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Mutex, MutexGuard, PoisonError};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use serde_json::Value;
-
-/// The stacks compete for the machine's two cores: one stack test runs at a time (the two-stacks test runs its
-/// two stacks while holding it).
-static STACK_LOCK: Mutex<()> = Mutex::new(());
-
-/// Takes the stack lock (a test that failed while holding it does not stop the others).
-pub fn stack_lock() -> MutexGuard<'static, ()> {
-    STACK_LOCK.lock().unwrap_or_else(PoisonError::into_inner)
-}
+pub use stack_test_support::process::{Finished, GroupGuard, Running};
+pub use stack_test_support::rng::{test_seed, XorShift};
+pub use stack_test_support::shm::{assert_no_residue, is_alive, residue_after, run_children, run_residue};
+pub use stack_test_support::stack_lock;
+pub use stack_test_support::temp::TempDir;
+pub use stack_test_support::tmux::Tmux;
 
 /// The children a stack run launches; `supervisor run` finds them beside its own executable.
 const CHILD_BINARIES: [&str; 3] = ["plant-proc", "observer-proc", "controller-proc"];
@@ -39,79 +32,11 @@ pub fn supervisor_bin() -> PathBuf {
     bin
 }
 
-/// A unique folder under the system's temp dir, removed when the test passes and kept (and named) when it fails.
-pub struct TempDir {
-    path: PathBuf,
-}
-
-impl TempDir {
-    pub fn new(label: &str) -> Self {
-        static COUNTER: AtomicU64 = AtomicU64::new(0);
-        let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.subsec_nanos());
-        let path = std::env::temp_dir().join(format!(
-            "supervisor-it-{label}-{}-{}-{nanos:08x}",
-            std::process::id(),
-            COUNTER.fetch_add(1, Ordering::Relaxed)
-        ));
-        std::fs::create_dir_all(&path).unwrap_or_else(|e| panic!("creating {}: {e}", path.display()));
-        Self { path }
-    }
-
-    pub fn join(&self, name: &str) -> PathBuf {
-        self.path.join(name)
-    }
-}
-
-impl Drop for TempDir {
-    fn drop(&mut self) {
-        if std::thread::panicking() {
-            eprintln!("kept the failed test's folder {}", self.path.display());
-        } else {
-            let _ = std::fs::remove_dir_all(&self.path);
-        }
-    }
-}
-
 /// A fixture file of this test binary.
 pub fn fixture(name: &str) -> PathBuf {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/it/fixtures").join(name);
     assert!(path.is_file(), "fixture {} is missing", path.display());
     path
-}
-
-/// A `supervisor` process started by a test. Dropping it kills its whole process group (the supervisor and
-/// its children), so a failing test leaves nothing running.
-pub struct Running {
-    child: Option<Child>,
-    pid: u32,
-    label: String,
-    stdout_path: PathBuf,
-    stderr_path: PathBuf,
-    started: Instant,
-    timeout: Duration,
-}
-
-/// How a `supervisor` process ended.
-pub struct Finished {
-    pub label: String,
-    pub pid: u32,
-    pub status: ExitStatus,
-    pub stdout: String,
-    pub stderr: String,
-}
-
-impl Finished {
-    /// Panics with everything the process said unless it exited with status 0.
-    pub fn assert_success(&self) {
-        assert!(
-            self.status.success(),
-            "{}: supervisor exited with {}\n--- stdout\n{}\n--- stderr\n{}",
-            self.label,
-            self.status,
-            self.stdout,
-            self.stderr
-        );
-    }
 }
 
 /// Starts `supervisor ARGS` in its own process group, its output going to files in `tmp`.
@@ -120,118 +45,7 @@ where
     I: IntoIterator<Item = S>,
     S: AsRef<OsStr>,
 {
-    use std::os::unix::process::CommandExt;
-    let stdout_path = tmp.join(&format!("{label}.stdout"));
-    let stderr_path = tmp.join(&format!("{label}.stderr"));
-    let stdout = File::create(&stdout_path).expect("creating the stdout file");
-    let stderr = File::create(&stderr_path).expect("creating the stderr file");
-    let child = Command::new(supervisor_bin())
-        .args(args)
-        .stdin(Stdio::null())
-        .stdout(stdout)
-        .stderr(stderr)
-        .process_group(0)
-        .spawn()
-        .unwrap_or_else(|e| panic!("{label}: starting supervisor: {e}"));
-    let pid = child.id();
-    Running {
-        child: Some(child),
-        pid,
-        label: label.to_string(),
-        stdout_path,
-        stderr_path,
-        started: Instant::now(),
-        timeout,
-    }
-}
-
-impl Running {
-    pub fn pid(&self) -> u32 {
-        self.pid
-    }
-
-    /// Sends `signal` to the supervisor only (not its children).
-    pub fn signal(&self, signal: i32) {
-        // SAFETY: kill with the pid of a child this test owns and has not reaped.
-        unsafe {
-            libc::kill(self.pid as libc::pid_t, signal);
-        }
-    }
-
-    /// What the process has written to its stdout so far.
-    pub fn stdout_so_far(&self) -> String {
-        read_lossy(&self.stdout_path)
-    }
-
-    /// Whether the process has not exited yet.
-    pub fn is_running(&mut self) -> bool {
-        self.child.as_mut().is_some_and(|child| matches!(child.try_wait(), Ok(None)))
-    }
-
-    /// Waits for the exit; past the timeout, kills the process group and fails the test.
-    pub fn finish(mut self) -> Finished {
-        let mut child = self.child.take().expect("not finished twice");
-        let status = loop {
-            match child.try_wait() {
-                Ok(Some(status)) => break status,
-                Ok(None) if self.started.elapsed() < self.timeout => std::thread::sleep(Duration::from_millis(10)),
-                Ok(None) => {
-                    kill_group(self.pid);
-                    let _ = child.wait();
-                    panic!(
-                        "{}: supervisor still running after {:?}; killed it\n--- stdout\n{}\n--- stderr\n{}",
-                        self.label,
-                        self.timeout,
-                        read_lossy(&self.stdout_path),
-                        read_lossy(&self.stderr_path)
-                    );
-                }
-                Err(e) => panic!("{}: waiting for supervisor: {e}", self.label),
-            }
-        };
-        Finished {
-            label: self.label.clone(),
-            pid: self.pid,
-            status,
-            stdout: read_lossy(&self.stdout_path),
-            stderr: read_lossy(&self.stderr_path),
-        }
-    }
-}
-
-impl Drop for Running {
-    fn drop(&mut self) {
-        if let Some(mut child) = self.child.take() {
-            if let Ok(None) = child.try_wait() {
-                kill_group(self.pid);
-            }
-            let _ = child.wait();
-        }
-    }
-}
-
-/// Kills, when dropped, whatever of a run's process group is still alive: a test that fails while the children
-/// of a killed supervisor are still up leaves nothing running.
-pub struct GroupGuard(pub u32);
-
-impl Drop for GroupGuard {
-    fn drop(&mut self) {
-        if !run_children(self.0).is_empty() {
-            kill_group(self.0);
-        }
-    }
-}
-
-/// SIGKILL to the process group a test started (the supervisor's pid is its group id).
-fn kill_group(pgid: u32) {
-    // SAFETY: kill with the negated id of a process group this test created.
-    unsafe {
-        libc::kill(-(pgid as libc::pid_t), libc::SIGKILL);
-    }
-}
-
-fn read_lossy(path: &Path) -> String {
-    std::fs::read(path).map(|b| String::from_utf8_lossy(&b).into_owned()).unwrap_or_default()
+    Running::spawn(&supervisor_bin(), tmp, label, args, timeout)
 }
 
 /// Runs `supervisor ARGS` to its end.
@@ -411,68 +225,6 @@ impl Telemetry {
     }
 }
 
-/// What of a run's iceoryx2 state is left: /dev/shm entries named `ax-<pid>-...` and the root folder
-/// /dev/shm/iox2-ax-<pid>-..., where `pid` is the supervisor's (the run tag starts with it).
-pub fn run_residue(supervisor_pid: u32) -> Vec<String> {
-    let tag = format!("ax-{supervisor_pid}-");
-    let root = format!("{}{tag}", stack_rt::ipc::RUN_ROOT_PREFIX);
-    let mut left = Vec::new();
-    for (dir, prefix) in [("/dev/shm", tag.as_str()), (stack_rt::ipc::RUN_ROOT_PARENT, root.as_str())] {
-        if let Ok(entries) = std::fs::read_dir(dir) {
-            for entry in entries.flatten() {
-                let name = entry.file_name().to_string_lossy().into_owned();
-                if name.starts_with(prefix) {
-                    left.push(format!("{dir}/{name}"));
-                }
-            }
-        }
-    }
-    left
-}
-
-/// Waits up to `within` for the run's residue to go; returns what is left.
-pub fn residue_after(supervisor_pid: u32, within: Duration) -> Vec<String> {
-    let until = Instant::now() + within;
-    loop {
-        let left = run_residue(supervisor_pid);
-        if left.is_empty() || Instant::now() >= until {
-            return left;
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
-
-pub fn assert_no_residue(label: &str, supervisor_pid: u32) {
-    let left = run_residue(supervisor_pid);
-    assert!(left.is_empty(), "{label}: the run left {} entries behind: {left:?}", left.len());
-}
-
-/// Live processes (not zombies) launched with `--run-tag ax-<supervisor_pid>-...`: the run's children.
-pub fn run_children(supervisor_pid: u32) -> Vec<(u32, String)> {
-    let tag = format!("ax-{supervisor_pid}-");
-    let mut found = Vec::new();
-    let Ok(entries) = std::fs::read_dir("/proc") else { return found };
-    for entry in entries.flatten() {
-        let Some(pid) = entry.file_name().to_str().and_then(|s| s.parse::<u32>().ok()) else { continue };
-        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else { continue };
-        let args: Vec<&[u8]> = cmdline.split(|b| *b == 0).collect();
-        let tagged = args.windows(2).any(|w| w[0] == b"--run-tag" && w[1].starts_with(tag.as_bytes()));
-        if tagged && is_alive(pid) {
-            let name = args.first().map(|a| String::from_utf8_lossy(a).into_owned()).unwrap_or_default();
-            found.push((pid, name));
-        }
-    }
-    found
-}
-
-/// Whether `pid` exists and is not a zombie.
-pub fn is_alive(pid: u32) -> bool {
-    let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else { return false };
-    // The state follows the parenthesised command name, which may itself hold spaces or parentheses.
-    let state = stat.rfind(')').and_then(|i| stat[i + 1..].split_whitespace().next());
-    !matches!(state, Some("Z") | Some("X") | None)
-}
-
 /// A stack run that went to its end: its exit, its outputs, checked for the invariants every run keeps.
 pub struct StackRun {
     pub finished: Finished,
@@ -550,88 +302,4 @@ pub fn offline(tmp: &TempDir, label: &str, duration_s: f64, extra: &[String]) ->
     args.extend(extra.iter().cloned());
     run_supervisor(tmp, label, args, timeout_for(duration_s)).assert_success();
     RunOutput::read(&out)
-}
-
-/// Marsaglia's xorshift64: enough randomness to pick fault times, and replayable from its seed.
-pub struct XorShift(u64);
-
-impl XorShift {
-    pub fn new(seed: u64) -> Self {
-        Self(seed.max(1))
-    }
-
-    pub fn next_u64(&mut self) -> u64 {
-        let mut x = self.0;
-        x ^= x << 13;
-        x ^= x >> 7;
-        x ^= x << 17;
-        self.0 = x;
-        x
-    }
-
-    /// Uniform in lo..=hi.
-    pub fn between(&mut self, lo: u64, hi: u64) -> u64 {
-        lo + self.next_u64() % (hi - lo + 1)
-    }
-}
-
-/// The seed of a randomized test: APPTMC_TEST_SEED if set (to replay a failure), else from the clock. Printed.
-pub fn test_seed(test: &str) -> u64 {
-    let seed = match std::env::var("APPTMC_TEST_SEED") {
-        Ok(text) => text.parse().unwrap_or_else(|e| panic!("APPTMC_TEST_SEED={text}: {e}")),
-        Err(_) => std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(1, |d| d.as_nanos() as u64),
-    };
-    eprintln!("{test}: seed {seed} (APPTMC_TEST_SEED={seed} replays it)");
-    seed
-}
-
-/// A tmux server of its own (`-L`), killed when dropped, so that a failing test leaves no session behind.
-pub struct Tmux {
-    socket: String,
-}
-
-impl Tmux {
-    pub fn start() -> Self {
-        let installed = Command::new("tmux").arg("-V").output().is_ok_and(|o| o.status.success());
-        assert!(
-            installed,
-            "tmux is not installed: the tests drive the monitor's terminal UI in tmux; .ci/run installs it \
-             (apt-get install -y tmux)"
-        );
-        static SERVERS: AtomicU64 = AtomicU64::new(0);
-        Self { socket: format!("monitor-it-{}-{}", std::process::id(), SERVERS.fetch_add(1, Ordering::Relaxed)) }
-    }
-
-    pub fn command(&self, args: &[&str]) -> std::process::Output {
-        Command::new("tmux")
-            .args(["-L", &self.socket, "-f", "/dev/null"])
-            .args(args)
-            .output()
-            .unwrap_or_else(|e| panic!("tmux {args:?}: {e}"))
-    }
-
-    pub fn has_session(&self, name: &str) -> bool {
-        self.command(&["has-session", "-t", name]).status.success()
-    }
-
-    pub fn capture(&self, name: &str) -> String {
-        String::from_utf8_lossy(&self.command(&["capture-pane", "-p", "-t", name]).stdout).into_owned()
-    }
-
-    /// Sends `q` to the session's program and waits up to 5 s for it (and so the session) to end.
-    pub fn quit_with_q(&self, name: &str) {
-        let sent = self.command(&["send-keys", "-t", name, "q"]);
-        assert!(sent.status.success(), "tmux send-keys: {}", String::from_utf8_lossy(&sent.stderr));
-        let until = Instant::now() + Duration::from_secs(5);
-        while self.has_session(name) {
-            assert!(Instant::now() < until, "the monitor did not quit on q:\n{}", self.capture(name));
-            std::thread::sleep(Duration::from_millis(50));
-        }
-    }
-}
-
-impl Drop for Tmux {
-    fn drop(&mut self) {
-        let _ = self.command(&["kill-server"]);
-    }
 }
