@@ -43,7 +43,7 @@
 //! the cycle's stages, and a run with an injected fault.
 
 pub mod clean;
-pub mod hostile;
+pub mod hostile_launch;
 pub mod latency;
 pub mod live;
 pub mod offline;

@@ -116,7 +116,7 @@ pub struct RecorderStall {
 }
 
 /// `hostile@TIME+DURATION`: forged samples from a process outside the stack into every service of the run
-/// (see [`crate::hostile`]).
+/// (see [`crate::hostile_launch`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct HostileWindow {
     /// The cycle the injector starts at.

@@ -370,7 +370,7 @@ fn start_hostile(
                 lines.push(format!("hostile window {} not reached: the run ended first", k + 1));
                 continue;
             }
-            let args = crate::hostile::HostileArgs {
+            let args = crate::hostile_launch::HostileArgs {
                 run_tag: tag.clone(),
                 root: root.clone(),
                 run_id,
@@ -379,7 +379,7 @@ fn start_hostile(
             };
             let log = std::fs::OpenOptions::new().create(true).append(true).open(log_dir.join("hostile.log"));
             let spawned = match (&exe, log) {
-                (Ok(exe), Ok(log)) => crate::hostile::spawn_detached(exe, &args, log),
+                (Ok(exe), Ok(log)) => crate::hostile_launch::spawn_detached(exe, &args, log),
                 (Err(e), _) => Err(std::io::Error::new(e.kind(), e.to_string())),
                 (_, Err(e)) => Err(e),
             };
@@ -391,7 +391,7 @@ fn start_hostile(
         let mut ended_at = None;
         for (path, until) in launched {
             let report = loop {
-                if let Some(report) = crate::hostile::read_report(&path) {
+                if let Some(report) = crate::hostile_launch::read_report(&path) {
                     break Some(report);
                 }
                 // A run that ended before the window did: the injector notices within 2 s.

@@ -7,19 +7,19 @@
 //! infinite and huge floats, all-zero samples, corrupt and truncated checkpoints. The forgeries follow the real
 //! run: it reads the plant's state to learn the current seq. For its last second (at most half the window) it
 //! floods: [`FLOOD_RATE`] samples a second over all topics. It writes what it sent, by forgery and topic, to a
-//! JSON file.
+//! JSON file ([`HostileReport`]). Its arguments, the way the supervisor starts it and the report's format are
+//! [`stack_supervisor::hostile_launch`]'s.
 
-use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use ipc_types::{
     ActuatorCommand, Checkpoint, ControlCommand, Estimate, FaultCommand, Header, PlantState, ProcessKind, Trust,
     CHECKPOINT_CAPACITY, MAX_JOINTS,
 };
-use serde::{Deserialize, Serialize};
 use stack_rt::{
     create_node, monotonic_ns, sleep_until_ns, IpcSubscriber, Isolation, Outlet, StopSignal, NS_PER_MS, NS_PER_S,
 };
+pub use stack_supervisor::hostile_launch::{read_report, HostileArgs, HostileReport};
 
 /// Samples a second in the flood, over all topics.
 pub const FLOOD_RATE: u64 = 100_000;
@@ -104,35 +104,6 @@ impl Forgery {
     fn checkpoint_only(self) -> bool {
         matches!(self, Self::CorruptCheckpoint | Self::TruncatedCheckpoint)
     }
-}
-
-/// What the injector sent, written to its JSON file.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-pub struct HostileReport {
-    pub format: u32,
-    pub pid: u32,
-    /// Samples sent, by forgery name, then by topic.
-    pub sent: BTreeMap<String, BTreeMap<String, u64>>,
-    /// Samples sent in all.
-    pub total: u64,
-    /// The flood's rate as achieved, samples a second.
-    pub flood_rate: f64,
-    /// The highest real seq the injector saw.
-    pub last_real_seq: Option<u64>,
-    /// Publishing failures (a full loan pool, a topic that went away), counted, not fatal.
-    pub send_errors: u64,
-    /// It stopped before its window ended: the run had stopped sending states.
-    pub stopped_early: bool,
-}
-
-/// Where and for how long to attack.
-#[derive(Debug, Clone)]
-pub struct HostileArgs {
-    pub run_tag: String,
-    pub root: PathBuf,
-    pub run_id: u64,
-    pub duration_ns: u64,
-    pub out: PathBuf,
 }
 
 /// A failure of the injector itself.
@@ -233,43 +204,6 @@ pub fn run_hostile(args: &HostileArgs, stop: &StopSignal) -> Result<HostileRepor
     drop(node);
     write_report(&args.out, &report)?;
     Ok(report)
-}
-
-/// Starts the injector of `args` from `exe` (`exe hostile ...`), detached: it forks once more and the middle
-/// process exits, so the injector is no child of the caller (the stack's receivers trust the supervisor's children).
-/// Its stdout and stderr go to `log`.
-pub fn spawn_detached(exe: &Path, args: &HostileArgs, log: std::fs::File) -> std::io::Result<()> {
-    use std::os::unix::process::CommandExt;
-    let mut command = std::process::Command::new(exe);
-    command
-        .arg("hostile")
-        .args(["--run-tag", &args.run_tag])
-        .arg("--root")
-        .arg(&args.root)
-        .args(["--run-id", &args.run_id.to_string()])
-        .args(["--duration-ms", &(args.duration_ns / NS_PER_MS).to_string()])
-        .arg("--out")
-        .arg(&args.out)
-        .stdin(std::process::Stdio::null())
-        .stdout(log.try_clone()?)
-        .stderr(log);
-    // SAFETY: between fork and exec the child calls only fork, setsid and _exit, which are async-signal-safe.
-    unsafe {
-        command.pre_exec(|| match libc::fork() {
-            -1 => Err(std::io::Error::last_os_error()),
-            0 => {
-                libc::setsid();
-                Ok(())
-            }
-            _ => libc::_exit(0),
-        });
-    }
-    command.spawn()?.wait().map(|_| ())
-}
-
-/// Reads an injector's report, once it is complete.
-pub fn read_report(path: &Path) -> Option<HostileReport> {
-    serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()
 }
 
 fn write_report(path: &Path, report: &HostileReport) -> Result<(), HostileError> {

@@ -1019,7 +1019,7 @@ pub fn chaos(mut options: StackOptions, plan: &ChaosPlan, dir: &Path) -> Result<
 fn check_hostile_window(dir: &Path, window: &mut HostileCheck) {
     let path = dir.join(format!("hostile-{}.json", window.window));
     let violation = |what: String| Violation { seq: None, invariant: "hostile", what };
-    match stack_supervisor::hostile::read_report(&path) {
+    match crate::hostile::read_report(&path) {
         Some(report) => {
             window.sent = Some(report.total);
             if report.stopped_early {
