@@ -15,7 +15,7 @@ use serde_json::{json, Value};
 use stack_rt::settings::StackSettings;
 use stack_rt::{CoreKeeper, RtRequest, StopSignal, NS_PER_S, NS_PER_US};
 
-use crate::bench::{run_pingpong, PeerLauncher, PingPongMode, PingPongSpec, RoundTrip, Until};
+use crate::pingpong::{run_pingpong, PeerLauncher, PingPongMode, PingPongSpec, RoundTrip, Until};
 
 /// The rates tried when none are given (Hz).
 pub const DEFAULT_RATES: [u32; 4] = [1000, 2000, 4000, 8000];
@@ -48,7 +48,7 @@ pub enum RatesError {
     #[error("the run at {rate_hz} Hz could not start or write its summary: {message}; see {}", log.display())]
     Run { rate_hz: u32, message: String, log: PathBuf },
     #[error("the chain's floor: {0}")]
-    Floor(#[from] crate::bench::PingPongError),
+    Floor(#[from] crate::pingpong::PingPongError),
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> RatesError + '_ {
@@ -119,7 +119,7 @@ impl Floor {
         let three_hops_us = if three_hops.is_empty() {
             [f64::NAN; 4]
         } else {
-            [50.0, 99.0, 99.99, 100.0].map(|p| crate::doctor::percentile_us(&three_hops, p))
+            [50.0, 99.0, 99.99, 100.0].map(|p| stack_doctor::percentile_us(&three_hops, p))
         };
         Floor {
             round_trips: trips.len() as u64,
@@ -155,7 +155,7 @@ fn chain_floor(
         period_ns,
         initiator: end(stack.cpu_plant, 3),
         peers: vec![end(stack.cpu_observer, 2), end(stack.cpu_controller, 1), end(stack.cpu_supervisor, 0)],
-        warmup: crate::bench::WARMUP_ROUND_TRIPS,
+        warmup: crate::pingpong::WARMUP_ROUND_TRIPS,
         // Its ticks where the stack at this rate has them against the kernel's tick.
         placement: Some(stack.grid_placement(period_ns)),
     };
@@ -231,7 +231,7 @@ pub fn rates(options: &RatesOptions) -> Result<Vec<RateOutcome>, RatesError> {
     let launcher = PeerLauncher::this_executable()?;
     // A Ctrl-C in the terminal reaches the stack's runs too (they stop on their own). Here it ends the relay with
     // its services removed, and the benchmark with the table of the rates measured so far.
-    let stop = stack_rt::install_stop_handler().map_err(crate::bench::PingPongError::StopHandler)?;
+    let stop = stack_rt::install_stop_handler().map_err(crate::pingpong::PingPongError::StopHandler)?;
     let mut outcomes = Vec::new();
     for rate_hz in rates {
         if stop.is_stop_requested() {

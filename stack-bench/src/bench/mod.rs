@@ -18,9 +18,7 @@
 //! --duration 60`.
 
 mod cyclictest;
-pub(crate) mod floor;
 mod machine;
-mod pingpong;
 mod report;
 mod targets;
 mod variants;
@@ -34,12 +32,11 @@ use control_core::scenario::Scenario;
 use hdrhistogram::Histogram;
 use stack_rt::{monotonic_ns, CoreKeeper, RtRequest, StackSettings, StopSignal, NS_PER_MS, NS_PER_S, NS_PER_US};
 
+use crate::pingpong::{self, run_pingpong, PeerLauncher, PingPongMode, PingPongRun, PingPongSpec, RoundTrip, Until};
+pub use crate::pingpong::{run_peer, PeerArgs, PingPongError};
 use control_core::scenario::ScenarioLoadError;
 use machine::{cpu_times, load_average, load_average_text, utc_now_text, Contention, CpuTimes, Machine};
-pub use pingpong::{run_peer, PeerArgs, PingPongError};
-pub(crate) use pingpong::{
-    run_pingpong, PeerLauncher, PingPongMode, PingPongRun, PingPongSpec, RoundTrip, Until, WARMUP_ROUND_TRIPS,
-};
+use stack_doctor::floor;
 use stack_rt::StopSignalCreateError;
 use stack_supervisor::latency::{self, HistId, LatencySet, LatencySetCreateError};
 use stack_supervisor::report::WriteError;
@@ -136,7 +133,7 @@ pub enum BenchError {
     #[error(transparent)]
     BinDir(#[from] BinDirError),
     #[error(transparent)]
-    Soak(#[from] crate::soak::SoakError),
+    Soak(#[from] stack_faults::soak::SoakError),
     #[error(transparent)]
     Rates(#[from] crate::rates::RatesError),
     #[error("soak: a process's memory grew by the target or more, or the run did not record every cycle (see above)")]
@@ -384,14 +381,14 @@ impl Meter {
 /// `supervisor bench`.
 pub fn bench_command(args: &BenchArgs) -> Result<(), BenchError> {
     if let Some(soak) = &args.soak {
-        let options = crate::soak::SoakOptions {
-            duration_s: crate::soak::parse_soak_duration(soak)?,
+        let options = stack_faults::soak::SoakOptions {
+            duration_s: stack_faults::soak::parse_soak_duration(soak)?,
             scenario: args.scenario.as_ref().map_or("panda".into(), |p| p.display().to_string()),
             out_dir: output_dir(args.out.as_deref(), "soak")?,
             every_s: 5.0,
             run_args: args.soak_run_args.clone(),
         };
-        return if crate::soak::soak(&options)? { Ok(()) } else { Err(BenchError::SoakFailed) };
+        return if stack_faults::soak::soak(&options)? { Ok(()) } else { Err(BenchError::SoakFailed) };
     }
     if !(args.duration.is_finite() && (1.0..=3600.0).contains(&args.duration)) {
         return Err(BenchError::Duration(args.duration));
@@ -527,76 +524,86 @@ fn measure(
     stop: &StopSignal,
     notes: &mut Vec<String>,
 ) -> Result<Measured, BenchError> {
-    let stack = plan.scenario.stack();
-    let (home_core, peer_core) = (plan.home_core, plan.peer_core);
     let mut log = IntervalLog::create(&plan.out_dir.join("bench.hlog"), BENCH_HISTOGRAMS)?;
-    let id = |log: &IntervalLog, name: &str| log.set.id(name).ok_or_else(|| BenchError::MissingHistogram(name.into()));
+    let mut contention = Vec::new();
+    let interleaved = measure_interleaved(plan, stop, &mut log, notes)?;
+    contention.push(("floor, pre-wake floor and stack (interleaved)", Some(interleaved.contention)));
+    let cyclictest = measure_cyclictest(plan, machine, stop, &mut log, notes, &mut contention)?;
+    if plan.peer_core == plan.home_core {
+        notes.push(format!("one usable core: both ends of the ping-pongs run on core {}", plan.home_core));
+    }
+    let (event_spec, event) = measure_event_pingpong(plan, launcher, stop, &mut log, notes, &mut contention)?;
+    let (busy_spec, busy) = measure_busy_pingpong(plan, launcher, stop, &mut log, &mut contention)?;
+    log.finish()?;
+    check_stop(stop)?;
+    settle();
+    Ok(Measured {
+        log,
+        floor_spec: interleaved.floor_spec,
+        floor: interleaved.floor,
+        cyclictest,
+        event_spec,
+        event,
+        busy_spec,
+        busy,
+        stack: interleaved.stack,
+        variants: None,
+        contention,
+    })
+}
 
-    // 1. The floor thread, the same thread with the plant's pre-wake spin, and the stack, in `rounds` interleaved
-    //    slices (ABAB...): the VM's noise drifts over minutes, and the targets compare these three.
+/// The histogram `name` of `bench.hlog`.
+fn histogram(log: &IntervalLog, name: &str) -> Result<HistId, BenchError> {
+    log.set.id(name).ok_or_else(|| BenchError::MissingHistogram(name.into()))
+}
+
+/// The cores kept out of idle while a measurement runs, as the stack keeps them (none if it does not).
+fn keep_awake(stack: &StackSettings, cores: &[usize]) -> (CoreKeeper, Vec<stack_rt::RtSetupError>) {
+    CoreKeeper::start(if stack.keep_core_awake { cores } else { &[] })
+}
+
+/// What the interleaved rounds measured.
+struct Interleaved {
+    floor_spec: floor::FloorSpec,
+    /// Every round's floor thread, in one run.
+    floor: floor::FloorRun,
+    /// Every round's stack run, in one record.
+    stack: Result<StackRun, BenchError>,
+    /// What else the machine did during the rounds.
+    contention: Contention,
+}
+
+/// 1. The floor thread, the same thread with the plant's pre-wake spin, and the stack, in `rounds` interleaved
+///    slices (ABAB...): the VM's noise drifts over minutes, and the targets compare these three.
+fn measure_interleaved(
+    plan: &Plan,
+    stop: &StopSignal,
+    log: &mut IntervalLog,
+    notes: &mut Vec<String>,
+) -> Result<Interleaved, BenchError> {
+    let stack = plan.scenario.stack();
     let rounds = plan.rounds.max(1);
-    let slice_ns = plan.duration_ns / u64::from(rounds);
-    let slice_s = plan.duration_s / f64::from(rounds);
     let floor_spec = floor::FloorSpec {
-        core: Some(home_core),
+        core: Some(plan.home_core),
         fifo_priority: Some(stack.realtime_priority),
         lock_memory: stack.lock_memory,
         zero_dma_latency: stack.zero_dma_latency,
         keep_awake: stack.keep_core_awake,
-        duration_ns: slice_ns,
+        duration_ns: plan.duration_ns / u64::from(rounds),
         period_ns: PERIOD_NS,
         pre_wake_ns: None,
     };
-    let pre_wake_ns = stack.plant_pre_wake_us * NS_PER_US;
-    let mut contention = Vec::new();
     let mut floor_run: Option<floor::FloorRun> = None;
     let mut stack_run: Option<Result<StackRun, BenchError>> = None;
-    let mut interleaved = Contention::default();
+    let mut contention = Contention::default();
     for round in 1..=rounds {
-        eprintln!(
-            "bench: [1/4] round {round}/{rounds}: floor (thread), {slice_s} s on a 1 kHz grid, SCHED_FIFO {}, core {home_core}",
-            stack.realtime_priority
-        );
         let meter = Meter::start();
-        let phase_start = monotonic_ns();
-        let run = floor::measure_floor(&floor_spec, stop)?;
-        log.record_phase(id(&log, FLOOR_THREAD)?, phase_start, &run.samples);
+        let run = measure_floor_round(plan, &floor_spec, round, stop, log)?;
         match floor_run.as_mut() {
             Some(all) => all.absorb(run),
             None => floor_run = Some(run),
         }
-        check_stop(stop)?;
-        settle();
-        if pre_wake_ns > 0 {
-            eprintln!(
-                "bench: [1/4] round {round}/{rounds}: floor (thread, pre-wake spin {} us), {slice_s} s, as the plant wakes",
-                stack.plant_pre_wake_us
-            );
-            let phase_start = monotonic_ns();
-            let spec = floor::FloorSpec { pre_wake_ns: Some(pre_wake_ns), ..floor_spec };
-            let run = floor::measure_floor(&spec, stop)?;
-            log.record_phase(id(&log, FLOOR_PRE_WAKE)?, phase_start, &run.samples);
-            check_stop(stop)?;
-            settle();
-        }
-        // The stack, with the usual outputs of `supervisor run` in stack/ (stack/round-N/ for several rounds).
-        eprintln!(
-            "bench: [1/4] round {round}/{rounds}: the stack, realtime mode, {} scenario, {slice_s} s",
-            plan.scenario.preset_name()
-        );
-        let stack_dir = if rounds == 1 {
-            plan.out_dir.join("stack")
-        } else {
-            plan.out_dir.join("stack").join(format!("round-{round}"))
-        };
-        let scenario = plan.scenario.with_duration(slice_s).map_err(|source| BenchError::Slice { slice_s, source })?;
-        let run = stack_options(&scenario, &stack_dir, &plan.bin_dir, true, true).and_then(|options| {
-            let run = run_stack_thread(&options, stop)?;
-            if let Err(e) = stack_supervisor::stack::report::write_stack_outputs(&options, &run) {
-                notes.push(format!("stack outputs in {}: {e}", stack_dir.display()));
-            }
-            Ok(run)
-        });
+        let run = measure_stack_round(plan, round, stop, notes)?;
         stack_run = Some(match (stack_run.take(), run) {
             (None, run) => run,
             (Some(Ok(mut all)), Ok(run)) => {
@@ -606,91 +613,167 @@ fn measure(
             (Some(Err(e)), _) | (_, Err(e)) => Err(e),
         });
         if let Some(c) = meter.stop() {
-            interleaved.add(&c);
+            contention.add(&c);
         }
         check_stop(stop)?;
         settle();
     }
-    contention.push(("floor, pre-wake floor and stack (interleaved)", Some(interleaved)));
     let floor_run = floor_run.ok_or(BenchError::NoFloorRound)?;
     let stack_run = stack_run.ok_or(BenchError::NoStackRound)?;
     notes.extend(floor_run.rt.denials().map(|d| format!("floor thread: {d}")));
     notes.extend(floor_run.dma_latency_error.iter().map(|e| format!("floor thread: {e}")));
     notes.extend(floor_run.keeper_error.iter().map(|e| format!("floor thread: {e}")));
-    // cyclictest and the event ping-pong run as the stack does: its cores kept out of idle, if it keeps them.
-    let keep = |cores: &[usize]| CoreKeeper::start(if stack.keep_core_awake { cores } else { &[] });
+    Ok(Interleaved { floor_spec, floor: floor_run, stack: stack_run, contention })
+}
 
-    // 1b. cyclictest, when installed.
-    let cyclictest_outcome = match cyclictest::find() {
-        None => {
-            eprintln!("bench: [2/4] floor (cyclictest): not installed (Debian: apt-get install rt-tests); skipped");
-            CyclictestOutcome::NotInstalled
-        }
-        Some(path) => {
-            let info = cyclictest::info(&path);
-            let spec = cyclictest::CyclictestSpec {
-                priority: stack.realtime_priority,
-                core: machine.usable_cores.contains(&home_core).then_some(home_core),
-                duration_s: plan.duration_s.ceil() as u64,
-                range_us: cyclictest::HISTOGRAM_RANGE_US,
-                default_system: !stack.zero_dma_latency && info.supports_default_system,
-            };
-            if !stack.zero_dma_latency && !info.supports_default_system {
-                notes.push(
-                    "cyclictest has no --default-system: it held /dev/cpu_dma_latency at 0, the stack does not".into(),
-                );
-            }
-            eprintln!(
-                "bench: [2/4] floor (cyclictest {}): cyclictest {}",
-                info.version.as_deref().unwrap_or("?"),
-                spec.args().join(" ")
-            );
-            let meter = Meter::start();
-            let phase_start = monotonic_ns();
-            let (keeper, keeper_errors) = keep(&[home_core]);
-            let result = cyclictest::run(&path, &spec, stop);
-            drop(keeper);
-            notes.extend(keeper_errors.iter().map(|e| format!("cyclictest: {e}")));
-            contention.push(("floor (cyclictest)", meter.stop()));
-            let outcome = match result {
-                Ok(run) => {
-                    // Its own warning about the flag the bench passed is no news.
-                    let expected = |l: &str| spec.default_system && l.contains("not setting cpu_dma_latency");
-                    notes.extend(
-                        run.stderr
-                            .lines()
-                            .map(str::trim)
-                            .filter(|l| !l.is_empty() && !expected(l))
-                            .map(|l| format!("cyclictest: {l}")),
-                    );
-                    // cyclictest's samples carry no time: they fill one interval spanning its run.
-                    let end_ns = monotonic_ns();
-                    let ct_id = id(&log, FLOOR_CYCLICTEST)?;
-                    log.close_at(phase_start);
-                    for value in run.histogram.iter_recorded() {
-                        for _ in 0..value.count_at_value() {
-                            log.set.record(ct_id, value.value_iterated_to());
-                        }
-                    }
-                    log.close_at(end_ns);
-                    CyclictestOutcome::Ran { version: info.version, run }
-                }
-                Err(error) => CyclictestOutcome::Failed {
-                    version: info.version,
-                    command: format!("{} {}", path.display(), spec.args().join(" ")),
-                    error,
-                },
-            };
-            check_stop(stop)?;
-            settle();
-            outcome
-        }
-    };
-
-    // 2a. The event ping-pong at the stack's priority; kept during the run, logged after it.
-    if peer_core == home_core {
-        notes.push(format!("one usable core: both ends of the ping-pongs run on core {home_core}"));
+/// One round's floor thread, then the same thread with the plant's pre-wake spin (when the scenario has one),
+/// each logged; returns the plain floor thread's run.
+fn measure_floor_round(
+    plan: &Plan,
+    floor_spec: &floor::FloorSpec,
+    round: u32,
+    stop: &StopSignal,
+    log: &mut IntervalLog,
+) -> Result<floor::FloorRun, BenchError> {
+    let stack = plan.scenario.stack();
+    let (rounds, slice_s) = (plan.rounds.max(1), plan.duration_s / f64::from(plan.rounds.max(1)));
+    eprintln!(
+        "bench: [1/4] round {round}/{rounds}: floor (thread), {slice_s} s on a 1 kHz grid, SCHED_FIFO {}, core {}",
+        stack.realtime_priority, plan.home_core
+    );
+    let phase_start = monotonic_ns();
+    let run = floor::measure_floor(floor_spec, stop)?;
+    log.record_phase(histogram(log, FLOOR_THREAD)?, phase_start, &run.samples);
+    check_stop(stop)?;
+    settle();
+    let pre_wake_ns = stack.plant_pre_wake_us * NS_PER_US;
+    if pre_wake_ns > 0 {
+        eprintln!(
+            "bench: [1/4] round {round}/{rounds}: floor (thread, pre-wake spin {} us), {slice_s} s, as the plant wakes",
+            stack.plant_pre_wake_us
+        );
+        let phase_start = monotonic_ns();
+        let spec = floor::FloorSpec { pre_wake_ns: Some(pre_wake_ns), ..*floor_spec };
+        let pre_wake = floor::measure_floor(&spec, stop)?;
+        log.record_phase(histogram(log, FLOOR_PRE_WAKE)?, phase_start, &pre_wake.samples);
+        check_stop(stop)?;
+        settle();
     }
+    Ok(run)
+}
+
+/// One round's stack run, with the usual outputs of `supervisor run` in stack/ (stack/round-N/ for several
+/// rounds). The outer error ends the bench (no slice of the scenario); the inner one is the round's.
+fn measure_stack_round(
+    plan: &Plan,
+    round: u32,
+    stop: &StopSignal,
+    notes: &mut Vec<String>,
+) -> Result<Result<StackRun, BenchError>, BenchError> {
+    let (rounds, slice_s) = (plan.rounds.max(1), plan.duration_s / f64::from(plan.rounds.max(1)));
+    eprintln!(
+        "bench: [1/4] round {round}/{rounds}: the stack, realtime mode, {} scenario, {slice_s} s",
+        plan.scenario.preset_name()
+    );
+    let stack_dir = if rounds == 1 {
+        plan.out_dir.join("stack")
+    } else {
+        plan.out_dir.join("stack").join(format!("round-{round}"))
+    };
+    let scenario = plan.scenario.with_duration(slice_s).map_err(|source| BenchError::Slice { slice_s, source })?;
+    Ok(stack_options(&scenario, &stack_dir, &plan.bin_dir, true, true).and_then(|options| {
+        let run = run_stack_thread(&options, stop)?;
+        if let Err(e) = stack_supervisor::stack::report::write_stack_outputs(&options, &run) {
+            notes.push(format!("stack outputs in {}: {e}", stack_dir.display()));
+        }
+        Ok(run)
+    }))
+}
+
+/// 1b. cyclictest, when installed, its cores kept out of idle as the stack keeps its own.
+fn measure_cyclictest(
+    plan: &Plan,
+    machine: &Machine,
+    stop: &StopSignal,
+    log: &mut IntervalLog,
+    notes: &mut Vec<String>,
+    contention: &mut Vec<(&'static str, Option<Contention>)>,
+) -> Result<CyclictestOutcome, BenchError> {
+    let stack = plan.scenario.stack();
+    let home_core = plan.home_core;
+    let Some(path) = cyclictest::find() else {
+        eprintln!("bench: [2/4] floor (cyclictest): not installed (Debian: apt-get install rt-tests); skipped");
+        return Ok(CyclictestOutcome::NotInstalled);
+    };
+    let info = cyclictest::info(&path);
+    let spec = cyclictest::CyclictestSpec {
+        priority: stack.realtime_priority,
+        core: machine.usable_cores.contains(&home_core).then_some(home_core),
+        duration_s: plan.duration_s.ceil() as u64,
+        range_us: cyclictest::HISTOGRAM_RANGE_US,
+        default_system: !stack.zero_dma_latency && info.supports_default_system,
+    };
+    if !stack.zero_dma_latency && !info.supports_default_system {
+        notes.push("cyclictest has no --default-system: it held /dev/cpu_dma_latency at 0, the stack does not".into());
+    }
+    eprintln!(
+        "bench: [2/4] floor (cyclictest {}): cyclictest {}",
+        info.version.as_deref().unwrap_or("?"),
+        spec.args().join(" ")
+    );
+    let meter = Meter::start();
+    let phase_start = monotonic_ns();
+    let (keeper, keeper_errors) = keep_awake(&stack, &[home_core]);
+    let result = cyclictest::run(&path, &spec, stop);
+    drop(keeper);
+    notes.extend(keeper_errors.iter().map(|e| format!("cyclictest: {e}")));
+    contention.push(("floor (cyclictest)", meter.stop()));
+    let outcome = match result {
+        Ok(run) => {
+            // Its own warning about the flag the bench passed is no news.
+            let expected = |l: &str| spec.default_system && l.contains("not setting cpu_dma_latency");
+            notes.extend(
+                run.stderr
+                    .lines()
+                    .map(str::trim)
+                    .filter(|l| !l.is_empty() && !expected(l))
+                    .map(|l| format!("cyclictest: {l}")),
+            );
+            // cyclictest's samples carry no time: they fill one interval spanning its run.
+            let end_ns = monotonic_ns();
+            let ct_id = histogram(log, FLOOR_CYCLICTEST)?;
+            log.close_at(phase_start);
+            for value in run.histogram.iter_recorded() {
+                for _ in 0..value.count_at_value() {
+                    log.set.record(ct_id, value.value_iterated_to());
+                }
+            }
+            log.close_at(end_ns);
+            CyclictestOutcome::Ran { version: info.version, run }
+        }
+        Err(error) => CyclictestOutcome::Failed {
+            version: info.version,
+            command: format!("{} {}", path.display(), spec.args().join(" ")),
+            error,
+        },
+    };
+    check_stop(stop)?;
+    settle();
+    Ok(outcome)
+}
+
+/// 2a. The event ping-pong at the stack's priority, its cores kept out of idle as the stack keeps its own; kept
+///     during the run, logged after it.
+fn measure_event_pingpong(
+    plan: &Plan,
+    launcher: &PeerLauncher,
+    stop: &StopSignal,
+    log: &mut IntervalLog,
+    notes: &mut Vec<String>,
+    contention: &mut Vec<(&'static str, Option<Contention>)>,
+) -> Result<(PingPongSpec, Result<PingPongRun, PingPongError>), BenchError> {
+    let stack = plan.scenario.stack();
+    let (home_core, peer_core) = (plan.home_core, plan.peer_core);
     let event_spec = event_pingpong_spec(&stack, plan.duration_ns, home_core, peer_core);
     eprintln!(
         "bench: [3/4] iceoryx2 event ping-pong: {} s at 1 kHz, SCHED_FIFO {}, cores {home_core} <-> {peer_core}",
@@ -699,7 +782,7 @@ fn measure(
     let mut event_samples: Vec<(u64, u64)> = Vec::with_capacity((plan.duration_ns / PERIOD_NS + 16) as usize);
     let meter = Meter::start();
     let phase_start = monotonic_ns();
-    let (keeper, keeper_errors) = keep(&[home_core]);
+    let (keeper, keeper_errors) = keep_awake(&stack, &[home_core]);
     notes.extend(keeper_errors.iter().map(|e| format!("event ping-pong: {e}")));
     let event_run = {
         let mut sink = |trip: RoundTrip| {
@@ -711,11 +794,21 @@ fn measure(
     };
     drop(keeper);
     contention.push(("iceoryx2 event ping-pong", meter.stop()));
-    log.record_phase(id(&log, EVENT_ROUND_TRIP)?, phase_start, &event_samples);
+    log.record_phase(histogram(log, EVENT_ROUND_TRIP)?, phase_start, &event_samples);
     check_stop(stop)?;
     settle();
+    Ok((event_spec, event_run))
+}
 
-    // 2b. The busy-poll ping-pong at SCHED_OTHER, logged as it runs (millions of round trips).
+/// 2b. The busy-poll ping-pong at SCHED_OTHER, logged as it runs (millions of round trips).
+fn measure_busy_pingpong(
+    plan: &Plan,
+    launcher: &PeerLauncher,
+    stop: &StopSignal,
+    log: &mut IntervalLog,
+    contention: &mut Vec<(&'static str, Option<Contention>)>,
+) -> Result<(PingPongSpec, Result<PingPongRun, PingPongError>), BenchError> {
+    let (home_core, peer_core) = (plan.home_core, plan.peer_core);
     let other_end = |core| RtRequest { core: Some(core), fifo_priority: None, lock_memory: false };
     let busy_spec = PingPongSpec {
         mode: PingPongMode::BusyPoll,
@@ -733,30 +826,13 @@ fn measure(
     log.close_at(monotonic_ns());
     let meter = Meter::start();
     let busy_run = {
-        let busy_id = id(&log, BUSY_POLL_ROUND_TRIP)?;
-        let log = &mut log;
+        let busy_id = histogram(log, BUSY_POLL_ROUND_TRIP)?;
         let mut sink = |trip: RoundTrip| log.record(busy_id, trip.sent_ns, trip.round_trip_ns);
         run_pingpong(&busy_spec, launcher, stop, &mut sink)
     };
     contention.push(("iceoryx2 busy-poll ping-pong", meter.stop()));
     log.close_at(monotonic_ns());
-    log.finish()?;
-    check_stop(stop)?;
-    settle();
-
-    Ok(Measured {
-        log,
-        floor_spec,
-        floor: floor_run,
-        cyclictest: cyclictest_outcome,
-        event_spec,
-        event: event_run,
-        busy_spec,
-        busy: busy_run,
-        stack: stack_run,
-        variants: None,
-        contention,
-    })
+    Ok((busy_spec, busy_run))
 }
 
 fn check_stop(stop: &StopSignal) -> Result<(), BenchError> {

@@ -7,11 +7,11 @@ use stack_rt::RtReport;
 use stack_supervisor::setup::StackSection;
 
 use super::machine::{load_average_text, Contention, Machine};
-use super::pingpong::{PingPongError, PingPongRun, PingPongSpec};
 use super::{
     cyclictest, targets, variants, CyclictestOutcome, Measured, Plan, BUSY_POLL_ROUND_TRIP, EVENT_ROUND_TRIP,
     FLOOR_CYCLICTEST, FLOOR_PRE_WAKE, FLOOR_THREAD, HOPS,
 };
+use crate::pingpong::{PingPongError, PingPongRun, PingPongSpec};
 use stack_supervisor::latency::{self, HistogramSource, Percentiles};
 use stack_supervisor::report::WriteError;
 

@@ -12,9 +12,9 @@ use stack_rt::StackSettings;
 use stack_rt::{StopSignal, NS_PER_MS};
 use stack_supervisor::setup::StackSection;
 
-use super::floor::{self, FloorSpec};
 use super::machine::Contention;
 use super::{BenchError, IntervalLog, Meter};
+use stack_doctor::floor::{self, FloorSpec};
 use stack_supervisor::latency::{self, HistogramSource, Percentiles};
 
 /// Where the four processes run in a pinned variant.
