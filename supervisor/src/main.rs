@@ -1,5 +1,6 @@
-//! `supervisor`: the stack's one user-facing command line. The work is done by the `stack-supervisor` and
-//! `stack-bench` libraries; this binary parses the command line and prints what failed.
+//! `supervisor`: the stack's one user-facing command line. The work is done by the `stack-supervisor`,
+//! `stack-doctor`, `stack-faults` and `stack-bench` libraries; this binary parses the command line and prints what
+//! failed.
 //!
 //! - `offline`: the library composed in one process (the reference run).
 //! - `compare`: the four controllers on both presets beside Table 5, and the observer comparison.
@@ -21,9 +22,10 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 use control_core::scenario::{Scenario, ScenarioLoadError};
+use stack_bench::bench;
 use stack_bench::bench::{BenchError, PingPongError};
-use stack_bench::faultbench::FaultbenchError;
-use stack_bench::{bench, faultbench};
+use stack_faults::faultbench;
+use stack_faults::faultbench::FaultbenchError;
 use stack_rt::StopSignalCreateError;
 use stack_supervisor::latency::BudgetLoadError;
 use stack_supervisor::offline::OfflineError;
@@ -322,7 +324,7 @@ enum CommandError {
     #[error(transparent)]
     Faultbench(#[from] FaultbenchError),
     #[error(transparent)]
-    Chaos(#[from] stack_bench::chaos::ChaosError),
+    Chaos(#[from] stack_faults::chaos::ChaosError),
     #[error(transparent)]
     Model(#[from] model_cmd::ModelCommandError),
     #[error(transparent)]
@@ -380,7 +382,7 @@ fn run(command: Command) -> Result<ExitCode, CommandError> {
             out,
             bin_dir,
         } => {
-            use stack_bench::chaos;
+            use stack_faults::chaos;
             let plan = chaos::ChaosPlan {
                 duration_s: duration,
                 rate_per_min: chaos::parse_rate(&rate)?,
@@ -408,7 +410,7 @@ fn run(command: Command) -> Result<ExitCode, CommandError> {
             return Ok(if report.passed() { ExitCode::SUCCESS } else { ExitCode::FAILURE });
         }
         Command::Hostile { run_tag, root, run_id, duration_ms, out } => {
-            use stack_supervisor::hostile;
+            use stack_faults::hostile;
             let stop = stack_rt::install_stop_handler().map_err(|e| CommandError::Hostile(e.to_string()))?;
             let args =
                 hostile::HostileArgs { run_tag, root, run_id, duration_ns: duration_ms * stack_rt::NS_PER_MS, out };
@@ -569,7 +571,7 @@ fn run_command(command: Command) -> Result<ExitCode, CommandError> {
         external: external_roles,
         external_timeout: std::time::Duration::from_secs_f64(external_timeout),
     };
-    stack_bench::doctor::print_startup_fails(&options);
+    stack_doctor::print_startup_fails(&options);
     let stop = stack_rt::install_stop_handler()?;
     let run = stack::run_stack(&options, &stop)?;
     let (_summary, verdict) = stack::report::write_stack_outputs(&options, &run)?;
@@ -581,10 +583,9 @@ fn run_command(command: Command) -> Result<ExitCode, CommandError> {
 
 /// `supervisor doctor`: the table (or JSON) on stdout; exit status 1 when an item is FAIL.
 fn doctor_command(scenario: Option<PathBuf>, json: bool, probe_seconds: f64) -> Result<ExitCode, CommandError> {
-    use stack_bench::doctor;
     let scenario = setup::ScenarioChoice { scenario, ..Default::default() }.load()?;
     let stop = stack_rt::install_stop_handler()?;
-    let report = doctor::doctor(&doctor::Root::system(), &scenario, probe_seconds, &stop);
+    let report = stack_doctor::doctor(&stack_doctor::Root::system(), &scenario, probe_seconds, &stop);
     if json {
         println!("{}", report.to_json());
     } else {
