@@ -186,7 +186,6 @@ impl Arm3Kinematics {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::{SerialChain, ARM3_URDF};
 
     fn kinematics() -> Arm3Kinematics {
         Arm3Kinematics::from(&ArmParams::paper())
@@ -229,21 +228,6 @@ mod tests {
         check([0.0, half_pi, -half_pi], [l3, 0.0, l1 + l2]);
         check([0.0, 0.0, half_pi], [l2, 0.0, l1 + l3]);
         check([std::f64::consts::PI, 0.0, 0.0], [-(l2 + l3), 0.0, l1]);
-    }
-
-    #[test]
-    fn forward_kinematics_matches_urdf_frames() {
-        let chain = match SerialChain::<3>::from_urdf_str(ARM3_URDF) {
-            Ok(chain) => chain,
-            Err(e) => panic!("the shipped URDF must load: {e}"),
-        };
-        let kinematics = kinematics();
-        for q in CONFIGURATIONS {
-            let q = Vector3::from(q);
-            // The tool sits at l3 along link 3's x axis.
-            let tool = chain.link_poses(&q)[2] * nalgebra::Point3::new(kinematics.l3, 0.0, 0.0);
-            assert!((tool.coords - kinematics.forward_kinematics(&q)).amax() < 1e-14, "at {q:?}");
-        }
     }
 
     #[test]

@@ -1,7 +1,9 @@
 //! The APPTMC paper's method, its baselines and the arms it runs on as plain library code.
 //!
-//! No I/O, no clock, no IPC, no logging and no allocation per step: every `step` works on
-//! fixed-size nalgebra types. The processes and the offline runner compose these pieces.
+//! No I/O, no clock, no IPC, no logging, no file formats and no allocation per step: every `step` works on
+//! fixed-size nalgebra types. A run is described by plain values ([`setup::Setup`]); reading them from a
+//! scenario file, and arms from URDF, is `control-scenario`'s. The processes and the offline runner compose
+//! these pieces.
 //!
 //! The laws and the stages are generic over the number of joints N; a program reads the arm at start-up and
 //! picks its N once with [`with_joints!`]. Records and reports, which are not on the step path, carry
@@ -12,7 +14,6 @@ use nalgebra::SVector;
 pub mod arm;
 pub mod controller;
 pub mod cycle;
-pub mod feasibility;
 pub mod kinematics;
 pub mod laws;
 pub mod metrics;
@@ -23,7 +24,7 @@ pub mod ppf;
 pub mod reference;
 pub mod replay;
 pub mod safety;
-pub mod scenario;
+pub mod setup;
 pub mod signal;
 pub mod sim;
 pub mod sliding;
@@ -88,7 +89,7 @@ macro_rules! with_joints {
                 const $N: usize = 7;
                 $body
             }
-            other => unreachable!("{other} joints: a scenario is validated to 1..={} joints", $crate::MAX_JOINTS),
+            other => unreachable!("{other} joints: an arm has 1..={} joints", $crate::MAX_JOINTS),
         }
     };
 }

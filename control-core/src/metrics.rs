@@ -2,7 +2,6 @@
 //! convergence, and the SHA-256 of the trajectory used to prove bit-identity across modes.
 
 use nalgebra::{SVector, Vector3};
-use serde::Serialize;
 use sha2::{Digest, Sha256};
 
 use crate::arm::ArmModel;
@@ -112,7 +111,8 @@ impl TrajectoryHasher {
 }
 
 /// RMSE figures of Eq. (33).
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize))]
 pub struct Rmse {
     /// m.
     pub x: f64,
@@ -126,14 +126,16 @@ pub struct Rmse {
 }
 
 /// Chattering: |tau_k - tau_(k-1)| after `chattering_from`, per joint (N m).
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize))]
 pub struct Chattering {
     pub mean: Vec<f64>,
     pub max: Vec<f64>,
 }
 
 /// Observer figures.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize))]
 pub struct ObserverFigures {
     /// First time after which |Delta_hat - Delta| stays under the threshold on every joint (s); None if never.
     pub convergence_s: Option<f64>,
@@ -145,7 +147,8 @@ pub struct ObserverFigures {
 }
 
 /// The control figures of a run.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize))]
 pub struct ControlFigures {
     pub rmse: Rmse,
     /// Cycles in which some joint's error was outside the paper's band (14) anchored at t = 0.
@@ -372,23 +375,4 @@ pub fn control_figures<const N: usize>(
         figures.push(r);
     }
     figures.finish()
-}
-
-/// A [`FiguresAccumulator`] for a run of `scenario`, on its arm and its paper band.
-pub fn scenario_accumulator<const N: usize>(scenario: &crate::scenario::Scenario) -> FiguresAccumulator<N> {
-    FiguresAccumulator::new(
-        crate::laws::true_model::<N>(scenario),
-        crate::laws::paper_band::<N>(scenario),
-        scenario.metrics,
-    )
-}
-
-/// [`control_figures`] of a run of `scenario`, on its arm and its paper band.
-pub fn scenario_figures(records: &[CycleRecord], scenario: &crate::scenario::Scenario) -> ControlFigures {
-    crate::with_joints!(scenario.n_joints, N => control_figures(
-        records,
-        &crate::laws::true_model::<N>(scenario),
-        &crate::laws::paper_band::<N>(scenario),
-        &scenario.metrics,
-    ))
 }

@@ -16,6 +16,7 @@ use crate::state::JointState;
 
 /// How joint friction is modelled and integrated.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize), serde(rename_all = "lowercase"))]
 pub enum FrictionModel {
     /// Table 3: `coulomb sign(p') + viscous p'`, explicit Euler.
     Sign,

@@ -11,11 +11,11 @@ use crate::cycle::{
     self, ControlStage, ControllerSnapshot, ObserveStage, ObserverSnapshot, PlantSnapshot, SnapshotLayout,
 };
 use crate::kinematics::IkSolveError;
-use crate::laws::{self, AnyObserver};
+use crate::laws;
 use crate::metrics::{pad_reference, pad_state, CycleRecord, FLAG_CONTROLLER_ERROR, FLAG_DEGRADED, FLAG_REARMED};
 use crate::plant::{Plant, PlantStepError};
 use crate::safety::{Candidate, CommandSource, DriveWatchdog, Gate};
-use crate::scenario::Scenario;
+use crate::setup::Setup;
 use crate::trajectory::{Reference, ReferenceError};
 use crate::{pad, Joints};
 
@@ -178,31 +178,29 @@ pub struct Replayer<const N: usize> {
 }
 
 impl<const N: usize> Replayer<N> {
-    /// The chain of `scenario` at cycle 0, as the stack starts it. `digest` is the checkpoint digest the processes
+    /// The chain of `setup` at cycle 0, as the stack starts it. `digest` is the checkpoint digest the processes
     /// report when they resume.
-    pub fn new(scenario: &Scenario, digest: fn(&[f64]) -> u64) -> Result<Self, ReplayError> {
-        let trajectory = laws::trajectory::<N>(scenario)?;
-        let initial = laws::initial_state_on(scenario, &trajectory)
-            .map_err(|source| ReplayError::Reference { time: 0.0, source })?;
-        let watchdog = laws::drive_watchdog::<N>(scenario);
-        Ok(Self {
-            plant: laws::plant(scenario, initial),
+    pub fn new(setup: &Setup<N>, digest: fn(&[f64]) -> u64) -> Self {
+        let laws = &setup.laws;
+        let watchdog = laws.drive_watchdog();
+        Self {
+            plant: setup.plant(),
             watchdog,
             fresh_watchdog: watchdog,
             uncertainty: SVector::repeat(f64::NAN),
             command_in_time: false,
-            observe: ObserveStage::new(AnyObserver::new(scenario, scenario.observer, &initial)),
-            shadow: ObserveStage::new(AnyObserver::new(scenario, scenario.observer.other(), &initial)),
-            control: ControlStage::with_reference(scenario, trajectory.clone()),
-            gate: laws::gate::<N>(scenario),
-            trajectory,
-            dt: scenario.dt,
+            observe: ObserveStage::new(setup.observer(laws.observer)),
+            shadow: ObserveStage::new(setup.observer(laws.observer.other())),
+            control: setup.control_stage(),
+            gate: laws.gate(),
+            trajectory: setup.reference.clone(),
+            dt: laws.dt,
             observer_snapshots: SnapshotRing::new(),
             controller_snapshots: SnapshotRing::new(),
             plant_snapshots: SnapshotRing::new(),
             digest,
             values: vec![0.0; 4 * cycle::SNAPSHOT_LAW_CAPACITY],
-        })
+        }
     }
 
     fn plant_snapshot(&self) -> PlantSnapshot<N> {
@@ -376,61 +374,4 @@ pub struct ReplayStates<const N: usize> {
     pub controller: ControllerSnapshot<N>,
     /// The gate's state (its policy counters, latch and hold law), as Rust's debug format prints it.
     pub gate: String,
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::sim::{run_offline, OfflineOptions};
-
-    fn digest(values: &[f64]) -> u64 {
-        values.iter().fold(0u64, |hash, v| hash.rotate_left(7) ^ v.to_bits())
-    }
-
-    fn scenario() -> Scenario {
-        Scenario::preset("paper").expect("paper").with_duration(0.5).expect("duration")
-    }
-
-    #[test]
-    fn nominal_decisions_replay_the_offline_run() {
-        let s = scenario();
-        let offline = run_offline(&s, &OfflineOptions { shadow: None, faults: Vec::new() }).expect("offline");
-        let mut replayer = Replayer::<3>::new(&s, digest).expect("replayer");
-        for expected in &offline.records {
-            let cycle = replayer.step(expected.seq, &Decisions::NOMINAL, true).expect("step");
-            let r = cycle.record;
-            assert_eq!((r.state, r.torque, r.source), (expected.state, expected.torque, expected.source), "{}", r.seq);
-            assert_eq!((r.estimate, r.band_high, r.flags), (expected.estimate, expected.band_high, expected.flags));
-        }
-    }
-
-    /// A command that missed the gate gives the gate's fallback, and a drive without its command its own; a
-    /// restore from a seq the replay holds with another digest is refused, naming both.
-    #[test]
-    fn imposed_decisions_change_the_cycle_and_a_foreign_checkpoint_is_refused() {
-        let s = scenario();
-        let mut replayer = Replayer::<3>::new(&s, digest).expect("replayer");
-        for seq in 0..300 {
-            replayer.step(seq, &Decisions::NOMINAL, true).expect("step");
-        }
-        let late = Decisions { bits: decided::NOMINAL & !decided::COMMAND_ON_TIME, restores: [None; 3] };
-        let cycle = replayer.step(300, &late, true).expect("step");
-        assert_eq!((cycle.gate_source, cycle.record.source), (CommandSource::RepeatLast, CommandSource::RepeatLast));
-        assert!(cycle.record.band_high[0].is_nan(), "no command at the gate: no band in the record");
-        let fallback = Decisions { bits: decided::NOMINAL & !decided::PLANT_COMMAND_IN_TIME, restores: [None; 3] };
-        let cycle = replayer.step(301, &fallback, true).expect("step");
-        assert_eq!((cycle.gate_source, cycle.record.source), (CommandSource::Controller, CommandSource::RepeatLast));
-
-        let mut resumed = Decisions::NOMINAL;
-        resumed.restores[Restartable::Controller as usize] = Some(Resume { seq: 301, digest: 42 });
-        match replayer.step(302, &resumed, true) {
-            Err(ReplayError::SnapshotDiffers { seq: 302, process: "controller", from: 301, recorded: 42, .. }) => {}
-            other => panic!("{other:?}"),
-        }
-        // The replay keeps the last few snapshots only: cycle 7's is gone.
-        resumed.restores[Restartable::Controller as usize] = Some(Resume { seq: 7, digest: 42 });
-        assert!(matches!(replayer.step(302, &resumed, true), Err(ReplayError::NoSnapshot { from: 7, .. })));
-        let without_estimate = Decisions { bits: decided::NOMINAL & !decided::OBSERVER_STEPPED, restores: [None; 3] };
-        assert_eq!(replayer.step(303, &without_estimate, true), Err(ReplayError::NoEstimate { seq: 303 }));
-    }
 }

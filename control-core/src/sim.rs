@@ -3,15 +3,15 @@
 //! reference the lockstep and realtime modes are compared with, bit for bit. It runs the same stages
 //! ([`crate::cycle`]) as the processes, so the two agree by construction.
 
-use nalgebra::DVector;
+use nalgebra::{DVector, SVector};
 
-use crate::cycle::{self, ControlStage, ObserveStage};
+use crate::cycle::{self, ObserveStage};
 use crate::kinematics::IkSolveError;
-use crate::laws::{self, AnyObserver};
+use crate::laws::{self, ObserverKind};
 use crate::metrics::{self, pad_reference, pad_state, CycleRecord};
 use crate::plant::PlantStepError;
 use crate::safety::Candidate;
-use crate::scenario::{ObserverKind, Scenario};
+use crate::setup::Setup;
 use crate::{pad, Joints};
 
 /// The offline run could not go on.
@@ -57,20 +57,20 @@ pub struct NanFault {
 /// Options of an offline run.
 #[derive(Debug, Clone, PartialEq)]
 pub struct OfflineOptions {
-    /// The shadow observer; by default the other kind with the scenario's initial errors.
+    /// The shadow observer (usually the other kind with the run's initial errors); none: no shadow.
     pub shadow: Option<ShadowObserver>,
     /// Faults to inject.
     pub faults: Vec<NanFault>,
 }
 
 impl OfflineOptions {
-    /// The other observer in the shadow, with the scenario's initial errors.
-    pub fn with_default_shadow(scenario: &Scenario) -> Self {
+    /// The other observer in the shadow, with the run's initial errors, and no faults.
+    pub fn with_default_shadow<const N: usize>(laws: &crate::setup::Laws<N>) -> Self {
         Self {
             shadow: Some(ShadowObserver {
-                kind: scenario.observer.other(),
-                velocity_error: scenario.observer_velocity_error.clone(),
-                estimate: scenario.observer_estimate.clone(),
+                kind: laws.observer.other(),
+                velocity_error: DVector::from_column_slice(laws.observer_velocity_error.as_slice()),
+                estimate: DVector::from_column_slice(laws.observer_estimate.as_slice()),
             }),
             faults: Vec::new(),
         }
@@ -88,35 +88,30 @@ pub struct OfflineRun {
     pub figures: metrics::ControlFigures,
 }
 
-/// Runs the scenario for its `cycles`: the stages of [`cycle`] in the stack's order (plant -> observer ->
+/// Runs `setup` for its `cycles`: the stages of [`cycle`] in the stack's order (plant -> observer ->
 /// controller -> gate -> drive watchdog -> plant step), on the values the processes would exchange.
-pub fn run_offline(scenario: &Scenario, options: &OfflineOptions) -> Result<OfflineRun, OfflineRunError> {
-    if scenario.until_stopped() {
+pub fn run_offline<const N: usize>(setup: &Setup<N>, options: &OfflineOptions) -> Result<OfflineRun, OfflineRunError> {
+    let laws = &setup.laws;
+    if laws.until_stopped() {
         return Err(OfflineRunError::UntilStopped);
     }
-    crate::with_joints!(scenario.n_joints, N => run_offline_joints::<N>(scenario, options))
-}
-
-fn run_offline_joints<const N: usize>(
-    scenario: &Scenario,
-    options: &OfflineOptions,
-) -> Result<OfflineRun, OfflineRunError> {
-    let trajectory = laws::trajectory::<N>(scenario)?;
-    let initial = laws::initial_state_on(scenario, &trajectory)
-        .map_err(|source| OfflineRunError::Reference { time: 0.0, source })?;
-    let mut plant = laws::plant(scenario, initial);
-    let mut observe = ObserveStage::new(AnyObserver::new(scenario, scenario.observer, &initial));
+    let (trajectory, initial) = (&setup.reference, setup.initial);
+    let mut plant = setup.plant();
+    let mut observe = ObserveStage::new(setup.observer(laws.observer));
     let mut shadow = options.shadow.as_ref().map(|s| {
-        let (velocity_error, estimate) = (laws::joints(&s.velocity_error), laws::joints(&s.estimate));
-        ObserveStage::new(AnyObserver::with_initial_error(scenario, s.kind, &initial, &velocity_error, &estimate))
+        assert_eq!(s.velocity_error.len(), N, "a shadow observer's initial errors have N entries");
+        assert_eq!(s.estimate.len(), N, "a shadow observer's initial errors have N entries");
+        let velocity_error = SVector::<f64, N>::from_column_slice(s.velocity_error.as_slice());
+        let estimate = SVector::<f64, N>::from_column_slice(s.estimate.as_slice());
+        ObserveStage::new(laws.observer_with_initial_error(s.kind, &initial, &velocity_error, &estimate))
     });
-    let mut control = ControlStage::with_reference(scenario, trajectory.clone());
-    let mut gate = laws::gate::<N>(scenario);
-    let mut watchdog = laws::drive_watchdog::<N>(scenario);
-    let dt = scenario.dt;
-    let mut records = Vec::with_capacity(scenario.cycles as usize);
+    let mut control = setup.control_stage();
+    let mut gate = laws.gate();
+    let mut watchdog = laws.drive_watchdog();
+    let dt = laws.dt;
+    let mut records = Vec::with_capacity(laws.cycles as usize);
     let nan = Joints::repeat(f64::NAN);
-    for seq in 0..scenario.cycles {
+    for seq in 0..laws.cycles {
         let time = laws::cycle_time(seq, dt);
         let mut state = plant.state;
         if options.faulted(FaultedStage::Plant, seq) {
@@ -133,7 +128,7 @@ fn run_offline_joints<const N: usize>(
             cycle::corrupt(&mut command.torque);
         }
         let reference =
-            cycle::reference(&trajectory, seq, dt).map_err(|source| OfflineRunError::Reference { time, source })?;
+            cycle::reference(trajectory, seq, dt).map_err(|source| OfflineRunError::Reference { time, source })?;
         let position_error = state.position - reference.position;
         let decision = gate.decide(&state, &position_error, Candidate::Arrived(command.torque), false);
         let (torque, source) = watchdog.apply(&plant.state, Some((decision.torque, decision.source)));
@@ -154,6 +149,6 @@ fn run_offline_joints<const N: usize>(
             flags: command.flags,
         });
     }
-    let figures = metrics::scenario_figures(&records, scenario);
+    let figures = laws.figures(&records);
     Ok(OfflineRun { records, figures })
 }

@@ -36,7 +36,6 @@
 //! ```
 
 use nalgebra::{Matrix3, Vector3};
-use serde::{Deserialize, Serialize};
 
 use super::{Dynamics, STANDARD_GRAVITY};
 
@@ -46,8 +45,8 @@ use super::{Dynamics, STANDARD_GRAVITY};
 /// about the centre of mass in that frame. The closed form [`Arm3`] uses lc1z only in the (constant) potential energy,
 /// and requires the other centre-of-mass entries of link 1 and the y and z entries of links 2 and 3 to be zero
 /// (see [`ArmParams::validate`]).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize), serde(deny_unknown_fields))]
 pub struct ArmParams {
     /// Link lengths l1, l2, l3 (m): shoulder height, upper arm, forearm.
     pub link_lengths: [f64; 3],
@@ -321,7 +320,7 @@ impl Dynamics<3> for Arm3 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::{forward_dynamics, SerialChain, ARM3_URDF};
+    use crate::model::forward_dynamics;
 
     /// Random-but-fixed joint positions (rad) and velocities (rad/s), including q_d(0) of trajectory (32).
     const STATES: [([f64; 3], [f64; 3]); 6] = [
@@ -339,13 +338,6 @@ mod tests {
 
     fn arm() -> Arm3 {
         Arm3::new(ArmParams::paper())
-    }
-
-    fn urdf_chain() -> SerialChain<3> {
-        match SerialChain::<3>::from_urdf_str(ARM3_URDF) {
-            Ok(chain) => chain,
-            Err(e) => panic!("the shipped URDF must load: {e}"),
-        }
     }
 
     /// Largest absolute entry of a matrix.
@@ -375,22 +367,6 @@ mod tests {
             ArmParamsValidateError::UnsupportedCenterOfMass { link_idx: 1, value: 0.01 },
         );
         check(|p| p.gravity = -9.81, ArmParamsValidateError::NegativeGravity { value: -9.81 });
-    }
-
-    #[test]
-    fn params_round_trip_through_toml_and_reject_unknown_keys() {
-        let params = ArmParams::paper();
-        let text = match toml::to_string(&params) {
-            Ok(text) => text,
-            Err(e) => panic!("serialize: {e}"),
-        };
-        let back: ArmParams = match toml::from_str(&text) {
-            Ok(back) => back,
-            Err(e) => panic!("deserialize: {e}"),
-        };
-        assert_eq!(back, params);
-        let with_typo = format!("{text}\nlink_length = [1.0, 1.0, 1.0]\n");
-        assert!(toml::from_str::<ArmParams>(&with_typo).is_err());
     }
 
     #[test]
@@ -428,39 +404,6 @@ mod tests {
                 let slope = (arm.potential_energy(&(q + dq)) - arm.potential_energy(&(q - dq))) / (2.0 * step);
                 assert!((slope - g[joint_idx]).abs() < 1e-6, "dV/dq{joint_idx} = {slope}, g = {}", g[joint_idx]);
             }
-        }
-    }
-
-    #[test]
-    fn closed_form_matches_urdf_chain() {
-        let arm = arm();
-        let chain = urdf_chain();
-        for case in &STATES {
-            let (q, dq) = state(case);
-            let h_err = max_abs(&(arm.mass_matrix(&q) - chain.mass_matrix(&q)));
-            let g_err = (arm.gravity_vector(&q) - chain.gravity_vector(&q)).amax();
-            // The chain's bias minus its gravity is C(q, q') q' computed exactly by Newton-Euler.
-            let coriolis_torque = chain.bias_vector(&q, &dq) - chain.gravity_vector(&q);
-            let c_err = (arm.coriolis_matrix(&q, &dq) * dq - coriolis_torque).amax();
-            assert!(h_err < 1e-10, "H differs by {h_err} at {q:?}");
-            assert!(g_err < 1e-10, "g differs by {g_err} at {q:?}");
-            assert!(c_err < 1e-10, "C q' differs by {c_err} at {q:?}");
-        }
-    }
-
-    #[test]
-    fn inverse_dynamics_matches_newton_euler() {
-        let arm = arm();
-        let chain = urdf_chain();
-        let accelerations = [[0.0, 0.0, 0.0], [1.0, -2.0, 3.0], [-0.5, 4.0, -1.5]];
-        for (case, ddq) in STATES.iter().zip(accelerations.iter().cycle()) {
-            let (q, dq) = state(case);
-            let ddq = Vector3::from(*ddq);
-            let tau = arm.inverse_dynamics(&q, &dq, &ddq);
-            let expected = arm.mass_matrix(&q) * ddq + arm.coriolis_matrix(&q, &dq) * dq + arm.gravity_vector(&q);
-            assert!((tau - expected).amax() < 1e-12);
-            let rnea_err = (tau - chain.inverse_dynamics(&q, &dq, &ddq)).amax();
-            assert!(rnea_err < 1e-10, "tau differs from RNEA by {rnea_err} at {q:?}");
         }
     }
 

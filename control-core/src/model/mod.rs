@@ -1,5 +1,5 @@
-//! Rigid-body dynamics of serial arms: the closed form of the paper's arm, a generic chain with its tip kinematics,
-//! arms from URDF (the shipped arm3, UR5 and Panda among them) and the model report of `supervisor model`.
+//! Rigid-body dynamics of serial arms: the closed form of the paper's arm and a generic chain with its tip
+//! kinematics (`control-scenario` builds chains from URDF).
 
 use nalgebra::{SMatrix, SVector};
 
@@ -21,16 +21,9 @@ pub trait Dynamics<const N: usize> {
 
 pub mod arm3;
 pub mod chain;
-pub mod report;
-pub mod urdf;
 
 pub use arm3::{Arm3, ArmParams, ArmParamsValidateError};
 pub use chain::{ChainJoint, JointKind, LinkInertial, SerialChain};
-pub use report::{ModelReport, ModelReportError, MAX_REPORT_DOF};
-pub use urdf::{
-    shipped_arm, shipped_urdf, ArmDescription, ChainEnd, JointLimits, ShippedArm, UrdfLoadError, ARM3_URDF, PANDA_URDF,
-    SHIPPED_ARMS, UR5_URDF,
-};
 
 /// Standard gravitational acceleration used by the paper's arm (m/s^2).
 pub const STANDARD_GRAVITY: f64 = 9.81;

@@ -166,7 +166,8 @@ mod tests {
 
     use super::*;
     use crate::reference::ik::table_tracking_error;
-    use crate::reference::test_support::{assert_c2_at, assert_derivatives_consistent, three_link_arm};
+    use crate::reference::ik::test_arm::three_link_arm;
+    use crate::reference::test_support::{assert_c2_at, assert_derivatives_consistent};
 
     fn settings() -> IkTableSettings<3> {
         IkTableSettings::new(Vector3::new(0.0, 1.0, -1.5), Vector3::zeros())

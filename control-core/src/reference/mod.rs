@@ -1,35 +1,29 @@
-//! Trajectories as data: tip paths (circle, lemniscate, waypoints), joint waypoints and joint tables from
-//! CSV, all turned before the run into a [`JointTrajectory`] whose per-cycle evaluation allocates nothing.
+//! Trajectories as data: tip paths (circle, lemniscate, waypoints), joint waypoints and joint tables, all
+//! turned before the run into a [`JointTrajectory`] whose per-cycle evaluation allocates nothing.
 //!
 //! - [`path`]: closed-form tip paths with analytic derivatives.
 //! - [`waypoints`]: minimum-jerk quintics through waypoints, in joint or tip space.
 //! - [`spline`]: C2 cubic joint tables ([`JointSpline`]), uniform or not, periodic or not.
-//! - [`csv`]: joint tables from CSV rows `t, q1..qN`.
 //! - [`ik`]: damped-least-squares IK for any serial arm ([`TipKinematics`]) and the joint table of a tip path.
-//! - [`section`]: the `[trajectory]` section of a scenario and its validation.
 //! - [`joint_trajectory`]: the unified [`JointTrajectory`].
 //!
 //! The paper's Eq. (32) with its closed-form IK stays in [`crate::trajectory`]; here it is one more tip path,
 //! tabulated through the IK of any arm.
 
-pub mod csv;
 pub mod ik;
 pub mod joint_trajectory;
 pub mod path;
-pub mod section;
 pub mod spline;
 pub mod waypoints;
 
 #[cfg(test)]
 mod test_support;
 
-pub use csv::{load_joint_csv, parse_joint_csv, CsvLoadError, CsvParseError};
 pub use ik::{
     ik_table, solve_tip_position, table_tracking_error, IkSettings, IkTableError, IkTableSettings, TableTrackingError,
     TipIkError, TipKinematics,
 };
 pub use joint_trajectory::{CartesianPath, JointTrajectory, TrajectoryBuildError, TrajectorySpec};
 pub use path::{CartesianPathError, Circle, Lemniscate};
-pub use section::{TrajectorySection, TrajectorySectionError, WaypointSpace};
 pub use spline::{JointSpline, SplineBuildError, SplineEnds};
 pub use waypoints::{CartesianWaypoints, JointWaypoints, Waypoints, WaypointsBuildError};
