@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """Reference values of the shipped arms from Pinocchio, for control-core's URDF chain tests.
 
-Writes control-core/tests/fixtures/pin_<arm>.json for arm3, ur5 and panda. Each arm is loaded from the
-repository's own control-core/assets/<arm>.urdf (not from a package), with a fixed base at the root link and
+Writes control-scenario/tests/fixtures/pin_<arm>.json for arm3, ur5 and panda. Each arm is loaded from the
+repository's own control-scenario/assets/<arm>.urdf (not from a package), with a fixed base at the root link and
 gravity (0, 0, -9.81) m/s^2. The chain is the same one control-core's loader builds: every joint that is not
 between the base and the tip link is locked at zero with pin.buildReducedModel, so its links become payload.
 
@@ -102,7 +102,7 @@ def fixture(name, base, tip, seed):
     return {
         "generator": "tools/pin_fixtures.py",
         "pinocchio_version": pin.__version__,
-        "urdf": f"control-core/assets/{name}.urdf",
+        "urdf": f"control-scenario/assets/{name}.urdf",
         "base": base,
         "tip": tip,
         "seed": seed,

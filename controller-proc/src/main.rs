@@ -10,12 +10,12 @@ use std::process::ExitCode;
 
 use clap::Parser;
 use control_core::cycle::{ControlStage, ControllerSnapshot, SnapshotLayout};
-use control_core::laws::PreparedReference;
 use control_core::metrics::{FLAG_CONTROLLER_ERROR, FLAG_DEGRADED, FLAG_REARMED};
 use control_core::safety::CommandSource;
-use control_core::scenario::Scenario;
 use control_core::state::JointState;
 use control_core::with_joints;
+use control_scenario::laws::PreparedReference;
+use control_scenario::scenario::Scenario;
 use ipc_types::{
     command_flags, ControlCommand, Estimate, EventSpec, Header, PlantState, ProcessKind, ServiceNames, TopicSpec,
 };
@@ -62,7 +62,7 @@ struct Controller<const N: usize> {
 impl<const N: usize> Controller<N> {
     fn new(ctx: &ChildContext, scenario: &Scenario, reference: &PreparedReference) -> Result<Self, ChildError> {
         Ok(Self {
-            stage: ControlStage::with_reference(scenario, reference.reference::<N>()),
+            stage: laws::control_stage_on(scenario, reference.reference::<N>()),
             estimate_in: ctx.inlet("estimate topic", &ctx.names.estimate(), 0)?,
             pending_estimate: None,
             initial: reference.initial::<N>(),

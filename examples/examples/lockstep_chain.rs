@@ -7,7 +7,7 @@
 //! Each role runs its stage of `control_core::cycle` (observe, control, the gate, the drive watchdog and the
 //! plant step), the same functions the stack's processes and the offline runner call. No role keeps time: each
 //! one blocks in its `Waiter` until its input for cycle k is there, so the chain runs as fast as the samples
-//! travel. Then the same scenario runs in one loop (`control_core::sim::run_offline`) and the torques of the two
+//! travel. Then the same scenario runs in one loop (`control_scenario::sim::run_offline`) and the torques of the two
 //! must agree bit for bit.
 //!
 //! `cargo run --release -p examples --example lockstep_chain -- --cycles 2000`
@@ -17,11 +17,11 @@ use std::thread::{self, JoinHandle};
 use std::time::{Duration, Instant};
 
 use control_core::cycle::{self, ControlStage, ObserveStage};
-use control_core::laws::{self, AnyObserver};
 use control_core::safety::{Candidate, CommandSource};
-use control_core::scenario::Scenario;
-use control_core::sim::{run_offline, OfflineOptions};
 use control_core::state::JointState;
+use control_scenario::laws::{self, AnyObserver};
+use control_scenario::scenario::Scenario;
+use control_scenario::sim::{run_offline, OfflineOptions};
 use ipc_types::{
     joint_array, joints_of, ActuatorCommand, ControlCommand, Estimate, EventSpec, Header, PlantState, TopicSpec,
     WirePayload, MAX_JOINTS,
@@ -152,7 +152,7 @@ fn observer(chain: &Chain) -> Result<(), String> {
         Ok((node, state_in, estimate_out, waiter))
     })())?;
     let initial = laws::initial_state::<N>(s).map_err(why("x_0"))?;
-    let mut stage = ObserveStage::new(AnyObserver::new(s, s.observer, &initial));
+    let mut stage = ObserveStage::new(laws::observer(s, s.observer, &initial));
     for seq in 0..s.cycles {
         let sample = receive(&mut waiter, &mut state_in, seq)?;
         let applied = joints(&sample.applied_torque, sample.n_joints);
@@ -176,7 +176,7 @@ fn controller(chain: &Chain) -> Result<(), String> {
         let command_out = outlet(&node, &names.command())?;
         Ok((node, state_in, estimate_in, command_out, waiter))
     })())?;
-    let mut stage = ControlStage::<N>::new(s).map_err(why("reference"))?;
+    let mut stage = laws::control_stage::<N>(s).map_err(why("reference"))?;
     for seq in 0..s.cycles {
         let sample = receive(&mut waiter, &mut state_in, seq)?;
         let estimate = receive(&mut waiter, &mut estimate_in, seq)?;

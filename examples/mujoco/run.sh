@@ -3,7 +3,7 @@
 #
 #   examples/mujoco/run.sh [--scenario NAME|FILE] [--mode realtime|lockstep] [--duration S] [other `supervisor run` arguments]
 #
-# NAME is a shipped scenario (paper, tuned, panda, ur5, fig12: control-core/scenarios/NAME.toml); default panda.
+# NAME is a shipped scenario (paper, tuned, panda, ur5, fig12: control-scenario/scenarios/NAME.toml); default panda.
 # Creates examples/mujoco/.venv with mujoco and iceoryx2 (pinned below) if needed, builds the Rust binaries if the
 # supervisor is missing, starts `supervisor run --scenario F --duration S --mode M --external plant ...` in the
 # background (its output to a log), waits for its "external plant: connect with ..." line, starts mujoco_plant.py
@@ -44,8 +44,8 @@ case "$MODE" in realtime|lockstep) ;; *) echo "run.sh: --mode is realtime or loc
 if [ "$MODE" = realtime ]; then
     PLANT_ARGS="${PLANT_ARGS---fifo-priority 83 --core 1}"
 fi
-if [ ! -e "$SCENARIO" ] && [ -f "$REPO/control-core/scenarios/$SCENARIO.toml" ]; then
-    SCENARIO="$REPO/control-core/scenarios/$SCENARIO.toml"
+if [ ! -e "$SCENARIO" ] && [ -f "$REPO/control-scenario/scenarios/$SCENARIO.toml" ]; then
+    SCENARIO="$REPO/control-scenario/scenarios/$SCENARIO.toml"
 fi
 [ -f "$SCENARIO" ] || { echo "run.sh: --scenario $SCENARIO: no such file or shipped scenario" >&2; exit 2; }
 

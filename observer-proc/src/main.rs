@@ -8,10 +8,10 @@ use std::process::ExitCode;
 
 use clap::Parser;
 use control_core::cycle::{Continuity, ObserveStage, ObserverSnapshot, SnapshotLayout};
-use control_core::laws::{AnyObserver, PreparedReference};
-use control_core::scenario::Scenario;
 use control_core::state::JointState;
 use control_core::with_joints;
+use control_scenario::laws::{AnyObserver, PreparedReference};
+use control_scenario::scenario::Scenario;
 use ipc_types::{
     estimate_flags, joint_array, joints_of, Estimate, Header, PlantState, ProcessKind, ServiceNames, TopicSpec,
 };
@@ -53,7 +53,7 @@ struct Observer<const N: usize> {
 impl<const N: usize> Observer<N> {
     fn new(scenario: &Scenario, reference: &PreparedReference) -> Result<Self, ChildError> {
         let initial = reference.initial::<N>();
-        let stage = ObserveStage::new(AnyObserver::new(scenario, scenario.observer, &initial));
+        let stage = ObserveStage::new(laws::observer(scenario, scenario.observer, &initial));
         Ok(Self { stage, initial, dt: scenario.dt })
     }
 }

@@ -25,8 +25,8 @@ use std::sync::{Arc, Mutex};
 use control_core::metrics::CycleRecord;
 use control_core::replay::{decided, Decisions};
 use control_core::safety::CommandSource;
-use control_core::scenario::{FrictionModelKind, Scenario, ScenarioLoadError};
 use control_core::MAX_JOINTS;
+use control_scenario::scenario::{FrictionModel, Scenario, ScenarioLoadError};
 use ipc_types::ProcessKind;
 use serde::Serialize;
 use serde_json::{json, Value};
@@ -358,7 +358,7 @@ fn check_cycle(
     cycle: &Cycle,
     previous: Option<&Cycle>,
     limit: &[f64],
-    (dt, friction): (f64, FrictionModelKind),
+    (dt, friction): (f64, FrictionModel),
     completed: bool,
     out: &mut Vec<Violation>,
 ) {
@@ -406,8 +406,8 @@ fn check_cycle(
             // The plant's step: explicit Euler with Table 3's friction, semi-implicit (the new velocity) with
             // friction that sticks.
             let rate = match friction {
-                FrictionModelKind::Sign => before.velocity[joint],
-                FrictionModelKind::Stick => cycle.velocity[joint],
+                FrictionModel::Sign => before.velocity[joint],
+                FrictionModel::Stick => cycle.velocity[joint],
             };
             let step = from + rate * dt;
             if from.is_finite() && now.is_finite() && now != step {
@@ -432,7 +432,7 @@ pub struct ChaosWatch {
     plan: ChaosPlan,
     dt: f64,
     /// Which step the plant takes (see `check_cycle`'s continuity).
-    friction: FrictionModelKind,
+    friction: FrictionModel,
     limit: Vec<f64>,
     /// The newest cycle, checked when the next one comes (or at the end): whether the drive's report of it is
     /// complete depends on whether the run went on.
@@ -1137,7 +1137,7 @@ mod tests {
 
     fn names(cycle: &Cycle, previous: Option<&Cycle>) -> Vec<&'static str> {
         let mut out = Vec::new();
-        check_cycle(cycle, previous, &[10.0], (0.001, FrictionModelKind::Sign), true, &mut out);
+        check_cycle(cycle, previous, &[10.0], (0.001, FrictionModel::Sign), true, &mut out);
         out.iter().map(|v| v.invariant).collect()
     }
 
@@ -1176,9 +1176,9 @@ mod tests {
         let mut out = Vec::new();
         let stick = row(5, 2.0, 1000.0, 3.0, "controller", "controller", 0, nominal);
         let slow = row(4, 1.0, 2.0, 0.0, "controller", "controller", 0, nominal);
-        check_cycle(&stick, Some(&slow), &[10.0], (0.001, FrictionModelKind::Stick), true, &mut out);
+        check_cycle(&stick, Some(&slow), &[10.0], (0.001, FrictionModel::Stick), true, &mut out);
         assert!(out.is_empty(), "{:?}", out.iter().map(|v| v.invariant).collect::<Vec<_>>());
-        check_cycle(&stick, Some(&slow), &[10.0], (0.001, FrictionModelKind::Sign), true, &mut out);
+        check_cycle(&stick, Some(&slow), &[10.0], (0.001, FrictionModel::Sign), true, &mut out);
         assert_eq!(out.iter().map(|v| v.invariant).collect::<Vec<_>>(), ["continuity"]);
         assert!(names(&controller(7, 1.5, 3.0, nominal), Some(&before)).is_empty());
     }

@@ -18,7 +18,7 @@ use std::fmt::Write as _;
 use std::io::Read;
 use std::path::PathBuf;
 
-use control_core::scenario::Scenario;
+use control_scenario::scenario::Scenario;
 use serde::Serialize;
 use stack_rt::{RtSetupError, StackSettings, StopSignal, NS_PER_S, NS_PER_US};
 use stack_supervisor::latency::{self, PercentileRank};

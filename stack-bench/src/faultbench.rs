@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use control_core::scenario::{Scenario, ScenarioLoadError};
+use control_scenario::scenario::{Scenario, ScenarioLoadError};
 use ipc_types::ProcessKind;
 use serde_json::json;
 use stack_rt::StopSignalCreateError;

@@ -2,9 +2,9 @@
 
 use std::path::{Path, PathBuf};
 
-use control_core::laws;
-use control_core::scenario::{ControllerKind, ObserverKind, Scenario, ScenarioLoadError};
-use control_core::sim::{
+use control_scenario::laws;
+use control_scenario::scenario::{ControllerKind, ObserverKind, Scenario, ScenarioLoadError};
+use control_scenario::sim::{
     run_offline, FaultedStage, NanFault, OfflineOptions, OfflineRun, OfflineRunError, ShadowObserver,
 };
 use ipc_types::ProcessKind;
@@ -61,7 +61,7 @@ pub fn value_faults(injections: &[Injection]) -> Result<Vec<NanFault>, OfflineEr
 /// `supervisor offline`: one run, its telemetry, summary and figures.
 pub fn offline(scenario: &Scenario, faults: &[NanFault], dir: &Path) -> Result<(), OfflineError> {
     let started = std::time::Instant::now();
-    let options = OfflineOptions { faults: faults.to_vec(), ..OfflineOptions::with_default_shadow(scenario) };
+    let options = OfflineOptions { faults: faults.to_vec(), ..control_scenario::sim::default_options(scenario) };
     let run = run_offline(scenario, &options)?;
     let elapsed = started.elapsed();
     std::fs::write(dir.join("scenario.toml"), scenario.to_toml()).map_err(WriteError::file("scenario.toml"))?;

@@ -10,7 +10,7 @@
 
 use std::fmt;
 
-use control_core::scenario::Scenario;
+use control_scenario::scenario::Scenario;
 use serde::{Deserialize, Serialize};
 use stack_rt::SettingsError;
 

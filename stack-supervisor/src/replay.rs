@@ -10,10 +10,11 @@ use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use control_core::metrics::{scenario_accumulator, ControlFigures, CycleRecord};
-use control_core::replay::{ReplayError, ReplayStates, Replayer};
-use control_core::scenario::Scenario;
+use control_core::metrics::{ControlFigures, CycleRecord};
+use control_core::replay::{ReplayError, ReplayStates};
 use control_core::with_joints;
+use control_scenario::metrics::scenario_accumulator;
+use control_scenario::scenario::Scenario;
 use serde_json::{json, Value};
 
 use crate::report::{figures_json, telemetry_header, write_json, write_record_row};
@@ -195,7 +196,7 @@ fn replay_joints<const N: usize>(
     let stopped = summary.get("stopped").and_then(Value::as_bool).unwrap_or(false);
     let recorded_sha256 = summary.get("trajectory_sha256").and_then(Value::as_str).unwrap_or("").to_owned();
 
-    let mut replayer = Replayer::<N>::new(scenario, ipc_types::Checkpoint::digest)?;
+    let mut replayer = control_scenario::replay::replayer::<N>(scenario, ipc_types::Checkpoint::digest)?;
     let mut figures = scenario_accumulator::<N>(scenario);
     let mut counters = StackCounters::default();
     let telemetry_path = out_dir.join("telemetry.csv");

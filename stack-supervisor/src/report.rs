@@ -5,7 +5,7 @@ use std::io::{BufWriter, Write};
 use std::path::Path;
 
 use control_core::metrics::{ControlFigures, CycleRecord};
-use control_core::scenario::{ControllerKind, Scenario};
+use control_scenario::scenario::{ControllerKind, Scenario};
 use serde_json::json;
 
 use crate::plots::PlotError;

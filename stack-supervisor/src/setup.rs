@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use control_core::scenario::{ControllerKind, ObserverKind, Scenario, ScenarioLoadError};
+use control_scenario::scenario::{ControllerKind, ObserverKind, Scenario, ScenarioLoadError};
 use stack_rt::settings::{self, SettingsError, StackSettings};
 use time::format_description::BorrowedFormatItem;
 use time::macros::format_description;
@@ -28,7 +28,7 @@ pub struct ScenarioChoice {
 
 impl ScenarioChoice {
     /// Loads and validates the scenario with the overrides (the deployment sections `[stack]` and `[remote]`
-    /// too), and checks that its reference can be tracked over the whole run ([`control_core::feasibility`]). A bad
+    /// too), and checks that its reference can be tracked over the whole run ([`control_scenario::feasibility`]). A bad
     /// duration is reported as `--duration`.
     pub fn load(&self) -> Result<Scenario, ScenarioLoadError> {
         let mut scenario = match &self.scenario {
@@ -51,7 +51,7 @@ impl ScenarioChoice {
             .map_err(deployment_error)?;
         scenario.set_stack(&stack);
         RemoteSettings::of(&scenario).map_err(deployment_error)?;
-        control_core::feasibility::check(&scenario)?;
+        control_scenario::feasibility::check(&scenario)?;
         Ok(scenario)
     }
 }

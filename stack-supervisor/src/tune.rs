@@ -12,8 +12,8 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use control_core::metrics::ControlFigures;
-use control_core::scenario::{ArmChoice, ObserverKind, Scenario, ScenarioFile, ScenarioLoadError};
-use control_core::sim::{run_offline, OfflineOptions, OfflineRunError};
+use control_scenario::scenario::{ArmChoice, ObserverKind, Scenario, ScenarioFile, ScenarioLoadError};
+use control_scenario::sim::{run_offline, OfflineOptions, OfflineRunError};
 
 /// The observer's time scales tried, ascending.
 pub const OBSERVER_SCALES: [f64; 8] = [1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0];
@@ -305,7 +305,7 @@ mod tests {
             assert_eq!((&found.usosmo, &found.ppf), (&scenario.file.usosmo, &scenario.file.ppf), "{name}");
             // The paper's observer does not hold there: the search had something to find.
             assert!(!tuning.trials[0].holds(), "{name}");
-            let text = control_core::scenario::shipped_scenario(name).expect("shipped");
+            let text = control_scenario::scenario::shipped_scenario(name).expect("shipped");
             let again = Scenario::from_toml_str(&rewrite(text, found, scenario.observer), None).expect("loads");
             assert_eq!(again.file, scenario.file, "{name}: the rewritten file is the shipped one");
         }

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use clap::{Args, ValueEnum};
-use control_core::scenario::{ControllerKind, ObserverKind, Scenario, ScenarioLoadError};
+use control_scenario::scenario::{ControllerKind, ObserverKind, Scenario, ScenarioLoadError};
 use stack_supervisor::setup::ScenarioChoice;
 
 /// The longest timer-latency probe `supervisor doctor` takes (s).

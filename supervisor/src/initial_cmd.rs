@@ -2,13 +2,13 @@
 //! at t = 0 plus the scenario's initial error), the joints, the chain with its URDF, and the true arm's
 //! friction, disturbance and payload.
 
-use control_core::laws::PreparedReference;
-use control_core::model::shipped_arm;
-use control_core::scenario::{ArmChoice, FrictionModelKind, Scenario};
+use control_scenario::laws::PreparedReference;
+use control_scenario::scenario::{ArmChoice, FrictionModel, Scenario};
+use control_scenario::urdf::shipped_arm;
 use serde::Serialize;
 
 /// Where the shipped arms' URDF files are in the source tree (the binary also carries their text).
-const ASSET_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../control-core/assets");
+const ASSET_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../control-scenario/assets");
 
 /// What `supervisor initial --json` prints.
 #[derive(Debug, Serialize)]
@@ -38,7 +38,7 @@ pub struct InitialReport {
 #[derive(Debug, Serialize)]
 pub struct FrictionReport {
     /// `sign` or `stick`.
-    pub model: FrictionModelKind,
+    pub model: FrictionModel,
     /// N m.
     pub coulomb: Vec<f64>,
     /// The breakaway torque (N m).

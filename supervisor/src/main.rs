@@ -20,7 +20,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
-use control_core::scenario::{Scenario, ScenarioLoadError};
+use control_scenario::scenario::{Scenario, ScenarioLoadError};
 use stack_bench::bench::{BenchError, PingPongError};
 use stack_bench::faultbench::FaultbenchError;
 use stack_bench::{bench, faultbench};
@@ -443,7 +443,7 @@ fn run(command: Command) -> Result<ExitCode, CommandError> {
         Command::Model { args } => model_cmd::model_command(&args)?,
         Command::Initial { scenario, json } => initial_cmd::initial_command(&scenario.load()?, json)?,
         Command::Tune { scenario, out } => {
-            let text = match scenario.to_str().and_then(control_core::scenario::shipped_scenario) {
+            let text = match scenario.to_str().and_then(control_scenario::scenario::shipped_scenario) {
                 Some(text) if !scenario.exists() => text.to_owned(),
                 _ => std::fs::read_to_string(&scenario)
                     .map_err(|source| CommandError::ScenarioRead { path: scenario.display().to_string(), source })?,
@@ -470,7 +470,7 @@ fn run(command: Command) -> Result<ExitCode, CommandError> {
 /// The options of a realtime run with restarts, real-time set-up and pinning, for the fault benchmarks (which
 /// add their own injections).
 fn fault_run_options(
-    scenario: control_core::scenario::Scenario,
+    scenario: control_scenario::scenario::Scenario,
     out_dir: &std::path::Path,
     bin_dir: Option<PathBuf>,
     live_line: bool,

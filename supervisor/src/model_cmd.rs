@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use control_core::model::{shipped_arm, ArmDescription, ModelReport, ModelReportError, UrdfLoadError};
+use control_scenario::{shipped_arm, ArmDescription, ModelReport, ModelReportError, UrdfLoadError};
 
 /// The command line of `supervisor model`.
 #[derive(Debug, clap::Args)]

@@ -29,7 +29,7 @@ pub struct UnitArgs {
 #[derive(Debug, thiserror::Error)]
 pub enum UnitCommandError {
     #[error(transparent)]
-    Scenario(#[from] control_core::scenario::ScenarioLoadError),
+    Scenario(#[from] control_scenario::scenario::ScenarioLoadError),
     #[error(transparent)]
     BinDir(#[from] stack_supervisor::stack::children::BinDirError),
     #[error("--scenario {}: {source}", path.display())]

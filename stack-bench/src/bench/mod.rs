@@ -30,11 +30,11 @@ use std::path::{Path, PathBuf};
 use std::time::SystemTime;
 
 use clap::Args;
-use control_core::scenario::Scenario;
+use control_scenario::scenario::Scenario;
 use hdrhistogram::Histogram;
 use stack_rt::{monotonic_ns, CoreKeeper, RtRequest, StackSettings, StopSignal, NS_PER_MS, NS_PER_S, NS_PER_US};
 
-use control_core::scenario::ScenarioLoadError;
+use control_scenario::scenario::ScenarioLoadError;
 use machine::{cpu_times, load_average, load_average_text, utc_now_text, Contention, CpuTimes, Machine};
 pub use pingpong::{run_peer, PeerArgs, PingPongError};
 pub(crate) use pingpong::{

@@ -5,7 +5,7 @@
 
 use std::path::Path;
 
-use control_core::scenario::Scenario;
+use control_scenario::scenario::Scenario;
 use hdrhistogram::Histogram;
 use serde::Serialize;
 use stack_rt::StackSettings;

@@ -36,8 +36,8 @@ mod tests {
     /// A run of `n_cycles` cycles of `dt` seconds on the paper's trajectory: an error decaying inside an
     /// exponential band with a little chattering, a sinusoidal uncertainty and two observers converging to it.
     fn synthetic_records(n_cycles: u64, dt: f64) -> Result<Vec<CycleRecord>, Box<dyn std::error::Error>> {
-        let scenario = control_core::scenario::Scenario::preset("paper")?;
-        let trajectory = control_core::laws::trajectory::<3>(&scenario)?;
+        let scenario = control_scenario::scenario::Scenario::preset("paper")?;
+        let trajectory = control_scenario::laws::trajectory::<3>(&scenario)?;
         let mut records = Vec::new();
         for seq in 0..n_cycles {
             let time = seq as f64 * dt;
@@ -114,7 +114,7 @@ mod tests {
         cleanup(&dir)?;
         let records = synthetic_records(800, 1e-3)?;
         let run = RunSeries { label: "APPTMC", records: &records };
-        let kinematics = control_core::laws::ArmView::of(&control_core::scenario::Scenario::preset("paper")?);
+        let kinematics = control_scenario::laws::ArmView::of(&control_scenario::scenario::Scenario::preset("paper")?);
         let written = write_run_figures(&dir, &run, "USOSMO", Some("TOSMO"), &kinematics)?;
         let expected = [
             ("fig04_observer_estimates.svg", "Fig. 4: lumped uncertainty"),
@@ -151,7 +151,7 @@ mod tests {
             record.band_low = control_core::Joints::repeat(f64::NAN);
         }
         let run = RunSeries { label: "SMC", records: &records };
-        let kinematics = control_core::laws::ArmView::of(&control_core::scenario::Scenario::preset("paper")?);
+        let kinematics = control_scenario::laws::ArmView::of(&control_scenario::scenario::Scenario::preset("paper")?);
         let written = write_run_figures(&dir, &run, "TOSMO", None, &kinematics)?;
         assert_eq!(written.len(), 8);
         check_svg(&dir.join("fig04_observer_estimates.svg"), "Fig. 4")?;
@@ -171,7 +171,7 @@ mod tests {
             record.estimate = record.uncertainty;
         }
         let run = RunSeries { label: "still", records: &records };
-        let kinematics = control_core::laws::ArmView::of(&control_core::scenario::Scenario::preset("paper")?);
+        let kinematics = control_scenario::laws::ArmView::of(&control_scenario::scenario::Scenario::preset("paper")?);
         let written = write_run_figures(&dir, &run, "USOSMO", Some("TOSMO"), &kinematics)?;
         for path in &written {
             check_svg(path, "still")?;
@@ -192,7 +192,7 @@ mod tests {
             record.torque *= 1.5;
         }
         let runs = [RunSeries { label: "APPTMC", records: &proposed }, RunSeries { label: "SMC", records: &baseline }];
-        let kinematics = control_core::laws::ArmView::of(&control_core::scenario::Scenario::preset("paper")?);
+        let kinematics = control_scenario::laws::ArmView::of(&control_scenario::scenario::Scenario::preset("paper")?);
         let written = write_comparison_figures(&dir, &runs, &kinematics)?;
         let expected = [
             ("cmp_joint1_error.svg", "Joint 1 tracking error"),
@@ -258,7 +258,7 @@ mod tests {
     fn empty_inputs_are_errors() -> TestResult {
         let dir = test_directory("empty");
         cleanup(&dir)?;
-        let kinematics = control_core::laws::ArmView::of(&control_core::scenario::Scenario::preset("paper")?);
+        let kinematics = control_scenario::laws::ArmView::of(&control_scenario::scenario::Scenario::preset("paper")?);
         let run = RunSeries { label: "none", records: &[] };
         assert!(matches!(write_run_figures(&dir, &run, "USOSMO", None, &kinematics), Err(PlotError::EmptyRun { .. })));
         assert!(matches!(write_comparison_figures(&dir, &[], &kinematics), Err(PlotError::NoRuns)));

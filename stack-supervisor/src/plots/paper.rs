@@ -4,8 +4,8 @@
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 
-use control_core::laws::ArmView;
 use control_core::metrics::CycleRecord;
+use control_scenario::laws::ArmView;
 use plotters::prelude::*;
 
 use super::draw::*;

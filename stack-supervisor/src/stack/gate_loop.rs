@@ -9,7 +9,6 @@ use rtrb::RingBuffer;
 
 use control_core::cycle::{self, ObserveStage};
 use control_core::kinematics::IkSolveError;
-use control_core::laws::{self, AnyObserver};
 use control_core::metrics::{
     pad_reference, pad_state, CycleRecord, FLAG_CONTROLLER_ERROR, FLAG_DEGRADED, FLAG_REARMED,
 };
@@ -18,6 +17,7 @@ use control_core::safety::{Candidate, CommandSource};
 use control_core::state::JointState;
 use control_core::trajectory::Reference;
 use control_core::{pad, with_joints, Joints};
+use control_scenario::laws;
 use iceoryx2::port::ReceiveError;
 use ipc_types::{
     command_flags, estimate_flags, joint_array, joints_of, state_flags, ActuatorCommand, ControlCommand, Estimate,
@@ -338,7 +338,7 @@ fn gate_loop_joints<const N: usize>(
         laws::initial_state_on(scenario, &trajectory).map_err(|source| GateLoopError::InitialState(source.into()))?;
     let mut gate = laws::gate::<N>(scenario);
     let torque_limit = laws::torque_limit::<N>(scenario);
-    let mut shadow = ObserveStage::new(AnyObserver::new(scenario, scenario.observer.other(), &initial));
+    let mut shadow = ObserveStage::new(laws::observer(scenario, scenario.observer.other(), &initial));
     // Completed cycles go to the recorder thread through a wait-free ring: no allocation, no I/O and no
     // histogram work on this thread.
     let (mut to_recorder, from_gate) = RingBuffer::<Pending>::new(RECORDER_RING);
@@ -361,7 +361,7 @@ fn gate_loop_joints<const N: usize>(
             rate_slip: RateSlip::of(&scenario.stack()),
             watch: options.watch.clone(),
         };
-        let figures = control_core::metrics::scenario_accumulator::<N>(scenario);
+        let figures = control_scenario::metrics::scenario_accumulator::<N>(scenario);
         std::thread::Builder::new()
             .name("recorder".into())
             .spawn(move || record_cycles::<N>(from_gate, arrivals_from_gate, setup, figures))
@@ -717,7 +717,7 @@ fn external_deaths(shared: &Shared, idx: usize, final_seen_ns: Option<u64>) -> u
 }
 
 /// The recorder's finding that the machine did not hold the run's rate, if it made one.
-fn rate_not_held(shared: &Shared, scenario: &control_core::scenario::Scenario) -> Option<RateNotHeld> {
+fn rate_not_held(shared: &Shared, scenario: &control_scenario::scenario::Scenario) -> Option<RateNotHeld> {
     let ppm = shared.rate_not_held_ppm.load(Ordering::Acquire);
     let stack = scenario.stack();
     (ppm != 0).then(|| RateNotHeld {
@@ -730,7 +730,7 @@ fn rate_not_held(shared: &Shared, scenario: &control_core::scenario::Scenario) -
 }
 
 /// The children the monitor gave up on, with the policy that made it.
-fn left_dead(shared: &Shared, scenario: &control_core::scenario::Scenario) -> Vec<LeftDead> {
+fn left_dead(shared: &Shared, scenario: &control_scenario::scenario::Scenario) -> Vec<LeftDead> {
     let policy = &scenario.file.policy;
     CHILDREN
         .iter()

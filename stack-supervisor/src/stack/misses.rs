@@ -36,7 +36,7 @@ pub struct CycleWindows {
 }
 
 impl CycleWindows {
-    pub fn of(scenario: &control_core::scenario::Scenario, realtime: bool) -> Self {
+    pub fn of(scenario: &control_scenario::scenario::Scenario, realtime: bool) -> Self {
         let stack = crate::setup::StackSection::stack(scenario);
         let us = |v: u64| v * NS_PER_US;
         CycleWindows {

@@ -22,7 +22,7 @@ pub mod watch;
 
 use std::path::PathBuf;
 
-use control_core::scenario::Scenario;
+use control_scenario::scenario::Scenario;
 
 use crate::latency::Budget;
 

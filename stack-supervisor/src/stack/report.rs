@@ -4,7 +4,7 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use control_core::laws;
+use control_scenario::laws;
 use serde_json::json;
 
 use super::children::{CONTROLLER_IDX, OBSERVER_IDX, PLANT_IDX};

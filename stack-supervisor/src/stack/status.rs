@@ -188,7 +188,7 @@ fn compose(
     // Until the recorder reports recorded cycles, the gate loop's cycle counter says how far the run is.
     if status.cycles_recorded == 0 {
         status.seq = seq;
-        status.elapsed_s = control_core::laws::cycle_time(seq, dt);
+        status.elapsed_s = control_scenario::laws::cycle_time(seq, dt);
     }
     status.state = if finished {
         "finished"

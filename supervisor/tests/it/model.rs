@@ -43,7 +43,7 @@ fn joined(values: &[f64]) -> String {
 
 #[test]
 fn model_json_of_the_panda_matches_pinocchio() {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../control-core/tests/fixtures/pin_panda.json");
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../control-scenario/tests/fixtures/pin_panda.json");
     let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
     let fixture: Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("parsing {}: {e}", path.display()));
     let state = &fixture["states"][0];

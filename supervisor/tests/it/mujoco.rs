@@ -25,7 +25,7 @@ fn example_dir() -> PathBuf {
 }
 
 fn panda_scenario() -> String {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../control-core/scenarios/panda.toml").display().to_string()
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../control-scenario/scenarios/panda.toml").display().to_string()
 }
 
 /// The venv's interpreter, with `mujoco` and `iceoryx2` installed by `run.sh` (once per test binary).
