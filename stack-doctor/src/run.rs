@@ -1,7 +1,7 @@
 //! The doctor's runs: every check in report order with the probes (`supervisor doctor`), and the quick checks'
 //! FAILs at the start of `supervisor run`.
 
-use control_core::scenario::Scenario;
+use control_scenario::scenario::Scenario;
 use stack_rt::StopSignal;
 use stack_supervisor::stack::StackOptions;
 

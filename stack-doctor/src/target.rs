@@ -1,6 +1,6 @@
 //! What the stack asks of the machine (its cores, priorities and deadlines) and what the checks share.
 
-use control_core::scenario::Scenario;
+use control_scenario::scenario::Scenario;
 use serde::Serialize;
 use stack_rt::{StackSettings, NS_PER_S};
 use stack_supervisor::latency::{self, PercentileRank};
