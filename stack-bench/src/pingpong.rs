@@ -738,7 +738,7 @@ mod tests {
     fn test_launcher() -> PeerLauncher {
         PeerLauncher {
             program: std::env::current_exe().expect("test executable"),
-            leading_args: ["--exact", "bench::pingpong::tests::peer_process", "--nocapture", "--test-threads=1"]
+            leading_args: ["--exact", "pingpong::tests::peer_process", "--nocapture", "--test-threads=1"]
                 .map(String::from)
                 .to_vec(),
             args_env: Some(PEER_ARGS_ENV),
