@@ -14,7 +14,7 @@ use control_core::observer::UncertaintyObserver;
 use control_core::safety::Candidate;
 use control_core::state::JointState;
 use control_core::unpad;
-use control_scenario::laws::{self, AnyController, AnyObserver};
+use control_scenario::laws;
 use control_scenario::scenario::{ControllerKind, FrictionModel, ObserverKind, Scenario};
 use control_scenario::urdf::shipped_arm;
 use criterion::{criterion_group, criterion_main, Criterion};

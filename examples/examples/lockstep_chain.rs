@@ -16,10 +16,10 @@ use std::sync::{Arc, Barrier};
 use std::thread::{self, JoinHandle};
 use std::time::{Duration, Instant};
 
-use control_core::cycle::{self, ControlStage, ObserveStage};
+use control_core::cycle::{self, ObserveStage};
 use control_core::safety::{Candidate, CommandSource};
 use control_core::state::JointState;
-use control_scenario::laws::{self, AnyObserver};
+use control_scenario::laws;
 use control_scenario::scenario::Scenario;
 use control_scenario::sim::{run_offline, OfflineOptions};
 use ipc_types::{

@@ -6,7 +6,7 @@ use std::cell::Cell;
 use control_core::controller::ControlInput;
 use control_core::observer::UncertaintyObserver;
 use control_core::safety::Candidate;
-use control_scenario::laws::{self, AnyController, AnyObserver};
+use control_scenario::laws;
 use control_scenario::scenario::{ControllerKind, ObserverKind, Scenario};
 
 struct CountingAllocator;
@@ -137,9 +137,8 @@ fn chain_dynamics_and_kinematics_allocate_nothing() {
 fn trajectory_references_allocate_nothing() {
     use control_core::kinematics::Arm3Kinematics;
     use control_core::model::ArmParams;
-    use control_core::reference::{
-        parse_joint_csv, CartesianPath, Circle, IkTableSettings, JointTrajectory, TrajectorySpec, Waypoints,
-    };
+    use control_core::reference::{CartesianPath, Circle, IkTableSettings, JointTrajectory, TrajectorySpec, Waypoints};
+    use control_scenario::trajectory::parse_joint_csv;
     use nalgebra::Vector3;
 
     let arm = Arm3Kinematics::from_params(&ArmParams::paper());

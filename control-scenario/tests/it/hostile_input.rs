@@ -1,10 +1,8 @@
 //! Input from outside (a scenario file, a URDF, a checkpoint handed back to a restarted process) never panics the
 //! loaders: whatever the bytes, the answer is a value or an error. Property tests over arbitrary and mutated input.
 
-use control_core::cycle::{
-    ControlStage, ControllerSnapshot, ObserveStage, ObserverSnapshot, PlantSnapshot, SnapshotLayout,
-};
-use control_scenario::laws::{self, AnyObserver};
+use control_core::cycle::{ControllerSnapshot, ObserveStage, ObserverSnapshot, PlantSnapshot, SnapshotLayout};
+use control_scenario::laws;
 use control_scenario::scenario::Scenario;
 use control_scenario::urdf::ArmDescription;
 use proptest::prelude::*;
