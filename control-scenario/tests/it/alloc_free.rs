@@ -3,7 +3,7 @@
 use control_core::controller::ControlInput;
 use control_core::observer::UncertaintyObserver;
 use control_core::safety::Candidate;
-use control_scenario::laws::{self, AnyController, AnyObserver};
+use control_scenario::laws;
 use control_scenario::scenario::{ControllerKind, ObserverKind, Scenario};
 use stack_test_support::alloc::{allocations, CountingAllocator};
 
@@ -110,9 +110,8 @@ fn chain_dynamics_and_kinematics_allocate_nothing() {
 fn trajectory_references_allocate_nothing() {
     use control_core::kinematics::Arm3Kinematics;
     use control_core::model::ArmParams;
-    use control_core::reference::{
-        parse_joint_csv, CartesianPath, Circle, IkTableSettings, JointTrajectory, TrajectorySpec, Waypoints,
-    };
+    use control_core::reference::{CartesianPath, Circle, IkTableSettings, JointTrajectory, TrajectorySpec, Waypoints};
+    use control_scenario::trajectory::parse_joint_csv;
     use nalgebra::Vector3;
 
     let arm = Arm3Kinematics::from_params(&ArmParams::paper());
