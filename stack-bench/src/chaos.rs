@@ -30,8 +30,8 @@ use control_core::MAX_JOINTS;
 use ipc_types::ProcessKind;
 use serde::Serialize;
 use serde_json::{json, Value};
+use stack_analysis::summary::WriteError;
 use stack_rt::{StopSignalCreateError, NS_PER_MS, NS_PER_US};
-use stack_supervisor::report::WriteError;
 use stack_supervisor::stack::inject::{FaultAction, Injection, MAX_INJECTIONS};
 use stack_supervisor::stack::{self, CycleWatch, FaultEpisode, StackError, StackOptions, Watch};
 
@@ -929,7 +929,7 @@ pub fn write_report(dir: &Path, report: &ChaosReport, plan: &ChaosPlan) -> Resul
                     "fresh_within_cycles": FRESH_WITHIN_CYCLES },
         "report": report,
     });
-    stack_supervisor::report::write_json(&dir.join("chaos.json"), &value).map_err(WriteError::file("chaos.json"))?;
+    stack_analysis::summary::write_json(&dir.join("chaos.json"), &value).map_err(WriteError::file("chaos.json"))?;
     let path = dir.join("chaos-episodes.csv");
     let write = || -> std::io::Result<()> {
         let mut out = std::io::BufWriter::new(std::fs::File::create(&path)?);
@@ -1003,8 +1003,8 @@ pub fn chaos(mut options: StackOptions, plan: &ChaosPlan, dir: &Path) -> Result<
     options.watch = Some(Watch(watch.clone()));
     let stop = stack_rt::install_stop_handler()?;
     let run = stack::run_stack(&options, &stop)?;
-    let (_summary, verdict) = stack::report::write_stack_outputs(&options, &run)?;
-    stack::report::print_report(&options, &run, &verdict, &options.out_dir);
+    let (_summary, verdict) = stack_analysis::run_report::write_stack_outputs(&options, &run)?;
+    stack_analysis::run_report::print_report(&options, &run, &verdict, &options.out_dir);
     let report = watch
         .lock()
         .map_err(|_| ChaosError::Summary("the watch panicked".into()))?

@@ -21,9 +21,9 @@ use std::path::PathBuf;
 use control_core::scenario::Scenario;
 use serde::Serialize;
 use stack_rt::{RtSetupError, StackSettings, StopSignal, NS_PER_S, NS_PER_US};
-use stack_supervisor::latency::{self, PercentileRank};
 use stack_supervisor::setup::StackSection;
 use stack_supervisor::stack::StackOptions;
+use stack_telemetry::latency::{self, PercentileRank};
 
 use crate::bench::floor::{measure_floor, FloorSpec};
 use crate::interruptions::Interruptions;

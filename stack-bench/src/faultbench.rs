@@ -6,8 +6,8 @@ use std::path::Path;
 use control_core::scenario::{Scenario, ScenarioLoadError};
 use ipc_types::ProcessKind;
 use serde_json::json;
+use stack_analysis::summary::WriteError;
 use stack_rt::StopSignalCreateError;
-use stack_supervisor::report::WriteError;
 
 use stack_supervisor::stack::inject::{FaultAction, Injection};
 use stack_supervisor::stack::{self, StackError, StackOptions};
@@ -105,7 +105,7 @@ pub fn faultbench(
     options.out_dir = dir.to_path_buf();
     let stop = stack_rt::install_stop_handler()?;
     let run = stack::run_stack(&options, &stop)?;
-    let (summary, _) = stack_supervisor::stack::report::write_stack_outputs(&options, &run)?;
+    let (summary, _) = stack_analysis::run_report::write_stack_outputs(&options, &run)?;
     let mut restart: Vec<f64> = run.faults.iter().filter_map(|f| f.restart_ms).collect();
     let mut resume: Vec<f64> = run.faults.iter().filter_map(|f| f.resume_ms).collect();
     let mut error: Vec<f64> = run.faults.iter().map(|f| f.max_error_rad).collect();
@@ -144,7 +144,7 @@ pub fn faultbench(
         "percentiles": ["p50", "p90", "p99", "max"],
         "episodes": run.faults, "summary": summary,
     });
-    stack_supervisor::report::write_json(&dir.join("faultbench.json"), &value)
+    stack_analysis::summary::write_json(&dir.join("faultbench.json"), &value)
         .map_err(WriteError::file("faultbench.json"))?;
     println!("wrote {}", dir.join("faultbench.json").display());
     Ok(())

@@ -4,7 +4,7 @@
 //! `robot_stack/<host>/<run_tag>/joint_states` ([`JointStates`] as JSON).
 
 use serde::{Deserialize, Serialize};
-use stack_supervisor::live::LiveStatus;
+use stack_telemetry::live::LiveStatus;
 
 /// The first chunk of every key the bridge publishes.
 pub const KEY_ROOT: &str = "robot_stack";
@@ -64,7 +64,7 @@ impl JointStates {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use stack_supervisor::live::JointStatus;
+    use stack_telemetry::live::JointStatus;
 
     #[test]
     fn key_chunks_hold_no_wildcard_or_separator() {

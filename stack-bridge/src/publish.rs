@@ -15,8 +15,8 @@ use stack_rt::StopSignal;
 use stack_rt::{
     create_node, Inlet, Isolation, IsolationCreateError, NodeCreateError, PortCreateError, PublisherFilter, SeqGate,
 };
-use stack_supervisor::live::LiveStatus;
 use stack_supervisor::remote::ZenohEndpoint;
+use stack_telemetry::live::LiveStatus;
 use zenoh::qos::CongestionControl::Drop;
 use zenoh::Wait;
 

@@ -2,29 +2,22 @@
 //!
 //! A stack run launches `plant-proc`, `observer-proc` and `controller-proc` as child processes, gates every
 //! 1 kHz cycle in this process (deadline, finiteness and limits of u_k; hold otherwise), restarts children that
-//! die, acts out injected faults, records every cycle with its timestamps, and writes `telemetry.csv`,
-//! `summary.json`, `latency.hlog`, `misses.csv` and the figures into the run's folder. The same crate runs the
-//! scenario in one process (`offline`) as the reference, and compares the control laws (`offline::compare`).
+//! die, acts out injected faults, and records every cycle with its timestamps into the sinks of
+//! `stack-telemetry` (`telemetry.csv`, `telemetry.mcap`, `latency.hlog`, `misses.csv`, `decisions.csv`, the live
+//! status). It returns the run ([`stack::StackRun`]); the end-of-run report and figures are `stack-analysis`'s.
 //!
 //! - [`stack`]: the stack run ([`stack::run_stack`] with [`stack::StackOptions`]), its record
-//!   ([`stack::StackRun`]), fault injection ([`stack::Injection`]), deadline-miss analysis and report.
-//! - [`offline`]: the reference run and the controller and observer comparison.
-//! - [`latency`]: the histogram set, its interval log and the latency budget.
-//! - [`live`]: the status of a running stack and the registry through which monitors find it.
+//!   ([`stack::StackRun`]), fault injection ([`stack::Injection`]) and deadline-miss analysis.
 //! - [`remote`]: the `[remote]` section: where the Zenoh bridge takes the live status off the machine.
-//! - [`plots`]: the paper's figures and the latency plots (SVG).
-//! - [`stream`]: the run's telemetry streamed to disk as it runs (CSV and MCAP, rotated when asked).
-//! - [`replay`]: re-executing a recorded run in one process, checked against its record.
-//! - [`report`]: `telemetry.csv`, `summary.json` and the printed tables.
+//! - [`hostile`]: the hostile-sample injector.
 //! - [`clean`]: removing what runs whose supervisor was killed left behind.
 //! - [`setup`]: loading a scenario with overrides and naming the output folder.
 //!
 //! # Example
 //!
-//! A lockstep run (deterministic, no clock) of one second of the paper scenario, its figures read back:
+//! A lockstep run (deterministic, no clock) of one second of the paper scenario:
 //!
 //! ```no_run
-//! use stack_supervisor::latency::Budget;
 //! use stack_supervisor::setup::{output_dir, ScenarioChoice};
 //! use stack_supervisor::stack::{self, Mode, StackOptions};
 //!
@@ -44,14 +37,6 @@
 
 pub mod clean;
 pub mod hostile;
-pub mod latency;
-pub mod live;
-pub mod offline;
-pub mod plots;
 pub mod remote;
-pub mod replay;
-pub mod report;
 pub mod setup;
 pub mod stack;
-pub mod stream;
-pub mod tune;

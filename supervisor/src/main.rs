@@ -21,19 +21,21 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 use control_core::scenario::{Scenario, ScenarioLoadError};
+use stack_analysis::offline;
+use stack_analysis::offline::OfflineError;
+use stack_analysis::summary::WriteError;
 use stack_bench::bench::{BenchError, PingPongError};
 use stack_bench::faultbench::FaultbenchError;
 use stack_bench::{bench, faultbench};
 use stack_rt::StopSignalCreateError;
-use stack_supervisor::latency::BudgetLoadError;
-use stack_supervisor::offline::OfflineError;
 use stack_supervisor::remote::{RemoteSettings, ZenohEndpoint};
-use stack_supervisor::report::WriteError;
 use stack_supervisor::setup::OutputDirError;
 use stack_supervisor::stack::children::BinDirError;
 use stack_supervisor::stack::inject::InjectionError;
 use stack_supervisor::stack::StackError;
-use stack_supervisor::{clean, latency, offline, setup, stack};
+use stack_supervisor::{clean, setup, stack};
+use stack_telemetry::latency;
+use stack_telemetry::latency::BudgetLoadError;
 
 #[derive(Debug, Parser)]
 #[command(name = "supervisor", version, about = "APPTMC real-time control stack: run, compare and supervise")]
@@ -300,7 +302,7 @@ enum CommandError {
     #[error(transparent)]
     Injection(#[from] InjectionError),
     #[error(transparent)]
-    Rotation(#[from] stack_supervisor::stream::rotate::RotationParseError),
+    Rotation(#[from] stack_telemetry::stream::rotate::RotationParseError),
     #[error("--inject: at most {} injections per run", stack::MAX_INJECTIONS)]
     TooManyInjections,
     #[error("--inject {0}: kill and stall need --mode realtime (lockstep has no deadlines and no restarts; it takes nan and late)")]
@@ -328,7 +330,7 @@ enum CommandError {
     #[error(transparent)]
     Initial(#[from] initial_cmd::InitialCommandError),
     #[error(transparent)]
-    Tune(#[from] stack_supervisor::tune::TuneCommandError),
+    Tune(#[from] stack_analysis::tune::TuneCommandError),
     #[error("--scenario {path}: {source}")]
     ScenarioRead { path: String, source: std::io::Error },
     #[error(transparent)]
@@ -336,7 +338,7 @@ enum CommandError {
     #[error(transparent)]
     Monitor(#[from] monitor::MonitorError),
     #[error(transparent)]
-    Replay(#[from] stack_supervisor::replay::ReplayRunError),
+    Replay(#[from] stack_analysis::replay::ReplayRunError),
     #[error("hostile injector: {0}")]
     Hostile(String),
 }
@@ -436,7 +438,7 @@ fn run(command: Command) -> Result<ExitCode, CommandError> {
             offline::offline(&scenario, &faults, &dir)?;
         }
         Command::Replay { run_dir, until, out } => {
-            let options = stack_supervisor::replay::ReplayOptions { run_dir, until, out_dir: out };
+            let options = stack_analysis::replay::ReplayOptions { run_dir, until, out_dir: out };
             return Ok(replay_command(&options)?);
         }
         Command::Bench { args } => bench::bench_command(&args)?,
@@ -449,7 +451,7 @@ fn run(command: Command) -> Result<ExitCode, CommandError> {
                     .map_err(|source| CommandError::ScenarioRead { path: scenario.display().to_string(), source })?,
             };
             let loaded = Scenario::from_file_or_name(&scenario, None)?;
-            if !stack_supervisor::tune::tune_command(&loaded, &text, &out)? {
+            if !stack_analysis::tune::tune_command(&loaded, &text, &out)? {
                 return Ok(ExitCode::FAILURE);
             }
         }
@@ -504,7 +506,7 @@ fn run_command(command: Command) -> Result<ExitCode, CommandError> {
     else {
         unreachable!("run_command is called with `supervisor run` only");
     };
-    let rotation = rotate.as_deref().map(stack_supervisor::stream::rotate::Rotation::parse).transpose()?;
+    let rotation = rotate.as_deref().map(stack_telemetry::stream::rotate::Rotation::parse).transpose()?;
     let mut scenario = scenario.load()?;
     if let Some(endpoint) = zenoh {
         RemoteSettings::override_endpoint(&mut scenario, endpoint);
@@ -543,7 +545,7 @@ fn run_command(command: Command) -> Result<ExitCode, CommandError> {
     let mut external_roles = [false; 3];
     for role in external {
         let kind = ipc_types::ProcessKind::from(role);
-        external_roles[stack::children::child_index(kind)] = true;
+        external_roles[stack::shared::child_index(kind)] = true;
     }
     let bin_dir = match bin_dir {
         Some(dir) => dir,
@@ -572,8 +574,8 @@ fn run_command(command: Command) -> Result<ExitCode, CommandError> {
     stack_bench::doctor::print_startup_fails(&options);
     let stop = stack_rt::install_stop_handler()?;
     let run = stack::run_stack(&options, &stop)?;
-    let (_summary, verdict) = stack::report::write_stack_outputs(&options, &run)?;
-    stack::report::print_report(&options, &run, &verdict, &out_dir);
+    let (_summary, verdict) = stack_analysis::run_report::write_stack_outputs(&options, &run)?;
+    stack_analysis::run_report::print_report(&options, &run, &verdict, &out_dir);
     // A run ended because the machine did not hold its rate did not run as asked, whatever the budget says.
     let failed = run.rate_not_held.is_some() || (fail_on_budget && !verdict.pass);
     Ok(if failed { ExitCode::FAILURE } else { ExitCode::SUCCESS })
@@ -595,8 +597,8 @@ fn doctor_command(scenario: Option<PathBuf>, json: bool, probe_seconds: f64) -> 
 
 /// `supervisor replay`: exit status 0 when identical (or stopped at `--until` with no divergence before), 1 when
 /// the replay diverges.
-fn replay_command(options: &stack_supervisor::replay::ReplayOptions) -> Result<ExitCode, CommandError> {
-    let outcome = stack_supervisor::replay::replay(options)?;
+fn replay_command(options: &stack_analysis::replay::ReplayOptions) -> Result<ExitCode, CommandError> {
+    let outcome = stack_analysis::replay::replay(options)?;
     println!(
         "replay of {}: {} cycles ({} decided otherwise than nominal, {} restores), {:.0} cycles/s",
         options.run_dir.display(),

@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 use hdrhistogram::Histogram;
 use stack_rt::StopSignal;
 
-use stack_supervisor::latency::{HIGHEST_TRACKABLE_NS, LOWEST_DISCERNIBLE_NS, SIGNIFICANT_DIGITS};
+use stack_telemetry::latency::{HIGHEST_TRACKABLE_NS, LOWEST_DISCERNIBLE_NS, SIGNIFICANT_DIGITS};
 
 /// Range of cyclictest's histogram (`-h`), us: latencies beyond it are only counted.
 pub const HISTOGRAM_RANGE_US: u64 = 20_000;
@@ -141,7 +141,7 @@ pub fn parse_histogram(text: &str) -> Result<Vec<ThreadHistogram>, CyclictestPar
     Ok(threads)
 }
 
-/// An HDR histogram (ns, the bounds of [`stack_supervisor::latency::LatencySet`]) of one cyclictest thread: each bucket at
+/// An HDR histogram (ns, the bounds of [`stack_telemetry::latency::LatencySet`]) of one cyclictest thread: each bucket at
 /// its midpoint; of the overflows, one at the reported maximum and the rest at the end of the range `range_us`.
 pub fn to_hdr(thread: &ThreadHistogram, range_us: u64) -> Histogram<u64> {
     let mut histogram = Histogram::new_with_bounds(LOWEST_DISCERNIBLE_NS, HIGHEST_TRACKABLE_NS, SIGNIFICANT_DIGITS)

@@ -40,15 +40,15 @@ pub use pingpong::{run_peer, PeerArgs, PingPongError};
 pub(crate) use pingpong::{
     run_pingpong, PeerLauncher, PingPongMode, PingPongRun, PingPongSpec, RoundTrip, Until, WARMUP_ROUND_TRIPS,
 };
+use stack_analysis::summary::WriteError;
 use stack_rt::StopSignalCreateError;
-use stack_supervisor::latency::{self, HistId, LatencySet, LatencySetCreateError};
-use stack_supervisor::report::WriteError;
 use stack_supervisor::setup::OutputDirError;
 use stack_supervisor::setup::{output_dir, ScenarioChoice};
 use stack_supervisor::stack::children::BinDirError;
 use stack_supervisor::stack::StackError;
 use stack_supervisor::stack::StackOptions;
 use stack_supervisor::stack::StackRun;
+use stack_telemetry::latency::{self, HistId, LatencySet, LatencySetCreateError};
 
 /// Histogram of the floor thread's lateness in `bench.hlog`.
 pub const FLOOR_THREAD: &str = "floor_thread";
@@ -416,7 +416,7 @@ pub fn bench_command(args: &BenchArgs) -> Result<(), BenchError> {
             .load()?;
     let bin_dir = match &args.bin_dir {
         Some(dir) => dir.clone(),
-        None => stack_supervisor::stack::children::default_bin_dir()?,
+        None => stack_supervisor::stack::default_bin_dir()?,
     };
     if !bin_dir.join("plant-proc").exists() {
         return Err(BenchError::NoChildren { dir: bin_dir });
@@ -592,7 +592,7 @@ fn measure(
         let scenario = plan.scenario.with_duration(slice_s).map_err(|source| BenchError::Slice { slice_s, source })?;
         let run = stack_options(&scenario, &stack_dir, &plan.bin_dir, true, true).and_then(|options| {
             let run = run_stack_thread(&options, stop)?;
-            if let Err(e) = stack_supervisor::stack::report::write_stack_outputs(&options, &run) {
+            if let Err(e) = stack_analysis::run_report::write_stack_outputs(&options, &run) {
                 notes.push(format!("stack outputs in {}: {e}", stack_dir.display()));
             }
             Ok(run)

@@ -12,8 +12,8 @@ use super::{
     cyclictest, targets, variants, CyclictestOutcome, Measured, Plan, BUSY_POLL_ROUND_TRIP, EVENT_ROUND_TRIP,
     FLOOR_CYCLICTEST, FLOOR_PRE_WAKE, FLOOR_THREAD, HOPS,
 };
-use stack_supervisor::latency::{self, HistogramSource, Percentiles};
-use stack_supervisor::report::WriteError;
+use stack_analysis::summary::WriteError;
+use stack_telemetry::latency::{self, HistogramSource, Percentiles};
 
 /// Other processes' CPU (or steal) above this share of one core during a measurement make it "perturbed" (the
 /// kernel's own interrupt work for the stack is 2 to 4 % here).
@@ -230,7 +230,7 @@ pub(super) fn report(ctx: &Context<'_>, m: &Measured, notes: &mut Vec<String>) -
     println!("load average at the end: {} ({})", load_average_text(ctx.load_end), ctx.finished_utc);
 
     let summary = bench_json(ctx, m, &rows, &all_targets, notes);
-    stack_supervisor::report::write_json(&plan.out_dir.join("bench.json"), &summary)
+    stack_analysis::summary::write_json(&plan.out_dir.join("bench.json"), &summary)
         .map_err(WriteError::file("bench.json"))?;
     let mut written: Vec<String> = ["bench.json", "bench.hlog", "stack/"].map(String::from).to_vec();
     written.extend(write_plots(plan, m, &rows));
@@ -422,7 +422,7 @@ fn write_plots(plan: &Plan, m: &Measured, rows: &[Row]) -> Vec<String> {
         if series.is_empty() {
             continue;
         }
-        match stack_supervisor::plots::write_percentile_plot(&plan.out_dir.join(file), title, series) {
+        match stack_analysis::plots::write_percentile_plot(&plan.out_dir.join(file), title, series) {
             Ok(()) => written.push((*file).to_string()),
             Err(e) => println!("  note: {file}: {e}"),
         }

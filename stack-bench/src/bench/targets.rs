@@ -13,7 +13,7 @@ use std::fmt;
 
 use serde::Serialize;
 
-use stack_supervisor::latency::Percentiles;
+use stack_telemetry::latency::Percentiles;
 
 /// The largest ratio of the plant's tick lateness to the floor's that passes.
 pub const LATENESS_RATIO_TARGET: f64 = 1.2;

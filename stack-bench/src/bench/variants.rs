@@ -15,7 +15,7 @@ use stack_supervisor::setup::StackSection;
 use super::floor::{self, FloorSpec};
 use super::machine::Contention;
 use super::{BenchError, IntervalLog, Meter};
-use stack_supervisor::latency::{self, HistogramSource, Percentiles};
+use stack_telemetry::latency::{self, HistogramSource, Percentiles};
 
 /// Where the four processes run in a pinned variant.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -533,7 +533,7 @@ mod tests {
         assert_eq!(kept, [true, true, false, false, true, false]);
         assert_eq!(floor_variants(0, true).len(), 5, "no pre-wake variant without a pre-wake");
         assert_eq!(floor_variants(0, false)[1].tag, "floor_fifo_pinned_awake");
-        assert!(stack_supervisor::latency::LatencySet::new(&tags, 0, std::time::SystemTime::now()).is_ok());
+        assert!(stack_telemetry::latency::LatencySet::new(&tags, 0, std::time::SystemTime::now()).is_ok());
     }
 
     #[test]

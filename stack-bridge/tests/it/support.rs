@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use ipc_types::{Header, StatusSample};
 use stack_rt::{create_node, Isolation, Outlet};
-use stack_supervisor::live::{JointStatus, LiveStatus, LIVE_STATUS_VERSION};
+use stack_telemetry::live::{JointStatus, LiveStatus, LIVE_STATUS_VERSION};
 
 /// The bridge under test.
 pub fn bridge_bin() -> PathBuf {

@@ -1,6 +1,6 @@
 //! Launching, watching and restarting the child processes, and acting out kill and stall injections.
 //!
-//! The monitor runs on its own thread at normal priority: it reaps children (waitpid, never in the gate loop),
+//! The warden runs on its own thread at normal priority: it reaps children (waitpid, never in the gate loop),
 //! restarts a dead child with a backoff and a cap per time window after cleaning iceoryx2's dead nodes, and
 //! sends SIGKILL / SIGSTOP / SIGCONT for the injections when the gate loop's cycle counter reaches them.
 //! It shares only atomics with the gate loop.
@@ -8,7 +8,7 @@
 use std::fs::OpenOptions;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
+use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -16,24 +16,7 @@ use ipc_types::ProcessKind;
 use stack_rt::{cleanup_dead_nodes, monotonic_ns, NS_PER_MS};
 
 use super::inject::{FaultAction, Injection};
-
-/// The three children, indexed 0..3 in this order everywhere.
-pub const CHILDREN: [ProcessKind; 3] = [ProcessKind::Plant, ProcessKind::Observer, ProcessKind::Controller];
-
-/// The plant's, the observer's and the controller's index in the per-child arrays.
-pub const PLANT_IDX: usize = child_index(ProcessKind::Plant);
-pub const OBSERVER_IDX: usize = child_index(ProcessKind::Observer);
-pub const CONTROLLER_IDX: usize = child_index(ProcessKind::Controller);
-
-/// Where `kind` is in [`CHILDREN`] and in every per-child array (the supervisor has no slot: 0).
-pub const fn child_index(kind: ProcessKind) -> usize {
-    match kind {
-        ProcessKind::Plant => 0,
-        ProcessKind::Observer => 1,
-        ProcessKind::Controller => 2,
-        ProcessKind::Supervisor => 0,
-    }
-}
+use super::shared::{child_index, LeftDeadWhy, Shared, CHILDREN, PLANT_IDX};
 
 fn binary_name(kind: ProcessKind) -> &'static str {
     match kind {
@@ -75,118 +58,21 @@ pub enum BinDirError {
 /// An instance that dies sooner than this after its start counts towards the crash-loop backoff.
 const CRASH_LOOP_UPTIME: Duration = Duration::from_millis(250);
 
-/// Why the monitor left a child dead.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum LeftDeadWhy {
-    /// It died `policy.max_restarts` times within `policy.restart_window_s`.
-    RestartCap = 1,
-    /// Restarts are off (`--no-restart`).
-    RestartsOff = 2,
-    /// Its restart could not be spawned.
-    SpawnFailed = 3,
-    /// An external process that did not come back within `--external-timeout`.
-    ExternalGone = 4,
+/// Whether process `pid` is alive (it may be another user's). A zombie is not: a process killed outside the
+/// supervisor's tree stays one until its own parent reaps it, and signal 0 still reaches it.
+pub(super) fn process_exists(pid: u32) -> bool {
+    // SAFETY: kill with signal 0 sends nothing; it only checks that the process exists.
+    let answered = unsafe { libc::kill(pid as libc::pid_t, 0) } == 0;
+    let exists = answered || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM);
+    exists && !is_zombie(pid)
 }
 
-impl LeftDeadWhy {
-    pub fn from_code(code: u32) -> Option<Self> {
-        [Self::RestartCap, Self::RestartsOff, Self::SpawnFailed, Self::ExternalGone]
-            .into_iter()
-            .find(|w| *w as u32 == code)
-    }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::RestartCap => "restart cap",
-            Self::RestartsOff => "restarts off",
-            Self::SpawnFailed => "restart failed",
-            Self::ExternalGone => "external gone",
-        }
-    }
-}
-
-impl Shared {
-    /// Why `child_idx` was left dead at or after cycle `since`, if it was.
-    pub fn left_dead_since(&self, child_idx: usize, since: u64) -> Option<LeftDeadWhy> {
-        let seq = self.left_dead_seq[child_idx].load(Ordering::Acquire).checked_sub(1)?;
-        (seq >= since).then(|| LeftDeadWhy::from_code(self.left_dead_why[child_idx].load(Ordering::Acquire))).flatten()
-    }
-}
-
-/// What the monitor and the gate loop share.
-#[derive(Debug, Default)]
-pub struct Shared {
-    /// The gate loop's current seq.
-    pub seq: AtomicU64,
-    /// The child is known dead (from waitpid) and not yet restarted and ready again.
-    pub dead: [AtomicBool; 3],
-    /// The child is stopped by a stall injection.
-    pub stalled: [AtomicBool; 3],
-    /// When the child was last seen to die (CLOCK_MONOTONIC ns).
-    pub death_ns: [AtomicU64; 3],
-    /// When each injection was acted out (ns), by injection index; 0 until then.
-    pub injected_ns: Vec<AtomicU64>,
-    /// For kills: when the child that injection killed was spawned again (ns), by injection index.
-    pub injection_respawn_ns: Vec<AtomicU64>,
-    /// When the last restarted instance was spawned (ns).
-    pub respawn_ns: [AtomicU64; 3],
-    /// Restarts so far.
-    pub restarts: [AtomicU32; 3],
-    /// The pid of the running instance; 0 while none runs (not yet spawned, dead, or exited at the end).
-    pub pid: [AtomicU32; 3],
-    /// When the running instance was spawned (ns).
-    pub spawned_ns: [AtomicU64; 3],
-    /// A restart is pending: the gate loop hands the child its checkpoint.
-    pub restore_pending: [AtomicBool; 3],
-    /// The monitor gave up restarting (cap reached or lockstep): the run must end.
-    pub gave_up: AtomicBool,
-    /// The run is ending: exits are expected.
-    pub shutting_down: AtomicBool,
-    /// The gate loop has taken the plant's final state.
-    pub final_seen: AtomicBool,
-    /// Deaths of each external role's process, and the instances adopted after one.
-    pub external_deaths: [AtomicU64; 3],
-    pub external_comebacks: [AtomicU64; 3],
-    /// The pid of an external process found gone and not yet told on stderr (0: none).
-    pub untold_external_death: [AtomicU32; 3],
-    /// Completed cycles the gate loop could not hand to the recorder (its ring was full).
-    pub telemetry_overflow: AtomicU64,
-    /// Decision facts the gate loop could not hand to the recorder (its ring of arrivals was full).
-    pub arrivals_dropped: AtomicU64,
-    /// Nonzero once more than `stack.rate_slip_percent` of the plant's ticks were not kept in each of
-    /// `stack.rate_slip_seconds` seconds in a row: the machine does not hold the run's rate, and the gate loop ends the
-    /// run. It holds the slipped share of the last of those seconds in parts per million.
-    pub rate_not_held_ppm: AtomicU64,
-    /// The seq at which the recorder found the rate not held.
-    pub rate_not_held_seq: AtomicU64,
-    /// A child left dead: 1 + the seq at its last death (0: never), and why ([`LeftDeadWhy`] as a code).
-    pub left_dead_seq: [AtomicU64; 3],
-    pub left_dead_why: [AtomicU32; 3],
-}
-
-impl Shared {
-    pub fn new(n_injections: usize) -> Self {
-        let zeros = || (0..n_injections).map(|_| AtomicU64::new(0)).collect();
-        Self { injected_ns: zeros(), injection_respawn_ns: zeros(), ..Self::default() }
-    }
-
-    /// Child `child_idx` was spawned as process `pid` (at its first launch or a restart).
-    /// Gives up on a dead child: it stays dead (the arm held, or the controller degraded) for the rest of the run.
-    pub fn leave_dead(&self, child_idx: usize, why: LeftDeadWhy) {
-        self.left_dead_seq[child_idx].store(self.seq.load(Ordering::Acquire) + 1, Ordering::Release);
-        self.left_dead_why[child_idx].store(why as u32, Ordering::Release);
-        self.gave_up.store(true, Ordering::Release);
-    }
-
-    pub fn note_spawn(&self, child_idx: usize, pid: u32) {
-        self.spawned_ns[child_idx].store(monotonic_ns(), Ordering::Release);
-        self.pid[child_idx].store(pid, Ordering::Release);
-    }
-
-    /// Child `child_idx` has no running instance any more (it died or exited).
-    pub fn note_exit(&self, child_idx: usize) {
-        self.pid[child_idx].store(0, Ordering::Release);
-    }
+/// Whether `/proc/PID/stat` gives the process's state as zombie (`Z`) or dead (`X`).
+pub(super) fn is_zombie(pid: u32) -> bool {
+    let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else { return false };
+    // The command name is in parentheses and may hold anything: the state is the field after the last ')'.
+    let state = stat.rsplit_once(')').and_then(|(_, rest)| rest.split_whitespace().next());
+    matches!(state, Some("Z" | "X"))
 }
 
 /// How children are launched.
@@ -256,7 +142,7 @@ impl LaunchPlan {
     }
 }
 
-/// An external process sees the final state when the gate does and exits on it, and the monitor may find it gone
+/// An external process sees the final state when the gate does and exits on it, and the warden may find it gone
 /// before the gate has marked the state seen: a death this close before it, with no instance since, was the
 /// process's end, not a death.
 pub const EXTERNAL_END_GRACE_NS: u64 = 100 * NS_PER_MS;
@@ -283,7 +169,7 @@ fn watch_external(child_idx: usize, plan: &LaunchPlan, shared: &Shared) {
         }
         return;
     }
-    if super::ports::process_exists(pid) {
+    if process_exists(pid) {
         return;
     }
     shared.note_exit(child_idx);
@@ -314,7 +200,7 @@ fn tell_external_death(child_idx: usize, pid_now: u32, shared: &Shared) {
     );
 }
 
-/// The children the monitor owns.
+/// The children the warden owns.
 pub struct Children {
     pub slots: [Option<Child>; 3],
 }
@@ -341,9 +227,10 @@ fn signal_pid(pid: u32, signal: i32) {
     }
 }
 
-/// The monitor thread's loop. Returns the children when the run ends, so the caller can stop and reap them.
-pub fn monitor(
-    mut children: Children,
+/// The warden thread's loop: acts out kills and stalls, reaps and restarts children, until the run ends. Returns
+/// the children, so the caller can stop and reap them.
+pub fn warden(
+    children: Children,
     plan: LaunchPlan,
     shared: Arc<Shared>,
     injections: Vec<Injection>,
@@ -357,19 +244,64 @@ pub fn monitor(
         let _ = stack_rt::pin_current_thread(core);
     }
     let _ = stack_rt::set_normal_scheduling();
-    let mut done = vec![false; injections.len()];
-    let mut resume_at: [Option<(u64, ProcessKind)>; 3] = [None; 3];
-    let mut restart_log: [Vec<Instant>; 3] = Default::default();
-    // Crash-loop backoff: it doubles for each instance that died within CRASH_LOOP_UPTIME of its start.
-    let mut spawned_at: [Instant; 3] = [Instant::now(); 3];
-    let mut quick_deaths = [0u32; 3];
-    let mut last_kill: [Option<usize>; 3] = [None; 3];
-    let mut continue_at: Vec<(u64, usize)> = Vec::new();
-    while !shared.shutting_down.load(Ordering::Acquire) {
+    let mut warden = Warden::new(children, plan, shared, injections, config);
+    while !warden.shared.shutting_down.load(Ordering::Acquire) {
+        warden.act_out_injections();
+        warden.end_stalls();
+        warden.reap();
+        warden.respawn_due();
+        std::thread::sleep(Duration::from_micros(500));
+    }
+    warden.finish()
+}
+
+/// The warden's state: the children, the injections acted out, the restarts due and their history.
+struct Warden {
+    children: Children,
+    plan: LaunchPlan,
+    shared: Arc<Shared>,
+    injections: Vec<Injection>,
+    config: iceoryx2::config::Config,
+    done: Vec<bool>,
+    resume_at: [Option<(u64, ProcessKind)>; 3],
+    restart_log: [Vec<Instant>; 3],
+    /// Crash-loop backoff: it doubles for each instance that died within CRASH_LOOP_UPTIME of its start.
+    spawned_at: [Instant; 3],
+    quick_deaths: [u32; 3],
+    last_kill: [Option<usize>; 3],
+    continue_at: Vec<(u64, usize)>,
+}
+
+impl Warden {
+    fn new(
+        children: Children,
+        plan: LaunchPlan,
+        shared: Arc<Shared>,
+        injections: Vec<Injection>,
+        config: iceoryx2::config::Config,
+    ) -> Self {
+        Self {
+            done: vec![false; injections.len()],
+            children,
+            plan,
+            shared,
+            injections,
+            config,
+            resume_at: [None; 3],
+            restart_log: Default::default(),
+            spawned_at: [Instant::now(); 3],
+            quick_deaths: [0; 3],
+            last_kill: [None; 3],
+            continue_at: Vec::new(),
+        }
+    }
+
+    /// Sends the kills and stalls whose cycle the gate loop has reached.
+    fn act_out_injections(&mut self) {
+        let shared = &self.shared;
         let seq = shared.seq.load(Ordering::Acquire);
-        let now = monotonic_ns();
-        for (idx, injection) in injections.iter().enumerate() {
-            if done[idx] || seq < injection.at_seq {
+        for (idx, injection) in self.injections.iter().enumerate() {
+            if self.done[idx] || seq < injection.at_seq {
                 continue;
             }
             let child_idx = child_index(injection.target);
@@ -379,106 +311,126 @@ pub fn monitor(
                     if shared.dead[child_idx].load(Ordering::Acquire) {
                         continue;
                     }
-                    if let Some(pid) = children.pid_of(child_idx, &plan, &shared) {
+                    if let Some(pid) = self.children.pid_of(child_idx, &self.plan, shared) {
                         shared.injected_ns[idx].store(monotonic_ns(), Ordering::Release);
                         signal_pid(pid, libc::SIGKILL);
-                        last_kill[child_idx] = Some(idx);
-                        done[idx] = true;
+                        self.last_kill[child_idx] = Some(idx);
+                        self.done[idx] = true;
                     }
                 }
                 FaultAction::Stall => {
-                    if let Some(pid) = children.pid_of(child_idx, &plan, &shared) {
+                    if let Some(pid) = self.children.pid_of(child_idx, &self.plan, shared) {
                         shared.injected_ns[idx].store(monotonic_ns(), Ordering::Release);
                         shared.stalled[child_idx].store(true, Ordering::Release);
                         signal_pid(pid, libc::SIGSTOP);
-                        continue_at.push((monotonic_ns() + injection.duration_ns, child_idx));
+                        self.continue_at.push((monotonic_ns() + injection.duration_ns, child_idx));
                     }
-                    done[idx] = true;
+                    self.done[idx] = true;
                 }
                 // Nan and Late travel in-band on the fault topic.
-                FaultAction::Nan | FaultAction::Late => done[idx] = true,
+                FaultAction::Nan | FaultAction::Late => self.done[idx] = true,
             }
         }
-        continue_at.retain(|&(at, child_idx)| {
+    }
+
+    /// Continues the stalled children whose stall is over.
+    fn end_stalls(&mut self) {
+        let now = monotonic_ns();
+        let (children, plan, shared) = (&self.children, &self.plan, &self.shared);
+        self.continue_at.retain(|&(at, child_idx)| {
             if now < at {
                 return true;
             }
-            if let Some(pid) = children.pid_of(child_idx, &plan, &shared) {
+            if let Some(pid) = children.pid_of(child_idx, plan, shared) {
                 signal_pid(pid, libc::SIGCONT);
             }
             shared.stalled[child_idx].store(false, Ordering::Release);
             false
         });
+    }
+
+    /// Reaps the children that exited: a clean exit is the run's end, a death is restarted after a backoff, or
+    /// left dead by the policy.
+    fn reap(&mut self) {
+        let shared = &self.shared;
         for (child_idx, kind) in CHILDREN.iter().enumerate() {
-            if plan.external[child_idx] {
-                watch_external(child_idx, &plan, &shared);
+            if self.plan.external[child_idx] {
+                watch_external(child_idx, &self.plan, shared);
                 continue;
             }
-            let (exited, clean) = match children.slots[child_idx].as_mut().map(Child::try_wait) {
+            let (exited, clean) = match self.children.slots[child_idx].as_mut().map(Child::try_wait) {
                 Some(Ok(Some(status))) => (true, status.success()),
                 Some(Err(_)) => (true, false),
                 _ => (false, false),
             };
             if exited && clean {
                 // A child that ends cleanly has seen the plant's final state: the run is ending.
-                children.slots[child_idx] = None;
+                self.children.slots[child_idx] = None;
                 shared.note_exit(child_idx);
                 continue;
             }
             if exited && !shared.shutting_down.load(Ordering::Acquire) {
-                children.slots[child_idx] = None;
+                self.children.slots[child_idx] = None;
                 shared.note_exit(child_idx);
                 shared.death_ns[child_idx].store(monotonic_ns(), Ordering::Release);
                 shared.dead[child_idx].store(true, Ordering::Release);
-                let window_start = Instant::now().checked_sub(plan.window);
-                restart_log[child_idx].retain(|t| window_start.is_none_or(|w| *t >= w));
-                if !plan.restart || restart_log[child_idx].len() as u32 >= plan.max_restarts {
-                    let why = if plan.restart { LeftDeadWhy::RestartCap } else { LeftDeadWhy::RestartsOff };
+                let window_start = Instant::now().checked_sub(self.plan.window);
+                self.restart_log[child_idx].retain(|t| window_start.is_none_or(|w| *t >= w));
+                if !self.plan.restart || self.restart_log[child_idx].len() as u32 >= self.plan.max_restarts {
+                    let why = if self.plan.restart { LeftDeadWhy::RestartCap } else { LeftDeadWhy::RestartsOff };
                     shared.leave_dead(child_idx, why);
                     continue;
                 }
-                if spawned_at[child_idx].elapsed() < CRASH_LOOP_UPTIME {
-                    quick_deaths[child_idx] += 1;
+                if self.spawned_at[child_idx].elapsed() < CRASH_LOOP_UPTIME {
+                    self.quick_deaths[child_idx] += 1;
                 } else {
-                    quick_deaths[child_idx] = 0;
+                    self.quick_deaths[child_idx] = 0;
                 }
-                let backoff = plan.backoff_ms << quick_deaths[child_idx].min(6);
-                resume_at[child_idx] = Some((monotonic_ns() + backoff * NS_PER_MS, *kind));
+                let backoff = self.plan.backoff_ms << self.quick_deaths[child_idx].min(6);
+                self.resume_at[child_idx] = Some((monotonic_ns() + backoff * NS_PER_MS, *kind));
                 shared.restore_pending[child_idx].store(true, Ordering::Release);
             }
         }
+    }
+
+    /// Spawns the children whose backoff is over.
+    fn respawn_due(&mut self) {
+        let shared = &self.shared;
         for child_idx in 0..3 {
-            let Some((at, kind)) = resume_at[child_idx] else { continue };
+            let Some((at, kind)) = self.resume_at[child_idx] else { continue };
             if monotonic_ns() < at {
                 continue;
             }
             // The dead node's ports must go before a new one with the same limits can be created.
-            let _ = cleanup_dead_nodes(&config);
-            match plan.spawn(kind, true, &[]) {
+            let _ = cleanup_dead_nodes(&self.config);
+            match self.plan.spawn(kind, true, &[]) {
                 Ok(child) => {
                     shared.note_spawn(child_idx, child.id());
-                    children.slots[child_idx] = Some(child);
-                    spawned_at[child_idx] = Instant::now();
+                    self.children.slots[child_idx] = Some(child);
+                    self.spawned_at[child_idx] = Instant::now();
                     let now = monotonic_ns();
-                    if let Some(idx) = last_kill[child_idx].take() {
+                    if let Some(idx) = self.last_kill[child_idx].take() {
                         shared.injection_respawn_ns[idx].store(now, Ordering::Release);
                     }
                     shared.respawn_ns[child_idx].store(now, Ordering::Release);
                     shared.restarts[child_idx].fetch_add(1, Ordering::AcqRel);
-                    restart_log[child_idx].push(Instant::now());
+                    self.restart_log[child_idx].push(Instant::now());
                 }
                 Err(_) => shared.leave_dead(child_idx, LeftDeadWhy::SpawnFailed),
             }
-            resume_at[child_idx] = None;
-        }
-        std::thread::sleep(Duration::from_micros(500));
-    }
-    for &(_, child_idx) in &continue_at {
-        if let Some(child) = &children.slots[child_idx] {
-            signal(child, libc::SIGCONT);
+            self.resume_at[child_idx] = None;
         }
     }
-    children
+
+    /// Continues any child still stalled, and hands the children back.
+    fn finish(self) -> Children {
+        for &(_, child_idx) in &self.continue_at {
+            if let Some(child) = &self.children.slots[child_idx] {
+                signal(child, libc::SIGCONT);
+            }
+        }
+        self.children
+    }
 }
 
 /// Stops every child: SIGINT (SIGTERM means "the supervisor died" to a child), up to `grace` to exit, then

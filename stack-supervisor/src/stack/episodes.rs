@@ -14,9 +14,9 @@ use control_core::safety::CommandSource;
 use ipc_types::ProcessKind;
 use stack_rt::NS_PER_MS;
 
-use super::children::{child_index, Shared};
 use super::inject::{FaultAction, Injection};
-use super::record::{CycleTiming, FaultEpisode};
+use super::shared::{child_index, Shared};
+use stack_telemetry::record::{CycleTiming, FaultEpisode};
 
 /// How long after a stall ends its effect may first show (ns): the chain's next cycles, with the stalled process
 /// catching up. A stall that changed no cycle by then had no effect.
@@ -245,8 +245,9 @@ mod tests {
                 actuator_sent_ns: seq * NS_PER_MS + 50_000,
                 ..Default::default()
             };
-            let _ =
-                tracker.push(seq as usize, &super::super::record::test_record(seq, source), &timing, &shared).count();
+            let _ = tracker
+                .push(seq as usize, &CycleRecord::zeroed(seq, seq as f64 * 1e-3, source), &timing, &shared)
+                .count();
         }
         tracker.finish(len as usize, &shared, 1e-3).remove(0)
     }

@@ -7,6 +7,7 @@ use std::time::Duration;
 
 use rtrb::RingBuffer;
 
+use control_core::arm::ArmModel;
 use control_core::cycle::{self, ObserveStage};
 use control_core::kinematics::IkSolveError;
 use control_core::laws::{self, AnyObserver};
@@ -14,8 +15,8 @@ use control_core::metrics::{
     pad_reference, pad_state, CycleRecord, FLAG_CONTROLLER_ERROR, FLAG_DEGRADED, FLAG_REARMED,
 };
 use control_core::replay::{decided, Decisions, Restartable, Resume};
-use control_core::safety::{Candidate, CommandSource};
-use control_core::state::JointState;
+use control_core::safety::{Candidate, CommandSource, Gate, GateDecision};
+use control_core::state::{JointReference, JointState};
 use control_core::trajectory::Reference;
 use control_core::{pad, with_joints, Joints};
 use iceoryx2::port::ReceiveError;
@@ -25,19 +26,21 @@ use ipc_types::{
 };
 use nalgebra::SVector;
 use stack_rt::child::Mode;
-use stack_rt::{monotonic_ns, Inlet, PublishError, WaiterError, Woken, NS_PER_MS, NS_PER_US};
+use stack_rt::{monotonic_ns, Inlet, PublishError, Received, WaiterError, Woken, NS_PER_MS, NS_PER_US};
 
-use super::children::{LeftDeadWhy, Shared, CHILDREN, CONTROLLER_IDX, EXTERNAL_END_GRACE_NS, PLANT_IDX};
+use super::children::EXTERNAL_END_GRACE_NS;
 use super::inject::FaultAction;
 use super::misses::CycleWindows;
 use super::ports::{tend_restarts, CheckpointStore, Ports};
-use super::record::{Arrival, CycleTiming, ExternalRole, LeftDead, Pending, RateNotHeld, StackCounters, StackRun};
 use super::recorder::{
     record_cycles, RateSlip, RecorderError, RecorderSetup, ARRIVAL_RING, PLOT_CAPACITY, RECORDER_RING,
 };
+use super::run::{ExternalRole, LeftDead, Pending, RateNotHeld, StackRun};
+use super::shared::{LeftDeadWhy, Shared, CHILDREN, CONTROLLER_IDX, PLANT_IDX};
 use super::StackOptions;
-use crate::live::LiveBoard;
 use crate::setup::StackSection;
+use stack_telemetry::live::LiveBoard;
+use stack_telemetry::record::{Arrival, CycleTiming, StackCounters};
 
 /// Completes cycle k-1's record with what the plant reports in x_k it applied over k-1, and, if u_(k-1) missed the
 /// deadline but has come since (`late`), with that command's stamps: they tell where the time went.
@@ -299,7 +302,7 @@ impl Prepared {
     }
 }
 
-/// The per-cycle loop. Every allocation happens before it.
+/// The per-cycle loop ([`GateLoop`]'s phases, cycle after cycle). Every allocation happens before it.
 ///
 /// `board` is the run's live status, for the recorder to fill in; the loop itself never takes its lock.
 #[allow(clippy::too_many_arguments)]
@@ -330,335 +333,581 @@ fn gate_loop_joints<const N: usize>(
     helper_core: Option<usize>,
     board: &Arc<LiveBoard>,
 ) -> Result<StackRun, GateLoopError> {
+    let initial = laws::initial_state_on(&options.scenario, &trajectory)
+        .map_err(|source| GateLoopError::InitialState(source.into()))?;
+    let (to_recorder, recorder) = start_recorder::<N>(options, shared, helper_core, board)?;
+    let mut gate = GateLoop::new(trajectory, initial, options, ports, store, shared, run_id, to_recorder);
+    while !gate.finished {
+        let Some(received) = gate.wait_for_state()? else { break };
+        let Some(cycle) = gate.read(received)? else { continue };
+        let (command, late) = gate.await_command(&cycle)?;
+        gate.send_faults(&cycle);
+        let decision = gate.update(&cycle, command.as_ref());
+        let actuator_sent_ns = gate.write(&cycle, &decision)?;
+        gate.complete_previous(&cycle.sample, late);
+        gate.supervise_children();
+        gate.record(cycle, command, decision, actuator_sent_ns)?;
+    }
+    gate.finish(recorder)
+}
+
+/// The recorder thread, started on its ring of completed cycles (and of decision facts).
+type RecorderThread = std::thread::JoinHandle<Result<super::recorder::Recorded, RecorderError>>;
+
+/// Starts the recorder thread; returns the gate loop's end of its rings.
+fn start_recorder<const N: usize>(
+    options: &StackOptions,
+    shared: &Arc<Shared>,
+    helper_core: Option<usize>,
+    board: &Arc<LiveBoard>,
+) -> Result<((rtrb::Producer<Pending>, rtrb::Producer<Arrival>), RecorderThread), GateLoopError> {
     let scenario = &options.scenario;
-    let realtime = options.mode == Mode::Realtime;
-    let dt = scenario.dt;
-    let gate_budget_ns = scenario.stack().gate_budget_us * NS_PER_US;
-    let initial =
-        laws::initial_state_on(scenario, &trajectory).map_err(|source| GateLoopError::InitialState(source.into()))?;
-    let mut gate = laws::gate::<N>(scenario);
-    let torque_limit = laws::torque_limit::<N>(scenario);
-    let mut shadow = ObserveStage::new(AnyObserver::new(scenario, scenario.observer.other(), &initial));
     // Completed cycles go to the recorder thread through a wait-free ring: no allocation, no I/O and no
     // histogram work on this thread.
-    let (mut to_recorder, from_gate) = RingBuffer::<Pending>::new(RECORDER_RING);
+    let (to_recorder, from_gate) = RingBuffer::<Pending>::new(RECORDER_RING);
     let (arrivals_to_recorder, arrivals_from_gate) = RingBuffer::<Arrival>::new(ARRIVAL_RING);
-    let recorder = {
-        let setup = RecorderSetup {
-            out_dir: options.out_dir.clone(),
-            helper_core,
-            n_joints: N,
-            joint_names: scenario.joint_names(),
-            dt,
-            rotation: options.rotation,
-            injections: options.injections.clone(),
-            recorder_stalls: options.recorder_stalls.clone(),
-            windows: CycleWindows::of(scenario, realtime),
-            budget: options.budget.clone(),
-            board: Arc::clone(board),
-            shared: Arc::clone(shared),
-            plot_capacity: usize::try_from(scenario.cycles).unwrap_or(usize::MAX).min(PLOT_CAPACITY),
-            rate_slip: RateSlip::of(&scenario.stack()),
-            watch: options.watch.clone(),
-        };
-        let figures = control_core::metrics::scenario_accumulator::<N>(scenario);
-        std::thread::Builder::new()
-            .name("recorder".into())
-            .spawn(move || record_cycles::<N>(from_gate, arrivals_from_gate, setup, figures))
-            .map_err(GateLoopError::RecorderThread)?
+    let setup = RecorderSetup {
+        out_dir: options.out_dir.clone(),
+        helper_core,
+        n_joints: N,
+        joint_names: scenario.joint_names(),
+        dt: scenario.dt,
+        rotation: options.rotation,
+        injections: options.injections.clone(),
+        recorder_stalls: options.recorder_stalls.clone(),
+        windows: CycleWindows::of(scenario, options.mode == Mode::Realtime),
+        budget: options.budget.clone(),
+        board: Arc::clone(board),
+        shared: Arc::clone(shared),
+        plot_capacity: usize::try_from(scenario.cycles).unwrap_or(usize::MAX).min(PLOT_CAPACITY),
+        rate_slip: RateSlip::of(&scenario.stack()),
+        watch: options.watch.clone(),
     };
-    let mut stopped = false;
-    let mut tracker = DecisionTracker::new(&options.injections, arrivals_to_recorder, Arc::clone(shared));
-    let mut counters = StackCounters::default();
-    let mut pending: Option<Pending> = None;
-    // The in-band faults by their cycle; `next_fault` is the first not yet sent, and the seq it is sent with (the
-    // children take fault commands in increasing seqs, so the seqs follow the order of sending).
-    let mut in_band: Vec<(FaultKind, &super::Injection)> = options
-        .injections
-        .iter()
-        .filter_map(|injection| match injection.action {
-            FaultAction::Nan => Some((FaultKind::Nan, injection)),
-            FaultAction::Late => Some((FaultKind::Late, injection)),
-            FaultAction::Kill | FaultAction::Stall => None,
-        })
-        .collect();
-    in_band.sort_by_key(|(_, injection)| injection.at_seq);
-    let mut next_fault = 0usize;
-    let mut estimates: [Option<(Estimate, u64)>; SEQ_SLOTS] = [None; SEQ_SLOTS];
-    // Commands by seq: one can come before the gate reaches its cycle (the gate runs last, and after a slow
-    // cycle it is one state behind the controller).
-    let mut commands: [Option<(ControlCommand, u64)>; SEQ_SLOTS] = [None; SEQ_SLOTS];
-    let mut expected_seq = 0u64;
-    let mut last_state_ns = monotonic_ns();
-    let silence_limit_ns = if realtime { 3_000 * NS_PER_MS } else { 30_000 * NS_PER_MS };
-    let mut finished = false;
-    // When the final state came: an external process that exits on it may be seen gone a little before.
-    let mut final_seen_ns = None;
-    // The guard deadline of the waits that have no deadline of their own (the next state; u_k in lockstep).
-    let mut guard_ns = 0u64;
-    let mut next_reference = None;
+    let figures = control_core::metrics::scenario_accumulator::<N>(scenario);
+    let recorder = std::thread::Builder::new()
+        .name("recorder".into())
+        .spawn(move || record_cycles::<N>(from_gate, arrivals_from_gate, setup, figures))
+        .map_err(GateLoopError::RecorderThread)?;
+    Ok(((to_recorder, arrivals_to_recorder), recorder))
+}
 
-    while !finished {
-        // 1. The next plant state (the only unbounded wait; it still wakes every few ms to tend restarts).
-        let received = loop {
-            if let Some(r) = ports.state.receive().map_err(GateLoopError::receive("state topic"))? {
-                break Some(r);
+/// What the gate loop has of cycle k once x_k is in: the state, its cycle's time, tick and reference.
+struct CycleIn<const N: usize> {
+    received_ns: u64,
+    sample: PlantState,
+    seq: u64,
+    states_missed: u64,
+    state: JointState<N>,
+    time: f64,
+    tick_ns: u64,
+    reference: JointReference<N>,
+}
+
+/// The gate's decision on cycle k and what it knew when it made it.
+struct Gated<const N: usize> {
+    decision: GateDecision<N>,
+    controller_dead: bool,
+}
+
+/// The gate loop's state across cycles. Each cycle runs its phases in order: wait for x_k
+/// ([`GateLoop::wait_for_state`]), read it ([`GateLoop::read`]), wait for u_k ([`GateLoop::await_command`]), send
+/// the in-band faults due ([`GateLoop::send_faults`]), gate u_k ([`GateLoop::update`]), publish the actuator
+/// command ([`GateLoop::write`]), then, off the critical part of the cycle, complete cycle k-1's record
+/// ([`GateLoop::complete_previous`]), supervise the children's restarts ([`GateLoop::supervise_children`]) and
+/// set up cycle k's record ([`GateLoop::record`]). Every allocation happens before the first cycle.
+struct GateLoop<'a, const N: usize> {
+    options: &'a StackOptions,
+    ports: &'a mut Ports,
+    store: &'a mut CheckpointStore,
+    shared: &'a Arc<Shared>,
+    run_id: u64,
+    realtime: bool,
+    gate_budget_ns: u64,
+    trajectory: Reference<N>,
+    initial: JointState<N>,
+    gate: Gate<ArmModel<N>, N>,
+    torque_limit: SVector<f64, N>,
+    shadow: ObserveStage<N>,
+    to_recorder: rtrb::Producer<Pending>,
+    tracker: DecisionTracker,
+    counters: StackCounters,
+    /// Cycle k-1's record, completed when x_k reports what the plant applied.
+    pending: Option<Pending>,
+    /// The in-band faults by their cycle; `next_fault` is the first not yet sent, and the seq it is sent with
+    /// (the children take fault commands in increasing seqs, so the seqs follow the order of sending).
+    in_band: Vec<(FaultKind, &'a super::Injection)>,
+    next_fault: usize,
+    estimates: [Option<(Estimate, u64)>; SEQ_SLOTS],
+    /// Commands by seq: one can come before the gate reaches its cycle (the gate runs last, and after a slow
+    /// cycle it is one state behind the controller).
+    commands: [Option<(ControlCommand, u64)>; SEQ_SLOTS],
+    expected_seq: u64,
+    last_state_ns: u64,
+    silence_limit_ns: u64,
+    stopped: bool,
+    finished: bool,
+    /// When the final state came: an external process that exits on it may be seen gone a little before.
+    final_seen_ns: Option<u64>,
+    /// The guard deadline of the waits that have no deadline of their own (the next state; u_k in lockstep).
+    guard_ns: u64,
+    /// The reference of cycle k, computed after cycle k-1's publish (it depends on k alone).
+    next_reference: Option<(u64, JointReference<N>)>,
+}
+
+impl<'a, const N: usize> GateLoop<'a, N> {
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        trajectory: Reference<N>,
+        initial: JointState<N>,
+        options: &'a StackOptions,
+        ports: &'a mut Ports,
+        store: &'a mut CheckpointStore,
+        shared: &'a Arc<Shared>,
+        run_id: u64,
+        (to_recorder, arrivals): (rtrb::Producer<Pending>, rtrb::Producer<Arrival>),
+    ) -> Self {
+        let scenario = &options.scenario;
+        let realtime = options.mode == Mode::Realtime;
+        let mut in_band: Vec<(FaultKind, &super::Injection)> = options
+            .injections
+            .iter()
+            .filter_map(|injection| match injection.action {
+                FaultAction::Nan => Some((FaultKind::Nan, injection)),
+                FaultAction::Late => Some((FaultKind::Late, injection)),
+                FaultAction::Kill | FaultAction::Stall => None,
+            })
+            .collect();
+        in_band.sort_by_key(|(_, injection)| injection.at_seq);
+        Self {
+            gate: laws::gate::<N>(scenario),
+            torque_limit: laws::torque_limit::<N>(scenario),
+            shadow: ObserveStage::new(AnyObserver::new(scenario, scenario.observer.other(), &initial)),
+            tracker: DecisionTracker::new(&options.injections, arrivals, Arc::clone(shared)),
+            gate_budget_ns: scenario.stack().gate_budget_us * NS_PER_US,
+            silence_limit_ns: if realtime { 3_000 * NS_PER_MS } else { 30_000 * NS_PER_MS },
+            options,
+            ports,
+            store,
+            shared,
+            run_id,
+            realtime,
+            trajectory,
+            initial,
+            to_recorder,
+            counters: StackCounters::default(),
+            pending: None,
+            in_band,
+            next_fault: 0,
+            estimates: [None; SEQ_SLOTS],
+            commands: [None; SEQ_SLOTS],
+            expected_seq: 0,
+            last_state_ns: monotonic_ns(),
+            stopped: false,
+            finished: false,
+            final_seen_ns: None,
+            guard_ns: 0,
+            next_reference: None,
+        }
+    }
+
+    /// Phase 1: the next plant state (the only unbounded wait; it still wakes every few ms to tend restarts).
+    /// None: the run ends here (stopped, or no plant left).
+    fn wait_for_state(&mut self) -> Result<Option<Received<PlantState>>, GateLoopError> {
+        loop {
+            if let Some(r) = self.ports.state.receive().map_err(GateLoopError::receive("state topic"))? {
+                return Ok(Some(r));
             }
             // Each cycle does this after its publish; here for as long as no state comes.
-            store.drain(ports);
-            tracker.take_resumed(store);
-            tend_restarts(ports, store, shared);
-            if ports.state.take_warmup() {
-                // The chain's warm-up (ipc_types::WARMUP_RUN_ID): use the inlets once, answer the plant; a decision
-                // on a copy of the gate brings its code back into the caches before tick 0.
-                let mut warm = gate;
-                let _ = trajectory.joint_reference(0.0);
-                let _ = warm.decide(&initial, &SVector::zeros(), Candidate::Arrived(SVector::zeros()), false);
-                drain_commands(&mut ports.command, &mut commands, expected_seq, &mut counters, &mut tracker)?;
-                while let Some(r) = ports.estimate.receive().map_err(GateLoopError::receive("estimate topic"))? {
-                    estimates[slot(r.value.header.seq)] = Some((r.value, r.recv_ns));
-                }
-                let template = ActuatorCommand {
-                    header: Header::warmup(),
-                    n_joints: N as u32,
-                    reserved: 0,
-                    torque: [0.0; ipc_types::MAX_JOINTS],
-                    source: CommandSource::HoldStartup.code(),
-                };
-                ports.actuator.publish_warmup(&template).map_err(GateLoopError::WarmupActuator)?;
+            self.supervise_restarts();
+            if self.ports.state.take_warmup() {
+                self.answer_warmup()?;
             }
-            if shared.gave_up.load(Ordering::Acquire) {
-                if !realtime {
+            if self.shared.gave_up.load(Ordering::Acquire) {
+                if !self.realtime {
                     return Err(GateLoopError::DiedInLockstep);
                 }
-                if shared.left_dead_seq[PLANT_IDX].load(Ordering::Acquire) != 0 {
+                if self.shared.left_dead_seq[PLANT_IDX].load(Ordering::Acquire) != 0 {
                     // No plant, no cycle: the run ends here, with the cycles it did not run counted as lost (a run
                     // until stopped ends as stopped), and its report says why.
-                    stopped = scenario.until_stopped();
-                    break None;
+                    self.stopped = self.options.scenario.until_stopped();
+                    return Ok(None);
                 }
             }
             let now = monotonic_ns();
-            if now.saturating_sub(last_state_ns) > silence_limit_ns && !shared.dead[PLANT_IDX].load(Ordering::Acquire) {
-                return Err(GateLoopError::NoPlantState { ms: silence_limit_ns / NS_PER_MS });
+            if now.saturating_sub(self.last_state_ns) > self.silence_limit_ns
+                && !self.shared.dead[PLANT_IDX].load(Ordering::Acquire)
+            {
+                return Err(GateLoopError::NoPlantState { ms: self.silence_limit_ns / NS_PER_MS });
             }
-            match ports.waiter.wait_until(guard_deadline(&mut guard_ns, now))? {
+            match self.ports.waiter.wait_until(guard_deadline(&mut self.guard_ns, now))? {
                 Woken::Stop => {
-                    stopped = true;
-                    break None;
+                    self.stopped = true;
+                    return Ok(None);
                 }
                 Woken::Event(_) | Woken::Deadline => {}
             }
+        }
+    }
+
+    /// The chain's warm-up (ipc_types::WARMUP_RUN_ID): use the inlets once, answer the plant; a decision on a copy
+    /// of the gate brings its code back into the caches before tick 0.
+    fn answer_warmup(&mut self) -> Result<(), GateLoopError> {
+        let mut warm = self.gate;
+        let _ = self.trajectory.joint_reference(0.0);
+        let _ = warm.decide(&self.initial, &SVector::zeros(), Candidate::Arrived(SVector::zeros()), false);
+        let ports = &mut *self.ports;
+        drain_commands(
+            &mut ports.command,
+            &mut self.commands,
+            self.expected_seq,
+            &mut self.counters,
+            &mut self.tracker,
+        )?;
+        while let Some(r) = ports.estimate.receive().map_err(GateLoopError::receive("estimate topic"))? {
+            self.estimates[slot(r.value.header.seq)] = Some((r.value, r.recv_ns));
+        }
+        let template = ActuatorCommand {
+            header: Header::warmup(),
+            n_joints: N as u32,
+            reserved: 0,
+            torque: [0.0; ipc_types::MAX_JOINTS],
+            source: CommandSource::HoldStartup.code(),
         };
-        let Some(received) = received else { break };
+        ports.actuator.publish_warmup(&template).map_err(GateLoopError::WarmupActuator)?;
+        Ok(())
+    }
+
+    /// Phase 2: x_k read: the seq's bookkeeping, and cycle k's time and reference. None at the final state (the
+    /// run ends after completing the last record).
+    fn read(&mut self, received: Received<PlantState>) -> Result<Option<CycleIn<N>>, GateLoopError> {
         let sample = received.value;
-        last_state_ns = received.recv_ns;
+        self.last_state_ns = received.recv_ns;
         let seq = sample.header.seq;
-        shared.seq.store(seq, Ordering::Release);
-        let states_missed = seq.saturating_sub(expected_seq);
-        counters.state_gaps += states_missed;
-        expected_seq = seq + 1;
+        self.shared.seq.store(seq, Ordering::Release);
+        let states_missed = seq.saturating_sub(self.expected_seq);
+        self.counters.state_gaps += states_missed;
+        self.expected_seq = seq + 1;
+        let scenario = &self.options.scenario;
         if sample.flags & state_flags::FINAL != 0 || seq >= scenario.cycles {
             // From here on an external process may end on its own, having seen the final state too.
-            shared.final_seen.store(true, Ordering::Release);
-            final_seen_ns.get_or_insert(received.recv_ns);
-            if let Some(done) = pending.take() {
-                let late = drain_commands(&mut ports.command, &mut commands, seq, &mut counters, &mut tracker)?;
-                let done = complete_cycle(done, &sample, late, &mut counters);
-                if !hand_to_recorder(&mut to_recorder, done, realtime) {
-                    shared.telemetry_overflow.fetch_add(1, Ordering::AcqRel);
-                }
+            self.shared.final_seen.store(true, Ordering::Release);
+            self.final_seen_ns.get_or_insert(received.recv_ns);
+            if self.pending.is_some() {
+                let late = self.drain_commands(seq)?;
+                self.complete_previous(&sample, late);
             }
-            finished = true;
-            continue;
+            self.finished = true;
+            return Ok(None);
         }
-        let state = JointState::<N>::from_arrays(sample.joint_state());
+        let dt = scenario.dt;
         let time = laws::cycle_time(seq, dt);
-        let tick_ns = sample.header.cycle_start_ns;
-        // The reference of cycle k was computed after cycle k-1's publish (it depends on k alone).
-        let reference = match next_reference.take() {
+        let reference = match self.next_reference.take() {
             Some((reference_seq, reference)) if reference_seq == seq => reference,
-            _ => cycle::reference(&trajectory, seq, dt).map_err(|source| GateLoopError::Reference { time, source })?,
+            _ => cycle::reference(&self.trajectory, seq, dt)
+                .map_err(|source| GateLoopError::Reference { time, source })?,
         };
+        Ok(Some(CycleIn {
+            received_ns: received.recv_ns,
+            state: JointState::<N>::from_arrays(sample.joint_state()),
+            tick_ns: sample.header.cycle_start_ns,
+            sample,
+            seq,
+            states_missed,
+            time,
+            reference,
+        }))
+    }
 
-        // 2. The gate: u_k if it arrives by the deadline, is finite and within limits; hold otherwise.
-        let deadline = if realtime { tick_ns + gate_budget_ns } else { u64::MAX };
-        let mut command: Option<(ControlCommand, u64)>;
-        // A command for cycle k-1 that came after its deadline: its stamps complete k-1's record.
+    fn drain_commands(&mut self, seq: u64) -> Result<Option<(ControlCommand, u64)>, GateLoopError> {
+        drain_commands(&mut self.ports.command, &mut self.commands, seq, &mut self.counters, &mut self.tracker)
+    }
+
+    /// Phase 3: u_k, if it arrives by the deadline (realtime; lockstep waits for it). Also returns a command for
+    /// cycle k-1 that came after its deadline: its stamps complete k-1's record.
+    #[allow(clippy::type_complexity)]
+    fn await_command(
+        &mut self,
+        cycle: &CycleIn<N>,
+    ) -> Result<(Option<(ControlCommand, u64)>, Option<(ControlCommand, u64)>), GateLoopError> {
+        let seq = cycle.seq;
+        let deadline = if self.realtime { cycle.tick_ns + self.gate_budget_ns } else { u64::MAX };
         let mut late = None;
         loop {
-            late = drain_commands(&mut ports.command, &mut commands, seq, &mut counters, &mut tracker)?.or(late);
-            command = commands[slot(seq)].take().filter(|(c, _)| c.header.seq == seq);
+            late = self.drain_commands(seq)?.or(late);
+            let command = self.commands[slot(seq)].take().filter(|(c, _)| c.header.seq == seq);
             if command.is_some() {
-                break;
+                return Ok((command, late));
             }
-            let woken = if realtime {
-                ports.waiter.wait_until(deadline)
+            let woken = if self.realtime {
+                self.ports.waiter.wait_until(deadline)
             } else {
                 // Lockstep waits for u_k, but still notices a dead child or a stop.
-                if shared.gave_up.load(Ordering::Acquire) {
+                if self.shared.gave_up.load(Ordering::Acquire) {
                     return Err(GateLoopError::DiedInLockstep);
                 }
-                ports.waiter.wait_until(guard_deadline(&mut guard_ns, monotonic_ns()))
+                self.ports.waiter.wait_until(guard_deadline(&mut self.guard_ns, monotonic_ns()))
             };
             match woken? {
                 Woken::Stop => {
-                    stopped = true;
-                    finished = true;
-                    break;
+                    self.stopped = true;
+                    self.finished = true;
+                    return Ok((None, late));
                 }
-                Woken::Deadline if realtime => break,
+                Woken::Deadline if self.realtime => return Ok((None, late)),
                 Woken::Deadline | Woken::Event(_) => {}
             }
         }
-        // In-band faults go out shortly before their cycle, so that a child restarted in the meantime gets them.
+    }
+
+    /// Phase 4: the in-band faults go out shortly before their cycle, so that a child restarted in the meantime
+    /// gets them.
+    fn send_faults(&mut self, cycle: &CycleIn<N>) {
         while let Some(&(kind, injection)) =
-            in_band.get(next_fault).filter(|(_, injection)| seq + FAULT_LEAD_CYCLES >= injection.at_seq)
+            self.in_band.get(self.next_fault).filter(|(_, injection)| cycle.seq + FAULT_LEAD_CYCLES >= injection.at_seq)
         {
             let command = FaultCommand {
-                header: Header::new(run_id, next_fault as u64, tick_ns),
+                header: Header::new(self.run_id, self.next_fault as u64, cycle.tick_ns),
                 target: injection.target.code(),
                 kind: kind.code(),
                 at_seq: injection.at_seq,
                 late_us: injection.duration_ns / NS_PER_US,
             };
-            let _ = ports.fault.publish(&command);
-            next_fault += 1;
+            let _ = self.ports.fault.publish(&command);
+            self.next_fault += 1;
         }
+    }
+
+    /// Phase 5: the gate: u_k if it came, is finite and within limits; hold otherwise.
+    fn update(&mut self, cycle: &CycleIn<N>, command: Option<&(ControlCommand, u64)>) -> Gated<N> {
+        let shared = self.shared;
         let controller_dead = shared.dead[CONTROLLER_IDX].load(Ordering::Acquire)
             || shared.stalled[CONTROLLER_IDX].load(Ordering::Acquire);
-        let candidate = match &command {
+        let candidate = match command {
             Some((c, _)) => Candidate::Arrived(joints_or_nan::<N>(&c.torque, c.n_joints)),
             None => Candidate::Missing,
         };
-        let position_error = state.position - reference.position;
-        let decision = gate.decide(&state, &position_error, candidate, controller_dead);
+        let position_error = cycle.state.position - cycle.reference.position;
+        let decision = self.gate.decide(&cycle.state, &position_error, candidate, controller_dead);
         if decision.rejection.is_some() {
-            counters.invalid_commands += 1;
+            self.counters.invalid_commands += 1;
         }
-        if !decision.torque.iter().zip(torque_limit.iter()).all(|(tau, limit)| tau.is_finite() && tau.abs() <= *limit) {
-            counters.bad_torque_published += 1;
+        let within = |(tau, limit): (&f64, &f64)| tau.is_finite() && tau.abs() <= *limit;
+        if !decision.torque.iter().zip(self.torque_limit.iter()).all(within) {
+            self.counters.bad_torque_published += 1;
         }
+        Gated { decision, controller_dead }
+    }
+
+    /// Phase 6: the actuator command published; returns when it was sent.
+    fn write(&mut self, cycle: &CycleIn<N>, gated: &Gated<N>) -> Result<u64, GateLoopError> {
+        let seq = cycle.seq;
         let actuator = ActuatorCommand {
-            header: Header::new(run_id, seq, tick_ns),
+            header: Header::new(self.run_id, seq, cycle.tick_ns),
             n_joints: N as u32,
             reserved: 0,
-            torque: joint_array(&decision.torque.into()),
-            source: decision.source.code(),
+            torque: joint_array(&gated.decision.torque.into()),
+            source: gated.decision.source.code(),
         };
-        let actuator_sent_ns =
-            ports.actuator.publish(&actuator).map_err(|source| GateLoopError::Actuator { seq, source })?;
+        self.ports.actuator.publish(&actuator).map_err(|source| GateLoopError::Actuator { seq, source })
+    }
 
-        // 3. Off the critical part of the cycle: cycle k-1's record, checkpoints, restarts, bookkeeping.
-        if let Some(done) = pending.take() {
-            let done = complete_cycle(done, &sample, late, &mut counters);
-            if !hand_to_recorder(&mut to_recorder, done, realtime) {
-                shared.telemetry_overflow.fetch_add(1, Ordering::AcqRel);
+    /// Phase 7 (off the critical part of the cycle): cycle k-1's record completed with what x_k says the plant
+    /// applied, and handed to the recorder.
+    fn complete_previous(&mut self, sample: &PlantState, late: Option<(ControlCommand, u64)>) {
+        if let Some(done) = self.pending.take() {
+            let done = complete_cycle(done, sample, late, &mut self.counters);
+            if !hand_to_recorder(&mut self.to_recorder, done, self.realtime) {
+                self.shared.telemetry_overflow.fetch_add(1, Ordering::AcqRel);
             }
         }
-        store.drain(ports);
-        tracker.take_resumed(store);
-        tend_restarts(ports, store, shared);
-        if shared.rate_not_held_ppm.load(Ordering::Relaxed) != 0 {
+    }
+
+    /// Checkpoints and restarts: hands restarting children their checkpoints and notes where they resumed.
+    fn supervise_restarts(&mut self) {
+        self.store.drain(self.ports);
+        self.tracker.take_resumed(self.store);
+        tend_restarts(self.ports, self.store, self.shared);
+    }
+
+    /// Phase 8: the children's restarts, and the end of a run whose rate the machine does not hold.
+    fn supervise_children(&mut self) {
+        self.supervise_restarts();
+        if self.shared.rate_not_held_ppm.load(Ordering::Relaxed) != 0 {
             // The recorder found the plant's grid slipping second after second: end the run, which says why.
-            stopped = true;
-            finished = true;
+            self.stopped = true;
+            self.finished = true;
         }
-        next_reference = cycle::reference(&trajectory, seq + 1, dt).ok().map(|r| (seq + 1, r));
-        while let Some(r) = ports.estimate.receive().map_err(GateLoopError::receive("estimate topic"))? {
-            tracker.estimate(&r.value);
-            estimates[slot(r.value.header.seq)] = Some((r.value, r.recv_ns));
+    }
+
+    /// Phase 9: cycle k's record as far as the gate knows it (the plant's report completes it at x_(k+1)), and
+    /// the next cycle's reference.
+    fn record(
+        &mut self,
+        cycle: CycleIn<N>,
+        command: Option<(ControlCommand, u64)>,
+        gated: Gated<N>,
+        actuator_sent_ns: u64,
+    ) -> Result<(), GateLoopError> {
+        let (seq, dt) = (cycle.seq, self.options.scenario.dt);
+        self.next_reference = cycle::reference(&self.trajectory, seq + 1, dt).ok().map(|r| (seq + 1, r));
+        while let Some(r) = self.ports.estimate.receive().map_err(GateLoopError::receive("estimate topic"))? {
+            self.tracker.estimate(&r.value);
+            self.estimates[slot(r.value.header.seq)] = Some((r.value, r.recv_ns));
         }
-        let estimate = estimates[slot(seq)].filter(|(e, _)| e.header.seq == seq);
+        let estimate = self.estimates[slot(seq)].filter(|(e, _)| e.header.seq == seq);
+        let sample = &cycle.sample;
         let applied = joints_or_nan::<N>(&sample.applied_torque, sample.n_joints);
-        let shadow_estimate = pad(&shadow.observe(seq, &state, &applied, dt).estimate);
-        let (band_high, band_low, command_bits) = command
+        let shadow_estimate = pad(&self.shadow.observe(seq, &cycle.state, &applied, dt).estimate);
+        let command_bits = command.as_ref().map_or(0, |(c, _)| c.flags);
+        let flags = self.record_flags(command_bits);
+        let timing = cycle_timing(&cycle, estimate.as_ref(), command.as_ref(), actuator_sent_ns, gated.decision.source);
+        let (band_high, band_low) = command
             .as_ref()
-            .map_or((nan(), nan(), 0), |(c, _)| (Joints::from(c.upper_bound), Joints::from(c.lower_bound), c.flags));
+            .map_or((nan(), nan()), |(c, _)| (Joints::from(c.upper_bound), Joints::from(c.lower_bound)));
+        let record = CycleRecord {
+            seq,
+            time: cycle.time,
+            state: pad_state(&cycle.state),
+            reference: pad_reference(&cycle.reference),
+            band_high,
+            band_low,
+            uncertainty: nan(),
+            estimate: estimate.map_or(nan(), |(e, _)| Joints::from(e.delta_hat)),
+            shadow_estimate,
+            torque: pad(&gated.decision.torque),
+            source: gated.decision.source,
+            surface: nan(),
+            flags,
+        };
+        let decisions = self.cycle_decisions(&cycle, estimate.is_some(), command.is_some(), gated.controller_dead);
+        self.pending = Some(Pending { record, timing, decisions });
+        Ok(())
+    }
+
+    /// The record's flags from u_k's (a degraded command counted).
+    fn record_flags(&mut self, command_bits: u32) -> u32 {
         let mut flags = 0;
         if command_bits & command_flags::ENVELOPE_REARMED != 0 {
             flags |= FLAG_REARMED;
         }
         if command_bits & command_flags::DEGRADED != 0 {
             flags |= FLAG_DEGRADED;
-            counters.degraded_cycles += 1;
+            self.counters.degraded_cycles += 1;
         }
         if command_bits & command_flags::STEP_FAILED != 0 {
             flags |= FLAG_CONTROLLER_ERROR;
         }
-        let timing = CycleTiming {
-            tick_ns,
-            lateness_ns: sample.tick_lateness_ns,
-            state_sent_ns: sample.header.sent_ns,
-            supervisor_state_recv_ns: received.recv_ns,
-            observer_state_recv_ns: estimate.map_or(0, |(e, _)| e.state_recv_ns),
-            estimate_sent_ns: estimate.map_or(0, |(e, _)| e.header.sent_ns),
-            observer_compute_ns: estimate.map_or(0, |(e, _)| e.compute_ns),
-            controller_state_recv_ns: command.as_ref().map_or(0, |(c, _)| c.state_recv_ns),
-            controller_estimate_recv_ns: command.as_ref().map_or(0, |(c, _)| c.estimate_recv_ns),
-            command_sent_ns: command.as_ref().map_or(0, |(c, _)| c.header.sent_ns),
-            controller_compute_ns: command.as_ref().map_or(0, |(c, _)| c.compute_ns),
-            supervisor_command_recv_ns: command.as_ref().map_or(0, |(_, r)| *r),
-            actuator_sent_ns,
-            plant_command_recv_ns: 0,
-            gate_source: Some(decision.source),
-            command_flags: command_bits,
-            estimate_flags: estimate.map_or(0, |(e, _)| e.flags),
-            states_missed,
-        };
-        let record = CycleRecord {
-            seq,
-            time,
-            state: pad_state(&state),
-            reference: pad_reference(&reference),
-            band_high,
-            band_low,
-            uncertainty: nan(),
-            estimate: estimate.map_or(nan(), |(e, _)| Joints::from(e.delta_hat)),
-            shadow_estimate,
-            torque: pad(&decision.torque),
-            source: decision.source,
-            surface: nan(),
-            flags,
-        };
+        flags
+    }
+
+    /// What cycle k's timing decided, as far as the gate knows it at the cycle's end.
+    fn cycle_decisions(&self, cycle: &CycleIn<N>, estimate: bool, command: bool, controller_dead: bool) -> Decisions {
         let mut bits = 0;
-        if estimate.is_some() {
+        if estimate {
             bits |= decided::ESTIMATE_AT_GATE;
         }
-        if command.is_some() {
+        if command {
             bits |= decided::COMMAND_ON_TIME;
         }
         if controller_dead {
             bits |= decided::CONTROLLER_DOWN;
         }
-        if tracker.nan_fault(ProcessKind::Plant, seq, sample.position[0]) {
+        if self.tracker.nan_fault(ProcessKind::Plant, cycle.seq, cycle.sample.position[0]) {
             bits |= decided::NAN_PLANT;
         }
-        if sample.flags & state_flags::GRID_SLIPPED != 0 {
+        if cycle.sample.flags & state_flags::GRID_SLIPPED != 0 {
             bits |= decided::GRID_SLIP;
         }
-        let decisions = Decisions { bits, restores: [None; 3] };
-        pending = Some(Pending { record, timing, decisions });
+        Decisions { bits, restores: [None; 3] }
     }
-    if let Some(done) = pending.take() {
-        if !hand_to_recorder(&mut to_recorder, done, realtime) {
-            shared.telemetry_overflow.fetch_add(1, Ordering::AcqRel);
+
+    /// The run's end: the last record handed over, the recorder joined, the run's counters and record.
+    fn finish(mut self, recorder: RecorderThread) -> Result<StackRun, GateLoopError> {
+        if let Some(done) = self.pending.take() {
+            if !hand_to_recorder(&mut self.to_recorder, done, self.realtime) {
+                self.shared.telemetry_overflow.fetch_add(1, Ordering::AcqRel);
+            }
         }
+        let Self { options, ports, store, shared, mut counters, to_recorder, stopped, expected_seq, .. } = self;
+        drop(to_recorder);
+        let recorded = recorder.join().map_err(|_| GateLoopError::RecorderPanicked)??;
+        let scenario = &options.scenario;
+        let c = recorded.counters;
+        counters.hold_cycles = c.hold_cycles;
+        counters.hold_deadline = c.hold_deadline;
+        counters.hold_invalid = c.hold_invalid;
+        counters.hold_latched = c.hold_latched;
+        counters.hold_plant_watchdog = c.hold_plant_watchdog;
+        counters.repeat_last = c.repeat_last;
+        counters.telemetry_overflow = shared.telemetry_overflow.load(Ordering::Acquire);
+        // Cycles never received, never completed, or lost on the way to the recorder: against the run's length,
+        // or against the cycles ticked when it was stopped.
+        let cycles_expected = if stopped { expected_seq } else { scenario.cycles };
+        counters.lost_cycles = cycles_expected.saturating_sub(recorded.records);
+        count_dropped(ports, &mut counters);
+        let by_cause = recorded.misses;
+        counters.deadline_misses = by_cause.total();
+        counters.deadline_misses_plant_wakeup = by_cause.plant_wakeup;
+        counters.deadline_misses_injected = by_cause.injected;
+        counters.deadline_misses_vcpu_away = by_cause.vcpu_away;
+        counters.deadline_misses_stack = by_cause.stack;
+        Ok(StackRun {
+            records: recorded.records,
+            cycles_expected,
+            figures: recorded.figures,
+            plot_stride: recorded.plot.stride,
+            plot: recorded.plot.records,
+            latency: recorded.latency,
+            counters,
+            faults: recorded.faults,
+            miss_counts: by_cause,
+            restarts: [0; 3],
+            rt_warnings: Vec::new(),
+            kept_cores: Vec::new(),
+            child_exits: recorded.warnings,
+            wall_time_s: 0.0,
+            prefix: String::new(),
+            stopped,
+            rate_not_held: rate_not_held(shared, scenario),
+            left_dead: left_dead(shared, scenario),
+            external: external_roles(options, shared, store, self.final_seen_ns),
+        })
     }
-    drop(to_recorder);
-    let recorded = recorder.join().map_err(|_| GateLoopError::RecorderPanicked)??;
-    let c = recorded.counters;
-    counters.hold_cycles = c.hold_cycles;
-    counters.hold_deadline = c.hold_deadline;
-    counters.hold_invalid = c.hold_invalid;
-    counters.hold_latched = c.hold_latched;
-    counters.hold_plant_watchdog = c.hold_plant_watchdog;
-    counters.repeat_last = c.repeat_last;
-    counters.telemetry_overflow = shared.telemetry_overflow.load(Ordering::Acquire);
-    // Cycles never received, never completed, or lost on the way to the recorder: against the run's length, or
-    // against the cycles ticked when it was stopped.
-    let cycles_expected = if stopped { expected_seq } else { scenario.cycles };
-    counters.lost_cycles = cycles_expected.saturating_sub(recorded.records);
+}
+
+/// Cycle k's stamps, as the gate has them at its end (the plant's receipt of the actuator command comes later).
+fn cycle_timing<const N: usize>(
+    cycle: &CycleIn<N>,
+    estimate: Option<&(Estimate, u64)>,
+    command: Option<&(ControlCommand, u64)>,
+    actuator_sent_ns: u64,
+    gate_source: CommandSource,
+) -> CycleTiming {
+    let sample = &cycle.sample;
+    CycleTiming {
+        tick_ns: cycle.tick_ns,
+        lateness_ns: sample.tick_lateness_ns,
+        state_sent_ns: sample.header.sent_ns,
+        supervisor_state_recv_ns: cycle.received_ns,
+        observer_state_recv_ns: estimate.map_or(0, |(e, _)| e.state_recv_ns),
+        estimate_sent_ns: estimate.map_or(0, |(e, _)| e.header.sent_ns),
+        observer_compute_ns: estimate.map_or(0, |(e, _)| e.compute_ns),
+        controller_state_recv_ns: command.map_or(0, |(c, _)| c.state_recv_ns),
+        controller_estimate_recv_ns: command.map_or(0, |(c, _)| c.estimate_recv_ns),
+        command_sent_ns: command.map_or(0, |(c, _)| c.header.sent_ns),
+        controller_compute_ns: command.map_or(0, |(c, _)| c.compute_ns),
+        supervisor_command_recv_ns: command.map_or(0, |(_, r)| *r),
+        actuator_sent_ns,
+        plant_command_recv_ns: 0,
+        gate_source: Some(gate_source),
+        command_flags: command.map_or(0, |(c, _)| c.flags),
+        estimate_flags: estimate.map_or(0, |(e, _)| e.flags),
+        states_missed: cycle.states_missed,
+    }
+}
+
+/// The samples the supervisor's inlets dropped, by why.
+fn count_dropped(ports: &Ports, counters: &mut StackCounters) {
     let counts = [ports.state.gate().counts(), ports.estimate.gate().counts(), ports.command.gate().counts()];
     counters.dropped_other_run = counts.iter().map(|c| c.other_run).sum();
     counters.dropped_stale = counts.iter().map(|c| c.stale).sum();
@@ -667,44 +916,27 @@ fn gate_loop_joints<const N: usize>(
     let all = counts.iter().copied().chain(ports.checkpoints.iter().map(|inlet| inlet.gate().counts()));
     counters.dropped_foreign = all.clone().map(|c| c.foreign).sum();
     counters.dropped_malformed = all.map(|c| c.malformed).sum();
-    let by_cause = recorded.misses;
-    counters.deadline_misses = by_cause.total();
-    counters.deadline_misses_plant_wakeup = by_cause.plant_wakeup;
-    counters.deadline_misses_injected = by_cause.injected;
-    counters.deadline_misses_vcpu_away = by_cause.vcpu_away;
-    counters.deadline_misses_stack = by_cause.stack;
-    Ok(StackRun {
-        records: recorded.records,
-        cycles_expected,
-        figures: recorded.figures,
-        plot_stride: recorded.plot.stride,
-        plot: recorded.plot.records,
-        latency: recorded.latency,
-        counters,
-        faults: recorded.faults,
-        miss_counts: by_cause,
-        restarts: [0; 3],
-        rt_warnings: Vec::new(),
-        kept_cores: Vec::new(),
-        child_exits: recorded.warnings,
-        wall_time_s: 0.0,
-        prefix: String::new(),
-        stopped,
-        rate_not_held: rate_not_held(shared, scenario),
-        left_dead: left_dead(shared, scenario),
-        external: options
-            .external
-            .iter()
-            .enumerate()
-            .filter(|(_, external)| **external)
-            .map(|(idx, _)| ExternalRole {
-                process: CHILDREN[idx].as_str().into(),
-                deaths: external_deaths(shared, idx, final_seen_ns),
-                comebacks: shared.external_comebacks[idx].load(Ordering::Acquire),
-                last_pid: store.adopted[idx],
-            })
-            .collect(),
-    })
+}
+
+/// The roles run by an external process, and what became of it.
+fn external_roles(
+    options: &StackOptions,
+    shared: &Shared,
+    store: &CheckpointStore,
+    final_seen_ns: Option<u64>,
+) -> Vec<ExternalRole> {
+    options
+        .external
+        .iter()
+        .enumerate()
+        .filter(|(_, external)| **external)
+        .map(|(idx, _)| ExternalRole {
+            process: CHILDREN[idx].as_str().into(),
+            deaths: external_deaths(shared, idx, final_seen_ns),
+            comebacks: shared.external_comebacks[idx].load(Ordering::Acquire),
+            last_pid: store.adopted[idx],
+        })
+        .collect()
 }
 
 /// The deaths of external role `idx`, less an end at the final state (received at `final_seen_ns`) taken for one.
@@ -729,7 +961,7 @@ fn rate_not_held(shared: &Shared, scenario: &control_core::scenario::Scenario) -
     })
 }
 
-/// The children the monitor gave up on, with the policy that made it.
+/// The children the warden gave up on, with the policy that made it.
 fn left_dead(shared: &Shared, scenario: &control_core::scenario::Scenario) -> Vec<LeftDead> {
     let policy = &scenario.file.policy;
     CHILDREN

@@ -15,14 +15,15 @@ use stack_rt::{
 };
 
 use super::bridge::{BridgeError, BridgePlan};
-use super::children::{self, child_index, Children, LaunchPlan, Shared, SpawnError, CHILDREN, PLANT_IDX};
+use super::children::{self, Children, LaunchPlan, SpawnError};
 use super::gate_loop::{gate_loop, GateLoopError, Prepared};
 use super::ports::{CheckpointStore, Ports, PortsError};
-use super::record::StackRun;
+use super::run::StackRun;
+use super::shared::{child_index, Shared, CHILDREN, PLANT_IDX};
 use super::status::{unix_ms, StatusPlan, StatusThread};
 use super::StackOptions;
-use crate::live::{LiveBoard, LiveEntry, LiveStatus, LIVE_STATUS_VERSION};
 use crate::setup::StackSection;
+use stack_telemetry::live::{LiveBoard, LiveEntry, LiveStatus, LIVE_STATUS_VERSION};
 
 /// Why a stack run could not be set up, launched, or run to its end.
 #[derive(Debug, thiserror::Error)]
@@ -63,10 +64,10 @@ pub enum StackError {
         kind.as_str()
     )]
     ExternalNotReady { kind: ProcessKind, timeout_s: f64 },
-    #[error("starting the monitor thread: {0}")]
-    MonitorThread(#[source] std::io::Error),
-    #[error("the monitor thread panicked")]
-    MonitorPanicked,
+    #[error("starting the warden thread: {0}")]
+    WardenThread(#[source] std::io::Error),
+    #[error("the warden thread panicked")]
+    WardenPanicked,
     #[error(transparent)]
     GateLoop(#[from] GateLoopError),
     #[error(transparent)]
@@ -191,20 +192,16 @@ fn initial_status(options: &StackOptions, isolation: &Isolation, out_dir: &std::
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn drive(
+/// How the children are launched, and the core of the supervisor's helper threads (when pinned).
+fn launch_plan(
     options: &StackOptions,
-    stop: &StopSignal,
-    config: &iceoryx2::config::Config,
     isolation: &Isolation,
-    run: &RunIdentity,
+    run_id: u64,
     scenario_path: &std::path::Path,
     log_dir: &std::path::Path,
-    ports: &mut Ports,
-) -> Result<StackRun, StackError> {
+) -> (LaunchPlan, Option<usize>) {
     let scenario = &options.scenario;
     let stack = scenario.stack();
-    let run_id = run.run_id;
     let mut common_args = vec![
         "--run-tag".to_string(),
         isolation.run_tag().to_string(),
@@ -221,7 +218,7 @@ fn drive(
         common_args.push("--lock-memory".into());
     }
     let pin = options.pin;
-    // The supervisor's helper threads (monitor, recorder, status) run at normal priority on a core the loop does not use.
+    // The supervisor's helper threads (warden, recorder, status) run at normal priority on a core the loop does not use.
     let helper_core = pin.then(|| {
         let cores = stack_rt::available_cores();
         cores.iter().copied().find(|c| *c != stack.cpu_supervisor).unwrap_or(stack.cpu_supervisor)
@@ -244,6 +241,74 @@ fn drive(
         external_timeout: options.external_timeout,
         grid: stack.grid_placement(scenario.period_ns()),
     };
+    (plan, helper_core)
+}
+
+/// The status thread, publishing the live board.
+#[allow(clippy::too_many_arguments)]
+fn start_status(
+    options: &StackOptions,
+    config: &iceoryx2::config::Config,
+    isolation: &Isolation,
+    run: &RunIdentity,
+    helper_core: Option<usize>,
+    board: &Arc<LiveBoard>,
+    shared: &Arc<Shared>,
+    stop: &StopSignal,
+) -> std::io::Result<StatusThread> {
+    StatusThread::start(
+        StatusPlan {
+            config: config.clone(),
+            topic: isolation.service_names().status(),
+            entry: LiveEntry {
+                run_tag: isolation.run_tag().to_string(),
+                root: isolation.root_path().display().to_string(),
+                run_id: run.run_id,
+                pid: std::process::id(),
+                out_dir: run.out_dir.display().to_string(),
+                started_unix_ms: run.started_unix_ms,
+            },
+            out_dir: run.out_dir.to_path_buf(),
+            helper_core,
+            live_line: options.live_line,
+            dt: options.scenario.dt,
+            // The supervisor's node (the ports); the status thread has one of its own.
+            own_nodes: 1,
+        },
+        Arc::clone(board),
+        Arc::clone(shared),
+        stop.clone(),
+    )
+}
+
+/// The warnings in the children's logs, added to the run's (each once, sorted).
+fn add_child_warnings(run: &mut StackRun, log_dir: &std::path::Path) {
+    for kind in CHILDREN {
+        let log = log_dir.join(format!("{}.log", kind.as_str()));
+        if let Ok(text) = std::fs::read_to_string(&log) {
+            run.rt_warnings.extend(text.lines().filter(|l| l.contains("warning")).map(str::to_owned));
+        }
+    }
+    run.rt_warnings.sort();
+    run.rt_warnings.dedup();
+}
+
+#[allow(clippy::too_many_arguments)]
+fn drive(
+    options: &StackOptions,
+    stop: &StopSignal,
+    config: &iceoryx2::config::Config,
+    isolation: &Isolation,
+    run: &RunIdentity,
+    scenario_path: &std::path::Path,
+    log_dir: &std::path::Path,
+    ports: &mut Ports,
+) -> Result<StackRun, StackError> {
+    let scenario = &options.scenario;
+    let stack = scenario.stack();
+    let run_id = run.run_id;
+    let pin = options.pin;
+    let (plan, helper_core) = launch_plan(options, isolation, run_id, scenario_path, log_dir);
     // The Zenoh bridge, if the run asks for one: checked before anything starts, run beside the stack (bridge.rs).
     let bridge = BridgePlan::new(options, isolation, run_id, log_dir, helper_core)?;
     let mut store = CheckpointStore::new(options.external);
@@ -257,43 +322,21 @@ fn drive(
         children::stop_all(&mut children, Duration::from_millis(500));
         return Err(error);
     }
-    let monitor = {
+    let warden = {
         let shared = Arc::clone(&shared);
         let injections = options.injections.clone();
         let config = config.clone();
         let plan = plan.clone();
         let children = Children { slots };
         std::thread::Builder::new()
-            .name("monitor".into())
-            .spawn(move || children::monitor(children, plan, shared, injections, config, helper_core))
-            .map_err(StackError::MonitorThread)?
+            .name("warden".into())
+            .spawn(move || children::warden(children, plan, shared, injections, config, helper_core))
+            .map_err(StackError::WardenThread)?
     };
     let hostile = start_hostile(options, isolation, run_id, run.out_dir, log_dir, &shared)?;
     let board = Arc::new(LiveBoard::new(initial_status(options, isolation, run.out_dir)));
     let mut rt_warnings = Vec::new();
-    let status = StatusThread::start(
-        StatusPlan {
-            config: config.clone(),
-            topic: isolation.service_names().status(),
-            entry: LiveEntry {
-                run_tag: isolation.run_tag().to_string(),
-                root: isolation.root_path().display().to_string(),
-                run_id,
-                pid: std::process::id(),
-                out_dir: run.out_dir.display().to_string(),
-                started_unix_ms: run.started_unix_ms,
-            },
-            out_dir: run.out_dir.to_path_buf(),
-            helper_core,
-            live_line: options.live_line,
-            dt: scenario.dt,
-            // The supervisor's node (the ports); the status thread has one of its own.
-            own_nodes: 1,
-        },
-        Arc::clone(&board),
-        Arc::clone(&shared),
-        stop.clone(),
-    );
+    let status = start_status(options, config, isolation, run, helper_core, &board, &shared, stop);
     // Without the status thread the run goes on; only its live view is missing.
     let status = status
         .map_err(|e| rt_warnings.push(format!("supervisor: live status: starting its thread: {e}; no live status")))
@@ -311,7 +354,7 @@ fn drive(
     }
     let looped = gate_loop(prepared, options, ports, &mut store, &shared, run_id, helper_core, &board);
     shared.shutting_down.store(true, Ordering::Release);
-    let mut children = monitor.join().map_err(|_| StackError::MonitorPanicked)?;
+    let mut children = warden.join().map_err(|_| StackError::WardenPanicked)?;
     let _ = stack_rt::set_normal_scheduling();
     let exits = children::stop_all(&mut children, Duration::from_secs(2));
     for child_idx in 0..CHILDREN.len() {
@@ -324,14 +367,7 @@ fn drive(
     run.child_exits.extend(exits);
     run.child_exits.extend(hostile_lines);
     run.rt_warnings.extend(rt_warnings);
-    for kind in CHILDREN {
-        let log = log_dir.join(format!("{}.log", kind.as_str()));
-        if let Ok(text) = std::fs::read_to_string(&log) {
-            run.rt_warnings.extend(text.lines().filter(|l| l.contains("warning")).map(str::to_owned));
-        }
-    }
-    run.rt_warnings.sort();
-    run.rt_warnings.dedup();
+    add_child_warnings(&mut run, log_dir);
     run.restarts = [0, 1, 2].map(|i| shared.restarts[i].load(Ordering::Acquire));
     run.child_exits.extend(bridge.into_iter().flat_map(|bridge| bridge.stop()));
     Ok(run)
@@ -418,7 +454,7 @@ fn start_hostile(
         }
         lines
     });
-    thread.map(Some).map_err(StackError::MonitorThread)
+    thread.map(Some).map_err(StackError::WardenThread)
 }
 
 /// How long after its window ends an injector's report is awaited.

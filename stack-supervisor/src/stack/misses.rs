@@ -15,8 +15,8 @@ use control_core::safety::CommandSource;
 use ipc_types::{command_flags, estimate_flags};
 use stack_rt::{NS_PER_S, NS_PER_US};
 
-use super::record::CycleTiming;
-pub use super::record::{Miss, MissCause, StallSite};
+use stack_telemetry::record::CycleTiming;
+pub use stack_telemetry::record::{Miss, MissCause, MissCounts, StallSite};
 
 /// A segment of the chain this long was not running. The p99.9 of a healthy step or hop is 44 us at most here, its
 /// p99.99 58 us, and fewer than one in a million segments of cycles that did not miss take this long. It does not
@@ -173,55 +173,6 @@ pub fn longest_stall(t: &CycleTiming, next: Option<&CycleTiming>, w: &CycleWindo
         (StallSite::ActuatorToPlant, span(t.actuator_sent_ns, plant_got, watchdog, watchdog)),
     ];
     candidates.into_iter().filter(|&(_, ns)| ns >= VM_STALL_NS).max_by_key(|&(_, ns)| ns)
-}
-
-/// Counts of a run's misses by cause, and of the vCPU stalls by site.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct MissCounts {
-    pub plant_wakeup: u64,
-    pub injected: u64,
-    pub vcpu_away: u64,
-    pub stack: u64,
-    pub by_site: [u64; StallSite::ALL.len()],
-}
-
-impl MissCounts {
-    pub fn of(misses: &[Miss]) -> Self {
-        let mut counts = MissCounts::default();
-        for miss in misses {
-            counts.add(miss);
-        }
-        counts
-    }
-
-    /// Counts one more miss.
-    pub fn add(&mut self, miss: &Miss) {
-        match miss.cause {
-            MissCause::PlantWakeup => self.plant_wakeup += 1,
-            MissCause::Injected => self.injected += 1,
-            MissCause::VcpuAway => self.vcpu_away += 1,
-            MissCause::Stack => self.stack += 1,
-        }
-        if let Some(site) = miss.site {
-            self.by_site[site as usize] += 1;
-        }
-    }
-
-    /// Every miss counted.
-    pub fn total(&self) -> u64 {
-        self.plant_wakeup + self.injected + self.vcpu_away + self.stack
-    }
-
-    /// Adds the counts of another run.
-    pub fn absorb(&mut self, other: &MissCounts) {
-        self.plant_wakeup += other.plant_wakeup;
-        self.injected += other.injected;
-        self.vcpu_away += other.vcpu_away;
-        self.stack += other.stack;
-        for (mine, theirs) in self.by_site.iter_mut().zip(other.by_site) {
-            *mine += theirs;
-        }
-    }
 }
 
 #[cfg(test)]

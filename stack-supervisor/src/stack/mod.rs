@@ -1,22 +1,22 @@
 //! The multi-process stack. The supervisor launches the children ([`launch`]), starts the clock once they are
 //! ready, runs the per-cycle gate (safety layer 1) with the graded policy (layer 3) in [`gate_loop`], restarts
-//! dead children ([`children`]), records every cycle ([`recorder`]), publishes the live status ([`status`]), and
-//! shuts everything down cleanly, leaving nothing under /dev/shm or iceoryx2's root. After the run, [`misses`]
-//! puts each missed deadline down to a cause, [`episodes`] measures each injected fault, and [`report`] writes
-//! and prints the outcome.
+//! dead children ([`children`], on the warden thread), records every cycle into the sinks of `stack-telemetry`
+//! ([`recorder`]), publishes the live status ([`status`]), and shuts everything down cleanly, leaving nothing
+//! under /dev/shm or iceoryx2's root. As it records, [`misses`] puts each missed deadline down to a cause and
+//! [`episodes`] measures each injected fault. The threads share the atomics of [`shared`]; [`run_stack`] returns
+//! the run ([`StackRun`]), whose report and figures `stack-analysis` writes.
 
 pub mod bridge;
 pub mod children;
-pub mod decisions;
 pub mod episodes;
 pub mod gate_loop;
 pub mod inject;
 pub mod launch;
 pub mod misses;
 mod ports;
-pub mod record;
 pub mod recorder;
-pub mod report;
+pub mod run;
+pub mod shared;
 pub mod status;
 pub mod watch;
 
@@ -24,14 +24,15 @@ use std::path::PathBuf;
 
 use control_core::scenario::Scenario;
 
-use crate::latency::Budget;
+use stack_telemetry::latency::Budget;
 
 pub use children::default_bin_dir;
 pub use inject::{parse_injection, FaultAction, Injection, MAX_INJECTIONS};
 pub use launch::{run_stack, StackError};
 pub use ports::PortsError;
-pub use record::{CycleTiming, FaultEpisode, StackCounters, StackRun};
+pub use run::{ExternalRole, LeftDead, RateNotHeld, StackRun};
 pub use stack_rt::child::Mode;
+pub use stack_telemetry::record::{CycleTiming, FaultEpisode, StackCounters};
 pub use watch::{CycleWatch, Watch};
 
 /// Everything a stack run is asked for, validated.
@@ -54,7 +55,7 @@ pub struct StackOptions {
     /// Pin the processes as the scenario's [stack] says (otherwise let the kernel place them).
     pub pin: bool,
     /// Start new parts of the streamed telemetry files every so often (`--rotate`); None: one file each.
-    pub rotation: Option<crate::stream::rotate::Rotation>,
+    pub rotation: Option<stack_telemetry::stream::rotate::Rotation>,
     /// Redraw a one-line live status (progress, end-to-end p99, misses, holds) on stderr while the run lasts;
     /// `supervisor run` sets it when its stdout is a terminal.
     pub live_line: bool,

@@ -10,7 +10,8 @@ use stack_rt::{
     create_listener, Inlet, Outlet, PortCreateError, PublisherFilter, SeqGate, StopSignal, Waiter, WaiterError,
 };
 
-use super::children::{child_index, Shared, CHILDREN};
+use super::children::process_exists;
+use super::shared::{child_index, Shared, CHILDREN};
 
 /// The supervisor's ports.
 pub(super) struct Ports {
@@ -190,25 +191,8 @@ impl CheckpointStore {
     }
 }
 
-/// Whether process `pid` is alive (it may be another user's). A zombie is not: a process killed outside the
-/// supervisor's tree stays one until its own parent reaps it, and signal 0 still reaches it.
-pub(super) fn process_exists(pid: u32) -> bool {
-    // SAFETY: kill with signal 0 sends nothing; it only checks that the process exists.
-    let answered = unsafe { libc::kill(pid as libc::pid_t, 0) } == 0;
-    let exists = answered || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM);
-    exists && !is_zombie(pid)
-}
-
-/// Whether `/proc/PID/stat` gives the process's state as zombie (`Z`) or dead (`X`).
-fn is_zombie(pid: u32) -> bool {
-    let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else { return false };
-    // The command name is in parentheses and may hold anything: the state is the field after the last ')'.
-    let state = stat.rsplit_once(')').and_then(|(_, rest)| rest.split_whitespace().next());
-    matches!(state, Some("Z" | "X"))
-}
-
 /// Hands a restarting child its checkpoint, and marks it alive again once its new instance is ready. An external
-/// process adopted anew counts as its role's instance from then on (the monitor watches it).
+/// process adopted anew counts as its role's instance from then on (the warden watches it).
 pub(super) fn tend_restarts(ports: &mut Ports, store: &mut CheckpointStore, shared: &Shared) {
     for child_idx in 0..3 {
         if std::mem::take(&mut store.newly_adopted[child_idx]) {
@@ -246,6 +230,7 @@ pub(super) fn tend_restarts(ports: &mut Ports, store: &mut CheckpointStore, shar
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::stack::children::is_zombie;
     use ipc_types::Header;
     use stack_rt::child::{announce_ready, state_checkpoint_kind};
 

@@ -1,13 +1,13 @@
 //! The recorder thread: takes completed cycles off the gate loop's ring and streams them, in constant memory
 //! however long the run goes on: `telemetry.csv` (rotated when asked), `misses.csv`, the latency histograms and
 //! their interval log, the control figures accumulated cycle by cycle, the fault episodes, a decimated copy of
-//! the record for the figures, and the live status on the [`LiveBoard`].
+//! the record for the figures, and the live status on the [`LiveBoard`]. The files and the live status are
+//! [`Sink`]s: each cycle, event and final decision goes to every one of them in turn.
 //!
 //! A cycle is processed once [`LOOKAHEAD`] newer ones have come (or the run ended): its miss is classified with
-//! the next cycle's stamps, and by then the monitor thread has stamped any kill or stall that hit it.
+//! the next cycle's stamps, and by then the warden thread has stamped any kill or stall that hit it.
 
 use std::collections::VecDeque;
-use std::io::Write;
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
@@ -16,22 +16,27 @@ use std::time::{Duration, SystemTime};
 use rtrb::Consumer;
 
 use control_core::metrics::{ControlFigures, CycleRecord, FiguresAccumulator};
-use control_core::unpad;
-use stack_rt::{monotonic_ns, NS_PER_S};
-
-use super::children::{Shared, CHILDREN};
-use super::decisions::{DecisionLog, DECISIONS_FILE_NAME};
-use super::episodes::EpisodeTracker;
-use super::inject::{Injection, RecorderStall};
-use super::misses::{self, CycleWindows, Miss, MissCounts};
-use super::record::{Arrival, CycleTiming, FaultEpisode, Pending, RunEvent, StackCounters};
-use crate::latency::rolling::RollingLatency;
-use crate::latency::{self, Budget, HistId, LatencySet, LatencySetCreateError};
-use crate::live::{HoldsByCause, JointStatus, LiveBoard, LiveVerdict, MissesByCause};
-use crate::stream::mcap::McapSink;
-use crate::stream::rotate::{PartNames, RotatingText, Rotation, StreamWriteError};
 use control_core::replay::Decisions;
 use control_core::safety::CommandSource;
+use control_core::unpad;
+use stack_rt::{monotonic_ns, NS_PER_S};
+use stack_telemetry::decisions::{DecisionLog, DECISIONS_FILE_NAME};
+use stack_telemetry::latency::budget::{budget_counters, control_values};
+use stack_telemetry::latency::{self, Budget, HistId, LatencySet, LatencySetCreateError, StackHop};
+use stack_telemetry::live::{JointStatus, LiveBoard, LiveVerdict};
+use stack_telemetry::record::{Arrival, CycleTiming, FaultEpisode, MissCounts, RunEvent, StackCounters};
+use stack_telemetry::sink::csv::{MissesCsv, TelemetryCsv};
+use stack_telemetry::sink::decisions::DecisionsCsv;
+use stack_telemetry::sink::hlog::HlogFile;
+use stack_telemetry::sink::live::LiveStatusSink;
+use stack_telemetry::sink::{Cycle, RunStatus, Sink, SinkError};
+use stack_telemetry::stream::rotate::Rotation;
+
+use super::episodes::EpisodeTracker;
+use super::inject::{Injection, RecorderStall};
+use super::misses::{self, CycleWindows};
+use super::run::Pending;
+use super::shared::{Shared, CHILDREN};
 
 /// Completed cycles the ring between the gate loop and the recorder holds (several seconds at 1 kHz).
 pub(super) const RECORDER_RING: usize = 8192;
@@ -46,30 +51,15 @@ pub const LOOKAHEAD: usize = 128;
 /// The most records kept for the figures: beyond it, every other one is dropped and the stride doubles.
 pub const PLOT_CAPACITY: usize = 32_768;
 
-/// The name of the run folder's per-cycle file (numbered parts when rotated).
-pub const TELEMETRY_STEM: &str = "telemetry";
-
 /// Why the recorder could not keep the record or write its files.
 #[derive(Debug, thiserror::Error)]
 pub enum RecorderError {
-    #[error("creating {}: {source}", path.display())]
-    CreateLog {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
     #[error("histograms: {0}")]
     Histograms(#[from] LatencySetCreateError),
     #[error("histogram {0} missing")]
     MissingHistogram(&'static str),
-    #[error("writing {}: {source}", path.display())]
-    WriteLog {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
     #[error(transparent)]
-    Stream(#[from] StreamWriteError),
+    Sink(#[from] SinkError),
 }
 
 /// What the recorder needs to know of the run.
@@ -246,107 +236,39 @@ impl RateWatch {
 /// Histogram ids of the stack's measures.
 struct Hists {
     lateness: HistId,
-    state_to_observer: HistId,
-    state_to_controller: HistId,
-    estimate_to_controller: HistId,
-    command_to_supervisor: HistId,
-    actuator_to_plant: HistId,
-    end_to_end: HistId,
+    /// Each of [`latency::stack_hops`], in [`StackHop::ALL`]'s order.
+    hops: [HistId; StackHop::COUNT],
     compute_observer: HistId,
     compute_controller: HistId,
-    compute_supervisor: HistId,
-    decision_after_tick: HistId,
-    /// The index in the rolling windows of each hop of [`Recorder::count_cycle`], in its order, and of the lateness.
-    live_hops: [Option<usize>; 8],
-    live_lateness: Option<usize>,
 }
 
 impl Hists {
     fn new(set: &LatencySet) -> Result<Self, RecorderError> {
         let id = |name: &'static str| set.id(name).ok_or(RecorderError::MissingHistogram(name));
+        let mut hops = [id(latency::PLANT_TICK_LATENESS)?; StackHop::COUNT];
+        for (slot, hop) in hops.iter_mut().zip(StackHop::ALL) {
+            *slot = id(hop.histogram())?;
+        }
         Ok(Self {
             lateness: id(latency::PLANT_TICK_LATENESS)?,
-            state_to_observer: id(latency::HOP_STATE_TO_OBSERVER)?,
-            state_to_controller: id(latency::HOP_STATE_TO_CONTROLLER)?,
-            estimate_to_controller: id(latency::HOP_ESTIMATE_TO_CONTROLLER)?,
-            command_to_supervisor: id(latency::HOP_COMMAND_TO_SUPERVISOR)?,
-            actuator_to_plant: id(latency::HOP_ACTUATOR_TO_PLANT)?,
-            end_to_end: id(latency::END_TO_END)?,
+            hops,
             compute_observer: id(latency::COMPUTE_OBSERVER)?,
             compute_controller: id(latency::COMPUTE_CONTROLLER)?,
-            compute_supervisor: id(latency::COMPUTE_SUPERVISOR)?,
-            decision_after_tick: id(latency::GATE_DECISION_AFTER_TICK)?,
-            live_hops: [
-                latency::HOP_STATE_TO_OBSERVER,
-                latency::HOP_STATE_TO_CONTROLLER,
-                latency::HOP_ESTIMATE_TO_CONTROLLER,
-                latency::HOP_COMMAND_TO_SUPERVISOR,
-                latency::HOP_ACTUATOR_TO_PLANT,
-                latency::END_TO_END,
-                latency::COMPUTE_SUPERVISOR,
-                latency::GATE_DECISION_AFTER_TICK,
-            ]
-            .map(RollingLatency::index),
-            live_lateness: RollingLatency::index(latency::PLANT_TICK_LATENESS),
         })
     }
 }
 
-/// The header of the stack's timing columns, after the record's own (see [`crate::report::telemetry_header`]).
-pub const TIMING_HEADER: &str = ",gate_source,tick_lateness_us,observer_recv_us,estimate_sent_us,controller_recv_us,\
-    command_sent_us,supervisor_recv_us,actuator_sent_us,plant_recv_us,observer_compute_us,controller_compute_us,\
-    command_flags,estimate_flags,miss_cause,miss_site";
-
-/// The run folder's list of missed cycles.
-pub const MISSES_FILE_NAME: &str = "misses.csv";
-
-/// Writes the timing columns of one cycle, each with a leading comma.
-fn write_timing_columns(out: &mut Vec<u8>, t: &CycleTiming, miss: Option<&Miss>) -> std::io::Result<()> {
-    // Stamps relative to the cycle's tick, in microseconds; empty when unknown.
-    let rel = |out: &mut Vec<u8>, ns: u64| -> std::io::Result<()> {
-        if ns == 0 {
-            out.push(b',');
-            Ok(())
-        } else {
-            write!(out, ",{:.1}", (ns as f64 - t.tick_ns as f64) / 1e3)
-        }
-    };
-    write!(out, ",{},{:.1}", t.gate_source.map_or("", |s| s.name()), t.lateness_ns as f64 / 1e3)?;
-    for ns in [
-        t.observer_state_recv_ns,
-        t.estimate_sent_ns,
-        t.controller_state_recv_ns,
-        t.command_sent_ns,
-        t.supervisor_command_recv_ns,
-        t.actuator_sent_ns,
-        t.plant_command_recv_ns,
-    ] {
-        rel(out, ns)?;
-    }
-    write!(
-        out,
-        ",{:.2},{:.2},{},{},{},{}",
-        t.observer_compute_ns as f64 / 1e3,
-        t.controller_compute_ns as f64 / 1e3,
-        t.command_flags,
-        t.estimate_flags,
-        miss.map_or("", |m| m.cause.as_str()),
-        miss.and_then(|m| m.site).map_or("", |s| s.as_str()),
-    )
-}
-
 struct Recorder<const N: usize> {
     setup: RecorderSetup,
-    hlog: std::fs::File,
-    hlog_path: PathBuf,
+    /// The run's outputs, each cycle handed to every one in this order.
+    sinks: Vec<Box<dyn Sink>>,
+    /// The part of the rotated files being written.
+    part: u32,
     latency: LatencySet,
     hists: Hists,
-    rolling: RollingLatency,
-    telemetry: RotatingText,
-    misses_file: std::io::BufWriter<std::fs::File>,
-    misses_path: PathBuf,
     decisions: DecisionLog,
-    row: Vec<u8>,
+    /// Cycles whose decisions became final, on their way to the sinks (and the watch).
+    finalized: Vec<(u64, Decisions)>,
     figures: FiguresAccumulator<N>,
     plot: DecimatedRecords,
     episodes: EpisodeTracker,
@@ -362,19 +284,38 @@ struct Recorder<const N: usize> {
     seen_gave_up: bool,
     seen_overflow: u64,
     newest: Option<CycleRecord>,
-    /// With a watch: the cycles taken whose decisions are not final yet, and the final decisions to hand over.
+    /// With a watch: the cycles taken whose decisions are not final yet.
     awaiting: VecDeque<(CycleRecord, Option<CommandSource>)>,
-    finalized: Vec<(u64, Decisions)>,
     /// With a watch: the episodes already handed over.
     episodes_told: Vec<bool>,
-    mcap: Option<McapSink>,
-    mcap_names: PartNames,
-    joint_names: Vec<String>,
-    /// CLOCK_REALTIME - CLOCK_MONOTONIC at the start (ns): a tick on the wall clock, for MCAP's log times.
+    /// CLOCK_REALTIME - CLOCK_MONOTONIC at the start (ns): a tick on the wall clock, for the sinks' log times.
     wall_offset_ns: i128,
     /// The wall clock at the start (ns since the Unix epoch), for cycles without a tick.
     wall_start_ns: u64,
     warnings: Vec<String>,
+}
+
+/// The run's sinks in `setup.out_dir`: telemetry.csv, misses.csv, latency.hlog, decisions.csv, telemetry.mcap (a
+/// file that cannot be written, or an MCAP not built in, is a warning) and the live status.
+fn open_sinks(
+    setup: &RecorderSetup,
+    joint_names: Vec<String>,
+    cycles_per_second: u64,
+    warnings: &mut Vec<String>,
+) -> Result<Vec<Box<dyn Sink>>, RecorderError> {
+    let dir = &setup.out_dir;
+    let hlog = HlogFile::create(dir)?;
+    let telemetry = TelemetryCsv::create(dir, setup.n_joints, setup.rotation)?;
+    let misses = MissesCsv::create(dir)?;
+    let decisions = DecisionsCsv::create(dir)?;
+    let mut sinks: Vec<Box<dyn Sink>> =
+        vec![Box::new(telemetry), Box::new(misses), Box::new(hlog), Box::new(decisions)];
+    match stack_telemetry::sink::mcap_sink(dir, joint_names, setup.rotation.is_some()) {
+        Ok(mcap) => sinks.push(mcap),
+        Err(note) => warnings.push(note),
+    }
+    sinks.push(Box::new(LiveStatusSink::new(Arc::clone(&setup.board), cycles_per_second)));
+    Ok(sinks)
 }
 
 impl<const N: usize> Recorder<N> {
@@ -383,60 +324,25 @@ impl<const N: usize> Recorder<N> {
         figures: FiguresAccumulator<N>,
         joint_names: Vec<String>,
     ) -> Result<Self, RecorderError> {
-        let hlog_path = setup.out_dir.join(latency::HLOG_FILE_NAME);
-        let hlog = std::fs::File::create(&hlog_path)
-            .map_err(|source| RecorderError::CreateLog { path: hlog_path.clone(), source })?;
         let latency = LatencySet::new(latency::STACK_HISTOGRAMS, monotonic_ns(), SystemTime::now())?;
         let hists = Hists::new(&latency)?;
-        let header = format!("{}{TIMING_HEADER}", crate::report::telemetry_header(setup.n_joints));
-        let telemetry = RotatingText::create(&setup.out_dir, TELEMETRY_STEM, "csv", setup.rotation, header)?;
-        let misses_path = setup.out_dir.join(MISSES_FILE_NAME);
-        let mut misses_file = std::fs::File::create(&misses_path)
-            .map(std::io::BufWriter::new)
-            .map_err(|source| RecorderError::CreateLog { path: misses_path.clone(), source })?;
-        writeln!(misses_file, "seq,t,cause,site,evidence_us,tick_lateness_us")
-            .map_err(|source| RecorderError::WriteLog { path: misses_path.clone(), source })?;
-        let mut decisions = DecisionLog::create(&setup.out_dir)
-            .map_err(|source| RecorderError::CreateLog { path: setup.out_dir.join(DECISIONS_FILE_NAME), source })?;
-        if setup.watch.is_some() {
-            decisions.keep_final();
-        }
         let cycles_per_second = (1.0 / setup.dt).round().max(1.0) as u64;
-        let mcap_names = PartNames {
-            dir: setup.out_dir.clone(),
-            stem: TELEMETRY_STEM,
-            ext: "mcap",
-            numbered: setup.rotation.is_some(),
-        };
         let mut warnings = Vec::new();
-        let mcap = match McapSink::create(&mcap_names.path(0), &joint_names) {
-            Ok(sink) => Some(sink),
-            Err(e) => {
-                warnings.push(format!("telemetry.mcap not written: {e}"));
-                None
-            }
-        };
+        let sinks = open_sinks(&setup, joint_names, cycles_per_second, &mut warnings)?;
         let wall_start_ns = SystemTime::now().duration_since(SystemTime::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
         let wall_offset_ns = i128::from(wall_start_ns) - i128::from(monotonic_ns());
         Ok(Self {
-            mcap,
-            mcap_names,
-            joint_names,
+            sinks,
+            part: 0,
             wall_offset_ns,
             wall_start_ns,
             warnings,
             episodes: EpisodeTracker::new(&setup.injections),
             plot: DecimatedRecords::new(setup.plot_capacity),
-            hlog,
-            hlog_path,
             latency,
             hists,
-            rolling: RollingLatency::new(),
-            telemetry,
-            misses_file,
-            misses_path,
-            decisions,
-            row: Vec::with_capacity(4096),
+            decisions: DecisionLog::new(RECORDER_RING + LOOKAHEAD),
+            finalized: Vec::with_capacity(64),
             figures,
             counters: StackCounters::default(),
             miss_counts: MissCounts::default(),
@@ -451,13 +357,12 @@ impl<const N: usize> Recorder<N> {
             seen_overflow: 0,
             newest: None,
             awaiting: VecDeque::new(),
-            finalized: Vec::new(),
             episodes_told: vec![false; setup.injections.len()],
             setup,
         })
     }
 
-    /// A cycle's log time in the MCAP file: its tick on the wall clock.
+    /// A cycle's log time: its tick on the wall clock.
     fn log_time_ns(&self, tick_ns: u64, time_s: f64) -> u64 {
         if tick_ns == 0 {
             self.wall_start_ns + (time_s * 1e9) as u64
@@ -466,34 +371,49 @@ impl<const N: usize> Recorder<N> {
         }
     }
 
-    /// Stops writing the MCAP file after its first error (the CSV goes on).
-    fn mcap_failed(&mut self, error: crate::stream::mcap::McapError) {
-        self.warnings.push(format!("telemetry.mcap stopped after {} cycles: {error}", self.records));
-        self.mcap = None;
-    }
-
-    /// An event on the MCAP file's /events.
-    fn event(&mut self, tick_ns: u64, event: RunEvent) {
+    /// An event of the run, to every sink.
+    fn event(&mut self, tick_ns: u64, event: RunEvent) -> Result<(), RecorderError> {
         let time_s = self.newest.map_or(0.0, |r| r.time);
         let log_time = self.log_time_ns(tick_ns, time_s);
-        if let Some(mcap) = self.mcap.as_mut() {
-            if let Err(e) = mcap.event(log_time, &event) {
-                self.mcap_failed(e);
+        for sink in &mut self.sinks {
+            sink.event(log_time, &event)?;
+        }
+        Ok(())
+    }
+
+    /// Hands the interval log text closed since the last call to the sinks (it stays pending if one failed).
+    fn interval_log(&mut self) -> Result<(), RecorderError> {
+        let text = self.latency.pending_log();
+        for sink in &mut self.sinks {
+            sink.interval_log(text)?;
+        }
+        self.latency.clear_log();
+        Ok(())
+    }
+
+    /// Hands the cycles whose decisions became final to the sinks, then to the watch.
+    fn decided(&mut self) -> Result<(), RecorderError> {
+        for (seq, decisions) in &self.finalized {
+            for sink in &mut self.sinks {
+                sink.decided(*seq, decisions)?;
             }
         }
+        if self.setup.watch.is_some() {
+            self.watch_cycles();
+        }
+        self.finalized.clear();
+        Ok(())
     }
 
     /// Takes one cycle; `next` is the one after it, if already here.
     fn take(&mut self, done: Pending, next: Option<&Pending>) -> Result<(), RecorderError> {
         let Pending { record, timing, decisions } = done;
         let dropped = self.setup.shared.arrivals_dropped.load(Ordering::Acquire);
-        self.decisions
-            .take(record.seq, decisions, dropped)
-            .map_err(|source| RecorderError::WriteLog { path: self.decisions.path().to_path_buf(), source })?;
+        self.decisions.take(record.seq, decisions, dropped, &mut self.finalized);
         if self.setup.watch.is_some() {
             self.awaiting.push_back((record, timing.gate_source));
-            self.watch_cycles();
         }
+        self.decided()?;
         let cycle_idx = self.records as usize;
         if let Some(last) = self.last_seq {
             self.counters.lost_cycles += record.seq.saturating_sub(last + 1);
@@ -508,7 +428,7 @@ impl<const N: usize> Recorder<N> {
         if tick_ns.saturating_sub(self.interval_start_ns) >= NS_PER_S {
             self.interval_start_ns = tick_ns;
             if self.latency.tick_interval(tick_ns).is_ok() {
-                let _ = self.latency.drain_log(&mut self.hlog);
+                let _ = self.interval_log();
             }
         }
         self.count_cycle(&record, &timing);
@@ -519,10 +439,58 @@ impl<const N: usize> Recorder<N> {
                 shared.rate_not_held_ppm.store(((share * 1e6) as u64).max(1), Ordering::Release);
             }
         }
+        self.episodes_of(cycle_idx, &record, &timing)?;
+        let in_fault = self.episodes.in_fault(cycle_idx);
+        let next_timing = next.map(|n| &n.timing);
+        let miss = misses::classify_one(cycle_idx, &timing, record.source, next_timing, in_fault, &self.setup.windows);
+        if let Some(miss) = &miss {
+            self.miss_counts.add(miss);
+            let event = RunEvent::Miss {
+                seq: record.seq,
+                cause: miss.cause,
+                site: miss.site,
+                evidence_us: miss.evidence_ns as f64 / 1e3,
+            };
+            self.event(tick_ns, event)?;
+        }
+        self.hold_events(&record, tick_ns)?;
+        self.process_events(record.seq, tick_ns)?;
 
+        if self.sinks.iter().any(|sink| sink.rotation_due(record.time)) {
+            self.part += 1;
+            for sink in &mut self.sinks {
+                sink.rotate(self.part, record.time)?;
+            }
+        }
+        let cycle = Cycle {
+            record: &record,
+            timing: &timing,
+            miss: miss.as_ref(),
+            log_time_ns: self.log_time_ns(tick_ns, record.time),
+        };
+        for sink in &mut self.sinks {
+            sink.write(&cycle)?;
+        }
+
+        self.figures.push(&record);
+        self.plot.push(&record);
+        self.newest = Some(record);
+        if self.records % (self.cycles_per_second / 10).max(1) == 0 {
+            self.publish_live(self.records % self.cycles_per_second == 0);
+        }
+        Ok(())
+    }
+
+    /// The fault episodes that start with this cycle (an event each), and, with a watch, those that ended.
+    fn episodes_of(
+        &mut self,
+        cycle_idx: usize,
+        record: &CycleRecord,
+        timing: &CycleTiming,
+    ) -> Result<(), RecorderError> {
         let started: Vec<RunEvent> = self
             .episodes
-            .push(cycle_idx, &record, &timing, &self.setup.shared)
+            .push(cycle_idx, record, timing, &self.setup.shared)
             .map(|i| RunEvent::Fault {
                 seq: record.seq,
                 kind: i.action.name().into(),
@@ -530,7 +498,7 @@ impl<const N: usize> Recorder<N> {
             })
             .collect();
         for event in started {
-            self.event(tick_ns, event);
+            self.event(timing.tick_ns, event)?;
         }
         if let Some(watch) = &self.setup.watch {
             for &idx in self.episodes.ended() {
@@ -539,65 +507,6 @@ impl<const N: usize> Recorder<N> {
                 watch.episode_ended(idx, &episode, record.seq);
             }
         }
-        let in_fault = self.episodes.in_fault(cycle_idx);
-        let next_timing = next.map(|n| &n.timing);
-        let miss = misses::classify_one(cycle_idx, &timing, record.source, next_timing, in_fault, &self.setup.windows);
-        if let Some(miss) = &miss {
-            self.miss_counts.add(miss);
-            writeln!(
-                self.misses_file,
-                "{},{:.3},{},{},{:.1},{:.1}",
-                record.seq,
-                record.time,
-                miss.cause.as_str(),
-                miss.site.map_or("", |s| s.as_str()),
-                miss.evidence_ns as f64 / 1e3,
-                timing.lateness_ns as f64 / 1e3,
-            )
-            .map_err(|source| RecorderError::WriteLog { path: self.misses_path.clone(), source })?;
-            let event = RunEvent::Miss {
-                seq: record.seq,
-                cause: miss.cause,
-                site: miss.site,
-                evidence_us: miss.evidence_ns as f64 / 1e3,
-            };
-            self.event(tick_ns, event);
-        }
-        self.hold_events(&record, tick_ns);
-        self.process_events(record.seq, tick_ns);
-
-        if self.telemetry.due(record.time) {
-            let part = self.telemetry.rotate(record.time)?;
-            if let Some(old) = self.mcap.take() {
-                let next = old.finish().and_then(|()| McapSink::create(&self.mcap_names.path(part), &self.joint_names));
-                match next {
-                    Ok(sink) => self.mcap = Some(sink),
-                    Err(e) => self.mcap_failed(e),
-                }
-            }
-        }
-        let log_time = self.log_time_ns(tick_ns, record.time);
-        if let Some(mcap) = self.mcap.as_mut() {
-            if let Err(e) = mcap.cycle(log_time, &record, &timing) {
-                self.mcap_failed(e);
-            }
-        }
-        self.row.clear();
-        let written = crate::report::write_record_row(&mut self.row, &record, self.setup.n_joints)
-            .and_then(|()| write_timing_columns(&mut self.row, &timing, miss.as_ref()));
-        // Writing into a Vec cannot fail; the file's errors come from write_line.
-        let _ = written;
-        self.telemetry.write_line(&self.row)?;
-
-        self.figures.push(&record);
-        self.plot.push(&record);
-        self.newest = Some(record);
-        if self.records % self.cycles_per_second == 0 {
-            self.rolling.close_second();
-        }
-        if self.records % (self.cycles_per_second / 10).max(1) == 0 {
-            self.publish_live(self.records % self.cycles_per_second == 0);
-        }
         Ok(())
     }
 
@@ -605,28 +514,12 @@ impl<const N: usize> Recorder<N> {
     fn count_cycle(&mut self, record: &CycleRecord, t: &CycleTiming) {
         self.counters.count_record(record);
         let h = &self.hists;
-        let hops = [
-            (h.state_to_observer, t.state_sent_ns, t.observer_state_recv_ns),
-            (h.state_to_controller, t.state_sent_ns, t.controller_state_recv_ns),
-            (h.estimate_to_controller, t.estimate_sent_ns, t.controller_estimate_recv_ns),
-            (h.command_to_supervisor, t.command_sent_ns, t.supervisor_command_recv_ns),
-            (h.actuator_to_plant, t.actuator_sent_ns, t.plant_command_recv_ns),
-            (h.end_to_end, t.state_sent_ns, t.plant_command_recv_ns),
-            (h.compute_supervisor, t.supervisor_command_recv_ns.max(t.supervisor_state_recv_ns), t.actuator_sent_ns),
-            (h.decision_after_tick, t.tick_ns, t.actuator_sent_ns),
-        ];
-        for ((id, from, to), live) in hops.into_iter().zip(h.live_hops) {
+        for (id, (from, to)) in h.hops.into_iter().zip(latency::stack_hops(t)) {
             if from != 0 && to != 0 {
                 self.latency.record_elapsed(id, from, to);
-                if let Some(live) = live {
-                    self.rolling.record(live, to.saturating_sub(from));
-                }
             }
         }
         self.latency.record(h.lateness, t.lateness_ns);
-        if let Some(live) = h.live_lateness {
-            self.rolling.record(live, t.lateness_ns);
-        }
         if t.observer_compute_ns != 0 {
             self.latency.record(h.compute_observer, t.observer_compute_ns);
         }
@@ -635,47 +528,48 @@ impl<const N: usize> Recorder<N> {
         }
     }
 
-    fn hold_events(&mut self, record: &CycleRecord, tick_ns: u64) {
+    fn hold_events(&mut self, record: &CycleRecord, tick_ns: u64) -> Result<(), RecorderError> {
         if record.source.is_hold() {
             if self.hold_run == 0 {
-                self.event(tick_ns, RunEvent::HoldStarted { seq: record.seq, source: record.source.name() });
+                self.event(tick_ns, RunEvent::HoldStarted { seq: record.seq, source: record.source.name() })?;
             }
             self.hold_run += 1;
         } else if self.hold_run > 0 {
             let cycles = std::mem::take(&mut self.hold_run);
-            self.event(tick_ns, RunEvent::HoldEnded { seq: record.seq, cycles });
+            self.event(tick_ns, RunEvent::HoldEnded { seq: record.seq, cycles })?;
         }
+        Ok(())
     }
 
     /// Restarts, a given-up child and ring overflows, as the shared counters tell.
-    fn process_events(&mut self, seq: u64, tick_ns: u64) {
+    fn process_events(&mut self, seq: u64, tick_ns: u64) -> Result<(), RecorderError> {
         let shared = Arc::clone(&self.setup.shared);
         for (idx, kind) in CHILDREN.iter().enumerate() {
             let count = shared.restarts[idx].load(Ordering::Acquire);
             if count > self.seen_restarts[idx] {
                 self.seen_restarts[idx] = count;
-                self.event(tick_ns, RunEvent::Restart { seq, process: kind.as_str(), count });
+                self.event(tick_ns, RunEvent::Restart { seq, process: kind.as_str(), count })?;
             }
         }
         if !self.seen_gave_up && shared.gave_up.load(Ordering::Acquire) {
             self.seen_gave_up = true;
             let process =
                 (0..3).find(|&i| shared.dead[i].load(Ordering::Acquire)).map_or("a child", |i| CHILDREN[i].as_str());
-            self.event(tick_ns, RunEvent::GaveUp { seq, process });
+            self.event(tick_ns, RunEvent::GaveUp { seq, process })?;
         }
         let overflow = shared.telemetry_overflow.load(Ordering::Acquire);
         if overflow > self.seen_overflow {
             let cycles = overflow - self.seen_overflow;
             self.seen_overflow = overflow;
-            self.event(tick_ns, RunEvent::Overflow { seq, cycles });
+            self.event(tick_ns, RunEvent::Overflow { seq, cycles })?;
         }
+        Ok(())
     }
 
     /// Hands the cycles whose decisions became final to the watch.
     fn watch_cycles(&mut self) {
         let Some(watch) = &self.setup.watch else { return };
-        self.decisions.take_final(&mut self.finalized);
-        for (seq, decisions) in self.finalized.drain(..) {
+        for &(seq, decisions) in &self.finalized {
             while let Some(&(record, gate_source)) = self.awaiting.front() {
                 if record.seq > seq {
                     // Facts of a cycle that was never recorded.
@@ -694,8 +588,9 @@ impl<const N: usize> Recorder<N> {
 
     /// While no cycle comes: writes out what is buffered, so that the files are current.
     fn idle(&mut self) {
-        let _ = self.telemetry.flush();
-        let _ = self.misses_file.flush();
+        for sink in &mut self.sinks {
+            let _ = sink.flush();
+        }
     }
 
     /// The counters a budget names, as of now.
@@ -712,7 +607,7 @@ impl<const N: usize> Recorder<N> {
         }
     }
 
-    /// Puts the figures so far on the live board (`with_verdict`: the budget evaluated too, once a second).
+    /// Hands the figures so far to the sinks (`with_verdict`: the budget evaluated too, once a second).
     fn publish_live(&mut self, with_verdict: bool) {
         let Some(newest) = self.newest else { return };
         let so_far = self.figures.so_far();
@@ -720,13 +615,8 @@ impl<const N: usize> Recorder<N> {
         let verdict = with_verdict.then(|| {
             let verdict = self.setup.budget.evaluate(
                 &self.latency,
-                &super::report::budget_counters(&counters),
-                &super::report::control_values(
-                    self.records,
-                    counters.hold_latched,
-                    so_far.ppf_violations,
-                    so_far.max_error.amax(),
-                ),
+                &budget_counters(&counters),
+                &control_values(self.records, counters.hold_latched, so_far.ppf_violations, so_far.max_error.amax()),
             );
             LiveVerdict {
                 pass: verdict.pass,
@@ -750,72 +640,32 @@ impl<const N: usize> Recorder<N> {
                 }
             })
             .collect();
-        let records = self.records;
-        let m = self.miss_counts;
-        let c = counters;
-        let windows = self.rolling.windows();
-        self.setup.board.update(|status| {
-            status.state = "running".into();
-            status.elapsed_s = newest.time;
-            status.seq = newest.seq;
-            status.cycles_recorded = records;
-            // A cycle the ring could not take is a gap in the seqs, counted in lost_cycles already.
-            status.lost_cycles = c.lost_cycles;
-            status.telemetry_overflow = c.telemetry_overflow;
-            status.degraded_cycles = c.degraded_cycles;
-            status.band_violations = so_far.ppf_violations;
-            if status.latency.len() != windows.len() {
-                status.latency = windows.to_vec();
-            } else {
-                status.latency.clone_from_slice(windows);
-            }
-            status.misses = MissesByCause {
-                total: m.total(),
-                plant_wakeup: m.plant_wakeup,
-                vcpu_away: m.vcpu_away,
-                injected: m.injected,
-                stack: m.stack,
-            };
-            status.holds = HoldsByCause {
-                total: c.hold_cycles + c.repeat_last,
-                deadline: c.hold_deadline,
-                invalid: c.hold_invalid,
-                latched: c.hold_latched,
-                plant_watchdog: c.hold_plant_watchdog,
-                repeat_last: c.repeat_last,
-            };
-            status.joints = joints;
-            if let Some(verdict) = verdict {
-                status.verdict = verdict;
-            }
-        });
+        let status = RunStatus {
+            newest: &newest,
+            records: self.records,
+            counters: &counters,
+            misses: &self.miss_counts,
+            band_violations: so_far.ppf_violations,
+            joints,
+            verdict,
+        };
+        for sink in &mut self.sinks {
+            sink.status(&status);
+        }
     }
 
     fn finish(mut self) -> Result<Recorded, RecorderError> {
         if self.hold_run > 0 {
             let seq = self.last_seq.unwrap_or(0) + 1;
             let cycles = self.hold_run;
-            self.event(0, RunEvent::HoldEnded { seq, cycles });
+            self.event(0, RunEvent::HoldEnded { seq, cycles })?;
         }
         self.publish_live(true);
-        self.telemetry.flush()?;
-        self.misses_file
-            .flush()
-            .map_err(|source| RecorderError::WriteLog { path: self.misses_path.clone(), source })?;
         let _ = self.latency.tick_interval(monotonic_ns());
-        let hlog_path = self.hlog_path.clone();
-        self.latency.drain_log(&mut self.hlog).map_err(|source| RecorderError::WriteLog { path: hlog_path, source })?;
+        self.interval_log()?;
         let faults = self.episodes.finish(self.records as usize, &self.setup.shared, self.setup.dt);
-        if self.decisions.lost > 0 {
-            self.warnings.push(format!(
-                "{DECISIONS_FILE_NAME} is incomplete: {} samples came too late or too many at once to be placed; a \
-                 replay stops at the first cycle marked lost",
-                self.decisions.lost
-            ));
-        }
-        let decisions_path = self.decisions.path().to_path_buf();
-        self.decisions.finish().map_err(|source| RecorderError::WriteLog { path: decisions_path, source })?;
-        self.watch_cycles();
+        self.decisions.finish(&mut self.finalized);
+        self.decided()?;
         if let Some(watch) = &self.setup.watch {
             for (record, gate_source) in self.awaiting.drain(..) {
                 watch.cycle(&record, gate_source, &Decisions::NOMINAL);
@@ -825,10 +675,16 @@ impl<const N: usize> Recorder<N> {
                 watch.episode_ended(idx, episode, last_seq);
             }
         }
-        if let Some(mcap) = self.mcap.take() {
-            if let Err(e) = mcap.finish() {
-                self.warnings.push(format!("telemetry.mcap not closed: {e}"));
-            }
+        if self.decisions.lost > 0 {
+            self.warnings.push(format!(
+                "{DECISIONS_FILE_NAME} is incomplete: {} samples came too late or too many at once to be placed; a \
+                 replay stops at the first cycle marked lost",
+                self.decisions.lost
+            ));
+        }
+        for sink in std::mem::take(&mut self.sinks) {
+            let told = sink.finish()?;
+            self.warnings.extend(told);
         }
         Ok(Recorded {
             warnings: self.warnings,
@@ -891,7 +747,7 @@ mod tests {
     #[test]
     fn the_decimated_record_stays_bounded_and_evenly_spaced() {
         let mut plot = DecimatedRecords::new(8);
-        let mut record = super::super::record::test_record(0, CommandSource::Controller);
+        let mut record = CycleRecord::zeroed(0, 0.0, CommandSource::Controller);
         for seq in 0..100 {
             record.seq = seq;
             plot.push(&record);

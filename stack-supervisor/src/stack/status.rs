@@ -20,8 +20,8 @@ use std::time::{Duration, Instant, SystemTime};
 use ipc_types::{Header, StatusSample, TopicSpec};
 use stack_rt::{create_node, monotonic_ns, IpcNode, Outlet, StopSignal, NS_PER_S};
 
-use super::children::{Shared, CHILDREN};
-use crate::live::{self, ChildStatus, LiveBoard, LiveEntry, LiveStatus};
+use super::shared::{Shared, CHILDREN};
+use stack_telemetry::live::{self, ChildStatus, LiveBoard, LiveEntry, LiveStatus};
 
 /// How often the status is published.
 const PUBLISH_PERIOD: Duration = Duration::from_millis(100);
@@ -208,7 +208,7 @@ fn compose(
     status
 }
 
-/// Each child as the monitor thread's atomics describe it.
+/// Each child as the warden's atomics describe it.
 fn children(shared: &Shared) -> Vec<ChildStatus> {
     let now_ns = monotonic_ns();
     CHILDREN
@@ -339,7 +339,7 @@ fn line_text(status: &LiveStatus) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::live::{LatencyWindows, WindowPercentiles};
+    use stack_telemetry::live::{LatencyWindows, WindowPercentiles};
 
     #[test]
     fn the_live_line_shows_progress_latency_misses_and_holds() {
@@ -354,7 +354,7 @@ mod tests {
     }
 
     #[test]
-    fn children_are_described_from_the_monitor_threads_atomics() {
+    fn children_are_described_from_the_warden_threads_atomics() {
         let shared = Shared::new(0);
         let states = |shared: &Shared| children(shared).into_iter().map(|c| c.state).collect::<Vec<_>>();
         assert_eq!(states(&shared), ["stopped", "stopped", "stopped"]);

@@ -7,7 +7,7 @@ use control_core::metrics::CycleRecord;
 use control_core::replay::Decisions;
 use control_core::safety::CommandSource;
 
-use super::record::FaultEpisode;
+use stack_telemetry::record::FaultEpisode;
 
 /// What the recorder hands to a watch. Calls come from the recorder thread, off the real-time path, in order.
 pub trait CycleWatch: Send {

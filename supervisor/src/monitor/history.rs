@@ -2,7 +2,7 @@
 
 use std::collections::VecDeque;
 
-use stack_supervisor::live::LiveStatus;
+use stack_telemetry::live::LiveStatus;
 
 /// Points each sparkline keeps (a wide terminal shows about as many).
 pub const HISTORY_POINTS: usize = 240;
@@ -71,7 +71,7 @@ impl History {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use stack_supervisor::live::{JointStatus, LatencyWindows, WindowPercentiles};
+    use stack_telemetry::live::{JointStatus, LatencyWindows, WindowPercentiles};
 
     fn status(updated: u64, elapsed_s: f64, misses: u64, p99: f64, error: f64) -> LiveStatus {
         let window = WindowPercentiles { p99, count: 1, ..WindowPercentiles::default() };

@@ -22,7 +22,7 @@ use std::time::{Duration, Instant};
 
 use clap::Args;
 use stack_rt::StopSignal;
-use stack_supervisor::live::{self, LiveStatus, LiveStatusParseError, ResolveError};
+use stack_telemetry::live::{self, LiveStatus, LiveStatusParseError, ResolveError};
 
 use source::{LocalSource, StatusSource};
 use zenoh::{ZenohSource, ZenohSourceError};

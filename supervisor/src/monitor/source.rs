@@ -8,8 +8,8 @@ use std::path::{Path, PathBuf};
 
 use ipc_types::StatusSample;
 use stack_rt::{create_node, Inlet, IpcNode, Isolation, PublisherFilter, SeqGate};
-use stack_supervisor::live::{LiveEntry, LiveStatus};
 use stack_supervisor::stack::status::STATUS_FILE_NAME;
+use stack_telemetry::live::{LiveEntry, LiveStatus};
 
 use super::MonitorError;
 

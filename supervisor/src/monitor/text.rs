@@ -2,7 +2,7 @@
 
 use std::fmt::Write;
 
-use stack_supervisor::live::{HoldsByCause, JointStatus, LiveStatus, MissesByCause, WindowPercentiles};
+use stack_telemetry::live::{HoldsByCause, JointStatus, LiveStatus, MissesByCause, WindowPercentiles};
 
 /// `12.3 / 20.0 s`, or `12.3 s, until stopped`.
 pub fn elapsed_text(status: &LiveStatus) -> String {
@@ -194,7 +194,7 @@ fn write_status(out: &mut String, s: &LiveStatus) -> std::fmt::Result {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use stack_supervisor::live::{ChildStatus, LiveVerdict};
+    use stack_telemetry::live::{ChildStatus, LiveVerdict};
 
     #[test]
     fn band_use_measures_the_error_against_its_side_of_the_band() {

@@ -12,7 +12,7 @@ use ratatui::text::{Line, Span};
 use ratatui::widgets::{Block, Cell, Paragraph, Row, Sparkline, Table, TableState};
 use ratatui::Frame;
 use stack_rt::StopSignal;
-use stack_supervisor::live::LiveStatus;
+use stack_telemetry::live::LiveStatus;
 
 use super::history::{History, Series};
 use super::source::{StatusSource, GONE};
@@ -408,7 +408,7 @@ mod tests {
     use super::*;
     use ratatui::backend::TestBackend;
     use ratatui::Terminal;
-    use stack_supervisor::live::{ChildStatus, JointStatus, LatencyWindows, LiveVerdict, WindowPercentiles};
+    use stack_telemetry::live::{ChildStatus, JointStatus, LatencyWindows, LiveVerdict, WindowPercentiles};
 
     fn status(run_tag: &str, host: &str) -> LiveStatus {
         let window = |p99: f64| WindowPercentiles { p50: 20.0, p99, p99_9: p99 * 2.0, max: p99 * 3.0, count: 1000 };

@@ -9,8 +9,8 @@ use std::process::{Child, Command, Stdio};
 use std::sync::mpsc::{self, Receiver, TryRecvError};
 use std::sync::{Arc, Mutex, PoisonError};
 
-use stack_supervisor::live::LiveStatus;
 use stack_supervisor::remote::{EndpointParseError, ZenohEndpoint};
+use stack_telemetry::live::LiveStatus;
 
 use super::source::StatusSource;
 use super::MonitorError;
@@ -159,7 +159,7 @@ mod tests {
     use std::os::unix::fs::PermissionsExt;
     use std::time::{Duration, Instant};
 
-    use stack_supervisor::live::LIVE_STATUS_VERSION;
+    use stack_telemetry::live::LIVE_STATUS_VERSION;
 
     /// A folder with a stand-in `stack-bridge` that prints `lines` and then waits to be killed.
     fn fake_bridge(label: &str, lines: &[String]) -> PathBuf {

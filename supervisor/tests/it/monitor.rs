@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
-use stack_supervisor::live::{registry_dir, LiveStatus};
+use stack_telemetry::live::{registry_dir, LiveStatus};
 
 use crate::support::{
     run_args, run_supervisor, spawn_supervisor, stack_lock, supervisor_bin, timeout_for, GroupGuard, RunOutput,

@@ -1,63 +1,26 @@
 //! What `supervisor run` writes and prints: telemetry with the stack's timing columns, summary.json with the
 //! control figures, latency percentiles, counters, faults and the budget verdict, and the figures.
 
-use std::collections::BTreeMap;
 use std::path::Path;
 
+#[cfg(feature = "plots")]
 use control_core::laws;
 use serde_json::json;
 
-use super::children::{CONTROLLER_IDX, OBSERVER_IDX, PLANT_IDX};
-use super::decisions::DECISIONS_FILE_NAME;
-use super::misses::{MissCounts, StallSite};
-use super::record::{StackCounters, StackRun};
-use super::recorder::MISSES_FILE_NAME;
-use super::StackOptions;
-use crate::latency::budget::{BudgetLine, BudgetUnit};
-use crate::latency::{self, BudgetVerdict, HistogramSource};
+use stack_supervisor::stack::shared::{CONTROLLER_IDX, OBSERVER_IDX, PLANT_IDX};
+use stack_supervisor::stack::{StackOptions, StackRun};
+use stack_telemetry::decisions::DECISIONS_FILE_NAME;
+use stack_telemetry::latency::budget::{budget_counters, control_values, BudgetLine, BudgetUnit};
+use stack_telemetry::latency::{self, BudgetVerdict, HistogramSource};
+use stack_telemetry::record::{MissCounts, StallSite};
+use stack_telemetry::sink::csv::MISSES_FILE_NAME;
+
+#[cfg(feature = "plots")]
 use crate::plots::{self, RunSeries};
-use crate::report::{self, figures_json, WriteError};
-
-/// The counters the budget can name.
-pub fn budget_counters(c: &StackCounters) -> BTreeMap<String, u64> {
-    [
-        (latency::DEADLINE_MISSES_STACK, c.deadline_misses_stack),
-        (latency::LOST_CYCLES, c.lost_cycles),
-        ("deadline_misses", c.deadline_misses),
-        ("deadline_misses_plant_wakeup", c.deadline_misses_plant_wakeup),
-        ("deadline_misses_vcpu_away", c.deadline_misses_vcpu_away),
-        ("deadline_misses_injected", c.deadline_misses_injected),
-        ("hold_cycles", c.hold_cycles),
-        ("non_finite_applied", c.non_finite_applied),
-        ("bad_torque_published", c.bad_torque_published),
-    ]
-    .into_iter()
-    .map(|(k, v)| (k.to_string(), v))
-    .collect()
-}
-
-/// The control figures the budget's `[[control]]` bounds name, of a run of `records` cycles: the share of them
-/// the latched hold was in charge, the share outside the band, and the largest tracking error on any joint after
-/// the metrics' start. NaN (not measured, so failing) when nothing was recorded.
-pub fn control_values(
-    records: u64,
-    hold_latched: u64,
-    band_violations: u64,
-    max_error_rad: f64,
-) -> BTreeMap<String, f64> {
-    let share = |n: u64| if records == 0 { f64::NAN } else { n as f64 / records as f64 };
-    [
-        ("latched_hold_fraction", share(hold_latched)),
-        ("band_violation_fraction", share(band_violations)),
-        ("max_tracking_error_rad", if records == 0 { f64::NAN } else { max_error_rad }),
-    ]
-    .into_iter()
-    .map(|(k, v)| (k.to_owned(), v))
-    .collect()
-}
+use crate::summary::{self, figures_json, WriteError};
 
 /// The verdict of a finished run against `budget`.
-pub fn run_verdict(budget: &crate::latency::Budget, run: &StackRun) -> BudgetVerdict {
+pub fn run_verdict(budget: &latency::Budget, run: &StackRun) -> BudgetVerdict {
     let max_error = run.figures.max_error_after.iter().copied().fold(0.0f64, f64::max);
     let max_error = if run.figures.max_error_after.iter().any(|v| v.is_nan()) { f64::NAN } else { max_error };
     let mut verdict = budget.evaluate(
@@ -130,10 +93,19 @@ pub fn write_stack_outputs(
         map.insert("duration_s".into(), json!((!scenario.until_stopped()).then_some(scenario.duration)));
         map.insert("plot_stride".into(), json!(run.plot_stride));
     }
-    report::write_json(&dir.join("summary.json"), &summary).map_err(WriteError::file("summary.json"))?;
+    summary::write_json(&dir.join("summary.json"), &summary).map_err(WriteError::file("summary.json"))?;
     if run.plot.is_empty() {
         return Ok((summary, verdict));
     }
+    write_run_figures(options, run)?;
+    Ok((summary, verdict))
+}
+
+/// The run's figures and latency percentile plot.
+#[cfg(feature = "plots")]
+fn write_run_figures(options: &StackOptions, run: &StackRun) -> Result<(), WriteError> {
+    let dir = &options.out_dir;
+    let scenario = &options.scenario;
     plots::write_run_figures(
         dir,
         &RunSeries { label: scenario.controller.name(), records: &run.plot },
@@ -160,7 +132,14 @@ pub fn write_stack_outputs(
         )
         .map_err(WriteError::plot("the percentile plot"))?;
     }
-    Ok((summary, verdict))
+    Ok(())
+}
+
+/// Without the `plots` feature: a note that the figures were not drawn.
+#[cfg(not(feature = "plots"))]
+fn write_run_figures(_options: &StackOptions, _run: &StackRun) -> Result<(), WriteError> {
+    println!("{}", crate::FIGURES_NOT_BUILT_IN);
+    Ok(())
 }
 
 /// "vCPU away 11: state_to_observer 3, gate_step 1, ...": the stalls by site, the most frequent first.
@@ -193,7 +172,7 @@ pub fn print_report(options: &StackOptions, run: &StackRun, verdict: &BudgetVerd
     }
     print!(
         "{}",
-        report::control_report(scenario.controller, scenario.preset_name(), figures, scenario.is_paper_setup())
+        summary::control_report(scenario.controller, scenario.preset_name(), figures, scenario.is_paper_setup())
     );
     println!(
         "latency (us)          {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>8}",

@@ -1,10 +1,9 @@
-//! The record of a stack run: per-cycle timings, counters, fault episodes and the run as a whole.
+//! The per-cycle record of a stack run beyond the offline one: timings, decision facts, events, missed cycles by
+//! cause, the run's counters and its fault episodes.
 
-use control_core::metrics::{ControlFigures, CycleRecord};
-use control_core::replay::{Decisions, Resume};
+use control_core::metrics::CycleRecord;
+use control_core::replay::Resume;
 use control_core::safety::CommandSource;
-
-use crate::latency::LatencySet;
 
 /// Per-cycle timings the stack adds to the offline record (CLOCK_MONOTONIC ns; 0 when unknown).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -38,12 +37,12 @@ pub struct StackCounters {
     pub lost_cycles: u64,
     /// Cycles whose u_k missed the gate's deadline (held or repeated), plus plant watchdog holds.
     pub deadline_misses: u64,
-    /// Of those, the ones explained by none of the causes below (see [`misses`](super::misses)).
+    /// Of those, the ones explained by none of the causes below.
     pub deadline_misses_stack: u64,
     /// Of those, the ones whose plant tick woke so late that the chain could not make the deadline.
     pub deadline_misses_plant_wakeup: u64,
     /// Of those, the ones in which a process of the chain that had its input and was the highest-priority
-    /// runnable one did not run for [`VM_STALL_NS`](super::misses::VM_STALL_NS) or more: the vCPU was away (on
+    /// runnable one did not run for a stall's length (100 us) or more: the vCPU was away (on
     /// this VM a busy loop sees gaps of up to ~650 us that the guest does not account as steal).
     pub deadline_misses_vcpu_away: u64,
     /// Of those, the ones while an injected fault was in effect.
@@ -107,92 +106,6 @@ pub struct FaultEpisode {
     /// The cycles (indices in the record) in which the fault was in effect: injection to resume.
     #[serde(skip)]
     pub cycles: std::ops::Range<usize>,
-}
-
-/// Everything a stack run produced. The per-cycle record went to the run folder as it ran; what stays in memory
-/// is bounded whatever the run's length.
-pub struct StackRun {
-    /// Cycles recorded.
-    pub records: u64,
-    /// The cycles a run of this length should have had: the scenario's, or those ticked before it was stopped.
-    pub cycles_expected: u64,
-    /// The control figures of every recorded cycle.
-    pub figures: ControlFigures,
-    /// Every `plot_stride`-th record, for the figures.
-    pub plot: Vec<CycleRecord>,
-    pub plot_stride: u64,
-    pub latency: LatencySet,
-    pub counters: StackCounters,
-    pub faults: Vec<FaultEpisode>,
-    /// The missed cycles by cause (each is in misses.csv and telemetry.csv).
-    pub miss_counts: super::misses::MissCounts,
-    pub restarts: [u32; 3],
-    pub rt_warnings: Vec<String>,
-    /// The cores a [`CoreKeeper`] kept awake during the run (`stack.keep_core_awake`; realtime and pinned only).
-    pub kept_cores: Vec<usize>,
-    pub child_exits: Vec<String>,
-    pub wall_time_s: f64,
-    pub prefix: String,
-    /// Stopped by a signal before its end (or, for a run until stopped, at all), or because the machine did not
-    /// hold the run's rate ([`StackRun::rate_not_held`]).
-    pub stopped: bool,
-    /// The run was ended because the plant's grid slipped second after second.
-    pub rate_not_held: Option<RateNotHeld>,
-    /// Children the monitor gave up on, and why.
-    pub left_dead: Vec<LeftDead>,
-    /// The roles run by an external process (`--external`), and what became of it.
-    pub external: Vec<ExternalRole>,
-}
-
-/// A role whose process was started by hand.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
-pub struct ExternalRole {
-    pub process: String,
-    /// Times its process was seen gone during the run (it is held, not restarted).
-    pub deaths: u64,
-    /// New instances adopted after a death.
-    pub comebacks: u64,
-    /// The pid of the last instance adopted.
-    pub last_pid: u32,
-}
-
-/// A child left dead for the rest of the run.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
-pub struct LeftDead {
-    pub process: String,
-    /// Plant time of its last death.
-    pub at_s: f64,
-    pub reason: String,
-}
-
-/// Why a run was ended for its rate: the plant skipped more than a share of its ticks in each of some seconds in a
-/// row.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
-pub struct RateNotHeld {
-    pub rate_hz: f64,
-    /// The share of the ticks skipped in the last of those seconds.
-    pub slipped_share: f64,
-    /// The bound on the share, and the seconds in a row over it.
-    pub share_bound: f64,
-    pub seconds: u32,
-    /// Plant time when the recorder found it.
-    pub at_s: f64,
-}
-
-impl std::fmt::Display for RateNotHeld {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(
-            f,
-            "this machine cannot hold {:.0} Hz here: {:.1} % of the ticks were not kept (skipped by the plant's grid, \
-             woken a period late or more, or lost before the gate) in each of {} seconds in a row, over the {:.0} % \
-             allowed; the run was ended at t = {:.3} s",
-            self.rate_hz,
-            self.slipped_share * 100.0,
-            self.seconds,
-            self.share_bound * 100.0,
-            self.at_s
-        )
-    }
 }
 
 impl StackCounters {
@@ -273,44 +186,6 @@ impl StackCounters {
     }
 }
 
-impl StackRun {
-    /// Appends a later run of the same measurement: the counts, latency totals and counters add up and faults
-    /// follow on; the control figures and the plotted record stay this run's (intervals and budget are per run).
-    pub fn absorb(&mut self, later: StackRun) {
-        self.records += later.records;
-        self.cycles_expected += later.cycles_expected;
-        self.latency.add_totals(&later.latency);
-        self.counters.add(&later.counters);
-        self.miss_counts.absorb(&later.miss_counts);
-        self.faults.extend(later.faults);
-        for (mine, theirs) in self.restarts.iter_mut().zip(later.restarts) {
-            *mine += theirs;
-        }
-        self.rt_warnings
-            .extend(later.rt_warnings.into_iter().filter(|w| !self.rt_warnings.contains(w)).collect::<Vec<_>>());
-        self.child_exits.extend(later.child_exits);
-        for core in later.kept_cores {
-            if !self.kept_cores.contains(&core) {
-                self.kept_cores.push(core);
-            }
-        }
-        self.wall_time_s += later.wall_time_s;
-        self.rate_not_held = self.rate_not_held.or(later.rate_not_held);
-        self.left_dead.extend(later.left_dead);
-        self.external.extend(later.external);
-        self.stopped |= later.stopped;
-    }
-}
-
-/// The record under construction for cycle k (completed when state k+1 reports what was applied).
-pub(super) struct Pending {
-    pub(super) record: CycleRecord,
-    pub(super) timing: CycleTiming,
-    /// What the cycle's timing decided, as far as the gate loop knew it at the cycle's end (the rest comes as
-    /// [`Arrival`]s).
-    pub(super) decisions: Decisions,
-}
-
 /// A fact about cycle `seq` that the gate loop learned from a sample: `bits` to set, or a restore. Arrivals go to
 /// the recorder on a ring of their own, as they come.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -341,7 +216,7 @@ pub enum RunEvent {
     Overflow { seq: u64, cycles: u64 },
 }
 
-// ---- Missed cycles: what each was put down to (classified in `misses`) ----
+// ---- Missed cycles: what each was put down to ----
 
 /// What a missed cycle is put down to, in this order of precedence.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
@@ -351,8 +226,8 @@ pub enum MissCause {
     PlantWakeup,
     /// An injected fault (`--inject`) was in effect.
     Injected,
-    /// A process that had its input and was the highest-priority runnable one did not run for [`VM_STALL_NS`]
-    /// or more (see the module's doc).
+    /// A process that had its input and was the highest-priority runnable one did not run for a stall's
+    /// length (100 us) or more: the vCPU was away.
     VcpuAway,
     /// None of the above: the stack's own slowness.
     Stack,
@@ -437,10 +312,53 @@ pub struct Miss {
     pub evidence_ns: u64,
 }
 
-/// A record of cycle `seq` at 1 ms per cycle with everything zero but its source, for tests.
-#[cfg(test)]
-pub(super) fn test_record(seq: u64, source: CommandSource) -> CycleRecord {
-    CycleRecord::zeroed(seq, seq as f64 * 1e-3, source)
+/// Counts of a run's misses by cause, and of the vCPU stalls by site.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct MissCounts {
+    pub plant_wakeup: u64,
+    pub injected: u64,
+    pub vcpu_away: u64,
+    pub stack: u64,
+    pub by_site: [u64; StallSite::ALL.len()],
+}
+
+impl MissCounts {
+    pub fn of(misses: &[Miss]) -> Self {
+        let mut counts = MissCounts::default();
+        for miss in misses {
+            counts.add(miss);
+        }
+        counts
+    }
+
+    /// Counts one more miss.
+    pub fn add(&mut self, miss: &Miss) {
+        match miss.cause {
+            MissCause::PlantWakeup => self.plant_wakeup += 1,
+            MissCause::Injected => self.injected += 1,
+            MissCause::VcpuAway => self.vcpu_away += 1,
+            MissCause::Stack => self.stack += 1,
+        }
+        if let Some(site) = miss.site {
+            self.by_site[site as usize] += 1;
+        }
+    }
+
+    /// Every miss counted.
+    pub fn total(&self) -> u64 {
+        self.plant_wakeup + self.injected + self.vcpu_away + self.stack
+    }
+
+    /// Adds the counts of another run.
+    pub fn absorb(&mut self, other: &MissCounts) {
+        self.plant_wakeup += other.plant_wakeup;
+        self.injected += other.injected;
+        self.vcpu_away += other.vcpu_away;
+        self.stack += other.stack;
+        for (mine, theirs) in self.by_site.iter_mut().zip(other.by_site) {
+            *mine += theirs;
+        }
+    }
 }
 
 #[cfg(test)]

@@ -1,4 +1,4 @@
-//! What a run writes: `telemetry.csv` (one row per cycle), `summary.json`, and the printed tables.
+//! What every kind of run writes: the offline `telemetry.csv`, `summary.json`, and the printed tables.
 
 use std::fs::File;
 use std::io::{BufWriter, Write};
@@ -8,7 +8,9 @@ use control_core::metrics::{ControlFigures, CycleRecord};
 use control_core::scenario::{ControllerKind, Scenario};
 use serde_json::json;
 
+#[cfg(feature = "plots")]
 use crate::plots::PlotError;
+use stack_telemetry::sink::csv::{telemetry_header, write_record_row};
 
 /// Why an output of a run could not be written.
 #[derive(Debug, thiserror::Error)]
@@ -19,6 +21,7 @@ pub enum WriteError {
         #[source]
         source: std::io::Error,
     },
+    #[cfg(feature = "plots")]
     #[error("writing {what}: {source}")]
     Plot {
         what: &'static str,
@@ -35,6 +38,7 @@ impl WriteError {
     }
 
     /// An error of drawing `what`.
+    #[cfg(feature = "plots")]
     pub fn plot(what: &'static str) -> impl FnOnce(PlotError) -> Self {
         move |source| Self::Plot { what, source }
     }
@@ -55,49 +59,6 @@ pub fn table5(controller: ControllerKind) -> Option<[f64; 6]> {
 pub fn rmse_row(figures: &ControlFigures) -> Vec<f64> {
     let r = &figures.rmse;
     [r.x, r.y, r.z].into_iter().chain(r.joint.iter().copied()).collect()
-}
-
-/// The header line of `telemetry.csv` (without its newline): `seq,t`, then `p1..pN, dp1..dpN, pd1..pdN, e1..eN,
-/// upper1..upperN, lower1..lowerN, delta1..deltaN, delta_hat1..delta_hatN, tau1..tauN`, `source`,
-/// `delta_hat_shadow1..N, s1..sN`, `flags`, for the arm's N joints.
-pub fn telemetry_header(n_joints: usize) -> String {
-    let columns = |names: &[&str]| -> String {
-        names.iter().flat_map(|name| (1..=n_joints).map(move |j| format!(",{name}{j}"))).collect()
-    };
-    format!(
-        "seq,t{},source{},flags",
-        columns(&["p", "dp", "pd", "e", "upper", "lower", "delta", "delta_hat", "tau"]),
-        columns(&["delta_hat_shadow", "s"])
-    )
-}
-
-/// One record as a `telemetry.csv` row (without its newline). Values are written with Rust's shortest round-trip
-/// formatting, so they read back exactly.
-pub fn write_record_row(out: &mut impl Write, r: &CycleRecord, n_joints: usize) -> std::io::Result<()> {
-    let e = r.position_error();
-    write!(out, "{},{}", r.seq, r.time)?;
-    for v in [
-        &r.state.position,
-        &r.state.velocity,
-        &r.reference.position,
-        &e,
-        &r.band_high,
-        &r.band_low,
-        &r.uncertainty,
-        &r.estimate,
-        &r.torque,
-    ] {
-        for value in v.iter().take(n_joints) {
-            write!(out, ",{value}")?;
-        }
-    }
-    write!(out, ",{}", r.source.name())?;
-    for v in [&r.shadow_estimate, &r.surface] {
-        for value in v.iter().take(n_joints) {
-            write!(out, ",{value}")?;
-        }
-    }
-    write!(out, ",{}", r.flags)
 }
 
 /// Writes `telemetry.csv` of an offline run ([`telemetry_header`], then one [`write_record_row`] per record).

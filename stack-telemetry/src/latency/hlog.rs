@@ -112,6 +112,11 @@ impl IntervalLog {
     pub(super) fn pending(&self) -> &[u8] {
         &self.log_text
     }
+
+    /// Drops the pending text.
+    pub(super) fn clear(&mut self) {
+        self.log_text.clear();
+    }
 }
 
 #[cfg(test)]

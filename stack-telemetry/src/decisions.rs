@@ -14,12 +14,12 @@
 //! ```
 
 use std::collections::BTreeMap;
-use std::io::{BufRead, Write};
+use std::io::BufRead;
 use std::path::{Path, PathBuf};
 
 use control_core::replay::{decided, Decisions, Restartable, Resume};
 
-pub use super::record::Arrival;
+pub use crate::record::Arrival;
 
 /// The file's name in a run folder.
 pub const DECISIONS_FILE_NAME: &str = "decisions.csv";
@@ -27,8 +27,8 @@ pub const DECISIONS_FILE_NAME: &str = "decisions.csv";
 /// The format this build writes and replays.
 pub const DECISIONS_FORMAT: u32 = 1;
 
-const FORMAT_LINE_PREFIX: &str = "# robot-stack decisions, format ";
-const HEADER: &str = "seq,decisions";
+pub(crate) const FORMAT_LINE_PREFIX: &str = "# robot-stack decisions, format ";
+pub(crate) const HEADER: &str = "seq,decisions";
 
 /// A deviation from the nominal cycle, as the file names it.
 struct Token {
@@ -127,15 +127,14 @@ pub fn parse_decisions(text: &str) -> Result<Decisions, DecisionsParseError> {
 }
 
 /// The recorder's side: the facts of each cycle gathered as they come (its own at its record, arrivals before and
-/// after it), and written [`LATE_ALLOWANCE`] cycles after the cycle's record.
+/// after it), final [`LATE_ALLOWANCE`] cycles after the cycle's record; the [`DecisionsCsv`](crate::sink::decisions::DecisionsCsv)
+/// sink writes them.
 pub struct DecisionLog {
-    path: PathBuf,
-    out: std::io::BufWriter<std::fs::File>,
-    /// `(seq, bits)` by `seq % SLOTS`.
+    /// `(seq, bits)` by `seq % slots.len()`.
     slots: Vec<Option<(u64, u32)>>,
-    /// Restores not written yet, by seq.
+    /// Restores not final yet, by seq.
     restores: Vec<(u64, u8, Resume)>,
-    /// The next seq to write.
+    /// The next seq to make final.
     next_write: u64,
     /// The newest seq recorded.
     newest: Option<u64>,
@@ -144,60 +143,32 @@ pub struct DecisionLog {
     pub lost: u64,
     lost_marked: u64,
     dropped_seen: u64,
-    /// Every cycle written through, nominal or not, once its facts are final; kept only when asked
-    /// ([`DecisionLog::keep_final`]) and drained by the caller.
-    finalized: Option<Vec<(u64, Decisions)>>,
 }
 
 /// Cycles after its record that a cycle's facts are still taken.
 pub const LATE_ALLOWANCE: u64 = 64;
 
-/// Slots of the log: the gate loop can be as far ahead of the recorder as the ring of records is long.
-const SLOTS: usize = 2 * super::recorder::RECORDER_RING + 2 * super::recorder::LOOKAHEAD;
-
 impl DecisionLog {
-    pub fn create(dir: &Path) -> std::io::Result<Self> {
-        let path = dir.join(DECISIONS_FILE_NAME);
-        let mut out = std::io::BufWriter::new(std::fs::File::create(&path)?);
-        writeln!(out, "{FORMAT_LINE_PREFIX}{DECISIONS_FORMAT}")?;
-        writeln!(out, "{HEADER}")?;
-        Ok(Self {
-            path,
-            out,
-            slots: vec![None; SLOTS],
+    /// A log whose gate loop can be up to `lead` cycles ahead of the recorder (the rings between them).
+    pub fn new(lead: usize) -> Self {
+        Self {
+            slots: vec![None; 2 * lead.max(1)],
             restores: Vec::new(),
             next_write: 0,
             newest: None,
             lost: 0,
             lost_marked: 0,
             dropped_seen: 0,
-            finalized: None,
-        })
-    }
-
-    pub fn path(&self) -> &Path {
-        &self.path
-    }
-
-    /// Keeps each cycle's final decisions for [`DecisionLog::take_final`].
-    pub fn keep_final(&mut self) {
-        self.finalized = Some(Vec::with_capacity(64));
-    }
-
-    /// Moves the cycles whose facts became final since the last call into `out`, in seq order (none unless
-    /// [`DecisionLog::keep_final`] was called).
-    pub fn take_final(&mut self, out: &mut Vec<(u64, Decisions)>) {
-        if let Some(done) = self.finalized.as_mut() {
-            out.append(done);
         }
     }
 
-    /// ORs `bits` into the facts of `seq`; false if `seq` is already written or its slot is taken.
+    /// ORs `bits` into the facts of `seq`; false if `seq` is already final or its slot is taken.
     fn merge(&mut self, seq: u64, bits: u32) -> bool {
         if seq < self.next_write {
             return false;
         }
-        let slot = &mut self.slots[(seq % SLOTS as u64) as usize];
+        let n = self.slots.len() as u64;
+        let slot = &mut self.slots[(seq % n) as usize];
         match slot {
             None => {
                 *slot = Some((seq, bits));
@@ -230,8 +201,8 @@ impl DecisionLog {
     }
 
     /// Takes cycle `seq`'s own facts, notes `dropped` (the gate loop's count of facts it could not hand over), and
-    /// writes the cycles that are [`LATE_ALLOWANCE`] behind.
-    pub fn take(&mut self, seq: u64, own: Decisions, dropped: u64) -> std::io::Result<()> {
+    /// moves the cycles that are [`LATE_ALLOWANCE`] behind, now final, into `done` in seq order.
+    pub fn take(&mut self, seq: u64, own: Decisions, dropped: u64, done: &mut Vec<(u64, Decisions)>) {
         if !self.merge(seq, own.bits) {
             self.lost += 1;
         }
@@ -243,16 +214,17 @@ impl DecisionLog {
             self.merge(seq, LOST);
         }
         self.newest = Some(self.newest.map_or(seq, |n| n.max(seq)));
-        self.write_through(seq.checked_sub(LATE_ALLOWANCE))
+        self.final_through(seq.checked_sub(LATE_ALLOWANCE), done);
     }
 
-    /// Writes every cycle up to `last` (inclusive) that did not go the nominal way.
-    fn write_through(&mut self, last: Option<u64>) -> std::io::Result<()> {
-        let Some(last) = last else { return Ok(()) };
+    /// Makes every cycle up to `last` (inclusive) that was recorded final, into `done`.
+    fn final_through(&mut self, last: Option<u64>, done: &mut Vec<(u64, Decisions)>) {
+        let Some(last) = last else { return };
+        let n = self.slots.len() as u64;
         while self.next_write <= last {
             let seq = self.next_write;
             self.next_write += 1;
-            let slot = &mut self.slots[(seq % SLOTS as u64) as usize];
+            let slot = &mut self.slots[(seq % n) as usize];
             let Some((_, bits)) = slot.take_if(|(held, _)| *held == seq) else { continue };
             let mut decisions = Decisions { bits, restores: [None; 3] };
             self.restores.retain(|(at, index, resume)| {
@@ -261,20 +233,13 @@ impl DecisionLog {
                 }
                 *at > seq
             });
-            if !decisions.is_nominal() {
-                writeln!(self.out, "{seq},{}", format_decisions(&decisions))?;
-            }
-            if let Some(done) = self.finalized.as_mut() {
-                done.push((seq, decisions));
-            }
+            done.push((seq, decisions));
         }
-        Ok(())
     }
 
-    /// Writes the cycles still held and flushes the file.
-    pub fn finish(&mut self) -> std::io::Result<()> {
-        self.write_through(self.newest)?;
-        self.out.flush()
+    /// Makes the cycles still held final, into `done`.
+    pub fn finish(&mut self, done: &mut Vec<(u64, Decisions)>) {
+        self.final_through(self.newest, done);
     }
 }
 

@@ -6,6 +6,8 @@ use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
+use crate::sink::SinkError;
+
 /// When a streamed file starts a new part.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Rotation {
@@ -91,17 +93,8 @@ pub struct RotatingText {
     part_start_s: f64,
 }
 
-/// Why a streamed file could not be written.
-#[derive(Debug, thiserror::Error)]
-#[error("writing {}: {source}", path.display())]
-pub struct StreamWriteError {
-    pub path: PathBuf,
-    #[source]
-    pub source: std::io::Error,
-}
-
-fn create(path: &Path) -> Result<BufWriter<File>, StreamWriteError> {
-    let file = File::create(path).map_err(|source| StreamWriteError { path: path.to_path_buf(), source })?;
+fn create(path: &Path) -> Result<BufWriter<File>, SinkError> {
+    let file = File::create(path).map_err(|source| SinkError::Write { path: path.to_path_buf(), source })?;
     Ok(BufWriter::with_capacity(256 * 1024, file))
 }
 
@@ -113,7 +106,7 @@ impl RotatingText {
         ext: &'static str,
         rotation: Option<Rotation>,
         header: String,
-    ) -> Result<Self, StreamWriteError> {
+    ) -> Result<Self, SinkError> {
         let names = PartNames { dir: dir.to_path_buf(), stem, ext, numbered: rotation.is_some() };
         let out = create(&names.path(0))?;
         let mut text = Self { names, rotation, header, out, part: 0, bytes: 0, part_start_s: 0.0 };
@@ -121,15 +114,15 @@ impl RotatingText {
         Ok(text)
     }
 
-    fn write_header(&mut self) -> Result<(), StreamWriteError> {
+    fn write_header(&mut self) -> Result<(), SinkError> {
         let line = format!("{}\n", self.header);
         self.out.write_all(line.as_bytes()).map_err(|source| self.error(source))?;
         self.bytes = line.len() as u64;
         Ok(())
     }
 
-    fn error(&self, source: std::io::Error) -> StreamWriteError {
-        StreamWriteError { path: self.names.path(self.part), source }
+    fn error(&self, source: std::io::Error) -> SinkError {
+        SinkError::Write { path: self.names.path(self.part), source }
     }
 
     /// Whether the next line, at plant time `time_s`, starts a new part.
@@ -142,7 +135,7 @@ impl RotatingText {
     }
 
     /// Closes the current part and starts the next, whose first line is at plant time `time_s`.
-    pub fn rotate(&mut self, time_s: f64) -> Result<u32, StreamWriteError> {
+    pub fn rotate(&mut self, time_s: f64) -> Result<u32, SinkError> {
         self.out.flush().map_err(|source| self.error(source))?;
         self.part += 1;
         self.out = create(&self.names.path(self.part))?;
@@ -152,7 +145,7 @@ impl RotatingText {
     }
 
     /// Appends `line` (without its newline).
-    pub fn write_line(&mut self, line: &[u8]) -> Result<(), StreamWriteError> {
+    pub fn write_line(&mut self, line: &[u8]) -> Result<(), SinkError> {
         let written = self.out.write_all(line).and_then(|()| self.out.write_all(b"\n"));
         written.map_err(|source| self.error(source))?;
         self.bytes += line.len() as u64 + 1;
@@ -165,7 +158,7 @@ impl RotatingText {
     }
 
     /// Writes out what is buffered.
-    pub fn flush(&mut self) -> Result<(), StreamWriteError> {
+    pub fn flush(&mut self) -> Result<(), SinkError> {
         self.out.flush().map_err(|source| self.error(source))
     }
 }

@@ -122,9 +122,13 @@ impl LatencySet {
     }
 
     /// The pending interval log text that [`LatencySet::drain_log`] would write.
-    #[cfg_attr(not(test), allow(dead_code))]
     pub fn pending_log(&self) -> &[u8] {
         self.log.pending()
+    }
+
+    /// Drops the pending interval log text (once it was written elsewhere). The buffer keeps its capacity.
+    pub fn clear_log(&mut self) {
+        self.log.clear();
     }
 
     /// Run-total histogram of `id`.

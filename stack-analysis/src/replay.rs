@@ -16,10 +16,11 @@ use control_core::scenario::Scenario;
 use control_core::with_joints;
 use serde_json::{json, Value};
 
-use crate::report::{figures_json, telemetry_header, write_json, write_record_row};
-use crate::stack::decisions::{read_decisions, DecisionsReadError, RunDecisions};
-use crate::stack::recorder::TIMING_HEADER;
-use crate::stack::StackCounters;
+use stack_telemetry::decisions::{read_decisions, DecisionsReadError, RunDecisions};
+use stack_telemetry::record::StackCounters;
+use stack_telemetry::sink::csv::{telemetry_header, write_record_row, TIMING_HEADER};
+
+use crate::summary::{figures_json, write_json};
 
 /// What to replay and where to write.
 #[derive(Debug, Clone)]

@@ -26,7 +26,7 @@ use control_core::{Joints, MAX_JOINTS};
 use serde_json::ser::{CompactFormatter, Formatter};
 use serde_json::Value;
 
-use crate::stack::record::CycleTiming;
+use crate::record::CycleTiming;
 
 /// x_k, the joint names and the applied torque.
 pub const JOINT_STATES: &str = "/joint_states";
@@ -38,7 +38,7 @@ pub const ESTIMATE: &str = "/estimate";
 pub const COMMAND: &str = "/command";
 /// The cycle's stamps relative to its tick.
 pub const TIMING: &str = "/timing";
-/// Whatever [`McapSink::event`] is given.
+/// Whatever [`McapFile::event`] is given.
 pub const EVENTS: &str = "/events";
 /// Every topic of the file.
 pub const TOPICS: [&str; 6] = [JOINT_STATES, REFERENCE, ESTIMATE, COMMAND, TIMING, EVENTS];
@@ -96,7 +96,7 @@ struct Channels {
 }
 
 /// An MCAP file being written, one cycle at a time.
-pub struct McapSink {
+pub struct McapFile {
     path: PathBuf,
     writer: Writer<BufWriter<File>>,
     channels: Channels,
@@ -111,9 +111,9 @@ pub struct McapSink {
     events_written: u64,
 }
 
-impl fmt::Debug for McapSink {
+impl fmt::Debug for McapFile {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.debug_struct("McapSink")
+        f.debug_struct("McapFile")
             .field("path", &self.path)
             .field("n_joints", &self.n_joints)
             .field("cycles_written", &self.cycles_written)
@@ -122,7 +122,7 @@ impl fmt::Debug for McapSink {
     }
 }
 
-impl McapSink {
+impl McapFile {
     /// Creates `path` and writes the schemas and channels. `joint_names` has n_joints entries.
     pub fn create(path: &Path, joint_names: &[String]) -> Result<Self, McapError> {
         let n_joints = joint_names.len();
@@ -255,7 +255,7 @@ impl McapSink {
 
     /// Writes the summary and footer and closes the file.
     pub fn finish(self) -> Result<(), McapError> {
-        let McapSink { path, mut writer, .. } = self;
+        let McapFile { path, mut writer, .. } = self;
         if let Err(source) = writer.finish() {
             return Err(McapError::Write { path, source });
         }
@@ -553,7 +553,7 @@ mod tests {
     use serde_json::{json, Value};
 
     use super::*;
-    use crate::stack::record::{MissCause, RunEvent, StallSite};
+    use crate::record::{MissCause, RunEvent, StallSite};
 
     type TestResult = Result<(), Box<dyn std::error::Error>>;
 
@@ -564,7 +564,7 @@ mod tests {
     // The recorder moves the sink to its thread.
     const _: fn() = || {
         fn send<T: Send>() {}
-        send::<McapSink>();
+        send::<McapFile>();
     };
 
     /// A file for one test, removed when dropped.
@@ -661,7 +661,7 @@ mod tests {
 
     /// Writes `n_cycles` cycles with the events of [`events`] at cycle 100, and finishes.
     fn write_run(path: &Path, n_joints: usize, n_cycles: u64) -> Result<u64, McapError> {
-        let mut sink = McapSink::create(path, &joint_names(n_joints))?;
+        let mut sink = McapFile::create(path, &joint_names(n_joints))?;
         for seq in 0..n_cycles {
             let (record, timing) = cycle(seq, n_joints);
             sink.cycle(START_NS + seq * DT_NS, &record, &timing)?;
@@ -829,7 +829,7 @@ mod tests {
     fn creating_in_a_missing_folder_names_the_path() {
         let path = std::env::temp_dir().join(format!("supervisor-mcap-{}-no-such-folder", std::process::id()));
         let path = path.join("run.mcap");
-        let error = McapSink::create(&path, &joint_names(3)).err().map(|e| e.to_string()).unwrap_or_default();
+        let error = McapFile::create(&path, &joint_names(3)).err().map(|e| e.to_string()).unwrap_or_default();
         assert!(error.starts_with(&format!("creating {}: ", path.display())), "{error:?}");
     }
 
@@ -837,7 +837,7 @@ mod tests {
     fn a_joint_count_outside_1_to_7_is_refused_before_the_file_is_created() {
         for n_joints in [0, MAX_JOINTS + 1] {
             let file = TestFile::new(&format!("joint-count-{n_joints}"));
-            let error = McapSink::create(&file.0, &joint_names(n_joints)).err().map(|e| e.to_string());
+            let error = McapFile::create(&file.0, &joint_names(n_joints)).err().map(|e| e.to_string());
             assert!(error.is_some_and(|e| e.contains(&format!("{n_joints} joint names"))), "{n_joints} joints");
             assert!(!file.0.exists());
         }
@@ -857,7 +857,7 @@ mod tests {
     fn cost_per_cycle_and_chunks_of_bounded_size() -> TestResult {
         let cycles: u64 = if cfg!(debug_assertions) { 10_000 } else { 100_000 };
         let file = TestFile::new("cost");
-        let mut sink = McapSink::create(&file.0, &joint_names(7))?;
+        let mut sink = McapFile::create(&file.0, &joint_names(7))?;
         let inputs: Vec<_> = (0..1000).map(|seq| cycle(seq, 7)).collect();
         let mut slowest = Duration::ZERO;
         let (start, start_cpu_us) = (Instant::now(), thread_cpu_us());

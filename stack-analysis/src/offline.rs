@@ -11,9 +11,11 @@ use ipc_types::ProcessKind;
 use nalgebra::DVector;
 use serde_json::json;
 
+use stack_supervisor::stack::{FaultAction, Injection};
+
+#[cfg(feature = "plots")]
 use crate::plots::{self, RunSeries};
-use crate::report::{self, figures_json, WriteError};
-use crate::stack::{FaultAction, Injection};
+use crate::summary::{self, figures_json, WriteError};
 
 /// Why an offline run or the comparison failed.
 #[derive(Debug, thiserror::Error)]
@@ -65,29 +67,35 @@ pub fn offline(scenario: &Scenario, faults: &[NanFault], dir: &Path) -> Result<(
     let run = run_offline(scenario, &options)?;
     let elapsed = started.elapsed();
     std::fs::write(dir.join("scenario.toml"), scenario.to_toml()).map_err(WriteError::file("scenario.toml"))?;
-    report::write_telemetry(&dir.join("telemetry.csv"), &run.records, scenario.n_joints)
+    summary::write_telemetry(&dir.join("telemetry.csv"), &run.records, scenario.n_joints)
         .map_err(WriteError::file("telemetry.csv"))?;
     let mut summary = figures_json(scenario, &run.figures);
     if let Some(map) = summary.as_object_mut() {
         map.insert("mode".into(), json!("offline"));
         map.insert("wall_time_s".into(), json!(elapsed.as_secs_f64()));
     }
-    report::write_json(&dir.join("summary.json"), &summary).map_err(WriteError::file("summary.json"))?;
-    let arm = laws::ArmView::of(scenario);
+    summary::write_json(&dir.join("summary.json"), &summary).map_err(WriteError::file("summary.json"))?;
+    #[cfg(feature = "plots")]
     let figures = plots::write_run_figures(
         dir,
         &RunSeries { label: scenario.controller.name(), records: &run.records },
         scenario.observer.name(),
         Some(scenario.observer.other().name()),
-        &arm,
+        &laws::ArmView::of(scenario),
     )
-    .map_err(WriteError::plot("figures"))?;
+    .map_err(WriteError::plot("figures"))?
+    .len();
+    #[cfg(not(feature = "plots"))]
+    let figures = {
+        println!("{}", crate::FIGURES_NOT_BUILT_IN);
+        0
+    };
     print!(
         "{}",
-        report::control_report(scenario.controller, scenario.preset_name(), &run.figures, scenario.is_paper_setup())
+        summary::control_report(scenario.controller, scenario.preset_name(), &run.figures, scenario.is_paper_setup())
     );
     println!("  {} cycles in {:.1} ms of wall time", run.figures.cycles, elapsed.as_secs_f64() * 1e3);
-    println!("wrote {} (telemetry.csv, summary.json, scenario.toml, {} figures)", dir.display(), figures.len());
+    println!("wrote {} (telemetry.csv, summary.json, scenario.toml, {} figures)", dir.display(), figures);
     Ok(())
 }
 
@@ -144,7 +152,7 @@ fn controller_block(
             .map_err(|source| OfflineError::Controller { preset, controller: controller.name(), source })?;
         runs.push((controller, run));
     }
-    let names = report::rmse_names(scenario.n_joints);
+    let names = summary::rmse_names(scenario.n_joints);
     md.push_str(&format!(
         "{title}\n\n| controller | {} | band violations | chattering mean (N m) | max |z_e| after 2 s (rad) |\n|---|{}---|---|---|\n",
         names.join(" | "),
@@ -154,19 +162,19 @@ fn controller_block(
     for (controller, run) in &runs {
         let f = &run.figures;
         md.push_str(&format!("| {} (this run) |", controller.name().to_uppercase()));
-        for v in report::rmse_row(f) {
-            md.push_str(&format!(" {} |", report::sci(v)));
+        for v in summary::rmse_row(f) {
+            md.push_str(&format!(" {} |", summary::sci(v)));
         }
         md.push_str(&format!(
             " {} | {} | {} |\n",
             f.ppf_violations,
             f.chattering.mean.iter().map(|v| format!("{v:.3}")).collect::<Vec<_>>().join(", "),
-            f.max_error_after.iter().map(|v| report::sci(*v)).collect::<Vec<_>>().join(", ")
+            f.max_error_after.iter().map(|v| summary::sci(*v)).collect::<Vec<_>>().join(", ")
         ));
-        if let (true, Some(table)) = (scenario.is_paper_setup(), report::table5(*controller)) {
+        if let (true, Some(table)) = (scenario.is_paper_setup(), summary::table5(*controller)) {
             md.push_str(&format!("| {} (paper) |", controller.name().to_uppercase()));
             for v in table {
-                md.push_str(&format!(" {} |", report::sci(v)));
+                md.push_str(&format!(" {} |", summary::sci(v)));
             }
             md.push_str(" | | |\n");
         }
@@ -187,16 +195,25 @@ fn controller_block(
     let holds = a < f && f <= t && t < s;
     md.push_str(&format!(
         "\nRanking by mean joint RMSE: APPTMC {} < FTSMC {} <= TSMC {} < SMC {}: **{}**\n\n",
-        report::sci(a),
-        report::sci(f),
-        report::sci(t),
-        report::sci(s),
+        summary::sci(a),
+        summary::sci(f),
+        summary::sci(t),
+        summary::sci(s),
         if holds { "holds" } else { "does not hold" }
     ));
-    let series: Vec<RunSeries> = runs.iter().map(|(k, r)| RunSeries { label: k.name(), records: &r.records }).collect();
     std::fs::create_dir_all(figures_dir).map_err(WriteError::file(figures_dir.display().to_string()))?;
-    plots::write_comparison_figures(figures_dir, &series, &laws::ArmView::of(scenario))
-        .map_err(WriteError::plot("comparison figures"))?;
+    #[cfg(feature = "plots")]
+    {
+        let series: Vec<RunSeries> =
+            runs.iter().map(|(k, r)| RunSeries { label: k.name(), records: &r.records }).collect();
+        plots::write_comparison_figures(figures_dir, &series, &laws::ArmView::of(scenario))
+            .map_err(WriteError::plot("comparison figures"))?;
+    }
+    #[cfg(not(feature = "plots"))]
+    {
+        let _ = (&runs, scenario);
+        println!("{}", crate::FIGURES_NOT_BUILT_IN);
+    }
     rows.insert("ranking_holds".into(), json!(holds));
     Ok((rows, holds))
 }
@@ -247,14 +264,20 @@ pub fn compare(base: &Scenario, dir: &Path) -> Result<(), OfflineError> {
         .iter()
         .map(|c| (format!("{} e0={}", c.kind.name().to_uppercase(), c.initial_error), c.error_curve.clone()))
         .collect();
+    #[cfg(feature = "plots")]
     plots::write_observer_convergence(dir, &curves).map_err(WriteError::plot("observer convergence"))?;
+    #[cfg(not(feature = "plots"))]
+    {
+        let _ = &curves;
+        println!("{}", crate::FIGURES_NOT_BUILT_IN);
+    }
     let value = json!({
         "presets": presets_json,
         "figure12": figure12_json,
         "observer": observer_json,
         "ranking_holds": ranking_ok,
     });
-    report::write_json(&dir.join("compare.json"), &value).map_err(WriteError::file("compare.json"))?;
+    summary::write_json(&dir.join("compare.json"), &value).map_err(WriteError::file("compare.json"))?;
     std::fs::write(dir.join("compare.md"), &md).map_err(WriteError::file("compare.md"))?;
     print!("{md}");
     println!(

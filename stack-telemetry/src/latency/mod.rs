@@ -27,6 +27,63 @@ pub use budget::{
 pub use hist::{HistId, LatencySet, LatencySetCreateError, Percentiles};
 pub use hlog::IntervalCloseError;
 
+use crate::record::CycleTiming;
+
+/// The stack's measures that span two stamps of a cycle, in the order of [`stack_hops`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StackHop {
+    StateToObserver,
+    StateToController,
+    EstimateToController,
+    CommandToSupervisor,
+    ActuatorToPlant,
+    EndToEnd,
+    ComputeSupervisor,
+    DecisionAfterTick,
+}
+
+impl StackHop {
+    pub const COUNT: usize = 8;
+    pub const ALL: [StackHop; Self::COUNT] = [
+        StackHop::StateToObserver,
+        StackHop::StateToController,
+        StackHop::EstimateToController,
+        StackHop::CommandToSupervisor,
+        StackHop::ActuatorToPlant,
+        StackHop::EndToEnd,
+        StackHop::ComputeSupervisor,
+        StackHop::DecisionAfterTick,
+    ];
+
+    /// The name of its histogram.
+    pub fn histogram(self) -> &'static str {
+        match self {
+            StackHop::StateToObserver => HOP_STATE_TO_OBSERVER,
+            StackHop::StateToController => HOP_STATE_TO_CONTROLLER,
+            StackHop::EstimateToController => HOP_ESTIMATE_TO_CONTROLLER,
+            StackHop::CommandToSupervisor => HOP_COMMAND_TO_SUPERVISOR,
+            StackHop::ActuatorToPlant => HOP_ACTUATOR_TO_PLANT,
+            StackHop::EndToEnd => END_TO_END,
+            StackHop::ComputeSupervisor => COMPUTE_SUPERVISOR,
+            StackHop::DecisionAfterTick => GATE_DECISION_AFTER_TICK,
+        }
+    }
+}
+
+/// The (from, to) stamps of each [`StackHop`] of a cycle, in [`StackHop::ALL`]'s order (0: unknown).
+pub fn stack_hops(t: &CycleTiming) -> [(u64, u64); StackHop::COUNT] {
+    [
+        (t.state_sent_ns, t.observer_state_recv_ns),
+        (t.state_sent_ns, t.controller_state_recv_ns),
+        (t.estimate_sent_ns, t.controller_estimate_recv_ns),
+        (t.command_sent_ns, t.supervisor_command_recv_ns),
+        (t.actuator_sent_ns, t.plant_command_recv_ns),
+        (t.state_sent_ns, t.plant_command_recv_ns),
+        (t.supervisor_command_recv_ns.max(t.supervisor_state_recv_ns), t.actuator_sent_ns),
+        (t.tick_ns, t.actuator_sent_ns),
+    ]
+}
+
 /// File name of a run's interval log, in the run's output folder.
 pub const HLOG_FILE_NAME: &str = "latency.hlog";
 

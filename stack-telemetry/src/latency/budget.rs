@@ -10,6 +10,7 @@ use hdrhistogram::Histogram;
 use serde::{Deserialize, Serialize};
 
 use super::hist::{ns_to_us, value_at_percentile_ns, LatencySet};
+use crate::record::StackCounters;
 
 /// What must hold after a run: bounds on latency percentiles, on counters, and on the health of control.
 #[derive(Clone, Debug, PartialEq)]
@@ -416,6 +417,44 @@ impl fmt::Display for BudgetVerdict {
         }
         Ok(())
     }
+}
+
+/// The counters the budget can name.
+pub fn budget_counters(c: &StackCounters) -> BTreeMap<String, u64> {
+    [
+        (super::DEADLINE_MISSES_STACK, c.deadline_misses_stack),
+        (super::LOST_CYCLES, c.lost_cycles),
+        ("deadline_misses", c.deadline_misses),
+        ("deadline_misses_plant_wakeup", c.deadline_misses_plant_wakeup),
+        ("deadline_misses_vcpu_away", c.deadline_misses_vcpu_away),
+        ("deadline_misses_injected", c.deadline_misses_injected),
+        ("hold_cycles", c.hold_cycles),
+        ("non_finite_applied", c.non_finite_applied),
+        ("bad_torque_published", c.bad_torque_published),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect()
+}
+
+/// The control figures the budget's `[[control]]` bounds name, of a run of `records` cycles: the share of them
+/// the latched hold was in charge, the share outside the band, and the largest tracking error on any joint after
+/// the metrics' start. NaN (not measured, so failing) when nothing was recorded.
+pub fn control_values(
+    records: u64,
+    hold_latched: u64,
+    band_violations: u64,
+    max_error_rad: f64,
+) -> BTreeMap<String, f64> {
+    let share = |n: u64| if records == 0 { f64::NAN } else { n as f64 / records as f64 };
+    [
+        ("latched_hold_fraction", share(hold_latched)),
+        ("band_violation_fraction", share(band_violations)),
+        ("max_tracking_error_rad", if records == 0 { f64::NAN } else { max_error_rad }),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_owned(), v))
+    .collect()
 }
 
 #[cfg(test)]

@@ -23,6 +23,22 @@ pub struct RunSeries<'a> {
     pub records: &'a [CycleRecord],
 }
 
+/// The file name and title of joint `joint_idx`'s tracking-error figure on an arm of `n_joints`: Figures 6-8 on
+/// the paper's three-joint arm; on another arm no figure number (the paper has none for its joints, and its
+/// Fig. 12 is another figure).
+pub fn joint_error_figure(n_joints: usize, joint_idx: usize) -> (String, String) {
+    let joint = joint_idx + 1;
+    if n_joints == 3 {
+        let number = 6 + joint_idx;
+        (
+            format!("fig{number:02}_joint{joint}_error.svg"),
+            format!("Fig. {number}: joint {joint} tracking error and prescribed band"),
+        )
+    } else {
+        (format!("joint{joint}_error.svg"), format!("Joint {joint} tracking error and prescribed band"))
+    }
+}
+
 /// Writes Figures 4-11 of one run into `dir` (created if missing) and returns the files written, in order.
 ///
 /// `active_observer` names the observer whose estimate fed the controller, `shadow_observer` the one run in the
@@ -109,17 +125,9 @@ pub fn write_run_figures(
             time_series(records, |record| record.position_error()[joint_idx]),
             LineStyle::solid(SERIES_COLORS[0], 1),
         ));
-        let path = if arm.n_joints() == 3 {
-            dir.join(format!("fig{:02}_joint{}_error.svg", 6 + joint_idx, joint_idx + 1))
-        } else {
-            dir.join(format!("joint{}_error.svg", joint_idx + 1))
-        };
-        let caption = format!(
-            "Fig. {}: joint {} tracking error and prescribed band — {}",
-            6 + joint_idx,
-            joint_idx + 1,
-            run.label
-        );
+        let (file, title) = joint_error_figure(arm.n_joints(), joint_idx);
+        let path = dir.join(file);
+        let caption = format!("{title} — {}", run.label);
         write_error_with_zoom(&path, &caption, lines, (start_s, end_s))?;
         written.push(path);
     }

@@ -160,6 +160,22 @@ mod tests {
         cleanup(&dir)
     }
 
+    /// Only the paper's three-joint arm numbers its joint-error figures as the paper does (6-8): a 7-joint
+    /// arm's joint 7 is not the paper's Fig. 12.
+    #[test]
+    fn joint_error_figures_carry_paper_numbers_only_on_the_paper_arm() {
+        assert_eq!(
+            joint_error_figure(3, 2),
+            ("fig08_joint3_error.svg".to_owned(), "Fig. 8: joint 3 tracking error and prescribed band".to_owned())
+        );
+        for joint_idx in 0..7 {
+            let (file, title) = joint_error_figure(7, joint_idx);
+            assert_eq!(file, format!("joint{}_error.svg", joint_idx + 1));
+            assert!(!title.contains("Fig."), "{title}");
+        }
+        assert_eq!(joint_error_figure(7, 6).1, "Joint 7 tracking error and prescribed band");
+    }
+
     #[test]
     fn a_single_cycle_of_zeros_still_draws() -> TestResult {
         let dir = test_directory("single-cycle");
