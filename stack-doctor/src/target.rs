@@ -3,8 +3,8 @@
 use control_scenario::scenario::Scenario;
 use serde::Serialize;
 use stack_rt::{StackSettings, NS_PER_S};
-use stack_supervisor::latency::{self, PercentileRank};
 use stack_supervisor::setup::StackSection;
+use stack_telemetry::latency::{self, PercentileRank};
 
 use crate::root::Root;
 use crate::virt::{detect_virt, Virt};

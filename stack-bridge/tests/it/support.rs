@@ -9,7 +9,7 @@ use std::time::Duration;
 
 use ipc_types::{Header, StatusSample};
 use stack_rt::{create_node, Isolation, Outlet};
-use stack_supervisor::live::{JointStatus, LiveStatus, LIVE_STATUS_VERSION};
+use stack_telemetry::live::{JointStatus, LiveStatus, LIVE_STATUS_VERSION};
 pub use stack_test_support::process::Piped;
 
 /// The bridge under test.
