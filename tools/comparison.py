@@ -45,7 +45,7 @@ def scenario_file(out: str, name: str, payload) -> str:
     if name == "paper":
         text = 'preset = "tuned"\n'
     else:
-        with open(os.path.join(REPO, "control-core", "scenarios", f"{name}.toml")) as f:
+        with open(os.path.join(REPO, "control-scenario", "scenarios", f"{name}.toml")) as f:
             text = f.read()
     if payload is not None:
         if "\n[uncertainty]\n" not in text:

@@ -26,8 +26,8 @@ import numpy as np
 import pinocchio as pin
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-ASSETS = ROOT / "control-core" / "assets"
-FIXTURES = ROOT / "control-core" / "tests" / "fixtures"
+ASSETS = ROOT / "control-scenario" / "assets"
+FIXTURES = ROOT / "control-scenario" / "tests" / "fixtures"
 STATES = 20
 # (name, base link, tip link, seed): the defaults of control_core::model::SHIPPED_ARMS.
 ARMS = [

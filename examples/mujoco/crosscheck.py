@@ -41,7 +41,7 @@ DEFAULT_TOLERANCE = 1e-10
 
 def scenario_file(name: str) -> str:
     """A shipped scenario's file by its name (control-scenario/scenarios/NAME.toml), or the path given."""
-    shipped = os.path.join(REPO, "control-core", "scenarios", f"{name}.toml")
+    shipped = os.path.join(REPO, "control-scenario", "scenarios", f"{name}.toml")
     if not os.path.exists(name) and os.path.exists(shipped):
         return shipped
     return name

@@ -16,7 +16,7 @@ import mjarm
 import mujoco_plant as mp
 from robot_stack_wire import ActuatorCommand, CommandSource
 
-ASSETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "control-core", "assets")
+ASSETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "control-scenario", "assets")
 ARMS = {"arm3": ("base_link", "tool", 3), "ur5": ("base_link", "tool0", 6), "panda": ("panda_link0", "panda_link8", 7)}
 PANDA_READY = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]
 
