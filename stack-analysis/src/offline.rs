@@ -2,6 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
+#[cfg(feature = "plots")]
 use control_core::laws;
 use control_core::scenario::{ControllerKind, ObserverKind, Scenario, ScenarioLoadError};
 use control_core::sim::{

@@ -11,7 +11,9 @@ use stack_supervisor::stack::shared::{CONTROLLER_IDX, OBSERVER_IDX, PLANT_IDX};
 use stack_supervisor::stack::{StackOptions, StackRun};
 use stack_telemetry::decisions::DECISIONS_FILE_NAME;
 use stack_telemetry::latency::budget::{budget_counters, control_values, BudgetLine, BudgetUnit};
-use stack_telemetry::latency::{self, BudgetVerdict, HistogramSource};
+#[cfg(feature = "plots")]
+use stack_telemetry::latency::HistogramSource;
+use stack_telemetry::latency::{self, BudgetVerdict};
 use stack_telemetry::record::{MissCounts, StallSite};
 use stack_telemetry::sink::csv::MISSES_FILE_NAME;
 
