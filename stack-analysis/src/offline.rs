@@ -2,6 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
+#[cfg(feature = "plots")]
 use control_scenario::laws;
 use control_scenario::scenario::{ControllerKind, ObserverKind, Scenario, ScenarioLoadError};
 use control_scenario::sim::{
