@@ -80,7 +80,7 @@ fn rss_kib(pid: u32) -> Option<u64> {
 }
 
 /// The direct children of `pid` with their executable's file name: those of every thread (the supervisor
-/// spawns the children from its main thread, restarts them from its monitor thread and runs the bridge from a
+/// spawns the children from its main thread, restarts them from its warden thread and runs the bridge from a
 /// thread of its own, and /proc lists a child under the thread that forked it).
 fn children_of(pid: u32) -> Vec<(u32, String)> {
     let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) else { return Vec::new() };

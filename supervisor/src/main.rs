@@ -25,7 +25,9 @@ use control_scenario::scenario::{Scenario, ScenarioLoadError};
 use stack_analysis::offline;
 use stack_analysis::offline::OfflineError;
 use stack_analysis::summary::WriteError;
+#[cfg(feature = "bench")]
 use stack_bench::bench;
+#[cfg(feature = "bench")]
 use stack_bench::bench::{BenchError, PingPongError};
 use stack_faults::faultbench;
 use stack_faults::faultbench::FaultbenchError;
@@ -120,11 +122,13 @@ enum Command {
     },
     /// Measures the machine's latency floor (a 1 kHz SCHED_FIFO thread, cyclictest), raw iceoryx2 round trips
     /// and the stack side by side, and prints one percentile table with the stack / floor ratios.
+    #[cfg(feature = "bench")]
     Bench {
         #[command(flatten)]
         args: bench::BenchArgs,
     },
     /// The far end of `bench`'s iceoryx2 ping-pong (started by `bench`).
+    #[cfg(feature = "bench")]
     #[command(hide = true)]
     BenchPeer {
         #[command(flatten)]
@@ -319,8 +323,10 @@ enum CommandError {
     Write(#[from] WriteError),
     #[error(transparent)]
     Offline(#[from] OfflineError),
+    #[cfg(feature = "bench")]
     #[error(transparent)]
     Bench(#[from] BenchError),
+    #[cfg(feature = "bench")]
     #[error(transparent)]
     BenchPeer(#[from] PingPongError),
     #[error(transparent)]
@@ -443,6 +449,7 @@ fn run(command: Command) -> Result<ExitCode, CommandError> {
             let options = stack_analysis::replay::ReplayOptions { run_dir, until, out_dir: out };
             return Ok(replay_command(&options)?);
         }
+        #[cfg(feature = "bench")]
         Command::Bench { args } => bench::bench_command(&args)?,
         Command::Model { args } => model_cmd::model_command(&args)?,
         Command::Initial { scenario, json } => initial_cmd::initial_command(&scenario.load()?, json)?,
@@ -460,6 +467,7 @@ fn run(command: Command) -> Result<ExitCode, CommandError> {
         Command::Unit { args } => unit_cmd::unit_command(&args)?,
         Command::Doctor { scenario, json, probe_seconds } => return doctor_command(scenario, json, probe_seconds),
         Command::Monitor { args } => monitor::monitor_command(&args)?,
+        #[cfg(feature = "bench")]
         Command::BenchPeer { args } => bench::peer_command(&args)?,
         Command::Compare { scenario, out } => {
             let args = cli::ScenarioArgs { scenario, preset: None, controller: None, observer: None, duration: None };

@@ -11,9 +11,11 @@
 //! - [`history`]: the small ring buffers behind the sparklines.
 //! - [`tui`]: the terminal UI.
 
+#[cfg(feature = "tui")]
 pub mod history;
 pub mod source;
 pub mod text;
+#[cfg(feature = "tui")]
 pub mod tui;
 pub mod zenoh;
 
@@ -52,6 +54,11 @@ pub struct MonitorArgs {
 /// Why the monitor could not attach or show a status; printed as `supervisor: <message>` with exit status 2.
 #[derive(Debug, thiserror::Error)]
 pub enum MonitorError {
+    #[error(
+        "this supervisor is built without the terminal UI (cargo feature `tui`): use --once, or build it with its \
+         default features"
+    )]
+    NoTerminalUi,
     #[error(transparent)]
     Resolve(#[from] ResolveError),
     #[error("{run_tag}: the run has ended ({root} is gone)")]
@@ -137,7 +144,19 @@ pub fn monitor_command(args: &MonitorArgs) -> Result<(), MonitorError> {
         return Ok(());
     }
     let run_tag = source.run_tag().to_string();
-    tui::run(&mut source, &run_tag, &stop)
+    show(&mut source, &run_tag, &stop)
+}
+
+/// The terminal UI on `source` until `q` or a stop.
+#[cfg(feature = "tui")]
+fn show(source: &mut dyn StatusSource, waiting_for: &str, stop: &StopSignal) -> Result<(), MonitorError> {
+    tui::run(source, waiting_for, stop)
+}
+
+/// Without the terminal UI built in, only `--once` shows a status.
+#[cfg(not(feature = "tui"))]
+fn show(_: &mut dyn StatusSource, _: &str, _: &StopSignal) -> Result<(), MonitorError> {
+    Err(MonitorError::NoTerminalUi)
 }
 
 /// `supervisor monitor --zenoh ENDPOINT...`: the stacks on other hosts, as a fleet.
@@ -150,7 +169,7 @@ fn remote_command(args: &MonitorArgs) -> Result<(), MonitorError> {
     let mut source = ZenohSource::spawn(&bin_dir, &args.zenoh)?;
     let endpoints = args.zenoh.join(", ");
     if !args.once {
-        return tui::run(&mut source, &format!("stacks through {endpoints}"), &stop);
+        return show(&mut source, &format!("stacks through {endpoints}"), &stop);
     }
     let timeout = Duration::from_secs_f64(args.timeout);
     let until = Instant::now() + timeout;

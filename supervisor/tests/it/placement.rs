@@ -93,7 +93,7 @@ fn the_supervisors_helper_threads_run_off_the_stacks_core_and_the_chain_on_it() 
         (pid, threads(pid), children)
     });
 
-    for helper_name in ["monitor", "status", "recorder"] {
+    for helper_name in ["warden", "status", "recorder"] {
         let found: Vec<_> = supervisor_threads.iter().filter(|(name, ..)| name == helper_name).collect();
         assert_eq!(found.len(), 1, "one `{helper_name}` thread among {supervisor_threads:?}");
         assert_eq!(found[0].2, vec![helper], "the `{helper_name}` thread's cores");
