@@ -233,8 +233,11 @@ pub fn print_report(options: &StackOptions, run: &StackRun, verdict: &BudgetVerd
     for exit in &run.child_exits {
         println!("  note: {exit}");
     }
+    // Only what this build writes: telemetry.mcap and the figures are cargo features.
+    let mcap = if dir.join("telemetry.mcap").exists() { "telemetry.mcap, " } else { "" };
+    let figures = if cfg!(feature = "plots") { "figures, " } else { "" };
     println!(
-        "wrote {} (telemetry.csv, telemetry.mcap, summary.json, status.json, {MISSES_FILE_NAME}, {DECISIONS_FILE_NAME}, latency.hlog, figures, logs/)",
+        "wrote {} (telemetry.csv, {mcap}summary.json, status.json, {MISSES_FILE_NAME}, {DECISIONS_FILE_NAME}, latency.hlog, {figures}logs/)",
         dir.display()
     );
 }

@@ -54,6 +54,7 @@ pub struct MonitorArgs {
 /// Why the monitor could not attach or show a status; printed as `supervisor: <message>` with exit status 2.
 #[derive(Debug, thiserror::Error)]
 pub enum MonitorError {
+    #[cfg(not(feature = "tui"))]
     #[error(
         "this supervisor is built without the terminal UI (cargo feature `tui`): use --once, or build it with its \
          default features"
@@ -99,6 +100,7 @@ pub enum MonitorError {
     BadTimeout(f64),
     #[error("the terminal UI needs a terminal on stdout; use --once (and --json) to print a status")]
     NotATerminal,
+    #[cfg(feature = "tui")]
     #[error("terminal: {0}")]
     Terminal(#[source] std::io::Error),
     #[error("stop handler: {0}")]

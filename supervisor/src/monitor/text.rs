@@ -25,6 +25,7 @@ pub fn verdict_text(status: &LiveStatus) -> (&'static str, &[String]) {
 }
 
 /// End-to-end p99 over the last second, e.g. `84 us`; `-` when the window saw no cycle.
+#[cfg(feature = "tui")]
 pub fn e2e_p99_text(status: &LiveStatus) -> String {
     status.e2e_p99_last_1s().map_or_else(|| "-".to_string(), |p99| format!("{p99:.0} us"))
 }
