@@ -3,7 +3,8 @@
 //! No I/O, no clock, no IPC, no logging, no file formats and no allocation per step: every `step` works on
 //! fixed-size nalgebra types. A run is described by plain values ([`setup::Setup`]); reading them from a
 //! scenario file, and arms from URDF, is `control-scenario`'s. The processes and the offline runner compose
-//! these pieces.
+//! these pieces. It must not know that processes exist, iceoryx2, wall-clock time, cores, files or the TOML
+//! schema: time is an argument (t_k = k dt).
 //!
 //! The laws and the stages are generic over the number of joints N; a program reads the arm at start-up and
 //! picks its N once with [`with_joints!`]. Records and reports, which are not on the step path, carry

@@ -5,11 +5,13 @@
 //! die, acts out injected faults, and records every cycle with its timestamps into the sinks of
 //! `stack-telemetry` (`telemetry.csv`, `telemetry.mcap`, `latency.hlog`, `misses.csv`, `decisions.csv`, the live
 //! status). It returns the run ([`stack::StackRun`]); the end-of-run report and figures are `stack-analysis`'s.
+//! It must not know how a run is reported or drawn, nor the benchmarks and fault campaigns built on it
+//! (`stack-bench`, `stack-faults`): they call it.
 //!
 //! - [`stack`]: the stack run ([`stack::run_stack`] with [`stack::StackOptions`]), its record
 //!   ([`stack::StackRun`]), fault injection ([`stack::Injection`]) and deadline-miss analysis.
 //! - [`remote`]: the `[remote]` section: where the Zenoh bridge takes the live status off the machine.
-//! - [`hostile`]: the hostile-sample injector.
+//! - [`hostile_launch`]: the detached start of `stack-faults`' hostile-sample injector.
 //! - [`clean`]: removing what runs whose supervisor was killed left behind.
 //! - [`setup`]: loading a scenario with overrides and naming the output folder.
 //!
