@@ -10,7 +10,7 @@ file puts in its place is the arm, for 1 to 7 joints:
 - `MujocoArm`: the scenario's URDF compiled by MuJoCo (mjarm.py), stepped with `mj_step` (Euler, dt = run.dt),
   the gated torque and the disturbance in `qfrc_applied` (tau - amplitude sin(frequency k dt)), friction as MuJoCo's
   own `frictionloss` and `damping`;
-- `DriveWatchdog`: the drive's rule of plant.py for N joints (repeat the last controller torque while fewer than
+- the drive's rule, plant.py's `DriveWatchdog` for N joints (repeat the last controller torque while fewer than
   `policy.latch_after_misses` cycles in a row lost their command, else hold), the hold being gravity compensation
   on this MuJoCo model with velocity damping (30 N m s/rad), clipped to the torque limits;
 - the checkpoint (layout version 1): time, qpos, qvel, act, the torque applied over k, its source, 1 if command k
@@ -31,7 +31,6 @@ import json
 import math
 import os
 import resource
-import signal
 import subprocess
 import sys
 import time
@@ -48,7 +47,7 @@ sys.path.insert(1, PYTHON_EXAMPLE)
 import mujoco  # noqa: E402
 
 import robot_stack_wire as wire  # noqa: E402  (examples/python)
-from robot_stack_wire import CommandSource, ProcessKind, StateFlags  # noqa: E402
+from robot_stack_wire import CommandSource  # noqa: E402
 import controller as ctl  # noqa: E402  (examples/python: signals, parent check, real-time requests, errors)
 import plant as pyplant  # noqa: E402  (examples/python: the plant's loop)
 import mjarm  # noqa: E402
@@ -237,43 +236,6 @@ class MujocoArm:
                 f"p99 {pct(99):.1f} us, max {us[-1]:.1f} us")
 
 
-class DriveWatchdog:
-    """plant.py's drive rule for N joints: the command if it is fit to apply, else repeat, then hold."""
-
-    def __init__(self, n: int, limits: List[float], latch_after: int, arm: MujocoArm):
-        self.n, self.limits, self.latch_after, self.arm = n, limits, latch_after, arm
-        self.applied = [0.0] * n
-        self.source = CommandSource.HOLD_STARTUP
-        self.misses = 0
-        self.last_good: Optional[List[float]] = None
-
-    def hold(self, q: List[float], qd: List[float]) -> List[float]:
-        """Gravity compensation on MuJoCo's model (qfrc_bias at zero velocity) with velocity damping, clipped."""
-        g = self.arm.gravity(q)
-        return pyplant.clip([gi - HOLD_DAMPING * v for gi, v in zip(g, qd)], self.limits)
-
-    def decide(self, command: Optional[wire.ActuatorCommand], q, qd) -> List[float]:
-        n = self.n
-        torque = None
-        if command is not None and command.n_joints == n and command.source in CommandSource.CODES:
-            candidate = list(command.torque[:n])
-            if wire.all_finite(candidate) and all(abs(t) <= lim for t, lim in zip(candidate, self.limits)):
-                torque = candidate
-        if torque is not None:
-            self.misses = 0
-            self.source = command.source
-            if command.source == CommandSource.CONTROLLER:
-                self.last_good = torque
-        else:
-            self.misses += 1
-            if self.last_good is not None and self.misses < self.latch_after and command is None:
-                torque, self.source = list(self.last_good), CommandSource.REPEAT_LAST
-            else:
-                torque, self.source = self.hold(q, qd), CommandSource.PLANT_WATCHDOG
-        self.applied = torque
-        return torque
-
-
 # ----------------------------------------------------------------------------------------------------------
 # The plant: plant.py's loop on this arm
 
@@ -281,6 +243,8 @@ class DriveWatchdog:
 class MujocoPlant(pyplant.Plant):
     """plant.py's `Plant` (ports, grid, watchdog wait, warm-up, faults, trust, shutdown) with MuJoCo's arm, N
     joints, and a checkpoint of MuJoCo's state."""
+
+    checkpoint_version = CHECKPOINT_VERSION
 
     def __init__(self, args, sc: Scenario, arm: mjarm.Arm, latch_after: int, watchdog_us: int, stop: ctl.Stop):
         # Everything pyplant.Plant.__init__ sets, for this arm (its own builds the paper's arm).
@@ -292,7 +256,7 @@ class MujocoPlant(pyplant.Plant):
         self.cycles = int(round(sc.duration / sc.dt)) if math.isfinite(sc.duration) else 2 ** 63
         self.n = arm.n
         self.arm = MujocoArm(arm, sc)
-        self.watchdog = DriveWatchdog(arm.n, sc.torque_limits, latch_after, self.arm)
+        self.watchdog = pyplant.DriveWatchdog(sc.torque_limits, latch_after, self.arm.gravity)
         supervisor = args.parent_pid if args.parent_pid is not None else args.supervisor_pid
         self.supervisor_pid = supervisor
         self.trusted = wire.process_tree_trust(supervisor) if supervisor is not None else None
@@ -306,38 +270,9 @@ class MujocoPlant(pyplant.Plant):
         self.tag, self.root = args.run_tag, args.root
         self.node = None
 
-    def state(self, k: int, tick_ns: int, lateness_ns: int, flags: int) -> wire.PlantState:
-        q, qd = self.arm.measure()
-        s = wire.PlantState()
-        s.header.run_id, s.header.seq, s.header.cycle_start_ns = self.run_id, k, tick_ns
-        s.n_joints = self.n
-        for j in range(self.n):
-            s.position[j], s.velocity[j], s.applied_torque[j] = q[j], qd[j], self.watchdog.applied[j]
-        for j in range(wire.MAX_JOINTS):
-            s.true_uncertainty[j] = math.nan  # no truth of the lumped uncertainty, as on hardware
-        s.applied_source = self.watchdog.source
-        s.flags = StateFlags.SIMULATED | flags
-        if self.watchdog.source == CommandSource.PLANT_WATCHDOG:
-            s.flags |= StateFlags.WATCHDOG_HOLD
-        if self.in_time:
-            s.flags |= StateFlags.COMMAND_IN_TIME
-        s.sim_time = k * self.sc.dt
-        s.tick_lateness_ns = lateness_ns
-        s.command_recv_ns, s.command_seq = self.command_recv_ns, self.command_seq
-        return s
-
     def checkpoint_values(self) -> List[float]:
         return (self.arm.physics_state() + list(self.watchdog.applied)
                 + [float(self.watchdog.source), 1.0 if self.in_time else 0.0])
-
-    def checkpoint(self, k: int, tick_ns: int) -> wire.Checkpoint:
-        values = self.checkpoint_values()
-        c = wire.Checkpoint()
-        c.header.run_id, c.header.seq, c.header.cycle_start_ns = self.run_id, k, tick_ns
-        c.process, c.kind, c.n_values = ProcessKind.PLANT, wire.state_checkpoint_kind(CHECKPOINT_VERSION), len(values)
-        for i, v in enumerate(values):
-            c.values[i] = v
-        return c
 
     def warm_up_own(self) -> None:
         """Before tick 0 is set: the arm's step, the hold and a checkpoint once on copies (first-use work)."""
@@ -347,26 +282,7 @@ class MujocoPlant(pyplant.Plant):
 
     def resume(self) -> None:
         """Takes the checkpoint the supervisor hands back on restore/plant; resumes at its seq."""
-        topic = wire.open_topic(self.node, self.names, self.names.restore(ProcessKind.PLANT))
-        rx = wire.Receiver(topic.subscriber(), wire.Checkpoint, self.run_id, trusted=self.trusted,
-                           expect_increasing=False)
-        until = time.monotonic_ns() + 500_000_000
-        got = None
-        while got is None and time.monotonic_ns() < until and not self.stop:
-            values, _ = rx.receive()
-            got = values[-1] if values else None
-            if got is None:
-                time.sleep(0.002)
-        rx.close()
-        del topic
-        if got is None:
-            raise ctl.LoopError("no checkpoint for plant within 500 ms")
-        if got.process != ProcessKind.PLANT:
-            raise ctl.LoopError(f"the checkpoint is process {got.process}'s, not the plant's")
-        if got.kind != wire.state_checkpoint_kind(CHECKPOINT_VERSION):
-            raise ctl.LoopError(f"the checkpoint is of kind {got.kind}, not "
-                                f"{wire.state_checkpoint_kind(CHECKPOINT_VERSION)} (this plant's layout)")
-        values = list(got.values[:got.n_values])
+        got, values = self.receive_checkpoint()
         physics = self.arm.physics_size()
         n = self.n
         if (len(values) != physics + n + 2 or not wire.all_finite(values) or values[-1] not in (0.0, 1.0)
@@ -399,12 +315,9 @@ def parse_args(argv=None):
 def main(argv=None) -> int:
     args = parse_args(argv)
     stop = ctl.Stop()
-    plant = None
     started_ns = time.monotonic_ns()
-    try:
-        wire.validate_run_tag(args.run_tag)
-        if args.run_id == wire.WARMUP_RUN_ID or not 0 < args.run_id < 2 ** 64:
-            raise ctl.StartupError(f"--run-id {args.run_id}")
+
+    def make() -> MujocoPlant:
         if args.initial:
             with open(args.initial) as f:
                 initial = json.load(f)
@@ -423,16 +336,9 @@ def main(argv=None) -> int:
         stop.install()
         ctl.check_parent(args.parent_pid)
         ctl.apply_rt(args)
-        plant = MujocoPlant(args, sc, arm, latch, watchdog_us, stop)
-        try:
-            plant.open()
-        except Exception as e:  # noqa: BLE001
-            raise ctl.StartupError(f"ports: {e!r}") from e
-        if args.resume:
-            plant.resume()
-        plant.open_inputs()
-        plant.announce_ready()
-        plant.wait_adopted()
+        return MujocoPlant(args, sc, arm, latch, watchdog_us, stop)
+
+    def first_tick(plant: MujocoPlant) -> int:
         plant.warm_up_own()
         # No cyclic garbage collection in the loop: a full collection of the heap MuJoCo and numpy leave takes
         # milliseconds. The loop makes no reference cycles; what it frees goes by reference counting.
@@ -441,35 +347,20 @@ def main(argv=None) -> int:
         gc.disable()
         # Tick 0: --start-ns, or 20 ms after the start-up began; Python's start-up takes longer, so 20 ms from now
         # (plant.py leaves 4 ms, which a process that locks MuJoCo's memory does not always make).
-        first_tick = args.start_ns if args.start_ns is not None and not args.resume else \
+        first = args.start_ns if args.start_ns is not None and not args.resume else \
             max(started_ns, time.monotonic_ns()) + pyplant.DEFAULT_START_DELAY_NS
-        log(f"ready: run {args.run_id}, tag {args.run_tag}, {args.mode}, {arm.n} joints "
-            f"({arm.joints[0]}..{arm.joints[-1]}), MuJoCo {mujoco.__version__}, from seq {plant.seq}"
+        log(f"ready: run {args.run_id}, tag {args.run_tag}, {args.mode}, {plant.n} joints "
+            f"({plant.arm.arm.joints[0]}..{plant.arm.arm.joints[-1]}), MuJoCo {mujoco.__version__}, from seq {plant.seq}"
             f"{' (resumed)' if plant.resumed else ''}; {(time.monotonic_ns() - started_ns) / 1e6:.0f} ms after its start "
             f"(the imports before it: {(started_ns - IMPORTS_START_NS) / 1e6:.0f} ms)")
-        why = plant.run(first_tick)
-        if why == "stop" and stop.signal == signal.SIGTERM and plant.realtime:
-            plant.hold_before_exit()
-        log(f"{why} at seq {plant.seq}; actuator drops {plant.actuator_in.drops}")
-        log(plant.arm.step_summary())
-        log(f"max RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.1f} MiB; objects left to the "
-            f"collector {gc.get_count()[0]}")
-        code = 0
-    except ctl.StartupError as e:
-        log(f"error: {e}")
-        code = 2
-    except ctl.LoopError as e:
-        log(f"error: {e}")
-        code = 1
-    except Exception as e:  # noqa: BLE001
-        log(f"error: the loop failed: {e!r}")
-        code = 1
-    finally:
-        if plant is not None:
-            plant.close()
-            if stop.signal == signal.SIGTERM:
-                ctl.Controller.remove_run_files_if_last(plant)
-    return code
+        return first
+
+    def epilogue(plant: MujocoPlant) -> List[str]:
+        return [plant.arm.step_summary(),
+                f"max RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.1f} MiB; objects left to the "
+                f"collector {gc.get_count()[0]}"]
+
+    return pyplant.serve(args, stop, make, first_tick, log, epilogue)
 
 
 if __name__ == "__main__":

@@ -77,81 +77,19 @@ if [ ! -x "$SUPERVISOR" ]; then
 fi
 
 # 3. the supervisor, in the background
-LOGDIR="$(mktemp -d /tmp/mujoco-run.XXXXXX)"
-SUP_LOG="$LOGDIR/supervisor.log"
-PLANT_LOG="$LOGDIR/plant.log"
-ARGS=(run --scenario "$SCENARIO" --duration "$DURATION" --mode "$MODE" --external plant "${PASS[@]}")
-say "starting $SUPERVISOR ${ARGS[*]} (log: $SUP_LOG)"
-"$SUPERVISOR" "${ARGS[@]}" >"$SUP_LOG" 2>&1 &
-SUP=$!
-PLANT=
-
-stop_all() {
-    say "stopping"
-    [ -n "$PLANT" ] && kill -INT "$PLANT" 2>/dev/null
-    kill -INT "$SUP" 2>/dev/null
-}
-trap 'stop_all' INT TERM
+# shellcheck source=../python/external_run.sh
+. "$HERE/../python/external_run.sh"
+start_supervisor "$(mktemp -d /tmp/mujoco-run.XXXXXX)" \
+    run --scenario "$SCENARIO" --duration "$DURATION" --mode "$MODE" --external plant "${PASS[@]}"
+EXT_LOG="$LOGDIR/plant.log"
 
 # 4. the line that says how to connect
-LINE=
-DEADLINE=$(( $(date +%s) + ${CONNECT_TIMEOUT_S:-120} ))
-while [ -z "$LINE" ]; do
-    LINE="$(grep -m1 '^external plant: connect with ' "$SUP_LOG" 2>/dev/null || true)"
-    [ -n "$LINE" ] && break
-    if ! kill -0 "$SUP" 2>/dev/null; then
-        wait "$SUP"; STATUS=$?
-        say "the supervisor exited with status $STATUS before it said how to connect; its log:"
-        tail -n 30 "$SUP_LOG" >&2
-        exit "$STATUS"
-    fi
-    if [ "$(date +%s)" -ge "$DEADLINE" ]; then
-        say "no connect line after ${CONNECT_TIMEOUT_S:-120} s; stopping the supervisor; its log:"
-        tail -n 30 "$SUP_LOG" >&2
-        kill -INT "$SUP" 2>/dev/null; wait "$SUP"
-        exit 1
-    fi
-    sleep 0.05
-done
-read -r -a CONNECT <<<"${LINE#external plant: connect with }"
-say "connecting: mujoco_plant.py ${CONNECT[*]} ${PLANT_ARGS:-}(log: $PLANT_LOG)"
+await_connect_line plant
+say "connecting: mujoco_plant.py ${CONNECT[*]} ${PLANT_ARGS:-}(log: $EXT_LOG)"
 
 # 5. the plant (exec'd by the interpreter itself: the process that creates the node is the one adopted)
 read -r -a EXTRA <<<"${PLANT_ARGS:-}"
-"$VENV/bin/python" "$HERE/mujoco_plant.py" "${CONNECT[@]}" --supervisor-bin "$SUPERVISOR" "${EXTRA[@]}" \
-    2>"$PLANT_LOG" </dev/null &
-PLANT=$!
+start_external "$VENV/bin/python" "$HERE/mujoco_plant.py" "${CONNECT[@]}" --supervisor-bin "$SUPERVISOR" "${EXTRA[@]}"
 
 # 6. the end of the run
-while :; do
-    wait "$SUP"; STATUS=$?
-    kill -0 "$SUP" 2>/dev/null || break  # else the wait was cut short by a signal (trap above)
-done
-# the plant exits on FINAL (or the supervisor's end); give it a moment, then stop it
-for _ in $(seq 1 50); do kill -0 "$PLANT" 2>/dev/null || break; sleep 0.1; done
-if kill -0 "$PLANT" 2>/dev/null; then
-    say "mujoco_plant.py still running: SIGINT"
-    kill -INT "$PLANT" 2>/dev/null
-    for _ in $(seq 1 30); do kill -0 "$PLANT" 2>/dev/null || break; sleep 0.1; done
-    kill -KILL "$PLANT" 2>/dev/null
-fi
-wait "$PLANT"; PLANT_STATUS=$?
-trap - INT TERM
-
-grep "^mujoco_plant.py: " "$PLANT_LOG" | tail -n 5 >&2
-[ "$PLANT_STATUS" = 0 ] || say "mujoco_plant.py exited with status $PLANT_STATUS"
-DIR="$(sed -n 's/^wrote \(.*\) (telemetry\.csv.*$/\1/p' "$SUP_LOG" | tail -n 1)"
-if [ -n "$DIR" ] && [ -d "$DIR" ]; then
-    mkdir -p "$DIR/logs"
-    cp "$SUP_LOG" "$DIR/logs/supervisor-output.log"
-    cp "$PLANT_LOG" "$DIR/logs/mujoco-plant.log"
-    rm -rf "$LOGDIR"
-    grep -E '^(cycles|dropped samples|budget):' "$DIR/logs/supervisor-output.log" >&2
-    say "supervisor exited with status $STATUS"
-    echo "$DIR"
-else
-    say "supervisor exited with status $STATUS and named no run folder; logs in $LOGDIR:"
-    tail -n 20 "$SUP_LOG" >&2
-    echo "$LOGDIR"
-fi
-exit "$STATUS"
+EXT_LOG_FILTER="^mujoco_plant.py: " finish_run mujoco_plant.py mujoco-plant.log 5

@@ -136,7 +136,7 @@ class TheDrive(unittest.TestCase):
     def setUp(self):
         arm = mjarm.build(urdf("arm3"), "base_link", "tool", 0.001)
         self.arm = mp.MujocoArm(arm, scenario(3, [0.2, 0.5, -0.4]))
-        self.drive = mp.DriveWatchdog(3, [300.0, 600.0, 300.0], 5, self.arm)
+        self.drive = mp.pyplant.DriveWatchdog([300.0, 600.0, 300.0], 5, self.arm.gravity)
 
     def command(self, torque, source=CommandSource.CONTROLLER, n=3) -> ActuatorCommand:
         c = ActuatorCommand()

@@ -24,7 +24,7 @@ import os
 import signal
 import sys
 import time
-from typing import List, Optional, Tuple
+from typing import Callable, List, Optional, Tuple
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
@@ -71,23 +71,25 @@ class SimulatedArm:
 
 
 class DriveWatchdog:
-    """The plant's own rule when a command does not come or is not fit to apply: repeat, then hold."""
+    """The plant's own rule when a command does not come or is not fit to apply: repeat, then hold. For as many
+    joints as `limits` has; the hold is `gravity(q)` with velocity damping, clipped to the limits."""
 
-    def __init__(self, limits: List[float], latch_after: int, hold_model: ctl.Arm3Model):
-        self.limits, self.latch_after, self.hold_model = limits, latch_after, hold_model
-        self.applied = [0.0] * N
+    def __init__(self, limits: List[float], latch_after: int, gravity: Callable[[List[float]], List[float]]):
+        self.n, self.limits, self.latch_after, self.gravity = len(limits), limits, latch_after, gravity
+        self.applied = [0.0] * self.n
         self.source = CommandSource.HOLD_STARTUP
         self.misses = 0
         self.last_good: Optional[List[float]] = None
 
     def hold(self, q: List[float], qd: List[float]) -> List[float]:
-        g = self.hold_model.gravity(q)
+        g = self.gravity(q)
         return clip([gi - HOLD_DAMPING * v for gi, v in zip(g, qd)], self.limits)
 
     def decide(self, command: Optional[wire.ActuatorCommand], q, qd) -> List[float]:
+        n = self.n
         torque = None
-        if command is not None and command.n_joints == N and command.source in CommandSource.CODES:
-            candidate = list(command.torque[:N])
+        if command is not None and command.n_joints == n and command.source in CommandSource.CODES:
+            candidate = list(command.torque[:n])
             if wire.all_finite(candidate) and all(abs(t) <= lim for t, lim in zip(candidate, self.limits)):
                 torque = candidate
         if torque is not None:
@@ -106,6 +108,8 @@ class DriveWatchdog:
 
 
 class Plant:
+    checkpoint_version = CHECKPOINT_VERSION  # the layout of `checkpoint_values`
+
     def __init__(self, args, scenario: ctl.Scenario, latch_after: int, watchdog_us: int, stop: ctl.Stop):
         self.args, self.sc, self.stop = args, scenario, stop
         self.run_id = args.run_id
@@ -115,8 +119,9 @@ class Plant:
         self.cycles = int(round(scenario.duration / scenario.dt))
         q0, qd0, _ = scenario.reference.at(0.0)
         self.arm = SimulatedArm(q0, qd0, scenario.dt)
+        self.n = N
         self.watchdog = DriveWatchdog(scenario.torque_limits, latch_after,
-                                      ctl.Arm3Model(scale=1.0 - scenario.model_error))
+                                      ctl.Arm3Model(scale=1.0 - scenario.model_error).gravity)
         supervisor = args.parent_pid if args.parent_pid is not None else args.supervisor_pid
         self.supervisor_pid = supervisor
         self.trusted = wire.process_tree_trust(supervisor) if supervisor is not None else None
@@ -150,8 +155,9 @@ class Plant:
                         .create(iox.ServiceType.Ipc))
         self._guards = [self.waitset.attach_notification(self.actuator_listener)]
 
-    def resume(self) -> None:
-        """Takes the checkpoint the supervisor hands back on restore/plant; resumes at its seq on a new grid."""
+    def receive_checkpoint(self) -> Tuple[wire.Checkpoint, List[float]]:
+        """The checkpoint the supervisor hands back on restore/plant, checked to be the plant's of this layout
+        version, and its values."""
         topic = wire.open_topic(self.node, self.names, self.names.restore(ProcessKind.PLANT))
         rx = wire.Receiver(topic.subscriber(), wire.Checkpoint, self.run_id, trusted=self.trusted,
                            expect_increasing=False)
@@ -168,9 +174,14 @@ class Plant:
             raise ctl.LoopError("no checkpoint for plant within 500 ms")
         if got.process != ProcessKind.PLANT:
             raise ctl.LoopError(f"the checkpoint is process {got.process}'s, not the plant's")
-        if got.kind != wire.state_checkpoint_kind(CHECKPOINT_VERSION):
-            raise ctl.LoopError(f"the checkpoint is of kind {got.kind}, not {wire.state_checkpoint_kind(CHECKPOINT_VERSION)}")
-        values = list(got.values[:got.n_values])
+        if got.kind != wire.state_checkpoint_kind(self.checkpoint_version):
+            raise ctl.LoopError(f"the checkpoint is of kind {got.kind}, not "
+                                f"{wire.state_checkpoint_kind(self.checkpoint_version)} (this plant's layout)")
+        return got, list(got.values[:got.n_values])
+
+    def resume(self) -> None:
+        """Takes the checkpoint the supervisor hands back on restore/plant; resumes at its seq on a new grid."""
+        got, values = self.receive_checkpoint()
         if len(values) != 3 * N + 2 or not wire.all_finite(values) or values[-1] not in (0.0, 1.0) \
                 or int(values[-2]) not in CommandSource.CODES:
             raise ctl.LoopError(f"the plant's checkpoint (layout version {CHECKPOINT_VERSION}) is corrupt")
@@ -217,8 +228,8 @@ class Plant:
         q, qd = self.arm.measure()
         s = wire.PlantState()
         s.header.run_id, s.header.seq, s.header.cycle_start_ns = self.run_id, k, tick_ns
-        s.n_joints = N
-        for j in range(N):
+        s.n_joints = self.n
+        for j in range(self.n):
             s.position[j], s.velocity[j], s.applied_torque[j] = q[j], qd[j], self.watchdog.applied[j]
         for j in range(wire.MAX_JOINTS):
             s.true_uncertainty[j] = math.nan
@@ -233,12 +244,15 @@ class Plant:
         s.command_recv_ns, s.command_seq = self.command_recv_ns, self.command_seq
         return s
 
+    def checkpoint_values(self) -> List[float]:
+        return (self.arm.q + self.arm.qd + list(self.watchdog.applied)
+                + [float(self.watchdog.source), 1.0 if self.in_time else 0.0])
+
     def checkpoint(self, k: int, tick_ns: int) -> wire.Checkpoint:
-        values = (self.arm.q + self.arm.qd + list(self.watchdog.applied)
-                  + [float(self.watchdog.source), 1.0 if self.in_time else 0.0])
+        values = self.checkpoint_values()
         c = wire.Checkpoint()
         c.header.run_id, c.header.seq, c.header.cycle_start_ns = self.run_id, k, tick_ns
-        c.process, c.kind, c.n_values = ProcessKind.PLANT, wire.state_checkpoint_kind(CHECKPOINT_VERSION), len(values)
+        c.process, c.kind, c.n_values = ProcessKind.PLANT, wire.state_checkpoint_kind(self.checkpoint_version), len(values)
         for i, v in enumerate(values):
             c.values[i] = v
         return c
@@ -399,21 +413,18 @@ def parse_args(argv=None):
     return ap.parse_args(argv)
 
 
-def main(argv=None) -> int:
-    args = parse_args(argv)
-    stop = ctl.Stop()
+def serve(args, stop: ctl.Stop, make: Callable[[], "Plant"], first_tick: Callable[["Plant"], int],
+          say: Callable[[str], None] = log, epilogue: Callable[["Plant"], List[str]] = lambda plant: []) -> int:
+    """A plant process's life, for this plant and the ones built on it: checks --run-tag and --run-id, `make()`
+    (what the plant needs, the signals, the real-time requests, the plant), the ports and the start-up, the loop
+    from `first_tick(plant)`, SIGTERM's hold, then `epilogue(plant)`'s lines. Start-up errors exit 2, the loop's 1;
+    the plant is closed whatever happened (and the run's files removed when a SIGTERM found it the last one)."""
     plant = None
-    started_ns = time.monotonic_ns()
     try:
         wire.validate_run_tag(args.run_tag)
         if args.run_id == wire.WARMUP_RUN_ID or not 0 < args.run_id < 2 ** 64:
             raise ctl.StartupError(f"--run-id {args.run_id}")
-        sc = ctl.load_scenario(args.scenario)
-        latch, watchdog_us = stack_settings(args.scenario)
-        stop.install()
-        ctl.check_parent(args.parent_pid)
-        ctl.apply_rt(args)
-        plant = Plant(args, sc, latch, watchdog_us, stop)
+        plant = make()
         try:
             plant.open()
         except Exception as e:  # noqa: BLE001
@@ -423,22 +434,21 @@ def main(argv=None) -> int:
         plant.open_inputs()
         plant.announce_ready()
         plant.wait_adopted()
-        first_tick = args.start_ns if args.start_ns is not None and not args.resume else \
-            max(started_ns + DEFAULT_START_DELAY_NS, time.monotonic_ns() + WARMUP_LEAD_NS + 1_000_000)
-        log(f"ready: run {args.run_id}, tag {args.run_tag}, {args.mode}, from seq {plant.seq}")
-        why = plant.run(first_tick)
+        why = plant.run(first_tick(plant))
         if why == "stop" and stop.signal == signal.SIGTERM and plant.realtime:
             plant.hold_before_exit()
-        log(f"{why} at seq {plant.seq}; actuator drops {plant.actuator_in.drops}")
+        say(f"{why} at seq {plant.seq}; actuator drops {plant.actuator_in.drops}")
+        for line in epilogue(plant):
+            say(line)
         code = 0
     except ctl.StartupError as e:
-        log(f"error: {e}")
+        say(f"error: {e}")
         code = 2
     except ctl.LoopError as e:
-        log(f"error: {e}")
+        say(f"error: {e}")
         code = 1
     except Exception as e:  # noqa: BLE001
-        log(f"error: the loop failed: {e!r}")
+        say(f"error: the loop failed: {e!r}")
         code = 1
     finally:
         if plant is not None:
@@ -446,6 +456,28 @@ def main(argv=None) -> int:
             if stop.signal == signal.SIGTERM:
                 ctl.Controller.remove_run_files_if_last(plant)
     return code
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    stop = ctl.Stop()
+    started_ns = time.monotonic_ns()
+
+    def make() -> Plant:
+        sc = ctl.load_scenario(args.scenario)
+        latch, watchdog_us = stack_settings(args.scenario)
+        stop.install()
+        ctl.check_parent(args.parent_pid)
+        ctl.apply_rt(args)
+        return Plant(args, sc, latch, watchdog_us, stop)
+
+    def first_tick(plant: Plant) -> int:
+        log(f"ready: run {args.run_id}, tag {args.run_tag}, {args.mode}, from seq {plant.seq}")
+        if args.start_ns is not None and not args.resume:
+            return args.start_ns
+        return max(started_ns + DEFAULT_START_DELAY_NS, time.monotonic_ns() + WARMUP_LEAD_NS + 1_000_000)
+
+    return serve(args, stop, make, first_tick)
 
 
 if __name__ == "__main__":

@@ -56,82 +56,21 @@ if [ ! -x "$SUPERVISOR" ]; then
 fi
 
 # 3. the supervisor, in the background
-LOGDIR="$(mktemp -d /tmp/pyctl-run.XXXXXX)"
-SUP_LOG="$LOGDIR/supervisor.log"
-CTL_LOG="$LOGDIR/controller.log"
+# shellcheck source=external_run.sh
+. "$HERE/external_run.sh"
 ARGS=(run)
 [ "$HAVE_PRESET" = 1 ] || ARGS+=(--preset paper)
 ARGS+=(--duration "$DURATION" --mode "$MODE" --external controller "${PASS[@]}")
-say "starting $SUPERVISOR ${ARGS[*]} (log: $SUP_LOG)"
-"$SUPERVISOR" "${ARGS[@]}" >"$SUP_LOG" 2>&1 &
-SUP=$!
-CTL=
-
-stop_all() {
-    say "stopping"
-    [ -n "$CTL" ] && kill -INT "$CTL" 2>/dev/null
-    kill -INT "$SUP" 2>/dev/null
-}
-trap 'stop_all' INT TERM
+start_supervisor "$(mktemp -d /tmp/pyctl-run.XXXXXX)" "${ARGS[@]}"
+EXT_LOG="$LOGDIR/controller.log"
 
 # 4. the line that says how to connect
-LINE=
-DEADLINE=$(( $(date +%s) + ${CONNECT_TIMEOUT_S:-120} ))
-while [ -z "$LINE" ]; do
-    LINE="$(grep -m1 '^external controller: connect with ' "$SUP_LOG" 2>/dev/null || true)"
-    [ -n "$LINE" ] && break
-    if ! kill -0 "$SUP" 2>/dev/null; then
-        wait "$SUP"; STATUS=$?
-        say "the supervisor exited with status $STATUS before it said how to connect; its log:"
-        tail -n 30 "$SUP_LOG" >&2
-        exit "$STATUS"
-    fi
-    if [ "$(date +%s)" -ge "$DEADLINE" ]; then
-        say "no connect line after ${CONNECT_TIMEOUT_S:-120} s; stopping the supervisor; its log:"
-        tail -n 30 "$SUP_LOG" >&2
-        kill -INT "$SUP" 2>/dev/null; wait "$SUP"
-        exit 1
-    fi
-    sleep 0.05
-done
-read -r -a CONNECT <<<"${LINE#external controller: connect with }"
-say "connecting: controller.py ${CONNECT[*]} ${CONTROLLER_ARGS:-}(log: $CTL_LOG)"
+await_connect_line controller
+say "connecting: controller.py ${CONNECT[*]} ${CONTROLLER_ARGS:-}(log: $EXT_LOG)"
 
 # 5. the controller
 read -r -a EXTRA <<<"${CONTROLLER_ARGS:-}"
-"$VENV/bin/python" "$HERE/controller.py" "${CONNECT[@]}" "${EXTRA[@]}" 2>"$CTL_LOG" </dev/null &
-CTL=$!
+start_external "$VENV/bin/python" "$HERE/controller.py" "${CONNECT[@]}" "${EXTRA[@]}"
 
 # 6. the end of the run
-while :; do
-    wait "$SUP"; STATUS=$?
-    kill -0 "$SUP" 2>/dev/null || break  # else the wait was cut short by a signal (trap above)
-done
-# the controller exits on FINAL (or the supervisor's SIGINT); give it a moment, then stop it
-for _ in $(seq 1 50); do kill -0 "$CTL" 2>/dev/null || break; sleep 0.1; done
-if kill -0 "$CTL" 2>/dev/null; then
-    say "controller.py still running: SIGINT"
-    kill -INT "$CTL" 2>/dev/null
-    for _ in $(seq 1 30); do kill -0 "$CTL" 2>/dev/null || break; sleep 0.1; done
-    kill -KILL "$CTL" 2>/dev/null
-fi
-wait "$CTL"; CTL_STATUS=$?
-trap - INT TERM
-
-tail -n 3 "$CTL_LOG" >&2
-[ "$CTL_STATUS" = 0 ] || say "controller.py exited with status $CTL_STATUS"
-DIR="$(sed -n 's/^wrote \(.*\) (telemetry\.csv.*$/\1/p' "$SUP_LOG" | tail -n 1)"
-if [ -n "$DIR" ] && [ -d "$DIR" ]; then
-    mkdir -p "$DIR/logs"
-    cp "$SUP_LOG" "$DIR/logs/supervisor-output.log"
-    cp "$CTL_LOG" "$DIR/logs/python-controller.log"
-    rm -rf "$LOGDIR"
-    grep -E '^(cycles|dropped samples|budget):' "$DIR/logs/supervisor-output.log" >&2
-    say "supervisor exited with status $STATUS"
-    echo "$DIR"
-else
-    say "supervisor exited with status $STATUS and named no run folder; logs in $LOGDIR:"
-    tail -n 20 "$SUP_LOG" >&2
-    echo "$LOGDIR"
-fi
-exit "$STATUS"
+finish_run controller.py python-controller.log 3

@@ -734,7 +734,7 @@ class PlantWatchdogTest(unittest.TestCase):
         return c
 
     def test_the_rules(self):
-        wd = plant_mod.DriveWatchdog(self.LIMITS, 3, ctl_mod.Arm3Model(scale=0.8))
+        wd = plant_mod.DriveWatchdog(self.LIMITS, 3, ctl_mod.Arm3Model(scale=0.8).gravity)
         q, qd = [0.0, 0.3, -0.6], [0.1, 0.0, -0.2]
         hold = wd.hold(q, qd)
         self.assertEqual(wd.decide(self.command([1.0, 2.0, 3.0]), q, qd), [1.0, 2.0, 3.0])
@@ -757,7 +757,7 @@ class PlantWatchdogTest(unittest.TestCase):
             arm.drive([0.0, 0.0, 0.0])
         self.assertLess(arm.q[1], 0.3 - 0.01, "gravity pulls joint 2 down without torque")
         arm = plant_mod.SimulatedArm([0.0, 0.3, -0.6], [0.0, 0.0, 0.0], 0.001)
-        wd = plant_mod.DriveWatchdog(self.LIMITS, 3, ctl_mod.Arm3Model(scale=1.0))
+        wd = plant_mod.DriveWatchdog(self.LIMITS, 3, ctl_mod.Arm3Model(scale=1.0).gravity)
         for _ in range(100):
             q, qd = arm.measure()
             arm.drive(wd.hold(q, qd))

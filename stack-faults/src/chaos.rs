@@ -649,19 +649,11 @@ impl ChaosWatch {
         let fault = match &self.measured[index] {
             Some((fault, _)) => fault.clone(),
             // Never measured: the recorder did not get to it.
-            None => FaultEpisode {
-                kind: injection.action.name().into(),
-                target: injection.target.as_str().into(),
-                at_s: injection.at_seq as f64 * self.dt,
-                detect_us: None,
-                hold_us: None,
-                restart_ms: None,
-                resume_ms: None,
-                hold_cycles: 0,
-                max_error_rad: 0.0,
-                not_resumed: None,
-                cycles: 0..0,
-            },
+            None => FaultEpisode::unmeasured(
+                injection.action.name(),
+                injection.target.as_str(),
+                injection.at_seq as f64 * self.dt,
+            ),
         };
         let mut violations = std::mem::take(&mut self.violations[index]);
         let reached = injection.at_seq < self.expected;
@@ -1191,17 +1183,13 @@ mod tests {
 
     fn episode(resume_ms: Option<f64>, max_error_rad: f64) -> FaultEpisode {
         FaultEpisode {
-            kind: "kill".into(),
-            target: "controller".into(),
-            at_s: 1.0,
             detect_us: Some(500.0),
             hold_us: Some(600.0),
             restart_ms: Some(50.0),
             resume_ms,
             hold_cycles: 3,
             max_error_rad,
-            not_resumed: None,
-            cycles: 0..0,
+            ..FaultEpisode::unmeasured("kill", "controller", 1.0)
         }
     }
 

@@ -108,6 +108,25 @@ pub struct FaultEpisode {
     pub cycles: std::ops::Range<usize>,
 }
 
+impl FaultEpisode {
+    /// An episode the recorder never measured (the run ended first): no times, no hold, no error.
+    pub fn unmeasured(kind: &str, target: &str, at_s: f64) -> Self {
+        FaultEpisode {
+            kind: kind.into(),
+            target: target.into(),
+            at_s,
+            detect_us: None,
+            hold_us: None,
+            restart_ms: None,
+            resume_ms: None,
+            hold_cycles: 0,
+            max_error_rad: 0.0,
+            not_resumed: None,
+            cycles: 0..0,
+        }
+    }
+}
+
 impl StackCounters {
     /// Counts what a recorded cycle says of itself: its hold or repeat by source, and a degraded command.
     pub fn count_record(&mut self, record: &CycleRecord) {

@@ -16,8 +16,9 @@ pub mod path;
 pub mod spline;
 pub mod waypoints;
 
-#[cfg(test)]
-mod test_support;
+#[cfg(any(test, feature = "test-checks"))]
+#[doc(hidden)]
+pub mod test_support;
 
 pub use ik::{
     ik_table, solve_tip_position, table_tracking_error, IkSettings, IkTableError, IkTableSettings, TableTrackingError,

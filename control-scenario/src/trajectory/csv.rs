@@ -99,7 +99,7 @@ mod tests {
     use nalgebra::Vector2;
 
     use super::*;
-    use crate::trajectory::test_support::{assert_c2_at, assert_derivatives_consistent};
+    use control_core::reference::test_support::{assert_c2_at, assert_derivatives_consistent};
 
     const GOOD: &str = "\
 # a test trajectory

@@ -4,8 +4,5 @@
 pub mod csv;
 pub mod section;
 
-#[cfg(test)]
-mod test_support;
-
 pub use csv::{load_joint_csv, parse_joint_csv, CsvLoadError, CsvParseError};
 pub use section::{TrajectorySection, TrajectorySectionError, WaypointSpace};
