@@ -2,7 +2,7 @@
 //!
 //! ```toml
 //! [trajectory]
-//! kind = "circle"            # paper | circle | lemniscate | waypoints | csv
+//! kind = "circle"            # paper | circle | lemniscate | waypoints | csv | hold
 //! center = [0.5, 0.0, 0.5]   # m
 //! radius = 0.1               # m
 //! u = [0.0, 1.0, 0.0]        # unit, orthogonal to v
@@ -12,7 +12,8 @@
 //! ```
 //! A lemniscate has `center, a, b, u, v, period`; waypoints have `space = "joint" | "cartesian"`, `times` (s)
 //! and `points` (one list per time: N joint angles or 3 coordinates); csv has `file`, relative to the
-//! scenario file's directory. Unknown keys are refused in every kind.
+//! scenario file's directory; hold has `position` (N joint angles, rad): the reference stays there, at rest,
+//! until a command moves it. Unknown keys are refused in every kind.
 
 use std::path::Path;
 
@@ -65,6 +66,10 @@ pub enum TrajectorySection {
     },
     Csv {
         file: String,
+    },
+    /// Regulation at one posture: the reference stays at `position`, at rest.
+    Hold {
+        position: Vec<f64>,
     },
 }
 
@@ -191,6 +196,21 @@ impl TrajectorySection {
                     .map_err(|source| TrajectorySectionError::Csv { file: file.clone(), source })?;
                 TrajectorySpec::JointTable(table)
             }
+            Self::Hold { position } => {
+                if position.len() != N {
+                    let found = format!("{} values", position.len());
+                    return Err(invalid(
+                        "trajectory.position".to_owned(),
+                        found,
+                        format!("expected one per joint ({N})"),
+                    ));
+                }
+                if let Some((joint, value)) = position.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+                    return Err(invalid(format!("trajectory.position[{joint}]"), value, "must be a finite number"));
+                }
+                let point = SVector::<f64, N>::from_column_slice(position);
+                TrajectorySpec::JointWaypoints(Waypoints::new(vec![0.0], vec![point]).map_err(waypoints_error)?)
+            }
         })
     }
 }
@@ -219,7 +239,7 @@ mod tests {
     #[test]
     fn every_kind_parses_and_validates() {
         type Check = fn(&TrajectorySpec<7>) -> bool;
-        let cases: [(&str, Check); 6] = [
+        let cases: [(&str, Check); 7] = [
             ("[trajectory]\nkind = \"paper\"\n", |s| matches!(s, TrajectorySpec::Paper)),
             (CIRCLE, |s| matches!(s, TrajectorySpec::Cartesian(CartesianPath::Circle(_)))),
             (
@@ -241,6 +261,10 @@ mod tests {
                 &format!("{CIRCLE}phase = 1.5\n"),
                 |s| matches!(s, TrajectorySpec::Cartesian(CartesianPath::Circle(c)) if c.at(0.0).position.z > 0.59),
             ),
+            (
+                "[trajectory]\nkind = \"hold\"\nposition = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7]\n",
+                |s| matches!(s, TrajectorySpec::JointWaypoints(w) if w.points().len() == 1 && w.points()[0][6] == 0.7),
+            ),
         ];
         for (text, check) in cases {
             let spec = validate::<7>(text).unwrap_or_else(|e| panic!("{text}: {e}"));
@@ -255,6 +279,7 @@ mod tests {
             &format!("{CIRCLE}radius_m = 0.1\n"),
             "[trajectory]\nkind = \"csv\"\nfile = \"q.csv\"\nfiles = \"x\"\n",
             "[trajectory]\nkind = \"waypoints\"\nspace = \"joint\"\ntimes = [0.0]\npoints = [[0.0]]\nspeed = 1\n",
+            "[trajectory]\nkind = \"hold\"\nposition = [0.0]\nduration = 1\n",
         ];
         for text in cases {
             let err = parse(text).expect_err(text);
@@ -318,6 +343,14 @@ mod tests {
                  points = [[0, 0, 0], [0, 0, 1]]\n"
                     .to_owned(),
                 "scenario key `trajectory.points` = 2 points: expected one per time (1)",
+            ),
+            (
+                "[trajectory]\nkind = \"hold\"\nposition = [0, 0, 0]\n".to_owned(),
+                "scenario key `trajectory.position` = 3 values: expected one per joint (7)",
+            ),
+            (
+                "[trajectory]\nkind = \"hold\"\nposition = [0, 0, 0, 0, nan, 0, 0]\n".to_owned(),
+                "scenario key `trajectory.position[4]` = NaN: must be a finite number",
             ),
         ];
         for (text, expected) in cases {
