@@ -6,12 +6,14 @@
 //! - [`spline`]: C2 cubic joint tables ([`JointSpline`]), uniform or not, periodic or not.
 //! - [`ik`]: damped-least-squares IK for any serial arm ([`TipKinematics`]) and the joint table of a tip path.
 //! - [`joint_trajectory`]: the unified [`JointTrajectory`].
+//! - [`motion`]: commanded motions tabulated per cycle ([`Motion`]) and the [`Timeline`] of a commanded run.
 //!
 //! The paper's Eq. (32) with its closed-form IK stays in [`crate::trajectory`]; here it is one more tip path,
 //! tabulated through the IK of any arm.
 
 pub mod ik;
 pub mod joint_trajectory;
+pub mod motion;
 pub mod path;
 pub mod spline;
 pub mod waypoints;
@@ -25,6 +27,7 @@ pub use ik::{
     TipIkError, TipKinematics,
 };
 pub use joint_trajectory::{CartesianPath, JointTrajectory, TrajectoryBuildError, TrajectorySpec};
+pub use motion::{Motion, Timeline};
 pub use path::{CartesianPathError, Circle, Lemniscate};
 pub use spline::{JointSpline, SplineBuildError, SplineEnds};
 pub use waypoints::{CartesianWaypoints, JointWaypoints, Waypoints, WaypointsBuildError};
