@@ -5,6 +5,7 @@
 //! the figures of a scenario ([`sim`], [`replay`], [`metrics`]). It reads files and knows the schema; it holds
 //! no control law, and nothing here runs in a cycle.
 
+pub mod commands;
 pub mod feasibility;
 pub mod laws;
 pub mod metrics;

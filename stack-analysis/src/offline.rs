@@ -2,11 +2,13 @@
 
 use std::path::{Path, PathBuf};
 
+use control_scenario::commands::{script_text, ScriptedCommand};
 #[cfg(feature = "plots")]
 use control_scenario::laws;
 use control_scenario::scenario::{ControllerKind, ObserverKind, Scenario, ScenarioLoadError};
 use control_scenario::sim::{
-    run_offline, FaultedStage, NanFault, OfflineOptions, OfflineRun, OfflineRunError, ShadowObserver,
+    run_offline, run_offline_commanded, FaultedStage, NanFault, OfflineOptions, OfflineRun, OfflineRunError,
+    ShadowObserver,
 };
 use ipc_types::ProcessKind;
 use nalgebra::DVector;
@@ -61,12 +63,30 @@ pub fn value_faults(injections: &[Injection]) -> Result<Vec<NanFault>, OfflineEr
     Ok(faults)
 }
 
-/// `supervisor offline`: one run, its telemetry, summary and figures.
-pub fn offline(scenario: &Scenario, faults: &[NanFault], dir: &Path) -> Result<(), OfflineError> {
+/// `supervisor offline`: one run, its telemetry, summary and figures; with a command script, its commands too
+/// (`commands.csv`: each command the run reached with what became of it).
+pub fn offline(
+    scenario: &Scenario,
+    faults: &[NanFault],
+    script: Option<&[ScriptedCommand]>,
+    dir: &Path,
+) -> Result<(), OfflineError> {
     let started = std::time::Instant::now();
     let options = OfflineOptions { faults: faults.to_vec(), ..control_scenario::sim::default_options(scenario) };
-    let run = run_offline(scenario, &options)?;
+    let (run, outcomes) = match script {
+        Some(script) => {
+            let (run, outcomes) = run_offline_commanded(scenario, &options, script)?;
+            (run, Some(outcomes))
+        }
+        None => (run_offline(scenario, &options)?, None),
+    };
     let elapsed = started.elapsed();
+    if let Some(outcomes) = &outcomes {
+        std::fs::write(dir.join(COMMANDS_CSV), script_text(outcomes)).map_err(WriteError::file(COMMANDS_CSV))?;
+        for outcome in outcomes {
+            println!("{}", outcome.describe());
+        }
+    }
     std::fs::write(dir.join("scenario.toml"), scenario.to_toml()).map_err(WriteError::file("scenario.toml"))?;
     summary::write_telemetry(&dir.join("telemetry.csv"), &run.records, scenario.n_joints)
         .map_err(WriteError::file("telemetry.csv"))?;
@@ -96,9 +116,13 @@ pub fn offline(scenario: &Scenario, faults: &[NanFault], dir: &Path) -> Result<(
         summary::control_report(scenario.controller, scenario.preset_name(), &run.figures, scenario.is_paper_setup())
     );
     println!("  {} cycles in {:.1} ms of wall time", run.figures.cycles, elapsed.as_secs_f64() * 1e3);
-    println!("wrote {} (telemetry.csv, summary.json, scenario.toml, {} figures)", dir.display(), figures);
+    let commands = if outcomes.is_some() { ", commands.csv" } else { "" };
+    println!("wrote {} (telemetry.csv, summary.json, scenario.toml{commands}, {} figures)", dir.display(), figures);
     Ok(())
 }
+
+/// The file of a run's commands.
+pub const COMMANDS_CSV: &str = "commands.csv";
 
 /// Initial observer errors of the observer comparison: Delta_hat(0) - 0 on every joint (rad/s^2).
 pub const OBSERVER_INITIAL_ERRORS: [f64; 3] = [1.0, 6.0, 100.0];

@@ -61,6 +61,10 @@ enum Command {
         /// (a NaN in that stage's output for one cycle); late:... is accepted and changes no value.
         #[arg(long, value_name = "SPEC")]
         inject: Vec<String>,
+        /// A command script: which request (move, move_tip, stop) takes effect at which cycle, as a run's
+        /// commands.csv records them (docs/commands.md).
+        #[arg(long, value_name = "FILE")]
+        commands: Option<PathBuf>,
     },
     /// Runs the multi-process stack: launches plant-proc, observer-proc and controller-proc, gates every cycle,
     /// records it, and reports the control figures, latency percentiles and the budget verdict.
@@ -313,6 +317,8 @@ enum CommandError {
     TooManyInjections,
     #[error("--inject {0}: kill and stall need --mode realtime (lockstep has no deadlines and no restarts; it takes nan and late)")]
     InjectionInLockstep(String),
+    #[error("{0}")]
+    Commands(String),
     #[error("--inject hostile: needs --mode realtime (the injector forges samples against a running stack's clock)")]
     HostileInLockstep,
     #[error("stop handler: {0}")]
@@ -435,15 +441,21 @@ fn run(command: Command) -> Result<ExitCode, CommandError> {
             }
         }
         run @ Command::Run { .. } => return run_command(run),
-        Command::Offline { scenario, out, inject } => {
+        Command::Offline { scenario, out, inject, commands } => {
             let scenario = scenario.load()?;
+            let script = commands
+                .map(|path| {
+                    control_scenario::commands::load_script(&path, scenario.n_joints)
+                        .map_err(|e| CommandError::Commands(format!("--commands {}: {e}", path.display())))
+                })
+                .transpose()?;
             let injections = inject
                 .iter()
                 .map(|spec| stack::Injection::parse(spec, scenario.dt, scenario.cycles))
                 .collect::<Result<Vec<_>, _>>()?;
             let faults = offline::value_faults(&injections)?;
             let dir = setup::output_dir(out.as_deref(), "offline")?;
-            offline::offline(&scenario, &faults, &dir)?;
+            offline::offline(&scenario, &faults, script.as_deref(), &dir)?;
         }
         Command::Replay { run_dir, until, out } => {
             let options = stack_analysis::replay::ReplayOptions { run_dir, until, out_dir: out };

@@ -5,6 +5,9 @@
 //! that fails here cannot be tracked by any law; one that passes may still be too demanding for a given one.
 
 use control_core::model::Dynamics;
+use control_core::reference::motion::Motion;
+use control_core::state::JointReference;
+use nalgebra::SVector;
 
 use crate::laws;
 use crate::scenario::Scenario;
@@ -34,12 +37,6 @@ fn check_joints<const N: usize>(scenario: &Scenario) -> Result<Feasibility, Infe
         control_core::trajectory::ReferenceError::Ik(source) => Infeasible::Unreachable { time: 0.0, source },
         control_core::trajectory::ReferenceError::Build(source) => Infeasible::Unbuildable(source),
     })?;
-    let model = laws::nominal_model::<N>(scenario);
-    let limit = laws::torque_limit::<N>(scenario);
-    let lower = laws::joints::<N>(&scenario.joint_limits.lower);
-    let upper = laws::joints::<N>(&scenario.joint_limits.upper);
-    let velocity_limit = laws::joints::<N>(&scenario.joint_limits.velocity);
-    let floor = scenario.min_manipulability;
     // A periodic reference repeats its first period; one that ends holds its last point after its end.
     let cycles = match (trajectory.period(), trajectory.end_time()) {
         (Some(period), _) => scenario.cycles.min((period / scenario.dt).ceil() as u64 + 1),
@@ -48,22 +45,65 @@ fn check_joints<const N: usize>(scenario: &Scenario) -> Result<Feasibility, Infe
         (None, None) => scenario.cycles,
     };
     let tip_path = trajectory.cartesian(0.0).is_some();
-    let mut min_manipulability = (f64::INFINITY, 0.0);
-    let mut torque_share = vec![0.0; N];
+    let mut checks = SampleCheck::<N>::new(scenario);
     for seq in 0..cycles {
         let time = laws::cycle_time(seq, scenario.dt);
         let reference = trajectory.joint_reference(time).map_err(|source| Infeasible::Unreachable { time, source })?;
+        checks.check(time, &reference, tip_path)?;
+    }
+    Ok(checks.feasibility)
+}
+
+/// Checks a commanded motion as the scenario's reference is checked, at every cycle of its table: joint
+/// positions and velocities within the limits, and the nominal torque along it within the torque limits (a
+/// motion is in joint space: its manipulability is not checked). The margins it kept.
+pub fn check_motion<const N: usize>(scenario: &Scenario, motion: &Motion<N>) -> Result<Feasibility, Infeasible> {
+    let mut checks = SampleCheck::<N>::new(scenario);
+    for (i, reference) in motion.samples().iter().enumerate() {
+        checks.check(laws::cycle_time(motion.start_seq() + i as u64, scenario.dt), reference, false)?;
+    }
+    Ok(checks.feasibility)
+}
+
+/// The checks of one reference sample, and the margins kept so far.
+struct SampleCheck<const N: usize> {
+    model: control_core::arm::ArmModel<N>,
+    torque_limit: SVector<f64, N>,
+    lower: SVector<f64, N>,
+    upper: SVector<f64, N>,
+    velocity_limit: SVector<f64, N>,
+    floor: f64,
+    feasibility: Feasibility,
+}
+
+impl<const N: usize> SampleCheck<N> {
+    fn new(scenario: &Scenario) -> Self {
+        SampleCheck {
+            model: laws::nominal_model::<N>(scenario),
+            torque_limit: laws::torque_limit::<N>(scenario),
+            lower: laws::joints::<N>(&scenario.joint_limits.lower),
+            upper: laws::joints::<N>(&scenario.joint_limits.upper),
+            velocity_limit: laws::joints::<N>(&scenario.joint_limits.velocity),
+            floor: scenario.min_manipulability,
+            feasibility: Feasibility { min_manipulability: (f64::INFINITY, 0.0), torque_share: vec![0.0; N] },
+        }
+    }
+
+    /// The reference at `time`; `tip_path`: it follows a tip path, whose Jacobian must stay away from singular
+    /// (a joint-space reference need not).
+    fn check(&mut self, time: f64, reference: &JointReference<N>, tip_path: bool) -> Result<(), Infeasible> {
         let (q, dq, ddq) = (reference.position, reference.velocity, reference.acceleration);
-        // A tip path needs the tip's Jacobian away from singular; a joint-space reference does not.
+        let (model, margins) = (&self.model, &mut self.feasibility);
         if tip_path {
             let manipulability = model.manipulability(&q);
-            if manipulability < min_manipulability.0 {
-                min_manipulability = (manipulability, time);
+            if manipulability < margins.min_manipulability.0 {
+                margins.min_manipulability = (manipulability, time);
             }
-            if !(manipulability >= floor) {
-                return Err(Infeasible::NearSingular { time, manipulability, floor });
+            if !(manipulability >= self.floor) {
+                return Err(Infeasible::NearSingular { time, manipulability, floor: self.floor });
             }
         }
+        let (lower, upper, velocity_limit) = (&self.lower, &self.upper, &self.velocity_limit);
         for joint_idx in 0..N {
             let value = q[joint_idx];
             if !(lower[joint_idx] <= value && value <= upper[joint_idx]) {
@@ -81,15 +121,16 @@ fn check_joints<const N: usize>(scenario: &Scenario) -> Result<Feasibility, Infe
             }
         }
         let torque = model.mass_matrix(&q) * ddq + model.bias_torque(&q, &dq);
+        let limit = &self.torque_limit;
         for joint_idx in 0..N {
             let value = torque[joint_idx];
             if !(value.abs() <= limit[joint_idx]) {
                 return Err(Infeasible::Torque { time, joint_idx, value, limit: limit[joint_idx] });
             }
-            torque_share[joint_idx] = f64::max(torque_share[joint_idx], value.abs() / limit[joint_idx]);
+            margins.torque_share[joint_idx] = f64::max(margins.torque_share[joint_idx], value.abs() / limit[joint_idx]);
         }
+        Ok(())
     }
-    Ok(Feasibility { min_manipulability, torque_share })
 }
 
 #[cfg(test)]

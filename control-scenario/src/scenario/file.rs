@@ -61,6 +61,33 @@ pub struct ScenarioFile {
     pub metrics: MetricsSection,
     pub policy: PolicySection,
     pub trajectory: TrajectorySection,
+    /// Absent: every limit from its default (see [`MotionSection`]).
+    #[serde(default, skip_serializing_if = "MotionSection::is_empty")]
+    pub motion: MotionSection,
+}
+
+/// `[motion]`: the limits of the motions commands make (moves, stops, the way onto a trajectory).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MotionSection {
+    /// rad/s. Default: the joint's velocity limit where it has one, else [`super::DEFAULT_MOTION_VELOCITY`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_velocity: Option<PerJoint>,
+    /// rad/s^2. Default: [`super::MOTION_ACCELERATION_PER_VELOCITY`] times max_velocity.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_acceleration: Option<PerJoint>,
+    /// rad/s^3. Default: [`super::MOTION_JERK_PER_ACCELERATION`] times max_acceleration.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_jerk: Option<PerJoint>,
+    /// The longest a motion may last (s). Default: [`super::DEFAULT_LONGEST_MOTION`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub longest: Option<f64>,
+}
+
+impl MotionSection {
+    pub fn is_empty(&self) -> bool {
+        *self == Self::default()
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

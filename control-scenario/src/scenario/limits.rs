@@ -1,10 +1,15 @@
-//! The safety sections: `[limits]` (torque, manipulability), `[hold]` (the hold law's gains) and `[policy]`.
+//! The safety sections: `[limits]` (torque, manipulability), `[hold]` (the hold law's gains), `[policy]`, and
+//! `[motion]` (the limits of commanded motions).
 
 use control_core::safety::PolicyParams;
 use nalgebra::{DVector, SVector};
 
 use super::check::{check, check_joints, invalid, non_negative, positive};
-use super::{ArmChoice, HoldSection, LimitsSection, PolicySection, ScenarioLoadError, HOLD_BANDWIDTH};
+use super::{
+    ArmChoice, HoldSection, JointLimits, LimitsSection, MotionLimits, MotionSection, PolicySection, ScenarioLoadError,
+    DEFAULT_LONGEST_MOTION, DEFAULT_MOTION_VELOCITY, HOLD_BANDWIDTH, MOTION_ACCELERATION_PER_VELOCITY,
+    MOTION_JERK_PER_ACCELERATION,
+};
 
 /// `limits.torque`: given, or an arm from a URDF's effort limits.
 pub(super) fn torque_limit(
@@ -91,4 +96,37 @@ fn default_hold_gain(
         let inertia = chain.mass_matrix(&SVector::<f64, N>::from_column_slice(posture.as_slice()));
         Ok(DVector::from_iterator(N, inertia.diagonal().iter().map(|h| factor * nominal_scale * h)))
     })
+}
+
+/// The `[motion]` section: each limit given (positive; a velocity within the joint's own limit) or from its
+/// default.
+pub(super) fn motion(m: &MotionSection, joints: &JointLimits) -> Result<MotionLimits, ScenarioLoadError> {
+    let n_joints = joints.velocity.len();
+    let velocity = match &m.max_velocity {
+        Some(v) => {
+            let velocity = check_joints("motion.max_velocity", v, n_joints, positive, "must be positive")?;
+            if let Some(j) = (0..n_joints).find(|&j| velocity[j] > joints.velocity[j]) {
+                return Err(invalid(
+                    &format!("motion.max_velocity[{j}]"),
+                    velocity[j],
+                    &format!("must not exceed the joint's velocity limit {}", joints.velocity[j]),
+                ));
+            }
+            velocity
+        }
+        None => joints.velocity.map(|limit| if limit.is_finite() { limit } else { DEFAULT_MOTION_VELOCITY }),
+    };
+    let acceleration = match &m.max_acceleration {
+        Some(a) => check_joints("motion.max_acceleration", a, n_joints, positive, "must be positive")?,
+        None => &velocity * MOTION_ACCELERATION_PER_VELOCITY,
+    };
+    let jerk = match &m.max_jerk {
+        Some(j) => check_joints("motion.max_jerk", j, n_joints, positive, "must be positive")?,
+        None => &acceleration * MOTION_JERK_PER_ACCELERATION,
+    };
+    let longest = match m.longest {
+        Some(s) => check("motion.longest", s, positive, "must be positive")?,
+        None => DEFAULT_LONGEST_MOTION,
+    };
+    Ok(MotionLimits { velocity, acceleration, jerk, longest })
 }

@@ -130,6 +130,8 @@ pub struct Scenario {
     pub torque_limit: DVector<f64>,
     /// The arm's joint position and velocity limits (from its URDF; unbounded for the paper's arm).
     pub joint_limits: JointLimits,
+    /// `[motion]`: the limits of commanded motions.
+    pub motion: MotionLimits,
     /// The reference must keep |det J| at or above this (m^3): see [`crate::feasibility`].
     pub min_manipulability: f64,
     /// Kp and Kd of the hold law (N m / rad, N m s / rad).
@@ -173,6 +175,27 @@ impl Payload {
         [0.4 * self.mass * PAYLOAD_RADIUS * PAYLOAD_RADIUS; 3]
     }
 }
+
+/// The limits of commanded motions, per joint, and the longest a motion may last (s).
+#[derive(Debug, Clone, PartialEq)]
+pub struct MotionLimits {
+    /// rad/s.
+    pub velocity: DVector<f64>,
+    /// rad/s^2.
+    pub acceleration: DVector<f64>,
+    /// rad/s^3.
+    pub jerk: DVector<f64>,
+    pub longest: f64,
+}
+
+/// `motion.max_velocity` of a joint with no velocity limit of its own (rad/s).
+pub const DEFAULT_MOTION_VELOCITY: f64 = 1.0;
+/// `motion.max_acceleration` by default: this many times max_velocity (1/s): full speed in half a second.
+pub const MOTION_ACCELERATION_PER_VELOCITY: f64 = 2.0;
+/// `motion.max_jerk` by default: this many times max_acceleration (1/s): full acceleration in 0.1 s.
+pub const MOTION_JERK_PER_ACCELERATION: f64 = 10.0;
+/// `motion.longest` by default (s): a motion's table is at most this long over dt samples.
+pub const DEFAULT_LONGEST_MOTION: f64 = 60.0;
 
 /// Joint position and velocity limits, per joint (rad or m, rad/s or m/s); infinite where there is none.
 #[derive(Debug, Clone, PartialEq)]
@@ -317,6 +340,7 @@ impl Scenario {
         let min_manipulability = limits::min_manipulability(&f.limits)?;
         let nominal_scale = 1.0 - model_error;
         let (hold_stiffness, hold_damping) = limits::hold(&f.hold, &arm.arm, &arm.posture, nominal_scale)?;
+        let motion = limits::motion(&f.motion, &arm.joint_limits)?;
         Ok(Self {
             duration: run.duration,
             dt: run.dt,
@@ -340,6 +364,7 @@ impl Scenario {
             computed_torque,
             torque_limit,
             joint_limits: arm.joint_limits,
+            motion,
             min_manipulability,
             hold_stiffness,
             hold_damping,

@@ -5,6 +5,7 @@
 mod alloc_free;
 mod arm3_urdf;
 mod arms;
+mod commands;
 mod cycle;
 mod hold;
 mod hostile_input;
