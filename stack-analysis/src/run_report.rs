@@ -212,12 +212,12 @@ pub fn print_report(options: &StackOptions, run: &StackRun, verdict: &BudgetVerd
             f.target,
             // k dt, printed as the spec gave it (1.4, not 1.4000000000000001).
             (f.at_s * 1e6).round() / 1e6,
-            ms(f.detect_us, "us"),
-            ms(f.hold_us, "us"),
-            ms(f.restart_ms, "ms"),
-            f.not_resumed.as_ref().map_or_else(|| ms(f.resume_ms, "ms"), |why| format!("never ({why})")),
-            f.hold_cycles,
-            f.max_error_rad
+            ms(f.measures.detect_us, "us"),
+            ms(f.measures.hold_us, "us"),
+            ms(f.measures.restart_ms, "ms"),
+            f.not_resumed.as_ref().map_or_else(|| ms(f.measures.resume_ms, "ms"), |why| format!("never ({why})")),
+            f.measures.hold_cycles,
+            f.measures.max_error_rad
         );
     }
     for dead in &run.left_dead {

@@ -33,7 +33,7 @@ use serde_json::{json, Value};
 use stack_analysis::summary::WriteError;
 use stack_rt::{StopSignalCreateError, NS_PER_MS, NS_PER_US};
 use stack_supervisor::stack::inject::{FaultAction, Injection, MAX_INJECTIONS};
-use stack_supervisor::stack::{self, CycleWatch, FaultEpisode, StackError, StackOptions, Watch};
+use stack_supervisor::stack::{self, CycleWatch, EpisodeMeasures, FaultEpisode, StackError, StackOptions, Watch};
 
 use crate::faultbench::XorShift;
 
@@ -250,12 +250,8 @@ pub struct EpisodeCheck {
     pub at_seq: u64,
     /// Stall or lateness (ms); 0 for kill and nan.
     pub duration_ms: f64,
-    pub detect_us: Option<f64>,
-    pub hold_us: Option<f64>,
-    pub restart_ms: Option<f64>,
-    pub resume_ms: Option<f64>,
-    pub hold_cycles: u64,
-    pub max_error_rad: f64,
+    #[serde(flatten)]
+    pub measures: EpisodeMeasures,
     /// `resumed`, `no effect` (the fault changed no cycle: nothing to cover or resume), `not reached` (the run
     /// was stopped before its cycle), or why it was not resumed by policy (`left dead: restart cap`).
     pub outcome: String,
@@ -624,7 +620,7 @@ impl ChaosWatch {
                 }
             }
             let check = self.judge(index);
-            let resume = check.resume_ms.map_or(String::new(), |ms| format!(" in {ms:.1} ms"));
+            let resume = check.measures.resume_ms.map_or(String::new(), |ms| format!(" in {ms:.1} ms"));
             let verdict = if check.violations.is_empty() {
                 "ok".to_owned()
             } else {
@@ -634,7 +630,7 @@ impl ChaosWatch {
                 "chaos: {}: {}{resume}, largest error {:.2e} rad: {verdict}",
                 self.label(index),
                 check.outcome,
-                check.max_error_rad
+                check.measures.max_error_rad
             );
             (self.log)(&line);
             self.checked[index] = Some(check);
@@ -657,7 +653,7 @@ impl ChaosWatch {
         };
         let mut violations = std::mem::take(&mut self.violations[index]);
         let reached = injection.at_seq < self.expected;
-        let max_error_rad = fault.max_error_rad;
+        let max_error_rad = fault.measures.max_error_rad;
         if reached && !(max_error_rad <= plan.max_error_rad) {
             violations.push(Violation {
                 seq: None,
@@ -666,7 +662,7 @@ impl ChaosWatch {
             });
         }
         let is_kill = injection.action == FaultAction::Kill;
-        let outcome = match (fault.resume_ms, fault.not_resumed.clone()) {
+        let outcome = match (fault.measures.resume_ms, fault.not_resumed.clone()) {
             // A run stopped early (SIGINT) never reached its last faults: nothing to check.
             _ if !reached => "not reached".to_owned(),
             (Some(ms), _) => {
@@ -681,7 +677,7 @@ impl ChaosWatch {
             }
             (None, Some(policy)) => policy,
             // A kill always disturbs control: it must come back.
-            (None, None) if is_kill || fault.detect_us.is_some() => {
+            (None, None) if is_kill || fault.measures.detect_us.is_some() => {
                 violations.push(Violation {
                     seq: None,
                     invariant: "resume",
@@ -706,12 +702,7 @@ impl ChaosWatch {
             at_s: injection.at_seq as f64 * self.dt,
             at_seq: injection.at_seq,
             duration_ms: injection.duration_ns as f64 / 1e6,
-            detect_us: fault.detect_us,
-            hold_us: fault.hold_us,
-            restart_ms: fault.restart_ms,
-            resume_ms: fault.resume_ms,
-            hold_cycles: fault.hold_cycles,
-            max_error_rad,
+            measures: fault.measures,
             outcome,
             violations,
         }
@@ -818,7 +809,7 @@ fn table(episodes: &[EpisodeCheck]) -> Vec<KindRow> {
             if of.is_empty() {
                 continue;
             }
-            let mut resumes: Vec<f64> = of.iter().filter_map(|e| e.resume_ms).collect();
+            let mut resumes: Vec<f64> = of.iter().filter_map(|e| e.measures.resume_ms).collect();
             resumes.sort_by(f64::total_cmp);
             let cover_broken = |e: &&&EpisodeCheck| {
                 e.violations.iter().any(|v| ["cover", "torque", "continuity"].contains(&v.invariant))
@@ -827,12 +818,12 @@ fn table(episodes: &[EpisodeCheck]) -> Vec<KindRow> {
                 kind,
                 target,
                 count: of.len(),
-                detected: of.iter().filter(|e| e.detect_us.is_some()).count(),
+                detected: of.iter().filter(|e| e.measures.detect_us.is_some()).count(),
                 covered: of.len() - of.iter().filter(cover_broken).count(),
                 resumed: resumes.len(),
                 resume_p50_ms: (!resumes.is_empty()).then(|| resumes[(resumes.len() - 1) / 2]),
                 resume_max_ms: resumes.last().copied(),
-                max_error_rad: of.iter().map(|e| e.max_error_rad).fold(0.0, f64::max),
+                max_error_rad: of.iter().map(|e| e.measures.max_error_rad).fold(0.0, f64::max),
                 violations: of.iter().map(|e| e.violations.len()).sum(),
             });
         }
@@ -940,12 +931,12 @@ pub fn write_report(dir: &Path, report: &ChaosReport, plan: &ChaosPlan) -> Resul
                 e.target,
                 e.at_s,
                 e.duration_ms,
-                opt(e.detect_us),
-                opt(e.hold_us),
-                opt(e.restart_ms),
-                opt(e.resume_ms),
-                e.hold_cycles,
-                e.max_error_rad,
+                opt(e.measures.detect_us),
+                opt(e.measures.hold_us),
+                opt(e.measures.restart_ms),
+                opt(e.measures.resume_ms),
+                e.measures.hold_cycles,
+                e.measures.max_error_rad,
                 e.outcome,
                 violations.join(" ")
             )?;
@@ -1183,12 +1174,14 @@ mod tests {
 
     fn episode(resume_ms: Option<f64>, max_error_rad: f64) -> FaultEpisode {
         FaultEpisode {
-            detect_us: Some(500.0),
-            hold_us: Some(600.0),
-            restart_ms: Some(50.0),
-            resume_ms,
-            hold_cycles: 3,
-            max_error_rad,
+            measures: EpisodeMeasures {
+                detect_us: Some(500.0),
+                hold_us: Some(600.0),
+                restart_ms: Some(50.0),
+                resume_ms,
+                hold_cycles: 3,
+                max_error_rad,
+            },
             ..FaultEpisode::unmeasured("kill", "controller", 1.0)
         }
     }

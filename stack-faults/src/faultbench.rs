@@ -106,10 +106,10 @@ pub fn faultbench(
     let stop = stack_rt::install_stop_handler()?;
     let run = stack::run_stack(&options, &stop)?;
     let (summary, _) = stack_analysis::run_report::write_stack_outputs(&options, &run)?;
-    let mut restart: Vec<f64> = run.faults.iter().filter_map(|f| f.restart_ms).collect();
-    let mut resume: Vec<f64> = run.faults.iter().filter_map(|f| f.resume_ms).collect();
-    let mut error: Vec<f64> = run.faults.iter().map(|f| f.max_error_rad).collect();
-    let mut holds: Vec<f64> = run.faults.iter().map(|f| f.hold_cycles as f64).collect();
+    let mut restart: Vec<f64> = run.faults.iter().filter_map(|f| f.measures.restart_ms).collect();
+    let mut resume: Vec<f64> = run.faults.iter().filter_map(|f| f.measures.resume_ms).collect();
+    let mut error: Vec<f64> = run.faults.iter().map(|f| f.measures.max_error_rad).collect();
+    let mut holds: Vec<f64> = run.faults.iter().map(|f| f.measures.hold_cycles as f64).collect();
     let resumed = resume.len();
     let rows = [
         ("restart (ms)", distribution(&mut restart)),

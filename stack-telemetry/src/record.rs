@@ -82,12 +82,26 @@ pub struct StackCounters {
     pub telemetry_overflow: u64,
 }
 
-/// One fault episode's measures.
+/// One fault episode: the fault, and what was measured of it.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct FaultEpisode {
     pub kind: String,
     pub target: String,
     pub at_s: f64,
+    #[serde(flatten)]
+    pub measures: EpisodeMeasures,
+    /// Why control never resumed, when a policy stopped it: the target was left dead (`restart cap`,
+    /// `restarts off`, `restart failed`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub not_resumed: Option<String>,
+    /// The cycles (indices in the record) in which the fault was in effect: injection to resume.
+    #[serde(skip)]
+    pub cycles: std::ops::Range<usize>,
+}
+
+/// What was measured of a fault episode; the default is an episode never measured (no times, no hold, no error).
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct EpisodeMeasures {
     /// Injection -> first cycle the gate held (us).
     pub detect_us: Option<f64>,
     /// Injection -> the hold torque published (us).
@@ -99,28 +113,16 @@ pub struct FaultEpisode {
     pub hold_cycles: u64,
     /// Largest |z_e| on any joint from the injection to resume (rad).
     pub max_error_rad: f64,
-    /// Why control never resumed, when a policy stopped it: the target was left dead (`restart cap`,
-    /// `restarts off`, `restart failed`).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub not_resumed: Option<String>,
-    /// The cycles (indices in the record) in which the fault was in effect: injection to resume.
-    #[serde(skip)]
-    pub cycles: std::ops::Range<usize>,
 }
 
 impl FaultEpisode {
-    /// An episode the recorder never measured (the run ended first): no times, no hold, no error.
+    /// An episode the recorder never measured (the run ended first).
     pub fn unmeasured(kind: &str, target: &str, at_s: f64) -> Self {
         FaultEpisode {
             kind: kind.into(),
             target: target.into(),
             at_s,
-            detect_us: None,
-            hold_us: None,
-            restart_ms: None,
-            resume_ms: None,
-            hold_cycles: 0,
-            max_error_rad: 0.0,
+            measures: EpisodeMeasures::default(),
             not_resumed: None,
             cycles: 0..0,
         }

@@ -16,7 +16,7 @@ use stack_rt::NS_PER_MS;
 
 use super::inject::{FaultAction, Injection};
 use super::shared::{child_index, Shared};
-use stack_telemetry::record::{CycleTiming, FaultEpisode};
+use stack_telemetry::record::{CycleTiming, EpisodeMeasures, FaultEpisode};
 
 /// How long after a stall ends its effect may first show (ns): the chain's next cycles, with the stalled process
 /// catching up. A stall that changed no cycle by then had no effect.
@@ -205,12 +205,17 @@ impl EpisodeTracker {
             kind: injection.action.name().into(),
             target: injection.target.as_str().into(),
             at_s: injection.at_seq as f64 * dt,
-            detect_us: e.detect_ns.and_then(since).map(|v| v / 1e3),
-            hold_us: e.hold_ns.and_then(since).map(|v| v / 1e3),
-            restart_ms: (injection.action == FaultAction::Kill).then(|| since(respawn_ns)).flatten().map(|v| v / 1e6),
-            resume_ms: e.resume_ns.and_then(since).map(|v| v / 1e6),
-            hold_cycles: e.hold_cycles,
-            max_error_rad: e.max_error,
+            measures: EpisodeMeasures {
+                detect_us: e.detect_ns.and_then(since).map(|v| v / 1e3),
+                hold_us: e.hold_ns.and_then(since).map(|v| v / 1e3),
+                restart_ms: (injection.action == FaultAction::Kill)
+                    .then(|| since(respawn_ns))
+                    .flatten()
+                    .map(|v| v / 1e6),
+                resume_ms: e.resume_ns.and_then(since).map(|v| v / 1e6),
+                hold_cycles: e.hold_cycles,
+                max_error_rad: e.max_error,
+            },
             not_resumed: e
                 .resume_ns
                 .is_none()
@@ -257,10 +262,10 @@ mod tests {
     #[test]
     fn a_stall_is_measured_only_within_its_window() {
         let seen = stall_episode(&[131, 132], 3000);
-        assert!(seen.detect_us.is_some_and(|us| (31_000.0..31_100.0).contains(&us)), "{seen:?}");
-        assert!(seen.resume_ms.is_some_and(|ms| (33.0..33.1).contains(&ms)), "{seen:?}");
+        assert!(seen.measures.detect_us.is_some_and(|us| (31_000.0..31_100.0).contains(&us)), "{seen:?}");
+        assert!(seen.measures.resume_ms.is_some_and(|ms| (33.0..33.1).contains(&ms)), "{seen:?}");
         let unrelated = stall_episode(&[2500], 3000);
-        assert_eq!((unrelated.detect_us, unrelated.resume_ms), (None, None), "{unrelated:?}");
+        assert_eq!((unrelated.measures.detect_us, unrelated.measures.resume_ms), (None, None), "{unrelated:?}");
         assert_eq!(unrelated.cycles.end, 151, "the episode ends after the stall's 30 ms and its 20 ms window");
     }
 }

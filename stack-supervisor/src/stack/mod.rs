@@ -32,7 +32,7 @@ pub use launch::{run_stack, StackError};
 pub use ports::PortsError;
 pub use run::{ExternalRole, LeftDead, RateNotHeld, StackRun};
 pub use stack_rt::child::Mode;
-pub use stack_telemetry::record::{CycleTiming, FaultEpisode, StackCounters};
+pub use stack_telemetry::record::{CycleTiming, EpisodeMeasures, FaultEpisode, StackCounters};
 pub use watch::{CycleWatch, Watch};
 
 /// Everything a stack run is asked for, validated.
