@@ -19,7 +19,6 @@ use crate::controller::ControlInput;
 use crate::laws::{self, AnyController, AnyObserver};
 use crate::metrics::{FLAG_CONTROLLER_ERROR, FLAG_DEGRADED, FLAG_REARMED};
 use crate::observer::{CheckpointRestoreError, UncertaintyObserver};
-use crate::reference::motion::Timeline;
 use crate::safety::CommandSource;
 use crate::state::{JointReference, JointState};
 use crate::trajectory::Reference;
@@ -120,14 +119,11 @@ pub struct Control<const N: usize> {
     pub flags: u32,
 }
 
-/// The controller between cycles: the law, the trajectory, the commanded motions and the last good estimate it
-/// ran on.
+/// The controller between cycles: the law, the trajectory and the last good estimate it ran on.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ControlStage<const N: usize> {
     pub controller: AnyController<N>,
     pub trajectory: Reference<N>,
-    /// The motions commands put over `trajectory`, each from its first cycle on ([`reference_of`]).
-    pub commanded: Timeline<N>,
     estimate: SVector<f64, N>,
     estimate_seq: u64,
     dt: f64,
@@ -137,7 +133,7 @@ impl<const N: usize> ControlStage<N> {
     /// `controller` on `trajectory`, starting from the observer's initial `estimate`, with the cycle's `dt` (s)
     /// (see [`crate::setup::Laws::control_stage`]).
     pub fn new(controller: AnyController<N>, trajectory: Reference<N>, estimate: SVector<f64, N>, dt: f64) -> Self {
-        Self { controller, trajectory, commanded: Timeline::new(), estimate, estimate_seq: 0, dt }
+        Self { controller, trajectory, estimate, estimate_seq: 0, dt }
     }
 
     /// u_k from x_k (`state`, as published), the source of the torque applied over k-1 (after a hold the law
@@ -162,7 +158,7 @@ impl<const N: usize> ControlStage<N> {
             None => flags |= FLAG_DEGRADED,
         }
         let time = laws::cycle_time(seq, self.dt);
-        let output = reference_of(&self.trajectory, &self.commanded, seq, self.dt).ok().and_then(|reference| {
+        let output = self.trajectory.joint_reference(time).ok().and_then(|reference| {
             let input =
                 ControlInput { time, state: *state, reference, uncertainty_estimate: self.estimate, dt: self.dt };
             self.controller.step(&input).ok()
@@ -226,16 +222,6 @@ pub fn reference<const N: usize>(
     dt: f64,
 ) -> Result<JointReference<N>, crate::kinematics::IkSolveError> {
     trajectory.joint_reference(laws::cycle_time(seq, dt))
-}
-
-/// z_d of cycle `seq` in a commanded run: the motion of `commanded` in effect, else `trajectory`'s.
-pub fn reference_of<const N: usize>(
-    trajectory: &Reference<N>,
-    commanded: &Timeline<N>,
-    seq: u64,
-    dt: f64,
-) -> Result<JointReference<N>, crate::kinematics::IkSolveError> {
-    commanded.reference(seq, |seq| reference(trajectory, seq, dt))
 }
 
 /// Room for a law's own values in a snapshot: the APPTMC's phase, anchor time and seven values per joint.

@@ -10,10 +10,8 @@ use crate::kinematics::IkSolveError;
 use crate::laws::{self, ObserverKind};
 use crate::metrics::{self, pad_reference, pad_state, CycleRecord};
 use crate::plant::PlantStepError;
-use crate::reference::motion::Motion;
 use crate::safety::Candidate;
 use crate::setup::Setup;
-use crate::state::JointReference;
 use crate::{pad, Joints};
 
 /// The offline run could not go on.
@@ -90,36 +88,9 @@ pub struct OfflineRun {
     pub figures: metrics::ControlFigures,
 }
 
-/// What turns a run's commands into motions, cycle by cycle: the offline runner asks it at the start of every
-/// cycle, before any stage runs.
-pub trait Commander<const N: usize> {
-    /// The motion that takes over at `seq`, if a command takes effect there. `current` is the reference `seq`
-    /// has without it, which the motion must start from.
-    fn motion_at(&mut self, seq: u64, current: &JointReference<N>) -> Option<Motion<N>>;
-}
-
-/// No commands: the scenario's reference for the whole run.
-pub struct NoCommands;
-
-impl<const N: usize> Commander<N> for NoCommands {
-    fn motion_at(&mut self, _seq: u64, _current: &JointReference<N>) -> Option<Motion<N>> {
-        None
-    }
-}
-
 /// Runs `setup` for its `cycles`: the stages of [`cycle`] in the stack's order (plant -> observer ->
 /// controller -> gate -> drive watchdog -> plant step), on the values the processes would exchange.
 pub fn run_offline<const N: usize>(setup: &Setup<N>, options: &OfflineOptions) -> Result<OfflineRun, OfflineRunError> {
-    run_offline_commanded(setup, options, &mut NoCommands)
-}
-
-/// [`run_offline`] with the motions of `commander` over the scenario's reference: each takes over at its first
-/// cycle, for the controller and the gate alike.
-pub fn run_offline_commanded<const N: usize>(
-    setup: &Setup<N>,
-    options: &OfflineOptions,
-    commander: &mut dyn Commander<N>,
-) -> Result<OfflineRun, OfflineRunError> {
     let laws = &setup.laws;
     if laws.until_stopped() {
         return Err(OfflineRunError::UntilStopped);
@@ -142,13 +113,6 @@ pub fn run_offline_commanded<const N: usize>(
     let nan = Joints::repeat(f64::NAN);
     for seq in 0..laws.cycles {
         let time = laws::cycle_time(seq, dt);
-        let current = cycle::reference_of(trajectory, &control.commanded, seq, dt)
-            .map_err(|source| OfflineRunError::Reference { time, source })?;
-        if let Some(motion) = commander.motion_at(seq, &current) {
-            assert_eq!(motion.start_seq(), seq, "a commanded motion takes over at the cycle it is given for");
-            control.commanded.push(motion).expect("motions come in the order of their cycles");
-            control.commanded.forget_before(seq);
-        }
         let mut state = plant.state;
         if options.faulted(FaultedStage::Plant, seq) {
             cycle::corrupt(&mut state.position);
@@ -163,8 +127,8 @@ pub fn run_offline_commanded<const N: usize>(
         if options.faulted(FaultedStage::Controller, seq) {
             cycle::corrupt(&mut command.torque);
         }
-        // A motion starts on the reference it replaces, so `current` is this cycle's reference either way.
-        let reference = current;
+        let reference =
+            cycle::reference(trajectory, seq, dt).map_err(|source| OfflineRunError::Reference { time, source })?;
         let position_error = state.position - reference.position;
         let decision = gate.decide(&state, &position_error, Candidate::Arrived(command.torque), false);
         let (torque, source) = watchdog.apply(&plant.state, Some((decision.torque, decision.source)));

@@ -6,7 +6,7 @@ use std::sync::Arc;
 use nalgebra::{SVector, Vector3};
 
 use crate::kinematics::{Arm3Kinematics, IkSolveError};
-use crate::reference::{CartesianPath, JointTrajectory, TrajectoryBuildError};
+use crate::reference::{CartesianPath, JointTrajectory, Timeline, TrajectoryBuildError};
 use crate::state::JointReference;
 
 /// Eq. (32): X = 0.85 - 0.01 t, Y = 0.2 + 0.2 sin(0.5 t), Z = 0.7 + 0.2 cos(0.5 t) (m).
@@ -58,6 +58,9 @@ pub enum Reference<const N: usize> {
     /// A joint-space reference (waypoints, a CSV table) or a tip path tabulated through the arm's inverse
     /// kinematics before the run.
     Table(Arc<JointTrajectory<N>>),
+    /// `base` with commanded motions over it, each from its first cycle on (cycle k at t = k dt; a time off
+    /// the grid takes the nearest cycle).
+    Commanded { base: Box<Reference<N>>, timeline: Arc<Timeline<N>>, dt: f64 },
 }
 
 /// The reference of a scenario could not be built or evaluated.
@@ -86,7 +89,16 @@ impl<const N: usize> Reference<N> {
                 Ok(widen(&JointReference { position, velocity, acceleration }))
             }
             Self::Table(table) => Ok(table.joint_reference(time)),
+            Self::Commanded { base, timeline, dt } => match timeline.active(Self::cycle(time, *dt)) {
+                Some(motion) => Ok(motion.at(Self::cycle(time, *dt))),
+                None => base.joint_reference(time),
+            },
         }
+    }
+
+    /// The cycle of `time` on a grid of period `dt`.
+    fn cycle(time: f64, dt: f64) -> u64 {
+        (time / dt).round().max(0.0) as u64
     }
 
     /// The period, for a reference that repeats (it then runs for any duration).
@@ -95,6 +107,8 @@ impl<const N: usize> Reference<N> {
             Self::Paper(_) => None,
             Self::Analytic { path, .. } => path.period(),
             Self::Table(table) => table.period(),
+            Self::Commanded { base, timeline, .. } if timeline.motions().is_empty() => base.period(),
+            Self::Commanded { .. } => None,
         }
     }
 
@@ -104,6 +118,10 @@ impl<const N: usize> Reference<N> {
             Self::Paper(_) => None,
             Self::Analytic { path, .. } => path.end_time(),
             Self::Table(table) => table.end_time(),
+            Self::Commanded { base, timeline, dt } => match timeline.motions().last() {
+                Some(last) => Some(last.end_seq() as f64 * dt),
+                None => base.end_time(),
+            },
         }
     }
 
@@ -113,6 +131,10 @@ impl<const N: usize> Reference<N> {
             Self::Paper(paper) => Some(paper.cartesian(time)),
             Self::Analytic { path, .. } => Some(path.at(time)),
             Self::Table(table) => table.cartesian(time),
+            Self::Commanded { base, timeline, dt } => match timeline.active(Self::cycle(time, *dt)) {
+                Some(_) => None,
+                None => base.cartesian(time),
+            },
         }
     }
 }

@@ -16,133 +16,25 @@
 //! Lines are in the order of their cycles, each id once; `#` starts a comment. Each command is planned from the
 //! reference at its cycle and checked over its whole motion as the scenario's reference is; one that fails is
 //! refused whole, and the motion in effect goes on.
+//!
+//! A scenario carries its commands (`[[commands]]`, what `--commands FILE` adds), so every process of a run,
+//! its offline run and its replay plan the same motions at start-up ([`trajectory`]).
 
-use std::path::Path;
+use std::sync::Arc;
 
 use control_core::reference::ik::{solve_tip_position, IkSettings};
 use control_core::reference::motion::Motion;
-use control_core::sim::Commander;
+use control_core::reference::Timeline;
 use control_core::state::JointReference;
+use control_core::trajectory::{Reference, ReferenceError};
 use control_motion::{Limits, Planner, Target};
 use nalgebra::{SVector, Vector3};
+
+pub use crate::scenario::script::{load_script, parse_script, Request, ScriptError, ScriptedCommand};
 
 use crate::feasibility;
 use crate::laws;
 use crate::scenario::Scenario;
-
-/// What a command asks for.
-#[derive(Debug, Clone, PartialEq)]
-pub enum Request {
-    Move { goal: Vec<f64>, duration: Option<f64> },
-    MoveTip { tip: [f64; 3], duration: Option<f64> },
-    Stop,
-}
-
-impl Request {
-    /// The name the script uses.
-    pub fn name(&self) -> &'static str {
-        match self {
-            Self::Move { .. } => "move",
-            Self::MoveTip { .. } => "move_tip",
-            Self::Stop => "stop",
-        }
-    }
-}
-
-/// One line of a script: `request` takes effect at `cycle`.
-#[derive(Debug, Clone, PartialEq)]
-pub struct ScriptedCommand {
-    pub cycle: u64,
-    pub id: u64,
-    pub request: Request,
-}
-
-/// A script line that cannot be read. Every variant names its line (1-based).
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum ScriptError {
-    #[error("{path}: {reason}")]
-    Read { path: String, reason: String },
-    #[error("line {line}: {reason}")]
-    Line { line: usize, reason: String },
-}
-
-fn line_error(line: usize, reason: impl Into<String>) -> ScriptError {
-    ScriptError::Line { line, reason: reason.into() }
-}
-
-/// Reads a script for an arm of `n_joints` joints.
-pub fn load_script(path: &Path, n_joints: usize) -> Result<Vec<ScriptedCommand>, ScriptError> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| ScriptError::Read { path: path.display().to_string(), reason: e.to_string() })?;
-    parse_script(&text, n_joints)
-}
-
-/// Parses a script (see the module's documentation) for an arm of `n_joints` joints.
-pub fn parse_script(text: &str, n_joints: usize) -> Result<Vec<ScriptedCommand>, ScriptError> {
-    let mut commands: Vec<ScriptedCommand> = Vec::new();
-    for (index, raw) in text.lines().enumerate() {
-        let line = index + 1;
-        let content = raw.split('#').next().unwrap_or("").trim();
-        if content.is_empty() {
-            continue;
-        }
-        let fields: Vec<&str> = content.split(',').map(str::trim).collect();
-        if fields.len() != 5 {
-            return Err(line_error(
-                line,
-                format!("{} fields, expected 5: cycle,id,request,duration_s,values", fields.len()),
-            ));
-        }
-        let cycle: u64 =
-            fields[0].parse().map_err(|_| line_error(line, format!("cycle `{}` is not a cycle number", fields[0])))?;
-        let id: u64 = fields[1].parse().map_err(|_| line_error(line, format!("id `{}` is not a number", fields[1])))?;
-        let duration = match fields[3] {
-            "" => None,
-            text => match text.parse::<f64>() {
-                Ok(d) if d.is_finite() && d > 0.0 => Some(d),
-                _ => return Err(line_error(line, format!("duration_s `{text}` is not a positive number of seconds"))),
-            },
-        };
-        let values = fields[4]
-            .split_whitespace()
-            .map(|v| {
-                v.parse::<f64>()
-                    .ok()
-                    .filter(|v| v.is_finite())
-                    .ok_or_else(|| line_error(line, format!("value `{v}` is not a finite number")))
-            })
-            .collect::<Result<Vec<f64>, _>>()?;
-        let request = match fields[2] {
-            "move" if values.len() == n_joints => Request::Move { goal: values, duration },
-            "move" => {
-                return Err(line_error(
-                    line,
-                    format!("move has {} values, the arm has {n_joints} joints", values.len()),
-                ))
-            }
-            "move_tip" if values.len() == 3 => Request::MoveTip { tip: [values[0], values[1], values[2]], duration },
-            "move_tip" => {
-                return Err(line_error(line, format!("move_tip has {} values, a tip position has 3", values.len())))
-            }
-            "stop" if values.is_empty() && duration.is_none() => Request::Stop,
-            "stop" => return Err(line_error(line, "stop takes no duration and no values")),
-            other => return Err(line_error(line, format!("unknown request `{other}` (move, move_tip, stop)"))),
-        };
-        if let Some(previous) = commands.last() {
-            if cycle < previous.cycle {
-                return Err(line_error(
-                    line,
-                    format!("cycle {cycle} is before the previous command's {}", previous.cycle),
-                ));
-            }
-        }
-        if commands.iter().any(|c| c.id == id) {
-            return Err(line_error(line, format!("id {id} is used twice")));
-        }
-        commands.push(ScriptedCommand { cycle, id, request });
-    }
-    Ok(commands)
-}
 
 /// What became of a command.
 #[derive(Debug, Clone, PartialEq)]
@@ -208,70 +100,81 @@ pub fn motion_limits<const N: usize>(scenario: &Scenario) -> Limits<N> {
     }
 }
 
-/// Turns a script into motions as the run reaches each command's cycle: planned from the reference there,
-/// checked, and accepted or refused.
-pub struct ScriptCommander<'a, const N: usize> {
-    scenario: &'a Scenario,
-    script: Vec<ScriptedCommand>,
-    next: usize,
-    planner: Planner<N>,
-    outcomes: Vec<Outcome>,
-}
-
-impl<'a, const N: usize> ScriptCommander<'a, N> {
-    pub fn new(scenario: &'a Scenario, script: Vec<ScriptedCommand>) -> Self {
-        let planner = Planner::new(motion_limits::<N>(scenario), scenario.dt, scenario.motion.longest)
-            .expect("[motion]'s limits are checked positive when the scenario loads");
-        ScriptCommander { scenario, script, next: 0, planner, outcomes: Vec::new() }
-    }
-
-    /// Every command the run reached, in order, with its verdict.
-    pub fn outcomes(&self) -> &[Outcome] {
-        &self.outcomes
-    }
-
-    /// The motion of `command` from `current`, checked; or why not.
-    fn plan(&mut self, command: &ScriptedCommand, current: &JointReference<N>) -> Result<Motion<N>, String> {
-        let target = match &command.request {
-            Request::Move { goal, duration } => {
-                Target::Goal { position: SVector::from_column_slice(goal), duration: *duration }
+/// The commands of `scenario` planned over its reference `base`, in order, each from the reference at its cycle
+/// (`base`'s, or the motion in effect there): the timeline of the accepted ones, and what became of each. Every
+/// process of a run plans this at start-up from the same scenario and gets the same timeline.
+pub fn plan<const N: usize>(scenario: &Scenario, base: &Reference<N>) -> (Timeline<N>, Vec<Outcome>) {
+    let mut planner = Planner::new(motion_limits::<N>(scenario), scenario.dt, scenario.motion.longest)
+        .expect("[motion]'s limits are checked positive when the scenario loads");
+    let mut timeline = Timeline::new();
+    let mut outcomes = Vec::with_capacity(scenario.commands.len());
+    for command in &scenario.commands {
+        let current = timeline.reference(command.cycle, |k| base.joint_reference(laws::cycle_time(k, scenario.dt)));
+        let verdict = match current
+            .map_err(|e| format!("the reference at its cycle: {e}"))
+            .and_then(|current| plan_one(scenario, &mut planner, command, &current))
+        {
+            Ok(motion) => {
+                let end_cycle = motion.end_seq();
+                timeline.push(motion).expect("commands come in the order of their cycles");
+                Verdict::Accepted { end_cycle }
             }
-            Request::MoveTip { tip, duration } => {
-                let model = laws::nominal_model::<N>(self.scenario);
-                let position = solve_tip_position(
-                    &model,
-                    &Vector3::from(*tip),
-                    &current.position,
-                    &current.position,
-                    &IkSettings::default(),
-                )
-                .map_err(|e| format!("the tip position {tip:?} m: {e}"))?;
-                Target::Goal { position, duration: *duration }
-            }
-            Request::Stop => Target::Stop,
+            Err(reason) => Verdict::Refused { reason },
         };
-        let motion = self.planner.plan(current, &target, command.cycle).map_err(|e| e.to_string())?;
-        feasibility::check_motion(self.scenario, &motion)
-            .map_err(|e| e.to_string().replacen("the reference", "the motion", 1))?;
-        Ok(motion)
+        outcomes.push(Outcome { command: command.clone(), verdict });
     }
+    (timeline, outcomes)
 }
 
-impl<const N: usize> Commander<N> for ScriptCommander<'_, N> {
-    fn motion_at(&mut self, seq: u64, current: &JointReference<N>) -> Option<Motion<N>> {
-        let mut accepted = None;
-        while let Some(command) = self.script.get(self.next).filter(|c| c.cycle <= seq).cloned() {
-            self.next += 1;
-            let verdict = match self.plan(&command, current) {
-                Ok(motion) => {
-                    let end_cycle = motion.end_seq();
-                    accepted = Some(motion);
-                    Verdict::Accepted { end_cycle }
-                }
-                Err(reason) => Verdict::Refused { reason },
-            };
-            self.outcomes.push(Outcome { command, verdict });
-        }
-        accepted
+/// What became of each of the scenario's commands ([`plan`] on its trajectory).
+pub fn outcomes(scenario: &Scenario) -> Result<Vec<Outcome>, ReferenceError> {
+    control_core::with_joints!(scenario.n_joints, N => {
+        let base = laws::trajectory::<N>(scenario)?;
+        Ok(plan::<N>(scenario, &base).1)
+    })
+}
+
+/// The reference a run tracks: the scenario's trajectory ([`laws::trajectory`]) with the motions of its
+/// accepted commands over it, each from its cycle on. Without commands, the trajectory itself.
+pub fn trajectory<const N: usize>(scenario: &Scenario) -> Result<Reference<N>, ReferenceError> {
+    let base = laws::trajectory::<N>(scenario)?;
+    if scenario.commands.is_empty() {
+        return Ok(base);
     }
+    let (timeline, _) = plan::<N>(scenario, &base);
+    Ok(Reference::Commanded { base: Box::new(base), timeline: Arc::new(timeline), dt: scenario.dt })
+}
+
+/// The motion of `command` from `current`, checked; or why not.
+fn plan_one<const N: usize>(
+    scenario: &Scenario,
+    planner: &mut Planner<N>,
+    command: &ScriptedCommand,
+    current: &JointReference<N>,
+) -> Result<Motion<N>, String> {
+    if command.cycle >= scenario.cycles {
+        return Err(format!("cycle {} is after the run's last cycle {}", command.cycle, scenario.cycles - 1));
+    }
+    let target = match &command.request {
+        Request::Move { goal, duration } => {
+            Target::Goal { position: SVector::from_column_slice(goal), duration: *duration }
+        }
+        Request::MoveTip { tip, duration } => {
+            let model = laws::nominal_model::<N>(scenario);
+            let position = solve_tip_position(
+                &model,
+                &Vector3::from(*tip),
+                &current.position,
+                &current.position,
+                &IkSettings::default(),
+            )
+            .map_err(|e| format!("the tip position {tip:?} m: {e}"))?;
+            Target::Goal { position, duration: *duration }
+        }
+        Request::Stop => Target::Stop,
+    };
+    let motion = planner.plan(current, &target, command.cycle).map_err(|e| e.to_string())?;
+    feasibility::check_motion(scenario, &motion)
+        .map_err(|e| e.to_string().replacen("the reference", "the motion", 1))?;
+    Ok(motion)
 }

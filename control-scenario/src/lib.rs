@@ -10,6 +10,7 @@ pub mod feasibility;
 pub mod laws;
 pub mod metrics;
 pub mod model_summary;
+pub mod prepared;
 pub mod replay;
 pub mod scenario;
 pub mod sim;

@@ -8,7 +8,7 @@ use crate::scenario::Scenario;
 /// The chain of `scenario` at cycle 0, as the stack starts it. `digest` is the checkpoint digest the processes
 /// report when they resume.
 pub fn replayer<const N: usize>(scenario: &Scenario, digest: fn(&[f64]) -> u64) -> Result<Replayer<N>, ReplayError> {
-    let reference = laws::trajectory::<N>(scenario)?;
+    let reference = crate::commands::trajectory::<N>(scenario)?;
     let setup = laws::setup_on(scenario, reference).map_err(|source| ReplayError::Reference { time: 0.0, source })?;
     Ok(Replayer::new(&setup, digest))
 }

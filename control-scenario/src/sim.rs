@@ -2,32 +2,19 @@
 
 pub use control_core::sim::{FaultedStage, NanFault, OfflineOptions, OfflineRun, OfflineRunError, ShadowObserver};
 
-use crate::commands::{Outcome, ScriptCommander, ScriptedCommand};
 use crate::laws;
 use crate::scenario::Scenario;
 
 /// Runs the scenario for its `cycles` (see [`control_core::sim::run_offline`]).
 pub fn run_offline(scenario: &Scenario, options: &OfflineOptions) -> Result<OfflineRun, OfflineRunError> {
-    run_offline_commanded(scenario, options, &[]).map(|(run, _)| run)
-}
-
-/// [`run_offline`] with the commands of `script`, each taking effect at its cycle (see [`crate::commands`]);
-/// what became of each command the run reached.
-pub fn run_offline_commanded(
-    scenario: &Scenario,
-    options: &OfflineOptions,
-    script: &[ScriptedCommand],
-) -> Result<(OfflineRun, Vec<Outcome>), OfflineRunError> {
     if scenario.until_stopped() {
         return Err(OfflineRunError::UntilStopped);
     }
     control_core::with_joints!(scenario.n_joints, N => {
-        let reference = laws::trajectory::<N>(scenario)?;
+        let reference = crate::commands::trajectory::<N>(scenario)?;
         let setup = laws::setup_on(scenario, reference)
             .map_err(|source| OfflineRunError::Reference { time: 0.0, source })?;
-        let mut commander = ScriptCommander::<N>::new(scenario, script.to_vec());
-        let run = control_core::sim::run_offline_commanded(&setup, options, &mut commander)?;
-        Ok((run, commander.outcomes().to_vec()))
+        control_core::sim::run_offline(&setup, options)
     })
 }
 

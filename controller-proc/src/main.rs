@@ -14,7 +14,8 @@ use control_core::metrics::{FLAG_CONTROLLER_ERROR, FLAG_DEGRADED, FLAG_REARMED};
 use control_core::safety::CommandSource;
 use control_core::state::JointState;
 use control_core::with_joints;
-use control_scenario::laws::{self, PreparedReference};
+use control_scenario::laws;
+use control_scenario::prepared::PreparedReference;
 use control_scenario::scenario::Scenario;
 use ipc_types::{
     command_flags, ControlCommand, Estimate, EventSpec, Header, PlantState, ProcessKind, ServiceNames, TopicSpec,

@@ -10,7 +10,8 @@ use clap::Parser;
 use control_core::cycle::{Continuity, ObserveStage, ObserverSnapshot, SnapshotLayout};
 use control_core::state::JointState;
 use control_core::with_joints;
-use control_scenario::laws::{self, PreparedReference};
+use control_scenario::laws;
+use control_scenario::prepared::PreparedReference;
 use control_scenario::scenario::Scenario;
 use ipc_types::{
     estimate_flags, joint_array, joints_of, Estimate, Header, PlantState, ProcessKind, ServiceNames, TopicSpec,

@@ -13,7 +13,8 @@ use control_core::cycle::{PlantSnapshot, SnapshotLayout};
 use control_core::plant::Plant;
 use control_core::safety::{CommandSource, DriveWatchdog};
 use control_core::with_joints;
-use control_scenario::laws::{self, PreparedReference};
+use control_scenario::laws;
+use control_scenario::prepared::PreparedReference;
 use control_scenario::scenario::Scenario;
 use ipc_types::{
     joint_array, joints_of, state_flags, ActuatorCommand, Header, PlantState, ProcessKind, ServiceNames, TopicSpec,

@@ -2,13 +2,12 @@
 
 use std::path::{Path, PathBuf};
 
-use control_scenario::commands::{script_text, ScriptedCommand};
+use control_scenario::commands;
 #[cfg(feature = "plots")]
 use control_scenario::laws;
 use control_scenario::scenario::{ControllerKind, ObserverKind, Scenario, ScenarioLoadError};
 use control_scenario::sim::{
-    run_offline, run_offline_commanded, FaultedStage, NanFault, OfflineOptions, OfflineRun, OfflineRunError,
-    ShadowObserver,
+    run_offline, FaultedStage, NanFault, OfflineOptions, OfflineRun, OfflineRunError, ShadowObserver,
 };
 use ipc_types::ProcessKind;
 use nalgebra::DVector;
@@ -63,30 +62,27 @@ pub fn value_faults(injections: &[Injection]) -> Result<Vec<NanFault>, OfflineEr
     Ok(faults)
 }
 
-/// `supervisor offline`: one run, its telemetry, summary and figures; with a command script, its commands too
-/// (`commands.csv`: each command the run reached with what became of it).
-pub fn offline(
-    scenario: &Scenario,
-    faults: &[NanFault],
-    script: Option<&[ScriptedCommand]>,
-    dir: &Path,
-) -> Result<(), OfflineError> {
+/// With commands in the scenario: prints what becomes of each and writes them to `dir/commands.csv` (the
+/// accepted ones as a script, the refused ones as comments with the reason). Without, nothing.
+pub fn report_commands(scenario: &Scenario, dir: &Path) -> Result<(), OfflineError> {
+    if scenario.commands.is_empty() {
+        return Ok(());
+    }
+    let outcomes = commands::outcomes(scenario).map_err(OfflineRunError::from)?;
+    for outcome in &outcomes {
+        println!("{}", outcome.describe());
+    }
+    std::fs::write(dir.join(COMMANDS_CSV), commands::script_text(&outcomes)).map_err(WriteError::file(COMMANDS_CSV))?;
+    Ok(())
+}
+
+/// `supervisor offline`: one run, its telemetry, summary and figures, and its commands if it has any.
+pub fn offline(scenario: &Scenario, faults: &[NanFault], dir: &Path) -> Result<(), OfflineError> {
+    report_commands(scenario, dir)?;
     let started = std::time::Instant::now();
     let options = OfflineOptions { faults: faults.to_vec(), ..control_scenario::sim::default_options(scenario) };
-    let (run, outcomes) = match script {
-        Some(script) => {
-            let (run, outcomes) = run_offline_commanded(scenario, &options, script)?;
-            (run, Some(outcomes))
-        }
-        None => (run_offline(scenario, &options)?, None),
-    };
+    let run = run_offline(scenario, &options)?;
     let elapsed = started.elapsed();
-    if let Some(outcomes) = &outcomes {
-        std::fs::write(dir.join(COMMANDS_CSV), script_text(outcomes)).map_err(WriteError::file(COMMANDS_CSV))?;
-        for outcome in outcomes {
-            println!("{}", outcome.describe());
-        }
-    }
     std::fs::write(dir.join("scenario.toml"), scenario.to_toml()).map_err(WriteError::file("scenario.toml"))?;
     summary::write_telemetry(&dir.join("telemetry.csv"), &run.records, scenario.n_joints)
         .map_err(WriteError::file("telemetry.csv"))?;
@@ -116,7 +112,7 @@ pub fn offline(
         summary::control_report(scenario.controller, scenario.preset_name(), &run.figures, scenario.is_paper_setup())
     );
     println!("  {} cycles in {:.1} ms of wall time", run.figures.cycles, elapsed.as_secs_f64() * 1e3);
-    let commands = if outcomes.is_some() { ", commands.csv" } else { "" };
+    let commands = if scenario.commands.is_empty() { "" } else { ", commands.csv" };
     println!("wrote {} (telemetry.csv, summary.json, scenario.toml{commands}, {} figures)", dir.display(), figures);
     Ok(())
 }

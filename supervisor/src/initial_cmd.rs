@@ -2,7 +2,7 @@
 //! at t = 0 plus the scenario's initial error), the joints, the chain with its URDF, and the true arm's
 //! friction, disturbance and payload.
 
-use control_scenario::laws::PreparedReference;
+use control_scenario::prepared::PreparedReference;
 use control_scenario::scenario::{ArmChoice, FrictionModel, Scenario};
 use control_scenario::urdf::shipped_arm;
 use serde::Serialize;

@@ -117,6 +117,10 @@ enum Command {
         /// How long to wait for each external process to announce itself before the run starts (s).
         #[arg(long, value_name = "SECONDS", default_value_t = 30.0, value_parser = positive_seconds)]
         external_timeout: f64,
+        /// A command script (move, move_tip, stop at stated cycles; docs/commands.md): every process plans its
+        /// motions at start-up; commands.csv in the run folder says what became of each.
+        #[arg(long, value_name = "FILE")]
+        commands: Option<PathBuf>,
     },
     /// Watches a running stack: a terminal UI of its live status (children, latency, misses, holds, joints),
     /// or with --once one status printed as text or JSON. Attaching changes nothing in the stack's timing.
@@ -442,20 +446,14 @@ fn run(command: Command) -> Result<ExitCode, CommandError> {
         }
         run @ Command::Run { .. } => return run_command(run),
         Command::Offline { scenario, out, inject, commands } => {
-            let scenario = scenario.load()?;
-            let script = commands
-                .map(|path| {
-                    control_scenario::commands::load_script(&path, scenario.n_joints)
-                        .map_err(|e| CommandError::Commands(format!("--commands {}: {e}", path.display())))
-                })
-                .transpose()?;
+            let scenario = with_script(scenario.load()?, commands.as_deref())?;
             let injections = inject
                 .iter()
                 .map(|spec| stack::Injection::parse(spec, scenario.dt, scenario.cycles))
                 .collect::<Result<Vec<_>, _>>()?;
             let faults = offline::value_faults(&injections)?;
             let dir = setup::output_dir(out.as_deref(), "offline")?;
-            offline::offline(&scenario, &faults, script.as_deref(), &dir)?;
+            offline::offline(&scenario, &faults, &dir)?;
         }
         Command::Replay { run_dir, until, out } => {
             let options = stack_analysis::replay::ReplayOptions { run_dir, until, out_dir: out };
@@ -524,12 +522,20 @@ fn run_command(command: Command) -> Result<ExitCode, CommandError> {
         zenoh,
         external,
         external_timeout,
+        commands,
     } = command
     else {
         unreachable!("run_command is called with `supervisor run` only");
     };
     let rotation = rotate.as_deref().map(stack_telemetry::stream::rotate::Rotation::parse).transpose()?;
-    let mut scenario = scenario.load()?;
+    let mut scenario = with_script(scenario.load()?, commands.as_deref())?;
+    if !scenario.commands.is_empty() && external.iter().any(|role| matches!(role, FaultTarget::Controller)) {
+        return Err(CommandError::Commands(
+            "--commands with --external controller: an external controller computes its own reference from the \
+             scenario and takes no commands"
+                .into(),
+        ));
+    }
     if let Some(endpoint) = zenoh {
         RemoteSettings::override_endpoint(&mut scenario, endpoint);
     }
@@ -594,6 +600,7 @@ fn run_command(command: Command) -> Result<ExitCode, CommandError> {
         external_timeout: std::time::Duration::from_secs_f64(external_timeout),
     };
     stack_doctor::print_startup_fails(&options);
+    offline::report_commands(&options.scenario, &out_dir)?;
     let stop = stack_rt::install_stop_handler()?;
     let run = stack::run_stack(&options, &stop)?;
     let (_summary, verdict) = stack_analysis::run_report::write_stack_outputs(&options, &run)?;
@@ -601,6 +608,14 @@ fn run_command(command: Command) -> Result<ExitCode, CommandError> {
     // A run ended because the machine did not hold its rate did not run as asked, whatever the budget says.
     let failed = run.rate_not_held.is_some() || (fail_on_budget && !verdict.pass);
     Ok(if failed { ExitCode::FAILURE } else { ExitCode::SUCCESS })
+}
+
+/// `scenario` with the commands of the script at `path`, if one is given.
+fn with_script(scenario: Scenario, path: Option<&std::path::Path>) -> Result<Scenario, CommandError> {
+    let Some(path) = path else { return Ok(scenario) };
+    let script = control_scenario::commands::load_script(path, scenario.n_joints)
+        .map_err(|e| CommandError::Commands(format!("--commands {}: {e}", path.display())))?;
+    Ok(scenario.with_commands(script))
 }
 
 /// `supervisor doctor`: the table (or JSON) on stdout; exit status 1 when an item is FAIL.

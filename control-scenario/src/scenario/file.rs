@@ -64,6 +64,23 @@ pub struct ScenarioFile {
     /// Absent: every limit from its default (see [`MotionSection`]).
     #[serde(default, skip_serializing_if = "MotionSection::is_empty")]
     pub motion: MotionSection,
+    /// `[[commands]]`: the commands of a scripted session, in the order of their cycles (docs/commands.md).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub commands: Vec<CommandEntry>,
+}
+
+/// One `[[commands]]` entry: the fields of a command script's line.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CommandEntry {
+    pub cycle: u64,
+    pub id: u64,
+    /// `move`, `move_tip` or `stop`.
+    pub request: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub duration_s: Option<f64>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub values: Vec<f64>,
 }
 
 /// `[motion]`: the limits of the motions commands make (moves, stops, the way onto a trajectory).

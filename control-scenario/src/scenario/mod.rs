@@ -23,6 +23,7 @@ mod gains;
 mod limits;
 mod load;
 mod run;
+pub(crate) mod script;
 mod uncertainty;
 
 pub use control_core::laws::{ControllerKind, ObserverKind};
@@ -132,6 +133,8 @@ pub struct Scenario {
     pub joint_limits: JointLimits,
     /// `[motion]`: the limits of commanded motions.
     pub motion: MotionLimits,
+    /// `[[commands]]`: the commands of a scripted session, checked.
+    pub commands: Vec<script::ScriptedCommand>,
     /// The reference must keep |det J| at or above this (m^3): see [`crate::feasibility`].
     pub min_manipulability: f64,
     /// Kp and Kd of the hold law (N m / rad, N m s / rad).
@@ -341,6 +344,9 @@ impl Scenario {
         let nominal_scale = 1.0 - model_error;
         let (hold_stiffness, hold_damping) = limits::hold(&f.hold, &arm.arm, &arm.posture, nominal_scale)?;
         let motion = limits::motion(&f.motion, &arm.joint_limits)?;
+        let commands = script::from_entries(&f.commands, n_joints).map_err(|(index, reason)| {
+            check::invalid(&format!("commands[{index}]"), &f.commands[index].request, &reason)
+        })?;
         Ok(Self {
             duration: run.duration,
             dt: run.dt,
@@ -365,6 +371,7 @@ impl Scenario {
             torque_limit,
             joint_limits: arm.joint_limits,
             motion,
+            commands,
             min_manipulability,
             hold_stiffness,
             hold_damping,
@@ -396,6 +403,14 @@ impl Scenario {
     /// The preset's name.
     pub fn preset_name(&self) -> &str {
         &self.file.preset
+    }
+
+    /// This scenario with `commands` as its `[[commands]]`, in place of any it had.
+    pub fn with_commands(&self, commands: Vec<script::ScriptedCommand>) -> Self {
+        let mut out = self.clone();
+        out.file.commands = script::entries(&commands);
+        out.commands = commands;
+        out
     }
 
     /// A copy with another controller and observer (the file is updated too).

@@ -2,9 +2,9 @@
 //! another mid-motion, one infeasible), a tip goal and a stop; the reference never jumps, the band holds, the
 //! refused command changes nothing, and the run's own commands.csv gives the same run again.
 
-use control_scenario::commands::{parse_script, script_text, Outcome, Verdict};
+use control_scenario::commands::{outcomes, parse_script, script_text, Outcome, Verdict};
 use control_scenario::scenario::{shipped_scenario, Scenario};
-use control_scenario::sim::{default_options, run_offline_commanded, OfflineRun};
+use control_scenario::sim::{default_options, run_offline, OfflineRun};
 
 const PANDA_READY: &str = "[0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]";
 
@@ -27,9 +27,11 @@ const SCRIPT: &str = "\
 6500,5,stop,,
 ";
 
+/// The scenario with `script`'s commands, run offline, and what became of each command.
 fn run(scenario: &Scenario, script: &str) -> (OfflineRun, Vec<Outcome>) {
-    let script = parse_script(script, scenario.n_joints).expect("the script parses");
-    run_offline_commanded(scenario, &default_options(scenario), &script).expect("the run completes")
+    let scenario = scenario.with_commands(parse_script(script, scenario.n_joints).expect("the script parses"));
+    let run = run_offline(&scenario, &default_options(&scenario)).expect("the run completes");
+    (run, outcomes(&scenario).expect("the reference builds"))
 }
 
 /// The paper's arm held at a posture, then moved, preempted, sent out of reach (refused) and stopped.
@@ -134,7 +136,8 @@ fn bad_script_lines_are_refused_naming_the_line() {
         ("10,1,fly,,0", "line 1: unknown request `fly` (move, move_tip, stop)"),
         ("# header\nx,1,stop,,", "line 2: cycle `x` is not a cycle number"),
         ("10,1,move_tip,-1,0 0 0", "line 1: duration_s `-1` is not a positive number of seconds"),
-        ("10,1,move_tip,,0 nan 0", "line 1: value `nan` is not a finite number"),
+        ("10,1,move_tip,,0 nan 0", "line 1: value `NaN` is not a finite number"),
+        ("10,1,move_tip,,0 x 0", "line 1: value `x` is not a finite number"),
         ("10,1,stop,,\n5,2,stop,,", "line 2: cycle 5 is before the previous command's 10"),
         ("10,1,stop,,\n20,1,stop,,", "line 2: id 1 is used twice"),
         ("10,1,stop,2.0,", "line 1: stop takes no duration and no values"),
@@ -179,4 +182,18 @@ fn motion_limits_default_from_the_joints_and_bad_ones_name_the_key() {
         err.contains("motion.max_velocity[0]") && err.contains("must not exceed the joint's velocity limit 2.175"),
         "{err}"
     );
+}
+
+#[test]
+fn a_scenarios_commands_are_written_with_it_and_load_back_to_the_same_run() {
+    let scenario = paper_hold(4.0).with_commands(parse_script(PAPER_SCRIPT, 3).unwrap());
+    let text = scenario.to_toml();
+    assert!(text.contains("[[commands]]") && text.contains("request = \"move_tip\""), "{text}");
+    let again = Scenario::from_toml_str(&text, None).expect("the written scenario loads");
+    assert_eq!(again.commands, scenario.commands);
+    let sha = |s: &Scenario| run_offline(s, &default_options(s)).expect("runs").figures.trajectory_sha256;
+    assert_eq!(sha(&again), sha(&scenario));
+    let bad = format!("{text}\n[[commands]]\ncycle = 10\nid = 9\nrequest = \"stop\"\n");
+    let err = Scenario::from_toml_str(&bad, None).expect_err("a command before the previous one").to_string();
+    assert!(err.contains("commands[5]") && err.contains("cycle 10 is before the previous command's 6500"), "{err}");
 }

@@ -296,7 +296,7 @@ impl Prepared {
     pub(super) fn new(options: &StackOptions) -> Result<Self, GateLoopError> {
         let scenario = &options.scenario;
         with_joints!(scenario.n_joints, N => {
-            let reference = laws::trajectory::<N>(scenario).map_err(GateLoopError::InitialState)?;
+            let reference = control_scenario::commands::trajectory::<N>(scenario).map_err(GateLoopError::InitialState)?;
             Ok(Self(Box::new(reference)))
         })
     }

@@ -9,6 +9,7 @@
 
 mod chaos;
 mod command_line;
+mod commands;
 mod comparison;
 mod determinism;
 mod docs;
