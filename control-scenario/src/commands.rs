@@ -39,13 +39,36 @@ use crate::scenario::Scenario;
 /// What became of a command.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Verdict {
-    /// Its motion runs from `cycle` and reaches its end at `end_cycle`.
+    /// Its motion runs from the command's cycle and would reach its end at `end_cycle`; `ending` says whether it
+    /// did.
     Accepted {
         end_cycle: u64,
+        ending: Ending,
     },
     Refused {
         reason: String,
     },
+}
+
+/// How an accepted command's motion ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Ending {
+    /// It reached its end, at rest.
+    Finished,
+    /// Command `by` took over at cycle `at`, before its end.
+    Preempted { by: u64, at: u64 },
+    /// The run ended first.
+    RunEnded,
+}
+
+impl Ending {
+    fn describe(&self, end_cycle: u64) -> String {
+        match self {
+            Self::Finished => format!("finished at cycle {end_cycle}"),
+            Self::Preempted { by, at } => format!("preempted by command {by} at cycle {at}"),
+            Self::RunEnded => format!("still moving when the run ended (its end: cycle {end_cycle})"),
+        }
+    }
 }
 
 /// A command and what became of it.
@@ -70,8 +93,8 @@ pub fn script_text(outcomes: &[Outcome]) -> String {
         let line =
             format!("{},{},{},{duration},{}", command.cycle, command.id, command.request.name(), values.join(" "));
         match verdict {
-            Verdict::Accepted { end_cycle } => {
-                text.push_str(&format!("{line}  # accepted, ends at cycle {end_cycle}\n"))
+            Verdict::Accepted { end_cycle, ending } => {
+                text.push_str(&format!("{line}  # accepted, {}\n", ending.describe(*end_cycle)))
             }
             Verdict::Refused { reason } => text.push_str(&format!("# refused: {line}: {reason}\n")),
         }
@@ -85,7 +108,7 @@ impl Outcome {
         let command = &self.command;
         let head = format!("command {} ({} at cycle {})", command.id, command.request.name(), command.cycle);
         match &self.verdict {
-            Verdict::Accepted { end_cycle } => format!("{head}: accepted, its motion ends at cycle {end_cycle}"),
+            Verdict::Accepted { end_cycle, ending } => format!("{head}: accepted, {}", ending.describe(*end_cycle)),
             Verdict::Refused { reason } => format!("{head}: refused: {reason}"),
         }
     }
@@ -117,10 +140,21 @@ pub fn plan<const N: usize>(scenario: &Scenario, base: &Reference<N>) -> (Timeli
             Ok(motion) => {
                 let end_cycle = motion.end_seq();
                 timeline.push(motion).expect("commands come in the order of their cycles");
-                Verdict::Accepted { end_cycle }
+                let ending = if end_cycle >= scenario.cycles { Ending::RunEnded } else { Ending::Finished };
+                Verdict::Accepted { end_cycle, ending }
             }
             Err(reason) => Verdict::Refused { reason },
         };
+        if let Verdict::Accepted { .. } = verdict {
+            // The motion in effect until now ends here if it had not reached its end.
+            let running =
+                outcomes.iter_mut().rev().find(|o: &&mut Outcome| matches!(o.verdict, Verdict::Accepted { .. }));
+            if let Some(Outcome { verdict: Verdict::Accepted { end_cycle, ending }, .. }) = running {
+                if command.cycle < *end_cycle {
+                    *ending = Ending::Preempted { by: command.id, at: command.cycle };
+                }
+            }
+        }
         outcomes.push(Outcome { command: command.clone(), verdict });
     }
     (timeline, outcomes)

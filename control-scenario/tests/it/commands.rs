@@ -2,7 +2,7 @@
 //! another mid-motion, one infeasible), a tip goal and a stop; the reference never jumps, the band holds, the
 //! refused command changes nothing, and the run's own commands.csv gives the same run again.
 
-use control_scenario::commands::{outcomes, parse_script, script_text, Outcome, Verdict};
+use control_scenario::commands::{outcomes, parse_script, script_text, Ending, Outcome, Verdict};
 use control_scenario::scenario::{shipped_scenario, Scenario};
 use control_scenario::sim::{default_options, run_offline, OfflineRun};
 
@@ -88,9 +88,13 @@ fn the_papers_arm_from_hold_moves_is_preempted_refuses_an_unreachable_goal_and_s
     assert_eq!(verdicts(&outcomes), [(1, true), (2, true), (3, false), (4, true), (5, true)], "{outcomes:#?}");
     assert!(refusal(&outcomes[2]).starts_with("the tip position [5.0, 5.0, 5.0] m:"), "{}", refusal(&outcomes[2]));
     match outcomes[0].verdict {
-        Verdict::Accepted { end_cycle } => assert!(end_cycle > 1100, "the first move was still going: {end_cycle}"),
+        Verdict::Accepted { end_cycle, ending } => {
+            assert!(end_cycle > 1100, "the first move was still going: {end_cycle}");
+            assert_eq!(ending, Ending::Preempted { by: 2, at: 1100 });
+        }
         _ => unreachable!(),
     }
+    assert!(matches!(outcomes[1].verdict, Verdict::Accepted { ending: Ending::Finished, .. }), "{outcomes:#?}");
     assert_smooth_reference(&scenario, &run, 500);
     assert_eq!(run.figures.ppf_violations, 0, "the band (14) held through every motion");
 }
