@@ -89,10 +89,13 @@ impl<const N: usize> Reference<N> {
                 Ok(widen(&JointReference { position, velocity, acceleration }))
             }
             Self::Table(table) => Ok(table.joint_reference(time)),
-            Self::Commanded { base, timeline, dt } => match timeline.active(Self::cycle(time, *dt)) {
-                Some(motion) => Ok(motion.at(Self::cycle(time, *dt))),
-                None => base.joint_reference(time),
-            },
+            Self::Commanded { base, timeline, dt } => {
+                let seq = Self::cycle(time, *dt);
+                match timeline.active(seq) {
+                    Some(motion) => Ok(motion.at(seq)),
+                    None => base.joint_reference(time),
+                }
+            }
         }
     }
 

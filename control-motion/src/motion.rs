@@ -105,10 +105,6 @@ impl<const N: usize> Planner<N> {
         })
     }
 
-    pub fn limits(&self) -> &Limits<N> {
-        &self.limits
-    }
-
     /// The motion from `from`, the reference of cycle `start_seq`, to `target`. Its first sample is `from`
     /// itself, so the reference goes on without a jump.
     pub fn plan(

@@ -191,7 +191,5 @@ fn a_timeline_follows_its_base_until_the_first_motion_then_each_motion_from_its_
     assert_eq!(timeline.reference(300, base).unwrap(), same_cycle.at(300));
     let err = timeline.push(planner.plan(&first.at(150), &Target::Stop, 150).unwrap()).unwrap_err();
     assert_eq!(err.to_string(), "a motion from cycle 150 cannot follow one from cycle 200");
-    timeline.forget_before(250);
-    assert_eq!(timeline.motions().len(), 1);
     assert_eq!(timeline.reference(same_cycle.end_seq() + 10, base).unwrap(), same_cycle.end());
 }

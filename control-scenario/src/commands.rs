@@ -83,11 +83,7 @@ pub struct Outcome {
 pub fn script_text(outcomes: &[Outcome]) -> String {
     let mut text = String::from("# cycle,id,request,duration_s,values\n");
     for Outcome { command, verdict } in outcomes {
-        let (duration, values) = match &command.request {
-            Request::Move { goal, duration } => (*duration, goal.clone()),
-            Request::MoveTip { tip, duration } => (*duration, tip.to_vec()),
-            Request::Stop => (None, Vec::new()),
-        };
+        let (duration, values) = command.request.fields();
         let duration = duration.map_or(String::new(), |d| format!("{d:?}"));
         let values: Vec<String> = values.iter().map(|v| format!("{v:?}")).collect();
         let line =

@@ -117,14 +117,6 @@ impl<const N: usize> Timeline<N> {
         Ok(())
     }
 
-    /// Drops the motions no cycle at or after `seq` can use (the ones the motion in effect at `seq` followed).
-    pub fn forget_before(&mut self, seq: u64) {
-        let after = self.motions.partition_point(|m| m.start_seq() <= seq);
-        if after > 1 {
-            self.motions.drain(..after - 1);
-        }
-    }
-
     pub fn motions(&self) -> &[Motion<N>] {
         &self.motions
     }

@@ -23,6 +23,15 @@ impl Request {
             Self::Stop => "stop",
         }
     }
+
+    /// Its duration (s) and values, as a script line or a `[[commands]]` entry writes them.
+    pub fn fields(&self) -> (Option<f64>, Vec<f64>) {
+        match self {
+            Self::Move { goal, duration } => (*duration, goal.clone()),
+            Self::MoveTip { tip, duration } => (*duration, tip.to_vec()),
+            Self::Stop => (None, Vec::new()),
+        }
+    }
 }
 
 /// One line of a script: `request` takes effect at `cycle`.
@@ -106,11 +115,7 @@ pub(super) fn entries(commands: &[ScriptedCommand]) -> Vec<CommandEntry> {
     commands
         .iter()
         .map(|c| {
-            let (duration_s, values) = match &c.request {
-                Request::Move { goal, duration } => (*duration, goal.clone()),
-                Request::MoveTip { tip, duration } => (*duration, tip.to_vec()),
-                Request::Stop => (None, Vec::new()),
-            };
+            let (duration_s, values) = c.request.fields();
             CommandEntry { cycle: c.cycle, id: c.id, request: c.request.name().to_owned(), duration_s, values }
         })
         .collect()
